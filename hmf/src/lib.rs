@@ -1,0 +1,11 @@
+//! Uni-Hand in Rust: the inputs it owns (hand tracks, homography egomotion) and, in later
+//! modules, its windows and the dual-branch diffusion model.
+
+mod csvutil;
+pub mod error;
+pub mod homography;
+pub mod tracks;
+
+pub use error::InputError;
+pub use homography::{FrameHomography, Homographies};
+pub use tracks::{Detection, HandTracks, Observation, Side};
