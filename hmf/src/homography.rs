@@ -102,12 +102,15 @@ impl Homographies {
     /// The chain of `frame`: (frame reached, homography from `frame` into it), starting with
     /// (frame, I). With `not_after`, stops before a row whose `ref_frame` lies after that frame
     /// (a causal user never reads a future frame's reference).
-    fn chain(&self, video: &str, frame: u32, not_after: Option<u32>) -> Vec<(u32, Matrix3<f64>)> {
+    /// The walk stops at the first frame at or below `lowest`: a common frame of two chains
+    /// lies there or nowhere in the usual layout (references point to earlier frames).
+    fn chain(&self, video: &str, frame: u32, not_after: Option<u32>, lowest: u32) -> Vec<(u32, Matrix3<f64>)> {
         let mut out = vec![(frame, Matrix3::identity())];
         let Some(rows) = self.videos.get(video) else { return out };
         let mut cur = frame;
         let mut acc = Matrix3::identity();
-        while let Some(r) = rows.get(&cur) {
+        while cur > lowest {
+            let Some(r) = rows.get(&cur) else { break };
             if not_after.is_some_and(|n| r.ref_frame > n) || out.iter().any(|(f, _)| *f == r.ref_frame) {
                 break;
             }
@@ -125,8 +128,9 @@ impl Homographies {
         if frame == canvas {
             return Ok(Matrix3::identity());
         }
-        let from = self.chain(video, frame, not_after);
-        let to = self.chain(video, canvas, not_after);
+        let lowest = frame.min(canvas);
+        let from = self.chain(video, frame, not_after, lowest);
+        let to = self.chain(video, canvas, not_after, lowest);
         for (fa, h_fa) in &from {
             if let Some((_, h_ca)) = to.iter().find(|(ca, _)| ca == fa) {
                 let inv = h_ca.try_inverse().ok_or(InputError::NoHomographyPath { video: video.into(), from: frame, to: canvas })?;

@@ -1,0 +1,88 @@
+//! A data root: RU-LSTM's layout plus hand tracks, opened and validated through the readers of
+//! the crates that own each file (rulstm: CSVs; feature_cache: LMDB; hmf: tracks, homographies).
+
+use feature_cache::FeatureStore;
+use hmf::{HandTracks, Homographies};
+use rulstm::Annotations;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, thiserror::Error)]
+pub enum DataRootError {
+    #[error("{0}: not a folder")]
+    NotADir(PathBuf),
+    #[error("{0}: required file or folder is missing")]
+    Missing(PathBuf),
+    #[error(transparent)]
+    Annotations(#[from] rulstm::AnnotationError),
+    #[error(transparent)]
+    Store(#[from] feature_cache::StoreError),
+    #[error(transparent)]
+    Input(#[from] hmf::InputError),
+    #[error("{store}: features of `{key}` in `{split}` ({segment_id}) are missing; the samplers need them")]
+    MissingFrame { store: PathBuf, split: &'static str, segment_id: String, key: String },
+}
+
+/// An opened data root.
+pub struct DataRoot {
+    pub path: PathBuf,
+    pub annotations: Annotations,
+    pub rgb: FeatureStore,
+    pub flow: FeatureStore,
+    pub obj: Option<FeatureStore>,
+    pub tracks: HandTracks,
+    /// `None` when `homographies.csv` is absent: egomotion is then the identity.
+    pub homographies: Option<Homographies>,
+}
+
+impl DataRoot {
+    /// Opens and validates every file of the layout (see `docs/data_root.md`).
+    pub fn open(path: impl AsRef<Path>) -> Result<Self, DataRootError> {
+        let path = path.as_ref().to_path_buf();
+        if !path.is_dir() {
+            return Err(DataRootError::NotADir(path));
+        }
+        let need = |name: &str| -> Result<PathBuf, DataRootError> {
+            let p = path.join(name);
+            if p.exists() { Ok(p) } else { Err(DataRootError::Missing(p)) }
+        };
+        let annotations = Annotations::read(&path)?;
+        let rgb = FeatureStore::open(need("rgb")?)?;
+        let flow = FeatureStore::open(need("flow")?)?;
+        let obj = if path.join("obj").exists() { Some(FeatureStore::open(path.join("obj"))?) } else { None };
+        let coverage = path.join("hands_coverage.csv");
+        let tracks = HandTracks::read(need("hands.csv")?, coverage.exists().then_some(coverage.as_path()))?;
+        let hp = path.join("homographies.csv");
+        let homographies = if hp.exists() { Some(Homographies::read(&hp)?) } else { None };
+        Ok(DataRoot { path, annotations, rgb, flow, obj, tracks, homographies })
+    }
+
+    /// Checks that every frame RU-LSTM's samplers read for the kept segments is in the rgb and
+    /// flow stores, naming the first missing key.
+    pub fn check_sampler_frames(&self) -> Result<usize, DataRootError> {
+        let cfg = rulstm::SamplerConfig::default();
+        let mut n = 0;
+        for (split, segs) in [("training", &self.annotations.training), ("validation", &self.annotations.validation)] {
+            for s in segs.iter() {
+                let past = rulstm::anticipation_frames(s.start_frame, &cfg);
+                if !past.valid {
+                    continue;
+                }
+                let er = rulstm::early_recognition_frames(s.start_frame, s.end_frame, 8);
+                for f in past.frames.iter().map(|&f| f as u32).chain(er) {
+                    for store in [&self.rgb, &self.flow] {
+                        if !store.contains(&s.video, f)? {
+                            return Err(DataRootError::MissingFrame {
+                                store: store.path().to_path_buf(),
+                                split,
+                                segment_id: s.id.clone(),
+                                key: feature_cache::frame_key(&s.video, f),
+                            });
+                        }
+                    }
+                    n += 1;
+                }
+            }
+        }
+        Ok(n)
+    }
+}

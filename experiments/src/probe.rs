@@ -1,0 +1,187 @@
+//! Linear probes of a data root: multinomial logistic regression at one anticipation time, on
+//! visual features alone or on features plus causal hand-track / egomotion summaries. They show
+//! what the data carry before any model is trained (the foundation's check of the world).
+
+use crate::data_root::{DataRoot, DataRootError};
+use hmf::homography::apply;
+use hmf::Side;
+use rulstm::{anticipation_frames, SamplerConfig, Segment};
+use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
+
+/// Which inputs a probe sees.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ProbeInputs {
+    Features,
+    FeaturesAndTracks,
+}
+
+/// Candidate L2 weights of the probe's weights (not its bias), weakest first.
+pub const PROBE_L2_GRID: [f64; 4] = [3e-3, 1e-2, 3e-2, 1e-1];
+
+/// Candidate scales of the standardised track summary columns, weakest penalty first.
+pub const SUMMARY_SCALE_GRID: [f64; 4] = [1.0, 0.5, 0.25, 0.0];
+
+/// Width of the track / egomotion summary (see [`track_summary`]).
+pub const SUMMARY_DIM: usize = 14;
+
+/// A probe's per-clip result on the validation split.
+#[derive(Debug, Clone)]
+pub struct ProbeResult {
+    pub top5_hits: Vec<bool>,
+    pub top5_accuracy: f64,
+    pub segment_ids: Vec<String>,
+    /// The L2 weight and summary scale chosen on held-out training clips.
+    pub l2: f64,
+    pub summary_scale: f64,
+}
+
+/// Step index of an anticipation time (e.g. 1.0 s -> step 10 of 14).
+pub fn step_of(time_s: f64, cfg: &SamplerConfig) -> Option<usize> {
+    cfg.time_stamps().iter().position(|t| (t - time_s).abs() < 1e-9)
+}
+
+/// Causal summary of hands and head at frame `f` (only rows at frames <= f and homographies whose
+/// `ref_frame` is <= f): per side [present, x, y, dx, dy] of the latest detection within 0.5 s,
+/// mapped onto frame f, with its displacement from the detection nearest 1 s earlier; then the
+/// head's image shift over the last 1.5 s and 0.5 s (translation of H onto the earlier frame).
+pub fn track_summary(root: &DataRoot, video: &str, f: u32, past: &[u32]) -> [f32; SUMMARY_DIM] {
+    let mut out = [0f32; SUMMARY_DIM];
+    let to_f = |from: u32| -> Option<nalgebra::Matrix3<f64>> {
+        match &root.homographies {
+            None => Some(nalgebra::Matrix3::identity()),
+            Some(h) => h.to_canvas(video, from, f, Some(f)).ok(),
+        }
+    };
+    for (k, side) in Side::BOTH.iter().enumerate() {
+        let dets = root.tracks.detections(video, *side, 0, f.saturating_sub(45), f);
+        let Some(&(lf, last)) = dets.iter().rev().find(|(fr, _)| *fr + 15 >= f) else { continue };
+        let Some(h) = to_f(lf) else { continue };
+        let (x, y) = apply(&h, last.x as f64, last.y as f64);
+        let target = f.saturating_sub(30);
+        let earlier = dets.iter().filter(|(fr, _)| *fr + 6 >= target && *fr <= target + 6).min_by_key(|(fr, _)| fr.abs_diff(target));
+        let (dx, dy) = match earlier.and_then(|(ef, e)| to_f(*ef).map(|h| apply(&h, e.x as f64, e.y as f64))) {
+            Some((ex, ey)) => (x - ex, y - ey),
+            None => (0.0, 0.0),
+        };
+        out[k * 5..k * 5 + 5].copy_from_slice(&[1.0, x as f32, y as f32, dx as f32, dy as f32]);
+    }
+    // past: the window's stored frames, oldest first, ending at f; 6 steps = 1.5 s, 2 steps = 0.5 s
+    for (slot, back) in [(10usize, 6usize), (12, 2)] {
+        if past.len() > back {
+            let from = past[past.len() - 1 - back];
+            if let Some(h) = to_f(from) {
+                let (x0, y0) = apply(&h, 0.5, 0.5);
+                out[slot] = (x0 - 0.5) as f32;
+                out[slot + 1] = (y0 - 0.5) as f32;
+            }
+        }
+    }
+    out
+}
+
+/// Builds a probe's design matrix for the kept segments of a split at anticipation `step`.
+fn design(root: &DataRoot, segs: &[Segment], step: usize, inputs: ProbeInputs) -> Result<(Vec<f32>, Vec<i64>, Vec<String>, usize), DataRootError> {
+    let cfg = SamplerConfig::default();
+    let d = root.rgb.dim() + if inputs == ProbeInputs::FeaturesAndTracks { SUMMARY_DIM } else { 0 };
+    let (mut x, mut y, mut ids) = (Vec::new(), Vec::new(), Vec::new());
+    for s in segs {
+        let past = anticipation_frames(s.start_frame, &cfg);
+        let Some(labels) = s.labels else { continue };
+        if !past.valid {
+            continue;
+        }
+        let frames: Vec<u32> = past.frames.iter().map(|&f| f as u32).collect();
+        let f = frames[step];
+        x.extend(root.rgb.get(&s.video, f)?);
+        if inputs == ProbeInputs::FeaturesAndTracks {
+            x.extend(track_summary(root, &s.video, f, &frames[..=step]));
+        }
+        y.push(labels.action as i64);
+        ids.push(s.id.clone());
+    }
+    Ok((x, y, ids, d))
+}
+
+/// Fits a multinomial logistic regression (full-batch Adam, L2 on the weights only: the bias
+/// must be free to learn the long-tailed class prior) and returns top-5 hits on `(xe, ye)`.
+fn fit_and_score(xt: &Tensor, yt: &Tensor, xe: &Tensor, ye: &Tensor, classes: i64, l2: f64, seed: i64) -> Vec<bool> {
+    tch::manual_seed(seed);
+    let d = xt.size()[1];
+    let vs = nn::VarStore::new(Device::Cpu);
+    let lin = nn::linear(vs.root(), d, classes, Default::default());
+    let mut opt = nn::Adam::default().build(&vs, 0.02).expect("adam");
+    for _ in 0..300 {
+        let loss = xt.apply(&lin).cross_entropy_for_logits(yt) + l2 * lin.ws.pow_tensor_scalar(2).sum(Kind::Float);
+        opt.backward_step(&loss);
+    }
+    let logits = tch::no_grad(|| xe.apply(&lin));
+    let top = logits.topk(5.min(classes), 1, true, true).1;
+    Vec::<bool>::try_from(&top.eq_tensor(&ye.unsqueeze(1)).any_dim(1, false)).expect("bool tensor")
+}
+
+fn share(hits: &[bool]) -> f64 {
+    hits.iter().filter(|h| **h).count() as f64 / hits.len().max(1) as f64
+}
+
+/// Trains the probe on the training split and scores top-5 action accuracy on validation.
+///
+/// Model selection uses a held-out fifth of the training clips (every fifth clip): the L2
+/// weight is chosen from [`PROBE_L2_GRID`] on the visual features alone, so both probes share
+/// it; with tracks, the standardised summary columns are then scaled by a factor from
+/// [`SUMMARY_SCALE_GRID`] (scaling an input down penalises its weights more; 0 drops it, so the
+/// second probe nests the first). Ties go to the stronger penalty. Then the probe is refitted
+/// on all training clips.
+pub fn run_probe(root: &DataRoot, time_s: f64, inputs: ProbeInputs, seed: i64) -> Result<ProbeResult, DataRootError> {
+    let cfg = SamplerConfig::default();
+    let step = step_of(time_s, &cfg).expect("time is one of the sampler's time stamps");
+    let classes = root.annotations.actions.num_actions() as i64;
+    let (xt, yt, _, d) = design(root, &root.annotations.training, step, inputs)?;
+    let (xv, yv, ids, _) = design(root, &root.annotations.validation, step, inputs)?;
+    let to_t = |x: &[f32]| Tensor::from_slice(x).view([-1, d as i64]);
+    let (xt, xv) = (to_t(&xt), to_t(&xv));
+    let mean = xt.mean_dim(0, true, Kind::Float);
+    let std = xt.std_dim(0, true, true).clamp_min(1e-6);
+    let (xt, xv) = ((&xt - &mean) / &std, (&xv - &mean) / &std);
+    let (yt, yv) = (Tensor::from_slice(&yt), Tensor::from_slice(&yv));
+    let n = xt.size()[0];
+    let (hi, fi) = (
+        Tensor::from_slice(&(0..n).filter(|k| k % 5 == 4).collect::<Vec<i64>>()),
+        Tensor::from_slice(&(0..n).filter(|k| k % 5 != 4).collect::<Vec<i64>>()),
+    );
+    let held_out = |x: &Tensor, l2: f64| {
+        share(&fit_and_score(&x.index_select(0, &fi), &yt.index_select(0, &fi), &x.index_select(0, &hi), &yt.index_select(0, &hi), classes, l2, seed))
+    };
+    let visual = root.rgb.dim() as i64;
+    let xt_visual = xt.narrow(1, 0, visual);
+    let mut best = (f64::NEG_INFINITY, PROBE_L2_GRID[0]);
+    for &l2 in PROBE_L2_GRID.iter() {
+        let acc = held_out(&xt_visual, l2);
+        if acc >= best.0 {
+            best = (acc, l2);
+        }
+    }
+    let l2 = best.1;
+    let mut scale = 1.0;
+    if inputs == ProbeInputs::FeaturesAndTracks {
+        let mut best_scale = (f64::NEG_INFINITY, 1.0);
+        for &g in SUMMARY_SCALE_GRID.iter() {
+            let acc = held_out(&scale_summary(&xt, visual, g), l2);
+            if acc >= best_scale.0 {
+                best_scale = (acc, g);
+            }
+        }
+        scale = best_scale.1;
+    }
+    let (xt, xv) = (scale_summary(&xt, visual, scale), scale_summary(&xv, visual, scale));
+    let top5_hits = fit_and_score(&xt, &yt, &xv, &yv, classes, l2, seed);
+    Ok(ProbeResult { top5_accuracy: share(&top5_hits), top5_hits, segment_ids: ids, l2, summary_scale: scale })
+}
+
+/// Scales the columns after the first `visual` ones.
+fn scale_summary(x: &Tensor, visual: i64, g: f64) -> Tensor {
+    let d = x.size()[1];
+    if d == visual {
+        return x.shallow_clone();
+    }
+    Tensor::cat(&[x.narrow(1, 0, visual), x.narrow(1, visual, d - visual) * g], 1)
+}
