@@ -9,3 +9,8 @@ pub mod sampler;
 pub use annotations::{read_actions, read_many_shot, read_split, ActionTable, Annotations, Labels, ManyShot, Segment};
 pub use error::AnnotationError;
 pub use sampler::{anticipation_frames, early_recognition_frames, SampledFrames, SamplerConfig};
+pub mod model;
+pub mod weights;
+
+pub use model::{RuLstm, RuLstmConfig, RuLstmFusion, Unroll};
+pub mod train;
