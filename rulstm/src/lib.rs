@@ -14,3 +14,4 @@ pub mod weights;
 
 pub use model::{RuLstm, RuLstmConfig, RuLstmFusion, Unroll};
 pub mod train;
+pub mod metrics;
