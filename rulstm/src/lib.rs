@@ -15,3 +15,5 @@ pub mod weights;
 pub use model::{RuLstm, RuLstmConfig, RuLstmFusion, Unroll};
 pub mod train;
 pub mod metrics;
+pub mod dataset;
+pub mod branch;

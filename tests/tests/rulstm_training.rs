@@ -1,0 +1,129 @@
+//! RU-LSTM trained on the tiny synthetic world through the real readers: resuming an interrupted
+//! run is bit-identical to an uninterrupted one, an all-zero added feature changes nothing, and
+//! bad inputs are refused with a clear error.
+
+use experiments::synth::{generate, Preset, World, WorldConfig};
+use rulstm::branch::Branch;
+use rulstm::dataset::{SequenceSet, Task};
+use rulstm::model::RuLstmConfig;
+use rulstm::train::{evaluate_sets, fit, TrainConfig};
+use rulstm::{Annotations, SamplerConfig};
+use std::path::Path;
+use tch::{nn, Device, Tensor};
+
+fn tiny(dir: &Path) -> std::path::PathBuf {
+    let out = dir.join("tiny");
+    generate(&World::synthetic(WorldConfig::preset(Preset::Tiny, 3, 1.0)).unwrap(), &out, &|_| {}).unwrap();
+    out
+}
+
+struct Data {
+    ann: Annotations,
+    train: SequenceSet,
+    val: SequenceSet,
+}
+
+fn data(root: &Path, task: Task) -> Data {
+    let ann = Annotations::read(root).unwrap();
+    let store = feature_cache::FeatureStore::open(root.join("rgb")).unwrap();
+    let c = ann.actions.num_actions();
+    let sc = SamplerConfig::default();
+    let train = SequenceSet::load("training", &ann.training, &store, task, c, &sc).unwrap();
+    let val = SequenceSet::load("validation", &ann.validation, &store, task, c, &sc).unwrap();
+    Data { ann, train, val }
+}
+
+fn run(d: &Data, epochs: usize, stop_after: Option<usize>, ckpt: Option<&Path>, resume: bool, added: Option<(&Tensor, &Tensor)>) -> (Vec<(String, Tensor)>, rulstm::metrics::Metrics, rulstm::train::RunState) {
+    tch::manual_seed(11);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let cfg = RuLstmConfig { feat_in: d.train.dim(), hidden: 24, num_class: d.ann.actions.num_actions(), dropout: 0.8 };
+    let model = Branch::new(&vs.root(), &cfg, None);
+    let tc = TrainConfig { epochs, batch_size: 16, seed: 11, stop_after, ..Default::default() };
+    let (mut tr, mut va) = (d.train.features.shallow_clone(), d.val.features.shallow_clone());
+    if let Some((a, b)) = added {
+        tr = &tr + a;
+        va = &va + b;
+    }
+    let train = SequenceSet { features: tr, ..clone_set(&d.train) };
+    let val = SequenceSet { features: va, ..clone_set(&d.val) };
+    let state = fit(&model, &vs, &[&train], &[&val], (None, None), &d.ann.actions, &tc, ckpt, resume, &mut |_, _| {}).unwrap();
+    let m = evaluate_sets(&model, &[&val], None, &d.ann.actions, None, 64);
+    let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    (vars, m, state)
+}
+
+fn clone_set(s: &SequenceSet) -> SequenceSet {
+    SequenceSet {
+        split: s.split.clone(),
+        task: s.task,
+        ids: s.ids.clone(),
+        videos: s.videos.clone(),
+        frames: s.frames.clone(),
+        labels: s.labels.clone(),
+        features: s.features.shallow_clone(),
+    }
+}
+
+fn same(a: &[(String, Tensor)], b: &[(String, Tensor)]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|((n, x), (m, y))| n == m && x.equal(y))
+}
+
+#[test]
+fn resume_is_bit_identical_and_zero_added_features_change_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = data(&tiny(dir.path()), Task::Anticipation);
+    let (w_full, m_full, s_full) = run(&d, 4, None, Some(&dir.path().join("full")), false, None);
+    let ck = dir.path().join("interrupted");
+    let (_, _, s_half) = run(&d, 4, Some(2), Some(&ck), false, None);
+    assert_eq!(s_half.epochs_done, 2);
+    let (w_res, m_res, s_res) = run(&d, 4, None, Some(&ck), true, None);
+    assert_eq!(s_res.history, s_full.history);
+    assert!(same(&w_full, &w_res), "resumed weights differ");
+    assert_eq!(m_full, m_res);
+    // without checkpoints the same run gives the same result as well
+    let (w_mem, _, _) = run(&d, 4, None, None, false, None);
+    assert!(same(&w_full, &w_mem));
+    // all-zero added features: exactly the vanilla result
+    let (za, zb) = (d.train.features.zeros_like(), d.val.features.zeros_like());
+    let (w_zero, m_zero, _) = run(&d, 4, None, None, false, Some((&za, &zb)));
+    assert!(same(&w_full, &w_zero));
+    assert_eq!(m_full, m_zero);
+    assert_eq!(m_full.top5.action.len(), 8);
+}
+
+#[test]
+fn early_recognition_sequences_have_eight_steps() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = data(&tiny(dir.path()), Task::EarlyRecognition);
+    assert_eq!(d.train.features.size()[1], 8);
+    let (_, m, _) = run(&d, 1, None, None, false, None);
+    assert_eq!(m.step_labels, vec![0.125, 0.25, 0.375, 0.5, 0.625, 0.75, 0.875, 1.0]);
+    assert!(m.tta5.is_none());
+}
+
+#[test]
+fn bad_inputs_are_refused_by_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = tiny(dir.path());
+    let mut d = data(&root, Task::Anticipation);
+    let wrong = Tensor::zeros([d.train.len() as i64, 14, 5], (tch::Kind::Float, Device::Cpu));
+    let e = d.train.add(&wrong).unwrap_err().to_string();
+    assert!(e.contains("width 5 vs 16") && e.contains("adapter"), "{e}");
+    let nan = d.train.features.full_like(f64::NAN);
+    assert!(d.train.add(&nan).unwrap_err().to_string().contains("non-finite"));
+    let store = feature_cache::FeatureStore::open(root.join("rgb")).unwrap();
+    let sc = SamplerConfig::default();
+    let e = SequenceSet::load("training", &d.ann.training, &store, Task::Anticipation, 3, &sc).unwrap_err().to_string();
+    assert!(e.contains("outside the 3 classes"), "{e}");
+    let mut early = d.ann.training.clone();
+    for s in early.iter_mut() {
+        s.start_frame = 2;
+    }
+    let e = SequenceSet::load("training", &early, &store, Task::Anticipation, 1000, &sc).unwrap_err().to_string();
+    assert!(e.contains("every one of its"), "{e}");
+    let mut moved = d.ann.validation.clone();
+    moved[0].start_frame += 1;
+    let e = SequenceSet::load("validation", &moved, &store, Task::Anticipation, 1000, &sc).unwrap_err().to_string();
+    assert!(e.contains("missing key"), "{e}");
+}
