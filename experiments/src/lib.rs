@@ -5,3 +5,5 @@ pub mod synth;
 pub mod data_root;
 pub mod probe;
 pub mod stats;
+pub mod arms;
+pub mod report;

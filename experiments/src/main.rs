@@ -1,6 +1,6 @@
 //! `experiments`: the suite's command line. It only composes the library crates.
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use experiments::data_root::DataRoot;
 use experiments::probe::{run_probe, ProbeInputs};
@@ -104,6 +104,21 @@ struct RunArgs {
     /// Hand signal of the built-in world (ignored with --data).
     #[arg(long, default_value_t = 1.0)]
     hand_signal: f64,
+    /// Override the preset's RU-LSTM training epochs.
+    #[arg(long)]
+    epochs: Option<usize>,
+    /// Override the preset's RU-LSTM hidden size.
+    #[arg(long)]
+    hidden: Option<usize>,
+    /// Override the preset's batch size.
+    #[arg(long)]
+    batch_size: Option<usize>,
+    /// Override the preset's learning rate.
+    #[arg(long)]
+    lr: Option<f64>,
+    /// Override the preset's dropout.
+    #[arg(long)]
+    dropout: Option<f64>,
 }
 
 fn main() -> Result<()> {
@@ -185,10 +200,26 @@ fn print_probe_pair(time: f64, a: &experiments::probe::ProbeResult, b: &experime
 }
 
 fn run(a: RunArgs) -> Result<()> {
-    if a.preset == RunPreset::Paper {
-        eprintln!("note: --preset paper is not available yet (Uni-Hand and RU-LSTM training land in later issues)");
-    }
+    use experiments::arms::{load_branch, train_arm, RuLstmPreset};
+    use rulstm::dataset::Task as RTask;
     let t0 = std::time::Instant::now();
+    let task = match a.task {
+        Task::Anticipation => RTask::Anticipation,
+        Task::EarlyRecognition | Task::Recognition => RTask::EarlyRecognition,
+    };
+    let preset = match a.preset {
+        RunPreset::Quick => RuLstmPreset::quick(task),
+        RunPreset::Paper => {
+            eprintln!("note: --preset paper uses the reference's RU-LSTM settings (hidden 1024, 100 SCP + 100 epochs); on real EK55 with a CPU that is days to weeks");
+            RuLstmPreset::paper(task)
+        }
+    };
+    let mut preset = preset;
+    if let Some(v) = a.epochs { preset.epochs = v; }
+    if let Some(v) = a.hidden { preset.hidden = v; }
+    if let Some(v) = a.batch_size { preset.batch_size = v; }
+    if let Some(v) = a.lr { preset.lr = v; }
+    if let Some(v) = a.dropout { preset.dropout = v; }
     let data = match &a.data {
         Some(d) => d.clone(),
         None => {
@@ -201,33 +232,64 @@ fn run(a: RunArgs) -> Result<()> {
     let root = open_root(&data)?;
     let frames = root.check_sampler_frames()?;
     eprintln!("{}: valid data root ({} sampler frames present)", data.display(), frames);
+    let branch = format!("{:?}", a.branch).to_lowercase();
     let out = a.out.clone().unwrap_or_else(|| {
         let date = std::process::Command::new("date").arg("+%Y-%m-%d").output().ok().and_then(|o| String::from_utf8(o.stdout).ok()).unwrap_or_default();
-        PathBuf::from(format!("runs/{}-{:?}-{:?}", date.trim(), a.task, a.branch).to_lowercase())
+        PathBuf::from(format!("runs/{}-{}-{}", date.trim(), format!("{:?}", a.task).to_lowercase(), branch))
     });
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-    if a.task != Task::Anticipation {
-        bail!("{:?}: only the anticipation probes exist so far; RU-LSTM early recognition and recognition land with the RU-LSTM issue", a.task);
+    let bd = load_branch(&root, &branch, task).with_context(|| format!("loading the {branch} sequences"))?;
+    eprintln!("{branch}: {} training / {} validation sequences of {} x {}", bd.train.len(), bd.val.len(), bd.train.features.size()[1], bd.train.dim());
+
+    let bar = indicatif::ProgressBar::new(a.seeds as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} seeds, eta {eta}").expect("template"));
+    bar.set_message("vanilla RU-LSTM");
+    let mut results = Vec::new();
+    for seed in 0..a.seeds as u64 {
+        let r = train_arm(&root, &bd, "vanilla", &preset, seed, &out.join("checkpoints").join(format!("vanilla-seed{seed}")))?;
+        eprintln!("vanilla seed {seed}: best epoch {}, selection score {:.4}, {:.1} s", r.state.best_epoch, r.state.best_score, r.seconds);
+        results.push(r);
+        bar.inc(1);
     }
+    bar.finish_and_clear();
+
+    let step_header = if task == RTask::Anticipation { "anticipation time (s)" } else { "observed fraction" };
     let mut lines = vec![
-        "# Run report (partial pipeline)".to_string(),
+        format!("# {:?}, {} branch", a.task, branch),
         String::new(),
-        format!("Data root: `{}`. Task: {:?}, branch: {:?}.", data.display(), a.task, a.branch),
+        format!("Data root: `{}`{}.", data.display(), if a.data.is_none() { " (built-in synthetic `small` world: every number here is synthetic)" } else { "" }),
+        format!("Seeds: {}. Preset: {}. Wall time: {:.1} s.", a.seeds, preset.name, t0.elapsed().as_secs_f64()),
         String::new(),
-        "What ran: the data root was opened and validated, then linear probes (multinomial logistic regression on the training split, scored on validation) measured top-5 action accuracy from the visual features alone and from the features plus causal hand-track / egomotion summaries.".to_string(),
-        "What did not run yet: Uni-Hand training, the HM-latent cache and the RU-LSTM arms (later issues). No vanilla-vs-enhanced RU-LSTM number is reported.".to_string(),
+        "## Vanilla RU-LSTM (validation split, as the reference on EK55)".to_string(),
+        String::new(),
+        top5_table_or(&results, step_header),
+        "## Enhanced arm".to_string(),
+        String::new(),
+        "Not run: the enhanced arm adds Uni-Hand's cached HM latents to the branch input, and neither Uni-Hand nor the HM-latent cache exists yet (later issues). No enhanced-vs-vanilla number is reported.".to_string(),
+        String::new(),
+        "## Deviations from the paper's settings".to_string(),
         String::new(),
     ];
-    let mut results = Vec::new();
-    for time in [2.0, 1.0, 0.25] {
-        let (f, ft) = (run_probe(&root, time, ProbeInputs::Features, 0)?, run_probe(&root, time, ProbeInputs::FeaturesAndTracks, 0)?);
-        lines.push(format!("- {}", print_probe_pair(time, &f, &ft)));
-        results.push(serde_json::json!({"time_s": time, "features_top5": f.top5_accuracy, "features_tracks_top5": ft.top5_accuracy, "clips": f.top5_hits.len()}));
+    for d in preset.deviations(task) {
+        lines.push(format!("- {d}"));
     }
-    lines.push(String::new());
-    lines.push(format!("Wall time: {:.1} s.", t0.elapsed().as_secs_f64()));
+    if preset.deviations(task).is_empty() {
+        lines.push("- none".into());
+    }
+    lines.push("- model selection and reporting on the validation split (the reference's EK55 protocol; the test split has no labels)".into());
     std::fs::write(out.join("report.md"), lines.join("\n") + "\n").with_context(|| format!("writing {}", out.join("report.md").display()))?;
-    std::fs::write(out.join("results.json"), serde_json::to_string_pretty(&serde_json::json!({"data": data, "probes": results}))?)?;
-    eprintln!("wrote {}/report.md and results.json ({:.1} s)", out.display(), t0.elapsed().as_secs_f64());
+    let json = serde_json::json!({
+        "task": format!("{:?}", a.task), "branch": branch, "data": data, "seeds": a.seeds, "preset": preset,
+        "deviations": preset.deviations(task), "results": results,
+        "provenance": experiments::report::provenance(serde_json::json!({"world": std::fs::read_to_string(data.join("world.json")).ok()})),
+    });
+    std::fs::write(out.join("results.json"), serde_json::to_string_pretty(&json)?)?;
+    std::fs::write(out.join("results.csv"), experiments::report::results_csv(&results))?;
+    println!("{}", top5_table_or(&results, step_header));
+    eprintln!("wrote {}/report.md, results.json, results.csv ({:.1} s)", out.display(), t0.elapsed().as_secs_f64());
     Ok(())
+}
+
+fn top5_table_or(results: &[experiments::arms::ArmResult], header: &str) -> String {
+    experiments::report::top5_table(results, header)
 }

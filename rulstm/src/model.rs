@@ -142,7 +142,8 @@ impl RuLstm {
         let mut uh = Tensor::cat(&hs[t0 as usize..], 0);
         let mut uc = Tensor::cat(&cs[t0 as usize..], 0);
         // Without dropout every copy of x_t projects to the same gates: project once.
-        let shared_proj = (!train || p == 0.0).then(|| self.unrolling.project(&x));
+        // Unrolls t0.. read only inputs t0..T.
+        let shared_proj = (!train || p == 0.0).then(|| self.unrolling.project(&x.narrow(0, t0, n_out)));
         let mut finals: Vec<Option<Tensor>> = (0..n_out).map(|_| None).collect();
         for k in 0..unroll_len(t0) {
             let active = (t0..t_len).filter(|&t| unroll_len(t) > k).count() as i64;
@@ -154,7 +155,7 @@ impl RuLstm {
                 Unroll::SequenceCompletion => t0 + k,
             };
             let gx = match &shared_proj {
-                Some(proj) => proj.narrow(0, first_input, active),
+                Some(proj) => proj.narrow(0, first_input - t0, active),
                 None => self.unrolling.project(&x.narrow(0, first_input, active).dropout(p, true)),
             }
             .reshape([active * b, 4 * hd]);

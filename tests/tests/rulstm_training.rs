@@ -127,3 +127,35 @@ fn bad_inputs_are_refused_by_name() {
     let e = SequenceSet::load("validation", &moved, &store, Task::Anticipation, 1000, &sc).unwrap_err().to_string();
     assert!(e.contains("missing key"), "{e}");
 }
+
+#[test]
+fn fusion_of_three_branches_trains_end_to_end() {
+    use rulstm::model::RuLstmFusion;
+    let dir = tempfile::tempdir().unwrap();
+    let root = tiny(dir.path());
+    let ann = Annotations::read(&root).unwrap();
+    let c = ann.actions.num_actions();
+    let sc = SamplerConfig::default();
+    let mut train = Vec::new();
+    let mut val = Vec::new();
+    for m in ["rgb", "flow", "obj"] {
+        let store = feature_cache::FeatureStore::open(root.join(m)).unwrap();
+        train.push(SequenceSet::load("training", &ann.training, &store, Task::Anticipation, c, &sc).unwrap());
+        val.push(SequenceSet::load("validation", &ann.validation, &store, Task::Anticipation, c, &sc).unwrap());
+    }
+    tch::manual_seed(5);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let cfgs: Vec<RuLstmConfig> = train.iter().map(|s| RuLstmConfig { feat_in: s.dim(), hidden: 16, num_class: c, dropout: 0.5 }).collect();
+    let fusion = RuLstmFusion::new(&vs.root(), &cfgs, 0.5);
+    let before: Vec<Tensor> = fusion.matt.iter().map(|l| l.ws.detach().copy()).collect();
+    let tc = TrainConfig { epochs: 2, batch_size: 8, seed: 5, ..Default::default() };
+    let tr: Vec<&SequenceSet> = train.iter().collect();
+    let va: Vec<&SequenceSet> = val.iter().collect();
+    let state = fit(&fusion, &vs, &tr, &va, (None, None), &ann.actions, &tc, None, false, &mut |_, _| {}).unwrap();
+    assert_eq!(state.history.len(), 2);
+    assert!(state.history.iter().all(|r| r.train_loss.is_finite()));
+    // MATT and every branch were updated by the joint training
+    assert!(fusion.matt.iter().zip(&before).all(|(l, b)| !l.ws.equal(b)));
+    let m = evaluate_sets(&fusion, &va, None, &ann.actions, None, 64);
+    assert_eq!(m.top5.action.len(), 8);
+}

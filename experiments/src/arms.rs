@@ -1,0 +1,111 @@
+//! Training and evaluating RU-LSTM arms over seeds on a data root (the composition the main job
+//! runs). A seed fixes RU-LSTM's initialisation, dropout and batch order, identically for every arm.
+
+use crate::data_root::DataRoot;
+use rulstm::branch::Branch;
+use rulstm::dataset::{SequenceSet, Task};
+use rulstm::metrics::Metrics;
+use rulstm::model::{RuLstmConfig, Unroll};
+use rulstm::train::{evaluate_sets, fit, RunState, TrainConfig};
+use rulstm::SamplerConfig;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use tch::{nn, Device};
+
+/// RU-LSTM settings of a run preset.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RuLstmPreset {
+    pub name: String,
+    pub hidden: usize,
+    pub dropout: f64,
+    pub epochs: usize,
+    pub scp_epochs: usize,
+    pub batch_size: usize,
+    pub lr: f64,
+    pub momentum: f64,
+}
+
+impl RuLstmPreset {
+    /// The reference's settings.
+    pub fn paper(task: Task) -> Self {
+        RuLstmPreset { name: "paper".into(), hidden: 1024, dropout: 0.8, epochs: if task == Task::EarlyRecognition { 200 } else { 100 }, scp_epochs: 100, batch_size: 128, lr: 0.01, momentum: 0.9 }
+    }
+    /// Minutes on 2 cores on the `small` world: a smaller model, fewer but more (smaller) batches
+    /// and a higher rate so that 10 epochs converge, lighter dropout for 64-d inputs, no SCP.
+    /// Chosen for convergence of the vanilla arm (validation top-5 at 1 s, one seed), before any
+    /// enhanced arm existed.
+    pub fn quick(_task: Task) -> Self {
+        RuLstmPreset { name: "quick".into(), hidden: 128, dropout: 0.5, epochs: 10, scp_epochs: 0, batch_size: 32, lr: 0.03, momentum: 0.9 }
+    }
+    /// Every difference from the paper's settings, for the report.
+    pub fn deviations(&self, task: Task) -> Vec<String> {
+        let p = Self::paper(task);
+        let mut d = Vec::new();
+        if self.hidden != p.hidden {
+            d.push(format!("RU-LSTM hidden size {} (paper {})", self.hidden, p.hidden));
+        }
+        if self.epochs != p.epochs {
+            d.push(format!("{} training epochs (paper {})", self.epochs, p.epochs));
+        }
+        if self.scp_epochs != p.scp_epochs {
+            d.push(format!("{} sequence-completion pre-training epochs (paper {})", self.scp_epochs, p.scp_epochs));
+        }
+        if self.batch_size != p.batch_size {
+            d.push(format!("batch size {} (paper {})", self.batch_size, p.batch_size));
+        }
+        if self.lr != p.lr {
+            d.push(format!("learning rate {} (paper {})", self.lr, p.lr));
+        }
+        if self.dropout != p.dropout {
+            d.push(format!("dropout {} (paper {})", self.dropout, p.dropout));
+        }
+        d
+    }
+}
+
+/// One arm's result for one seed.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ArmResult {
+    pub arm: String,
+    pub seed: u64,
+    pub metrics: Metrics,
+    pub state: RunState,
+    pub seconds: f64,
+}
+
+/// Sequences of one branch for both splits.
+pub struct BranchData {
+    pub train: SequenceSet,
+    pub val: SequenceSet,
+}
+
+pub fn load_branch(root: &DataRoot, branch: &str, task: Task) -> Result<BranchData, rulstm::dataset::DatasetError> {
+    let store = match branch {
+        "flow" => &root.flow,
+        _ => &root.rgb,
+    };
+    let c = root.annotations.actions.num_actions();
+    let sc = SamplerConfig::default();
+    Ok(BranchData {
+        train: SequenceSet::load("training", &root.annotations.training, store, task, c, &sc)?,
+        val: SequenceSet::load("validation", &root.annotations.validation, store, task, c, &sc)?,
+    })
+}
+
+/// Trains one arm with one seed (SCP first when the preset asks for it) and evaluates it on
+/// validation. Checkpoints go to `ckpt/` so an interrupted run resumes.
+pub fn train_arm(root: &DataRoot, data: &BranchData, arm: &str, preset: &RuLstmPreset, seed: u64, ckpt: &Path) -> Result<ArmResult, rulstm::train::TrainError> {
+    let t0 = std::time::Instant::now();
+    tch::manual_seed(seed as i64);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let cfg = RuLstmConfig { feat_in: data.train.dim(), hidden: preset.hidden, num_class: root.annotations.actions.num_actions(), dropout: preset.dropout };
+    let model = Branch::new(&vs.root(), &cfg, None);
+    let base = TrainConfig { epochs: preset.epochs, batch_size: preset.batch_size, lr: preset.lr, momentum: preset.momentum, seed, unroll: Unroll::Repeat, stop_after: None };
+    if preset.scp_epochs > 0 {
+        let scp = TrainConfig { epochs: preset.scp_epochs, unroll: Unroll::SequenceCompletion, ..base.clone() };
+        fit(&model, &vs, &[&data.train], &[&data.val], (None, None), &root.annotations.actions, &scp, Some(&ckpt.join("scp")), true, &mut |_, _| {})?;
+    }
+    let state = fit(&model, &vs, &[&data.train], &[&data.val], (None, None), &root.annotations.actions, &base, Some(&ckpt.join("fine")), true, &mut |_, _| {})?;
+    let metrics = evaluate_sets(&model, &[&data.val], None, &root.annotations.actions, root.annotations.many_shot.as_ref(), 512);
+    Ok(ArmResult { arm: arm.into(), seed, metrics, state, seconds: t0.elapsed().as_secs_f64() })
+}
