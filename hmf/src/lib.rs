@@ -9,3 +9,6 @@ pub mod tracks;
 pub use error::InputError;
 pub use homography::{FrameHomography, Homographies};
 pub use tracks::{Detection, HandTracks, Observation, Side};
+pub mod diffusion;
+pub mod mamba;
+pub mod losses;

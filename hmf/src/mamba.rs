@@ -1,0 +1,178 @@
+//! Mamba as pure tensor ops (the `mambapy` port the public Uni-Hand code uses), with a sequential
+//! selective scan: exact, autograd-friendly, and cheap at L <= 14. Parameter names follow the
+//! reference state dict (`layers.N.mixer.in_proj.weight`, ..., `layers.N.norm.weight`).
+
+use serde::{Deserialize, Serialize};
+use tch::nn::{self, Module};
+use tch::{Kind, Tensor};
+
+/// `MambaConfig` of the reference.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MambaConfig {
+    pub d_model: usize,
+    pub n_layers: usize,
+    pub d_state: usize,
+    pub expand_factor: usize,
+    pub d_conv: usize,
+    pub rms_norm_eps: f64,
+    pub dt_min: f64,
+    pub dt_max: f64,
+}
+
+impl MambaConfig {
+    pub fn new(d_model: usize, n_layers: usize) -> Self {
+        MambaConfig { d_model, n_layers, d_state: 16, expand_factor: 2, d_conv: 4, rms_norm_eps: 1e-5, dt_min: 1e-3, dt_max: 0.1 }
+    }
+    /// E * D.
+    pub fn d_inner(&self) -> usize {
+        self.expand_factor * self.d_model
+    }
+    /// R = ceil(D / 16).
+    pub fn dt_rank(&self) -> usize {
+        self.d_model.div_ceil(16)
+    }
+}
+
+/// `RMSNorm`: x / sqrt(mean(x^2) + eps) * weight.
+#[derive(Debug)]
+pub struct RmsNorm {
+    pub weight: Tensor,
+    pub eps: f64,
+}
+
+impl RmsNorm {
+    pub fn new(p: nn::Path, d: usize, eps: f64) -> Self {
+        RmsNorm { weight: p.var("weight", &[d as i64], nn::Init::Const(1.0)), eps }
+    }
+}
+
+impl Module for RmsNorm {
+    fn forward(&self, x: &Tensor) -> Tensor {
+        x * (x.square().mean_dim(-1, true, Kind::Float) + self.eps).rsqrt() * &self.weight
+    }
+}
+
+/// One `MambaBlock` (the mixer).
+#[derive(Debug)]
+pub struct MambaBlock {
+    pub in_proj: nn::Linear,
+    pub conv_weight: Tensor,
+    pub conv_bias: Tensor,
+    pub x_proj: nn::Linear,
+    pub dt_proj: nn::Linear,
+    pub a_log: Tensor,
+    pub d: Tensor,
+    pub out_proj: nn::Linear,
+    pub cfg: MambaConfig,
+}
+
+fn no_bias() -> nn::LinearConfig {
+    nn::LinearConfig { bias: false, ..Default::default() }
+}
+
+impl MambaBlock {
+    /// The reference initialisation: default Linear/Conv init, dt_proj weight U(+-R^-0.5), dt bias
+    /// = softplus^-1(dt) with dt log-uniform in [dt_min, dt_max] (floored at 1e-4),
+    /// A_log = log(1..N), D = 1.
+    pub fn new(p: nn::Path, cfg: &MambaConfig) -> Self {
+        let (d, ei, n, r) = (cfg.d_model as i64, cfg.d_inner() as i64, cfg.d_state as i64, cfg.dt_rank() as i64);
+        let k = cfg.d_conv as i64;
+        let bound = 1.0 / (k as f64).sqrt();
+        let conv_weight = (&p / "conv1d").var("weight", &[ei, 1, k], nn::Init::Uniform { lo: -bound, up: bound });
+        let conv_bias = (&p / "conv1d").var("bias", &[ei], nn::Init::Uniform { lo: -bound, up: bound });
+        let dt_std = (r as f64).powf(-0.5);
+        let dt_proj = nn::linear(&p / "dt_proj", r, ei, nn::LinearConfig { ws_init: nn::Init::Uniform { lo: -dt_std, up: dt_std }, ..Default::default() });
+        tch::no_grad(|| {
+            let u = Tensor::rand([ei], (Kind::Float, p.device()));
+            let dt = (u * (cfg.dt_max.ln() - cfg.dt_min.ln()) + cfg.dt_min.ln()).exp().clamp_min(1e-4);
+            let inv = &dt + (-(-&dt).expm1()).log();
+            dt_proj.bs.as_ref().expect("dt_proj has a bias").shallow_clone().copy_(&inv);
+        });
+        let a_log = p.var_copy("A_log", &Tensor::arange_start(1, n + 1, (Kind::Float, p.device())).log().repeat([ei, 1]));
+        MambaBlock {
+            in_proj: nn::linear(&p / "in_proj", d, 2 * ei, no_bias()),
+            conv_weight,
+            conv_bias,
+            x_proj: nn::linear(&p / "x_proj", ei, r + 2 * n, no_bias()),
+            dt_proj,
+            a_log,
+            d: p.var("D", &[ei], nn::Init::Const(1.0)),
+            out_proj: nn::linear(&p / "out_proj", ei, d, no_bias()),
+            cfg: cfg.clone(),
+        }
+    }
+
+    /// The selective scan h_t = exp(delta_t A) h_{t-1} + delta_t B_t x_t, y_t = h_t . C_t + D x_t,
+    /// for x [B, L, ED] (after the conv and SiLU).
+    pub fn ssm(&self, x: &Tensor) -> Tensor {
+        let (r, n) = (self.cfg.dt_rank() as i64, self.cfg.d_state as i64);
+        let a = -self.a_log.exp(); // [ED, N]
+        let dbc = self.x_proj.forward(x);
+        let parts = dbc.split_with_sizes([r, n, n], -1);
+        let delta = self.dt_proj.forward(&parts[0]).softplus(); // [B, L, ED]
+        let (b, c) = (&parts[1], &parts[2]); // [B, L, N]
+        let delta_a = (delta.unsqueeze(-1) * &a).exp(); // [B, L, ED, N]
+        let bx = (&delta * x).unsqueeze(-1) * b.unsqueeze(2); // [B, L, ED, N]
+        let l = x.size()[1];
+        let mut h = Tensor::zeros([x.size()[0], x.size()[2], n], (x.kind(), x.device()));
+        let mut ys = Vec::with_capacity(l as usize);
+        for t in 0..l {
+            h = delta_a.select(1, t) * &h + bx.select(1, t);
+            ys.push(h.matmul(&c.select(1, t).unsqueeze(-1)).squeeze_dim(-1)); // [B, ED]
+        }
+        Tensor::stack(&ys, 1) + &self.d * x
+    }
+
+    /// in_proj -> (x, z); x: causal depthwise conv (crop to L), SiLU, scan; out_proj(y * SiLU(z)).
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        let l = x.size()[1];
+        let ei = self.cfg.d_inner() as i64;
+        let xz = self.in_proj.forward(x);
+        let parts = xz.split(ei, -1);
+        let xs = parts[0].transpose(1, 2).conv1d(&self.conv_weight, Some(&self.conv_bias), [1], [self.cfg.d_conv as i64 - 1], [1], ei).narrow(2, 0, l).transpose(1, 2).silu();
+        let y = self.ssm(&xs);
+        self.out_proj.forward(&(y * parts[1].silu()))
+    }
+}
+
+/// `ResidualBlock`: x + MambaBlock(RMSNorm(x)).
+#[derive(Debug)]
+pub struct ResidualBlock {
+    pub mixer: MambaBlock,
+    pub norm: RmsNorm,
+}
+
+impl ResidualBlock {
+    pub fn new(p: nn::Path, cfg: &MambaConfig) -> Self {
+        ResidualBlock { mixer: MambaBlock::new(&p / "mixer", cfg), norm: RmsNorm::new(&p / "norm", cfg.d_model, cfg.rms_norm_eps) }
+    }
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        self.mixer.forward(&self.norm.forward(x)) + x
+    }
+}
+
+/// A stack of residual blocks (`layers.N`), no final norm.
+#[derive(Debug)]
+pub struct Mamba {
+    pub layers: Vec<ResidualBlock>,
+}
+
+impl Mamba {
+    pub fn new(p: &nn::Path, cfg: &MambaConfig) -> Self {
+        let lp = p / "layers";
+        Mamba { layers: (0..cfg.n_layers).map(|i| ResidualBlock::new(&lp / i, cfg)).collect() }
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        self.layers.iter().fold(x.shallow_clone(), |h, l| l.forward(&h))
+    }
+
+    /// The egomotion-aware form of the public twin-diffusion code (MMTwin's "motion-driven
+    /// selective scan"): before every layer the first `keep` channels of the running sequence are
+    /// concatenated with the motion latents, so delta, B and C see [x; m]; the layers are
+    /// `keep + motion` wide and only the first `keep` output channels carry on. Returns the full
+    /// last-layer output.
+    pub fn forward_with_motion(&self, x: &Tensor, motion: &Tensor, keep: i64) -> Tensor {
+        self.layers.iter().fold(x.shallow_clone(), |h, l| l.forward(&Tensor::cat(&[h.narrow(-1, 0, keep), motion.shallow_clone()], -1)))
+    }
+}
