@@ -31,8 +31,10 @@ pub fn step_cosine(pred: &Tensor, gt: &Tensor) -> Tensor {
     let dp = pred.narrow(1, 1, t - 1) - pred.narrow(1, 0, t - 1);
     let dg = gt.narrow(1, 1, t - 1) - gt.narrow(1, 0, t - 1);
     let dot = (&dp * &dg).sum_dim_intlist(-1, false, Kind::Float);
-    let np = dp.square().sum_dim_intlist(-1, false, Kind::Float).sqrt().clamp_min(1e-8);
-    let ng = dg.square().sum_dim_intlist(-1, false, Kind::Float).sqrt().clamp_min(1e-8);
+    // max(|d|, eps) as sqrt(max(|d|^2, eps^2)): the same value, and no infinite gradient of
+    // sqrt at a zero step.
+    let np = dp.square().sum_dim_intlist(-1, false, Kind::Float).clamp_min(1e-16).sqrt();
+    let ng = dg.square().sum_dim_intlist(-1, false, Kind::Float).clamp_min(1e-16).sqrt();
     dot / (np * ng)
 }
 

@@ -1,0 +1,77 @@
+//! Sampling over window sets with noise seeded per window by (video, end frame, hand, seed), so a
+//! window's output does not depend on batch size, order, threads or resume.
+
+use crate::dataset::WindowSet;
+use crate::model::{Branch, UniHand};
+use crate::windows::WindowKey;
+use rand::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
+use tch::{Kind, Tensor};
+
+/// The stable seed of a window's noise.
+pub fn window_seed(key: &WindowKey, seed: u64) -> u64 {
+    let mut h: u64 = 0xcbf29ce484222325 ^ seed.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    for b in key.video.bytes().chain(key.end_frame.to_le_bytes()).chain([key.side as u8]) {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x100000001b3);
+    }
+    h
+}
+
+/// Every noise draw of one window for one branch: `draws` x N_f x f floats.
+fn window_noise(key: &WindowKey, seed: u64, branch: Branch, draws: usize, per: usize) -> Vec<f32> {
+    let tag = match branch {
+        Branch::Emf => 0x45u64,
+        Branch::Hmf => 0x48u64,
+    };
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(window_seed(key, seed) ^ tag.wrapping_mul(0xdead_beef));
+    (0..draws * per).map(|_| StandardNormal.sample(&mut rng)).collect()
+}
+
+/// Windows per compute batch. Every chunk is padded to exactly this many rows, because matmul
+/// kernels pick different blockings (and so round differently) for different batch sizes: with
+/// a fixed size, a window's output is bit-identical whatever batch it is requested in.
+pub const COMPUTE_BATCH: usize = 32;
+
+/// Forecasts of the windows `idx` of a set: waypoints [n, N_f, 2] and HM latents [n, L, f],
+/// computed in padded chunks of [`COMPUTE_BATCH`].
+pub fn forecast(model: &UniHand, set: &WindowSet, idx: &[i64], seed: u64) -> (Tensor, Tensor) {
+    let mut parts = (Vec::new(), Vec::new());
+    for chunk in idx.chunks(COMPUTE_BATCH) {
+        let mut padded = chunk.to_vec();
+        padded.resize(COMPUTE_BATCH, *chunk.last().expect("non-empty chunk"));
+        let (w, l) = forecast_exact(model, set, &padded, seed);
+        parts.0.push(w.narrow(0, 0, chunk.len() as i64));
+        parts.1.push(l.narrow(0, 0, chunk.len() as i64));
+    }
+    (Tensor::cat(&parts.0, 0), Tensor::cat(&parts.1, 0))
+}
+
+/// One compute batch of exactly the given windows.
+fn forecast_exact(model: &UniHand, set: &WindowSet, idx: &[i64], seed: u64) -> (Tensor, Tensor) {
+    let batch = idx.len();
+    let (np, nf, d) = (model.cfg.window.n_past as i64, model.cfg.window.n_future as i64, model.cfg.latent as i64);
+    let per = (nf * d) as usize;
+    let (mut wps, mut lats) = (Vec::new(), Vec::new());
+    tch::no_grad(|| {
+        for chunk in idx.chunks(batch) {
+            let b = set.select(&Tensor::from_slice(chunk));
+            let keys: Vec<&WindowKey> = chunk.iter().map(|&i| &set.keys[i as usize]).collect();
+            let mut noise = std::collections::HashMap::new();
+            for br in [Branch::Emf, Branch::Hmf] {
+                let draws = model.noise_draws(br);
+                let all: Vec<Vec<f32>> = keys.iter().map(|k| window_noise(k, seed, br, draws, per)).collect();
+                noise.insert(br as u8, (draws, all));
+            }
+            let noise_fn = |br: Branch, k: usize| -> Tensor {
+                let (_, all) = &noise[&(br as u8)];
+                let flat: Vec<f32> = all.iter().flat_map(|w| w[k * per..(k + 1) * per].iter().copied()).collect();
+                Tensor::from_slice(&flat).view([chunk.len() as i64, nf, d])
+            };
+            let out = model.sample(&b.past_waypoints, &b.egomotion.narrow(1, 0, np), &b.visual.narrow(1, 0, np), &noise_fn);
+            wps.push(out.waypoints);
+            lats.push(out.hm_latents);
+        }
+    });
+    (Tensor::cat(&wps, 0).to_kind(Kind::Float), Tensor::cat(&lats, 0))
+}

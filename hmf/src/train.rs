@@ -1,0 +1,181 @@
+//! Training Uni-Hand: AdamW written out (so its moments checkpoint), the loss-aware timestep
+//! sampler, safetensors checkpoints with a JSON config and exact resume at epoch boundaries.
+
+use crate::dataset::WindowSet;
+use crate::diffusion::LossAwareSampler;
+use crate::model::{UniHand, UniHandConfig};
+use rand::SeedableRng;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use tch::nn::VarStore;
+use tch::{Kind, Tensor};
+
+/// AdamW (decoupled weight decay; Adam's bias correction) with per-name state.
+#[derive(Debug)]
+pub struct AdamW {
+    pub lr: f64,
+    pub betas: (f64, f64),
+    pub eps: f64,
+    pub step: i64,
+    pub m: HashMap<String, Tensor>,
+    pub v: HashMap<String, Tensor>,
+}
+
+impl AdamW {
+    pub fn new(lr: f64) -> Self {
+        AdamW { lr, betas: (0.9, 0.999), eps: 1e-8, step: 0, m: HashMap::new(), v: HashMap::new() }
+    }
+
+    /// zero_grad, backward, update; `decay(name)` gives each variable's weight decay.
+    pub fn step(&mut self, vs: &VarStore, loss: &Tensor, decay: &dyn Fn(&str) -> f64) {
+        let vars = vs.variables();
+        for v in vars.values() {
+            let mut g = v.grad();
+            if g.defined() {
+                let _ = g.zero_();
+            }
+        }
+        loss.backward();
+        self.step += 1;
+        let (b1, b2) = self.betas;
+        let bc1 = 1.0 - b1.powi(self.step as i32);
+        let bc2 = 1.0 - b2.powi(self.step as i32);
+        tch::no_grad(|| {
+            for (name, v) in vars.iter() {
+                let g = v.grad();
+                if !g.defined() {
+                    continue;
+                }
+                let m = self.m.entry(name.clone()).or_insert_with(|| v.zeros_like());
+                let _ = m.g_mul_scalar_(b1);
+                let _ = m.g_add_(&(&g * (1.0 - b1)));
+                let vv = self.v.entry(name.clone()).or_insert_with(|| v.zeros_like());
+                let _ = vv.g_mul_scalar_(b2);
+                let _ = vv.g_add_(&(g.square() * (1.0 - b2)));
+                let mut p = v.shallow_clone();
+                let wd = decay(name);
+                if wd > 0.0 {
+                    let _ = p.g_mul_scalar_(1.0 - self.lr * wd);
+                }
+                let upd = (&*m / bc1) / ((&*vv / bc2).sqrt() + self.eps) * self.lr;
+                let _ = p.g_sub_(&upd);
+            }
+        });
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum HmfTrainError {
+    #[error("{path}: {message}")]
+    Checkpoint { path: PathBuf, message: String },
+    #[error("no training window has a usable past and every future target")]
+    NoWindows,
+}
+
+/// Written next to the weights after every epoch.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct HmfState {
+    pub config: UniHandConfig,
+    pub seed: u64,
+    pub epochs_done: usize,
+    pub losses: Vec<f64>,
+    pub adam_step: i64,
+    pub sampler: Vec<Vec<f64>>,
+}
+
+fn ck(path: &Path, e: impl std::fmt::Display) -> HmfTrainError {
+    HmfTrainError::Checkpoint { path: path.to_path_buf(), message: e.to_string() }
+}
+
+fn save(path: &Path, named: &[(String, Tensor)]) -> Result<(), HmfTrainError> {
+    let tmp = path.with_extension("tmp");
+    Tensor::write_safetensors(named, &tmp).map_err(|e| ck(path, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| ck(path, e))
+}
+
+fn sorted(map: impl IntoIterator<Item = (String, Tensor)>) -> Vec<(String, Tensor)> {
+    let mut v: Vec<(String, Tensor)> = map.into_iter().collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+/// Loads weights into `vs`, refusing a checkpoint whose config does not match `cfg`.
+pub fn load_checkpoint(vs: &VarStore, dir: &Path, cfg: &UniHandConfig) -> Result<(), HmfTrainError> {
+    let cp = dir.join("config.json");
+    let text = std::fs::read_to_string(&cp).map_err(|e| ck(&cp, e))?;
+    let saved: UniHandConfig = serde_json::from_str(&text).map_err(|e| ck(&cp, e))?;
+    if &saved != cfg {
+        return Err(ck(&cp, format!("checkpoint config does not match the requested model (checkpoint preset {}, latent {}, feat_dim {}; requested preset {}, latent {}, feat_dim {})", saved.preset, saved.latent, saved.feat_dim, cfg.preset, cfg.latent, cfg.feat_dim)));
+    }
+    let wp = dir.join("model.safetensors");
+    let named: HashMap<String, Tensor> = Tensor::read_safetensors(&wp).map_err(|e| ck(&wp, e))?.into_iter().collect();
+    tch::no_grad(|| {
+        for (name, mut v) in vs.variables() {
+            let src = named.get(&name).ok_or_else(|| ck(&wp, format!("no tensor `{name}`")))?;
+            v.copy_(src);
+        }
+        Ok(())
+    })
+}
+
+/// Trains on the supervised windows of `train`; writes `model.safetensors`, `adam.safetensors`,
+/// `config.json`, `state.json` into `dir` after every epoch; `resume` continues from them.
+pub fn train(model: &UniHand, vs: &VarStore, train: &WindowSet, seed: u64, dir: &Path, resume: bool, progress: &mut dyn FnMut(usize, usize, f64)) -> Result<HmfState, HmfTrainError> {
+    let cfg = &model.cfg;
+    std::fs::create_dir_all(dir).map_err(|e| ck(dir, e))?;
+    let idx = train.supervised();
+    if idx.is_empty() {
+        return Err(HmfTrainError::NoWindows);
+    }
+    let mut opt = AdamW::new(cfg.lr);
+    let mut sampler = LossAwareSampler::new(cfg.diffusion_steps);
+    let mut state = HmfState { config: cfg.clone(), seed, epochs_done: 0, losses: Vec::new(), adam_step: 0, sampler: Vec::new() };
+    let sp = dir.join("state.json");
+    if resume && sp.exists() {
+        let prev: HmfState = serde_json::from_str(&std::fs::read_to_string(&sp).map_err(|e| ck(&sp, e))?).map_err(|e| ck(&sp, e))?;
+        load_checkpoint(vs, dir, cfg)?;
+        let ap = dir.join("adam.safetensors");
+        for (name, t) in Tensor::read_safetensors(&ap).map_err(|e| ck(&ap, e))? {
+            if let Some(n) = name.strip_prefix("m/") {
+                opt.m.insert(n.to_string(), t);
+            } else if let Some(n) = name.strip_prefix("v/") {
+                opt.v.insert(n.to_string(), t);
+            }
+        }
+        opt.step = prev.adam_step;
+        sampler.restore(prev.sampler.clone());
+        state = prev;
+    }
+    std::fs::write(dir.join("config.json"), serde_json::to_string_pretty(cfg).expect("config serialises")).map_err(|e| ck(dir, e))?;
+    let decay = |name: &str| if UniHand::is_denoiser_param(name) { 0.0 } else { cfg.weight_decay };
+    let batches = idx.len().div_ceil(cfg.batch_size);
+    for epoch in state.epochs_done..cfg.epochs {
+        tch::manual_seed((seed.wrapping_mul(104_729).wrapping_add(epoch as u64) & 0x7fff_ffff_ffff) as i64);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ (epoch as u64).wrapping_mul(0x9e37_79b9));
+        let mut order = idx.clone();
+        rand::seq::SliceRandom::shuffle(order.as_mut_slice(), &mut rng);
+        let mut total = 0.0;
+        for (bi, chunk) in order.chunks(cfg.batch_size).enumerate() {
+            let b = train.select(&Tensor::from_slice(chunk));
+            let (t, w) = sampler.sample(chunk.len(), &mut rng);
+            let (loss, per) = model.training_loss(&b, &Tensor::from_slice(&t), &Tensor::from_slice(&w), true);
+            opt.step(vs, &loss, &decay);
+            sampler.update(&t, &Vec::<f64>::try_from(per.to_kind(Kind::Double)).expect("f64"));
+            let l = loss.double_value(&[]);
+            total += l;
+            progress(epoch, bi, l);
+        }
+        state.losses.push(total / batches as f64);
+        state.epochs_done = epoch + 1;
+        state.adam_step = opt.step;
+        state.sampler = sampler.state().clone();
+        save(&dir.join("model.safetensors"), &sorted(vs.variables()))?;
+        let mut adam: Vec<(String, Tensor)> = opt.m.iter().map(|(k, v)| (format!("m/{k}"), v.shallow_clone())).collect();
+        adam.extend(opt.v.iter().map(|(k, v)| (format!("v/{k}"), v.shallow_clone())));
+        save(&dir.join("adam.safetensors"), &sorted(adam))?;
+        let tmp = sp.with_extension("tmp");
+        std::fs::write(&tmp, serde_json::to_string(&state).expect("state serialises")).and_then(|_| std::fs::rename(&tmp, &sp)).map_err(|e| ck(&sp, e))?;
+    }
+    Ok(state)
+}
