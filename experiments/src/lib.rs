@@ -7,3 +7,4 @@ pub mod probe;
 pub mod stats;
 pub mod arms;
 pub mod report;
+pub mod unihand_job;

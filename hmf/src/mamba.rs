@@ -113,12 +113,14 @@ impl MambaBlock {
         let (b, c) = (&parts[1], &parts[2]); // [B, L, N]
         let delta_a = (delta.unsqueeze(-1) * &a).exp(); // [B, L, ED, N]
         let bx = (&delta * x).unsqueeze(-1) * b.unsqueeze(2); // [B, L, ED, N]
-        let l = x.size()[1];
+        // unbind (one stack in the backward) rather than select per step (a full-size zero
+        // gradient per step): the scan is memory-bound, this keeps it linear in L.
+        let (da, bx, cs) = (delta_a.unbind(1), bx.unbind(1), c.unsqueeze(-1).unbind(1));
         let mut h = Tensor::zeros([x.size()[0], x.size()[2], n], (x.kind(), x.device()));
-        let mut ys = Vec::with_capacity(l as usize);
-        for t in 0..l {
-            h = delta_a.select(1, t) * &h + bx.select(1, t);
-            ys.push(h.matmul(&c.select(1, t).unsqueeze(-1)).squeeze_dim(-1)); // [B, ED]
+        let mut ys = Vec::with_capacity(da.len());
+        for ((a_t, b_t), c_t) in da.iter().zip(&bx).zip(&cs) {
+            h = a_t * &h + b_t;
+            ys.push(h.matmul(c_t).squeeze_dim(-1)); // [B, ED]
         }
         Tensor::stack(&ys, 1) + &self.d * x
     }

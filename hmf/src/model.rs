@@ -76,15 +76,17 @@ impl UniHandConfig {
     }
 
     /// Small widths and few sampling visits, for the main job on the `small` world: the latent
-    /// width equals the world's feature width so HM latents add directly.
+    /// width equals the world's feature width so HM latents add directly; d_state 8; HMF gap 333
+    /// (t = 999, 666, 333, 0: 4 visits) and EMF gap 999 (2 visits).
     pub fn quick(feat_dim: usize) -> Self {
         UniHandConfig {
             preset: "quick".into(),
             latent: feat_dim,
             emf_layers: 2,
             hmf_layers: 2,
+            d_state: 8,
             decoder_hidden: vec![64, 32],
-            hmf_gap: 111,
+            hmf_gap: 333,
             lr: 1e-3,
             batch_size: 128,
             epochs: 8,

@@ -14,6 +14,7 @@
 //!   `track_tolerance` frames earlier (trackers run below 30 fps); never later.
 //! - A missed past detection is filled with the latest earlier valid waypoint of the window and
 //!   flagged invalid; misses before the first valid one are zeros, flagged invalid.
+//! - A homography row may likewise lie up to `track_tolerance` frames before a window frame.
 //! - Frames outside `hands_coverage.csv` are unknown: flagged invalid like misses, and counted apart.
 //! - A frame without a stored visual feature takes the nearest earlier stored frame's (counted).
 
@@ -172,10 +173,15 @@ impl WindowSource<'_> {
         let canvas = past[0];
         let d = self.visual.dim();
         let mut stats = WindowStats::default();
+        // Homography rows, like detections, may lie up to `track_tolerance` frames before a window
+        // frame (estimated at the tracker's rate); the nearest earlier row stands in.
+        let row_frame = |h: &Homographies, frame: u32| -> u32 {
+            (0..=cfg.track_tolerance).filter_map(|b| frame.checked_sub(b)).find(|&f| h.get(video, f).is_some()).unwrap_or(frame)
+        };
         let to_canvas = |frame: u32, causal: bool, stats: &mut WindowStats| -> Option<nalgebra::Matrix3<f64>> {
             match self.homographies {
                 None => Some(nalgebra::Matrix3::identity()),
-                Some(h) => match h.to_canvas(video, frame, canvas, causal.then_some(end)) {
+                Some(h) => match h.to_canvas(video, row_frame(h, frame), row_frame(h, canvas), causal.then_some(end)) {
                     Ok(m) => Some(m),
                     Err(_) => {
                         stats.egomotion_gaps += 1;
