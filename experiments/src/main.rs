@@ -91,6 +91,10 @@ struct SynthArgs {
     /// With --preset ek55: keep only the first N videos (by name), for a quick look.
     #[arg(long)]
     max_videos: Option<usize>,
+    /// Control world: the head does not lead the hand (it turns only once the action starts),
+    /// so future egomotion cannot be foreseen from the past.
+    #[arg(long)]
+    no_head_lead: bool,
 }
 
 #[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
@@ -174,6 +178,10 @@ fn main() -> Result<()> {
 fn synth_world(a: &SynthArgs) -> Result<synth::WorldSummary> {
     let mut cfg = WorldConfig::preset(a.preset, a.seed, a.hand_signal);
     cfg.max_videos = a.max_videos;
+    if a.no_head_lead {
+        cfg.story.head_lead_s = 0.0;
+        cfg.story.head_settle_s = 0.0;
+    }
     let world = match a.preset {
         Preset::Ek55 => {
             let dir = a.ek55_csvs.clone().context("--preset ek55 needs --ek55-csvs DIR (the real EK55 split CSVs of RU-LSTM)")?;
@@ -254,7 +262,7 @@ fn run(a: RunArgs) -> Result<()> {
         None => {
             let d = PathBuf::from(format!(".cache/worlds/small-seed0-hs{}", a.hand_signal));
             std::fs::create_dir_all(".cache/worlds").context("creating .cache/worlds")?;
-            synth_world(&SynthArgs { out: d.clone(), preset: Preset::Small, seed: 0, hand_signal: a.hand_signal, ek55_csvs: None, max_videos: None })?;
+            synth_world(&SynthArgs { out: d.clone(), preset: Preset::Small, seed: 0, hand_signal: a.hand_signal, ek55_csvs: None, max_videos: None, no_head_lead: false })?;
             d
         }
     };
@@ -355,7 +363,7 @@ fn train_hmf(a: TrainHmfArgs) -> Result<()> {
             bar.inc(1);
         })?;
         bar.finish_and_clear();
-        let rep = unihand_job::evaluate(&tr.model, &val_set, &idx, Some(&mlp), a.seed);
+        let rep = unihand_job::evaluate(&tr.model, &val_set, &idx, Some(&mlp), a.seed).map_err(anyhow::Error::msg)?;
         let f = |e: &hmf::eval::MeanCi| format!("{:.4} [{:.4}, {:.4}]", e.mean, e.lo, e.hi);
         println!("{name}: epochs {}, final loss {:.4}; {} validation windows", tr.state.epochs_done, tr.state.losses.last().copied().unwrap_or(f64::NAN), rep.windows);
         println!("  {name:12} ADE {}  FDE {}", f(&rep.unihand.ade), f(&rep.unihand.fde));

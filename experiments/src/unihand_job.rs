@@ -43,14 +43,15 @@ pub struct TrajectoryReport {
     pub mlp: Option<TrajectoryErrors>,
 }
 
-pub fn evaluate(model: &UniHand, set: &WindowSet, idx: &[i64], mlp: Option<&MlpBaseline>, seed: u64) -> TrajectoryReport {
+pub fn evaluate(model: &UniHand, set: &WindowSet, idx: &[i64], mlp: Option<&MlpBaseline>, seed: u64) -> Result<TrajectoryReport, String> {
+    hmf::forecast::check_width(model, set)?;
     let gt = set.batch.future_waypoints.index_select(0, &Tensor::from_slice(idx));
     let (pred, _) = forecast(model, set, idx, seed);
     let nf = model.cfg.window.n_future;
-    TrajectoryReport {
+    Ok(TrajectoryReport {
         windows: idx.len(),
         unihand: errors(&pred, &gt),
         cvh: errors(&constant_velocity(set, idx, nf), &gt),
         mlp: mlp.map(|m| errors(&m.predict(set, idx, model.cfg.window.n_past), &gt)),
-    }
+    })
 }

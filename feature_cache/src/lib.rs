@@ -4,3 +4,4 @@
 pub mod lmdb;
 
 pub use lmdb::{frame_key, parse_frame_key, FeatureStore, FeatureStoreWriter, StoreError};
+pub mod hm_cache;

@@ -35,6 +35,8 @@ pub const COMPUTE_BATCH: usize = 32;
 
 /// Forecasts of the windows `idx` of a set: waypoints [n, N_f, 2] and HM latents [n, L, f],
 /// computed in padded chunks of [`COMPUTE_BATCH`].
+///
+/// Panics are avoided upstream: [`check_width`] tells a set whose visual width does not fit.
 pub fn forecast(model: &UniHand, set: &WindowSet, idx: &[i64], seed: u64) -> (Tensor, Tensor) {
     let mut parts = (Vec::new(), Vec::new());
     for chunk in idx.chunks(COMPUTE_BATCH) {
@@ -45,6 +47,15 @@ pub fn forecast(model: &UniHand, set: &WindowSet, idx: &[i64], seed: u64) -> (Te
         parts.1.push(l.narrow(0, 0, chunk.len() as i64));
     }
     (Tensor::cat(&parts.0, 0), Tensor::cat(&parts.1, 0))
+}
+
+/// A clear error when a set's visual features do not fit the model's channel adapter.
+pub fn check_width(model: &UniHand, set: &WindowSet) -> Result<(), String> {
+    let found = set.batch.visual.size()[2] as usize;
+    if found != model.cfg.feat_dim {
+        return Err(format!("visual features of width {found} do not fit the model's channel adapter (feat_dim {})", model.cfg.feat_dim));
+    }
+    Ok(())
 }
 
 /// One compute batch of exactly the given windows.

@@ -29,14 +29,7 @@ impl AdamW {
 
     /// zero_grad, backward, update; `decay(name)` gives each variable's weight decay.
     pub fn step(&mut self, vs: &VarStore, loss: &Tensor, decay: &dyn Fn(&str) -> f64) {
-        let vars = vs.variables();
-        for v in vars.values() {
-            let mut g = v.grad();
-            if g.defined() {
-                let _ = g.zero_();
-            }
-        }
-        loss.backward();
+        let vars = rulstm::train::zero_grad_and_backward(vs, loss);
         self.step += 1;
         let (b1, b2) = self.betas;
         let bc1 = 1.0 - b1.powi(self.step as i32);
@@ -71,6 +64,8 @@ pub enum HmfTrainError {
     Checkpoint { path: PathBuf, message: String },
     #[error("no training window has a usable past and every future target")]
     NoWindows,
+    #[error("visual features of width {found} do not fit the model's channel adapter (feat_dim {expected})")]
+    FeatureWidth { expected: usize, found: usize },
 }
 
 /// Written next to the weights after every epoch.
@@ -124,6 +119,10 @@ pub fn load_checkpoint(vs: &VarStore, dir: &Path, cfg: &UniHandConfig) -> Result
 pub fn train(model: &UniHand, vs: &VarStore, train: &WindowSet, seed: u64, dir: &Path, resume: bool, progress: &mut dyn FnMut(usize, usize, f64)) -> Result<HmfState, HmfTrainError> {
     let cfg = &model.cfg;
     std::fs::create_dir_all(dir).map_err(|e| ck(dir, e))?;
+    let found = train.batch.visual.size()[2] as usize;
+    if found != cfg.feat_dim {
+        return Err(HmfTrainError::FeatureWidth { expected: cfg.feat_dim, found });
+    }
     let idx = train.supervised();
     if idx.is_empty() {
         return Err(HmfTrainError::NoWindows);

@@ -20,6 +20,19 @@ use std::path::{Path, PathBuf};
 use tch::nn::VarStore;
 use tch::{Kind, Tensor};
 
+/// Zeroes every gradient of `vs`, back-propagates `loss`, and returns the variables by name.
+pub fn zero_grad_and_backward(vs: &VarStore, loss: &Tensor) -> HashMap<String, Tensor> {
+    let vars = vs.variables();
+    for v in vars.values() {
+        let mut g = v.grad();
+        if g.defined() {
+            let _ = g.zero_();
+        }
+    }
+    loss.backward();
+    vars
+}
+
 /// SGD with momentum, PyTorch's rule without dampening or Nesterov: the buffer is the gradient at
 /// the first step, then `momentum * buf + grad`; the weight moves by `-lr * buf`. Buffers are
 /// keyed by variable name so they can be checkpointed.
@@ -37,14 +50,7 @@ impl Sgd {
 
     /// zero_grad, backward, step.
     pub fn step(&mut self, vs: &VarStore, loss: &Tensor) {
-        let vars = vs.variables();
-        for v in vars.values() {
-            let mut g = v.grad();
-            if g.defined() {
-                let _ = g.zero_();
-            }
-        }
-        loss.backward();
+        let vars = zero_grad_and_backward(vs, loss);
         tch::no_grad(|| {
             for (name, v) in vars.iter() {
                 if !v.requires_grad() {

@@ -76,7 +76,13 @@ fn windows_train_step_sampling_and_checkpoints() {
     assert!(!w1.equal(&w3), "another seed gives the same forecast");
     assert_eq!(l1.size(), vec![12, 14, 16]);
 
-    // bad input
+    // bad input: features of another width, a joint no row provides
+    let wide = UniHandConfig { feat_dim: cfg.feat_dim + 1, ..cfg.clone() };
+    let vs3 = nn::VarStore::new(Device::Cpu);
+    let m3 = UniHand::new(&vs3.root(), &wide);
+    let e = hmf::train::train(&m3, &vs3, &set, 0, &dir.path().join("wide"), false, &mut |_, _, _| {}).unwrap_err().to_string();
+    assert!(e.contains("do not fit") && e.contains(&format!("feat_dim {}", cfg.feat_dim + 1)), "{e}");
+    assert!(hmf::forecast::check_width(&m3, &val).is_err());
     let e = build_windows(&tracks, Some(&homs), &rgb, &ann.training, &moments(), &hmf::windows::WindowConfig { joint: "wrist".into(), ..cfg.window.clone() }).err().unwrap().to_string();
     assert!(e.contains("joint `wrist`"), "{e}");
 }
