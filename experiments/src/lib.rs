@@ -8,3 +8,4 @@ pub mod stats;
 pub mod arms;
 pub mod report;
 pub mod unihand_job;
+pub mod cache_job;

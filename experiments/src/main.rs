@@ -59,6 +59,9 @@ struct TrainHmfArgs {
     /// Continue from the checkpoints in --out.
     #[arg(long)]
     resume: bool,
+    /// Override the preset's HMF sampling gap.
+    #[arg(long)]
+    hmf_gap: Option<usize>,
 }
 
 #[derive(Subcommand)]
@@ -278,51 +281,91 @@ fn run(a: RunArgs) -> Result<()> {
     let bd = load_branch(&root, &branch, task).with_context(|| format!("loading the {branch} sequences"))?;
     eprintln!("{branch}: {} training / {} validation sequences of {} x {}", bd.train.len(), bd.val.len(), bd.train.features.size()[1], bd.train.dim());
 
-    let bar = indicatif::ProgressBar::new(a.seeds as u64);
-    bar.set_style(indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} seeds, eta {eta}").expect("template"));
-    bar.set_message("vanilla RU-LSTM");
-    let mut results = Vec::new();
-    for seed in 0..a.seeds as u64 {
-        let r = train_arm(&root, &bd, "vanilla", &preset, seed, &out.join("checkpoints").join(format!("vanilla-seed{seed}")))?;
-        eprintln!("vanilla seed {seed}: best epoch {}, selection score {:.4}, {:.1} s", r.state.best_epoch, r.state.best_score, r.seconds);
-        results.push(r);
+    // Uni-Hand (trained on the training split only, reused when already trained), then the cache.
+    let hm_cfg = match a.preset {
+        RunPreset::Quick => hmf::model::UniHandConfig::quick(root.rgb.dim()),
+        RunPreset::Paper => hmf::model::UniHandConfig::paper(root.rgb.dim()),
+    };
+    let fp = experiments::cache_job::data_fingerprint(&root);
+    let hm_dir = PathBuf::from(".cache/unihand").join(format!("{}-{fp}", hm_cfg.preset));
+    let t_hm = std::time::Instant::now();
+    let train_windows = experiments::unihand_job::windows(&root, &root.annotations.training, &hm_cfg).context("building Uni-Hand training windows")?;
+    let steps = hm_cfg.epochs * hm_cfg.max_windows_per_epoch.unwrap_or(usize::MAX).min(train_windows.supervised().len()).div_ceil(hm_cfg.batch_size);
+    let bar = indicatif::ProgressBar::new(steps as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("Uni-Hand [{bar:30}] {pos}/{len} steps, loss {prefix}, eta {eta}").expect("template"));
+    let trained = experiments::unihand_job::train(&train_windows, &hm_cfg, 0, &hm_dir, true, &mut |_, _, l| {
+        bar.set_prefix(format!("{l:.3}"));
         bar.inc(1);
+    })?;
+    bar.finish_and_clear();
+    drop(train_windows);
+    eprintln!("Uni-Hand: {} epochs, final loss {:.4}, {:.1} s ({})", trained.state.epochs_done, trained.state.losses.last().copied().unwrap_or(f64::NAN), t_hm.elapsed().as_secs_f64(), hm_dir.display());
+    let meta = experiments::cache_job::requested_meta(&root, &trained.model, &hm_dir, 0);
+    let cache_dir = PathBuf::from(".cache/hm").join(format!("{}-{fp}-{}", hm_cfg.preset, meta.checkpoint_hash));
+    let t_cache = std::time::Instant::now();
+    let all: Vec<rulstm::Segment> = root.annotations.training.iter().chain(&root.annotations.validation).cloned().collect();
+    let bar = indicatif::ProgressBar::new(all.len() as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("HM cache [{bar:30}] {pos}/{len} clips, eta {eta}").expect("template"));
+    let built = experiments::cache_job::build(&root, &trained.model, meta.clone(), &all, &cache_dir, 256, false, None, &mut |done, _| bar.set_position(done as u64))?;
+    bar.finish_and_clear();
+    let cache = feature_cache::hm_cache::HmCache::open(&cache_dir)?;
+    cache.check(&meta)?;
+    eprintln!("HM cache: {} clips ({built} computed now) in {}, {:.1} s", cache.len(), cache_dir.display(), t_cache.elapsed().as_secs_f64());
+    let enhanced = experiments::arms::BranchData {
+        train: bd.train.with_added(&experiments::cache_job::added_features(&cache, &bd.train, task)?)?,
+        val: bd.val.with_added(&experiments::cache_job::added_features(&cache, &bd.val, task)?)?,
+    };
+
+    let bar = indicatif::ProgressBar::new(2 * a.seeds as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("RU-LSTM arms [{bar:30}] {pos}/{len}, eta {eta}").expect("template"));
+    let (mut vanilla, mut enh) = (Vec::new(), Vec::new());
+    for seed in 0..a.seeds as u64 {
+        for (arm, data, out_vec) in [("vanilla", &bd, &mut vanilla), ("enhanced", &enhanced, &mut enh)] {
+            let r = train_arm(&root, data, arm, &preset, seed, &out.join("checkpoints").join(format!("{arm}-seed{seed}")))?;
+            eprintln!("{arm} seed {seed}: best epoch {}, selection score {:.4}, {:.1} s", r.state.best_epoch, r.state.best_score, r.seconds);
+            out_vec.push(r);
+            bar.inc(1);
+        }
     }
     bar.finish_and_clear();
+    let results: Vec<experiments::arms::ArmResult> = vanilla.iter().chain(&enh).cloned().collect();
 
     let step_header = if task == RTask::Anticipation { "anticipation time (s)" } else { "observed fraction" };
+    let comparison = experiments::report::paired_table(&vanilla, &enh, step_header);
     let mut lines = vec![
         format!("# {:?}, {} branch", a.task, branch),
         String::new(),
         format!("Data root: `{}`{}.", data.display(), if a.data.is_none() { " (built-in synthetic `small` world: every number here is synthetic)" } else { "" }),
         format!("Seeds: {}. Preset: {}. Wall time: {:.1} s.", a.seeds, preset.name, t0.elapsed().as_secs_f64()),
         String::new(),
-        "## Vanilla RU-LSTM (validation split, as the reference on EK55)".to_string(),
+        "## Top-5 action accuracy, vanilla vs enhanced (validation split)".to_string(),
         String::new(),
-        top5_table_or(&results, step_header),
-        "## Enhanced arm".to_string(),
+        comparison.table.clone(),
+        comparison.verdict.clone(),
         String::new(),
-        "Not run: the enhanced arm adds Uni-Hand's cached HM latents to the branch input, and neither Uni-Hand nor the HM-latent cache exists yet (later issues). No enhanced-vs-vanilla number is reported.".to_string(),
+        "## Vanilla RU-LSTM, verb / noun / action".to_string(),
         String::new(),
+        top5_table_or(&vanilla, step_header),
+        "## Enhanced RU-LSTM (HM latents added to the branch input), verb / noun / action".to_string(),
+        String::new(),
+        top5_table_or(&enh, step_header),
         "## Deviations from the paper's settings".to_string(),
         String::new(),
     ];
     for d in preset.deviations(task) {
         lines.push(format!("- {d}"));
     }
-    if preset.deviations(task).is_empty() {
-        lines.push("- none".into());
-    }
+    lines.push(format!("- Uni-Hand preset `{}` (latent {}, EMF {} layers, HMF {} EAM layers, d_state {}, HMF gap {}, {} epochs x {:?} windows, lr {}); visual input: the data root's rgb features instead of GLIP", hm_cfg.preset, hm_cfg.latent, hm_cfg.emf_layers, hm_cfg.hmf_layers, hm_cfg.d_state, hm_cfg.hmf_gap, hm_cfg.epochs, hm_cfg.max_windows_per_epoch, hm_cfg.lr));
     lines.push("- model selection and reporting on the validation split (the reference's EK55 protocol; the test split has no labels)".into());
     std::fs::write(out.join("report.md"), lines.join("\n") + "\n").with_context(|| format!("writing {}", out.join("report.md").display()))?;
     let json = serde_json::json!({
         "task": format!("{:?}", a.task), "branch": branch, "data": data, "seeds": a.seeds, "preset": preset,
-        "deviations": preset.deviations(task), "results": results,
+        "deviations": preset.deviations(task), "results": results, "comparison": comparison.rows, "unihand": hm_cfg, "cache": cache_dir,
         "provenance": experiments::report::provenance(serde_json::json!({"world": std::fs::read_to_string(data.join("world.json")).ok()})),
     });
     std::fs::write(out.join("results.json"), serde_json::to_string_pretty(&json)?)?;
     std::fs::write(out.join("results.csv"), experiments::report::results_csv(&results))?;
-    println!("{}", top5_table_or(&results, step_header));
+    println!("{}\n{}", comparison.table, comparison.verdict);
     eprintln!("wrote {}/report.md, results.json, results.csv ({:.1} s)", out.display(), t0.elapsed().as_secs_f64());
     Ok(())
 }
@@ -342,6 +385,9 @@ fn train_hmf(a: TrainHmfArgs) -> Result<()> {
     };
     if let Some(e) = a.epochs {
         cfg.epochs = e;
+    }
+    if let Some(g) = a.hmf_gap {
+        cfg.hmf_gap = g;
     }
     let train_set = unihand_job::windows(&root, &root.annotations.training, &cfg).context("building training windows")?;
     let val_set = unihand_job::windows(&root, &root.annotations.validation, &cfg).context("building validation windows")?;

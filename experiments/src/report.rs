@@ -61,3 +61,71 @@ pub fn provenance(extra: serde_json::Value) -> serde_json::Value {
         "extra": extra,
     })
 }
+
+/// One row of the vanilla-vs-enhanced comparison (top-5 action accuracy, points).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ComparisonRow {
+    pub step: f64,
+    pub vanilla_mean: f64,
+    pub vanilla_std: f64,
+    pub enhanced_mean: f64,
+    pub enhanced_std: f64,
+    pub diff_mean: f64,
+    pub diff_ci95: (f64, f64),
+    pub p: f64,
+    pub p_holm: f64,
+    /// Per-seed exact McNemar p on top-5 action hits at this step.
+    pub mcnemar_p: Vec<f64>,
+}
+
+pub struct Comparison {
+    pub rows: Vec<ComparisonRow>,
+    pub table: String,
+    pub verdict: String,
+}
+
+/// Enhanced minus vanilla per step: mean ± std over seeds, the paired difference with a 95 % t
+/// interval over seeds and a paired t-test, Holm across the steps; per seed an exact McNemar test
+/// on the clips' top-5 hits (never pooled over seeds).
+pub fn paired_table(vanilla: &[ArmResult], enhanced: &[ArmResult], step_header: &str) -> Comparison {
+    use crate::stats::{holm, mcnemar_exact, paired_t};
+    let steps = vanilla.first().map(|r| r.metrics.step_labels.clone()).unwrap_or_default();
+    let mut rows = Vec::new();
+    for (s, &label) in steps.iter().enumerate() {
+        let v: Vec<f64> = vanilla.iter().map(|r| 100.0 * r.metrics.top5.action[s]).collect();
+        let e: Vec<f64> = enhanced.iter().map(|r| 100.0 * r.metrics.top5.action[s]).collect();
+        let d: Vec<f64> = e.iter().zip(&v).map(|(a, b)| a - b).collect();
+        let t = paired_t(&d);
+        let mc = vanilla
+            .iter()
+            .zip(enhanced)
+            .map(|(a, b)| {
+                let ha: Vec<bool> = a.metrics.top5_hits.action.iter().map(|h| h[s]).collect();
+                let hb: Vec<bool> = b.metrics.top5_hits.action.iter().map(|h| h[s]).collect();
+                mcnemar_exact(&ha, &hb).2
+            })
+            .collect();
+        let ((vm, vs), (em, es)) = (mean_std(&v), mean_std(&e));
+        rows.push(ComparisonRow { step: label, vanilla_mean: vm, vanilla_std: vs, enhanced_mean: em, enhanced_std: es, diff_mean: t.mean, diff_ci95: t.ci95, p: t.p, p_holm: 0.0, mcnemar_p: mc });
+    }
+    let adj = holm(&rows.iter().map(|r| r.p).collect::<Vec<_>>());
+    for (r, a) in rows.iter_mut().zip(adj) {
+        r.p_holm = a;
+    }
+    let mut table = format!("| {step_header} | vanilla (%) | enhanced (%) | difference, 95 % CI (points) | paired t p | Holm p | McNemar p per seed |\n|---|---|---|---|---|---|---|\n");
+    for r in &rows {
+        table.push_str(&format!(
+            "| {} | {:.2} ± {:.2} | {:.2} ± {:.2} | {:+.2} [{:+.2}, {:+.2}] | {:.3} | {:.3} | {} |\n",
+            r.step, r.vanilla_mean, r.vanilla_std, r.enhanced_mean, r.enhanced_std, r.diff_mean, r.diff_ci95.0, r.diff_ci95.1, r.p, r.p_holm,
+            r.mcnemar_p.iter().map(|p| format!("{p:.1e}")).collect::<Vec<_>>().join(", ")
+        ));
+    }
+    let sig: Vec<String> = rows.iter().filter(|r| r.p_holm < 0.05 && r.diff_mean > 0.0).map(|r| format!("{}", r.step)).collect();
+    let best = rows.iter().max_by(|a, b| a.diff_mean.partial_cmp(&b.diff_mean).unwrap_or(std::cmp::Ordering::Equal));
+    let verdict = match best {
+        None => String::new(),
+        Some(b) if sig.is_empty() => format!("Verdict: no step shows a gain that survives Holm's correction at 5 % over {} seeds; the largest mean difference is {:+.2} points at {} (95 % CI {:+.2} .. {:+.2}).", vanilla.len(), b.diff_mean, b.step, b.diff_ci95.0, b.diff_ci95.1),
+        Some(b) => format!("Verdict: the enhanced arm's gain is significant after Holm (5 %) at {} of {} steps ({}); the largest mean gain is {:+.2} points at {} (95 % CI {:+.2} .. {:+.2}, Holm p = {:.3}).", sig.len(), rows.len(), sig.join(", "), b.diff_mean, b.step, b.diff_ci95.0, b.diff_ci95.1, b.p_holm),
+    };
+    Comparison { rows, table, verdict }
+}

@@ -44,6 +44,20 @@ pub fn mcnemar_exact(a: &[bool], b: &[bool]) -> (usize, usize, f64) {
     (only_b, only_a, p)
 }
 
+/// Holm's step-down adjustment of p-values (same order as given).
+pub fn holm(p: &[f64]) -> Vec<f64> {
+    let m = p.len();
+    let mut order: Vec<usize> = (0..m).collect();
+    order.sort_by(|&a, &b| p[a].partial_cmp(&p[b]).unwrap_or(std::cmp::Ordering::Equal));
+    let mut out = vec![0.0; m];
+    let mut running = 0.0f64;
+    for (rank, &i) in order.iter().enumerate() {
+        running = running.max(((m - rank) as f64 * p[i]).min(1.0));
+        out[i] = running;
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -56,6 +70,16 @@ mod tests {
         assert!((r.mean - 0.141666).abs() < 1e-5);
         // scipy.stats.t.interval(0.95, 5, loc=mean, scale=sem) = (-0.089249, 0.372582)
         assert!((r.ci95.0 + 0.089249).abs() < 1e-5 && (r.ci95.1 - 0.372582).abs() < 1e-5, "{r:?}");
+    }
+
+    #[test]
+    fn holm_matches_statsmodels() {
+        // statsmodels.stats.multitest.multipletests([0.01, 0.04, 0.03, 0.2], method='holm')[1]
+        // = [0.04, 0.09, 0.09, 0.2]
+        let h = holm(&[0.01, 0.04, 0.03, 0.2]);
+        for (a, b) in h.iter().zip([0.04, 0.09, 0.09, 0.2]) {
+            assert!((a - b).abs() < 1e-12, "{h:?}");
+        }
     }
 
     #[test]

@@ -43,6 +43,9 @@ pub struct UniHandConfig {
     pub weight_decay: f64,
     pub batch_size: usize,
     pub epochs: usize,
+    /// Train on a fresh random subset of this many supervised windows each epoch (`None`: all).
+    #[serde(default)]
+    pub max_windows_per_epoch: Option<usize>,
 }
 
 impl UniHandConfig {
@@ -72,6 +75,7 @@ impl UniHandConfig {
             weight_decay: 1e-2,
             batch_size: 64,
             epochs: 1000,
+            max_windows_per_epoch: None,
         }
     }
 
@@ -89,9 +93,17 @@ impl UniHandConfig {
             hmf_gap: 333,
             lr: 1e-3,
             batch_size: 128,
-            epochs: 8,
+            epochs: 3,
+            max_windows_per_epoch: Some(24_000),
             ..Self::paper(feat_dim)
         }
+    }
+
+    /// Whether a checkpoint of `other` fits this model: everything but the sampling and
+    /// training-schedule settings (gaps, epochs, windows per epoch) must agree.
+    pub fn architecture_matches(&self, other: &UniHandConfig) -> bool {
+        let norm = |c: &UniHandConfig| UniHandConfig { hmf_gap: 0, emf_gap: 0, epochs: 0, max_windows_per_epoch: None, ..c.clone() };
+        norm(self) == norm(other)
     }
 
     pub fn seq_len(&self) -> usize {

@@ -100,7 +100,7 @@ pub fn load_checkpoint(vs: &VarStore, dir: &Path, cfg: &UniHandConfig) -> Result
     let cp = dir.join("config.json");
     let text = std::fs::read_to_string(&cp).map_err(|e| ck(&cp, e))?;
     let saved: UniHandConfig = serde_json::from_str(&text).map_err(|e| ck(&cp, e))?;
-    if &saved != cfg {
+    if !saved.architecture_matches(cfg) {
         return Err(ck(&cp, format!("checkpoint config does not match the requested model (checkpoint preset {}, latent {}, feat_dim {}; requested preset {}, latent {}, feat_dim {})", saved.preset, saved.latent, saved.feat_dim, cfg.preset, cfg.latent, cfg.feat_dim)));
     }
     let wp = dir.join("model.safetensors");
@@ -148,12 +148,15 @@ pub fn train(model: &UniHand, vs: &VarStore, train: &WindowSet, seed: u64, dir: 
     }
     std::fs::write(dir.join("config.json"), serde_json::to_string_pretty(cfg).expect("config serialises")).map_err(|e| ck(dir, e))?;
     let decay = |name: &str| if UniHand::is_denoiser_param(name) { 0.0 } else { cfg.weight_decay };
-    let batches = idx.len().div_ceil(cfg.batch_size);
+    let batches = cfg.max_windows_per_epoch.unwrap_or(idx.len()).min(idx.len()).div_ceil(cfg.batch_size);
     for epoch in state.epochs_done..cfg.epochs {
         tch::manual_seed((seed.wrapping_mul(104_729).wrapping_add(epoch as u64) & 0x7fff_ffff_ffff) as i64);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ (epoch as u64).wrapping_mul(0x9e37_79b9));
         let mut order = idx.clone();
         rand::seq::SliceRandom::shuffle(order.as_mut_slice(), &mut rng);
+        if let Some(n) = cfg.max_windows_per_epoch {
+            order.truncate(n);
+        }
         let mut total = 0.0;
         for (bi, chunk) in order.chunks(cfg.batch_size).enumerate() {
             let b = train.select(&Tensor::from_slice(chunk));

@@ -149,6 +149,21 @@ impl SequenceSet {
         Ok(())
     }
 
+    /// A copy of this set with per-step features added (see [`SequenceSet::add`]).
+    pub fn with_added(&self, added: &Tensor) -> Result<SequenceSet, DatasetError> {
+        let mut out = SequenceSet {
+            split: self.split.clone(),
+            task: self.task,
+            ids: self.ids.clone(),
+            videos: self.videos.clone(),
+            frames: self.frames.clone(),
+            labels: self.labels.clone(),
+            features: self.features.shallow_clone(),
+        };
+        out.add(added)?;
+        Ok(out)
+    }
+
     /// Batches of indices: shuffled with a generator seeded by (seed, epoch) for training,
     /// in order otherwise.
     pub fn batches(&self, batch: usize, shuffle: Option<(u64, usize)>) -> Vec<Vec<i64>> {
