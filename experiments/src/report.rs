@@ -121,11 +121,17 @@ pub fn paired_table(vanilla: &[ArmResult], enhanced: &[ArmResult], step_header: 
         ));
     }
     let sig: Vec<String> = rows.iter().filter(|r| r.p_holm < 0.05 && r.diff_mean > 0.0).map(|r| format!("{}", r.step)).collect();
+    let harm: Vec<String> = rows.iter().filter(|r| r.p_holm < 0.05 && r.diff_mean < 0.0).map(|r| format!("{} ({:+.2})", r.step, r.diff_mean)).collect();
     let best = rows.iter().max_by(|a, b| a.diff_mean.partial_cmp(&b.diff_mean).unwrap_or(std::cmp::Ordering::Equal));
     let verdict = match best {
         None => String::new(),
         Some(b) if sig.is_empty() => format!("Verdict: no step shows a gain that survives Holm's correction at 5 % over {} seeds; the largest mean difference is {:+.2} points at {} (95 % CI {:+.2} .. {:+.2}).", vanilla.len(), b.diff_mean, b.step, b.diff_ci95.0, b.diff_ci95.1),
         Some(b) => format!("Verdict: the enhanced arm's gain is significant after Holm (5 %) at {} of {} steps ({}); the largest mean gain is {:+.2} points at {} (95 % CI {:+.2} .. {:+.2}, Holm p = {:.3}).", sig.len(), rows.len(), sig.join(", "), b.diff_mean, b.step, b.diff_ci95.0, b.diff_ci95.1, b.p_holm),
+    };
+    let verdict = if harm.is_empty() {
+        verdict
+    } else {
+        format!("{verdict} The enhanced arm is significantly worse after Holm at {} step(s): {}.", harm.len(), harm.join(", "))
     };
     Comparison { rows, table, verdict }
 }
