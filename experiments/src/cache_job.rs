@@ -16,6 +16,17 @@ use std::collections::HashMap;
 use std::path::Path;
 use tch::{Kind, Tensor};
 
+/// Errors of building or reading the cache for a run.
+#[derive(Debug, thiserror::Error)]
+pub enum CacheJobError {
+    #[error(transparent)]
+    Cache(#[from] feature_cache::hm_cache::CacheError),
+    #[error(transparent)]
+    Windows(#[from] hmf::windows::WindowError),
+    #[error("{0}")]
+    Width(String),
+}
+
 /// The cached steps, in order: 14 anticipation steps, then 8 early-recognition steps.
 pub fn cache_moments() -> Vec<Moment> {
     crate::unihand_job::cache_moments()
@@ -63,7 +74,7 @@ pub fn requested_meta(root: &DataRoot, model: &UniHand, checkpoint: &Path, seed:
 }
 
 /// Builds (or resumes) the cache of `segments` into `dir`, `clips_per_shard` clips a shard.
-pub fn build(root: &DataRoot, model: &UniHand, meta: CacheMeta, segments: &[rulstm::Segment], dir: &Path, clips_per_shard: usize, force: bool, fail_at_shard: Option<usize>, progress: &mut dyn FnMut(usize, usize)) -> anyhow::Result<usize> {
+pub fn build(root: &DataRoot, model: &UniHand, meta: CacheMeta, segments: &[rulstm::Segment], dir: &Path, clips_per_shard: usize, force: bool, fail_at_shard: Option<usize>, progress: &mut dyn FnMut(usize, usize)) -> Result<usize, CacheJobError> {
     let mut w = HmCacheWriter::open(dir, meta.clone(), force)?;
     w.fail_at_shard = fail_at_shard;
     let done = w.done_clips()?;
@@ -75,7 +86,7 @@ pub fn build(root: &DataRoot, model: &UniHand, meta: CacheMeta, segments: &[ruls
     let mut written = 0;
     for chunk in todo.chunks(clips_per_shard.max(1)) {
         let set = build_windows(&root.tracks, root.homographies.as_ref(), &root.rgb, chunk, &moments, &model.cfg.window)?;
-        hmf::forecast::check_width(model, &set).map_err(anyhow::Error::msg)?;
+        hmf::forecast::check_width(model, &set).map_err(CacheJobError::Width)?;
         let idx: Vec<i64> = (0..set.len() as i64).collect();
         let (_, latents) = forecast(model, &set, &idx, meta.seed);
         let pooled = latents.narrow(1, np, nf).mean_dim(1, false, Kind::Float); // [n, d]
@@ -114,10 +125,10 @@ pub fn build(root: &DataRoot, model: &UniHand, meta: CacheMeta, segments: &[ruls
 
 /// The cached features of a set's sequences as an added tensor [N, T, d] (zeros where a step is
 /// invalid), for the task's steps. Fails fast on a missing clip or a width mismatch.
-pub fn added_features(cache: &HmCache, set: &SequenceSet, task: Task) -> anyhow::Result<Tensor> {
+pub fn added_features(cache: &HmCache, set: &SequenceSet, task: Task) -> Result<Tensor, CacheJobError> {
     let d = cache.meta.dim;
     if d != set.dim() {
-        anyhow::bail!("{}: cache width {d} does not match the {} branch features' width {} (opt in to the learned adapter for different widths)", cache.dir.display(), set.split, set.dim());
+        return Err(CacheJobError::Width(format!("{}: cache width {d} does not match the {} branch features' width {} (opt in to the learned adapter for different widths)", cache.dir.display(), set.split, set.dim())));
     }
     let (from, t) = match task {
         Task::Anticipation => (0usize, 14usize),

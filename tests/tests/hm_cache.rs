@@ -24,7 +24,7 @@ fn model(feat: usize) -> (nn::VarStore, UniHand) {
     (vs, m)
 }
 
-fn build_into(root: &DataRoot, m: &UniHand, dir: &Path, per_shard: usize, fail: Option<usize>) -> anyhow::Result<usize> {
+fn build_into(root: &DataRoot, m: &UniHand, dir: &Path, per_shard: usize, fail: Option<usize>) -> Result<usize, experiments::cache_job::CacheJobError> {
     let mut meta = requested_meta(root, m, Path::new("/nonexistent"), 0);
     meta.data_fingerprint = "fixed".into(); // perturbed copies are compared on purpose
     build(root, m, meta, &root.annotations.validation, dir, per_shard, false, fail, &mut |_, _| {})
@@ -78,6 +78,13 @@ fn cache_is_causal_shard_size_free_and_resumable() {
     let a = dir.path().join("cache_a");
     build_into(&root, &m, &a, 5, None).unwrap();
     let ca = HmCache::open(&a).unwrap();
+    // a cache of another width than the branch is refused by name
+    let obj = rulstm::dataset::SequenceSet::load("validation", &root.annotations.validation, root.obj.as_ref().unwrap(), rulstm::dataset::Task::Anticipation, root.annotations.actions.num_actions(), &rulstm::SamplerConfig::default()).unwrap();
+    let e = experiments::cache_job::added_features(&ca, &obj, rulstm::dataset::Task::Anticipation).unwrap_err().to_string();
+    assert!(e.contains("cache width 16") && e.contains("width 8"), "{e}");
+    let rgb = rulstm::dataset::SequenceSet::load("validation", &root.annotations.validation, &root.rgb, rulstm::dataset::Task::Anticipation, root.annotations.actions.num_actions(), &rulstm::SamplerConfig::default()).unwrap();
+    let added = experiments::cache_job::added_features(&ca, &rgb, rulstm::dataset::Task::Anticipation).unwrap();
+    assert_eq!(added.size(), rgb.features.size());
     // shard size and an interruption with resume change nothing
     let b = dir.path().join("cache_b");
     assert!(build_into(&root, &m, &b, 3, Some(2)).is_err());
