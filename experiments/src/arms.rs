@@ -96,10 +96,13 @@ pub fn load_branch(root: &DataRoot, branch: &str, task: Task) -> Result<BranchDa
 /// validation. Checkpoints go to `ckpt/` so an interrupted run resumes.
 pub fn train_arm(root: &DataRoot, data: &BranchData, arm: &str, preset: &RuLstmPreset, seed: u64, ckpt: &Path) -> Result<ArmResult, rulstm::train::TrainError> {
     let t0 = std::time::Instant::now();
-    tch::manual_seed(seed as i64);
     let vs = nn::VarStore::new(Device::Cpu);
     let cfg = RuLstmConfig { feat_in: data.train.dim(), hidden: preset.hidden, num_class: root.annotations.actions.num_actions(), dropout: preset.dropout };
-    let model = Branch::new(&vs.root(), &cfg, None);
+    let model = {
+        let _rng = rulstm::train::torch_rng();
+        tch::manual_seed(seed as i64);
+        Branch::new(&vs.root(), &cfg, None)
+    };
     let base = TrainConfig { epochs: preset.epochs, batch_size: preset.batch_size, lr: preset.lr, momentum: preset.momentum, seed, unroll: Unroll::Repeat, stop_after: None };
     if preset.scp_epochs > 0 {
         let scp = TrainConfig { epochs: preset.scp_epochs, unroll: Unroll::SequenceCompletion, ..base.clone() };

@@ -39,16 +39,9 @@ pub fn step_names() -> Vec<String> {
     v
 }
 
-/// FNV-1a of bytes, hex.
+/// A stable hash of byte strings, hex (the synthetic world's FNV-1a).
 pub fn fingerprint(parts: &[&[u8]]) -> String {
-    let mut h: u64 = 0xcbf29ce484222325;
-    for p in parts {
-        for b in *p {
-            h ^= *b as u64;
-            h = h.wrapping_mul(0x100000001b3);
-        }
-    }
-    format!("{h:016x}")
+    format!("{:016x}", crate::synth::story::stable_hash(parts))
 }
 
 /// A data root's fingerprint: the annotation CSVs, hands.csv size and world.json if present.

@@ -105,6 +105,7 @@ fn design(root: &DataRoot, segs: &[Segment], step: usize, inputs: ProbeInputs) -
 /// Fits a multinomial logistic regression (full-batch Adam, L2 on the weights only: the bias
 /// must be free to learn the long-tailed class prior) and returns top-5 hits on `(xe, ye)`.
 fn fit_and_score(xt: &Tensor, yt: &Tensor, xe: &Tensor, ye: &Tensor, classes: i64, l2: f64, seed: i64) -> Vec<bool> {
+    let _rng = rulstm::train::torch_rng();
     tch::manual_seed(seed);
     let d = xt.size()[1];
     let vs = nn::VarStore::new(Device::Cpu);

@@ -27,9 +27,12 @@ pub struct Trained {
 }
 
 pub fn train(train_set: &WindowSet, cfg: &UniHandConfig, seed: u64, dir: &Path, resume: bool, progress: &mut dyn FnMut(usize, usize, f64)) -> Result<Trained, hmf::train::HmfTrainError> {
-    tch::manual_seed(seed as i64);
     let vs = nn::VarStore::new(Device::Cpu);
-    let model = UniHand::new(&vs.root(), cfg);
+    let model = {
+        let _rng = rulstm::train::torch_rng();
+        tch::manual_seed(seed as i64);
+        UniHand::new(&vs.root(), cfg)
+    };
     let state = hmf::train::train(&model, &vs, train_set, seed, dir, resume, progress)?;
     Ok(Trained { vs, model, state })
 }

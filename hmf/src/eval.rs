@@ -85,6 +85,7 @@ fn mlp_inputs(set: &WindowSet, idx: &Tensor, np: i64) -> Tensor {
 
 impl MlpBaseline {
     pub fn train(set: &WindowSet, idx: &[i64], n_past: usize, n_future: usize, hidden: i64, epochs: usize, seed: i64) -> Self {
+        let _rng = rulstm::train::torch_rng();
         tch::manual_seed(seed);
         let np = n_past as i64;
         let x_all = mlp_inputs(set, &Tensor::from_slice(idx), np);

@@ -118,6 +118,7 @@ pub fn load_checkpoint(vs: &VarStore, dir: &Path, cfg: &UniHandConfig) -> Result
 /// `config.json`, `state.json` into `dir` after every epoch; `resume` continues from them.
 pub fn train(model: &UniHand, vs: &VarStore, train: &WindowSet, seed: u64, dir: &Path, resume: bool, progress: &mut dyn FnMut(usize, usize, f64)) -> Result<HmfState, HmfTrainError> {
     let cfg = &model.cfg;
+    let _rng = rulstm::train::torch_rng();
     std::fs::create_dir_all(dir).map_err(|e| ck(dir, e))?;
     let found = train.batch.visual.size()[2] as usize;
     if found != cfg.feat_dim {

@@ -20,6 +20,14 @@ use std::path::{Path, PathBuf};
 use tch::nn::VarStore;
 use tch::{Kind, Tensor};
 
+/// libtorch's default generator (dropout, randn, init) is process-global: code that seeds it and
+/// relies on the sequence (model construction after `manual_seed`, a training run) holds this lock,
+/// so runs in parallel threads stay repeatable.
+pub fn torch_rng() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// Zeroes every gradient of `vs`, back-propagates `loss`, and returns the variables by name.
 pub fn zero_grad_and_backward(vs: &VarStore, loss: &Tensor) -> HashMap<String, Tensor> {
     let vars = vs.variables();
@@ -219,6 +227,7 @@ pub fn fit(
     if train.is_empty() || train.iter().any(|s| s.len() != train[0].len()) {
         return Err(TrainError::Inputs("one training set per branch, all of the same sequences".into()));
     }
+    let _rng = torch_rng();
     let sc = SamplerConfig::default();
     let task = train[0].task;
     let first = scored_first_step(train, &sc);

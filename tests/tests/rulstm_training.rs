@@ -34,10 +34,13 @@ fn data(root: &Path, task: Task) -> Data {
 }
 
 fn run(d: &Data, epochs: usize, stop_after: Option<usize>, ckpt: Option<&Path>, resume: bool, added: Option<(&Tensor, &Tensor)>) -> (Vec<(String, Tensor)>, rulstm::metrics::Metrics, rulstm::train::RunState) {
-    tch::manual_seed(11);
     let vs = nn::VarStore::new(Device::Cpu);
     let cfg = RuLstmConfig { feat_in: d.train.dim(), hidden: 24, num_class: d.ann.actions.num_actions(), dropout: 0.8 };
-    let model = Branch::new(&vs.root(), &cfg, None);
+    let model = {
+        let _rng = rulstm::train::torch_rng();
+        tch::manual_seed(11);
+        Branch::new(&vs.root(), &cfg, None)
+    };
     let tc = TrainConfig { epochs, batch_size: 16, seed: 11, stop_after, ..Default::default() };
     let (mut tr, mut va) = (d.train.features.shallow_clone(), d.val.features.shallow_clone());
     if let Some((a, b)) = added {
@@ -143,10 +146,13 @@ fn fusion_of_three_branches_trains_end_to_end() {
         train.push(SequenceSet::load("training", &ann.training, &store, Task::Anticipation, c, &sc).unwrap());
         val.push(SequenceSet::load("validation", &ann.validation, &store, Task::Anticipation, c, &sc).unwrap());
     }
-    tch::manual_seed(5);
     let vs = nn::VarStore::new(Device::Cpu);
     let cfgs: Vec<RuLstmConfig> = train.iter().map(|s| RuLstmConfig { feat_in: s.dim(), hidden: 16, num_class: c, dropout: 0.5 }).collect();
-    let fusion = RuLstmFusion::new(&vs.root(), &cfgs, 0.5);
+    let fusion = {
+        let _rng = rulstm::train::torch_rng();
+        tch::manual_seed(5);
+        RuLstmFusion::new(&vs.root(), &cfgs, 0.5)
+    };
     let before: Vec<Tensor> = fusion.matt.iter().map(|l| l.ws.detach().copy()).collect();
     let tc = TrainConfig { epochs: 2, batch_size: 8, seed: 5, ..Default::default() };
     let tr: Vec<&SequenceSet> = train.iter().collect();
