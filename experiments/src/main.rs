@@ -62,6 +62,9 @@ struct TrainHmfArgs {
     /// Override the preset's HMF sampling gap.
     #[arg(long)]
     hmf_gap: Option<usize>,
+    /// Opt-in: sample HMF with the posterior respaced over the visited timesteps (not the public rule).
+    #[arg(long)]
+    respaced_sampling: bool,
 }
 
 #[derive(Subcommand)]
@@ -389,6 +392,7 @@ fn train_hmf(a: TrainHmfArgs) -> Result<()> {
     if let Some(g) = a.hmf_gap {
         cfg.hmf_gap = g;
     }
+    cfg.respaced_sampling = a.respaced_sampling;
     let train_set = unihand_job::windows(&root, &root.annotations.training, &cfg).context("building training windows")?;
     let val_set = unihand_job::windows(&root, &root.annotations.validation, &cfg).context("building validation windows")?;
     eprintln!("windows: {} training ({} supervised), {} validation; {:?}; {:.1} s", train_set.len(), train_set.supervised().len(), val_set.len(), train_set.stats, t0.elapsed().as_secs_f64());

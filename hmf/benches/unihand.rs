@@ -39,7 +39,8 @@ fn main() {
     let t = Tensor::randint(1000, [b], (Kind::Int64, Device::Cpu));
     let w = Tensor::ones([b], f);
     let mut times = Vec::new();
-    for r in 0..4 {
+    let reps: usize = std::env::var("UNIHAND_BENCH_REPS").ok().and_then(|v| v.parse().ok()).unwrap_or(3);
+    for r in 0..reps + 1 {
         let st = Instant::now();
         let (loss, _) = model.training_loss(&batch, &t, &w, true);
         opt.step(&vs, &loss, &|_| 0.0);

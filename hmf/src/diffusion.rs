@@ -95,6 +95,27 @@ impl Schedule {
         Self::from_betas(betas)
     }
 
+    /// The respaced diffusion over the visited timesteps `visits` (any order): betas
+    /// 1 - abar[t_k] / abar[t_{k-1}] over the ascending visits, so each visit's posterior jumps to
+    /// the next visited level (improved-diffusion's `SpacedDiffusion(use_timesteps)`). Returns the
+    /// schedule (indexed by k) and the original timestep of each k.
+    pub fn respaced(&self, visits: &[i64]) -> (Schedule, Vec<i64>) {
+        let mut ts: Vec<i64> = visits.to_vec();
+        ts.sort_unstable();
+        ts.dedup();
+        let mut last = 1.0;
+        let betas = ts
+            .iter()
+            .map(|&t| {
+                let a = self.alphas_cumprod[t as usize];
+                let b = 1.0 - a / last;
+                last = a;
+                b
+            })
+            .collect();
+        (Self::from_betas(betas), ts)
+    }
+
     pub fn num_timesteps(&self) -> usize {
         self.betas.len()
     }

@@ -33,6 +33,11 @@ pub struct UniHandConfig {
     pub emf_gap: usize,
     /// Without EMF (the paper's ablation) the last past egomotion latent is held as future egomotion.
     pub use_emf: bool,
+    /// Opt-in, not the public rule: sample HMF with the posterior respaced over the visited
+    /// timesteps (each visit jumps to the next visited noise level) instead of the one-step
+    /// posterior of each visited t.
+    #[serde(default)]
+    pub respaced_sampling: bool,
     /// Build the cross-attention of the Transformer stage (part 2: voxel patches / task text as
     /// key/value). Off while there is no context, so no parameter sits unused.
     #[serde(default)]
@@ -68,6 +73,7 @@ impl UniHandConfig {
             hmf_gap: 9,
             emf_gap: 999,
             use_emf: true,
+            respaced_sampling: false,
             cross_attention: false,
             loss: LossWeights::default(),
             em_loss_weight: 5e-4,
@@ -102,7 +108,7 @@ impl UniHandConfig {
     /// Whether a checkpoint of `other` fits this model: everything but the sampling and
     /// training-schedule settings (gaps, epochs, windows per epoch) must agree.
     pub fn architecture_matches(&self, other: &UniHandConfig) -> bool {
-        let norm = |c: &UniHandConfig| UniHandConfig { hmf_gap: 0, emf_gap: 0, epochs: 0, max_windows_per_epoch: None, ..c.clone() };
+        let norm = |c: &UniHandConfig| UniHandConfig { hmf_gap: 0, emf_gap: 0, epochs: 0, max_windows_per_epoch: None, respaced_sampling: false, ..c.clone() };
         norm(self) == norm(other)
     }
 
@@ -402,11 +408,15 @@ impl UniHand {
         let hm_past = self.encode_hand(past_visual, past_waypoints);
         let hm_anchor = Tensor::cat(&[hm_past.shallow_clone(), zeros_f], 1);
         let mut hm = Tensor::cat(&[hm_past, noise(Branch::Hmf, 0)], 1);
-        for (k, &ti) in s.gap_indices(self.cfg.hmf_gap).iter().enumerate() {
+        let visits = s.gap_indices(self.cfg.hmf_gap);
+        let (rs, map) = if self.cfg.respaced_sampling { s.respaced(&visits) } else { (s.clone(), (0..s.num_timesteps() as i64).collect()) };
+        for (k, &ti) in visits.iter().enumerate() {
             let t = Tensor::full([bs], ti, (Kind::Int64, dev));
             let x0 = self.hmf_x0(&hm, &s.scale_timesteps(&t), &motion, None, false);
             let eps = Tensor::cat(&[Tensor::zeros([bs, np, d], (Kind::Float, dev)), noise(Branch::Hmf, k + 1)], 1);
-            hm = s.p_sample(&x0, &hm, &t, &eps, &hm_anchor, &observed);
+            // the posterior of the visited level (its index in the respaced schedule, or t itself)
+            let pk = map.iter().position(|&m| m == ti).expect("visited timestep in the map") as i64;
+            hm = rs.p_sample(&x0, &hm, &Tensor::full([bs], pk, (Kind::Int64, dev)), &eps, &hm_anchor, &observed);
         }
         let waypoints = self.decode(&hm.narrow(1, np, nf));
         Forecast { waypoints, hm_latents: hm }
