@@ -157,6 +157,10 @@ struct RunArgs {
     /// Override the preset's dropout.
     #[arg(long)]
     dropout: Option<f64>,
+    /// Opt-in: sample Uni-Hand's HMF with the posterior respaced over the visited timesteps
+    /// (not the public code's rule; listed as a deviation).
+    #[arg(long)]
+    respaced_sampling: bool,
 }
 
 fn main() -> Result<()> {
@@ -285,10 +289,11 @@ fn run(a: RunArgs) -> Result<()> {
     eprintln!("{branch}: {} training / {} validation sequences of {} x {}", bd.train.len(), bd.val.len(), bd.train.features.size()[1], bd.train.dim());
 
     // Uni-Hand (trained on the training split only, reused when already trained), then the cache.
-    let hm_cfg = match a.preset {
+    let mut hm_cfg = match a.preset {
         RunPreset::Quick => hmf::model::UniHandConfig::quick(root.rgb.dim()),
         RunPreset::Paper => hmf::model::UniHandConfig::paper(root.rgb.dim()),
     };
+    hm_cfg.respaced_sampling = a.respaced_sampling;
     let fp = experiments::cache_job::data_fingerprint(&root);
     let hm_dir = PathBuf::from(".cache/unihand").join(format!("{}-{fp}", hm_cfg.preset));
     let t_hm = std::time::Instant::now();
@@ -357,6 +362,9 @@ fn run(a: RunArgs) -> Result<()> {
     ];
     for d in preset.deviations(task) {
         lines.push(format!("- {d}"));
+    }
+    if hm_cfg.respaced_sampling {
+        lines.push("- Uni-Hand HMF sampled with the posterior respaced over the visited timesteps, not the public code's one-step posterior".into());
     }
     lines.push(format!("- Uni-Hand preset `{}` (latent {}, EMF {} layers, HMF {} EAM layers, d_state {}, HMF gap {}, {} epochs x {:?} windows, lr {}); visual input: the data root's rgb features instead of GLIP", hm_cfg.preset, hm_cfg.latent, hm_cfg.emf_layers, hm_cfg.hmf_layers, hm_cfg.d_state, hm_cfg.hmf_gap, hm_cfg.epochs, hm_cfg.max_windows_per_epoch, hm_cfg.lr));
     lines.push("- model selection and reporting on the validation split (the reference's EK55 protocol; the test split has no labels)".into());
