@@ -353,10 +353,10 @@ fn run(a: RunArgs) -> Result<()> {
         String::new(),
         "## Vanilla RU-LSTM, verb / noun / action".to_string(),
         String::new(),
-        top5_table_or(&vanilla, step_header),
+        experiments::report::top5_table(&vanilla, step_header),
         "## Enhanced RU-LSTM (HM latents added to the branch input), verb / noun / action".to_string(),
         String::new(),
-        top5_table_or(&enh, step_header),
+        experiments::report::top5_table(&enh, step_header),
         "## Deviations from the paper's settings".to_string(),
         String::new(),
     ];
@@ -379,10 +379,6 @@ fn run(a: RunArgs) -> Result<()> {
     println!("{}\n{}", comparison.table, comparison.verdict);
     eprintln!("wrote {}/report.md, results.json, results.csv ({:.1} s)", out.display(), t0.elapsed().as_secs_f64());
     Ok(())
-}
-
-fn top5_table_or(results: &[experiments::arms::ArmResult], header: &str) -> String {
-    experiments::report::top5_table(results, header)
 }
 
 fn train_hmf(a: TrainHmfArgs) -> Result<()> {

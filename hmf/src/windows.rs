@@ -8,7 +8,7 @@
 //! each frame, homographies whose `ref_frame` is <= f, visual features at or before each frame.
 //! Future frames only give training targets.
 //!
-//! Rules (documented in `docs/windows.md`):
+//! Rules (documented in `docs/unihand.md`):
 //! - Waypoints are moved onto the canvas (the first past frame) by composing homographies.
 //! - A detection counts for a window frame when the track has a row at that frame or at most
 //!   `track_tolerance` frames earlier (trackers run below 30 fps); never later.

@@ -205,7 +205,6 @@ fn dir_size(p: &Path) -> u64 {
 /// renamed when complete. When `out` already holds this exact world, nothing is redone.
 pub fn generate(world: &World, out: &Path, progress: &dyn Fn(&str)) -> Result<WorldSummary, SynthError> {
     let t0 = std::time::Instant::now();
-    let config_json = serde_json::to_string_pretty(&world.config).expect("config serialises");
     if out.exists() {
         let summary = out.join("world.json");
         if let Ok(text) = std::fs::read_to_string(&summary) {
@@ -386,7 +385,6 @@ pub fn generate(world: &World, out: &Path, progress: &dyn Fn(&str)) -> Result<Wo
         bytes_on_disk: dir_size(&tmp),
         seconds: t0.elapsed().as_secs_f64(),
     };
-    let _ = config_json;
     write_text(&tmp.join("world.json"), &serde_json::to_string_pretty(&summary).expect("summary serialises"))?;
     std::fs::rename(&tmp, out).map_err(io(out))?;
     Ok(summary)
