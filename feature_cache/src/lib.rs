@@ -1,7 +1,9 @@
-//! Feature stores of the suite: RU-LSTM's LMDB modalities (read and write) and, in a later
-//! module, the HDF5 cache of Uni-Hand's HM latents.
+//! Feature stores of the suite: RU-LSTM's LMDB modalities (read and write), the HDF5 cache of
+//! Uni-Hand's HM latents, and the export of a cache to an LMDB modality.
 
+pub mod export;
+pub mod hm_cache;
 pub mod lmdb;
+pub mod pooling;
 
 pub use lmdb::{frame_key, parse_frame_key, FeatureStore, FeatureStoreWriter, StoreError};
-pub mod hm_cache;
