@@ -7,7 +7,8 @@
 //! threads or resume.
 
 use crate::data_root::DataRoot;
-use feature_cache::hm_cache::{CacheMeta, HmCache, HmCacheWriter, SCHEMA_VERSION};
+use feature_cache::hm_cache::{CacheMeta, HmCache, HmCacheWriter, Sequences, ShardData, SCHEMA_VERSION};
+use feature_cache::pooling::Pooling;
 use hmf::dataset::{build_windows, Moment};
 use hmf::forecast::forecast;
 use hmf::model::UniHand;
@@ -51,12 +52,12 @@ pub fn data_fingerprint(root: &DataRoot) -> String {
     fingerprint(&[&read("training.csv"), &read("validation.csv"), &read("actions.csv"), &read("world.json"), &hands])
 }
 
-/// The meta a cache of this model and data must carry.
-pub fn requested_meta(root: &DataRoot, model: &UniHand, checkpoint: &Path, seed: u64) -> CacheMeta {
+/// The meta a cache of this model, data and pooling must carry.
+pub fn requested_meta(root: &DataRoot, model: &UniHand, checkpoint: &Path, seed: u64, pooling: Pooling) -> CacheMeta {
     let ck = std::fs::read(checkpoint.join("model.safetensors")).unwrap_or_default();
     CacheMeta {
         schema_version: SCHEMA_VERSION,
-        pooling: "per hand: mean of the denoised future HM latents; across hands: mean over usable hands; samples: 1".into(),
+        pooling,
         unihand_config: serde_json::to_value(&model.cfg).expect("config serialises"),
         checkpoint_hash: fingerprint(&[&ck]),
         data_fingerprint: data_fingerprint(root),
@@ -66,54 +67,130 @@ pub fn requested_meta(root: &DataRoot, model: &UniHand, checkpoint: &Path, seed:
     }
 }
 
-/// Builds (or resumes) the cache of `segments` into `dir`, `clips_per_shard` clips a shard.
-pub fn build(root: &DataRoot, model: &UniHand, meta: CacheMeta, segments: &[rulstm::Segment], dir: &Path, clips_per_shard: usize, force: bool, fail_at_shard: Option<usize>, progress: &mut dyn FnMut(usize, usize)) -> Result<usize, CacheJobError> {
-    let mut w = HmCacheWriter::open(dir, meta.clone(), force)?;
-    w.fail_at_shard = fail_at_shard;
+/// How a build runs (none of it changes a cached value).
+#[derive(Debug, Clone)]
+pub struct BuildOptions {
+    /// Clips per shard, which is also the extraction batch.
+    pub clips_per_shard: usize,
+    /// Rebuild a cache of another meta instead of refusing it.
+    pub force: bool,
+    /// Test hook: fail when writing this shard.
+    pub fail_at_shard: Option<usize>,
+}
+
+impl Default for BuildOptions {
+    fn default() -> Self {
+        BuildOptions { clips_per_shard: 256, force: false, fail_at_shard: None }
+    }
+}
+
+/// What a build did.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct BuildSummary {
+    /// Clips in the cache after the build.
+    pub clips: usize,
+    /// Clips computed by this build (the rest were in finished shards).
+    pub computed: usize,
+    /// Segments left out because RU-LSTM's sampler drops them (start too early).
+    pub dropped_by_sampler: usize,
+    /// Shards found missing or damaged and recomputed.
+    pub recomputed_shards: Vec<String>,
+    pub windows: usize,
+    pub usable_windows: usize,
+    pub visual_fallbacks: usize,
+    pub seconds: f64,
+}
+
+/// The seed of sample `k` of a window (sample 0 uses the cache seed itself).
+pub fn sample_seed(seed: u64, k: usize) -> u64 {
+    if k == 0 {
+        seed
+    } else {
+        crate::synth::story::stable_hash(&[&seed.to_le_bytes(), &(k as u64).to_le_bytes(), b"sample"])
+    }
+}
+
+/// Builds (or resumes) the cache of `segments` into `dir`.
+pub fn build(root: &DataRoot, model: &UniHand, meta: CacheMeta, segments: &[rulstm::Segment], dir: &Path, opts: &BuildOptions, progress: &mut dyn FnMut(usize, usize)) -> Result<BuildSummary, CacheJobError> {
+    let t0 = std::time::Instant::now();
+    let mut w = HmCacheWriter::open(dir, meta.clone(), opts.force)?;
+    w.fail_at_shard = opts.fail_at_shard;
     let done = w.done_clips()?;
     let sc = rulstm::SamplerConfig::default();
-    let todo: Vec<rulstm::Segment> = segments.iter().filter(|s| rulstm::anticipation_frames(s.start_frame, &sc).valid && !done.contains(&s.id)).cloned().collect();
+    let kept: Vec<&rulstm::Segment> = segments.iter().filter(|s| rulstm::anticipation_frames(s.start_frame, &sc).valid).collect();
+    let todo: Vec<rulstm::Segment> = kept.iter().filter(|s| !done.contains(&s.id)).map(|s| (*s).clone()).collect();
     let moments = cache_moments();
-    let (np, nf, d) = (model.cfg.window.n_past as i64, model.cfg.window.n_future as i64, meta.dim);
+    let (np, nf, d) = (model.cfg.window.n_past, model.cfg.window.n_future, meta.dim);
+    let l = np + nf;
+    let (from, to) = meta.pooling.token_range(np, nf);
     let s_count = moments.len();
-    let mut written = 0;
-    for chunk in todo.chunks(clips_per_shard.max(1)) {
+    let mut summary = BuildSummary { clips: done.len(), computed: 0, dropped_by_sampler: segments.len() - kept.len(), recomputed_shards: w.dropped.clone(), windows: 0, usable_windows: 0, visual_fallbacks: 0, seconds: 0.0 };
+    for chunk in todo.chunks(opts.clips_per_shard.max(1)) {
         let set = build_windows(&root.tracks, root.homographies.as_ref(), &root.rgb, chunk, &moments, &model.cfg.window)?;
         hmf::forecast::check_width(model, &set).map_err(CacheJobError::Width)?;
+        summary.windows += set.len();
+        summary.usable_windows += set.usable.iter().filter(|&&u| u).count();
+        summary.visual_fallbacks += set.stats.visual_fallbacks;
         let idx: Vec<i64> = (0..set.len() as i64).collect();
-        let (_, latents) = forecast(model, &set, &idx, meta.seed);
-        let pooled = latents.narrow(1, np, nf).mean_dim(1, false, Kind::Float); // [n, d]
+        // mean over samples of the full latent sequences [n, L, d]
+        let mut latents = Tensor::zeros([set.len() as i64, l as i64, d as i64], (Kind::Float, tch::Device::Cpu));
+        for k in 0..meta.pooling.samples.max(1) {
+            let (_, lat) = forecast(model, &set, &idx, sample_seed(meta.seed, k));
+            latents += lat;
+        }
+        let latents = latents / meta.pooling.samples.max(1) as f64;
+        let pooled = latents.narrow(1, from as i64, (to - from) as i64).mean_dim(1, false, Kind::Float); // [n, d]
         let pooled = Vec::<f32>::try_from(pooled.flatten(0, -1)).expect("f32");
+        let full = if meta.pooling.sequences { Some(Vec::<f32>::try_from(latents.flatten(0, -1)).expect("f32")) } else { None };
         let pos: HashMap<&str, usize> = chunk.iter().enumerate().map(|(i, s)| (s.id.as_str(), i)).collect();
-        let mut feats = vec![0f32; chunk.len() * s_count * d];
-        let mut count = vec![0u32; chunk.len() * s_count];
-        let mut frames = vec![0u32; chunk.len() * s_count];
+        let n = chunk.len();
+        let mut feats = vec![0f32; n * s_count * d];
+        let mut count = vec![0u32; n * s_count];
+        let mut frames = vec![0u32; n * s_count];
+        let mut seq = full.as_ref().map(|_| (vec![0f32; n * s_count * 2 * l * d], vec![false; n * s_count * 2]));
         for (w_i, (sid, m)) in set.segment_ids.iter().zip(&set.moments).enumerate() {
             let c = pos[sid.as_str()];
             let step = moments.iter().position(|x| x == m).expect("a cached moment");
             let slot = c * s_count + step;
+            let hand = set.keys[w_i].side as usize;
             frames[slot] = set.keys[w_i].end_frame;
-            if set.usable[w_i] {
+            if !set.usable[w_i] {
+                continue;
+            }
+            if let (Some((vals, usable)), Some(full)) = (seq.as_mut(), full.as_ref()) {
+                let h = slot * 2 + hand;
+                vals[h * l * d..(h + 1) * l * d].copy_from_slice(&full[w_i * l * d..(w_i + 1) * l * d]);
+                usable[h] = true;
+            }
+            if meta.pooling.uses_hand(hand) {
                 for k in 0..d {
                     feats[slot * d + k] += pooled[w_i * d + k];
                 }
                 count[slot] += 1;
             }
         }
-        for (slot, &n) in count.iter().enumerate() {
-            if n > 1 {
+        for (slot, &c) in count.iter().enumerate() {
+            if c > 1 {
                 for k in 0..d {
-                    feats[slot * d + k] /= n as f32;
+                    feats[slot * d + k] /= c as f32;
                 }
             }
         }
-        let valid: Vec<bool> = count.iter().map(|&n| n > 0).collect();
-        let ids: Vec<String> = chunk.iter().map(|s| s.id.clone()).collect();
-        w.write_shard(&ids, &feats, &valid, &frames)?;
-        written += chunk.len();
-        progress(written, todo.len());
+        let data = ShardData {
+            ids: chunk.iter().map(|s| s.id.clone()).collect(),
+            videos: chunk.iter().map(|s| s.video.clone()).collect(),
+            features: feats,
+            valid: count.iter().map(|&c| c > 0).collect(),
+            frames,
+            sequences: seq.map(|(values, usable)| Sequences { seq_len: l, values, usable }),
+        };
+        w.write_shard(&data)?;
+        summary.computed += n;
+        summary.clips += n;
+        progress(summary.computed, todo.len());
     }
-    Ok(written)
+    summary.seconds = t0.elapsed().as_secs_f64();
+    Ok(summary)
 }
 
 /// The cached features of a set's sequences as an added tensor [N, T, d] (zeros where a step is

@@ -6,10 +6,6 @@ use hmf::model::{Branch, UniHand, UniHandConfig, WindowBatch};
 use std::time::Instant;
 use tch::{nn, Device, Kind, Tensor};
 
-fn peak_rss_gb() -> f64 {
-    let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0) / 1e6
-}
 
 fn main() {
     let preset = std::env::var("UNIHAND_BENCH_PRESET").unwrap_or_else(|_| "paper".into());
@@ -57,5 +53,5 @@ fn main() {
     let full = st.elapsed().as_secs_f64();
     let visits = model.noise_draws(Branch::Hmf) - 1 + model.noise_draws(Branch::Emf) - 1;
     println!("full sampling run ({visits} denoiser visits: HMF gap {}, EMF gap {}): {full:.3} s = {:.4} s per visit on average", cfg.hmf_gap, cfg.emf_gap, full / visits as f64);
-    println!("peak memory (VmHWM): {:.2} GB", peak_rss_gb());
+    println!("peak memory (VmHWM): {:.2} GB", rulstm::machine::peak_rss_gb());
 }

@@ -114,6 +114,19 @@ pub fn load_checkpoint(vs: &VarStore, dir: &Path, cfg: &UniHandConfig) -> Result
     })
 }
 
+/// Opens a trained model from a checkpoint folder (its `config.json` and `model.safetensors`).
+/// `adjust` may change sampling settings (gaps, respaced sampling) but not the architecture.
+pub fn open_checkpoint(dir: &Path, adjust: impl FnOnce(&mut UniHandConfig)) -> Result<(VarStore, UniHand), HmfTrainError> {
+    let cp = dir.join("config.json");
+    let text = std::fs::read_to_string(&cp).map_err(|e| ck(&cp, e))?;
+    let mut cfg: UniHandConfig = serde_json::from_str(&text).map_err(|e| ck(&cp, e))?;
+    adjust(&mut cfg);
+    let vs = VarStore::new(tch::Device::Cpu);
+    let model = UniHand::new(&vs.root(), &cfg);
+    load_checkpoint(&vs, dir, &cfg)?;
+    Ok((vs, model))
+}
+
 /// Trains on the supervised windows of `train`; writes `model.safetensors`, `adam.safetensors`,
 /// `config.json`, `state.json` into `dir` after every epoch; `resume` continues from them.
 pub fn train(model: &UniHand, vs: &VarStore, train: &WindowSet, seed: u64, dir: &Path, resume: bool, progress: &mut dyn FnMut(usize, usize, f64)) -> Result<HmfState, HmfTrainError> {

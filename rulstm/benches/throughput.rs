@@ -14,10 +14,6 @@ use tch::{nn, Device, Kind, Tensor};
 const REF_TRAIN_S: f64 = 4.4;
 const REF_EVAL_S: f64 = 1.2;
 
-fn peak_rss_gb() -> f64 {
-    let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0) / 1e6
-}
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());
@@ -40,14 +36,7 @@ fn main() {
     let reps: usize = std::env::var("RULSTM_BENCH_REPS").ok().and_then(|v| v.parse().ok()).unwrap_or(3);
     let (b, t, f, h, c) = (128i64, 14i64, 1024usize, 1024usize, 2513usize);
     println!("threads: {} (tch::get_num_threads), MKL: {}", tch::get_num_threads(), tch::utils::has_mkl());
-    // the machine's matmul peak, measured here
-    let (x, y) = (Tensor::randn([1024, 1024], (Kind::Float, Device::Cpu)), Tensor::randn([1024, 1024], (Kind::Float, Device::Cpu)));
-    let _ = x.matmul(&y);
-    let st = Instant::now();
-    for _ in 0..10 {
-        let _ = x.matmul(&y);
-    }
-    let peak = 10.0 * 2.0 * 1024f64.powi(3) / st.elapsed().as_secs_f64() / 1e9;
+    let peak = rulstm::machine::matmul_peak_gflops();
     println!("measured matmul peak (1024^3 f32): {peak:.1} GFLOP/s");
 
     tch::manual_seed(0);
@@ -83,5 +72,5 @@ fn main() {
     let eval_flops = forward_flops(bf, ff, hf, cf, true);
     println!("training step (batch {b}, 14 steps, dropout 0.8, 8 scored outputs): {tr:.3} s = {:.1} samples/s; reference {REF_TRAIN_S} s -> {:.2}x; {:.1} GFLOP/s ({:.0} % of peak)", bf / tr, REF_TRAIN_S / tr, train_flops / tr / 1e9, 100.0 * train_flops / tr / 1e9 / peak);
     println!("evaluation batch (batch {b}): {ev:.3} s = {:.1} samples/s; reference {REF_EVAL_S} s -> {:.2}x; {:.1} GFLOP/s ({:.0} % of peak)", bf / ev, REF_EVAL_S / ev, eval_flops / ev / 1e9, 100.0 * eval_flops / ev / 1e9 / peak);
-    println!("peak memory (VmHWM): {:.2} GB", peak_rss_gb());
+    println!("peak memory (VmHWM): {:.2} GB", rulstm::machine::peak_rss_gb());
 }

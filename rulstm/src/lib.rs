@@ -17,3 +17,4 @@ pub mod train;
 pub mod metrics;
 pub mod dataset;
 pub mod branch;
+pub mod machine;

@@ -1,0 +1,229 @@
+//! `experiments cache build|inspect|export`: the HM-latent cache as a product of its own.
+
+use super::open_root;
+use anyhow::{bail, Context, Result};
+use clap::{Args, Subcommand, ValueEnum};
+use experiments::cache_job::{build, requested_meta, BuildOptions};
+use feature_cache::hm_cache::HmCache;
+use feature_cache::pooling::{HandPooling, Pooling, TokenPooling};
+use std::path::PathBuf;
+
+#[derive(Subcommand)]
+pub enum CacheCommand {
+    /// Compute the HM feature of every step of every clip of a split with a trained Uni-Hand
+    /// (resumes an interrupted build; refuses a cache made with another model, data or pooling).
+    Build(BuildArgs),
+    /// Print a cache's meta, its shards and (with --clip) one clip's steps; --verify reads everything.
+    Inspect {
+        #[arg(long)]
+        cache: PathBuf,
+        /// Print this clip's steps (frame, validity, feature norm).
+        #[arg(long)]
+        clip: Option<String>,
+        /// Read every shard whole: hashes, shapes, finite values.
+        #[arg(long)]
+        verify: bool,
+    },
+    /// Write the cache as an RU-LSTM-style LMDB modality (one vector per frame key).
+    Export {
+        #[arg(long)]
+        cache: PathBuf,
+        /// The LMDB folder to create (must not exist).
+        #[arg(long)]
+        out: PathBuf,
+        /// Which steps to export.
+        #[arg(long, value_enum, default_value_t = StepSet::All)]
+        steps: StepSet,
+    },
+}
+
+#[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
+pub enum Split {
+    Training,
+    Validation,
+    Both,
+}
+
+#[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
+pub enum StepSet {
+    All,
+    Anticipation,
+    EarlyRecognition,
+}
+
+#[derive(Args)]
+pub struct BuildArgs {
+    /// Data root (RU-LSTM layout plus hands.csv, hands_coverage.csv, homographies.csv).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// A Uni-Hand checkpoint folder (config.json + model.safetensors), e.g. from `train-hmf`.
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// The cache folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, value_enum, default_value_t = Split::Both)]
+    pub split: Split,
+    /// Clips per shard (also the extraction batch; does not change any value).
+    #[arg(long, default_value_t = 256)]
+    pub clips_per_shard: usize,
+    /// Seed of the sampling noise (per window: video, frame, hand, seed).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Which latent tokens a window's feature averages.
+    #[arg(long, value_enum, default_value_t = Tokens::FutureMean)]
+    pub tokens: Tokens,
+    /// Which hands a step's feature comes from.
+    #[arg(long, value_enum, default_value_t = Hands::Mean)]
+    pub hands: Hands,
+    /// Samples per window (their mean is cached).
+    #[arg(long, default_value_t = 1)]
+    pub samples: usize,
+    /// Also store every window's full latent sequence.
+    #[arg(long)]
+    pub sequences: bool,
+    /// Only the first N clips of the split (for a quick look or a benchmark).
+    #[arg(long)]
+    pub max_clips: Option<usize>,
+    /// Sample with the posterior respaced over the visited timesteps (not the public rule).
+    #[arg(long)]
+    pub respaced_sampling: bool,
+    /// Delete and rebuild a cache made with another model, data or pooling.
+    #[arg(long)]
+    pub force: bool,
+    /// Test hook: fail while writing this shard, as a crash would.
+    #[arg(long, hide = true)]
+    pub fail_at_shard: Option<usize>,
+}
+
+#[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
+pub enum Tokens {
+    FutureMean,
+    LastPast,
+    AllMean,
+}
+
+#[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
+pub enum Hands {
+    Mean,
+    Right,
+    Left,
+}
+
+pub fn cache(cmd: CacheCommand) -> Result<()> {
+    match cmd {
+        CacheCommand::Build(a) => build_cmd(a),
+        CacheCommand::Inspect { cache, clip, verify } => inspect(&cache, clip.as_deref(), verify),
+        CacheCommand::Export { cache, out, steps } => {
+            let c = HmCache::open(&cache)?;
+            let s_count = c.meta.steps.len();
+            let steps: Vec<usize> = (0..s_count)
+                .filter(|&k| match steps {
+                    StepSet::All => true,
+                    StepSet::Anticipation => c.meta.steps[k].starts_with("anticipation"),
+                    StepSet::EarlyRecognition => c.meta.steps[k].starts_with("early recognition"),
+                })
+                .collect();
+            let s = feature_cache::export::export_lmdb(&c, &out, &steps)?;
+            println!(
+                "{}: {} frames of width {} ({} written as zeros: no usable hand); {} frames shared by several steps, {} of them with differing values (max |diff| {:.3e}; the first clip in id order wins)",
+                s.store.display(),
+                s.frames,
+                c.meta.dim,
+                s.zero_frames,
+                s.shared_frames,
+                s.differing_frames,
+                s.max_difference
+            );
+            Ok(())
+        }
+    }
+}
+
+fn build_cmd(a: BuildArgs) -> Result<()> {
+    if a.samples == 0 {
+        bail!("--samples must be at least 1");
+    }
+    let root = open_root(&a.data)?;
+    let respaced = a.respaced_sampling;
+    let (_vs, model) = hmf::train::open_checkpoint(&a.checkpoint, |c| c.respaced_sampling |= respaced).with_context(|| format!("opening the Uni-Hand checkpoint {}", a.checkpoint.display()))?;
+    if model.cfg.feat_dim != root.rgb.dim() {
+        bail!("{}: the checkpoint's channel adapter takes {}-d visual features, but {} holds {}-d features", a.checkpoint.display(), model.cfg.feat_dim, root.rgb.path().display(), root.rgb.dim());
+    }
+    let pooling = Pooling {
+        tokens: match a.tokens {
+            Tokens::FutureMean => TokenPooling::FutureMean,
+            Tokens::LastPast => TokenPooling::LastPast,
+            Tokens::AllMean => TokenPooling::AllMean,
+        },
+        hands: match a.hands {
+            Hands::Mean => HandPooling::Mean,
+            Hands::Right => HandPooling::Right,
+            Hands::Left => HandPooling::Left,
+        },
+        samples: a.samples,
+        sequences: a.sequences,
+    };
+    let meta = requested_meta(&root, &model, &a.checkpoint, a.seed, pooling);
+    let ann = &root.annotations;
+    let mut segments: Vec<rulstm::Segment> = match a.split {
+        Split::Training => ann.training.clone(),
+        Split::Validation => ann.validation.clone(),
+        Split::Both => ann.training.iter().chain(&ann.validation).cloned().collect(),
+    };
+    if let Some(n) = a.max_clips {
+        segments.truncate(n);
+    }
+    let bar = indicatif::ProgressBar::new(segments.len() as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("HM cache [{bar:30}] {pos}/{len} clips, eta {eta}").expect("template"));
+    let opts = BuildOptions { clips_per_shard: a.clips_per_shard, force: a.force, fail_at_shard: a.fail_at_shard };
+    let result = build(&root, &model, meta, &segments, &a.out, &opts, &mut |done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    });
+    bar.finish_and_clear();
+    let s = result.with_context(|| format!("building the HM cache in {} (finished shards are kept; rerun to resume)", a.out.display()))?;
+    let peak = rulstm::machine::peak_rss_gb();
+    let json = serde_json::json!({"summary": s, "peak_rss_gb": peak, "clips_per_s": s.computed as f64 / s.seconds.max(1e-9), "checkpoint": a.checkpoint, "data": a.data, "clips_per_shard": a.clips_per_shard, "provenance": experiments::report::provenance(serde_json::Value::Null)});
+    let p = a.out.join("build.json");
+    std::fs::write(&p, serde_json::to_string_pretty(&json)?).with_context(|| format!("writing {}", p.display()))?;
+    if !s.recomputed_shards.is_empty() {
+        eprintln!("note: recomputed the clips of missing or damaged shards {}", s.recomputed_shards.join(", "));
+    }
+    println!(
+        "{}: {} clips ({} computed now, {} dropped by RU-LSTM's sampler); {} windows, {} usable, {} visual fallbacks; {:.1} s ({:.2} clips/s), peak memory {:.2} GB",
+        a.out.display(),
+        s.clips,
+        s.computed,
+        s.dropped_by_sampler,
+        s.windows,
+        s.usable_windows,
+        s.visual_fallbacks,
+        s.seconds,
+        s.computed as f64 / s.seconds.max(1e-9),
+        peak
+    );
+    Ok(())
+}
+
+fn inspect(dir: &std::path::Path, clip: Option<&str>, verify: bool) -> Result<()> {
+    let c = HmCache::open(dir)?;
+    let m = &c.meta;
+    println!("{}: schema {}, {} clips in {} shards, width {}, {} steps", dir.display(), m.schema_version, c.len(), c.shard_count(), m.dim, m.steps.len());
+    println!("pooling: {}", m.pooling.describe());
+    println!("checkpoint {}, data {}, seed {}", m.checkpoint_hash, m.data_fingerprint, m.seed);
+    if verify {
+        let r = c.verify()?;
+        println!("verified: {} shards, {} clips, {} of {} steps valid ({:.1} %), {:.1} MB", r.shards, r.clips, r.valid_steps, r.steps, 100.0 * r.valid_steps as f64 / r.steps.max(1) as f64, r.bytes as f64 / 1e6);
+    }
+    if let Some(id) = clip {
+        let f = c.get(id)?;
+        println!("clip {id} (video {}):", f.video);
+        let d = m.dim;
+        for (k, name) in m.steps.iter().enumerate() {
+            let norm = f.features[k * d..(k + 1) * d].iter().map(|v| v * v).sum::<f32>().sqrt();
+            println!("  {name:28} frame {:>8}  {}  |feature| {norm:.4}", f.frames[k], if f.valid[k] { "valid  " } else { "invalid" });
+        }
+    }
+    Ok(())
+}

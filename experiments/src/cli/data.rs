@@ -1,0 +1,122 @@
+//! `experiments data ...` and `experiments probe`: the synthetic world, data-root checks, probes.
+
+use super::open_root;
+use anyhow::{Context, Result};
+use clap::{Args, Subcommand};
+use experiments::probe::{run_probe, ProbeInputs, ProbeResult};
+use experiments::stats::{mcnemar_exact, paired_t};
+use experiments::synth::{self, Preset, World, WorldConfig};
+use std::path::PathBuf;
+
+#[derive(Subcommand)]
+pub enum DataCommand {
+    /// Write the built-in synthetic Epic-Kitchens world (real file formats) into --out.
+    Synth(SynthArgs),
+    /// Open and validate a data root: every CSV row, store, track and homography, and every frame the samplers read.
+    Check {
+        #[arg(long)]
+        data: PathBuf,
+    },
+}
+
+#[derive(Args, Clone)]
+pub struct SynthArgs {
+    /// Output folder (written atomically; an existing identical world is reused).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Size: tiny (tests), small (the main job's default), ek55 (real EK55 CSVs, 1024-d features).
+    #[arg(long, value_enum, default_value_t = Preset::Small)]
+    pub preset: Preset,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// How much hands and head reveal the upcoming action beyond the features, in [0, 1]; 0 is the negative control.
+    #[arg(long, default_value_t = 1.0)]
+    pub hand_signal: f64,
+    /// Folder with the real EK55 CSVs (training.csv, validation.csv, actions.csv, many-shot lists); for --preset ek55.
+    #[arg(long)]
+    pub ek55_csvs: Option<PathBuf>,
+    /// With --preset ek55: keep only the first N videos (by name), for a quick look.
+    #[arg(long)]
+    pub max_videos: Option<usize>,
+    /// Control world: the head does not lead the hand (it turns only once the action starts),
+    /// so future egomotion cannot be foreseen from the past.
+    #[arg(long)]
+    pub no_head_lead: bool,
+}
+
+
+pub fn synth_world(a: &SynthArgs) -> Result<synth::WorldSummary> {
+    let mut cfg = WorldConfig::preset(a.preset, a.seed, a.hand_signal);
+    cfg.max_videos = a.max_videos;
+    if a.no_head_lead {
+        cfg.story.head_lead_s = 0.0;
+        cfg.story.head_settle_s = 0.0;
+    }
+    let world = match a.preset {
+        Preset::Ek55 => {
+            let dir = a.ek55_csvs.clone().context("--preset ek55 needs --ek55-csvs DIR (the real EK55 split CSVs of RU-LSTM)")?;
+            World::ek55(cfg, &dir).with_context(|| format!("reading EK55 CSVs in {}", dir.display()))?
+        }
+        _ => World::synthetic(cfg)?,
+    };
+    let bar = indicatif::ProgressBar::new_spinner();
+    let summary = synth::generate(&world, &a.out, &|m| bar.set_message(m.to_string()))?;
+    bar.finish_and_clear();
+    eprintln!(
+        "{}: {:?} world, seed {}, hand signal {}: {} training / {} validation segments, {} videos, {} actions, {} stored frames, {} hand rows, {} homography rows, {:.1} MB, {:.1} s",
+        a.out.display(),
+        summary.config.preset,
+        summary.config.seed,
+        summary.config.hand_signal,
+        summary.training_segments,
+        summary.validation_segments,
+        summary.videos,
+        summary.actions,
+        summary.stored_frames,
+        summary.hand_rows,
+        summary.homography_rows,
+        summary.bytes_on_disk as f64 / 1e6,
+        summary.seconds
+    );
+    Ok(summary)
+}
+
+
+pub fn data(cmd: DataCommand) -> Result<()> {
+    match cmd {
+        DataCommand::Synth(a) => {
+            synth_world(&a)?;
+        }
+        DataCommand::Check { data } => {
+            let root = open_root(&data)?;
+            let n = root.check_sampler_frames().with_context(|| format!("checking sampler frames of {}", data.display()))?;
+            println!("{}: valid data root; {} frames read by the samplers are present in rgb and flow", data.display(), n);
+        }
+    }
+    Ok(())
+}
+
+pub fn probe(data: &std::path::Path, time: f64) -> Result<()> {
+    let root = open_root(data)?;
+    let (a, b) = (run_probe(&root, time, ProbeInputs::Features, 0)?, run_probe(&root, time, ProbeInputs::FeaturesAndTracks, 0)?);
+    print_probe_pair(time, &a, &b);
+    Ok(())
+}
+
+pub fn print_probe_pair(time: f64, a: &ProbeResult, b: &ProbeResult) -> String {
+    let d: Vec<f64> = a.top5_hits.iter().zip(&b.top5_hits).map(|(x, y)| *y as u8 as f64 - *x as u8 as f64).collect();
+    let t = paired_t(&d);
+    let (ob, oa, p) = mcnemar_exact(&a.top5_hits, &b.top5_hits);
+    let s = format!(
+        "probe at {time:.2} s, {} validation clips: top-5 action accuracy features {:.2} %, features+tracks {:.2} %; paired gain {:+.2} points (95 % CI {:+.2} .. {:+.2}); exact McNemar {ob} vs {oa} discordant, p = {p:.3e}",
+        d.len(),
+        100.0 * a.top5_accuracy,
+        100.0 * b.top5_accuracy,
+        100.0 * t.mean,
+        100.0 * t.ci95.0,
+        100.0 * t.ci95.1
+    );
+    println!("{s}");
+    s
+}
+

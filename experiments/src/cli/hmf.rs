@@ -1,0 +1,89 @@
+//! `experiments train-hmf`: Uni-Hand on a data root's training split, ADE/FDE on validation.
+
+use super::{open_root, RunPreset};
+use anyhow::{Context, Result};
+use clap::Args;
+use std::path::PathBuf;
+
+#[derive(Args)]
+pub struct TrainHmfArgs {
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Output folder for checkpoints and the evaluation.
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, value_enum, default_value_t = RunPreset::Quick)]
+    pub preset: RunPreset,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Override the preset's epochs.
+    #[arg(long)]
+    pub epochs: Option<usize>,
+    /// Use at most this many validation windows for the evaluation.
+    #[arg(long, default_value_t = 4000)]
+    pub eval_windows: usize,
+    /// Also train and evaluate the w/o-EMF ablation (last past egomotion held as future).
+    #[arg(long)]
+    pub ablation: bool,
+    /// Continue from the checkpoints in --out.
+    #[arg(long)]
+    pub resume: bool,
+    /// Override the preset's HMF sampling gap.
+    #[arg(long)]
+    pub hmf_gap: Option<usize>,
+    /// Opt-in: sample HMF with the posterior respaced over the visited timesteps (not the public rule).
+    #[arg(long)]
+    pub respaced_sampling: bool,
+}
+
+
+pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
+    use experiments::unihand_job;
+    use hmf::model::UniHandConfig;
+    let t0 = std::time::Instant::now();
+    let root = open_root(&a.data)?;
+    let mut cfg = match a.preset {
+        RunPreset::Quick => UniHandConfig::quick(root.rgb.dim()),
+        RunPreset::Paper => UniHandConfig::paper(root.rgb.dim()),
+    };
+    if let Some(e) = a.epochs {
+        cfg.epochs = e;
+    }
+    if let Some(g) = a.hmf_gap {
+        cfg.hmf_gap = g;
+    }
+    cfg.respaced_sampling = a.respaced_sampling;
+    let train_set = unihand_job::windows(&root, &root.annotations.training, &cfg).context("building training windows")?;
+    let val_set = unihand_job::windows(&root, &root.annotations.validation, &cfg).context("building validation windows")?;
+    eprintln!("windows: {} training ({} supervised), {} validation; {:?}; {:.1} s", train_set.len(), train_set.supervised().len(), val_set.len(), train_set.stats, t0.elapsed().as_secs_f64());
+    std::fs::create_dir_all(&a.out)?;
+    let mut idx = val_set.supervised();
+    idx.truncate(a.eval_windows);
+    let train_idx = train_set.supervised();
+    let mlp = hmf::eval::MlpBaseline::train(&train_set, &train_idx, cfg.window.n_past, cfg.window.n_future, 256, 10, a.seed as i64);
+    let mut reports = serde_json::Map::new();
+    let variants: Vec<(&str, bool)> = if a.ablation { vec![("unihand", true), ("without_emf", false)] } else { vec![("unihand", true)] };
+    for (name, use_emf) in variants {
+        let c = UniHandConfig { use_emf, ..cfg.clone() };
+        let bar = indicatif::ProgressBar::new((c.epochs * train_set.supervised().len().div_ceil(c.batch_size)) as u64);
+        bar.set_style(indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} steps, loss {prefix}, eta {eta}").expect("template"));
+        bar.set_message(name.to_string());
+        let tr = unihand_job::train(&train_set, &c, a.seed, &a.out.join(name), a.resume, &mut |_, _, l| {
+            bar.set_prefix(format!("{l:.3}"));
+            bar.inc(1);
+        })?;
+        bar.finish_and_clear();
+        let rep = unihand_job::evaluate(&tr.model, &val_set, &idx, Some(&mlp), a.seed).map_err(anyhow::Error::msg)?;
+        let f = |e: &hmf::eval::MeanCi| format!("{:.4} [{:.4}, {:.4}]", e.mean, e.lo, e.hi);
+        println!("{name}: epochs {}, final loss {:.4}; {} validation windows", tr.state.epochs_done, tr.state.losses.last().copied().unwrap_or(f64::NAN), rep.windows);
+        println!("  {name:12} ADE {}  FDE {}", f(&rep.unihand.ade), f(&rep.unihand.fde));
+        println!("  {:12} ADE {}  FDE {}", "CVH", f(&rep.cvh.ade), f(&rep.cvh.fde));
+        if let Some(m) = &rep.mlp {
+            println!("  {:12} ADE {}  FDE {}", "MLP", f(&m.ade), f(&m.fde));
+        }
+        reports.insert(name.into(), serde_json::to_value(&rep)?);
+    }
+    std::fs::write(a.out.join("trajectory_eval.json"), serde_json::to_string_pretty(&serde_json::json!({"config": cfg, "seed": a.seed, "reports": reports, "seconds": t0.elapsed().as_secs_f64()}))?)?;
+    eprintln!("wrote {} ({:.1} s)", a.out.join("trajectory_eval.json").display(), t0.elapsed().as_secs_f64());
+    Ok(())
+}

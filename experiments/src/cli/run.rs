@@ -1,0 +1,201 @@
+//! `experiments run <task> --branch rgb|flow`: Uni-Hand, the HM cache, vanilla and enhanced
+//! RU-LSTM arms over seeds, paired statistics, the report.
+
+use super::data::{synth_world, SynthArgs};
+use super::{open_root, RunPreset};
+use anyhow::{Context, Result};
+use clap::{Args, ValueEnum};
+use experiments::synth::Preset;
+use std::path::PathBuf;
+
+#[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
+pub enum Task {
+    Anticipation,
+    EarlyRecognition,
+    Recognition,
+}
+
+#[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
+pub enum Branch {
+    Rgb,
+    Flow,
+}
+
+
+#[derive(Args)]
+pub struct RunArgs {
+    #[arg(value_enum)]
+    pub task: Task,
+    #[arg(long, value_enum, default_value_t = Branch::Rgb)]
+    pub branch: Branch,
+    /// Data root; without it the built-in `small` world is generated once into .cache/worlds/.
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Seeds per arm.
+    #[arg(long, default_value_t = 5)]
+    pub seeds: usize,
+    /// Output folder (default runs/<date>-<task>-<branch>/).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    #[arg(long, value_enum, default_value_t = RunPreset::Quick)]
+    pub preset: RunPreset,
+    /// Hand signal of the built-in world (ignored with --data).
+    #[arg(long, default_value_t = 1.0)]
+    pub hand_signal: f64,
+    /// Override the preset's RU-LSTM training epochs.
+    #[arg(long)]
+    pub epochs: Option<usize>,
+    /// Override the preset's RU-LSTM hidden size.
+    #[arg(long)]
+    pub hidden: Option<usize>,
+    /// Override the preset's batch size.
+    #[arg(long)]
+    pub batch_size: Option<usize>,
+    /// Override the preset's learning rate.
+    #[arg(long)]
+    pub lr: Option<f64>,
+    /// Override the preset's dropout.
+    #[arg(long)]
+    pub dropout: Option<f64>,
+    /// Opt-in: sample Uni-Hand's HMF with the posterior respaced over the visited timesteps
+    /// (not the public code's rule; listed as a deviation).
+    #[arg(long)]
+    pub respaced_sampling: bool,
+}
+
+
+pub fn run(a: RunArgs) -> Result<()> {
+    use experiments::arms::{load_branch, train_arm, RuLstmPreset};
+    use rulstm::dataset::Task as RTask;
+    let t0 = std::time::Instant::now();
+    let task = match a.task {
+        Task::Anticipation => RTask::Anticipation,
+        Task::EarlyRecognition | Task::Recognition => RTask::EarlyRecognition,
+    };
+    let preset = match a.preset {
+        RunPreset::Quick => RuLstmPreset::quick(task),
+        RunPreset::Paper => {
+            eprintln!("note: --preset paper uses the reference's RU-LSTM settings (hidden 1024, 100 SCP + 100 epochs); on real EK55 with a CPU that is days to weeks");
+            RuLstmPreset::paper(task)
+        }
+    };
+    let mut preset = preset;
+    if let Some(v) = a.epochs { preset.epochs = v; }
+    if let Some(v) = a.hidden { preset.hidden = v; }
+    if let Some(v) = a.batch_size { preset.batch_size = v; }
+    if let Some(v) = a.lr { preset.lr = v; }
+    if let Some(v) = a.dropout { preset.dropout = v; }
+    let data = match &a.data {
+        Some(d) => d.clone(),
+        None => {
+            let d = PathBuf::from(format!(".cache/worlds/small-seed0-hs{}", a.hand_signal));
+            std::fs::create_dir_all(".cache/worlds").context("creating .cache/worlds")?;
+            synth_world(&SynthArgs { out: d.clone(), preset: Preset::Small, seed: 0, hand_signal: a.hand_signal, ek55_csvs: None, max_videos: None, no_head_lead: false })?;
+            d
+        }
+    };
+    let root = open_root(&data)?;
+    let frames = root.check_sampler_frames()?;
+    eprintln!("{}: valid data root ({} sampler frames present)", data.display(), frames);
+    let branch = format!("{:?}", a.branch).to_lowercase();
+    let out = a.out.clone().unwrap_or_else(|| {
+        let date = std::process::Command::new("date").arg("+%Y-%m-%d").output().ok().and_then(|o| String::from_utf8(o.stdout).ok()).unwrap_or_default();
+        PathBuf::from(format!("runs/{}-{}-{}", date.trim(), format!("{:?}", a.task).to_lowercase(), branch))
+    });
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let bd = load_branch(&root, &branch, task).with_context(|| format!("loading the {branch} sequences"))?;
+    eprintln!("{branch}: {} training / {} validation sequences of {} x {}", bd.train.len(), bd.val.len(), bd.train.features.size()[1], bd.train.dim());
+
+    // Uni-Hand (trained on the training split only, reused when already trained), then the cache.
+    let mut hm_cfg = match a.preset {
+        RunPreset::Quick => hmf::model::UniHandConfig::quick(root.rgb.dim()),
+        RunPreset::Paper => hmf::model::UniHandConfig::paper(root.rgb.dim()),
+    };
+    hm_cfg.respaced_sampling = a.respaced_sampling;
+    let fp = experiments::cache_job::data_fingerprint(&root);
+    let hm_dir = PathBuf::from(".cache/unihand").join(format!("{}-{fp}", hm_cfg.preset));
+    let t_hm = std::time::Instant::now();
+    let train_windows = experiments::unihand_job::windows(&root, &root.annotations.training, &hm_cfg).context("building Uni-Hand training windows")?;
+    let steps = hm_cfg.epochs * hm_cfg.max_windows_per_epoch.unwrap_or(usize::MAX).min(train_windows.supervised().len()).div_ceil(hm_cfg.batch_size);
+    let bar = indicatif::ProgressBar::new(steps as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("Uni-Hand [{bar:30}] {pos}/{len} steps, loss {prefix}, eta {eta}").expect("template"));
+    let trained = experiments::unihand_job::train(&train_windows, &hm_cfg, 0, &hm_dir, true, &mut |_, _, l| {
+        bar.set_prefix(format!("{l:.3}"));
+        bar.inc(1);
+    })?;
+    bar.finish_and_clear();
+    drop(train_windows);
+    eprintln!("Uni-Hand: {} epochs, final loss {:.4}, {:.1} s ({})", trained.state.epochs_done, trained.state.losses.last().copied().unwrap_or(f64::NAN), t_hm.elapsed().as_secs_f64(), hm_dir.display());
+    let meta = experiments::cache_job::requested_meta(&root, &trained.model, &hm_dir, 0, feature_cache::pooling::Pooling::default());
+    let cache_dir = PathBuf::from(".cache/hm").join(format!("{}-{fp}-{}", hm_cfg.preset, meta.checkpoint_hash));
+    let t_cache = std::time::Instant::now();
+    let all: Vec<rulstm::Segment> = root.annotations.training.iter().chain(&root.annotations.validation).cloned().collect();
+    let bar = indicatif::ProgressBar::new(all.len() as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("HM cache [{bar:30}] {pos}/{len} clips, eta {eta}").expect("template"));
+    let built = experiments::cache_job::build(&root, &trained.model, meta.clone(), &all, &cache_dir, &experiments::cache_job::BuildOptions::default(), &mut |done, _| bar.set_position(done as u64))?.computed;
+    bar.finish_and_clear();
+    let cache = feature_cache::hm_cache::HmCache::open(&cache_dir)?;
+    cache.check(&meta)?;
+    eprintln!("HM cache: {} clips ({built} computed now) in {}, {:.1} s", cache.len(), cache_dir.display(), t_cache.elapsed().as_secs_f64());
+    let enhanced = experiments::arms::BranchData {
+        train: bd.train.with_added(&experiments::cache_job::added_features(&cache, &bd.train, task)?)?,
+        val: bd.val.with_added(&experiments::cache_job::added_features(&cache, &bd.val, task)?)?,
+    };
+
+    let bar = indicatif::ProgressBar::new(2 * a.seeds as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("RU-LSTM arms [{bar:30}] {pos}/{len}, eta {eta}").expect("template"));
+    let (mut vanilla, mut enh) = (Vec::new(), Vec::new());
+    for seed in 0..a.seeds as u64 {
+        for (arm, data, out_vec) in [("vanilla", &bd, &mut vanilla), ("enhanced", &enhanced, &mut enh)] {
+            let r = train_arm(&root, data, arm, &preset, seed, &out.join("checkpoints").join(format!("{arm}-seed{seed}")))?;
+            eprintln!("{arm} seed {seed}: best epoch {}, selection score {:.4}, {:.1} s", r.state.best_epoch, r.state.best_score, r.seconds);
+            out_vec.push(r);
+            bar.inc(1);
+        }
+    }
+    bar.finish_and_clear();
+    let results: Vec<experiments::arms::ArmResult> = vanilla.iter().chain(&enh).cloned().collect();
+
+    let step_header = if task == RTask::Anticipation { "anticipation time (s)" } else { "observed fraction" };
+    let comparison = experiments::report::paired_table(&vanilla, &enh, step_header);
+    let mut lines = vec![
+        format!("# {:?}, {} branch", a.task, branch),
+        String::new(),
+        format!("Data root: `{}`{}.", data.display(), if a.data.is_none() { " (built-in synthetic `small` world: every number here is synthetic)" } else { "" }),
+        format!("Seeds: {}. Preset: {}. Wall time: {:.1} s.", a.seeds, preset.name, t0.elapsed().as_secs_f64()),
+        String::new(),
+        "## Top-5 action accuracy, vanilla vs enhanced (validation split)".to_string(),
+        String::new(),
+        comparison.table.clone(),
+        comparison.verdict.clone(),
+        String::new(),
+        "## Vanilla RU-LSTM, verb / noun / action".to_string(),
+        String::new(),
+        experiments::report::top5_table(&vanilla, step_header),
+        "## Enhanced RU-LSTM (HM latents added to the branch input), verb / noun / action".to_string(),
+        String::new(),
+        experiments::report::top5_table(&enh, step_header),
+        "## Deviations from the paper's settings".to_string(),
+        String::new(),
+    ];
+    for d in preset.deviations(task) {
+        lines.push(format!("- {d}"));
+    }
+    if hm_cfg.respaced_sampling {
+        lines.push("- Uni-Hand HMF sampled with the posterior respaced over the visited timesteps, not the public code's one-step posterior".into());
+    }
+    lines.push(format!("- Uni-Hand preset `{}` (latent {}, EMF {} layers, HMF {} EAM layers, d_state {}, HMF gap {}, {} epochs x {:?} windows, lr {}); visual input: the data root's rgb features instead of GLIP", hm_cfg.preset, hm_cfg.latent, hm_cfg.emf_layers, hm_cfg.hmf_layers, hm_cfg.d_state, hm_cfg.hmf_gap, hm_cfg.epochs, hm_cfg.max_windows_per_epoch, hm_cfg.lr));
+    lines.push("- model selection and reporting on the validation split (the reference's EK55 protocol; the test split has no labels)".into());
+    std::fs::write(out.join("report.md"), lines.join("\n") + "\n").with_context(|| format!("writing {}", out.join("report.md").display()))?;
+    let json = serde_json::json!({
+        "task": format!("{:?}", a.task), "branch": branch, "data": data, "seeds": a.seeds, "preset": preset,
+        "deviations": preset.deviations(task), "results": results, "comparison": comparison.rows, "unihand": hm_cfg, "cache": cache_dir,
+        "provenance": experiments::report::provenance(serde_json::json!({"world": std::fs::read_to_string(data.join("world.json")).ok()})),
+    });
+    std::fs::write(out.join("results.json"), serde_json::to_string_pretty(&json)?)?;
+    std::fs::write(out.join("results.csv"), experiments::report::results_csv(&results))?;
+    println!("{}\n{}", comparison.table, comparison.verdict);
+    eprintln!("wrote {}/report.md, results.json, results.csv ({:.1} s)", out.display(), t0.elapsed().as_secs_f64());
+    Ok(())
+}
+
