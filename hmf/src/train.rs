@@ -114,6 +114,14 @@ pub fn load_checkpoint(vs: &VarStore, dir: &Path, cfg: &UniHandConfig) -> Result
     })
 }
 
+/// Writes a model's weights and config as a checkpoint folder that [`open_checkpoint`] reads
+/// (what `train` writes after every epoch, without the optimiser state).
+pub fn save_checkpoint(vs: &VarStore, cfg: &UniHandConfig, dir: &Path) -> Result<(), HmfTrainError> {
+    std::fs::create_dir_all(dir).map_err(|e| ck(dir, e))?;
+    save(&dir.join("model.safetensors"), &sorted(vs.variables()))?;
+    std::fs::write(dir.join("config.json"), serde_json::to_string_pretty(cfg).expect("config serialises")).map_err(|e| ck(dir, e))
+}
+
 /// Opens a trained model from a checkpoint folder (its `config.json` and `model.safetensors`).
 /// `adjust` may change sampling settings (gaps, respaced sampling) but not the architecture.
 pub fn open_checkpoint(dir: &Path, adjust: impl FnOnce(&mut UniHandConfig)) -> Result<(VarStore, UniHand), HmfTrainError> {
