@@ -2,7 +2,7 @@
 //! built-in `small` world for 1x, 2x and 4x the clips, reporting clips per second and the
 //! process's peak memory (which should stay flat: a build holds one shard at a time).
 //! Run: `cargo bench -p experiments --bench cache`; CACHE_BENCH_CLIPS sets 1x (default 64),
-//! CACHE_BENCH_PAPER=1 adds the `paper` preset (1 and 2 clips; minutes per clip on 2 cores).
+//! CACHE_BENCH_PAPER=1 (or a list of clip counts, e.g. 1,2) adds the `paper` preset (about 7 minutes a clip on 2 cores).
 //! The checkpoints are untrained (speed does not depend on the weights).
 
 use experiments::synth::{generate, Preset, World, WorldConfig};
@@ -43,7 +43,8 @@ fn main() {
     let base: usize = std::env::var("CACHE_BENCH_CLIPS").ok().and_then(|v| v.parse().ok()).unwrap_or(64);
     let mut presets: Vec<(&str, UniHandConfig, Vec<usize>, usize)> = vec![("quick", UniHandConfig::quick(feat), vec![base, 2 * base, 4 * base], 32)];
     if std::env::var("CACHE_BENCH_PAPER").is_ok() {
-        presets.push(("paper", UniHandConfig::paper(feat), vec![1, 2], 1));
+        let sizes: Vec<usize> = std::env::var("CACHE_BENCH_PAPER").unwrap().split(',').filter_map(|v| v.parse().ok()).collect();
+        presets.push(("paper", UniHandConfig::paper(feat), if sizes.is_empty() { vec![1] } else { sizes }, 1));
     }
     println!("world: small ({}), {} threads", data.display(), tch::get_num_threads());
     for (name, cfg, sizes, per_shard) in presets {

@@ -1,4 +1,5 @@
-//! Paired statistics on top of statrs' distributions (statrs has no paired tests or intervals).
+//! Paired statistics on top of statrs' distributions (statrs has no paired tests or intervals),
+//! checked against scipy/statsmodels values in `tests/stats_fixtures.rs`.
 
 use statrs::distribution::{Binomial, ContinuousCDF, DiscreteCDF, StudentsT};
 
@@ -58,37 +59,65 @@ pub fn holm(p: &[f64]) -> Vec<f64> {
     out
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
+/// Cluster bootstrap of the pooled enhanced-minus-vanilla difference in hit rate: clips are
+/// resampled with replacement, each keeping all its seeds together (a clip is one cluster), so
+/// the interval reflects the clip sample as well as the seeds. `vanilla[s][c]`, `enhanced[s][c]`
+/// are seed s's hit on clip c. Returns (pooled difference, 95 % percentile interval).
+pub fn cluster_bootstrap(vanilla: &[Vec<bool>], enhanced: &[Vec<bool>], reps: usize, seed: u64) -> (f64, (f64, f64)) {
+    use rand::{Rng, SeedableRng};
+    let seeds = vanilla.len();
+    let clips = vanilla.first().map_or(0, |v| v.len());
+    // per clip: the sum over seeds of (enhanced - vanilla)
+    let per_clip: Vec<f64> = (0..clips).map(|c| (0..seeds).map(|s| enhanced[s][c] as u8 as f64 - vanilla[s][c] as u8 as f64).sum()).collect();
+    let denom = (seeds * clips) as f64;
+    let point = per_clip.iter().sum::<f64>() / denom;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut stats: Vec<f64> = (0..reps).map(|_| (0..clips).map(|_| per_clip[rng.gen_range(0..clips)]).sum::<f64>() / denom).collect();
+    stats.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
+    let q = |p: f64| stats[((p * (reps - 1) as f64).round() as usize).min(reps - 1)];
+    (point, (q(0.025), q(0.975)))
+}
 
-    #[test]
-    fn paired_t_matches_scipy() {
-        // scipy.stats.ttest_1samp([0.1, -0.2, 0.3, 0.4, 0.0, 0.25], 0): t = 1.57705, p = 0.175610
-        let r = paired_t(&[0.1, -0.2, 0.3, 0.4, 0.0, 0.25]);
-        assert!((r.p - 0.175610).abs() < 1e-5, "{r:?}");
-        assert!((r.mean - 0.141666).abs() < 1e-5);
-        // scipy.stats.t.interval(0.95, 5, loc=mean, scale=sem) = (-0.089249, 0.372582)
-        assert!((r.ci95.0 + 0.089249).abs() < 1e-5 && (r.ci95.1 - 0.372582).abs() < 1e-5, "{r:?}");
+/// Power of a two-sided one-sample (paired) t-test at level `alpha` with `n` pairs when the true
+/// mean difference is `effect` standard deviations: P(|T'| > t_crit) for the noncentral t with
+/// n - 1 degrees of freedom and noncentrality effect * sqrt(n), integrated over the chi-square.
+pub fn paired_t_power(effect: f64, n: usize, alpha: f64) -> f64 {
+    use statrs::distribution::{ChiSquared, Continuous, Normal};
+    let df = (n - 1) as f64;
+    let crit = StudentsT::new(0.0, 1.0, df).expect("df > 0").inverse_cdf(1.0 - alpha / 2.0);
+    let ncp = effect * (n as f64).sqrt();
+    let z = Normal::new(0.0, 1.0).expect("standard normal");
+    let chi = ChiSquared::new(df).expect("df > 0");
+    // T' = (Z + ncp) / sqrt(V / df): P(T' > c) = E_V[P(Z > c sqrt(V/df) - ncp)], both tails.
+    let hi = df + 40.0 * (2.0 * df).sqrt() + 40.0;
+    let steps = 4000;
+    let h = hi / steps as f64;
+    let mut acc = 0.0;
+    for k in 0..=steps {
+        let v = k as f64 * h;
+        let w = if k == 0 || k == steps { 1.0 } else if k % 2 == 1 { 4.0 } else { 2.0 };
+        let f = if v == 0.0 { if df < 2.0 { 0.0 } else { chi.pdf(v) } } else { chi.pdf(v) };
+        let c = crit * (v / df).sqrt();
+        acc += w * f * ((1.0 - z.cdf(c - ncp)) + z.cdf(-c - ncp));
     }
+    acc * h / 3.0
+}
 
-    #[test]
-    fn holm_matches_statsmodels() {
-        // statsmodels.stats.multitest.multipletests([0.01, 0.04, 0.03, 0.2], method='holm')[1]
-        // = [0.04, 0.09, 0.09, 0.2]
-        let h = holm(&[0.01, 0.04, 0.03, 0.2]);
-        for (a, b) in h.iter().zip([0.04, 0.09, 0.09, 0.2]) {
-            assert!((a - b).abs() < 1e-12, "{h:?}");
+/// The minimum detectable effect of a paired t-test over `n` seeds: the smallest mean difference
+/// (in the units of `sd`, the standard deviation of the per-seed differences) detected with
+/// probability `power` at level `alpha`.
+pub fn minimum_detectable_effect(sd: f64, n: usize, alpha: f64, power: f64) -> f64 {
+    if n < 2 || !sd.is_finite() {
+        return f64::NAN;
+    }
+    let (mut lo, mut hi) = (0.0f64, 50.0f64);
+    for _ in 0..80 {
+        let mid = 0.5 * (lo + hi);
+        if paired_t_power(mid, n, alpha) < power {
+            lo = mid;
+        } else {
+            hi = mid;
         }
     }
-
-    #[test]
-    fn mcnemar_matches_scipy_binomtest() {
-        // 12 discordant pairs, 10 favour b: scipy.stats.binomtest(2, 12, 0.5).pvalue = 0.038574
-        let a: Vec<bool> = (0..30).map(|k| k < 2 || (12..20).contains(&k)).collect();
-        let b: Vec<bool> = (0..30).map(|k| (2..12).contains(&k) || (12..20).contains(&k)).collect();
-        let (ob, oa, p) = mcnemar_exact(&a, &b);
-        assert_eq!((ob, oa), (10, 2));
-        assert!((p - 0.038574).abs() < 1e-5, "{p}");
-    }
+    0.5 * (lo + hi) * sd
 }
