@@ -193,6 +193,17 @@ pub fn build(root: &DataRoot, model: &UniHand, meta: CacheMeta, segments: &[ruls
     Ok(summary)
 }
 
+/// The added features with their clips permuted (the shuffled-cache control): every clip gets
+/// another clip's HM features, so what they carry about *this* clip is gone.
+pub fn shuffled(added: &Tensor, seed: u64) -> Tensor {
+    use rand::seq::SliceRandom;
+    use rand::SeedableRng;
+    let n = added.size()[0];
+    let mut perm: Vec<i64> = (0..n).collect();
+    perm.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));
+    added.index_select(0, &Tensor::from_slice(&perm))
+}
+
 /// The cached features of a set's sequences as an added tensor [N, T, d] (zeros where a step is
 /// invalid), for the task's steps. Fails fast on a missing clip or a width mismatch.
 pub fn added_features(cache: &HmCache, set: &SequenceSet, task: Task) -> Result<Tensor, CacheJobError> {

@@ -11,11 +11,25 @@ pub fn mean_std(v: &[f64]) -> (f64, f64) {
     (m, s)
 }
 
+/// Which steps of a task a table shows: all, or only the last (recognition: 100 % observed).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Steps {
+    All,
+    Last,
+}
+
+impl Steps {
+    fn keep(self, s: usize, n: usize) -> bool {
+        self == Steps::All || s + 1 == n
+    }
+}
+
 /// Top-5 verb / noun / action accuracy per step, mean ± std over seeds, one row per step.
-pub fn top5_table(results: &[ArmResult], step_header: &str) -> String {
+pub fn top5_table(results: &[ArmResult], step_header: &str, which: Steps) -> String {
     let Some(first) = results.first() else { return String::new() };
     let mut out = format!("| {step_header} | verb top-5 (%) | noun top-5 (%) | action top-5 (%) |\n|---|---|---|---|\n");
-    for (s, label) in first.metrics.step_labels.iter().enumerate() {
+    let n = first.metrics.step_labels.len();
+    for (s, label) in first.metrics.step_labels.iter().enumerate().filter(|(s, _)| which.keep(*s, n)) {
         let cell = |f: &dyn Fn(&ArmResult) -> f64| {
             let v: Vec<f64> = results.iter().map(|r| 100.0 * f(r)).collect();
             let (m, sd) = mean_std(&v);
@@ -76,6 +90,13 @@ pub struct ComparisonRow {
     pub p_holm: f64,
     /// Per-seed exact McNemar p on top-5 action hits at this step.
     pub mcnemar_p: Vec<f64>,
+    /// Pooled difference over seeds and clips with a cluster-bootstrap 95 % interval (clips
+    /// resampled, all seeds of a clip kept together), points.
+    pub pooled_diff: f64,
+    pub bootstrap_ci95: (f64, f64),
+    /// The smallest true difference the paired t-test over these seeds detects with 80 % power
+    /// at 5 %, from the observed spread of the per-seed differences, points.
+    pub mde: f64,
 }
 
 pub struct Comparison {
@@ -87,36 +108,45 @@ pub struct Comparison {
 /// Enhanced minus vanilla per step: mean ± std over seeds, the paired difference with a 95 % t
 /// interval over seeds and a paired t-test, Holm across the steps; per seed an exact McNemar test
 /// on the clips' top-5 hits (never pooled over seeds).
-pub fn paired_table(vanilla: &[ArmResult], enhanced: &[ArmResult], step_header: &str) -> Comparison {
-    use crate::stats::{holm, mcnemar_exact, paired_t};
+pub fn paired_table(vanilla: &[ArmResult], enhanced: &[ArmResult], step_header: &str, which: Steps) -> Comparison {
+    use crate::stats::{cluster_bootstrap, holm, mcnemar_exact, minimum_detectable_effect, paired_t};
     let steps = vanilla.first().map(|r| r.metrics.step_labels.clone()).unwrap_or_default();
     let mut rows = Vec::new();
-    for (s, &label) in steps.iter().enumerate() {
+    for (s, &label) in steps.iter().enumerate().filter(|(s, _)| which.keep(*s, steps.len())) {
         let v: Vec<f64> = vanilla.iter().map(|r| 100.0 * r.metrics.top5.action[s]).collect();
         let e: Vec<f64> = enhanced.iter().map(|r| 100.0 * r.metrics.top5.action[s]).collect();
         let d: Vec<f64> = e.iter().zip(&v).map(|(a, b)| a - b).collect();
         let t = paired_t(&d);
-        let mc = vanilla
-            .iter()
-            .zip(enhanced)
-            .map(|(a, b)| {
-                let ha: Vec<bool> = a.metrics.top5_hits.action.iter().map(|h| h[s]).collect();
-                let hb: Vec<bool> = b.metrics.top5_hits.action.iter().map(|h| h[s]).collect();
-                mcnemar_exact(&ha, &hb).2
-            })
-            .collect();
+        let hits = |r: &ArmResult| -> Vec<bool> { r.metrics.top5_hits.action.iter().map(|h| h[s]).collect() };
+        let (hv, he): (Vec<Vec<bool>>, Vec<Vec<bool>>) = (vanilla.iter().map(hits).collect(), enhanced.iter().map(hits).collect());
+        let mc = hv.iter().zip(&he).map(|(a, b)| mcnemar_exact(a, b).2).collect();
+        let (pooled, ci) = cluster_bootstrap(&hv, &he, 2000, s as u64);
         let ((vm, vs), (em, es)) = (mean_std(&v), mean_std(&e));
-        rows.push(ComparisonRow { step: label, vanilla_mean: vm, vanilla_std: vs, enhanced_mean: em, enhanced_std: es, diff_mean: t.mean, diff_ci95: t.ci95, p: t.p, p_holm: 0.0, mcnemar_p: mc });
+        rows.push(ComparisonRow {
+            step: label,
+            vanilla_mean: vm,
+            vanilla_std: vs,
+            enhanced_mean: em,
+            enhanced_std: es,
+            diff_mean: t.mean,
+            diff_ci95: t.ci95,
+            p: t.p,
+            p_holm: 0.0,
+            mcnemar_p: mc,
+            pooled_diff: 100.0 * pooled,
+            bootstrap_ci95: (100.0 * ci.0, 100.0 * ci.1),
+            mde: minimum_detectable_effect(t.sd, d.len(), 0.05, 0.8),
+        });
     }
     let adj = holm(&rows.iter().map(|r| r.p).collect::<Vec<_>>());
     for (r, a) in rows.iter_mut().zip(adj) {
         r.p_holm = a;
     }
-    let mut table = format!("| {step_header} | vanilla (%) | enhanced (%) | difference, 95 % CI (points) | paired t p | Holm p | McNemar p per seed |\n|---|---|---|---|---|---|---|\n");
+    let mut table = format!("| {step_header} | vanilla (%) | enhanced (%) | difference, 95 % t CI over seeds (points) | cluster bootstrap 95 % CI | MDE (80 %) | paired t p | Holm p | McNemar p per seed |\n|---|---|---|---|---|---|---|---|---|\n");
     for r in &rows {
         table.push_str(&format!(
-            "| {} | {:.2} ± {:.2} | {:.2} ± {:.2} | {:+.2} [{:+.2}, {:+.2}] | {:.3} | {:.3} | {} |\n",
-            r.step, r.vanilla_mean, r.vanilla_std, r.enhanced_mean, r.enhanced_std, r.diff_mean, r.diff_ci95.0, r.diff_ci95.1, r.p, r.p_holm,
+            "| {} | {:.2} ± {:.2} | {:.2} ± {:.2} | {:+.2} [{:+.2}, {:+.2}] | [{:+.2}, {:+.2}] | {:.2} | {:.3} | {:.3} | {} |\n",
+            r.step, r.vanilla_mean, r.vanilla_std, r.enhanced_mean, r.enhanced_std, r.diff_mean, r.diff_ci95.0, r.diff_ci95.1, r.bootstrap_ci95.0, r.bootstrap_ci95.1, r.mde, r.p, r.p_holm,
             r.mcnemar_p.iter().map(|p| format!("{p:.1e}")).collect::<Vec<_>>().join(", ")
         ));
     }

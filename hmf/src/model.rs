@@ -42,6 +42,10 @@ pub struct UniHandConfig {
     /// key/value). Off while there is no context, so no parameter sits unused.
     #[serde(default)]
     pub cross_attention: bool,
+    /// Hands-only control (false): VL-fusion sees no visual features, so the HM latents carry
+    /// only hand and head motion and cannot hand the recogniser's own features back to it.
+    #[serde(default = "yes")]
+    pub visual_input: bool,
     pub loss: LossWeights,
     pub em_loss_weight: f64,
     pub lr: f64,
@@ -75,6 +79,7 @@ impl UniHandConfig {
             use_emf: true,
             respaced_sampling: false,
             cross_attention: false,
+            visual_input: true,
             loss: LossWeights::default(),
             em_loss_weight: 5e-4,
             lr: 5e-5,
@@ -119,6 +124,10 @@ impl UniHandConfig {
     pub fn eam_width(&self) -> usize {
         2 * self.latent
     }
+}
+
+fn yes() -> bool {
+    true
 }
 
 fn mlp(p: nn::Path, sizes: &[usize]) -> nn::Sequential {
@@ -310,8 +319,8 @@ impl UniHand {
 
     /// VL-fusion: HM latents of (visual features, waypoints with validity) tokens.
     pub fn encode_hand(&self, visual: &Tensor, waypoints3: &Tensor) -> Tensor {
-        let v = self.visual_adapter.forward(visual);
         let w = self.waypoint_encoder.forward(waypoints3);
+        let v = if self.cfg.visual_input { self.visual_adapter.forward(visual) } else { w.zeros_like() };
         self.fusion.forward(&Tensor::cat(&[v, w], -1))
     }
 

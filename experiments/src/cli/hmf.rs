@@ -34,6 +34,9 @@ pub struct TrainHmfArgs {
     /// Opt-in: sample HMF with the posterior respaced over the visited timesteps (not the public rule).
     #[arg(long)]
     pub respaced_sampling: bool,
+    /// The hands-only control: Uni-Hand sees no visual features.
+    #[arg(long)]
+    pub hands_only: bool,
 }
 
 
@@ -53,6 +56,7 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
         cfg.hmf_gap = g;
     }
     cfg.respaced_sampling = a.respaced_sampling;
+    cfg.visual_input = !a.hands_only;
     let train_set = unihand_job::windows(&root, &root.annotations.training, &cfg).context("building training windows")?;
     let val_set = unihand_job::windows(&root, &root.annotations.validation, &cfg).context("building validation windows")?;
     eprintln!("windows: {} training ({} supervised), {} validation; {:?}; {:.1} s", train_set.len(), train_set.supervised().len(), val_set.len(), train_set.stats, t0.elapsed().as_secs_f64());
@@ -74,6 +78,10 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
         })?;
         bar.finish_and_clear();
         let rep = unihand_job::evaluate(&tr.model, &val_set, &idx, Some(&mlp), a.seed).map_err(anyhow::Error::msg)?;
+        // the same number of training windows, spread over the split: the train-vs-validation gap
+        let step = (train_idx.len() / idx.len().max(1)).max(1);
+        let tidx: Vec<i64> = train_idx.iter().step_by(step).take(idx.len()).copied().collect();
+        let trep = unihand_job::evaluate(&tr.model, &train_set, &tidx, Some(&mlp), a.seed).map_err(anyhow::Error::msg)?;
         let f = |e: &hmf::eval::MeanCi| format!("{:.4} [{:.4}, {:.4}]", e.mean, e.lo, e.hi);
         println!("{name}: epochs {}, final loss {:.4}; {} validation windows", tr.state.epochs_done, tr.state.losses.last().copied().unwrap_or(f64::NAN), rep.windows);
         println!("  {name:12} ADE {}  FDE {}", f(&rep.unihand.ade), f(&rep.unihand.fde));
@@ -81,6 +89,8 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
         if let Some(m) = &rep.mlp {
             println!("  {:12} ADE {}  FDE {}", "MLP", f(&m.ade), f(&m.fde));
         }
+        println!("  on {} training windows (the train-vs-validation gap): {name} ADE {}, MLP ADE {}", trep.windows, f(&trep.unihand.ade), trep.mlp.as_ref().map(|m| f(&m.ade)).unwrap_or_default());
+        reports.insert(format!("{name}_on_training"), serde_json::to_value(&trep)?);
         reports.insert(name.into(), serde_json::to_value(&rep)?);
     }
     std::fs::write(a.out.join("trajectory_eval.json"), serde_json::to_string_pretty(&serde_json::json!({"config": cfg, "seed": a.seed, "reports": reports, "seconds": t0.elapsed().as_secs_f64()}))?)?;

@@ -21,6 +21,18 @@ pub enum Branch {
     Flow,
 }
 
+/// Controls: runs where a real gain must vanish or survive (the negative control world is
+/// `--hand-signal 0`).
+#[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Control {
+    /// The plain comparison.
+    None,
+    /// HM features permuted across clips (within each split): a gain must vanish.
+    ShuffledCache,
+    /// Uni-Hand sees no visual features: a gain from hands and head must survive.
+    HandsOnly,
+}
 
 #[derive(Args)]
 pub struct RunArgs {
@@ -61,6 +73,9 @@ pub struct RunArgs {
     /// (not the public code's rule; listed as a deviation).
     #[arg(long)]
     pub respaced_sampling: bool,
+    /// A control run (see `reproduce`): shuffled-cache or hands-only.
+    #[arg(long, value_enum, default_value_t = Control::None)]
+    pub control: Control,
 }
 
 
@@ -112,8 +127,12 @@ pub fn run(a: RunArgs) -> Result<()> {
         RunPreset::Paper => hmf::model::UniHandConfig::paper(root.rgb.dim()),
     };
     hm_cfg.respaced_sampling = a.respaced_sampling;
+    hm_cfg.visual_input = a.control != Control::HandsOnly;
     let fp = experiments::cache_job::data_fingerprint(&root);
-    let hm_dir = PathBuf::from(".cache/unihand").join(format!("{}-{fp}", hm_cfg.preset));
+    // one trained model per (preset, data, training config); sampling settings do not retrain
+    let arch = hmf::model::UniHandConfig { respaced_sampling: false, hmf_gap: 0, emf_gap: 0, ..hm_cfg.clone() };
+    let cfg_hash = experiments::cache_job::fingerprint(&[serde_json::to_string(&arch)?.as_bytes()]);
+    let hm_dir = PathBuf::from(".cache/unihand").join(format!("{}-{fp}-{}", hm_cfg.preset, &cfg_hash[..8]));
     let t_hm = std::time::Instant::now();
     let train_windows = experiments::unihand_job::windows(&root, &root.annotations.training, &hm_cfg).context("building Uni-Hand training windows")?;
     let steps = hm_cfg.epochs * hm_cfg.max_windows_per_epoch.unwrap_or(usize::MAX).min(train_windows.supervised().len()).div_ceil(hm_cfg.batch_size);
@@ -137,10 +156,12 @@ pub fn run(a: RunArgs) -> Result<()> {
     let cache = feature_cache::hm_cache::HmCache::open(&cache_dir)?;
     cache.check(&meta)?;
     eprintln!("HM cache: {} clips ({built} computed now) in {}, {:.1} s", cache.len(), cache_dir.display(), t_cache.elapsed().as_secs_f64());
-    let enhanced = experiments::arms::BranchData {
-        train: bd.train.with_added(&experiments::cache_job::added_features(&cache, &bd.train, task)?)?,
-        val: bd.val.with_added(&experiments::cache_job::added_features(&cache, &bd.val, task)?)?,
-    };
+    let (mut add_train, mut add_val) = (experiments::cache_job::added_features(&cache, &bd.train, task)?, experiments::cache_job::added_features(&cache, &bd.val, task)?);
+    if a.control == Control::ShuffledCache {
+        add_train = experiments::cache_job::shuffled(&add_train, 11);
+        add_val = experiments::cache_job::shuffled(&add_val, 12);
+    }
+    let enhanced = experiments::arms::BranchData { train: bd.train.with_added(&add_train)?, val: bd.val.with_added(&add_val)? };
 
     let bar = indicatif::ProgressBar::new(2 * a.seeds as u64);
     bar.set_style(indicatif::ProgressStyle::with_template("RU-LSTM arms [{bar:30}] {pos}/{len}, eta {eta}").expect("template"));
@@ -157,12 +178,17 @@ pub fn run(a: RunArgs) -> Result<()> {
     let results: Vec<experiments::arms::ArmResult> = vanilla.iter().chain(&enh).cloned().collect();
 
     let step_header = if task == RTask::Anticipation { "anticipation time (s)" } else { "observed fraction" };
-    let comparison = experiments::report::paired_table(&vanilla, &enh, step_header);
+    let which = if a.task == Task::Recognition { experiments::report::Steps::Last } else { experiments::report::Steps::All };
+    let comparison = experiments::report::paired_table(&vanilla, &enh, step_header, which);
     let mut lines = vec![
         format!("# {:?}, {} branch", a.task, branch),
         String::new(),
         format!("Data root: `{}`{}.", data.display(), if a.data.is_none() { " (built-in synthetic `small` world: every number here is synthetic)" } else { "" }),
-        format!("Seeds: {}. Preset: {}. Wall time: {:.1} s.", a.seeds, preset.name, t0.elapsed().as_secs_f64()),
+        format!("Seeds: {}. Preset: {}. Control: {}. Wall time: {:.1} s.", a.seeds, preset.name, match a.control {
+            Control::None => "none",
+            Control::ShuffledCache => "shuffled cache (HM features permuted across clips; a real gain must vanish)",
+            Control::HandsOnly => "hands-only Uni-Hand (no visual input; a gain from hands and head must survive)",
+        }, t0.elapsed().as_secs_f64()),
         String::new(),
         "## Top-5 action accuracy, vanilla vs enhanced (validation split)".to_string(),
         String::new(),
@@ -171,10 +197,10 @@ pub fn run(a: RunArgs) -> Result<()> {
         String::new(),
         "## Vanilla RU-LSTM, verb / noun / action".to_string(),
         String::new(),
-        experiments::report::top5_table(&vanilla, step_header),
+        experiments::report::top5_table(&vanilla, step_header, which),
         "## Enhanced RU-LSTM (HM latents added to the branch input), verb / noun / action".to_string(),
         String::new(),
-        experiments::report::top5_table(&enh, step_header),
+        experiments::report::top5_table(&enh, step_header, which),
         "## Deviations from the paper's settings".to_string(),
         String::new(),
     ];
@@ -188,7 +214,7 @@ pub fn run(a: RunArgs) -> Result<()> {
     lines.push("- model selection and reporting on the validation split (the reference's EK55 protocol; the test split has no labels)".into());
     std::fs::write(out.join("report.md"), lines.join("\n") + "\n").with_context(|| format!("writing {}", out.join("report.md").display()))?;
     let json = serde_json::json!({
-        "task": format!("{:?}", a.task), "branch": branch, "data": data, "seeds": a.seeds, "preset": preset,
+        "task": format!("{:?}", a.task), "branch": branch, "control": a.control, "data": data, "seeds": a.seeds, "preset": preset,
         "deviations": preset.deviations(task), "results": results, "comparison": comparison.rows, "unihand": hm_cfg, "cache": cache_dir,
         "provenance": experiments::report::provenance(serde_json::json!({"world": std::fs::read_to_string(data.join("world.json")).ok()})),
     });
