@@ -9,3 +9,4 @@ pub mod arms;
 pub mod report;
 pub mod unihand_job;
 pub mod cache_job;
+pub mod plots;

@@ -58,3 +58,45 @@ pub fn evaluate(model: &UniHand, set: &WindowSet, idx: &[i64], mlp: Option<&MlpB
         mlp: mlp.map(|m| errors(&m.predict(set, idx, model.cfg.window.n_past), &gt)),
     })
 }
+
+/// Panels of a few validation windows for the trajectory plot: past, ground truth, Uni-Hand and
+/// constant velocity, on the canvas. Picks supervised windows at the 1 s anticipation step whose
+/// hand moves most over the future (the informative ones), at most `n`.
+pub fn trajectory_panels(root: &DataRoot, model: &UniHand, segments: &[rulstm::Segment], n: usize, seed: u64) -> Result<Vec<crate::plots::TrajectoryPanel>, String> {
+    let moment = Moment::Anticipation(10); // 1.00 s before the action
+    let take: Vec<rulstm::Segment> = segments.iter().take(60).cloned().collect();
+    let set = build_windows(&root.tracks, root.homographies.as_ref(), &root.rgb, &take, &[moment], &model.cfg.window).map_err(|e| e.to_string())?;
+    hmf::forecast::check_width(model, &set)?;
+    let sup = set.supervised();
+    if sup.is_empty() {
+        return Ok(Vec::new());
+    }
+    let idx_t = Tensor::from_slice(&sup);
+    let gt = set.batch.future_waypoints.index_select(0, &idx_t);
+    let past = set.batch.past_waypoints.index_select(0, &idx_t);
+    let np = model.cfg.window.n_past as i64;
+    let motion = Vec::<f64>::try_from((gt.select(1, -1) - past.select(1, np - 1).narrow(-1, 0, 2)).square().sum_dim_intlist(-1, false, tch::Kind::Double).sqrt()).map_err(|e| e.to_string())?;
+    let mut order: Vec<usize> = (0..sup.len()).collect();
+    order.sort_by(|&a, &b| motion[b].partial_cmp(&motion[a]).unwrap_or(std::cmp::Ordering::Equal));
+    order.truncate(n);
+    let pick: Vec<i64> = order.iter().map(|&k| sup[k]).collect();
+    let (pred, _) = forecast(model, &set, &pick, seed);
+    let cv = constant_velocity(&set, &pick, model.cfg.window.n_future);
+    let pts = |t: &Tensor| -> Vec<(f64, f64)> { Vec::<f32>::try_from(t.flatten(0, -1)).unwrap_or_default().chunks(2).map(|c| (c[0] as f64, c[1] as f64)).collect() };
+    Ok(pick
+        .iter()
+        .enumerate()
+        .map(|(k, &w)| {
+            let key = &set.keys[w as usize];
+            let p = set.batch.past_waypoints.get(w);
+            let valid = Vec::<f32>::try_from(p.select(1, 2)).unwrap_or_default();
+            let past: Vec<(f64, f64)> = pts(&p.narrow(1, 0, 2)).into_iter().zip(valid).filter(|(_, v)| *v > 0.5).map(|(x, _)| x).collect();
+            crate::plots::TrajectoryPanel {
+                title: format!("{} frame {} {:?} hand", key.video, key.end_frame, key.side),
+                past,
+                future: pts(&set.batch.future_waypoints.get(w)),
+                forecasts: vec![("Uni-Hand".into(), pts(&pred.get(k as i64))), ("constant velocity".into(), pts(&cv.get(k as i64)))],
+            }
+        })
+        .collect())
+}

@@ -46,6 +46,17 @@ pub struct UniHandConfig {
     /// only hand and head motion and cannot hand the recogniser's own features back to it.
     #[serde(default = "yes")]
     pub visual_input: bool,
+    /// Stop the x0-MSE gradient into the encoders (the clean latents as a fixed target), so the
+    /// encoders cannot make latents easy to denoise at the trajectory's expense. Not in the
+    /// public code.
+    #[serde(default)]
+    pub detach_latent_target: bool,
+    /// Anchored waypoints (not in the public code): the waypoint encoder sees each waypoint
+    /// relative to the last observed one plus that anchor itself, (x - a_x, y - a_y, valid, a_x,
+    /// a_y), and the decoder returns the anchor plus a displacement. The latents still carry the
+    /// absolute position (through the anchor channels); staying put becomes the easy default.
+    #[serde(default)]
+    pub anchored_waypoints: bool,
     pub loss: LossWeights,
     pub em_loss_weight: f64,
     pub lr: f64,
@@ -80,6 +91,8 @@ impl UniHandConfig {
             respaced_sampling: false,
             cross_attention: false,
             visual_input: true,
+            detach_latent_target: false,
+            anchored_waypoints: false,
             loss: LossWeights::default(),
             em_loss_weight: 5e-4,
             lr: 5e-5,
@@ -92,7 +105,7 @@ impl UniHandConfig {
 
     /// Small widths and few sampling visits, for the main job on the `small` world: the latent
     /// width equals the world's feature width so HM latents add directly; d_state 8; HMF gap 333
-    /// (t = 999, 666, 333, 0: 4 visits) and EMF gap 999 (2 visits).
+    /// (t = 999, 666, 333, 0: 4 visits) and EMF gap 999 (2 visits); anchored waypoints.
     pub fn quick(feat_dim: usize) -> Self {
         UniHandConfig {
             preset: "quick".into(),
@@ -102,6 +115,7 @@ impl UniHandConfig {
             d_state: 8,
             decoder_hidden: vec![64, 32],
             hmf_gap: 333,
+            anchored_waypoints: true,
             lr: 1e-3,
             batch_size: 128,
             epochs: 3,
@@ -292,7 +306,7 @@ impl UniHand {
             schedule: Schedule::sqrt_spaced(cfg.diffusion_steps),
             egomotion_encoder: mlp(p / "egomotion_encoder", &[9, d, d]),
             visual_adapter: nn::linear(p / "visual_adapter", cfg.feat_dim as i64, d as i64, Default::default()),
-            waypoint_encoder: mlp(p / "waypoint_encoder", &[3, d, d]),
+            waypoint_encoder: mlp(p / "waypoint_encoder", &[if cfg.anchored_waypoints { 5 } else { 3 }, d, d]),
             fusion: mlp(p / "vl_fusion", &[2 * d, d, d]),
             emf: EmfDenoiser { input: TokenInput::new(p / "emf" / "input", d, l), mamba: Mamba::new(&(p / "emf" / "mamba"), &mc(d, cfg.emf_layers)), out: nn::linear(p / "emf" / "out", d as i64, d as i64, Default::default()) },
             hmf: HmfDenoiser {
@@ -317,15 +331,33 @@ impl UniHand {
         self.egomotion_encoder.forward(h)
     }
 
+    /// The anchor of a window: its last past waypoint [B, 2] (after the backward fill: the
+    /// latest observed position at or before the window's end).
+    pub fn anchor(&self, past_waypoints: &Tensor) -> Tensor {
+        past_waypoints.select(1, self.cfg.window.n_past as i64 - 1).narrow(-1, 0, 2)
+    }
+
     /// VL-fusion: HM latents of (visual features, waypoints with validity) tokens.
-    pub fn encode_hand(&self, visual: &Tensor, waypoints3: &Tensor) -> Tensor {
-        let w = self.waypoint_encoder.forward(waypoints3);
+    pub fn encode_hand(&self, visual: &Tensor, waypoints3: &Tensor, anchor: &Tensor) -> Tensor {
+        let wp = if self.cfg.anchored_waypoints {
+            let a = anchor.unsqueeze(1).expand([-1, waypoints3.size()[1], 2], false);
+            Tensor::cat(&[waypoints3.narrow(-1, 0, 2) - &a, waypoints3.narrow(-1, 2, 1), a], -1)
+        } else {
+            waypoints3.shallow_clone()
+        };
+        let w = self.waypoint_encoder.forward(&wp);
         let v = if self.cfg.visual_input { self.visual_adapter.forward(visual) } else { w.zeros_like() };
         self.fusion.forward(&Tensor::cat(&[v, w], -1))
     }
 
-    pub fn decode(&self, hm: &Tensor) -> Tensor {
-        self.decoder.forward(hm)
+    /// Waypoints of HM latents [B, T, f] -> [B, T, 2] (plus the anchor when anchored).
+    pub fn decode(&self, hm: &Tensor, anchor: &Tensor) -> Tensor {
+        let out = self.decoder.forward(hm);
+        if self.cfg.anchored_waypoints {
+            out + anchor.unsqueeze(1)
+        } else {
+            out
+        }
     }
 
     fn emf_x0(&self, x: &Tensor, ts: &Tensor) -> Tensor {
@@ -374,8 +406,12 @@ impl UniHand {
         // HMF branch
         let fut3 = Tensor::cat(&[b.future_waypoints.shallow_clone(), b.future_valid.unsqueeze(-1)], -1);
         let wp3 = Tensor::cat(&[b.past_waypoints.shallow_clone(), fut3], 1);
-        let hm0 = self.encode_hand(&b.visual, &wp3);
+        let anchor = self.anchor(&b.past_waypoints);
+        let hm0 = self.encode_hand(&b.visual, &wp3, &anchor);
         let hm_p = &hm0 + hm0.randn_like() * sigma0;
+        // the regulariser (decoder on clean latents) always trains the encoders
+        let hm_clean = hm0.shallow_clone();
+        let (hm0, hm_p) = if self.cfg.detach_latent_target { (hm0.detach(), hm_p.detach()) } else { (hm0, hm_p) };
         let hm_t = s.q_sample(&hm_p, t, &hm_p.randn_like(), Some(&future_mask));
         let motion = self.motion_condition(&em0, &em_hat);
         let hm_hat = self.hmf_x0(&hm_t, &ts, &motion, None, train);
@@ -384,7 +420,7 @@ impl UniHand {
         let mse = s.x0_mse(&hm0, &hm_p, &hm_hat, t, &mask_valid);
         let tt = s.t_t_loss(&hm_p);
         let gt = Tensor::cat(&[b.past_waypoints.narrow(-1, 0, 2), b.future_waypoints.shallow_clone()], 1);
-        let terms = total_loss(&self.decode(&hm_hat), &self.decode(&hm0), &gt, &mask_valid, &mask_unobserved, &mse, &tt, weights, None, &self.cfg.loss);
+        let terms = total_loss(&self.decode(&hm_hat, &anchor), &self.decode(&hm_clean, &anchor), &gt, &mask_valid, &mask_unobserved, &mse, &tt, weights, None, &self.cfg.loss);
         (terms.total + em_loss * self.cfg.em_loss_weight, terms.per_sample.detach())
     }
 
@@ -414,7 +450,8 @@ impl UniHand {
         }
         let motion = self.motion_condition(&em_anchor, &em);
         // HMF: past HM latents anchored.
-        let hm_past = self.encode_hand(past_visual, past_waypoints);
+        let anchor = self.anchor(past_waypoints);
+        let hm_past = self.encode_hand(past_visual, past_waypoints, &anchor);
         let hm_anchor = Tensor::cat(&[hm_past.shallow_clone(), zeros_f], 1);
         let mut hm = Tensor::cat(&[hm_past, noise(Branch::Hmf, 0)], 1);
         let visits = s.gap_indices(self.cfg.hmf_gap);
@@ -427,7 +464,7 @@ impl UniHand {
             let pk = map.iter().position(|&m| m == ti).expect("visited timestep in the map") as i64;
             hm = rs.p_sample(&x0, &hm, &Tensor::full([bs], pk, (Kind::Int64, dev)), &eps, &hm_anchor, &observed);
         }
-        let waypoints = self.decode(&hm.narrow(1, np, nf));
+        let waypoints = self.decode(&hm.narrow(1, np, nf), &anchor);
         Forecast { waypoints, hm_latents: hm }
     }
 

@@ -37,6 +37,15 @@ pub struct TrainHmfArgs {
     /// The hands-only control: Uni-Hand sees no visual features.
     #[arg(long)]
     pub hands_only: bool,
+    /// Ablation knob: weight of the HM x0-MSE term (public code 1.0).
+    #[arg(long)]
+    pub x0_mse_weight: Option<f64>,
+    /// Ablation knob: stop the x0-MSE gradient into the encoders.
+    #[arg(long)]
+    pub detach_latent_target: bool,
+    /// Override the preset's anchored waypoints (relative encoding, anchor + displacement decoding).
+    #[arg(long)]
+    pub anchored: Option<bool>,
 }
 
 
@@ -57,6 +66,13 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
     }
     cfg.respaced_sampling = a.respaced_sampling;
     cfg.visual_input = !a.hands_only;
+    cfg.detach_latent_target = a.detach_latent_target;
+    if let Some(v) = a.anchored {
+        cfg.anchored_waypoints = v;
+    }
+    if let Some(w) = a.x0_mse_weight {
+        cfg.loss.mse = w;
+    }
     let train_set = unihand_job::windows(&root, &root.annotations.training, &cfg).context("building training windows")?;
     let val_set = unihand_job::windows(&root, &root.annotations.validation, &cfg).context("building validation windows")?;
     eprintln!("windows: {} training ({} supervised), {} validation; {:?}; {:.1} s", train_set.len(), train_set.supervised().len(), val_set.len(), train_set.stats, t0.elapsed().as_secs_f64());

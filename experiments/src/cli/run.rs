@@ -220,6 +220,16 @@ pub fn run(a: RunArgs) -> Result<()> {
     });
     std::fs::write(out.join("results.json"), serde_json::to_string_pretty(&json)?)?;
     std::fs::write(out.join("results.csv"), experiments::report::results_csv(&results))?;
+    // plots: accuracy per step with CI bands, and a few forecasts on the canvas
+    let (title, xl, png) = match task {
+        RTask::Anticipation => ("Top-5 action accuracy vs anticipation time", "anticipation time (s)", "accuracy_vs_anticipation_time.png"),
+        RTask::EarlyRecognition => ("Top-5 action accuracy vs observation rate", "observed fraction of the action", "accuracy_vs_observation_rate.png"),
+    };
+    experiments::plots::accuracy_plot(&out.join(png), &format!("{title} ({branch}, {} seeds, 95 % CI)", a.seeds), xl, &vanilla, &enh, task == RTask::Anticipation)?;
+    let panels = experiments::unihand_job::trajectory_panels(&root, &trained.model, &root.annotations.validation, 6, 0).map_err(anyhow::Error::msg)?;
+    if !panels.is_empty() {
+        experiments::plots::trajectory_plot(&out.join("forecast_trajectories.png"), &panels)?;
+    }
     println!("{}\n{}", comparison.table, comparison.verdict);
     eprintln!("wrote {}/report.md, results.json, results.csv ({:.1} s)", out.display(), t0.elapsed().as_secs_f64());
     Ok(())
