@@ -33,6 +33,9 @@ enum Command {
     /// Train Uni-Hand on the training split of a data root and evaluate ADE/FDE on validation
     /// windows against constant velocity, an MLP, and (with --ablation) Uni-Hand w/o EMF.
     TrainHmf(cli::hmf::TrainHmfArgs),
+    /// Every table of the report: anticipation, early recognition and recognition for RGB and
+    /// flow, the controls, and Uni-Hand's trajectory table, each with its statistics.
+    Reproduce(cli::reproduce::ReproduceArgs),
     /// The HM-latent cache: build it from a trained Uni-Hand, inspect it, export it to LMDB.
     #[command(subcommand)]
     Cache(cli::cache::CacheCommand),
@@ -42,7 +45,8 @@ fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Data(c) => cli::data::data(c),
         Command::Probe { data, time } => cli::data::probe(&data, time),
-        Command::Run(a) => cli::run::run(a),
+        Command::Run(a) => cli::run::run(a).map(|_| ()),
+        Command::Reproduce(a) => cli::reproduce::reproduce(a),
         Command::TrainHmf(a) => cli::hmf::train_hmf(a),
         Command::Cache(c) => cli::cache::cache(c),
     }

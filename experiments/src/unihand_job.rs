@@ -3,7 +3,7 @@
 
 use crate::data_root::DataRoot;
 use hmf::dataset::{build_windows, Moment, WindowSet};
-use hmf::eval::{constant_velocity, errors, MlpBaseline, TrajectoryErrors};
+use hmf::eval::{constant_velocity, errors, stationary, MlpBaseline, TrajectoryErrors};
 use hmf::forecast::forecast;
 use hmf::model::{UniHand, UniHandConfig};
 use serde::{Deserialize, Serialize};
@@ -43,6 +43,8 @@ pub struct TrajectoryReport {
     pub windows: usize,
     pub unihand: TrajectoryErrors,
     pub cvh: TrajectoryErrors,
+    /// The last observed position held (the floor any forecaster must beat).
+    pub stationary: TrajectoryErrors,
     pub mlp: Option<TrajectoryErrors>,
 }
 
@@ -55,6 +57,7 @@ pub fn evaluate(model: &UniHand, set: &WindowSet, idx: &[i64], mlp: Option<&MlpB
         windows: idx.len(),
         unihand: errors(&pred, &gt),
         cvh: errors(&constant_velocity(set, idx, nf), &gt),
+        stationary: errors(&stationary(set, idx, nf), &gt),
         mlp: mlp.map(|m| errors(&m.predict(set, idx, model.cfg.window.n_past), &gt)),
     })
 }
@@ -99,4 +102,43 @@ pub fn trajectory_panels(root: &DataRoot, model: &UniHand, segments: &[rulstm::S
             }
         })
         .collect())
+}
+
+/// The trajectory table of a run: validation windows, the same number of training windows (the
+/// train-vs-validation gap: HM features of clips Uni-Hand was trained on may be unrealistically
+/// good), and an MLP baseline trained on a subset of the training windows.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrajectoryTable {
+    pub validation: TrajectoryReport,
+    pub training: TrajectoryReport,
+    pub mlp_training_windows: usize,
+}
+
+impl TrajectoryTable {
+    pub fn markdown(&self) -> String {
+        let f = |e: &hmf::eval::MeanCi| format!("{:.4} [{:.4}, {:.4}]", e.mean, e.lo, e.hi);
+        let mut out = String::from("| method | validation ADE | validation FDE | training ADE | training FDE |\n|---|---|---|---|---|\n");
+        let (v, t) = (&self.validation, &self.training);
+        let mut row = |name: &str, a: &TrajectoryErrors, b: &TrajectoryErrors| out.push_str(&format!("| {name} | {} | {} | {} | {} |\n", f(&a.ade), f(&a.fde), f(&b.ade), f(&b.fde)));
+        row("Uni-Hand", &v.unihand, &t.unihand);
+        row("constant velocity (CVH)", &v.cvh, &t.cvh);
+        row("stationary (last position held)", &v.stationary, &t.stationary);
+        if let (Some(a), Some(b)) = (&v.mlp, &t.mlp) {
+            row(&format!("MLP ({} training windows)", self.mlp_training_windows), a, b);
+        }
+        out.push_str(&format!("\n{} validation and {} training windows. Uni-Hand's train-minus-validation ADE gap: {:+.4}.\n", v.windows, t.windows, t.unihand.ade.mean - v.unihand.ade.mean));
+        out
+    }
+}
+
+pub fn trajectory_table(model: &UniHand, train: &WindowSet, val: &WindowSet, n: usize, seed: u64) -> Result<TrajectoryTable, String> {
+    let spread = |set: &WindowSet, n: usize| -> Vec<i64> {
+        let sup = set.supervised();
+        let step = (sup.len() / n.max(1)).max(1);
+        sup.into_iter().step_by(step).take(n).collect()
+    };
+    let mlp_idx = spread(train, 20_000);
+    let np = model.cfg.window.n_past;
+    let mlp = MlpBaseline::train(train, &mlp_idx, np, model.cfg.window.n_future, 256, 10, seed as i64);
+    Ok(TrajectoryTable { validation: evaluate(model, val, &spread(val, n), Some(&mlp), seed)?, training: evaluate(model, train, &spread(train, n), Some(&mlp), seed)?, mlp_training_windows: mlp_idx.len() })
 }

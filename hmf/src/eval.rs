@@ -43,6 +43,14 @@ pub fn errors(pred: &Tensor, gt: &Tensor) -> TrajectoryErrors {
     TrajectoryErrors { ade: mean_ci(&a), fde: mean_ci(&f) }
 }
 
+/// Stationary: the last past waypoint (the latest observed position, after the backward fill)
+/// held over the future.
+pub fn stationary(set: &WindowSet, idx: &[i64], n_future: usize) -> Tensor {
+    let wp = set.batch.past_waypoints.index_select(0, &Tensor::from_slice(idx));
+    let np = wp.size()[1];
+    wp.select(1, np - 1).narrow(-1, 0, 2).unsqueeze(1).expand([-1, n_future as i64, 2], false).contiguous()
+}
+
 /// Constant velocity from the last two valid past waypoints (constant position with fewer).
 pub fn constant_velocity(set: &WindowSet, idx: &[i64], n_future: usize) -> Tensor {
     let wp = set.batch.past_waypoints.index_select(0, &Tensor::from_slice(idx));

@@ -102,6 +102,7 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
         println!("{name}: epochs {}, final loss {:.4}; {} validation windows", tr.state.epochs_done, tr.state.losses.last().copied().unwrap_or(f64::NAN), rep.windows);
         println!("  {name:12} ADE {}  FDE {}", f(&rep.unihand.ade), f(&rep.unihand.fde));
         println!("  {:12} ADE {}  FDE {}", "CVH", f(&rep.cvh.ade), f(&rep.cvh.fde));
+        println!("  {:12} ADE {}  FDE {}", "stationary", f(&rep.stationary.ade), f(&rep.stationary.fde));
         if let Some(m) = &rep.mlp {
             println!("  {:12} ADE {}  FDE {}", "MLP", f(&m.ade), f(&m.fde));
         }

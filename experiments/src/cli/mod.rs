@@ -3,6 +3,7 @@
 pub mod cache;
 pub mod data;
 pub mod hmf;
+pub mod reproduce;
 pub mod run;
 
 use anyhow::{Context, Result};

@@ -79,7 +79,21 @@ pub struct RunArgs {
 }
 
 
-pub fn run(a: RunArgs) -> Result<()> {
+/// What a run leaves for `reproduce`.
+pub struct RunOutcome {
+    pub rows: Vec<experiments::report::ComparisonRow>,
+    pub verdict: String,
+    pub seconds: f64,
+}
+
+impl RunArgs {
+    /// The default arguments of a task and branch (what the CLI gives with no other flag).
+    pub fn new(task: Task, branch: Branch, out: PathBuf) -> Self {
+        RunArgs { task, branch, data: None, seeds: 5, out: Some(out), preset: RunPreset::Quick, hand_signal: 1.0, epochs: None, hidden: None, batch_size: None, lr: None, dropout: None, respaced_sampling: false, control: Control::None }
+    }
+}
+
+pub fn run(a: RunArgs) -> Result<RunOutcome> {
     use experiments::arms::{load_branch, train_arm, RuLstmPreset};
     use rulstm::dataset::Task as RTask;
     let t0 = std::time::Instant::now();
@@ -112,6 +126,9 @@ pub fn run(a: RunArgs) -> Result<()> {
     let root = open_root(&data)?;
     let frames = root.check_sampler_frames()?;
     eprintln!("{}: valid data root ({} sampler frames present)", data.display(), frames);
+    if a.preset == RunPreset::Paper {
+        eprintln!("{}", paper_estimate(&root, &preset, a.seeds));
+    }
     let branch = format!("{:?}", a.branch).to_lowercase();
     let out = a.out.clone().unwrap_or_else(|| {
         let date = std::process::Command::new("date").arg("+%Y-%m-%d").output().ok().and_then(|o| String::from_utf8(o.stdout).ok()).unwrap_or_default();
@@ -143,7 +160,12 @@ pub fn run(a: RunArgs) -> Result<()> {
         bar.inc(1);
     })?;
     bar.finish_and_clear();
-    drop(train_windows);
+    // the hand-trajectory table: validation windows, and as many training windows (the gap)
+    let t_traj = std::time::Instant::now();
+    let val_windows = experiments::unihand_job::windows(&root, &root.annotations.validation, &hm_cfg).context("building Uni-Hand validation windows")?;
+    let trajectories = experiments::unihand_job::trajectory_table(&trained.model, &train_windows, &val_windows, 1500, 0).map_err(anyhow::Error::msg)?;
+    drop((train_windows, val_windows));
+    eprintln!("Uni-Hand trajectories: ADE {:.4} (CVH {:.4}, stationary {:.4}), {:.1} s", trajectories.validation.unihand.ade.mean, trajectories.validation.cvh.ade.mean, trajectories.validation.stationary.ade.mean, t_traj.elapsed().as_secs_f64());
     eprintln!("Uni-Hand: {} epochs, final loss {:.4}, {:.1} s ({})", trained.state.epochs_done, trained.state.losses.last().copied().unwrap_or(f64::NAN), t_hm.elapsed().as_secs_f64(), hm_dir.display());
     let meta = experiments::cache_job::requested_meta(&root, &trained.model, &hm_dir, 0, feature_cache::pooling::Pooling::default());
     let cache_dir = PathBuf::from(".cache/hm").join(format!("{}-{fp}-{}", hm_cfg.preset, meta.checkpoint_hash));
@@ -201,6 +223,9 @@ pub fn run(a: RunArgs) -> Result<()> {
         "## Enhanced RU-LSTM (HM latents added to the branch input), verb / noun / action".to_string(),
         String::new(),
         experiments::report::top5_table(&enh, step_header, which),
+        "## Hand trajectories: Uni-Hand vs baselines (ADE / FDE, normalised canvas units, 95 % CI over windows)".to_string(),
+        String::new(),
+        trajectories.markdown(),
         "## Deviations from the paper's settings".to_string(),
         String::new(),
     ];
@@ -215,7 +240,7 @@ pub fn run(a: RunArgs) -> Result<()> {
     std::fs::write(out.join("report.md"), lines.join("\n") + "\n").with_context(|| format!("writing {}", out.join("report.md").display()))?;
     let json = serde_json::json!({
         "task": format!("{:?}", a.task), "branch": branch, "control": a.control, "data": data, "seeds": a.seeds, "preset": preset,
-        "deviations": preset.deviations(task), "results": results, "comparison": comparison.rows, "unihand": hm_cfg, "cache": cache_dir,
+        "deviations": preset.deviations(task), "results": results, "comparison": comparison.rows, "unihand": hm_cfg, "trajectories": trajectories, "cache": cache_dir,
         "provenance": experiments::report::provenance(serde_json::json!({"world": std::fs::read_to_string(data.join("world.json")).ok()})),
     });
     std::fs::write(out.join("results.json"), serde_json::to_string_pretty(&json)?)?;
@@ -231,7 +256,27 @@ pub fn run(a: RunArgs) -> Result<()> {
         experiments::plots::trajectory_plot(&out.join("forecast_trajectories.png"), &panels)?;
     }
     println!("{}\n{}", comparison.table, comparison.verdict);
-    eprintln!("wrote {}/report.md, results.json, results.csv ({:.1} s)", out.display(), t0.elapsed().as_secs_f64());
-    Ok(())
+    eprintln!("wrote {}/report.md, results.json, results.csv and plots ({:.1} s)", out.display(), t0.elapsed().as_secs_f64());
+    Ok(RunOutcome { rows: comparison.rows, verdict: comparison.verdict, seconds: t0.elapsed().as_secs_f64() })
 }
 
+
+/// A run-time estimate of `--preset paper` on this machine class, from the benchmarks measured
+/// here (2 cores): RU-LSTM 2.38 s per training batch of 128 (hidden 1024), Uni-Hand 41.6 s per
+/// training step of 64 windows and 436 s per 64 sampled windows.
+fn paper_estimate(root: &experiments::data_root::DataRoot, p: &experiments::arms::RuLstmPreset, seeds: usize) -> String {
+    let (tr, va) = (root.annotations.training.len() as f64, root.annotations.validation.len() as f64);
+    let windows = 44.0 * tr; // 22 steps x 2 hands per clip
+    let rulstm = 2.0 * seeds as f64 * (p.epochs + p.scp_epochs) as f64 * (tr / p.batch_size as f64).ceil() * 2.38;
+    let unihand = 1000.0 * (windows / 64.0).ceil() * 41.6;
+    let cache = 44.0 * (tr + va) / 64.0 * 436.0;
+    let days = |s: f64| s / 86400.0;
+    format!(
+        "estimate for --preset paper on this machine class (from the benchmarks, 2 cores): Uni-Hand training {:.0} days, HM cache {:.1} days, RU-LSTM {} arms x {seeds} seeds {:.1} days; total about {:.0} days. On real EK55 with a CPU that is weeks: use a GPU, or --preset quick.",
+        days(unihand),
+        days(cache),
+        2,
+        days(rulstm),
+        days(unihand + cache + rulstm)
+    )
+}

@@ -1,0 +1,71 @@
+//! `experiments reproduce`: every table, one run each, then an index with the verdicts.
+
+use super::run::{run, Branch, Control, RunArgs, Task};
+use anyhow::{Context, Result};
+use clap::Args;
+use std::path::PathBuf;
+
+#[derive(Args)]
+pub struct ReproduceArgs {
+    /// Output folder (default runs/<date>-reproduce/); each table goes to a subfolder.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Seeds per arm in every run.
+    #[arg(long, default_value_t = 5)]
+    pub seeds: usize,
+    /// Only the runs whose name contains this (e.g. `control`, `flow`).
+    #[arg(long)]
+    pub only: Option<String>,
+}
+
+/// (name, what it shows, arguments)
+fn plan(out: &std::path::Path, seeds: usize) -> Vec<(&'static str, &'static str, RunArgs)> {
+    let mk = |name: &str, task, branch| {
+        let mut a = RunArgs::new(task, branch, out.join(name));
+        a.seeds = seeds;
+        a
+    };
+    let mut v = vec![
+        ("anticipation-rgb", "Table: top-5 verb/noun/action per anticipation time, RGB", mk("anticipation-rgb", Task::Anticipation, Branch::Rgb)),
+        ("anticipation-flow", "Table: top-5 verb/noun/action per anticipation time, flow", mk("anticipation-flow", Task::Anticipation, Branch::Flow)),
+        ("early-recognition-rgb", "Table: top-5 action per observation rate, RGB", mk("early-recognition-rgb", Task::EarlyRecognition, Branch::Rgb)),
+        ("early-recognition-flow", "Table: top-5 action per observation rate, flow", mk("early-recognition-flow", Task::EarlyRecognition, Branch::Flow)),
+        ("recognition-rgb", "Table: top-5 action at 100 % observed, RGB", mk("recognition-rgb", Task::Recognition, Branch::Rgb)),
+        ("recognition-flow", "Table: top-5 action at 100 % observed, flow", mk("recognition-flow", Task::Recognition, Branch::Flow)),
+    ];
+    let mut hs0 = mk("control-hand-signal-0", Task::Anticipation, Branch::Rgb);
+    hs0.hand_signal = 0.0;
+    v.push(("control-hand-signal-0", "Control: hands and head carry no signal; the gain's CI must contain 0", hs0));
+    let mut sh = mk("control-shuffled-cache", Task::Anticipation, Branch::Rgb);
+    sh.control = Control::ShuffledCache;
+    v.push(("control-shuffled-cache", "Control: HM features permuted across clips; the gain's CI must contain 0", sh));
+    let mut ho = mk("control-hands-only", Task::Anticipation, Branch::Rgb);
+    ho.control = Control::HandsOnly;
+    v.push(("control-hands-only", "Control: Uni-Hand without visual input; most of the gain must remain", ho));
+    v
+}
+
+pub fn reproduce(a: ReproduceArgs) -> Result<()> {
+    let out = a.out.clone().unwrap_or_else(|| {
+        let date = std::process::Command::new("date").arg("+%Y-%m-%d").output().ok().and_then(|o| String::from_utf8(o.stdout).ok()).unwrap_or_default();
+        PathBuf::from(format!("runs/{}-reproduce", date.trim()))
+    });
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let mut index = vec!["# Reproduction of every table".to_string(), String::new(), "Each row links a run folder with its report, results.json/csv and plots. All numbers on the built-in world are synthetic.".to_string(), String::new(), "| run | what it shows | best step: difference [95 % CI] (points) | Holm p | wall time |".to_string(), "|---|---|---|---|---|".to_string()];
+    let mut verdicts = Vec::new();
+    for (name, what, args) in plan(&out, a.seeds) {
+        if a.only.as_deref().is_some_and(|o| !name.contains(o)) {
+            continue;
+        }
+        eprintln!("reproduce: {name}");
+        let r = run(args).with_context(|| format!("reproduce: run {name}"))?;
+        let best = r.rows.iter().max_by(|x, y| x.diff_mean.partial_cmp(&y.diff_mean).unwrap_or(std::cmp::Ordering::Equal));
+        let cell = best.map(|b| format!("{}: {:+.2} [{:+.2}, {:+.2}]", b.step, b.diff_mean, b.diff_ci95.0, b.diff_ci95.1)).unwrap_or_default();
+        let holm = best.map(|b| format!("{:.3}", b.p_holm)).unwrap_or_default();
+        index.push(format!("| [{name}]({name}/report.md) | {what} | {cell} | {holm} | {:.0} s |", r.seconds));
+        verdicts.push(format!("- **{name}**: {}", r.verdict));
+        std::fs::write(out.join("README.md"), index.join("\n") + "\n\n## Verdicts\n\n" + &verdicts.join("\n") + "\n")?;
+    }
+    eprintln!("wrote {}", out.join("README.md").display());
+    Ok(())
+}
