@@ -26,18 +26,39 @@ pub enum CacheJobError {
     Windows(#[from] hmf::windows::WindowError),
     #[error("{0}")]
     Width(String),
+    #[error("{0}")]
+    Steps(String),
 }
 
-/// The cached steps, in order: 14 anticipation steps, then 8 early-recognition steps.
-pub fn cache_moments() -> Vec<Moment> {
-    crate::unihand_job::cache_moments()
+/// Which RU-LSTM steps a cache holds: all 22 (14 anticipation, then 8 early-recognition), or
+/// one task's.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StepSet {
+    All,
+    Anticipation,
+    EarlyRecognition,
 }
 
-pub fn step_names() -> Vec<String> {
-    let times = rulstm::SamplerConfig::default().time_stamps();
-    let mut v: Vec<String> = times.iter().map(|t| format!("anticipation {t:.2} s")).collect();
-    v.extend((1..=8).map(|k| format!("early recognition {:.1} %", 12.5 * k as f64)));
-    v
+impl StepSet {
+    /// The moments of the set, in cache order.
+    pub fn moments(self) -> Vec<Moment> {
+        crate::unihand_job::cache_moments().into_iter().filter(|m| self.holds(*m)).collect()
+    }
+    fn holds(self, m: Moment) -> bool {
+        matches!((self, m), (StepSet::All, _) | (StepSet::Anticipation, Moment::Anticipation(_)) | (StepSet::EarlyRecognition, Moment::EarlyRecognition(_)))
+    }
+    /// The step names stored in the cache's meta.
+    pub fn names(self) -> Vec<String> {
+        self.moments().into_iter().map(step_name).collect()
+    }
+}
+
+/// The name of a cached step, e.g. "anticipation 1.00 s", "early recognition 12.5 %".
+pub fn step_name(m: Moment) -> String {
+    match m {
+        Moment::Anticipation(k) => format!("anticipation {:.2} s", rulstm::SamplerConfig::default().time_stamps()[k]),
+        Moment::EarlyRecognition(j) => format!("early recognition {:.1} %", 12.5 * (j + 1) as f64),
+    }
 }
 
 /// A stable hash of byte strings, hex (the synthetic world's FNV-1a).
@@ -53,7 +74,7 @@ pub fn data_fingerprint(root: &DataRoot) -> String {
 }
 
 /// The meta a cache of this model, data and pooling must carry.
-pub fn requested_meta(root: &DataRoot, model: &UniHand, checkpoint: &Path, seed: u64, pooling: Pooling) -> CacheMeta {
+pub fn requested_meta(root: &DataRoot, model: &UniHand, checkpoint: &Path, seed: u64, pooling: Pooling, steps: StepSet) -> CacheMeta {
     let ck = std::fs::read(checkpoint.join("model.safetensors")).unwrap_or_default();
     CacheMeta {
         schema_version: SCHEMA_VERSION,
@@ -63,7 +84,7 @@ pub fn requested_meta(root: &DataRoot, model: &UniHand, checkpoint: &Path, seed:
         data_fingerprint: data_fingerprint(root),
         seed,
         dim: model.cfg.latent,
-        steps: step_names(),
+        steps: steps.names(),
     }
 }
 
@@ -119,7 +140,10 @@ pub fn build(root: &DataRoot, model: &UniHand, meta: CacheMeta, segments: &[ruls
     let sc = rulstm::SamplerConfig::default();
     let kept: Vec<&rulstm::Segment> = segments.iter().filter(|s| rulstm::anticipation_frames(s.start_frame, &sc).valid).collect();
     let todo: Vec<rulstm::Segment> = kept.iter().filter(|s| !done.contains(&s.id)).map(|s| (*s).clone()).collect();
-    let moments = cache_moments();
+    let moments: Vec<Moment> = crate::unihand_job::cache_moments().into_iter().filter(|m| meta.steps.contains(&step_name(*m))).collect();
+    if moments.len() != meta.steps.len() {
+        return Err(CacheJobError::Steps(format!("{}: the requested steps {:?} are not all RU-LSTM steps", dir.display(), meta.steps)));
+    }
     let (np, nf, d) = (model.cfg.window.n_past, model.cfg.window.n_future, meta.dim);
     let l = np + nf;
     let (from, to) = meta.pooling.token_range(np, nf);
@@ -211,9 +235,13 @@ pub fn added_features(cache: &HmCache, set: &SequenceSet, task: Task) -> Result<
     if d != set.dim() {
         return Err(CacheJobError::Width(format!("{}: cache width {d} does not match the {} branch features' width {} (opt in to the learned adapter for different widths)", cache.dir.display(), set.split, set.dim())));
     }
-    let (from, t) = match task {
-        Task::Anticipation => (0usize, 14usize),
-        Task::EarlyRecognition => (14, 8),
+    let (prefix, t) = match task {
+        Task::Anticipation => ("anticipation", 14usize),
+        Task::EarlyRecognition => ("early recognition", 8),
+    };
+    let from = cache.meta.steps.iter().position(|n| n.starts_with(prefix)).filter(|_| cache.meta.steps.iter().filter(|n| n.starts_with(prefix)).count() == t);
+    let Some(from) = from else {
+        return Err(CacheJobError::Steps(format!("{}: the cache holds no {prefix} steps (its steps: {}); build it with --steps all or --steps {}", cache.dir.display(), cache.meta.steps.len(), prefix.replace(' ', "-"))));
     };
     let mut out = vec![0f32; set.len() * t * d];
     for (i, id) in set.ids.iter().enumerate() {

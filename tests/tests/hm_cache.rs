@@ -25,7 +25,7 @@ fn model(feat: usize) -> (nn::VarStore, UniHand) {
 }
 
 fn build_into(root: &DataRoot, m: &UniHand, dir: &Path, per_shard: usize, fail: Option<usize>) -> Result<usize, experiments::cache_job::CacheJobError> {
-    let mut meta = requested_meta(root, m, Path::new("/nonexistent"), 0, Default::default());
+    let mut meta = requested_meta(root, m, Path::new("/nonexistent"), 0, Default::default(), experiments::cache_job::StepSet::All);
     meta.data_fingerprint = "fixed".into(); // perturbed copies are compared on purpose
     build(root, m, meta, &root.annotations.validation, dir, &BuildOptions { clips_per_shard: per_shard, force: false, fail_at_shard: fail }, &mut |_, _| {}).map(|s| s.computed)
 }

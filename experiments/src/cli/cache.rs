@@ -82,6 +82,9 @@ pub struct BuildArgs {
     /// Also store every window's full latent sequence.
     #[arg(long)]
     pub sequences: bool,
+    /// Which RU-LSTM steps to cache.
+    #[arg(long, value_enum, default_value_t = StepSet::All)]
+    pub steps: StepSet,
     /// Only the first N clips of the split (for a quick look or a benchmark).
     #[arg(long)]
     pub max_clips: Option<usize>,
@@ -164,7 +167,12 @@ fn build_cmd(a: BuildArgs) -> Result<()> {
         samples: a.samples,
         sequences: a.sequences,
     };
-    let meta = requested_meta(&root, &model, &a.checkpoint, a.seed, pooling);
+    let steps = match a.steps {
+        StepSet::All => experiments::cache_job::StepSet::All,
+        StepSet::Anticipation => experiments::cache_job::StepSet::Anticipation,
+        StepSet::EarlyRecognition => experiments::cache_job::StepSet::EarlyRecognition,
+    };
+    let meta = requested_meta(&root, &model, &a.checkpoint, a.seed, pooling, steps);
     let ann = &root.annotations;
     let mut segments: Vec<rulstm::Segment> = match a.split {
         Split::Training => ann.training.clone(),

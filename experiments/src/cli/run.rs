@@ -167,8 +167,10 @@ pub fn run(a: RunArgs) -> Result<RunOutcome> {
     drop((train_windows, val_windows));
     eprintln!("Uni-Hand trajectories: ADE {:.4} (CVH {:.4}, stationary {:.4}), {:.1} s", trajectories.validation.unihand.ade.mean, trajectories.validation.cvh.ade.mean, trajectories.validation.stationary.ade.mean, t_traj.elapsed().as_secs_f64());
     eprintln!("Uni-Hand: {} epochs, final loss {:.4}, {:.1} s ({})", trained.state.epochs_done, trained.state.losses.last().copied().unwrap_or(f64::NAN), t_hm.elapsed().as_secs_f64(), hm_dir.display());
-    let meta = experiments::cache_job::requested_meta(&root, &trained.model, &hm_dir, 0, feature_cache::pooling::Pooling::default());
-    let cache_dir = PathBuf::from(".cache/hm").join(format!("{}-{fp}-{}", hm_cfg.preset, meta.checkpoint_hash));
+    // the cache holds the task's steps only (a run of the other task builds its own)
+    let steps = if task == RTask::Anticipation { experiments::cache_job::StepSet::Anticipation } else { experiments::cache_job::StepSet::EarlyRecognition };
+    let meta = experiments::cache_job::requested_meta(&root, &trained.model, &hm_dir, 0, feature_cache::pooling::Pooling::default(), steps);
+    let cache_dir = PathBuf::from(".cache/hm").join(format!("{}-{fp}-{}-{:?}", hm_cfg.preset, meta.checkpoint_hash, steps).to_lowercase());
     let t_cache = std::time::Instant::now();
     let all: Vec<rulstm::Segment> = root.annotations.training.iter().chain(&root.annotations.validation).cloned().collect();
     let bar = indicatif::ProgressBar::new(all.len() as u64);
