@@ -82,6 +82,7 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
     let train_idx = train_set.supervised();
     let mlp = hmf::eval::MlpBaseline::train(&train_set, &train_idx, cfg.window.n_past, cfg.window.n_future, 256, 10, a.seed as i64);
     let mut reports = serde_json::Map::new();
+    let mut val_preds = Vec::new();
     let variants: Vec<(&str, bool)> = if a.ablation { vec![("unihand", true), ("without_emf", false)] } else { vec![("unihand", true)] };
     for (name, use_emf) in variants {
         let c = UniHandConfig { use_emf, ..cfg.clone() };
@@ -109,6 +110,18 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
         println!("  on {} training windows (the train-vs-validation gap): {name} ADE {}, MLP ADE {}", trep.windows, f(&trep.unihand.ade), trep.mlp.as_ref().map(|m| f(&m.ade)).unwrap_or_default());
         reports.insert(format!("{name}_on_training"), serde_json::to_value(&trep)?);
         reports.insert(name.into(), serde_json::to_value(&rep)?);
+        val_preds.push(hmf::forecast::forecast(&tr.model, &val_set, &idx, a.seed).0);
+    }
+    if let [with, without] = val_preds.as_slice() {
+        // the EMF gain, paired over the same validation windows
+        let gt = val_set.batch.future_waypoints.index_select(0, &tch::Tensor::from_slice(&idx));
+        let (aw, fw) = hmf::eval::per_window_errors(with, &gt);
+        let (ao, fo) = hmf::eval::per_window_errors(without, &gt);
+        let dade: Vec<f64> = ao.iter().zip(&aw).map(|(o, w)| o - w).collect();
+        let dfde: Vec<f64> = fo.iter().zip(&fw).map(|(o, w)| o - w).collect();
+        let (ga, gf) = (hmf::eval::mean_ci(&dade), hmf::eval::mean_ci(&dfde));
+        println!("EMF gain (w/o EMF minus Uni-Hand, paired over {} windows): ADE {:+.4} [{:+.4}, {:+.4}], FDE {:+.4} [{:+.4}, {:+.4}]", dade.len(), ga.mean, ga.lo, ga.hi, gf.mean, gf.lo, gf.hi);
+        reports.insert("emf_gain".into(), serde_json::json!({"ade": ga, "fde": gf}));
     }
     std::fs::write(a.out.join("trajectory_eval.json"), serde_json::to_string_pretty(&serde_json::json!({"config": cfg, "seed": a.seed, "reports": reports, "seconds": t0.elapsed().as_secs_f64()}))?)?;
     eprintln!("wrote {} ({:.1} s)", a.out.join("trajectory_eval.json").display(), t0.elapsed().as_secs_f64());
