@@ -45,13 +45,21 @@ fn main() {
         }
     }
     times.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    println!("training step: {:.3} s (median of {})", times[times.len() / 2], times.len());
+    let peak = rulstm::machine::matmul_peak_gflops();
+    println!("measured matmul peak (1024^3 f32): {peak:.1} GFLOP/s");
+    let tr = times[times.len() / 2];
+    let tr_flops = hmf::flops::training_step(&cfg, b as usize);
+    println!("training step: {tr:.3} s (median of {}); {:.1} GFLOP counted -> {:.1} GFLOP/s ({:.0} % of peak)", times.len(), tr_flops / 1e9, tr_flops / tr / 1e9, 100.0 * tr_flops / tr / 1e9 / peak);
     let d = cfg.latent as i64;
     let noise = |_: Branch, _: usize| Tensor::randn([b, nf, d], f);
     let st = Instant::now();
     let _ = tch::no_grad(|| model.sample(&batch.past_waypoints, &batch.egomotion.narrow(1, 0, np), &batch.visual.narrow(1, 0, np), &noise));
     let full = st.elapsed().as_secs_f64();
     let visits = model.noise_draws(Branch::Hmf) - 1 + model.noise_draws(Branch::Emf) - 1;
-    println!("full sampling run ({visits} denoiser visits: HMF gap {}, EMF gap {}): {full:.3} s = {:.4} s per visit on average", cfg.hmf_gap, cfg.emf_gap, full / visits as f64);
+    let (ev, hv) = (model.noise_draws(Branch::Emf) - 1, model.noise_draws(Branch::Hmf) - 1);
+    let s_flops = hmf::flops::sampling_run(&cfg, b as usize, ev, hv);
+    println!("full sampling run ({visits} denoiser visits: HMF gap {}, EMF gap {}): {full:.3} s = {:.4} s per visit on average; {:.1} GFLOP/s ({:.0} % of peak)", cfg.hmf_gap, cfg.emf_gap, full / visits as f64, s_flops / full / 1e9, 100.0 * s_flops / full / 1e9 / peak);
+    let visit = hmf::flops::hmf_call(&cfg, b as f64);
+    println!("one HMF visit counts {:.2} GFLOP", visit / 1e9);
     println!("peak memory (VmHWM): {:.2} GB", rulstm::machine::peak_rss_gb());
 }

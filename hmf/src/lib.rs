@@ -17,4 +17,5 @@ pub mod model;
 pub mod dataset;
 pub mod train;
 pub mod eval;
+pub mod flops;
 pub mod forecast;
