@@ -217,6 +217,23 @@ pub fn build(root: &DataRoot, model: &UniHand, meta: CacheMeta, segments: &[ruls
     Ok(summary)
 }
 
+/// Standardises added features per channel with the **training** split's statistics (mean and
+/// standard deviation over its valid steps), so the HM features enter the additive fusion at
+/// the scale of the branch's own features whatever the latents' scale; steps without a usable
+/// hand stay zero. Returns the two sets and the (mean, std) per channel.
+pub fn standardised(train: &Tensor, val: &Tensor) -> (Tensor, Tensor, Vec<f32>, Vec<f32>) {
+    let d = train.size()[2];
+    let flat = train.reshape([-1, d]);
+    let valid = flat.abs().sum_dim_intlist(-1, false, Kind::Float).gt(0.0);
+    let rows = flat.index_select(0, &valid.nonzero().squeeze_dim(1));
+    let (mean, std) = if rows.size()[0] > 1 { (rows.mean_dim(0, false, Kind::Float), rows.std_dim(0, true, false).clamp_min(1e-6)) } else { (Tensor::zeros([d], (Kind::Float, tch::Device::Cpu)), Tensor::ones([d], (Kind::Float, tch::Device::Cpu))) };
+    let apply = |a: &Tensor| {
+        let keep = a.abs().sum_dim_intlist(-1, true, Kind::Float).gt(0.0).to_kind(Kind::Float);
+        ((a - &mean) / &std) * keep
+    };
+    (apply(train), apply(val), Vec::<f32>::try_from(&mean).expect("f32"), Vec::<f32>::try_from(&std).expect("f32"))
+}
+
 /// The added features with their clips permuted (the shuffled-cache control): every clip gets
 /// another clip's HM features, so what they carry about *this* clip is gone.
 pub fn shuffled(added: &Tensor, seed: u64) -> Tensor {
