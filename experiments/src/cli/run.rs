@@ -73,10 +73,10 @@ pub struct RunArgs {
     /// (not the public code's rule; listed as a deviation).
     #[arg(long)]
     pub respaced_sampling: bool,
-    /// Feed the HM features raw (the default standardises them per channel with training-split
-    /// statistics before the addition).
+    /// Opt-in: standardise the HM features per channel with training-split statistics before the
+    /// addition (the paper adds them raw; a listed deviation).
     #[arg(long)]
-    pub raw_hm_features: bool,
+    pub standardise_hm: bool,
     /// A control run (see `reproduce`): shuffled-cache or hands-only.
     #[arg(long, value_enum, default_value_t = Control::None)]
     pub control: Control,
@@ -93,7 +93,7 @@ pub struct RunOutcome {
 impl RunArgs {
     /// The default arguments of a task and branch (what the CLI gives with no other flag).
     pub fn new(task: Task, branch: Branch, out: PathBuf) -> Self {
-        RunArgs { task, branch, data: None, seeds: 5, out: Some(out), preset: RunPreset::Quick, hand_signal: 1.0, epochs: None, hidden: None, batch_size: None, lr: None, dropout: None, respaced_sampling: false, raw_hm_features: false, control: Control::None }
+        RunArgs { task, branch, data: None, seeds: 5, out: Some(out), preset: RunPreset::Quick, hand_signal: 1.0, epochs: None, hidden: None, batch_size: None, lr: None, dropout: None, respaced_sampling: false, standardise_hm: false, control: Control::None }
     }
 }
 
@@ -185,7 +185,7 @@ pub fn run(a: RunArgs) -> Result<RunOutcome> {
     cache.check(&meta)?;
     eprintln!("HM cache: {} clips ({built} computed now) in {}, {:.1} s", cache.len(), cache_dir.display(), t_cache.elapsed().as_secs_f64());
     let (mut add_train, mut add_val) = (experiments::cache_job::added_features(&cache, &bd.train, task)?, experiments::cache_job::added_features(&cache, &bd.val, task)?);
-    if !a.raw_hm_features {
+    if a.standardise_hm {
         let (t, v, _, std) = experiments::cache_job::standardised(&add_train, &add_val);
         eprintln!("HM features standardised per channel (training split): mean channel std before {:.4}", std.iter().sum::<f32>() / std.len().max(1) as f32);
         (add_train, add_val) = (t, v);
@@ -243,7 +243,7 @@ pub fn run(a: RunArgs) -> Result<RunOutcome> {
     for d in preset.deviations(task) {
         lines.push(format!("- {d}"));
     }
-    if !a.raw_hm_features {
+    if a.standardise_hm {
         lines.push("- HM features standardised per channel with training-split statistics before the addition (the paper adds them raw)".into());
     }
     if hm_cfg.respaced_sampling {
