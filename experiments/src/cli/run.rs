@@ -77,6 +77,10 @@ pub struct RunArgs {
     /// addition (the paper adds them raw; a listed deviation).
     #[arg(long)]
     pub standardise_hm: bool,
+    /// Use this HM cache (from `cache build`) instead of training Uni-Hand and building one; it is
+    /// checked (clips, width, steps) before any training.
+    #[arg(long)]
+    pub cache: Option<PathBuf>,
     /// A control run (see `reproduce`): shuffled-cache or hands-only.
     #[arg(long, value_enum, default_value_t = Control::None)]
     pub control: Control,
@@ -93,7 +97,7 @@ pub struct RunOutcome {
 impl RunArgs {
     /// The default arguments of a task and branch (what the CLI gives with no other flag).
     pub fn new(task: Task, branch: Branch, out: PathBuf) -> Self {
-        RunArgs { task, branch, data: None, seeds: 5, out: Some(out), preset: RunPreset::Quick, hand_signal: 1.0, epochs: None, hidden: None, batch_size: None, lr: None, dropout: None, respaced_sampling: false, standardise_hm: false, control: Control::None }
+        RunArgs { task, branch, data: None, seeds: 5, out: Some(out), preset: RunPreset::Quick, hand_signal: 1.0, epochs: None, hidden: None, batch_size: None, lr: None, dropout: None, respaced_sampling: false, standardise_hm: false, cache: None, control: Control::None }
     }
 }
 
@@ -142,48 +146,20 @@ pub fn run(a: RunArgs) -> Result<RunOutcome> {
     let bd = load_branch(&root, &branch, task).with_context(|| format!("loading the {branch} sequences"))?;
     eprintln!("{branch}: {} training / {} validation sequences of {} x {}", bd.train.len(), bd.val.len(), bd.train.features.size()[1], bd.train.dim());
 
-    // Uni-Hand (trained on the training split only, reused when already trained), then the cache.
-    let mut hm_cfg = match a.preset {
-        RunPreset::Quick => hmf::model::UniHandConfig::quick(root.rgb.dim()),
-        RunPreset::Paper => hmf::model::UniHandConfig::paper(root.rgb.dim()),
+    // The HM features: an existing cache (--cache), or Uni-Hand (trained on the training split
+    // only, reused when already trained) and the cache it builds.
+    let (cache, own) = match &a.cache {
+        Some(dir) => {
+            let cache = feature_cache::hm_cache::HmCache::open(dir).with_context(|| format!("opening the HM cache {}", dir.display()))?;
+            eprintln!("HM cache: {} clips from {} (given with --cache; no Uni-Hand is trained)", cache.len(), dir.display());
+            (cache, None)
+        }
+        None => {
+            let (cache, own) = own_cache(&a, &root, task)?;
+            (cache, Some(own))
+        }
     };
-    hm_cfg.respaced_sampling = a.respaced_sampling;
-    hm_cfg.visual_input = a.control != Control::HandsOnly;
-    let fp = experiments::cache_job::data_fingerprint(&root);
-    // one trained model per (preset, data, training config); sampling settings do not retrain
-    let arch = hmf::model::UniHandConfig { respaced_sampling: false, hmf_gap: 0, emf_gap: 0, ..hm_cfg.clone() };
-    let cfg_hash = experiments::cache_job::fingerprint(&[serde_json::to_string(&arch)?.as_bytes()]);
-    let hm_dir = PathBuf::from(".cache/unihand").join(format!("{}-{fp}-{}", hm_cfg.preset, &cfg_hash[..8]));
-    let t_hm = std::time::Instant::now();
-    let train_windows = experiments::unihand_job::windows(&root, &root.annotations.training, &hm_cfg).context("building Uni-Hand training windows")?;
-    let steps = hm_cfg.epochs * hm_cfg.max_windows_per_epoch.unwrap_or(usize::MAX).min(train_windows.supervised().len()).div_ceil(hm_cfg.batch_size);
-    let bar = indicatif::ProgressBar::new(steps as u64);
-    bar.set_style(indicatif::ProgressStyle::with_template("Uni-Hand [{bar:30}] {pos}/{len} steps, loss {prefix}, eta {eta}").expect("template"));
-    let trained = experiments::unihand_job::train(&train_windows, &hm_cfg, 0, &hm_dir, true, &mut |_, _, l| {
-        bar.set_prefix(format!("{l:.3}"));
-        bar.inc(1);
-    })?;
-    bar.finish_and_clear();
-    // the hand-trajectory table: validation windows, and as many training windows (the gap)
-    let t_traj = std::time::Instant::now();
-    let val_windows = experiments::unihand_job::windows(&root, &root.annotations.validation, &hm_cfg).context("building Uni-Hand validation windows")?;
-    let trajectories = experiments::unihand_job::trajectory_table(&trained.model, &train_windows, &val_windows, 1500, 0).map_err(anyhow::Error::msg)?;
-    drop((train_windows, val_windows));
-    eprintln!("Uni-Hand trajectories: ADE {:.4} (CVH {:.4}, stationary {:.4}), {:.1} s", trajectories.validation.unihand.ade.mean, trajectories.validation.cvh.ade.mean, trajectories.validation.stationary.ade.mean, t_traj.elapsed().as_secs_f64());
-    eprintln!("Uni-Hand: {} epochs, final loss {:.4}, {:.1} s ({})", trained.state.epochs_done, trained.state.losses.last().copied().unwrap_or(f64::NAN), t_hm.elapsed().as_secs_f64(), hm_dir.display());
-    // the cache holds the task's steps only (a run of the other task builds its own)
-    let steps = if task == RTask::Anticipation { experiments::cache_job::StepSet::Anticipation } else { experiments::cache_job::StepSet::EarlyRecognition };
-    let meta = experiments::cache_job::requested_meta(&root, &trained.model, &hm_dir, 0, feature_cache::pooling::Pooling::default(), steps);
-    let cache_dir = PathBuf::from(".cache/hm").join(format!("{}-{fp}-{}-{:?}", hm_cfg.preset, meta.checkpoint_hash, steps).to_lowercase());
-    let t_cache = std::time::Instant::now();
-    let all: Vec<rulstm::Segment> = root.annotations.training.iter().chain(&root.annotations.validation).cloned().collect();
-    let bar = indicatif::ProgressBar::new(all.len() as u64);
-    bar.set_style(indicatif::ProgressStyle::with_template("HM cache [{bar:30}] {pos}/{len} clips, eta {eta}").expect("template"));
-    let built = experiments::cache_job::build(&root, &trained.model, meta.clone(), &all, &cache_dir, &experiments::cache_job::BuildOptions::default(), &mut |done, _| bar.set_position(done as u64))?.computed;
-    bar.finish_and_clear();
-    let cache = feature_cache::hm_cache::HmCache::open(&cache_dir)?;
-    cache.check(&meta)?;
-    eprintln!("HM cache: {} clips ({built} computed now) in {}, {:.1} s", cache.len(), cache_dir.display(), t_cache.elapsed().as_secs_f64());
+    let cache_dir = cache.dir.clone();
     let (mut add_train, mut add_val) = (experiments::cache_job::added_features(&cache, &bd.train, task)?, experiments::cache_job::added_features(&cache, &bd.val, task)?);
     if a.standardise_hm {
         let (t, v, _, std) = experiments::cache_job::standardised(&add_train, &add_val);
@@ -236,7 +212,7 @@ pub fn run(a: RunArgs) -> Result<RunOutcome> {
         experiments::report::top5_table(&enh, step_header, which),
         "## Hand trajectories: Uni-Hand vs baselines (ADE / FDE, normalised canvas units, 95 % CI over windows)".to_string(),
         String::new(),
-        trajectories.markdown(),
+        own.as_ref().map(|o| o.trajectories.markdown()).unwrap_or_else(|| "Not evaluated: the HM features came from a given cache (--cache).\n".into()),
         "## Deviations from the paper's settings".to_string(),
         String::new(),
     ];
@@ -246,15 +222,18 @@ pub fn run(a: RunArgs) -> Result<RunOutcome> {
     if a.standardise_hm {
         lines.push("- HM features standardised per channel with training-split statistics before the addition (the paper adds them raw)".into());
     }
-    if hm_cfg.respaced_sampling {
+    if own.as_ref().is_some_and(|o| o.hm_cfg.respaced_sampling) {
         lines.push("- Uni-Hand HMF sampled with the posterior respaced over the visited timesteps, not the public code's one-step posterior".into());
     }
-    lines.push(format!("- Uni-Hand preset `{}` (latent {}, EMF {} layers, HMF {} EAM layers, d_state {}, HMF gap {}, {} epochs x {:?} windows, lr {}); visual input: the data root's rgb features instead of GLIP", hm_cfg.preset, hm_cfg.latent, hm_cfg.emf_layers, hm_cfg.hmf_layers, hm_cfg.d_state, hm_cfg.hmf_gap, hm_cfg.epochs, hm_cfg.max_windows_per_epoch, hm_cfg.lr));
+    match own.as_ref().map(|o| &o.hm_cfg) {
+        Some(c) => lines.push(format!("- Uni-Hand preset `{}` (latent {}, EMF {} layers, HMF {} EAM layers, d_state {}, HMF gap {}, {} epochs x {:?} windows, lr {}, anchored waypoints {}); visual input: the data root's rgb features instead of GLIP", c.preset, c.latent, c.emf_layers, c.hmf_layers, c.d_state, c.hmf_gap, c.epochs, c.max_windows_per_epoch, c.lr, c.anchored_waypoints)),
+        None => lines.push(format!("- HM features from the given cache {} (its meta: {})", cache_dir.display(), serde_json::to_string(&cache.meta.unihand_config).unwrap_or_default())),
+    }
     lines.push("- model selection and reporting on the validation split (the reference's EK55 protocol; the test split has no labels)".into());
     std::fs::write(out.join("report.md"), lines.join("\n") + "\n").with_context(|| format!("writing {}", out.join("report.md").display()))?;
     let json = serde_json::json!({
         "task": format!("{:?}", a.task), "branch": branch, "control": a.control, "data": data, "seeds": a.seeds, "preset": preset,
-        "deviations": preset.deviations(task), "results": results, "comparison": comparison.rows, "unihand": hm_cfg, "trajectories": trajectories, "cache": cache_dir,
+        "deviations": preset.deviations(task), "results": results, "comparison": comparison.rows, "unihand": own.as_ref().map(|o| &o.hm_cfg), "trajectories": own.as_ref().map(|o| &o.trajectories), "cache": cache_dir,
         "provenance": experiments::report::provenance(serde_json::json!({"world": std::fs::read_to_string(data.join("world.json")).ok()})),
     });
     std::fs::write(out.join("results.json"), serde_json::to_string_pretty(&json)?)?;
@@ -265,7 +244,10 @@ pub fn run(a: RunArgs) -> Result<RunOutcome> {
         RTask::EarlyRecognition => ("Top-5 action accuracy vs observation rate", "observed fraction of the action", "accuracy_vs_observation_rate.png"),
     };
     experiments::plots::accuracy_plot(&out.join(png), &format!("{title} ({branch}, {} seeds, 95 % CI)", a.seeds), xl, &vanilla, &enh, task == RTask::Anticipation)?;
-    let panels = experiments::unihand_job::trajectory_panels(&root, &trained.model, &root.annotations.validation, 6, 0).map_err(anyhow::Error::msg)?;
+    let panels = match &own {
+        Some(o) => experiments::unihand_job::trajectory_panels(&root, &o.trained.model, &root.annotations.validation, 6, 0).map_err(anyhow::Error::msg)?,
+        None => Vec::new(),
+    };
     if !panels.is_empty() {
         experiments::plots::trajectory_plot(&out.join("forecast_trajectories.png"), &panels)?;
     }
@@ -293,4 +275,59 @@ fn paper_estimate(root: &experiments::data_root::DataRoot, p: &experiments::arms
         days(rulstm),
         days(unihand + cache + rulstm)
     )
+}
+
+/// What a run's own Uni-Hand leaves for the report.
+struct OwnUniHand {
+    hm_cfg: hmf::model::UniHandConfig,
+    trained: experiments::unihand_job::Trained,
+    trajectories: experiments::unihand_job::TrajectoryTable,
+}
+
+/// Trains (or reuses) the run's Uni-Hand, evaluates its trajectories and builds (or reuses) the
+/// cache of the task's steps.
+fn own_cache(a: &RunArgs, root: &experiments::data_root::DataRoot, task: rulstm::dataset::Task) -> Result<(feature_cache::hm_cache::HmCache, OwnUniHand)> {
+    use rulstm::dataset::Task as RTask;
+    let mut hm_cfg = match a.preset {
+        RunPreset::Quick => hmf::model::UniHandConfig::quick(root.rgb.dim()),
+        RunPreset::Paper => hmf::model::UniHandConfig::paper(root.rgb.dim()),
+    };
+    hm_cfg.respaced_sampling = a.respaced_sampling;
+    hm_cfg.visual_input = a.control != Control::HandsOnly;
+    let fp = experiments::cache_job::data_fingerprint(&root);
+    // one trained model per (preset, data, training config); sampling settings do not retrain
+    let arch = hmf::model::UniHandConfig { respaced_sampling: false, hmf_gap: 0, emf_gap: 0, ..hm_cfg.clone() };
+    let cfg_hash = experiments::cache_job::fingerprint(&[serde_json::to_string(&arch)?.as_bytes()]);
+    let hm_dir = PathBuf::from(".cache/unihand").join(format!("{}-{fp}-{}", hm_cfg.preset, &cfg_hash[..8]));
+    let t_hm = std::time::Instant::now();
+    let train_windows = experiments::unihand_job::windows(&root, &root.annotations.training, &hm_cfg).context("building Uni-Hand training windows")?;
+    let steps = hm_cfg.epochs * hm_cfg.max_windows_per_epoch.unwrap_or(usize::MAX).min(train_windows.supervised().len()).div_ceil(hm_cfg.batch_size);
+    let bar = indicatif::ProgressBar::new(steps as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("Uni-Hand [{bar:30}] {pos}/{len} steps, loss {prefix}, eta {eta}").expect("template"));
+    let trained = experiments::unihand_job::train(&train_windows, &hm_cfg, 0, &hm_dir, true, &mut |_, _, l| {
+        bar.set_prefix(format!("{l:.3}"));
+        bar.inc(1);
+    })?;
+    bar.finish_and_clear();
+    // the hand-trajectory table: validation windows, and as many training windows (the gap)
+    let t_traj = std::time::Instant::now();
+    let val_windows = experiments::unihand_job::windows(&root, &root.annotations.validation, &hm_cfg).context("building Uni-Hand validation windows")?;
+    let trajectories = experiments::unihand_job::trajectory_table(&trained.model, &train_windows, &val_windows, 1500, 0).map_err(anyhow::Error::msg)?;
+    drop((train_windows, val_windows));
+    eprintln!("Uni-Hand trajectories: ADE {:.4} (CVH {:.4}, stationary {:.4}), {:.1} s", trajectories.validation.unihand.ade.mean, trajectories.validation.cvh.ade.mean, trajectories.validation.stationary.ade.mean, t_traj.elapsed().as_secs_f64());
+    eprintln!("Uni-Hand: {} epochs, final loss {:.4}, {:.1} s ({})", trained.state.epochs_done, trained.state.losses.last().copied().unwrap_or(f64::NAN), t_hm.elapsed().as_secs_f64(), hm_dir.display());
+    // the cache holds the task's steps only (a run of the other task builds its own)
+    let steps = if task == RTask::Anticipation { experiments::cache_job::StepSet::Anticipation } else { experiments::cache_job::StepSet::EarlyRecognition };
+    let meta = experiments::cache_job::requested_meta(&root, &trained.model, &hm_dir, 0, feature_cache::pooling::Pooling::default(), steps);
+    let cache_dir = PathBuf::from(".cache/hm").join(format!("{}-{fp}-{}-{:?}", hm_cfg.preset, meta.checkpoint_hash, steps).to_lowercase());
+    let t_cache = std::time::Instant::now();
+    let all: Vec<rulstm::Segment> = root.annotations.training.iter().chain(&root.annotations.validation).cloned().collect();
+    let bar = indicatif::ProgressBar::new(all.len() as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("HM cache [{bar:30}] {pos}/{len} clips, eta {eta}").expect("template"));
+    let built = experiments::cache_job::build(&root, &trained.model, meta.clone(), &all, &cache_dir, &experiments::cache_job::BuildOptions::default(), &mut |done, _| bar.set_position(done as u64))?.computed;
+    bar.finish_and_clear();
+    let cache = feature_cache::hm_cache::HmCache::open(&cache_dir)?;
+    cache.check(&meta)?;
+    eprintln!("HM cache: {} clips ({built} computed now) in {}, {:.1} s", cache.len(), cache_dir.display(), t_cache.elapsed().as_secs_f64());
+    Ok((cache, OwnUniHand { hm_cfg, trained, trajectories }))
 }
