@@ -258,14 +258,14 @@ pub fn run(a: RunArgs) -> Result<RunOutcome> {
 
 
 /// A run-time estimate of `--preset paper` on this machine class, from the benchmarks measured
-/// here (2 cores): RU-LSTM 2.38 s per training batch of 128 (hidden 1024), Uni-Hand 41.6 s per
-/// training step of 64 windows and 436 s per 64 sampled windows.
+/// here (2 cores): RU-LSTM 2.38 s per training batch of 128 (hidden 1024), Uni-Hand 13.6 s per
+/// training step of 64 windows and 128 s per 64 sampled windows (measured 2026-12-13).
 fn paper_estimate(root: &experiments::data_root::DataRoot, p: &experiments::arms::RuLstmPreset, seeds: usize) -> String {
     let (tr, va) = (root.annotations.training.len() as f64, root.annotations.validation.len() as f64);
     let windows = 44.0 * tr; // 22 steps x 2 hands per clip
     let rulstm = 2.0 * seeds as f64 * (p.epochs + p.scp_epochs) as f64 * (tr / p.batch_size as f64).ceil() * 2.38;
-    let unihand = 1000.0 * (windows / 64.0).ceil() * 41.6;
-    let cache = 44.0 * (tr + va) / 64.0 * 436.0;
+    let unihand = 1000.0 * (windows / 64.0).ceil() * 13.6;
+    let cache = 44.0 * (tr + va) / 64.0 * 128.0;
     let days = |s: f64| s / 86400.0;
     format!(
         "estimate for --preset paper on this machine class (from the benchmarks, 2 cores): Uni-Hand training {:.0} days, HM cache {:.1} days, RU-LSTM {} arms x {seeds} seeds {:.1} days; total about {:.0} days. On real EK55 with a CPU that is weeks: use a GPU, or --preset quick.",
