@@ -30,6 +30,7 @@ fn main() {
         visual: Tensor::randn([b, l, feat as i64], f),
         future_waypoints: Tensor::rand([b, nf, 2], f),
         future_valid: Tensor::ones([b, nf], f),
+        conditions: Default::default(),
     };
     let mut opt = hmf::train::AdamW::new(cfg.lr);
     let t = Tensor::randint(1000, [b], (Kind::Int64, Device::Cpu));

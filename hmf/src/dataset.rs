@@ -84,6 +84,7 @@ fn assemble(built: Vec<(Window, String, Moment)>, cfg: &WindowConfig, d: usize) 
         visual: Tensor::from_slice(&cat(&|w| &w.visual)).view([n, l, d as i64]),
         future_waypoints: Tensor::from_slice(&cat(&|w| &w.future_waypoints)).view([n, nf, 2]),
         future_valid: Tensor::from_slice(&cat(&|w| &w.future_valid)).view([n, nf]),
+        conditions: Default::default(),
     };
     for (w, _, _) in &built {
         stats += w.stats;
@@ -108,14 +109,7 @@ impl WindowSet {
 
     /// Rows `idx` of every tensor.
     pub fn select(&self, idx: &Tensor) -> WindowBatch {
-        let b = &self.batch;
-        WindowBatch {
-            past_waypoints: b.past_waypoints.index_select(0, idx),
-            egomotion: b.egomotion.index_select(0, idx),
-            visual: b.visual.index_select(0, idx),
-            future_waypoints: b.future_waypoints.index_select(0, idx),
-            future_valid: b.future_valid.index_select(0, idx),
-        }
+        crate::train::select(&self.batch, idx)
     }
 
     /// Indices of windows with a usable past and every future target present (for training and

@@ -77,18 +77,29 @@ pub fn constant_velocity(set: &WindowSet, idx: &[i64], n_future: usize) -> Tenso
     Tensor::from_slice(&out).view([idx.len() as i64, n_future as i64, 2])
 }
 
-/// The MLP baseline: past waypoints, past egomotion and the mean past visual feature, flattened,
-/// -> 2 hidden layers -> future waypoints, trained with MSE on the training windows.
+/// The MLP baseline: past waypoints relative to the last one (plus that anchor), past egomotion
+/// and the mean past visual feature, flattened, -> 2 hidden layers -> future displacements from
+/// the anchor, trained with MSE on the training windows. Predicting displacements (not absolute
+/// positions) makes staying put its easy default, as for the anchored Uni-Hand.
 pub struct MlpBaseline {
     _vs: nn::VarStore,
     net: nn::Sequential,
     n_future: i64,
 }
 
-fn mlp_inputs(set: &WindowSet, idx: &Tensor, np: i64) -> Tensor {
+/// The last past waypoint [n, 1, 2].
+fn mlp_anchor(wp: &Tensor) -> Tensor {
+    let np = wp.size()[1];
+    wp.narrow(1, np - 1, 1).narrow(-1, 0, 2)
+}
+
+fn mlp_inputs(set: &WindowSet, idx: &Tensor, np: i64) -> (Tensor, Tensor) {
     let b = set.select(idx);
     let n = idx.size()[0];
-    Tensor::cat(&[b.past_waypoints.reshape([n, -1]), b.egomotion.narrow(1, 0, np).reshape([n, -1]), b.visual.narrow(1, 0, np).mean_dim(1, false, Kind::Float)], 1)
+    let a = mlp_anchor(&b.past_waypoints);
+    let rel = Tensor::cat(&[b.past_waypoints.narrow(-1, 0, 2) - &a, b.past_waypoints.narrow(-1, 2, 1)], -1);
+    let x = Tensor::cat(&[rel.reshape([n, -1]), a.reshape([n, 2]), b.egomotion.narrow(1, 0, np).reshape([n, -1]), b.visual.narrow(1, 0, np).mean_dim(1, false, Kind::Float)], 1);
+    (x, a)
 }
 
 impl MlpBaseline {
@@ -96,8 +107,8 @@ impl MlpBaseline {
         let _rng = rulstm::train::torch_rng();
         tch::manual_seed(seed);
         let np = n_past as i64;
-        let x_all = mlp_inputs(set, &Tensor::from_slice(idx), np);
-        let y_all = set.batch.future_waypoints.index_select(0, &Tensor::from_slice(idx)).reshape([idx.len() as i64, -1]);
+        let (x_all, anchor) = mlp_inputs(set, &Tensor::from_slice(idx), np);
+        let y_all = (set.batch.future_waypoints.index_select(0, &Tensor::from_slice(idx)) - anchor).reshape([idx.len() as i64, -1]);
         let vs = nn::VarStore::new(Device::Cpu);
         let d = x_all.size()[1];
         let p = vs.root();
@@ -124,6 +135,9 @@ impl MlpBaseline {
     }
 
     pub fn predict(&self, set: &WindowSet, idx: &[i64], n_past: usize) -> Tensor {
-        tch::no_grad(|| self.net.forward(&mlp_inputs(set, &Tensor::from_slice(idx), n_past as i64)).view([idx.len() as i64, self.n_future, 2]))
+        tch::no_grad(|| {
+            let (x, a) = mlp_inputs(set, &Tensor::from_slice(idx), n_past as i64);
+            self.net.forward(&x).view([idx.len() as i64, self.n_future, 2]) + a
+        })
     }
 }

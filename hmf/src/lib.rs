@@ -19,3 +19,8 @@ pub mod train;
 pub mod eval;
 pub mod flops;
 pub mod forecast;
+pub mod blocks;
+pub mod voxel;
+pub mod text;
+pub mod contact;
+pub mod skill_worlds;

@@ -3,9 +3,11 @@
 //! decoder. Tokens are N_p past + N_f future; only future tokens are noised (partial noising)
 //! and past tokens are re-anchored after every denoising step.
 
-use crate::diffusion::{timestep_embedding, Schedule};
+use crate::blocks::{mlp, TokenInput, TransformerStage};
+use crate::diffusion::Schedule;
 use crate::losses::{total_loss, LossWeights};
 use crate::mamba::{Mamba, MambaConfig};
+use crate::voxel::{VoxelConfig, VoxelEncoder};
 use crate::windows::WindowConfig;
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
@@ -57,6 +59,40 @@ pub struct UniHandConfig {
     /// absolute position (through the anchor channels); staying put becomes the easy default.
     #[serde(default)]
     pub anchored_waypoints: bool,
+    /// Normalised latents (not in the public code): EM and HM latents leave their encoders
+    /// through a LayerNorm without affine parameters, so every token has zero mean and unit
+    /// variance over channels. Jointly trained encoders otherwise shrink the latents until the
+    /// x0 MSE is trivially small (measured: channel spread 0.013 against a mean norm of 2.0),
+    /// which leaves the diffusion nothing to denoise and the cached features nothing to add.
+    #[serde(default)]
+    pub normalised_latents: bool,
+    /// Part 2. Waypoint coordinates: 2 (normalised image units on the canvas) or 3 (metres in
+    /// the first past camera frame).
+    #[serde(default = "two")]
+    pub coords: usize,
+    /// Part 2. Width of one egomotion row: 9 (a flattened homography) or 12 (a flattened 3x4
+    /// camera motion, 3D).
+    #[serde(default = "nine")]
+    pub egomotion_dim: usize,
+    /// Part 2. Prediction targets e of the target indicator (one-hot over joints, tiled into
+    /// VL-fusion); 0: no indicator.
+    #[serde(default)]
+    pub targets: usize,
+    /// Part 2. Width of task-instruction embeddings (tiled into VL-fusion and the key/value of
+    /// the task-aware Transformer); `None`: no text.
+    #[serde(default)]
+    pub text_dim: Option<usize>,
+    /// Part 2. Key/value tokens the task embedding is projected into for the task-aware
+    /// Transformer (with one token the attention weights would be constant, 1).
+    #[serde(default = "four")]
+    pub task_tokens: usize,
+    /// Part 2. The voxel grid and encoder (key/value of the structure-aware Transformer);
+    /// `None`: no voxel context.
+    #[serde(default)]
+    pub voxel: Option<VoxelConfig>,
+    /// Part 2. The interaction-state decoder (sigmoid per future step) and its BCE loss.
+    #[serde(default)]
+    pub contact: bool,
     pub loss: LossWeights,
     pub em_loss_weight: f64,
     pub lr: f64,
@@ -93,6 +129,14 @@ impl UniHandConfig {
             visual_input: true,
             detach_latent_target: false,
             anchored_waypoints: false,
+            normalised_latents: false,
+            coords: 2,
+            egomotion_dim: 9,
+            targets: 0,
+            text_dim: None,
+            task_tokens: 4,
+            voxel: None,
+            contact: false,
             loss: LossWeights::default(),
             em_loss_weight: 5e-4,
             lr: 5e-5,
@@ -138,102 +182,36 @@ impl UniHandConfig {
     pub fn eam_width(&self) -> usize {
         2 * self.latent
     }
+    /// Input width of the waypoint encoder: (coords, valid), or anchored (coords - anchor,
+    /// valid, anchor).
+    pub fn waypoint_input(&self) -> usize {
+        if self.anchored_waypoints {
+            2 * self.coords + 1
+        } else {
+            self.coords + 1
+        }
+    }
+    /// Input width of VL-fusion: visual + waypoint features, target indicator, task text.
+    pub fn fusion_input(&self) -> usize {
+        2 * self.latent + self.targets + self.text_dim.unwrap_or(0)
+    }
+    /// Whether the structure-aware Transformer has a cross-attention.
+    pub fn structure_attention(&self) -> bool {
+        self.cross_attention || self.voxel.is_some()
+    }
 }
 
 fn yes() -> bool {
     true
 }
-
-fn mlp(p: nn::Path, sizes: &[usize]) -> nn::Sequential {
-    let mut s = nn::seq();
-    for (k, w) in sizes.windows(2).enumerate() {
-        s = s.add(nn::linear(&p / k, w[0] as i64, w[1] as i64, Default::default()));
-        if k + 2 < sizes.len() {
-            s = s.add_fn(|x| x.relu());
-        }
-    }
-    s
+fn two() -> usize {
+    2
 }
-
-/// Timestep embedding, learned positions and LayerNorm on the denoiser's input tokens:
-/// h = LN(x + MLP(sinusoid(t)) + pos).
-#[derive(Debug)]
-pub struct TokenInput {
-    time: nn::Sequential,
-    pos: Tensor,
-    ln: nn::LayerNorm,
-    dim: usize,
+fn nine() -> usize {
+    9
 }
-
-impl TokenInput {
-    fn new(p: nn::Path, d: usize, len: usize) -> Self {
-        let time = nn::seq().add(nn::linear(&p / "time" / 0, d as i64, 2 * d as i64, Default::default())).add_fn(|x| x.silu()).add(nn::linear(&p / "time" / 2, 2 * d as i64, d as i64, Default::default()));
-        TokenInput { time, pos: p.var("position", &[len as i64, d as i64], nn::Init::Randn { mean: 0.0, stdev: 0.02 }), ln: nn::layer_norm(&p / "ln", vec![d as i64], Default::default()), dim: d }
-    }
-    fn forward(&self, x: &Tensor, ts: &Tensor) -> Tensor {
-        let temb = self.time.forward(&timestep_embedding(ts, self.dim, 10000.0)).unsqueeze(1);
-        self.ln.forward(&(x + temb + &self.pos))
-    }
-}
-
-/// Multi-head attention (query from x, key/value from `ctx`).
-#[derive(Debug)]
-pub struct Attention {
-    q: nn::Linear,
-    k: nn::Linear,
-    v: nn::Linear,
-    o: nn::Linear,
-    heads: i64,
-}
-
-impl Attention {
-    fn new(p: nn::Path, d: usize, heads: usize) -> Self {
-        let l = |n: &str| nn::linear(&p / n, d as i64, d as i64, Default::default());
-        Attention { q: l("q"), k: l("k"), v: l("v"), o: l("o"), heads: heads as i64 }
-    }
-    fn forward(&self, x: &Tensor, ctx: &Tensor, train: bool, dropout: f64) -> Tensor {
-        let (b, lq, d) = x.size3().expect("[B, L, D]");
-        let lk = ctx.size()[1];
-        let dh = d / self.heads;
-        let split = |t: Tensor, l: i64| t.view([b, l, self.heads, dh]).transpose(1, 2);
-        let (q, k, v) = (split(self.q.forward(x), lq), split(self.k.forward(ctx), lk), split(self.v.forward(ctx), lk));
-        let att = (q.matmul(&k.transpose(-2, -1)) / (dh as f64).sqrt()).softmax(-1, Kind::Float).dropout(dropout, train);
-        self.o.forward(&att.matmul(&v).transpose(1, 2).reshape([b, lq, d]))
-    }
-}
-
-/// The Transformer stage after the egomotion-aware Mamba: self-attention, cross-attention to a
-/// context (voxel patches / task text in part 2; skipped while there is none), MLP.
-#[derive(Debug)]
-pub struct TransformerStage {
-    ln1: nn::LayerNorm,
-    self_attn: Attention,
-    cross: Option<(nn::LayerNorm, Attention)>,
-    ln3: nn::LayerNorm,
-    mlp: nn::Sequential,
-    dropout: f64,
-}
-
-impl TransformerStage {
-    fn new(p: nn::Path, d: usize, heads: usize, ratio: usize, dropout: f64, cross: bool) -> Self {
-        let ln = |n: &str| nn::layer_norm(&p / n, vec![d as i64], Default::default());
-        TransformerStage {
-            ln1: ln("ln1"),
-            self_attn: Attention::new(&p / "self_attn", d, heads),
-            cross: cross.then(|| (ln("ln2"), Attention::new(&p / "cross_attn", d, heads))),
-            ln3: ln("ln3"),
-            mlp: mlp(&p / "mlp", &[d, ratio * d, d]),
-            dropout,
-        }
-    }
-    fn forward(&self, h: &Tensor, context: Option<&Tensor>, train: bool) -> Tensor {
-        let x = self.ln1.forward(h);
-        let mut h = h + self.self_attn.forward(&x, &x, train, self.dropout).dropout(self.dropout, train);
-        if let (Some((ln2, cross)), Some(ctx)) = (&self.cross, context) {
-            h = &h + cross.forward(&ln2.forward(&h), ctx, train, self.dropout).dropout(self.dropout, train);
-        }
-        &h + self.mlp.forward(&self.ln3.forward(&h)).dropout(self.dropout, train)
-    }
+fn four() -> usize {
+    4
 }
 
 /// EMF denoiser: plain Mamba over EM tokens, predicting x0.
@@ -245,15 +223,49 @@ pub struct EmfDenoiser {
 }
 
 /// HMF denoiser: egomotion-aware Mamba (EM latents concatenated before every layer), then the
-/// Transformer stage, predicting x0 of the HM tokens.
+/// structure-aware Transformer (cross-attention to voxel patches when there are any), then the
+/// task-aware Transformer (cross-attention to the task text; only when an instruction is
+/// given), predicting x0 of the HM tokens.
 #[derive(Debug)]
 pub struct HmfDenoiser {
     input: TokenInput,
     eam: Mamba,
     ln: nn::LayerNorm,
     stage: TransformerStage,
+    task_stage: Option<TransformerStage>,
     out: nn::Linear,
     latent: i64,
+}
+
+/// The part-2 inputs of a batch; every field is optional and must match the config.
+#[derive(Debug, Default)]
+pub struct Conditions {
+    /// [B, e] one-hot target indicator.
+    pub target: Option<Tensor>,
+    /// [B, text_dim] task-instruction embeddings.
+    pub text: Option<Tensor>,
+    /// [B, 1, G, G, G] voxel occupancy of the fused past point clouds.
+    pub voxels: Option<Tensor>,
+    /// [B, N_f] future interaction states (0 separated, 1 contact), training labels.
+    pub future_contact: Option<Tensor>,
+}
+
+impl Conditions {
+    /// Rows `idx` of every present tensor.
+    pub fn select(&self, idx: &Tensor) -> Conditions {
+        let f = |t: &Option<Tensor>| t.as_ref().map(|t| t.index_select(0, idx));
+        Conditions { target: f(&self.target), text: f(&self.text), voxels: f(&self.voxels), future_contact: f(&self.future_contact) }
+    }
+    pub fn shallow_clone(&self) -> Conditions {
+        let f = |t: &Option<Tensor>| t.as_ref().map(|t| t.shallow_clone());
+        Conditions { target: f(&self.target), text: f(&self.text), voxels: f(&self.voxels), future_contact: f(&self.future_contact) }
+    }
+}
+
+/// The cross-attention contexts of one batch.
+struct Contexts {
+    voxel_patches: Option<Tensor>,
+    task: Option<Tensor>,
 }
 
 /// Uni-Hand.
@@ -268,6 +280,9 @@ pub struct UniHand {
     emf: EmfDenoiser,
     hmf: HmfDenoiser,
     decoder: nn::Sequential,
+    voxel_encoder: Option<VoxelEncoder>,
+    task_projection: Option<nn::Linear>,
+    contact_decoder: Option<nn::Sequential>,
 }
 
 /// A batch of windows as tensors.
@@ -282,6 +297,8 @@ pub struct WindowBatch {
     /// [B, N_f, 2], [B, N_f]
     pub future_waypoints: Tensor,
     pub future_valid: Tensor,
+    /// Part 2: target indicator, task text, voxels, contact labels.
+    pub conditions: Conditions,
 }
 
 /// What sampling returns.
@@ -291,6 +308,8 @@ pub struct Forecast {
     pub waypoints: Tensor,
     /// [B, L, f] denoised HM latents (past + future tokens).
     pub hm_latents: Tensor,
+    /// [B, N_f] predicted contact probabilities (with the interaction-state decoder).
+    pub contact: Option<Tensor>,
 }
 
 impl UniHand {
@@ -299,25 +318,31 @@ impl UniHand {
         let l = cfg.seq_len();
         let mut dec = vec![d];
         dec.extend(&cfg.decoder_hidden);
-        dec.push(2);
+        let mut contact = dec.clone();
+        dec.push(cfg.coords);
+        contact.push(1);
         let mc = |width: usize, layers: usize| MambaConfig { d_state: cfg.d_state, ..MambaConfig::new(width, layers) };
         UniHand {
             cfg: cfg.clone(),
             schedule: Schedule::sqrt_spaced(cfg.diffusion_steps),
-            egomotion_encoder: mlp(p / "egomotion_encoder", &[9, d, d]),
+            egomotion_encoder: mlp(p / "egomotion_encoder", &[cfg.egomotion_dim, d, d]),
             visual_adapter: nn::linear(p / "visual_adapter", cfg.feat_dim as i64, d as i64, Default::default()),
-            waypoint_encoder: mlp(p / "waypoint_encoder", &[if cfg.anchored_waypoints { 5 } else { 3 }, d, d]),
-            fusion: mlp(p / "vl_fusion", &[2 * d, d, d]),
+            waypoint_encoder: mlp(p / "waypoint_encoder", &[cfg.waypoint_input(), d, d]),
+            fusion: mlp(p / "vl_fusion", &[cfg.fusion_input(), d, d]),
             emf: EmfDenoiser { input: TokenInput::new(p / "emf" / "input", d, l), mamba: Mamba::new(&(p / "emf" / "mamba"), &mc(d, cfg.emf_layers)), out: nn::linear(p / "emf" / "out", d as i64, d as i64, Default::default()) },
             hmf: HmfDenoiser {
                 input: TokenInput::new(p / "hmf" / "input", d, l),
                 eam: Mamba::new(&(p / "hmf" / "eam"), &mc(cfg.eam_width(), cfg.hmf_layers)),
                 ln: nn::layer_norm(p / "hmf" / "ln", vec![d as i64], Default::default()),
-                stage: TransformerStage::new(p / "hmf" / "stage", d, cfg.heads, cfg.mlp_ratio, cfg.dropout, cfg.cross_attention),
+                stage: TransformerStage::new(p / "hmf" / "stage", d, cfg.heads, cfg.mlp_ratio, cfg.dropout, cfg.structure_attention()),
+                task_stage: cfg.text_dim.map(|_| TransformerStage::new(p / "hmf" / "task_stage", d, cfg.heads, cfg.mlp_ratio, cfg.dropout, true)),
                 out: nn::linear(p / "hmf" / "out", d as i64, d as i64, Default::default()),
                 latent: d as i64,
             },
             decoder: mlp(p / "trajectory_decoder", &dec),
+            voxel_encoder: cfg.voxel.as_ref().map(|v| VoxelEncoder::new(p / "voxel_encoder", v, d)),
+            task_projection: cfg.text_dim.map(|t| nn::linear(p / "task_projection", t as i64, (cfg.task_tokens * d) as i64, Default::default())),
+            contact_decoder: cfg.contact.then(|| mlp(p / "interaction_decoder", &contact)),
         }
     }
 
@@ -328,26 +353,81 @@ impl UniHand {
 
     /// EM latents of homographies [B, L, 9].
     pub fn encode_egomotion(&self, h: &Tensor) -> Tensor {
-        self.egomotion_encoder.forward(h)
+        self.normalise(self.egomotion_encoder.forward(h))
+    }
+
+    /// The encoders' output rule: as is, or LayerNorm without affine (`normalised_latents`).
+    fn normalise(&self, z: Tensor) -> Tensor {
+        if self.cfg.normalised_latents {
+            z.layer_norm([self.cfg.latent as i64], None::<Tensor>, None::<Tensor>, 1e-5, false)
+        } else {
+            z
+        }
     }
 
     /// The anchor of a window: its last past waypoint [B, 2] (after the backward fill: the
     /// latest observed position at or before the window's end).
     pub fn anchor(&self, past_waypoints: &Tensor) -> Tensor {
-        past_waypoints.select(1, self.cfg.window.n_past as i64 - 1).narrow(-1, 0, 2)
+        past_waypoints.select(1, self.cfg.window.n_past as i64 - 1).narrow(-1, 0, self.cfg.coords as i64)
     }
 
-    /// VL-fusion: HM latents of (visual features, waypoints with validity) tokens.
-    pub fn encode_hand(&self, visual: &Tensor, waypoints3: &Tensor, anchor: &Tensor) -> Tensor {
+    /// Checks the part-2 inputs against the config, naming the field.
+    pub fn check_conditions(&self, c: &Conditions, batch: i64) -> Result<(), String> {
+        let want = |name: &str, t: &Option<Tensor>, shape: Option<Vec<i64>>| -> Result<(), String> {
+            match (t, shape) {
+                (None, None) => Ok(()),
+                (Some(_), None) => Err(format!("conditions.{name} given but the config has none")),
+                (None, Some(s)) => Err(format!("conditions.{name} missing: the config expects shape {s:?}")),
+                (Some(t), Some(s)) if t.size() != s => Err(format!("conditions.{name} has shape {:?}, the config expects {s:?}", t.size())),
+                _ => Ok(()),
+            }
+        };
+        want("target", &c.target, (self.cfg.targets > 0).then(|| vec![batch, self.cfg.targets as i64]))?;
+        if let (Some(t), Some(d)) = (&c.text, self.cfg.text_dim) {
+            if t.size() != vec![batch, d as i64] {
+                return Err(format!("conditions.text has shape {:?}, the config expects {:?}", t.size(), [batch, d as i64]));
+            }
+        } else if c.text.is_some() {
+            return Err("conditions.text given but the config has no text_dim".into());
+        }
+        let g = self.cfg.voxel.as_ref().map(|v| v.grid as i64);
+        want("voxels", &c.voxels, g.map(|g| vec![batch, 1, g, g, g]))
+    }
+
+    fn contexts(&self, c: &Conditions) -> Contexts {
+        Contexts {
+            voxel_patches: self.voxel_encoder.as_ref().zip(c.voxels.as_ref()).map(|(e, v)| e.forward(v)),
+            task: self.task_projection.as_ref().zip(c.text.as_ref()).map(|(p, t)| p.forward(t).view([t.size()[0], self.cfg.task_tokens as i64, self.cfg.latent as i64])),
+        }
+    }
+
+    /// VL-fusion: HM latents of (visual features, waypoints with validity, target indicator,
+    /// task text) tokens; indicator and text are tiled over time.
+    pub fn encode_hand(&self, visual: &Tensor, waypoints: &Tensor, anchor: &Tensor, cond: &Conditions) -> Tensor {
+        let (c, len) = (self.cfg.coords as i64, waypoints.size()[1]);
         let wp = if self.cfg.anchored_waypoints {
-            let a = anchor.unsqueeze(1).expand([-1, waypoints3.size()[1], 2], false);
-            Tensor::cat(&[waypoints3.narrow(-1, 0, 2) - &a, waypoints3.narrow(-1, 2, 1), a], -1)
+            let a = anchor.unsqueeze(1).expand([-1, len, c], false);
+            Tensor::cat(&[waypoints.narrow(-1, 0, c) - &a, waypoints.narrow(-1, c, 1), a], -1)
         } else {
-            waypoints3.shallow_clone()
+            waypoints.shallow_clone()
         };
         let w = self.waypoint_encoder.forward(&wp);
         let v = if self.cfg.visual_input { self.visual_adapter.forward(visual) } else { w.zeros_like() };
-        self.fusion.forward(&Tensor::cat(&[v, w], -1))
+        let mut parts = vec![v, w];
+        let tile = |t: &Tensor| t.unsqueeze(1).expand([-1, len, -1], false);
+        if self.cfg.targets > 0 {
+            parts.push(cond.target.as_ref().map(tile).unwrap_or_else(|| Tensor::zeros([visual.size()[0], len, self.cfg.targets as i64], (Kind::Float, visual.device()))));
+        }
+        if let Some(td) = self.cfg.text_dim {
+            // no instruction: zeros (and the task-aware Transformer is skipped)
+            parts.push(cond.text.as_ref().map(tile).unwrap_or_else(|| Tensor::zeros([visual.size()[0], len, td as i64], (Kind::Float, visual.device()))));
+        }
+        self.normalise(self.fusion.forward(&Tensor::cat(&parts, -1)))
+    }
+
+    /// Interaction states of future HM latents [B, N_f, f] -> [B, N_f] probabilities.
+    pub fn interaction_states(&self, hm_future: &Tensor) -> Option<Tensor> {
+        self.contact_decoder.as_ref().map(|d| d.forward(hm_future).squeeze_dim(-1).sigmoid())
     }
 
     /// Waypoints of HM latents [B, T, f] -> [B, T, 2] (plus the anchor when anchored).
@@ -364,10 +444,13 @@ impl UniHand {
         self.emf.out.forward(&self.emf.mamba.forward(&self.emf.input.forward(x, ts)))
     }
 
-    fn hmf_x0(&self, x: &Tensor, ts: &Tensor, motion: &Tensor, context: Option<&Tensor>, train: bool) -> Tensor {
+    fn hmf_x0(&self, x: &Tensor, ts: &Tensor, motion: &Tensor, ctx: &Contexts, train: bool) -> Tensor {
         let h = self.hmf.input.forward(x, ts);
         let h = self.hmf.eam.forward_with_motion(&h, motion, self.hmf.latent).narrow(-1, 0, self.hmf.latent);
-        let h = self.hmf.stage.forward(&self.hmf.ln.forward(&h), context, train);
+        let mut h = self.hmf.stage.forward(&self.hmf.ln.forward(&h), ctx.voxel_patches.as_ref(), train);
+        if let (Some(tat), Some(task)) = (&self.hmf.task_stage, &ctx.task) {
+            h = tat.forward(&h, Some(task), train);
+        }
         self.hmf.out.forward(&h)
     }
 
@@ -407,20 +490,27 @@ impl UniHand {
         let fut3 = Tensor::cat(&[b.future_waypoints.shallow_clone(), b.future_valid.unsqueeze(-1)], -1);
         let wp3 = Tensor::cat(&[b.past_waypoints.shallow_clone(), fut3], 1);
         let anchor = self.anchor(&b.past_waypoints);
-        let hm0 = self.encode_hand(&b.visual, &wp3, &anchor);
+        let hm0 = self.encode_hand(&b.visual, &wp3, &anchor, &b.conditions);
+        let ctx = self.contexts(&b.conditions);
         let hm_p = &hm0 + hm0.randn_like() * sigma0;
         // the regulariser (decoder on clean latents) always trains the encoders
         let hm_clean = hm0.shallow_clone();
         let (hm0, hm_p) = if self.cfg.detach_latent_target { (hm0.detach(), hm_p.detach()) } else { (hm0, hm_p) };
         let hm_t = s.q_sample(&hm_p, t, &hm_p.randn_like(), Some(&future_mask));
         let motion = self.motion_condition(&em0, &em_hat);
-        let hm_hat = self.hmf_x0(&hm_t, &ts, &motion, None, train);
+        let hm_hat = self.hmf_x0(&hm_t, &ts, &motion, &ctx, train);
         let mask_valid = Tensor::cat(&[b.past_waypoints.select(-1, 2), b.future_valid.shallow_clone()], 1);
         let mask_unobserved = &mask_valid * &future_mask;
         let mse = s.x0_mse(&hm0, &hm_p, &hm_hat, t, &mask_valid);
         let tt = s.t_t_loss(&hm_p);
-        let gt = Tensor::cat(&[b.past_waypoints.narrow(-1, 0, 2), b.future_waypoints.shallow_clone()], 1);
-        let terms = total_loss(&self.decode(&hm_hat, &anchor), &self.decode(&hm_clean, &anchor), &gt, &mask_valid, &mask_unobserved, &mse, &tt, weights, None, &self.cfg.loss);
+        let gt = Tensor::cat(&[b.past_waypoints.narrow(-1, 0, self.cfg.coords as i64), b.future_waypoints.shallow_clone()], 1);
+        let np = self.cfg.window.n_past as i64;
+        // interaction BCE on the future tokens (labels masked by validity, as the public code)
+        let contact = match (self.interaction_states(&hm_hat.narrow(1, np, self.cfg.window.n_future as i64)), &b.conditions.future_contact) {
+            (Some(p), Some(y)) => Some(crate::losses::contact_bce(&(p * &b.future_valid), &(y * &b.future_valid))),
+            _ => None,
+        };
+        let terms = total_loss(&self.decode(&hm_hat, &anchor), &self.decode(&hm_clean, &anchor), &gt, &mask_valid, &mask_unobserved, &mse, &tt, weights, contact.as_ref(), &self.cfg.loss);
         (terms.total + em_loss * self.cfg.em_loss_weight, terms.per_sample.detach())
     }
 
@@ -429,6 +519,11 @@ impl UniHand {
     /// does not depend on batching. Only frames <= the window end enter: past homographies,
     /// past waypoints, past visual features.
     pub fn sample(&self, past_waypoints: &Tensor, past_egomotion: &Tensor, past_visual: &Tensor, noise: &dyn Fn(Branch, usize) -> Tensor) -> Forecast {
+        self.sample_with(past_waypoints, past_egomotion, past_visual, &Conditions::default(), noise)
+    }
+
+    /// [`sample`](Self::sample) with part-2 inputs (target indicator, task text, voxels).
+    pub fn sample_with(&self, past_waypoints: &Tensor, past_egomotion: &Tensor, past_visual: &Tensor, cond: &Conditions, noise: &dyn Fn(Branch, usize) -> Tensor) -> Forecast {
         let bs = past_waypoints.size()[0];
         let dev = past_waypoints.device();
         let (np, nf) = (self.cfg.window.n_past as i64, self.cfg.window.n_future as i64);
@@ -451,21 +546,23 @@ impl UniHand {
         let motion = self.motion_condition(&em_anchor, &em);
         // HMF: past HM latents anchored.
         let anchor = self.anchor(past_waypoints);
-        let hm_past = self.encode_hand(past_visual, past_waypoints, &anchor);
+        let hm_past = self.encode_hand(past_visual, past_waypoints, &anchor, cond);
+        let ctx = self.contexts(cond);
         let hm_anchor = Tensor::cat(&[hm_past.shallow_clone(), zeros_f], 1);
         let mut hm = Tensor::cat(&[hm_past, noise(Branch::Hmf, 0)], 1);
         let visits = s.gap_indices(self.cfg.hmf_gap);
         let (rs, map) = if self.cfg.respaced_sampling { s.respaced(&visits) } else { (s.clone(), (0..s.num_timesteps() as i64).collect()) };
         for (k, &ti) in visits.iter().enumerate() {
             let t = Tensor::full([bs], ti, (Kind::Int64, dev));
-            let x0 = self.hmf_x0(&hm, &s.scale_timesteps(&t), &motion, None, false);
+            let x0 = self.hmf_x0(&hm, &s.scale_timesteps(&t), &motion, &ctx, false);
             let eps = Tensor::cat(&[Tensor::zeros([bs, np, d], (Kind::Float, dev)), noise(Branch::Hmf, k + 1)], 1);
             // the posterior of the visited level (its index in the respaced schedule, or t itself)
             let pk = map.iter().position(|&m| m == ti).expect("visited timestep in the map") as i64;
             hm = rs.p_sample(&x0, &hm, &Tensor::full([bs], pk, (Kind::Int64, dev)), &eps, &hm_anchor, &observed);
         }
         let waypoints = self.decode(&hm.narrow(1, np, nf), &anchor);
-        Forecast { waypoints, hm_latents: hm }
+        let contact = self.interaction_states(&hm.narrow(1, np, nf));
+        Forecast { waypoints, hm_latents: hm, contact }
     }
 
     /// Number of noise tensors a sampling run draws per branch (initial + one per visit).

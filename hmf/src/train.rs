@@ -3,7 +3,7 @@
 
 use crate::dataset::WindowSet;
 use crate::diffusion::LossAwareSampler;
-use crate::model::{UniHand, UniHandConfig};
+use crate::model::{UniHand, UniHandConfig, WindowBatch};
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -137,6 +137,53 @@ pub fn open_checkpoint(dir: &Path, adjust: impl FnOnce(&mut UniHandConfig)) -> R
 
 /// Trains on the supervised windows of `train`; writes `model.safetensors`, `adam.safetensors`,
 /// `config.json`, `state.json` into `dir` after every epoch; `resume` continues from them.
+/// One optimiser step on a batch: timesteps from the loss-aware sampler, the loss, AdamW, the
+/// sampler's update. Returns the loss.
+fn train_step(model: &UniHand, vs: &VarStore, opt: &mut AdamW, sampler: &mut LossAwareSampler, b: &WindowBatch, rng: &mut rand_chacha::ChaCha8Rng, decay: &dyn Fn(&str) -> f64) -> f64 {
+    let n = b.past_waypoints.size()[0] as usize;
+    let (t, w) = sampler.sample(n, rng);
+    let (loss, per) = model.training_loss(b, &Tensor::from_slice(&t), &Tensor::from_slice(&w), true);
+    opt.step(vs, &loss, decay);
+    sampler.update(&t, &Vec::<f64>::try_from(per.to_kind(Kind::Double)).expect("f64"));
+    loss.double_value(&[])
+}
+
+/// Trains in memory on every row of a batch (no checkpoints): the skill worlds of part 2 and
+/// other small studies. Returns the mean loss of each epoch.
+pub fn fit(model: &UniHand, vs: &VarStore, data: &WindowBatch, seed: u64) -> Vec<f64> {
+    let cfg = &model.cfg;
+    let _rng = rulstm::train::torch_rng();
+    tch::manual_seed(seed as i64 & 0x7fff_ffff);
+    let mut opt = AdamW::new(cfg.lr);
+    let mut sampler = LossAwareSampler::new(cfg.diffusion_steps);
+    let decay = |name: &str| if UniHand::is_denoiser_param(name) { 0.0 } else { cfg.weight_decay };
+    let n = data.past_waypoints.size()[0];
+    let mut losses = Vec::new();
+    for epoch in 0..cfg.epochs {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ (epoch as u64).wrapping_mul(0x9e37_79b9));
+        let mut order: Vec<i64> = (0..n).collect();
+        rand::seq::SliceRandom::shuffle(order.as_mut_slice(), &mut rng);
+        let mut total = 0.0;
+        for chunk in order.chunks(cfg.batch_size) {
+            total += train_step(model, vs, &mut opt, &mut sampler, &select(data, &Tensor::from_slice(chunk)), &mut rng, &decay);
+        }
+        losses.push(total / order.len().div_ceil(cfg.batch_size) as f64);
+    }
+    losses
+}
+
+/// Rows `idx` of every tensor of a batch.
+pub fn select(b: &WindowBatch, idx: &Tensor) -> WindowBatch {
+    WindowBatch {
+        past_waypoints: b.past_waypoints.index_select(0, idx),
+        egomotion: b.egomotion.index_select(0, idx),
+        visual: b.visual.index_select(0, idx),
+        future_waypoints: b.future_waypoints.index_select(0, idx),
+        future_valid: b.future_valid.index_select(0, idx),
+        conditions: b.conditions.select(idx),
+    }
+}
+
 pub fn train(model: &UniHand, vs: &VarStore, train: &WindowSet, seed: u64, dir: &Path, resume: bool, progress: &mut dyn FnMut(usize, usize, f64)) -> Result<HmfState, HmfTrainError> {
     let cfg = &model.cfg;
     let _rng = rulstm::train::torch_rng();
@@ -181,12 +228,7 @@ pub fn train(model: &UniHand, vs: &VarStore, train: &WindowSet, seed: u64, dir: 
         }
         let mut total = 0.0;
         for (bi, chunk) in order.chunks(cfg.batch_size).enumerate() {
-            let b = train.select(&Tensor::from_slice(chunk));
-            let (t, w) = sampler.sample(chunk.len(), &mut rng);
-            let (loss, per) = model.training_loss(&b, &Tensor::from_slice(&t), &Tensor::from_slice(&w), true);
-            opt.step(vs, &loss, &decay);
-            sampler.update(&t, &Vec::<f64>::try_from(per.to_kind(Kind::Double)).expect("f64"));
-            let l = loss.double_value(&[]);
+            let l = train_step(model, vs, &mut opt, &mut sampler, &train.select(&Tensor::from_slice(chunk)), &mut rng, &decay);
             total += l;
             progress(epoch, bi, l);
         }

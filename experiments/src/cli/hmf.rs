@@ -46,6 +46,9 @@ pub struct TrainHmfArgs {
     /// Override the preset's anchored waypoints (relative encoding, anchor + displacement decoding).
     #[arg(long)]
     pub anchored: Option<bool>,
+    /// Override the preset's normalised latents (LayerNorm without affine on the encoders' outputs).
+    #[arg(long)]
+    pub normalised_latents: Option<bool>,
 }
 
 
@@ -69,6 +72,9 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
     cfg.detach_latent_target = a.detach_latent_target;
     if let Some(v) = a.anchored {
         cfg.anchored_waypoints = v;
+    }
+    if let Some(v) = a.normalised_latents {
+        cfg.normalised_latents = v;
     }
     if let Some(w) = a.x0_mse_weight {
         cfg.loss.mse = w;

@@ -77,6 +77,10 @@ pub struct RunArgs {
     /// addition (the paper adds them raw; a listed deviation).
     #[arg(long)]
     pub standardise_hm: bool,
+    /// Opt-in: Uni-Hand's encoders end in a LayerNorm without affine (normalised latents; not in
+    /// the public code; a listed deviation).
+    #[arg(long)]
+    pub normalised_latents: bool,
     /// Use this HM cache (from `cache build`) instead of training Uni-Hand and building one; it is
     /// checked (clips, width, steps) before any training.
     #[arg(long)]
@@ -97,7 +101,7 @@ pub struct RunOutcome {
 impl RunArgs {
     /// The default arguments of a task and branch (what the CLI gives with no other flag).
     pub fn new(task: Task, branch: Branch, out: PathBuf) -> Self {
-        RunArgs { task, branch, data: None, seeds: 5, out: Some(out), preset: RunPreset::Quick, hand_signal: 1.0, epochs: None, hidden: None, batch_size: None, lr: None, dropout: None, respaced_sampling: false, standardise_hm: false, cache: None, control: Control::None }
+        RunArgs { task, branch, data: None, seeds: 5, out: Some(out), preset: RunPreset::Quick, hand_signal: 1.0, epochs: None, hidden: None, batch_size: None, lr: None, dropout: None, respaced_sampling: false, standardise_hm: false, normalised_latents: false, cache: None, control: Control::None }
     }
 }
 
@@ -222,6 +226,9 @@ pub fn run(a: RunArgs) -> Result<RunOutcome> {
     if a.standardise_hm {
         lines.push("- HM features standardised per channel with training-split statistics before the addition (the paper adds them raw)".into());
     }
+    if own.as_ref().is_some_and(|o| o.hm_cfg.normalised_latents) {
+        lines.push("- Uni-Hand's EM and HM latents normalised (LayerNorm without affine after the encoders), not in the public code".into());
+    }
     if own.as_ref().is_some_and(|o| o.hm_cfg.respaced_sampling) {
         lines.push("- Uni-Hand HMF sampled with the posterior respaced over the visited timesteps, not the public code's one-step posterior".into());
     }
@@ -293,6 +300,7 @@ fn own_cache(a: &RunArgs, root: &experiments::data_root::DataRoot, task: rulstm:
         RunPreset::Paper => hmf::model::UniHandConfig::paper(root.rgb.dim()),
     };
     hm_cfg.respaced_sampling = a.respaced_sampling;
+    hm_cfg.normalised_latents = a.normalised_latents;
     hm_cfg.visual_input = a.control != Control::HandsOnly;
     let fp = experiments::cache_job::data_fingerprint(&root);
     // one trained model per (preset, data, training config); sampling settings do not retrain
