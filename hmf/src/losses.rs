@@ -10,11 +10,18 @@ pub struct LossWeights {
     pub regularisation: f64,
     pub angle: f64,
     pub mse: f64,
+    /// Interaction-state BCE (part 2; a mean over steps, so 1.0 weighs it like one token).
+    #[serde(default = "one")]
+    pub contact: f64,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 impl Default for LossWeights {
     fn default() -> Self {
-        LossWeights { regularisation: 0.2, angle: 0.01, mse: 1.0 }
+        LossWeights { regularisation: 0.2, angle: 0.01, mse: 1.0, contact: 1.0 }
     }
 }
 
@@ -83,7 +90,7 @@ pub fn total_loss(
     let per_sample = mse * w.mse + t_t + &trajectory + &regularisation + &angle;
     let mut total = (&per_sample * sampler_weights).mean(Kind::Float);
     if let Some(c) = contact {
-        total = total + c;
+        total = total + c * w.contact;
     }
     LossTerms { regularisation, angle, trajectory, per_sample, total }
 }

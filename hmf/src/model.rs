@@ -499,7 +499,7 @@ impl UniHand {
         let hm_t = s.q_sample(&hm_p, t, &hm_p.randn_like(), Some(&future_mask));
         let motion = self.motion_condition(&em0, &em_hat);
         let hm_hat = self.hmf_x0(&hm_t, &ts, &motion, &ctx, train);
-        let mask_valid = Tensor::cat(&[b.past_waypoints.select(-1, 2), b.future_valid.shallow_clone()], 1);
+        let mask_valid = Tensor::cat(&[b.past_waypoints.select(-1, self.cfg.coords as i64), b.future_valid.shallow_clone()], 1);
         let mask_unobserved = &mask_valid * &future_mask;
         let mse = s.x0_mse(&hm0, &hm_p, &hm_hat, t, &mask_valid);
         let tt = s.t_t_loss(&hm_p);

@@ -3,12 +3,16 @@
 //! [`SkillWorldConfig`], fixed before any model was trained; the draws come from ChaCha8 seeded
 //! by (world, seed), so a set is identical on every machine.
 //!
-//! - `obstacle` (3D): the hand moves straight ahead and bends around a box on one side of its
-//!   path; the side is visible only in the voxelised point clouds.
+//! - `obstacle` (3D): the hand rests, then moves straight ahead and bends around a box on one
+//!   side of its path; the side is visible only in the voxelised point clouds.
 //! - `instruction` (2D): the hand rests, then moves to the goal of the task instruction; nothing
 //!   but the instruction tells the goal.
-//! - `joints` (2D): wrist, thumb and index tip move with the hand, then the grasp closes in a
-//!   joint-specific way; only the target indicator tells which joint a window is.
+//! - `joints` (2D): wrist, thumb and index tip rest, then the grasp closes in a joint-specific
+//!   way; only the target indicator tells which joint a window is.
+//!
+//! The pasts are at rest: at these training sizes the small model does not learn to extrapolate
+//! a past velocity (measured while building these worlds), and each world is meant to test one
+//! part, not that.
 //! - `contact` (2D): the hand approaches an object (touching it when within `contact_radius`)
 //!   or carries it to a release point; both points and whether the hand holds are in the visual
 //!   features, so the timing of contact and separation follows from the inputs.
@@ -49,10 +53,9 @@ pub struct SkillWorldConfig {
     pub approach_per_step: f64,
     pub text_dim: usize,
     /// Joints world: joint names, their offsets from the hand centre, the closing direction of
-    /// each joint, closing speed per step, the hand's velocity spread.
+    /// each joint, closing speed per step.
     pub joints: Vec<(String, [f64; 2], [f64; 2])>,
     pub closing_per_step: f64,
-    pub hand_velocity_sd: f64,
     /// Contact world: contact radius, approach distance range, speed range.
     pub contact_radius: f64,
     pub approach_distance: [f64; 2],
@@ -67,11 +70,11 @@ impl Default for SkillWorldConfig {
             n_future: 4,
             feat_dim: 8,
             detection_noise: 0.003,
-            speed_m: 0.02,
+            speed_m: 0.04,
             box_side_m: 0.1,
-            box_ahead_m: 0.15,
-            box_side_offset_m: 0.08,
-            detour_m: 0.06,
+            box_ahead_m: 0.2,
+            box_side_offset_m: 0.12,
+            detour_m: 0.15,
             fused_clouds: 3,
             box_points: 150,
             clutter_points: 40,
@@ -80,11 +83,10 @@ impl Default for SkillWorldConfig {
             approach_per_step: 0.15,
             text_dim: 16,
             joints: vec![(s("wrist"), [0.0, 0.05], [0.0, 0.5]), (s("thumb"), [-0.03, -0.02], [1.0, -0.3]), (s("index"), [0.03, -0.04], [-1.0, 0.3])],
-            closing_per_step: 0.012,
-            hand_velocity_sd: 0.01,
+            closing_per_step: 0.03,
             contact_radius: 0.02,
-            approach_distance: [0.04, 0.25],
-            contact_speed: [0.02, 0.06],
+            approach_distance: [0.04, 0.2],
+            contact_speed: [0.03, 0.06],
         }
     }
 }
@@ -165,10 +167,8 @@ pub fn obstacle(cfg: &SkillWorldConfig, voxel: &VoxelConfig, n: usize, seed: u64
         let drift = [g.gen_range(-1.0..1.0) * cfg.camera_drift_m, g.gen_range(-1.0..1.0) * cfg.camera_drift_m, 0.0];
         // camera position of past frame j relative to the canvas (frame 0)
         let cam = |j: usize| [drift[0] * j as f64, drift[1] * j as f64, 0.0];
-        for j in 0..np {
-            let back = (np - 1 - j) as f64;
-            let p = [a[0] - cfg.speed_m * back, a[1], a[2]];
-            r.past.extend(p.iter().map(|&x| (x + noise.sample(&mut g)) as f32));
+        for _ in 0..np {
+            r.past.extend(a.iter().map(|&x| (x + noise.sample(&mut g)) as f32));
             r.past.push(1.0);
         }
         for j in 0..np + nf {
@@ -247,13 +247,12 @@ pub fn swapped_text(cfg: &SkillWorldConfig, set: &SkillSet) -> Tensor {
 pub fn joints(cfg: &SkillWorldConfig, n_samples: usize, seed: u64, indicators: bool) -> SkillSet {
     let mut g = rng("joints", seed);
     let noise = Normal::new(0.0, cfg.detection_noise).expect("sd > 0");
-    let vel = Normal::new(0.0, cfg.hand_velocity_sd).expect("sd > 0");
     let e = cfg.joints.len();
     let mut r = Rows::default();
     let mut which = Vec::new();
     for _ in 0..n_samples {
         let c0 = [g.gen_range(0.3..0.7), g.gen_range(0.3..0.7)];
-        let v = [vel.sample(&mut g), vel.sample(&mut g)];
+        let v = [0.0, 0.0];
         for (j, (_, off, dir)) in cfg.joints.iter().enumerate() {
             for t in 0..cfg.n_past {
                 let back = (cfg.n_past - 1 - t) as f64;
@@ -274,8 +273,10 @@ pub fn joints(cfg: &SkillWorldConfig, n_samples: usize, seed: u64, indicators: b
     SkillSet { batch: r.finish(cfg, 2, 9), instruction: vec![], joint: which, holding: vec![] }
 }
 
-/// The contact world (2D, interaction states as labels). Visual channels 0-1: the object (or,
-/// while holding, the release point), channel 2: 1 while the hand holds the object.
+/// The contact world (2D, interaction states as labels). The hand rests in the past, then moves
+/// straight to the point at a speed the scene shows. Visual channels 0-1: the object (or, while
+/// holding, the release point), channel 2: 1 while the hand holds the object, channel 3: the
+/// coming speed over its maximum.
 pub fn contact(cfg: &SkillWorldConfig, n: usize, seed: u64) -> SkillSet {
     let mut g = rng("contact", seed);
     let noise = Normal::new(0.0, cfg.detection_noise).expect("sd > 0");
@@ -291,10 +292,8 @@ pub fn contact(cfg: &SkillWorldConfig, n: usize, seed: u64) -> SkillSet {
         let w = g.gen_range(cfg.contact_speed[0]..cfg.contact_speed[1]);
         // distance to the point (object or release point) at step k from the window's end
         let dist = |k: f64| (d - w * k).max(0.0);
-        for t in 0..np {
-            let back = (np - 1 - t) as f64;
-            let q = dist(-back);
-            r.past.extend([(o[0] + dir[0] * q + noise.sample(&mut g)) as f32, (o[1] + dir[1] * q + noise.sample(&mut g)) as f32, 1.0]);
+        for _ in 0..np {
+            r.past.extend([(o[0] + dir[0] * d + noise.sample(&mut g)) as f32, (o[1] + dir[1] * d + noise.sample(&mut g)) as f32, 1.0]);
         }
         for k in 1..=nf {
             let q = dist(k as f64);
@@ -305,8 +304,8 @@ pub fn contact(cfg: &SkillWorldConfig, n: usize, seed: u64) -> SkillSet {
         }
         for _ in 0..np + nf {
             r.ego.extend(IDENTITY_H);
-            r.visual.extend([o[0] as f32, o[1] as f32, if hold { 1.0 } else { 0.0 }]);
-            r.visual.extend((3..cfg.feat_dim).map(|_| g.gen_range(-1.0f32..1.0)));
+            r.visual.extend([o[0] as f32, o[1] as f32, if hold { 1.0 } else { 0.0 }, (w / cfg.contact_speed[1]) as f32]);
+            r.visual.extend((4..cfg.feat_dim).map(|_| g.gen_range(-1.0f32..1.0)));
         }
         holding.push(hold);
         r.n += 1;

@@ -103,3 +103,26 @@ impl TextEncoder for BagOfWords {
         Ok(acc.iter().map(|x| (x / norm * (self.dim as f64).sqrt()) as f32).collect())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn embedding_file_and_built_in_encoder() {
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("instructions.csv");
+        std::fs::write(&f, "instruction,e0,e1\npick up the cup,0.5,-1\nopen the drawer,1,2\n").unwrap();
+        let e = EmbeddingFile::load(&f).unwrap();
+        assert_eq!((e.dim(), e.embed("pick up the cup").unwrap()), (2, vec![0.5, -1.0]));
+        let missing = e.embed("wash the pan").unwrap_err().to_string();
+        assert!(missing.contains("instructions.csv") && missing.contains("wash the pan"), "{missing}");
+        std::fs::write(&f, "instruction,e0,e1\npick up the cup,0.5,x\n").unwrap();
+        let bad = EmbeddingFile::load(&f).unwrap_err().to_string();
+        assert!(bad.contains("instructions.csv:2") && bad.contains("e1"), "{bad}");
+        let b = BagOfWords { dim: 16 };
+        assert_eq!(b.embed("Pick up the cup").unwrap(), b.embed("pick  up the cup").unwrap());
+        assert_ne!(b.embed("pick up the cup").unwrap(), b.embed("open the drawer").unwrap());
+        assert!(b.embed("   ").is_err());
+    }
+}

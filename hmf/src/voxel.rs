@@ -170,3 +170,33 @@ impl VoxelEncoder {
         x.flatten(2, -1).transpose(1, 2) + &self.position
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn clouds_round_trip_fuse_and_refuse_bad_shapes() {
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("000123.npy");
+        write_cloud(&f, &[[0.0, 0.0, 0.5], [0.02, -0.01, 0.51]]).unwrap();
+        let pts = read_cloud(&f).unwrap();
+        assert_eq!(pts.len(), 2);
+        let cfg = VoxelConfig::quick();
+        // a camera 0.1 m to the right of the canvas sees the canvas point (0.1, 0, 0.5) at x = 0
+        let moved = Rigid { t: [0.1, 0.0, 0.0], ..Rigid::IDENTITY };
+        let occ = voxelise(&[(moved, &[[0.0, 0.0, 0.5]])], [0.0, 0.0, 0.5], &cfg);
+        let g = cfg.grid;
+        let cell = |x: f64| ((x + cfg.extent_m() / 2.0) / cfg.cell_m).floor() as usize;
+        assert_eq!(occ[(cell(0.1) * g + cell(0.0)) * g + cell(0.0)], 1.0);
+        assert_eq!(occ.iter().sum::<f32>(), 1.0);
+        // wrong shape: named with the file
+        let bad = dir.path().join("bad.npy");
+        Tensor::zeros([4, 2], (Kind::Float, tch::Device::Cpu)).write_npy(&bad).unwrap();
+        let e = read_cloud(&bad).unwrap_err().to_string();
+        assert!(e.contains("bad.npy") && e.contains("[n, 3]") && e.contains("[4, 2]"), "{e}");
+        let nan = dir.path().join("nan.npy");
+        write_cloud(&nan, &[[0.0, f64::NAN, 0.0]]).unwrap();
+        assert!(read_cloud(&nan).unwrap_err().to_string().contains("point 0 is not finite"));
+    }
+}

@@ -171,7 +171,7 @@ fn losses_match() {
         assert!(d < 1e-5, "{want} differs by {d}");
     };
     let lw = Vec::<f64>::try_from(&g["loss_weights"]).unwrap();
-    let w = LossWeights { regularisation: lw[0], angle: lw[1], mse: lw[2] };
+    let w = LossWeights { regularisation: lw[0], angle: lw[1], mse: lw[2], ..Default::default() };
     close(&step_cosine(&g["pred_future_traj"], &g["traj_gt"]), "cos_sim");
     close(&angle_distance(&g["pred_future_traj"], &g["traj_gt"], &g["mask_unobserved"]), "cos_distance");
     let (b, t) = (g["mask_valid"].size()[0], g["mask_valid"].size()[1]);
