@@ -7,9 +7,21 @@ use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
 pub fn mlp(p: nn::Path, sizes: &[usize]) -> nn::Sequential {
+    mlp_with(p, sizes, false)
+}
+
+/// An MLP whose last layer starts near zero (weights N(0, 1e-3^2), bias 0), so it first
+/// outputs almost 0 while every layer still receives a gradient.
+pub fn mlp_zero_last(p: nn::Path, sizes: &[usize]) -> nn::Sequential {
+    mlp_with(p, sizes, true)
+}
+
+fn mlp_with(p: nn::Path, sizes: &[usize], zero_last: bool) -> nn::Sequential {
     let mut s = nn::seq();
     for (k, w) in sizes.windows(2).enumerate() {
-        s = s.add(nn::linear(&p / k, w[0] as i64, w[1] as i64, Default::default()));
+        let zero = zero_last && k + 2 == sizes.len();
+        let c = if zero { nn::LinearConfig { ws_init: nn::Init::Randn { mean: 0.0, stdev: 1e-3 }, bs_init: Some(nn::Init::Const(0.0)), bias: true } } else { Default::default() };
+        s = s.add(nn::linear(&p / k, w[0] as i64, w[1] as i64, c));
         if k + 2 < sizes.len() {
             s = s.add_fn(|x| x.relu());
         }

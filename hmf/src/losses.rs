@@ -13,6 +13,10 @@ pub struct LossWeights {
     /// Interaction-state BCE (part 2; a mean over steps, so 1.0 weighs it like one token).
     #[serde(default = "one")]
     pub contact: f64,
+    /// Scale of the trajectory SSE and the regularisation (not in the public code, which uses
+    /// 1): squared errors in normalised image units are small next to the latent x0 MSE.
+    #[serde(default = "one")]
+    pub trajectory: f64,
 }
 
 fn one() -> f64 {
@@ -21,7 +25,7 @@ fn one() -> f64 {
 
 impl Default for LossWeights {
     fn default() -> Self {
-        LossWeights { regularisation: 0.2, angle: 0.01, mse: 1.0, contact: 1.0 }
+        LossWeights { regularisation: 0.2, angle: 0.01, mse: 1.0, contact: 1.0, trajectory: 1.0 }
     }
 }
 
@@ -84,9 +88,9 @@ pub fn total_loss(
     contact: Option<&Tensor>,
     w: &LossWeights,
 ) -> LossTerms {
-    let regularisation = masked_sse(vanilla, gt, mask_valid) * w.regularisation;
+    let regularisation = masked_sse(vanilla, gt, mask_valid) * (w.regularisation * w.trajectory);
     let angle = angle_distance(pred, gt, mask_unobserved).sum_dim_intlist(1, false, Kind::Float) * w.angle;
-    let trajectory = masked_sse(pred, gt, mask_valid);
+    let trajectory = masked_sse(pred, gt, mask_valid) * w.trajectory;
     let per_sample = mse * w.mse + t_t + &trajectory + &regularisation + &angle;
     let mut total = (&per_sample * sampler_weights).mean(Kind::Float);
     if let Some(c) = contact {

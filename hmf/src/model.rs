@@ -3,7 +3,7 @@
 //! decoder. Tokens are N_p past + N_f future; only future tokens are noised (partial noising)
 //! and past tokens are re-anchored after every denoising step.
 
-use crate::blocks::{mlp, TokenInput, TransformerStage};
+use crate::blocks::{mlp, mlp_zero_last, TokenInput, TransformerStage};
 use crate::diffusion::Schedule;
 use crate::losses::{total_loss, LossWeights};
 use crate::mamba::{Mamba, MambaConfig};
@@ -55,8 +55,9 @@ pub struct UniHandConfig {
     pub detach_latent_target: bool,
     /// Anchored waypoints (not in the public code): the waypoint encoder sees each waypoint
     /// relative to the last observed one plus that anchor itself, (x - a_x, y - a_y, valid, a_x,
-    /// a_y), and the decoder returns the anchor plus a displacement. The latents still carry the
-    /// absolute position (through the anchor channels); staying put becomes the easy default.
+    /// a_y), and the decoder returns the anchor plus a displacement whose last layer starts at
+    /// zero. The latents still carry the absolute position (through the anchor channels);
+    /// staying put is where training starts.
     #[serde(default)]
     pub anchored_waypoints: bool,
     /// Normalised latents (not in the public code): EM and HM latents leave their encoders
@@ -149,7 +150,9 @@ impl UniHandConfig {
 
     /// Small widths and few sampling visits, for the main job on the `small` world: the latent
     /// width equals the world's feature width so HM latents add directly; d_state 8; HMF gap 333
-    /// (t = 999, 666, 333, 0: 4 visits) and EMF gap 999 (2 visits); anchored waypoints.
+    /// (t = 999, 666, 333, 0: 4 visits) and EMF gap 999 (2 visits); anchored waypoints, the
+    /// latent target detached and the trajectory terms weighted 30 (docs/unihand.md: without
+    /// the last two the encoders collapse the latents and forecasts stay at the last position).
     pub fn quick(feat_dim: usize) -> Self {
         UniHandConfig {
             preset: "quick".into(),
@@ -160,6 +163,8 @@ impl UniHandConfig {
             decoder_hidden: vec![64, 32],
             hmf_gap: 333,
             anchored_waypoints: true,
+            detach_latent_target: true,
+            loss: LossWeights { trajectory: 30.0, ..LossWeights::default() },
             lr: 1e-3,
             batch_size: 128,
             epochs: 3,
@@ -339,7 +344,9 @@ impl UniHand {
                 out: nn::linear(p / "hmf" / "out", d as i64, d as i64, Default::default()),
                 latent: d as i64,
             },
-            decoder: mlp(p / "trajectory_decoder", &dec),
+            // anchored: the displacement head starts near zero, so an untrained model holds the
+            // last position instead of starting metres away from it
+            decoder: if cfg.anchored_waypoints { mlp_zero_last(p / "trajectory_decoder", &dec) } else { mlp(p / "trajectory_decoder", &dec) },
             voxel_encoder: cfg.voxel.as_ref().map(|v| VoxelEncoder::new(p / "voxel_encoder", v, d)),
             task_projection: cfg.text_dim.map(|t| nn::linear(p / "task_projection", t as i64, (cfg.task_tokens * d) as i64, Default::default())),
             contact_decoder: cfg.contact.then(|| mlp(p / "interaction_decoder", &contact)),
