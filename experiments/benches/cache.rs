@@ -1,58 +1,11 @@
-//! HM-cache build speed and memory: `experiments cache build` run as a fresh process on the
-//! built-in `small` world for 1x, 2x and 4x the clips, reporting clips per second and the
-//! process's peak memory (which should stay flat: a build holds one shard at a time).
+//! HM-cache build speed and memory; the code is `experiments::bench::cache`.
 //! Run: `cargo bench -p experiments --bench cache`; CACHE_BENCH_CLIPS sets 1x (default 64),
-//! CACHE_BENCH_PAPER=1 (or a list of clip counts, e.g. 1,2) adds the `paper` preset (about 7 minutes a clip on 2 cores).
-//! The checkpoints are untrained (speed does not depend on the weights).
-
-use experiments::synth::{generate, Preset, World, WorldConfig};
-use hmf::model::{UniHand, UniHandConfig};
-use std::path::{Path, PathBuf};
-use std::process::Command;
-
-fn checkpoint(cfg: &UniHandConfig, dir: &Path) {
-    tch::manual_seed(0);
-    let vs = tch::nn::VarStore::new(tch::Device::Cpu);
-    let _m = UniHand::new(&vs.root(), cfg);
-    hmf::train::save_checkpoint(&vs, cfg, dir).expect("checkpoint written");
-}
-
-fn run(data: &Path, ck: &Path, out: &Path, clips: usize, per_shard: usize) -> (f64, f64, f64) {
-    let _ = std::fs::remove_dir_all(out);
-    let st = Command::new(env!("CARGO_BIN_EXE_experiments"))
-        .args(["cache", "build", "--data"])
-        .arg(data)
-        .arg("--checkpoint")
-        .arg(ck)
-        .arg("--out")
-        .arg(out)
-        .args(["--split", "training", "--max-clips", &clips.to_string(), "--clips-per-shard", &per_shard.to_string()])
-        .status()
-        .expect("experiments runs");
-    assert!(st.success());
-    let j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("build.json")).unwrap()).unwrap();
-    (j["clips_per_s"].as_f64().unwrap(), j["peak_rss_gb"].as_f64().unwrap(), j["summary"]["seconds"].as_f64().unwrap())
-}
+//! CACHE_BENCH_PAPER=1 (or a list of clip counts, e.g. 1,2) adds the `paper` preset (about 2
+//! minutes a clip on 2 cores).
 
 fn main() {
-    let ws = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf();
-    let data = ws.join(".cache/worlds/small-seed0-hs1");
-    generate(&World::synthetic(WorldConfig::preset(Preset::Small, 0, 1.0)).unwrap(), &data, &|_| {}).unwrap();
-    let feat = experiments::data_root::DataRoot::open(&data).unwrap().rgb.dim();
-    let tmp = tempfile::tempdir().unwrap();
+    let ws = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("workspace").to_path_buf();
     let base: usize = std::env::var("CACHE_BENCH_CLIPS").ok().and_then(|v| v.parse().ok()).unwrap_or(64);
-    let mut presets: Vec<(&str, UniHandConfig, Vec<usize>, usize)> = vec![("quick", UniHandConfig::quick(feat), vec![base, 2 * base, 4 * base], 32)];
-    if std::env::var("CACHE_BENCH_PAPER").is_ok() {
-        let sizes: Vec<usize> = std::env::var("CACHE_BENCH_PAPER").unwrap().split(',').filter_map(|v| v.parse().ok()).collect();
-        presets.push(("paper", UniHandConfig::paper(feat), if sizes.is_empty() { vec![1] } else { sizes }, 1));
-    }
-    println!("world: small ({}), {} threads", data.display(), tch::get_num_threads());
-    for (name, cfg, sizes, per_shard) in presets {
-        let ck: PathBuf = tmp.path().join(name);
-        checkpoint(&cfg, &ck);
-        for n in sizes {
-            let (cps, peak, secs) = run(&data, &ck, &tmp.path().join(format!("{name}-{n}")), n, per_shard);
-            println!("{name}: {n} clips ({per_shard} per shard, 44 windows each): {secs:.1} s, {cps:.2} clips/s, peak memory {peak:.3} GB");
-        }
-    }
+    let paper = std::env::var("CACHE_BENCH_PAPER").ok().map(|v| v.split(',').filter_map(|x| x.parse().ok()).collect());
+    experiments::bench::cache(std::path::Path::new(env!("CARGO_BIN_EXE_experiments")), &ws, base, paper);
 }

@@ -10,3 +10,4 @@ pub mod report;
 pub mod unihand_job;
 pub mod cache_job;
 pub mod plots;
+pub mod bench;

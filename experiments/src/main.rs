@@ -39,6 +39,9 @@ enum Command {
     /// The HM-latent cache: build it from a trained Uni-Hand, inspect it, export it to LMDB.
     #[command(subcommand)]
     Cache(cli::cache::CacheCommand),
+    /// Benchmarks: RU-LSTM and Uni-Hand speed with GFLOP/s against the measured matmul peak,
+    /// HM-cache build speed and memory; results written to --out.
+    Bench(cli::bench::BenchArgs),
 }
 
 fn main() -> Result<()> {
@@ -49,5 +52,6 @@ fn main() -> Result<()> {
         Command::Reproduce(a) => cli::reproduce::reproduce(a),
         Command::TrainHmf(a) => cli::hmf::train_hmf(a),
         Command::Cache(c) => cli::cache::cache(c),
+        Command::Bench(a) => cli::bench::bench(a),
     }
 }

@@ -65,9 +65,14 @@ pub fn results_csv(results: &[ArmResult]) -> String {
     out
 }
 
+/// The checkout's git commit, or "unknown" outside a repository.
+pub fn git_commit() -> String {
+    std::process::Command::new("git").args(["rev-parse", "HEAD"]).output().ok().filter(|o| o.status.success()).and_then(|o| String::from_utf8(o.stdout).ok()).map(|s| s.trim().to_string()).unwrap_or_else(|| "unknown".into())
+}
+
 /// The provenance block of `results.json`.
 pub fn provenance(extra: serde_json::Value) -> serde_json::Value {
-    let commit = std::process::Command::new("git").args(["rev-parse", "HEAD"]).output().ok().and_then(|o| String::from_utf8(o.stdout).ok()).map(|s| s.trim().to_string());
+    let commit = git_commit();
     json!({
         "git_commit": commit,
         "experiments_version": env!("CARGO_PKG_VERSION"),

@@ -2,8 +2,9 @@
 //! forecast, and the spread of the HM latents (how much they vary across windows compared to the
 //! embedding noise sqrt(1 - alpha_bar_0) that training adds to them).
 //!
-//! cargo run --release -p hmf --example skill_diag -- WORLD [normalised] [detach] [epochs=N] [lr=X] [mse=X]
-//! WORLD: instruction | joints | obstacle
+//! cargo run --release -p hmf --example skill_diag -- WORLD [normalised] [nodetach] [handsonly] [absolute]
+//!     [respaced] [epochs=N] [lr=X] [mse=X] [traj=X] [gap=N] [n=N] [contactw=X]
+//! WORLD: instruction | joints | obstacle | contact
 
 use hmf::eval::{mean_ci, per_window_errors};
 use hmf::model::{Branch, Conditions, UniHand, UniHandConfig, WindowBatch};
@@ -21,9 +22,11 @@ fn main() {
     let vox = VoxelConfig::quick();
     let mut c = UniHandConfig { latent: 32, emf_layers: 1, hmf_layers: 1, d_state: 4, decoder_hidden: vec![32, 16], hmf_gap: 333, lr: val("lr").unwrap_or(3e-3), epochs: val("epochs").unwrap_or(24.0) as usize, batch_size: 64, dropout: 0.0, max_windows_per_epoch: None, ..UniHandConfig::quick(w.feat_dim) };
     c.normalised_latents = flag("normalised");
-    c.detach_latent_target = flag("detach");
-    c.loss.mse = val("mse").unwrap_or(1.0);
-    c.loss.trajectory = val("traj").unwrap_or(1.0);
+    if flag("nodetach") {
+        c.detach_latent_target = false;
+    }
+    c.loss.mse = val("mse").unwrap_or(c.loss.mse);
+    c.loss.trajectory = val("traj").unwrap_or(c.loss.trajectory);
     c.hmf_gap = val("gap").unwrap_or(333.0) as usize;
     c.respaced_sampling = flag("respaced");
     c.visual_input = !flag("handsonly");
@@ -42,6 +45,12 @@ fn main() {
             c.egomotion_dim = 12;
             c.voxel = Some(vox.clone());
             (skill_worlds::obstacle(&w, &vox, 1536, 1).batch, skill_worlds::obstacle(&w, &vox, 400, 2).batch)
+        }
+        "contact" => {
+            c.contact = true;
+            c.loss.contact = val("contactw").unwrap_or(200.0);
+            let n = val("n").unwrap_or(1536.0) as usize;
+            (skill_worlds::contact(&w, n, 1).batch, skill_worlds::contact(&w, 400, 2).batch)
         }
         other => panic!("unknown world {other}"),
     };

@@ -24,3 +24,4 @@ pub mod voxel;
 pub mod text;
 pub mod contact;
 pub mod skill_worlds;
+pub mod bench;

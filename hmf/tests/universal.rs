@@ -163,14 +163,17 @@ fn contact_timing_beats_the_median() {
     let (train_set, val) = (skill_worlds::contact(&w, 1536, 1), skill_worlds::contact(&w, 400, 2));
     // the BCE is a mean over steps while the other terms are sums: weighted 20 here
     let base = cfg(&w);
-    let c = UniHandConfig { contact: true, loss: hmf::losses::LossWeights { contact: 20.0, ..base.loss }, ..base };
+    let c = UniHandConfig { contact: true, loss: hmf::losses::LossWeights { contact: 200.0, ..base.loss }, ..base };
     let (_vs, m) = train(&c, &train_set.batch, 14);
     let labels = |s: &skill_worlds::SkillSet| -> Vec<usize> {
         let y = Vec::<f32>::try_from(s.batch.conditions.future_contact.as_ref().expect("labels").flatten(0, -1)).expect("f32");
         y.chunks(w.n_future).zip(&s.holding).map(|(r, &h)| transition_step(r, h)).collect()
     };
     let (truth, train_truth) = (labels(&val), labels(&train_set));
-    let p = forecast(&m, &val.batch, &val.batch.conditions).contact.expect("interaction states");
+    let fc = forecast(&m, &val.batch, &val.batch.conditions);
+    let stationary = m.anchor(&val.batch.past_waypoints).unsqueeze(1).expand([-1, w.n_future as i64, -1], false);
+    println!("contact world trajectories: {}, stationary {}", show("ADE", &mean_ci(&per_window_errors(&fc.waypoints, &val.batch.future_waypoints).0)), show("ADE", &mean_ci(&per_window_errors(&stationary, &val.batch.future_waypoints).0)));
+    let p = fc.contact.expect("interaction states");
     let p = Vec::<f32>::try_from(p.flatten(0, -1)).expect("f32");
     let pred: Vec<usize> = p.chunks(w.n_future).zip(&val.holding).map(|(r, &h)| transition_step(r, h)).collect();
     for (name, hold) in [("contact onset", false), ("separation", true)] {

@@ -18,3 +18,4 @@ pub mod metrics;
 pub mod dataset;
 pub mod branch;
 pub mod machine;
+pub mod bench;

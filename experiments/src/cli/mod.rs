@@ -1,5 +1,6 @@
 //! The subcommands of `experiments`, one module each, and what they share.
 
+pub mod bench;
 pub mod cache;
 pub mod data;
 pub mod hmf;

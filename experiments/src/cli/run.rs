@@ -233,7 +233,7 @@ pub fn run(a: RunArgs) -> Result<RunOutcome> {
         lines.push("- Uni-Hand HMF sampled with the posterior respaced over the visited timesteps, not the public code's one-step posterior".into());
     }
     match own.as_ref().map(|o| &o.hm_cfg) {
-        Some(c) => lines.push(format!("- Uni-Hand preset `{}` (latent {}, EMF {} layers, HMF {} EAM layers, d_state {}, HMF gap {}, {} epochs x {:?} windows, lr {}, anchored waypoints {}); visual input: the data root's rgb features instead of GLIP", c.preset, c.latent, c.emf_layers, c.hmf_layers, c.d_state, c.hmf_gap, c.epochs, c.max_windows_per_epoch, c.lr, c.anchored_waypoints)),
+        Some(c) => lines.push(format!("- Uni-Hand preset `{}` (latent {}, EMF {} layers, HMF {} EAM layers, d_state {}, HMF gap {}, {} epochs x {:?} windows, lr {}, anchored waypoints {}, x0 target detached {}, trajectory terms x {}); visual input: the data root's rgb features instead of GLIP", c.preset, c.latent, c.emf_layers, c.hmf_layers, c.d_state, c.hmf_gap, c.epochs, c.max_windows_per_epoch, c.lr, c.anchored_waypoints, c.detach_latent_target, c.loss.trajectory)),
         None => lines.push(format!("- HM features from the given cache {} (its meta: {})", cache_dir.display(), serde_json::to_string(&cache.meta.unihand_config).unwrap_or_default())),
     }
     lines.push("- model selection and reporting on the validation split (the reference's EK55 protocol; the test split has no labels)".into());

@@ -1,0 +1,14 @@
+//! `experiments bench` runs the same benchmark code as `cargo bench` and writes its lines to --out.
+
+use std::process::Command;
+
+#[test]
+fn bench_unihand_quick_writes_its_results() {
+    let out = tempfile::tempdir().unwrap();
+    let st = Command::new(env!("CARGO_BIN_EXE_experiments")).args(["bench", "unihand", "--preset", "quick", "--reps", "1", "--out"]).arg(out.path()).output().unwrap();
+    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+    let text = std::fs::read_to_string(out.path().join("bench-unihand.txt")).unwrap();
+    for needle in ["preset quick", "measured matmul peak", "training step:", "GFLOP/s", "full sampling run", "peak memory"] {
+        assert!(text.contains(needle), "missing {needle:?} in\n{text}");
+    }
+}

@@ -1,0 +1,64 @@
+//! Uni-Hand speed: a training step, one HMF denoising visit and a full sampling run, at the
+//! `paper` preset (batch 64, L = 14) or `quick`, with achieved GFLOP/s against the measured
+//! matmul peak and peak memory. Run: `cargo bench -p hmf --bench unihand` or
+//! `experiments bench unihand`.
+
+use crate::model::{Branch, UniHand, UniHandConfig, WindowBatch};
+use std::time::Instant;
+use tch::{nn, Device, Kind, Tensor};
+
+
+/// Runs the benchmark for a preset (`paper`: features 1024, `quick`: 64) with `reps` timed
+/// training steps after one warm-up; prints each result line and returns them.
+pub fn unihand(cfg: UniHandConfig, reps: usize) -> Vec<String> {
+    let mut lines = Vec::new();
+    macro_rules! say { ($($t:tt)*) => {{ let l = format!($($t)*); println!("{l}"); lines.push(l); }} }
+    let preset = cfg.preset.clone();
+    let feat = cfg.feat_dim;
+    let b = cfg.batch_size as i64;
+    let (np, nf, l) = (cfg.window.n_past as i64, cfg.window.n_future as i64, cfg.seq_len() as i64);
+    say!("preset {preset}: latent {}, EMF {} layers, HMF {} EAM layers (width {}), batch {b}, L {l}, threads {}", cfg.latent, cfg.emf_layers, cfg.hmf_layers, cfg.eam_width(), tch::get_num_threads());
+    tch::manual_seed(0);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let model = UniHand::new(&vs.root(), &cfg);
+    let f = (Kind::Float, Device::Cpu);
+    let batch = WindowBatch {
+        past_waypoints: Tensor::rand([b, np, 3], f),
+        egomotion: Tensor::randn([b, l, 9], f) * 0.01,
+        visual: Tensor::randn([b, l, feat as i64], f),
+        future_waypoints: Tensor::rand([b, nf, 2], f),
+        future_valid: Tensor::ones([b, nf], f),
+        conditions: Default::default(),
+    };
+    let mut opt = crate::train::AdamW::new(cfg.lr);
+    let t = Tensor::randint(1000, [b], (Kind::Int64, Device::Cpu));
+    let w = Tensor::ones([b], f);
+    let mut times = Vec::new();
+    for r in 0..reps + 1 {
+        let st = Instant::now();
+        let (loss, _) = model.training_loss(&batch, &t, &w, true);
+        opt.step(&vs, &loss, &|_| 0.0);
+        if r > 0 {
+            times.push(st.elapsed().as_secs_f64());
+        }
+    }
+    times.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let peak = rulstm::machine::matmul_peak_gflops();
+    say!("measured matmul peak (1024^3 f32): {peak:.1} GFLOP/s");
+    let tr = times[times.len() / 2];
+    let tr_flops = crate::flops::training_step(&cfg, b as usize);
+    say!("training step: {tr:.3} s (median of {}); {:.1} GFLOP counted -> {:.1} GFLOP/s ({:.0} % of peak)", times.len(), tr_flops / 1e9, tr_flops / tr / 1e9, 100.0 * tr_flops / tr / 1e9 / peak);
+    let d = cfg.latent as i64;
+    let noise = |_: Branch, _: usize| Tensor::randn([b, nf, d], f);
+    let st = Instant::now();
+    let _ = tch::no_grad(|| model.sample(&batch.past_waypoints, &batch.egomotion.narrow(1, 0, np), &batch.visual.narrow(1, 0, np), &noise));
+    let full = st.elapsed().as_secs_f64();
+    let visits = model.noise_draws(Branch::Hmf) - 1 + model.noise_draws(Branch::Emf) - 1;
+    let (ev, hv) = (model.noise_draws(Branch::Emf) - 1, model.noise_draws(Branch::Hmf) - 1);
+    let s_flops = crate::flops::sampling_run(&cfg, b as usize, ev, hv);
+    say!("full sampling run ({visits} denoiser visits: HMF gap {}, EMF gap {}): {full:.3} s = {:.4} s per visit on average; {:.1} GFLOP/s ({:.0} % of peak)", cfg.hmf_gap, cfg.emf_gap, full / visits as f64, s_flops / full / 1e9, 100.0 * s_flops / full / 1e9 / peak);
+    let visit = crate::flops::hmf_call(&cfg, b as f64);
+    say!("one HMF visit counts {:.2} GFLOP", visit / 1e9);
+    say!("peak memory (VmHWM): {:.2} GB", rulstm::machine::peak_rss_gb());
+    lines
+}
