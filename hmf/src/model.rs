@@ -150,9 +150,9 @@ impl UniHandConfig {
 
     /// Small widths and few sampling visits, for the main job on the `small` world: the latent
     /// width equals the world's feature width so HM latents add directly; d_state 8; HMF gap 333
-    /// (t = 999, 666, 333, 0: 4 visits) and EMF gap 999 (2 visits); anchored waypoints, the
-    /// latent target detached and the trajectory terms weighted 30 (docs/unihand.md: without
-    /// the last two the encoders collapse the latents and forecasts stay at the last position).
+    /// (t = 999, 666, 333, 0: 4 visits) and EMF gap 999 (2 visits); anchored waypoints and the
+    /// trajectory terms weighted 30 (docs/unihand.md: with the public weight the x0 MSE
+    /// collapses the latents and forecasts stay at the last position).
     pub fn quick(feat_dim: usize) -> Self {
         UniHandConfig {
             preset: "quick".into(),
@@ -163,7 +163,6 @@ impl UniHandConfig {
             decoder_hidden: vec![64, 32],
             hmf_gap: 333,
             anchored_waypoints: true,
-            detach_latent_target: true,
             loss: LossWeights { trajectory: 30.0, ..LossWeights::default() },
             lr: 1e-3,
             batch_size: 128,

@@ -14,8 +14,8 @@
 //! a past velocity (measured while building these worlds), and each world is meant to test one
 //! part, not that.
 //! - `contact` (2D): the hand approaches an object (touching it when within `contact_radius`)
-//!   or carries it to a release point; both points and whether the hand holds are in the visual
-//!   features, so the timing of contact and separation follows from the inputs.
+//!   or carries it to a release point; the distance, the speed and whether the hand holds are in
+//!   the visual features, so the timing of contact and separation follows from the inputs.
 
 use crate::model::{Conditions, WindowBatch};
 use crate::text::{BagOfWords, TextEncoder};
@@ -273,10 +273,11 @@ pub fn joints(cfg: &SkillWorldConfig, n_samples: usize, seed: u64, indicators: b
     SkillSet { batch: r.finish(cfg, 2, 9), instruction: vec![], joint: which, holding: vec![] }
 }
 
-/// The contact world (2D, interaction states as labels). The hand rests in the past, then moves
-/// straight to the point at a speed the scene shows. Visual channels 0-1: the object (or, while
-/// holding, the release point), channel 2: 1 while the hand holds the object, channel 3: the
-/// coming speed over its maximum.
+/// The contact world (2D, interaction states as labels). The hand rests in the past at distance
+/// d to the right of a point, then moves left to it at speed w. The scene shows d and w
+/// (visual channels 0 and 1, over their maxima) and whether the hand holds the object (channel
+/// 2): the point is the object (contact when within the radius) or, while holding, the release
+/// point (separation on arrival).
 pub fn contact(cfg: &SkillWorldConfig, n: usize, seed: u64) -> SkillSet {
     let mut g = rng("contact", seed);
     let noise = Normal::new(0.0, cfg.detection_noise).expect("sd > 0");
@@ -286,8 +287,8 @@ pub fn contact(cfg: &SkillWorldConfig, n: usize, seed: u64) -> SkillSet {
     for _ in 0..n {
         let hold = g.gen_bool(0.5);
         let o = [g.gen_range(0.2..0.8), g.gen_range(0.2..0.8)];
-        let ang: f64 = g.gen_range(0.0..std::f64::consts::TAU);
-        let dir = [ang.cos(), ang.sin()];
+        // the hand reaches along -x: it rests at o + (d, 0)
+        let dir = [1.0, 0.0];
         let d = g.gen_range(cfg.approach_distance[0]..cfg.approach_distance[1]);
         let w = g.gen_range(cfg.contact_speed[0]..cfg.contact_speed[1]);
         // distance to the point (object or release point) at step k from the window's end
@@ -304,8 +305,8 @@ pub fn contact(cfg: &SkillWorldConfig, n: usize, seed: u64) -> SkillSet {
         }
         for _ in 0..np + nf {
             r.ego.extend(IDENTITY_H);
-            r.visual.extend([o[0] as f32, o[1] as f32, if hold { 1.0 } else { 0.0 }, (w / cfg.contact_speed[1]) as f32]);
-            r.visual.extend((4..cfg.feat_dim).map(|_| g.gen_range(-1.0f32..1.0)));
+            r.visual.extend([(d / cfg.approach_distance[1]) as f32, (w / cfg.contact_speed[1]) as f32, if hold { 1.0 } else { 0.0 }]);
+            r.visual.extend((3..cfg.feat_dim).map(|_| g.gen_range(-1.0f32..1.0)));
         }
         holding.push(hold);
         r.n += 1;

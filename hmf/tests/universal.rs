@@ -95,7 +95,6 @@ fn every_part2_parameter_gets_a_gradient() {
 }
 
 #[test]
-#[ignore = "criterion not met yet (docs/universal.md): the voxel model does not beat one trained without voxels"]
 fn voxels_see_the_obstacle() {
     let _one_at_a_time = serial();
     let w = SkillWorldConfig::default();
@@ -133,7 +132,6 @@ fn the_instruction_decides_the_target() {
 }
 
 #[test]
-#[ignore = "criterion not met yet (docs/universal.md): no per-joint gain of the indicators"]
 fn target_indicators_tell_the_joint() {
     let _one_at_a_time = serial();
     let w = SkillWorldConfig::default();
@@ -156,14 +154,11 @@ fn target_indicators_tell_the_joint() {
 }
 
 #[test]
-#[ignore = "criterion not met yet (docs/universal.md): onset MAE does not beat the median significantly"]
 fn contact_timing_beats_the_median() {
     let _one_at_a_time = serial();
     let w = SkillWorldConfig::default();
     let (train_set, val) = (skill_worlds::contact(&w, 1536, 1), skill_worlds::contact(&w, 400, 2));
-    // the BCE is a mean over steps while the other terms are sums: weighted 20 here
-    let base = cfg(&w);
-    let c = UniHandConfig { contact: true, loss: hmf::losses::LossWeights { contact: 200.0, ..base.loss }, ..base };
+    let c = UniHandConfig { contact: true, ..cfg(&w) };
     let (_vs, m) = train(&c, &train_set.batch, 14);
     let labels = |s: &skill_worlds::SkillSet| -> Vec<usize> {
         let y = Vec::<f32>::try_from(s.batch.conditions.future_contact.as_ref().expect("labels").flatten(0, -1)).expect("f32");

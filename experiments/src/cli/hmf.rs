@@ -40,9 +40,12 @@ pub struct TrainHmfArgs {
     /// Ablation knob: weight of the HM x0-MSE term (public code 1.0).
     #[arg(long)]
     pub x0_mse_weight: Option<f64>,
-    /// Ablation knob: stop the x0-MSE gradient into the encoders.
+    /// Override the preset's detached latent target (stop the x0-MSE gradient into the encoders).
     #[arg(long)]
-    pub detach_latent_target: bool,
+    pub detach_latent_target: Option<bool>,
+    /// Override the preset's weight of the trajectory terms (public code 1).
+    #[arg(long)]
+    pub trajectory_weight: Option<f64>,
     /// Override the preset's anchored waypoints (relative encoding, anchor + displacement decoding).
     #[arg(long)]
     pub anchored: Option<bool>,
@@ -69,7 +72,12 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
     }
     cfg.respaced_sampling = a.respaced_sampling;
     cfg.visual_input = !a.hands_only;
-    cfg.detach_latent_target = a.detach_latent_target;
+    if let Some(v) = a.detach_latent_target {
+        cfg.detach_latent_target = v;
+    }
+    if let Some(w) = a.trajectory_weight {
+        cfg.loss.trajectory = w;
+    }
     if let Some(v) = a.anchored {
         cfg.anchored_waypoints = v;
     }
