@@ -25,3 +25,4 @@ pub mod text;
 pub mod contact;
 pub mod skill_worlds;
 pub mod bench;
+pub mod windows3d;

@@ -1,7 +1,8 @@
 //! Hand tracks (`hands.csv`) and their coverage (`hands_coverage.csv`).
 //!
 //! `hands.csv` has a header; columns are found by name: `video_id,frame,side,x,y` and optional
-//! `score` (default 1.0), `joint` (default `center`) and `contact` (0/1). `frame` is 1-based on
+//! `score` (default 1.0), `joint` (default `center`), `contact` (0/1) and `z` (3D tracks: then
+//! `x,y,z` are metres in that frame's camera coordinates). `frame` is 1-based on
 //! the 30 fps grid of the feature keys; `x,y` are normalised image coordinates (a little outside
 //! [0,1] is legal). Inside a coverage range a frame without a row for a side means "not
 //! detected"; outside every range nothing is known. Without a coverage file the whole video
@@ -50,6 +51,8 @@ pub struct Detection {
     pub x: f32,
     pub y: f32,
     pub score: f32,
+    /// Depth coordinate of a 3D track (metres, camera frame); `None` in 2D files.
+    pub z: Option<f32>,
     /// Hand-object contact where labelled.
     pub contact: Option<bool>,
 }
@@ -82,7 +85,7 @@ impl HandTracks {
         let mut csv = NamedCsv::open(hands.as_ref())?;
         let (cv, cf, cs, cx, cy) =
             (csv.column("video_id")?, csv.column("frame")?, csv.column("side")?, csv.column("x")?, csv.column("y")?);
-        let (cscore, cjoint, ccontact) = (csv.optional("score"), csv.optional("joint"), csv.optional("contact"));
+        let (cscore, cjoint, ccontact, cz) = (csv.optional("score"), csv.optional("joint"), csv.optional("contact"), csv.optional("z"));
         let mut joint_ids: HashMap<String, usize> = HashMap::new();
         let mut joints: Vec<String> = Vec::new();
         let mut tracks: HashMap<String, HashMap<TrackKey, BTreeMap<u32, Detection>>> = HashMap::new();
@@ -104,6 +107,10 @@ impl HandTracks {
             let side: Side = rec[cs].parse().map_err(|e: String| csv.field_err(line, "side", &rec[cs], &e))?;
             let x = csv.finite(line, "x", &rec[cx])? as f32;
             let y = csv.finite(line, "y", &rec[cy])? as f32;
+            let z = match cz {
+                Some(c) => Some(csv.finite(line, "z", &rec[c])? as f32),
+                None => None,
+            };
             let score = match cscore {
                 Some(c) if !rec[c].is_empty() => csv.finite(line, "score", &rec[c])? as f32,
                 _ => 1.0,
@@ -133,7 +140,7 @@ impl HandTracks {
                     first_line: first,
                 });
             }
-            tracks.entry(video).or_default().entry(key).or_default().insert(frame, Detection { x, y, score, contact });
+            tracks.entry(video).or_default().entry(key).or_default().insert(frame, Detection { x, y, score, z, contact });
         }
         let coverage = coverage.map(read_coverage).transpose()?;
         Ok(HandTracks { joints, tracks, coverage })

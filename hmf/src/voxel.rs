@@ -81,6 +81,38 @@ pub struct Rigid {
 
 impl Rigid {
     pub const IDENTITY: Rigid = Rigid { r: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], t: [0.0; 3] };
+    /// The inverse transform: (R^T, -R^T t).
+    pub fn inverse(&self) -> Rigid {
+        let mut r = [[0.0; 3]; 3];
+        for (i, row) in r.iter_mut().enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = self.r[j][i];
+            }
+        }
+        let t = Rigid { r, t: [0.0; 3] }.apply(self.t);
+        Rigid { r, t: [-t[0], -t[1], -t[2]] }
+    }
+    /// `self` after `other`: p -> self(other(p)).
+    pub fn compose(&self, other: &Rigid) -> Rigid {
+        let mut r = [[0.0; 3]; 3];
+        for (i, row) in r.iter_mut().enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = (0..3).map(|k| self.r[i][k] * other.r[k][j]).sum();
+            }
+        }
+        Rigid { r, t: self.apply(other.t) }
+    }
+    /// Row-major 3x4 [R | t], the egomotion row of a 3D window.
+    pub fn flat(&self) -> [f32; 12] {
+        let mut o = [0f32; 12];
+        for i in 0..3 {
+            for j in 0..3 {
+                o[i * 4 + j] = self.r[i][j] as f32;
+            }
+            o[i * 4 + 3] = self.t[i] as f32;
+        }
+        o
+    }
     pub fn apply(&self, p: [f64; 3]) -> [f64; 3] {
         let mut o = self.t;
         for (i, oi) in o.iter_mut().enumerate() {

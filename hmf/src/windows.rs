@@ -118,6 +118,21 @@ pub enum WindowError {
     NoVisual { video: String, frame: u32, store: String },
 }
 
+/// What the tracks say at a window frame: the nearest detection at most `tol` frames before it
+/// (never after), else missed if any of those frames was tracked, else unknown.
+pub fn observe_causal(tracks: &HandTracks, video: &str, side: Side, joint: usize, frame: u32, tol: u32) -> Observation {
+    let mut unknown = true;
+    for back in 0..=tol {
+        let Some(f) = frame.checked_sub(back) else { break };
+        match tracks.observe(video, side, joint, f) {
+            Observation::Detected(d) => return Observation::Detected(d),
+            Observation::Missed => unknown = false,
+            Observation::Unknown => {}
+        }
+    }
+    if unknown { Observation::Unknown } else { Observation::Missed }
+}
+
 /// The inputs windows are built from.
 pub struct WindowSource<'a> {
     pub tracks: &'a HandTracks,
@@ -140,16 +155,7 @@ fn flat_h(h: &nalgebra::Matrix3<f64>) -> [f32; 9] {
 
 impl WindowSource<'_> {
     fn detection(&self, video: &str, side: Side, joint: usize, frame: u32, tol: u32) -> Observation {
-        let mut unknown = true;
-        for back in 0..=tol {
-            let Some(f) = frame.checked_sub(back) else { break };
-            match self.tracks.observe(video, side, joint, f) {
-                Observation::Detected(d) => return Observation::Detected(d),
-                Observation::Missed => unknown = false,
-                Observation::Unknown => {}
-            }
-        }
-        if unknown { Observation::Unknown } else { Observation::Missed }
+        observe_causal(self.tracks, video, side, joint, frame, tol)
     }
 
     fn visual_at(&self, video: &str, frame: u32, out: &mut [f32], stats: &mut WindowStats) -> Result<(), WindowError> {
