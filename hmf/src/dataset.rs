@@ -84,7 +84,11 @@ fn assemble(built: Vec<(Window, String, Moment)>, cfg: &WindowConfig, d: usize) 
         visual: Tensor::from_slice(&cat(&|w| &w.visual)).view([n, l, d as i64]),
         future_waypoints: Tensor::from_slice(&cat(&|w| &w.future_waypoints)).view([n, nf, 2]),
         future_valid: Tensor::from_slice(&cat(&|w| &w.future_valid)).view([n, nf]),
-        conditions: Default::default(),
+        // contact labels where the track file has them (the interaction-state decoder's targets)
+        conditions: crate::model::Conditions {
+            future_contact: built.iter().any(|(w, _, _)| w.contact_labelled).then(|| Tensor::from_slice(&cat(&|w| &w.future_contact)).view([n, nf])),
+            ..Default::default()
+        },
     };
     for (w, _, _) in &built {
         stats += w.stats;

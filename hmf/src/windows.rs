@@ -85,6 +85,10 @@ pub struct Window {
     /// [N_f, 2] future targets on the canvas and [N_f] their validity.
     pub future_waypoints: Vec<f32>,
     pub future_valid: Vec<f32>,
+    /// [N_f] future interaction states from the `contact` column (0 where unlabelled), and
+    /// whether any future detection carried a label.
+    pub future_contact: Vec<f32>,
+    pub contact_labelled: bool,
     /// Whether any past detection was usable.
     pub usable: bool,
     pub stats: WindowStats,
@@ -238,6 +242,7 @@ impl WindowSource<'_> {
         }
         let mut future_waypoints = vec![0f32; future.len() * 2];
         let mut future_valid = vec![0f32; future.len()];
+        let (mut future_contact, mut contact_labelled) = (vec![0f32; future.len()], false);
         for (k, &fr) in future.iter().enumerate() {
             let j = past.len() + k;
             let h = to_canvas(fr, false, &mut stats);
@@ -249,10 +254,14 @@ impl WindowSource<'_> {
                 let (x, y) = apply(h, det.x as f64, det.y as f64);
                 future_waypoints[k * 2..k * 2 + 2].copy_from_slice(&[x as f32, y as f32]);
                 future_valid[k] = 1.0;
+                if let Some(c) = det.contact {
+                    future_contact[k] = c as u8 as f32;
+                    contact_labelled = true;
+                }
             }
         }
         let frames = past.iter().chain(future).copied().collect();
-        Ok(Window { key: WindowKey { video: video.into(), end_frame: end, side }, frames, past_waypoints, egomotion, visual, future_waypoints, future_valid, usable, stats })
+        Ok(Window { key: WindowKey { video: video.into(), end_frame: end, side }, frames, past_waypoints, egomotion, visual, future_waypoints, future_valid, future_contact, contact_labelled, usable, stats })
     }
 }
 

@@ -15,8 +15,9 @@ fn cfg(world: &SkillWorldConfig) -> UniHandConfig {
     UniHandConfig { latent: 32, emf_layers: 1, hmf_layers: 1, d_state: 4, decoder_hidden: vec![32, 16], hmf_gap: 333, lr: 3e-3, epochs: 24, batch_size: 64, dropout: 0.0, max_windows_per_epoch: None, ..UniHandConfig::quick(world.feat_dim) }
 }
 
-/// Training and sampling draw from libtorch's global generator: one skill world at a time, so
-/// every number is the same whatever the test scheduler does.
+/// Initialisation, training and sampling draw from libtorch's global generator: one test of this
+/// file at a time, so every number is the same whatever the test scheduler does (a concurrent
+/// test's draws would shift the stream).
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn serial() -> std::sync::MutexGuard<'static, ()> {
@@ -57,6 +58,7 @@ fn show(name: &str, m: &MeanCi) -> String {
 
 #[test]
 fn paper_voxel_patches_and_part2_layers() {
+    let _one_at_a_time = serial();
     let v = VoxelConfig::paper();
     assert_eq!((v.grid, v.patch_side(), v.patches()), (20, 3, 27));
     let c = UniHandConfig { voxel: Some(v), text_dim: Some(512), targets: 3, contact: true, batch_size: 2, ..UniHandConfig::paper(1024) };
@@ -77,6 +79,7 @@ fn paper_voxel_patches_and_part2_layers() {
 
 #[test]
 fn every_part2_parameter_gets_a_gradient() {
+    let _one_at_a_time = serial();
     let w = SkillWorldConfig::default();
     let vox = VoxelConfig::quick();
     let mut set = skill_worlds::obstacle(&w, &vox, 8, 0).batch;

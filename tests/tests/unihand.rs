@@ -35,6 +35,11 @@ fn windows_train_step_sampling_and_checkpoints() {
     let cfg = tiny_cfg(rgb.dim());
     let set = build_windows(&tracks, Some(&homs), &rgb, &ann.training, &moments(), &cfg.window).unwrap();
     assert_eq!(set.len(), ann.training.len() * 22 * 2);
+    // the world's contact column reaches the windows as interaction-state labels (0/1)
+    let contact = set.batch.conditions.future_contact.as_ref().expect("contact labels from hands.csv");
+    assert_eq!(contact.size(), vec![set.len() as i64, cfg.window.n_future as i64]);
+    let ones = contact.sum(tch::Kind::Float).double_value(&[]);
+    assert!(ones > 0.0 && ones < (set.len() * cfg.window.n_future) as f64, "{ones}");
     let idx = set.supervised();
     assert!(idx.len() > set.len() / 2, "{} of {} windows supervised", idx.len(), set.len());
 
