@@ -93,22 +93,25 @@ pub fn load_branch(root: &DataRoot, branch: &str, task: Task) -> Result<BranchDa
 }
 
 /// Trains one arm with one seed (SCP first when the preset asks for it) and evaluates it on
-/// validation. Checkpoints go to `ckpt/` so an interrupted run resumes.
-pub fn train_arm(root: &DataRoot, data: &BranchData, arm: &str, preset: &RuLstmPreset, seed: u64, ckpt: &Path) -> Result<ArmResult, rulstm::train::TrainError> {
+/// validation. Checkpoints go to `ckpt/` so an interrupted run resumes. With `adapted` (the
+/// training and validation HM features), the branch enters them through its learned adapter:
+/// x + W a + b.
+pub fn train_arm(root: &DataRoot, data: &BranchData, arm: &str, preset: &RuLstmPreset, seed: u64, ckpt: &Path, adapted: Option<(&tch::Tensor, &tch::Tensor)>) -> Result<ArmResult, rulstm::train::TrainError> {
     let t0 = std::time::Instant::now();
     let vs = nn::VarStore::new(Device::Cpu);
     let cfg = RuLstmConfig { feat_in: data.train.dim(), hidden: preset.hidden, num_class: root.annotations.actions.num_actions(), dropout: preset.dropout };
     let model = {
         let _rng = rulstm::train::torch_rng();
         tch::manual_seed(seed as i64);
-        Branch::new(&vs.root(), &cfg, None)
+        Branch::new(&vs.root(), &cfg, adapted.map(|(t, _)| t.size()[2] as usize))
     };
+    let added = (adapted.map(|a| a.0), adapted.map(|a| a.1));
     let base = TrainConfig { epochs: preset.epochs, batch_size: preset.batch_size, lr: preset.lr, momentum: preset.momentum, seed, unroll: Unroll::Repeat, stop_after: None };
     if preset.scp_epochs > 0 {
         let scp = TrainConfig { epochs: preset.scp_epochs, unroll: Unroll::SequenceCompletion, ..base.clone() };
-        fit(&model, &vs, &[&data.train], &[&data.val], (None, None), &root.annotations.actions, &scp, Some(&ckpt.join("scp")), true, &mut |_, _| {})?;
+        fit(&model, &vs, &[&data.train], &[&data.val], added, &root.annotations.actions, &scp, Some(&ckpt.join("scp")), true, &mut |_, _| {})?;
     }
-    let state = fit(&model, &vs, &[&data.train], &[&data.val], (None, None), &root.annotations.actions, &base, Some(&ckpt.join("fine")), true, &mut |_, _| {})?;
-    let metrics = evaluate_sets(&model, &[&data.val], None, &root.annotations.actions, root.annotations.many_shot.as_ref(), 512);
+    let state = fit(&model, &vs, &[&data.train], &[&data.val], added, &root.annotations.actions, &base, Some(&ckpt.join("fine")), true, &mut |_, _| {})?;
+    let metrics = evaluate_sets(&model, &[&data.val], added.1, &root.annotations.actions, root.annotations.many_shot.as_ref(), 512);
     Ok(ArmResult { arm: arm.into(), seed, metrics, state, seconds: t0.elapsed().as_secs_f64() })
 }

@@ -20,6 +20,10 @@ pub enum DataRootError {
     Input(#[from] hmf::InputError),
     #[error("{store}: features of `{key}` in `{split}` ({segment_id}) are missing; the samplers need them")]
     MissingFrame { store: PathBuf, split: &'static str, segment_id: String, key: String },
+    #[error(transparent)]
+    Cache(#[from] feature_cache::hm_cache::CacheError),
+    #[error("HM cache: clip {clip} has no step at frame {frame}")]
+    HmStep { clip: String, frame: u32 },
 }
 
 /// An opened data root.

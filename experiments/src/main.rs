@@ -27,6 +27,10 @@ enum Command {
         /// Anticipation time in seconds (one of 2.0, 1.75, ..., 0.25).
         #[arg(long, default_value_t = 1.0)]
         time: f64,
+        /// Also probe with this HM cache's features of the same step: concatenated (what they
+        /// carry beyond the features) and added (as the enhanced arm sees them).
+        #[arg(long)]
+        hm_cache: Option<PathBuf>,
     },
     /// The main job: vanilla vs HM-enhanced RU-LSTM on a task and branch.
     Run(cli::run::RunArgs),
@@ -47,7 +51,7 @@ enum Command {
 fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Data(c) => cli::data::data(c),
-        Command::Probe { data, time } => cli::data::probe(&data, time),
+        Command::Probe { data, time, hm_cache } => cli::data::probe(&data, time, hm_cache.as_deref()),
         Command::Run(a) => cli::run::run(a).map(|_| ()),
         Command::Reproduce(a) => cli::reproduce::reproduce(a),
         Command::TrainHmf(a) => cli::hmf::train_hmf(a),

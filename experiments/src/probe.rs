@@ -3,6 +3,7 @@
 //! what the data carry before any model is trained (the foundation's check of the world).
 
 use crate::data_root::{DataRoot, DataRootError};
+use feature_cache::hm_cache::HmCache;
 use hmf::homography::apply;
 use hmf::Side;
 use rulstm::{anticipation_frames, SamplerConfig, Segment};
@@ -13,6 +14,11 @@ use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
 pub enum ProbeInputs {
     Features,
     FeaturesAndTracks,
+    /// Features with the cached HM feature of the same step concatenated (what the HM features
+    /// carry beyond the features, for a linear reader).
+    FeaturesAndHm,
+    /// Features plus the HM feature, added as RU-LSTM's enhanced arm sees them.
+    FeaturesPlusHm,
 }
 
 /// Candidate L2 weights of the probe's weights (not its bias), weakest first.
@@ -80,9 +86,14 @@ pub fn track_summary(root: &DataRoot, video: &str, f: u32, past: &[u32]) -> [f32
 }
 
 /// Builds a probe's design matrix for the kept segments of a split at anticipation `step`.
-fn design(root: &DataRoot, segs: &[Segment], step: usize, inputs: ProbeInputs) -> Result<(Vec<f32>, Vec<i64>, Vec<String>, usize), DataRootError> {
+fn design(root: &DataRoot, segs: &[Segment], step: usize, inputs: ProbeInputs, hm: Option<&HmCache>) -> Result<(Vec<f32>, Vec<i64>, Vec<String>, usize), DataRootError> {
     let cfg = SamplerConfig::default();
-    let d = root.rgb.dim() + if inputs == ProbeInputs::FeaturesAndTracks { SUMMARY_DIM } else { 0 };
+    let d = root.rgb.dim()
+        + match inputs {
+            ProbeInputs::FeaturesAndTracks => SUMMARY_DIM,
+            ProbeInputs::FeaturesAndHm => root.rgb.dim(),
+            _ => 0,
+        };
     let (mut x, mut y, mut ids) = (Vec::new(), Vec::new(), Vec::new());
     for s in segs {
         let past = anticipation_frames(s.start_frame, &cfg);
@@ -92,10 +103,21 @@ fn design(root: &DataRoot, segs: &[Segment], step: usize, inputs: ProbeInputs) -
         }
         let frames: Vec<u32> = past.frames.iter().map(|&f| f as u32).collect();
         let f = frames[step];
-        x.extend(root.rgb.get(&s.video, f)?);
-        if inputs == ProbeInputs::FeaturesAndTracks {
-            x.extend(track_summary(root, &s.video, f, &frames[..=step]));
+        let mut v = root.rgb.get(&s.video, f)?;
+        let hm_row = |s: &Segment| -> Result<Vec<f32>, DataRootError> {
+            let cache = hm.expect("an HM probe has a cache");
+            let c = cache.get(&s.id)?;
+            let dh = c.features.len() / c.frames.len().max(1);
+            let k = c.frames.iter().position(|&cf| cf == f).ok_or_else(|| DataRootError::HmStep { clip: s.id.clone(), frame: f })?;
+            Ok(c.features[k * dh..(k + 1) * dh].to_vec())
+        };
+        match inputs {
+            ProbeInputs::FeaturesAndTracks => v.extend(track_summary(root, &s.video, f, &frames[..=step])),
+            ProbeInputs::FeaturesAndHm => v.extend(hm_row(s)?),
+            ProbeInputs::FeaturesPlusHm => v.iter_mut().zip(hm_row(s)?).for_each(|(a, b)| *a += b),
+            ProbeInputs::Features => {}
         }
+        x.extend(v);
         y.push(labels.action as i64);
         ids.push(s.id.clone());
     }
@@ -133,11 +155,17 @@ fn share(hits: &[bool]) -> f64 {
 /// second probe nests the first). Ties go to the stronger penalty. Then the probe is refitted
 /// on all training clips.
 pub fn run_probe(root: &DataRoot, time_s: f64, inputs: ProbeInputs, seed: i64) -> Result<ProbeResult, DataRootError> {
+    run_probe_with(root, time_s, inputs, None, seed)
+}
+
+/// [`run_probe`] with an HM cache for the HM inputs (its extra columns are scaled like the track
+/// summary; the additive form has none).
+pub fn run_probe_with(root: &DataRoot, time_s: f64, inputs: ProbeInputs, hm: Option<&HmCache>, seed: i64) -> Result<ProbeResult, DataRootError> {
     let cfg = SamplerConfig::default();
     let step = step_of(time_s, &cfg).expect("time is one of the sampler's time stamps");
     let classes = root.annotations.actions.num_actions() as i64;
-    let (xt, yt, _, d) = design(root, &root.annotations.training, step, inputs)?;
-    let (xv, yv, ids, _) = design(root, &root.annotations.validation, step, inputs)?;
+    let (xt, yt, _, d) = design(root, &root.annotations.training, step, inputs, hm)?;
+    let (xv, yv, ids, _) = design(root, &root.annotations.validation, step, inputs, hm)?;
     let to_t = |x: &[f32]| Tensor::from_slice(x).view([-1, d as i64]);
     let (xt, xv) = (to_t(&xt), to_t(&xv));
     let mean = xt.mean_dim(0, true, Kind::Float);
@@ -163,7 +191,7 @@ pub fn run_probe(root: &DataRoot, time_s: f64, inputs: ProbeInputs, seed: i64) -
     }
     let l2 = best.1;
     let mut scale = 1.0;
-    if inputs == ProbeInputs::FeaturesAndTracks {
+    if matches!(inputs, ProbeInputs::FeaturesAndTracks | ProbeInputs::FeaturesAndHm) {
         let mut best_scale = (f64::NEG_INFINITY, 1.0);
         for &g in SUMMARY_SCALE_GRID.iter() {
             let acc = held_out(&scale_summary(&xt, visual, g), l2);

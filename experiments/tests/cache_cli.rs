@@ -175,6 +175,11 @@ fn export_round_trips_and_h5py_reads_the_shards() {
     let c = dir.path().join("c");
     assert!(build(&data, &ck, &c, &["--clips-per-shard", "7", "--sequences"]).status.success());
     let cache = HmCache::open(&c).unwrap();
+    // the probe reads a cache's step features: concatenated to and added to the visual features
+    let both = dir.path().join("both");
+    ok(&["cache", "build", "--data", s(&data), "--checkpoint", s(&ck), "--out", s(&both), "--split", "both", "--steps", "anticipation"]);
+    let probe = ok(&["probe", "--data", s(&data), "--time", "1.0", "--hm-cache", s(&both)]);
+    assert!(probe.contains("features (+) HM concatenated") && probe.contains("features + HM added") && probe.contains("paired gain"), "{probe}");
     let lm = dir.path().join("hm_lmdb");
     let msg = ok(&["cache", "export", "--cache", s(&c), "--out", s(&lm)]);
     assert!(msg.contains("frames of width"), "{msg}");

@@ -96,19 +96,26 @@ pub fn data(cmd: DataCommand) -> Result<()> {
     Ok(())
 }
 
-pub fn probe(data: &std::path::Path, time: f64) -> Result<()> {
+pub fn probe(data: &std::path::Path, time: f64, hm_cache: Option<&std::path::Path>) -> Result<()> {
     let root = open_root(data)?;
     let (a, b) = (run_probe(&root, time, ProbeInputs::Features, 0)?, run_probe(&root, time, ProbeInputs::FeaturesAndTracks, 0)?);
-    print_probe_pair(time, &a, &b);
+    print_probe_pair(time, "features+tracks", &a, &b);
+    if let Some(dir) = hm_cache {
+        let cache = feature_cache::hm_cache::HmCache::open(dir).with_context(|| format!("opening the HM cache {}", dir.display()))?;
+        for (name, inputs) in [("features (+) HM concatenated", ProbeInputs::FeaturesAndHm), ("features + HM added", ProbeInputs::FeaturesPlusHm)] {
+            let c = experiments::probe::run_probe_with(&root, time, inputs, Some(&cache), 0)?;
+            print_probe_pair(time, name, &a, &c);
+        }
+    }
     Ok(())
 }
 
-pub fn print_probe_pair(time: f64, a: &ProbeResult, b: &ProbeResult) -> String {
+pub fn print_probe_pair(time: f64, name: &str, a: &ProbeResult, b: &ProbeResult) -> String {
     let d: Vec<f64> = a.top5_hits.iter().zip(&b.top5_hits).map(|(x, y)| *y as u8 as f64 - *x as u8 as f64).collect();
     let t = paired_t(&d);
     let (ob, oa, p) = mcnemar_exact(&a.top5_hits, &b.top5_hits);
     let s = format!(
-        "probe at {time:.2} s, {} validation clips: top-5 action accuracy features {:.2} %, features+tracks {:.2} %; paired gain {:+.2} points (95 % CI {:+.2} .. {:+.2}); exact McNemar {ob} vs {oa} discordant, p = {p:.3e}",
+        "probe at {time:.2} s, {} validation clips: top-5 action accuracy features {:.2} %, {name} {:.2} %; paired gain {:+.2} points (95 % CI {:+.2} .. {:+.2}); exact McNemar {ob} vs {oa} discordant, p = {p:.3e}",
         d.len(),
         100.0 * a.top5_accuracy,
         100.0 * b.top5_accuracy,

@@ -81,6 +81,11 @@ pub struct RunArgs {
     /// the public code; a listed deviation).
     #[arg(long)]
     pub normalised_latents: bool,
+    /// Opt-in: the enhanced branch adds the HM features through a learned linear adapter,
+    /// x + W a + b (trained with the branch), instead of x + a (a listed deviation). Measured: a
+    /// linear probe reads the HM features when concatenated but not once added (docs/runs.md).
+    #[arg(long)]
+    pub hm_adapter: bool,
     /// Use this HM cache (from `cache build`) instead of training Uni-Hand and building one; it is
     /// checked (clips, width, steps) before any training.
     #[arg(long)]
@@ -101,7 +106,7 @@ pub struct RunOutcome {
 impl RunArgs {
     /// The default arguments of a task and branch (what the CLI gives with no other flag).
     pub fn new(task: Task, branch: Branch, out: PathBuf) -> Self {
-        RunArgs { task, branch, data: None, seeds: 5, out: Some(out), preset: RunPreset::Quick, hand_signal: 1.0, epochs: None, hidden: None, batch_size: None, lr: None, dropout: None, respaced_sampling: false, standardise_hm: false, normalised_latents: false, cache: None, control: Control::None }
+        RunArgs { task, branch, data: None, seeds: 5, out: Some(out), preset: RunPreset::Quick, hand_signal: 1.0, epochs: None, hidden: None, batch_size: None, lr: None, dropout: None, respaced_sampling: false, standardise_hm: false, normalised_latents: false, hm_adapter: false, cache: None, control: Control::None }
     }
 }
 
@@ -174,14 +179,15 @@ pub fn run(a: RunArgs) -> Result<RunOutcome> {
         add_train = experiments::cache_job::shuffled(&add_train, 11);
         add_val = experiments::cache_job::shuffled(&add_val, 12);
     }
-    let enhanced = experiments::arms::BranchData { train: bd.train.with_added(&add_train)?, val: bd.val.with_added(&add_val)? };
+    // with the adapter the branch adds W a itself; otherwise the sequences hold x + a
+    let enhanced = if a.hm_adapter { None } else { Some(experiments::arms::BranchData { train: bd.train.with_added(&add_train)?, val: bd.val.with_added(&add_val)? }) };
 
     let bar = indicatif::ProgressBar::new(2 * a.seeds as u64);
     bar.set_style(indicatif::ProgressStyle::with_template("RU-LSTM arms [{bar:30}] {pos}/{len}, eta {eta}").expect("template"));
     let (mut vanilla, mut enh) = (Vec::new(), Vec::new());
     for seed in 0..a.seeds as u64 {
-        for (arm, data, out_vec) in [("vanilla", &bd, &mut vanilla), ("enhanced", &enhanced, &mut enh)] {
-            let r = train_arm(&root, data, arm, &preset, seed, &out.join("checkpoints").join(format!("{arm}-seed{seed}")))?;
+        for (arm, data, adapted, out_vec) in [("vanilla", &bd, None, &mut vanilla), ("enhanced", enhanced.as_ref().unwrap_or(&bd), a.hm_adapter.then_some((&add_train, &add_val)), &mut enh)] {
+            let r = train_arm(&root, data, arm, &preset, seed, &out.join("checkpoints").join(format!("{arm}-seed{seed}")), adapted)?;
             eprintln!("{arm} seed {seed}: best epoch {}, selection score {:.4}, {:.1} s", r.state.best_epoch, r.state.best_score, r.seconds);
             out_vec.push(r);
             bar.inc(1);
@@ -225,6 +231,9 @@ pub fn run(a: RunArgs) -> Result<RunOutcome> {
     }
     if a.standardise_hm {
         lines.push("- HM features standardised per channel with training-split statistics before the addition (the paper adds them raw)".into());
+    }
+    if a.hm_adapter {
+        lines.push("- HM features enter the enhanced branch through a learned linear adapter (x + W a + b), not added raw".into());
     }
     if own.as_ref().is_some_and(|o| o.hm_cfg.normalised_latents) {
         lines.push("- Uni-Hand's EM and HM latents normalised (LayerNorm without affine after the encoders), not in the public code".into());
