@@ -44,6 +44,16 @@ fn run_writes_report_tables_and_plots() {
     assert!(o.status.success());
     let j2: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(again.join("results.json")).unwrap()).unwrap();
     assert_eq!(json["comparison"], j2["comparison"]);
+    // --hm-adapter changes only the enhanced arm (same seeds: the vanilla arm is identical) and
+    // is listed as a deviation
+    let adapted = dir.path().join("adapted");
+    let o = exp(dir.path(), &["run", "anticipation", "--data", data.to_str().unwrap(), "--seeds", "2", "--epochs", "2", "--hm-adapter", "--out", adapted.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let j3: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(adapted.join("results.json")).unwrap()).unwrap();
+    let col = |j: &serde_json::Value, k: &str| -> Vec<f64> { j["comparison"].as_array().unwrap().iter().map(|r| r[k].as_f64().unwrap()).collect() };
+    assert_eq!(col(&json, "vanilla_mean"), col(&j3, "vanilla_mean"));
+    assert_ne!(col(&json, "enhanced_mean"), col(&j3, "enhanced_mean"));
+    assert!(std::fs::read_to_string(adapted.join("report.md")).unwrap().contains("learned linear adapter"));
 }
 
 #[test]
