@@ -106,7 +106,7 @@ pub fn trajectory_panels(root: &DataRoot, model: &UniHand, segments: &[rulstm::S
 
 /// The trajectory table of a run: validation windows, the same number of training windows (the
 /// train-vs-validation gap: HM features of clips Uni-Hand was trained on may be unrealistically
-/// good), and an MLP baseline trained on a subset of the training windows.
+/// good), and an MLP baseline trained on the training windows.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TrajectoryTable {
     pub validation: TrajectoryReport,
@@ -137,8 +137,10 @@ pub fn trajectory_table(model: &UniHand, train: &WindowSet, val: &WindowSet, n: 
         let step = (sup.len() / n.max(1)).max(1);
         sup.into_iter().step_by(step).take(n).collect()
     };
-    let mlp_idx = spread(train, 20_000);
+    // every training window, at most 5 epochs (the held-out videos pick one): measured on
+    // `small`, 20,000 windows or a single epoch leave the MLP no better than holding still
+    let mlp_idx = train.supervised();
     let np = model.cfg.window.n_past;
-    let mlp = MlpBaseline::train(train, &mlp_idx, np, model.cfg.window.n_future, 256, 10, seed as i64);
+    let mlp = MlpBaseline::train(train, &mlp_idx, np, model.cfg.window.n_future, 256, 5, seed as i64);
     Ok(TrajectoryTable { validation: evaluate(model, val, &spread(val, n), Some(&mlp), seed)?, training: evaluate(model, train, &spread(train, n), Some(&mlp), seed)?, mlp_training_windows: mlp_idx.len() })
 }

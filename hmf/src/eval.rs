@@ -78,13 +78,21 @@ pub fn constant_velocity(set: &WindowSet, idx: &[i64], n_future: usize) -> Tenso
 }
 
 /// The MLP baseline: past waypoints relative to the last one (plus that anchor), past egomotion
-/// and the mean past visual feature, flattened, -> 2 hidden layers -> future displacements from
-/// the anchor, trained with MSE on the training windows. Predicting displacements (not absolute
-/// positions) makes staying put its easy default, as for the anchored Uni-Hand.
+/// and the mean past visual feature, flattened and standardised, -> 2 hidden layers -> future
+/// displacements from the anchor (standardised), trained with MSE on the training windows. A
+/// tenth of the training videos is held out to pick the epoch (the best held-out MSE is kept),
+/// so the 64 visual channels cannot overfit it. Predicting displacements makes staying put its
+/// easy default, as for the anchored Uni-Hand.
 pub struct MlpBaseline {
     _vs: nn::VarStore,
     net: nn::Sequential,
     n_future: i64,
+    x_mean: Tensor,
+    x_std: Tensor,
+    y_std: f64,
+    /// The epoch kept (1-based) and how many were run.
+    pub epochs_kept: usize,
+    pub epochs_run: usize,
 }
 
 /// The last past waypoint [n, 1, 2].
@@ -102,15 +110,35 @@ fn mlp_inputs(set: &WindowSet, idx: &Tensor, np: i64) -> (Tensor, Tensor) {
     (x, a)
 }
 
+/// Whether a window's video is in the held-out tenth (a stable hash of the name).
+fn held_out_video(video: &str) -> bool {
+    video.bytes().fold(0xcbf29ce484222325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100000001b3)) % 10 == 0
+}
+
 impl MlpBaseline {
-    pub fn train(set: &WindowSet, idx: &[i64], n_past: usize, n_future: usize, hidden: i64, epochs: usize, seed: i64) -> Self {
+    pub fn train(set: &WindowSet, idx: &[i64], n_past: usize, n_future: usize, hidden: i64, max_epochs: usize, seed: i64) -> Self {
         let _rng = rulstm::train::torch_rng();
         tch::manual_seed(seed);
         let np = n_past as i64;
-        let (x_all, anchor) = mlp_inputs(set, &Tensor::from_slice(idx), np);
-        let y_all = (set.batch.future_waypoints.index_select(0, &Tensor::from_slice(idx)) - anchor).reshape([idx.len() as i64, -1]);
+        let (fit, held): (Vec<i64>, Vec<i64>) = idx.iter().partition(|&&i| !held_out_video(&set.keys[i as usize].video));
+        let (fit, held) = if fit.is_empty() || held.is_empty() { (idx.to_vec(), Vec::new()) } else { (fit, held) };
+        let data = |ix: &[i64]| {
+            let (x, a) = mlp_inputs(set, &Tensor::from_slice(ix), np);
+            let y = (set.batch.future_waypoints.index_select(0, &Tensor::from_slice(ix)) - a).reshape([ix.len() as i64, -1]);
+            (x, y)
+        };
+        let (x_fit, y_fit) = data(&fit);
+        let x_mean = x_fit.mean_dim(0, true, Kind::Float);
+        let x_std = x_fit.std_dim(0, false, true).clamp_min(1e-4);
+        let y_std = f64::try_from(y_fit.std(false)).unwrap_or(1.0).max(1e-6);
+        let prep = |x: &Tensor| (x - &x_mean) / &x_std;
+        let (x_fit, y_fit) = (prep(&x_fit), y_fit / y_std);
+        let held_xy = (!held.is_empty()).then(|| {
+            let (x, y) = data(&held);
+            (prep(&x), y / y_std)
+        });
         let vs = nn::VarStore::new(Device::Cpu);
-        let d = x_all.size()[1];
+        let d = x_fit.size()[1];
         let p = vs.root();
         let net = nn::seq()
             .add(nn::linear(&p / "l0", d, hidden, Default::default()))
@@ -119,25 +147,91 @@ impl MlpBaseline {
             .add_fn(|x| x.relu())
             .add(nn::linear(&p / "l2", hidden, 2 * n_future as i64, Default::default()));
         let mut opt = nn::Adam::default().build(&vs, 1e-3).expect("adam");
-        let n = idx.len() as i64;
-        for _ in 0..epochs {
+        let n = fit.len() as i64;
+        let snapshot = |vs: &nn::VarStore| -> Vec<(String, Tensor)> { vs.variables().into_iter().map(|(k, v)| (k, v.detach().copy())).collect() };
+        let (mut best, mut best_loss, mut epochs_kept) = (snapshot(&vs), f64::INFINITY, max_epochs);
+        for epoch in 0..max_epochs {
             let perm = Tensor::randperm(n, (Kind::Int64, Device::Cpu));
             let mut s = 0;
             while s < n {
                 let e = (s + 256).min(n);
                 let bi = perm.narrow(0, s, e - s);
-                let loss = net.forward(&x_all.index_select(0, &bi)).mse_loss(&y_all.index_select(0, &bi), tch::Reduction::Mean);
+                let loss = net.forward(&x_fit.index_select(0, &bi)).mse_loss(&y_fit.index_select(0, &bi), tch::Reduction::Mean);
                 opt.backward_step(&loss);
                 s = e;
             }
+            if let Some((xh, yh)) = &held_xy {
+                let l = tch::no_grad(|| f64::try_from(net.forward(xh).mse_loss(yh, tch::Reduction::Mean)).unwrap_or(f64::INFINITY));
+                if l < best_loss {
+                    (best, best_loss, epochs_kept) = (snapshot(&vs), l, epoch + 1);
+                }
+            }
         }
-        MlpBaseline { _vs: vs, net, n_future: n_future as i64 }
+        if held_xy.is_some() {
+            tch::no_grad(|| {
+                for (k, v) in vs.variables() {
+                    if let Some((_, b)) = best.iter().find(|(n, _)| *n == k) {
+                        let mut v = v;
+                        v.copy_(b);
+                    }
+                }
+            });
+        }
+        MlpBaseline { _vs: vs, net, n_future: n_future as i64, x_mean, x_std, y_std, epochs_kept, epochs_run: max_epochs }
     }
 
     pub fn predict(&self, set: &WindowSet, idx: &[i64], n_past: usize) -> Tensor {
         tch::no_grad(|| {
             let (x, a) = mlp_inputs(set, &Tensor::from_slice(idx), n_past as i64);
-            self.net.forward(&x).view([idx.len() as i64, self.n_future, 2]) + a
+            self.net.forward(&((x - &self.x_mean) / &self.x_std)).view([idx.len() as i64, self.n_future, 2]) * self.y_std + a
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::Moment;
+    use crate::model::{Conditions, WindowBatch};
+    use crate::tracks::Side;
+    use crate::windows::{WindowKey, WindowStats};
+
+    /// Windows whose hand moves with a constant velocity, hidden in the egomotion rows (the
+    /// head turns with the hand), plus distracting visual noise.
+    fn velocity_world(n: i64, seed: i64) -> WindowSet {
+        tch::manual_seed(seed);
+        let v = Tensor::randn([n, 1, 2], (Kind::Float, Device::Cpu)) * 0.03;
+        let start = Tensor::rand([n, 1, 2], (Kind::Float, Device::Cpu)) * 0.5 + 0.25;
+        let steps = Tensor::arange(14, (Kind::Float, Device::Cpu)).view([1, 14, 1]);
+        let pos = &start + &v * &steps + Tensor::randn([n, 14, 2], (Kind::Float, Device::Cpu)) * 0.002;
+        let past = Tensor::cat(&[pos.narrow(1, 0, 10), Tensor::ones([n, 10, 1], (Kind::Float, Device::Cpu))], -1);
+        let ego = Tensor::zeros([n, 14, 9], (Kind::Float, Device::Cpu));
+        let _ = ego.narrow(2, 0, 1).fill_(1.0);
+        let _ = ego.narrow(2, 4, 1).fill_(1.0);
+        let _ = ego.narrow(2, 8, 1).fill_(1.0);
+        let _ = ego.narrow(2, 2, 1).copy_(&(v.narrow(2, 0, 1).expand([n, 14, 1], false)));
+        let keys = (0..n).map(|i| WindowKey { video: format!("P{:02}_{:02}", i % 40, i % 7), end_frame: i as u32, side: Side::Right }).collect();
+        WindowSet {
+            keys,
+            segment_ids: (0..n).map(|i| i.to_string()).collect(),
+            moments: vec![Moment::Anticipation(0); n as usize],
+            usable: vec![true; n as usize],
+            batch: WindowBatch { past_waypoints: past, egomotion: ego, visual: Tensor::randn([n, 14, 16], (Kind::Float, Device::Cpu)), future_waypoints: pos.narrow(1, 10, 4), future_valid: Tensor::ones([n, 4], (Kind::Float, Device::Cpu)), conditions: Conditions::default() },
+            stats: WindowStats::default(),
+        }
+    }
+
+    #[test]
+    fn mlp_baseline_learns_motion_and_picks_its_epoch_on_held_out_videos() {
+        let train = velocity_world(4000, 0);
+        let val = velocity_world(500, 1);
+        let idx: Vec<i64> = (0..4000).collect();
+        assert!(idx.iter().any(|&i| held_out_video(&train.keys[i as usize].video)) && idx.iter().any(|&i| !held_out_video(&train.keys[i as usize].video)));
+        let mlp = MlpBaseline::train(&train, &idx, 10, 4, 64, 8, 0);
+        assert!((1..=8).contains(&mlp.epochs_kept) && mlp.epochs_run == 8);
+        let vi: Vec<i64> = (0..500).collect();
+        let gt = val.batch.future_waypoints.shallow_clone();
+        let (m, s) = (errors(&mlp.predict(&val, &vi, 10), &gt).ade.mean, errors(&stationary(&val, &vi, 4), &gt).ade.mean);
+        assert!(m < 0.3 * s, "MLP ADE {m} against stationary {s}");
     }
 }

@@ -67,6 +67,24 @@ pub struct UniHandConfig {
     /// which leaves the diffusion nothing to denoise and the cached features nothing to add.
     #[serde(default)]
     pub normalised_latents: bool,
+    /// Input scaling (not in the public code): `Some(s)` feeds the egomotion encoder (E - I) s,
+    /// the egomotion row minus the identity motion, so head motion of ~0.1 normalised units
+    /// reaches the encoder at unit scale instead of beside constant 1s; `None` (public form)
+    /// feeds the flattened rows as they are.
+    #[serde(default)]
+    pub egomotion_scale: Option<f64>,
+    /// With anchored waypoints (not in the public code): `Some(s)` scales the displacements
+    /// from the anchor by s on the way into the waypoint encoder and the decoded displacement
+    /// by 1/s on the way out, so both networks work at unit scale; `None`: as they are.
+    #[serde(default)]
+    pub displacement_scale: Option<f64>,
+    /// Forecast training (not in the public code): this fraction of every batch is trained at
+    /// t = T - 1, the first sampling visit, where the future tokens are pure noise and the
+    /// denoiser must forecast from the past and the egomotion alone. Under the sqrt schedule a
+    /// uniformly drawn t almost always leaves future tokens that still show the clean future,
+    /// so without it the denoiser learns to denoise but hardly to forecast.
+    #[serde(default)]
+    pub forecast_fraction: f64,
     /// Part 2. Waypoint coordinates: 2 (normalised image units on the canvas) or 3 (metres in
     /// the first past camera frame).
     #[serde(default = "two")]
@@ -131,6 +149,9 @@ impl UniHandConfig {
             detach_latent_target: false,
             anchored_waypoints: false,
             normalised_latents: false,
+            egomotion_scale: None,
+            displacement_scale: None,
+            forecast_fraction: 0.0,
             coords: 2,
             egomotion_dim: 9,
             targets: 0,
@@ -224,6 +245,13 @@ pub struct EmfDenoiser {
     input: TokenInput,
     mamba: Mamba,
     out: nn::Linear,
+}
+
+/// The egomotion row of no motion: the flattened 3x3 identity (9) or [I | 0] (12).
+fn identity_motion(dim: usize, device: tch::Device) -> Tensor {
+    let cols = if dim == 12 { 4 } else { 3 };
+    let v: Vec<f32> = (0..dim).map(|k| if k % cols == k / cols { 1.0 } else { 0.0 }).collect();
+    Tensor::from_slice(&v).to_device(device)
 }
 
 /// HMF denoiser: egomotion-aware Mamba (EM latents concatenated before every layer), then the
@@ -357,9 +385,13 @@ impl UniHand {
         name.starts_with("emf.") || name.starts_with("hmf.")
     }
 
-    /// EM latents of homographies [B, L, 9].
+    /// EM latents of egomotion rows [B, L, 9 | 12].
     pub fn encode_egomotion(&self, h: &Tensor) -> Tensor {
-        self.normalise(self.egomotion_encoder.forward(h))
+        let x = match self.cfg.egomotion_scale {
+            None => h.shallow_clone(),
+            Some(s) => (h - identity_motion(self.cfg.egomotion_dim, h.device())) * s,
+        };
+        self.normalise(self.egomotion_encoder.forward(&x))
     }
 
     /// The encoders' output rule: as is, or LayerNorm without affine (`normalised_latents`).
@@ -413,7 +445,8 @@ impl UniHand {
         let (c, len) = (self.cfg.coords as i64, waypoints.size()[1]);
         let wp = if self.cfg.anchored_waypoints {
             let a = anchor.unsqueeze(1).expand([-1, len, c], false);
-            Tensor::cat(&[waypoints.narrow(-1, 0, c) - &a, waypoints.narrow(-1, c, 1), a], -1)
+            let d = (waypoints.narrow(-1, 0, c) - &a) * self.cfg.displacement_scale.unwrap_or(1.0);
+            Tensor::cat(&[d, waypoints.narrow(-1, c, 1), a], -1)
         } else {
             waypoints.shallow_clone()
         };
@@ -440,7 +473,7 @@ impl UniHand {
     pub fn decode(&self, hm: &Tensor, anchor: &Tensor) -> Tensor {
         let out = self.decoder.forward(hm);
         if self.cfg.anchored_waypoints {
-            out + anchor.unsqueeze(1)
+            out / self.cfg.displacement_scale.unwrap_or(1.0) + anchor.unsqueeze(1)
         } else {
             out
         }
@@ -585,4 +618,41 @@ impl UniHand {
 pub enum Branch {
     Emf,
     Hmf,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::nn::VarStore;
+
+    #[test]
+    fn identity_motion_rows() {
+        let v = |d| Vec::<f32>::try_from(identity_motion(d, tch::Device::Cpu)).unwrap();
+        assert_eq!(v(9), vec![1., 0., 0., 0., 1., 0., 0., 0., 1.]);
+        assert_eq!(v(12), vec![1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0.]);
+    }
+
+    #[test]
+    fn input_scales_default_to_the_public_form_and_act_as_documented() {
+        // a config written before the fields existed loads with the public form
+        let mut j = serde_json::to_value(UniHandConfig::quick(8)).unwrap();
+        for k in ["egomotion_scale", "displacement_scale", "forecast_fraction"] {
+            j.as_object_mut().unwrap().remove(k);
+        }
+        let old: UniHandConfig = serde_json::from_value(j).unwrap();
+        assert_eq!((old.egomotion_scale, old.displacement_scale, old.forecast_fraction), (None, None, 0.0));
+        let vs = VarStore::new(tch::Device::Cpu);
+        let cfg = UniHandConfig { egomotion_scale: Some(10.0), displacement_scale: Some(4.0), ..UniHandConfig::quick(8) };
+        let m = UniHand::new(&vs.root(), &cfg);
+        // the egomotion encoder sees (E - I) s: the identity motion encodes like zeros would
+        let id = identity_motion(9, tch::Device::Cpu).view([1, 1, 9]);
+        let enc_id = m.encode_egomotion(&id);
+        let raw = m.egomotion_encoder.forward(&id.zeros_like());
+        assert!(f64::try_from((enc_id - raw).abs().max()).unwrap() < 1e-6);
+        // decode returns anchor + displacement / s
+        let hm = Tensor::randn([2, 3, 8], (Kind::Float, tch::Device::Cpu));
+        let anchor = Tensor::from_slice(&[0.2f32, 0.4, 0.6, 0.8]).view([2, 2]);
+        let want = m.decoder.forward(&hm) / 4.0 + anchor.unsqueeze(1);
+        assert!(f64::try_from((m.decode(&hm, &anchor) - want).abs().max()).unwrap() < 1e-6);
+    }
 }

@@ -141,7 +141,12 @@ pub fn open_checkpoint(dir: &Path, adjust: impl FnOnce(&mut UniHandConfig)) -> R
 /// sampler's update. Returns the loss.
 fn train_step(model: &UniHand, vs: &VarStore, opt: &mut AdamW, sampler: &mut LossAwareSampler, b: &WindowBatch, rng: &mut rand_chacha::ChaCha8Rng, decay: &dyn Fn(&str) -> f64) -> f64 {
     let n = b.past_waypoints.size()[0] as usize;
-    let (t, w) = sampler.sample(n, rng);
+    let (mut t, mut w) = sampler.sample(n, rng);
+    // forecast training: the first rows at the first sampling visit's timestep, weight 1
+    let forced = (n as f64 * model.cfg.forecast_fraction).round() as usize;
+    for k in 0..forced.min(n) {
+        (t[k], w[k]) = (model.cfg.diffusion_steps as i64 - 1, 1.0);
+    }
     let (loss, per) = model.training_loss(b, &Tensor::from_slice(&t), &Tensor::from_slice(&w), true);
     opt.step(vs, &loss, decay);
     sampler.update(&t, &Vec::<f64>::try_from(per.to_kind(Kind::Double)).expect("f64"));

@@ -52,6 +52,16 @@ pub struct TrainHmfArgs {
     /// Override the preset's normalised latents (LayerNorm without affine on the encoders' outputs).
     #[arg(long)]
     pub normalised_latents: Option<bool>,
+    /// Override the preset's egomotion input scale ((E - I) s into the encoder; 0: the public
+    /// form, the flattened rows as they are).
+    #[arg(long)]
+    pub egomotion_scale: Option<f64>,
+    /// Override the preset's displacement scale of anchored waypoints (0: none).
+    #[arg(long)]
+    pub displacement_scale: Option<f64>,
+    /// Override the preset's forecast fraction (share of each batch trained at t = T - 1).
+    #[arg(long)]
+    pub forecast_fraction: Option<f64>,
 }
 
 
@@ -84,6 +94,15 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
     if let Some(v) = a.normalised_latents {
         cfg.normalised_latents = v;
     }
+    if let Some(s) = a.egomotion_scale {
+        cfg.egomotion_scale = (s > 0.0).then_some(s);
+    }
+    if let Some(s) = a.displacement_scale {
+        cfg.displacement_scale = (s > 0.0).then_some(s);
+    }
+    if let Some(f) = a.forecast_fraction {
+        cfg.forecast_fraction = f;
+    }
     if let Some(w) = a.x0_mse_weight {
         cfg.loss.mse = w;
     }
@@ -91,8 +110,9 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
     let val_set = unihand_job::windows(&root, &root.annotations.validation, &cfg).context("building validation windows")?;
     eprintln!("windows: {} training ({} supervised), {} validation; {:?}; {:.1} s", train_set.len(), train_set.supervised().len(), val_set.len(), train_set.stats, t0.elapsed().as_secs_f64());
     std::fs::create_dir_all(&a.out)?;
-    let mut idx = val_set.supervised();
-    idx.truncate(a.eval_windows);
+    // evaluation windows spread over the whole validation split
+    let sup = val_set.supervised();
+    let idx: Vec<i64> = sup.iter().copied().step_by((sup.len() / a.eval_windows.max(1)).max(1)).take(a.eval_windows).collect();
     let train_idx = train_set.supervised();
     let mlp = hmf::eval::MlpBaseline::train(&train_set, &train_idx, cfg.window.n_past, cfg.window.n_future, 256, 10, a.seed as i64);
     let mut reports = serde_json::Map::new();
