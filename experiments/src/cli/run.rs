@@ -336,7 +336,10 @@ fn own_cache(a: &RunArgs, root: &experiments::data_root::DataRoot, task: rulstm:
     // the cache holds the task's steps only (a run of the other task builds its own)
     let steps = if task == RTask::Anticipation { experiments::cache_job::StepSet::Anticipation } else { experiments::cache_job::StepSet::EarlyRecognition };
     let meta = experiments::cache_job::requested_meta(&root, &trained.model, &hm_dir, 0, feature_cache::pooling::Pooling::default(), steps);
-    let cache_dir = PathBuf::from(".cache/hm").join(format!("{}-{fp}-{}-{:?}", hm_cfg.preset, meta.checkpoint_hash, steps).to_lowercase());
+    // keyed by the Uni-Hand folder (preset, data, config) and the weights: two configs that
+    // train identical weights (a new field at its default) still get their own caches
+    let hm_name = hm_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let cache_dir = PathBuf::from(".cache/hm").join(format!("{hm_name}-{}-{:?}", meta.checkpoint_hash, steps).to_lowercase());
     let t_cache = std::time::Instant::now();
     let all: Vec<rulstm::Segment> = root.annotations.training.iter().chain(&root.annotations.validation).cloned().collect();
     let bar = indicatif::ProgressBar::new(all.len() as u64);
