@@ -35,9 +35,9 @@ pub struct UniHandConfig {
     pub emf_gap: usize,
     /// Without EMF (the paper's ablation) the last past egomotion latent is held as future egomotion.
     pub use_emf: bool,
-    /// Opt-in, not the public rule: sample HMF with the posterior respaced over the visited
-    /// timesteps (each visit jumps to the next visited noise level) instead of the one-step
-    /// posterior of each visited t.
+    /// Opt-in, not the public rule: sample both branches with the posterior respaced over the
+    /// visited timesteps (each visit jumps to the next visited noise level) instead of the
+    /// one-step posterior of each visited t.
     #[serde(default)]
     pub respaced_sampling: bool,
     /// Build the cross-attention of the Transformer stage (part 2: voxel patches / task text as
@@ -85,6 +85,27 @@ pub struct UniHandConfig {
     /// so without it the denoiser learns to denoise but hardly to forecast.
     #[serde(default)]
     pub forecast_fraction: f64,
+    /// With a forecast fraction (not in the public code): those rows are trained at timesteps
+    /// drawn uniformly from the HMF sampler's visits (with gap 999: t = 999 and t = 0) instead
+    /// of t = T - 1 alone, so every visit the sampler makes is one the denoiser trained at.
+    #[serde(default)]
+    pub visit_training: bool,
+    /// Sampled motion (not in the public code): in training, the HMF's future motion condition
+    /// is the EMF's forecast sampled with the step rule (as at inference) instead of the EMF's
+    /// x0 at the HMF's own timestep. At a small t that x0 is almost the true future egomotion,
+    /// so the HMF learns to read the hand's future from it; at inference it gets a forecast
+    /// instead (measured: the t = 0 visit on the true future latents, ADE 0.017 with the true
+    /// future egomotion, 0.075 with EMF's forecast).
+    #[serde(default)]
+    pub sampled_motion: bool,
+    /// Rollout training (not in the public code): rows trained at t = 0 (the sampler's last
+    /// visit) see the sampler's own state there, every earlier visit run without gradient from
+    /// noise, instead of the noised true latents. The last visit then learns to refine the
+    /// denoiser's forecast (a blurred conditional mean, off the manifold of true latents) rather
+    /// than to map true latents to themselves. Measured without it: a one-shot forecast of ADE
+    /// 0.092 came out of its t = 0 visit at 0.104.
+    #[serde(default)]
+    pub rollout_training: bool,
     /// Part 2. Waypoint coordinates: 2 (normalised image units on the canvas) or 3 (metres in
     /// the first past camera frame).
     #[serde(default = "two")]
@@ -152,6 +173,9 @@ impl UniHandConfig {
             egomotion_scale: None,
             displacement_scale: None,
             forecast_fraction: 0.0,
+            visit_training: false,
+            sampled_motion: false,
+            rollout_training: false,
             coords: 2,
             egomotion_dim: 9,
             targets: 0,
@@ -169,11 +193,13 @@ impl UniHandConfig {
         }
     }
 
-    /// Small widths and few sampling visits, for the main job on the `small` world: the latent
-    /// width equals the world's feature width so HM latents add directly; d_state 8; HMF gap 333
-    /// (t = 999, 666, 333, 0: 4 visits) and EMF gap 999 (2 visits); anchored waypoints and the
-    /// trajectory terms weighted 30 (docs/unihand.md: with the public weight the x0 MSE
-    /// collapses the latents and forecasts stay at the last position).
+    /// Small widths and two sampling visits, for the main job on the `small` world: the latent
+    /// width equals the world's feature width so HM latents add directly; d_state 8; anchored
+    /// waypoints with the trajectory terms weighted 30; HMF and EMF gap 999 (t = 999, then 0)
+    /// with the respaced posterior; and forecast training (docs/unihand.md, "What session 5
+    /// changed"): egomotion and displacements at unit scale, every row trained at one of the
+    /// sampler's visits, the HMF conditioned on EMF's sampled forecast, and the t = 0 visit
+    /// trained on the sampler's own state. One epoch over every training window.
     pub fn quick(feat_dim: usize) -> Self {
         UniHandConfig {
             preset: "quick".into(),
@@ -182,13 +208,20 @@ impl UniHandConfig {
             hmf_layers: 2,
             d_state: 8,
             decoder_hidden: vec![64, 32],
-            hmf_gap: 333,
+            hmf_gap: 999,
+            respaced_sampling: true,
             anchored_waypoints: true,
+            egomotion_scale: Some(10.0),
+            displacement_scale: Some(10.0),
+            forecast_fraction: 1.0,
+            visit_training: true,
+            sampled_motion: true,
+            rollout_training: true,
             loss: LossWeights { trajectory: 30.0, ..LossWeights::default() },
             lr: 1e-3,
             batch_size: 128,
-            epochs: 3,
-            max_windows_per_epoch: Some(24_000),
+            epochs: 1,
+            max_windows_per_epoch: None,
             ..Self::paper(feat_dim)
         }
     }
@@ -479,10 +512,13 @@ impl UniHand {
         }
     }
 
+    /// The EMF denoiser's x0 prediction of EM tokens `x` at scaled timesteps `ts`.
     fn emf_x0(&self, x: &Tensor, ts: &Tensor) -> Tensor {
         self.emf.out.forward(&self.emf.mamba.forward(&self.emf.input.forward(x, ts)))
     }
 
+    /// The HMF denoiser's x0 prediction of HM tokens `x` at scaled timesteps `ts`, conditioned on
+    /// EM latents `motion` (past clean + future predicted) in every egomotion-aware layer.
     fn hmf_x0(&self, x: &Tensor, ts: &Tensor, motion: &Tensor, ctx: &Contexts, train: bool) -> Tensor {
         let h = self.hmf.input.forward(x, ts);
         let h = self.hmf.eam.forward_with_motion(&h, motion, self.hmf.latent).narrow(-1, 0, self.hmf.latent);
@@ -518,6 +554,7 @@ impl UniHand {
         let sigma0 = s.sqrt_one_minus_alphas_cumprod[0] as f32 as f64;
         let ts = s.scale_timesteps(t);
         let (_, future_mask) = self.masks(bs, dev);
+        let np = self.cfg.window.n_past as i64;
         // EMF branch
         let em0 = self.encode_egomotion(&b.egomotion);
         let em_p = &em0 + em0.randn_like() * sigma0;
@@ -536,14 +573,34 @@ impl UniHand {
         let hm_clean = hm0.shallow_clone();
         let (hm0, hm_p) = if self.cfg.detach_latent_target { (hm0.detach(), hm_p.detach()) } else { (hm0, hm_p) };
         let hm_t = s.q_sample(&hm_p, t, &hm_p.randn_like(), Some(&future_mask));
-        let motion = self.motion_condition(&em0, &em_hat);
+        let motion = if self.cfg.sampled_motion {
+            // the future motion the HMF will see at inference: EMF's own sampled forecast
+            let nf = self.cfg.window.n_future as i64;
+            let em_sampled = self.sample_emf(&em0.narrow(1, 0, np), &|_| Tensor::randn([bs, nf, self.cfg.latent as i64], (Kind::Float, dev)));
+            self.motion_condition(&em0, &em_sampled)
+        } else {
+            self.motion_condition(&em0, &em_hat)
+        };
+        let hm_t = if self.cfg.rollout_training {
+            // rows at t = 0 start from the sampler's own state there: every earlier visit run
+            // (no gradient) from noise, as at inference, instead of the noised true latents
+            let visits = s.gap_indices(self.cfg.hmf_gap);
+            let nf = self.cfg.window.n_future as i64;
+            let anchor_tokens = Tensor::cat(&[hm0.narrow(1, 0, np), Tensor::zeros([bs, nf, self.cfg.latent as i64], (Kind::Float, dev))], 1);
+            let chain = tch::no_grad(|| {
+                let start = Tensor::cat(&[hm0.narrow(1, 0, np), Tensor::randn([bs, nf, self.cfg.latent as i64], (Kind::Float, dev))], 1);
+                self.hmf_visits(start, &anchor_tokens, &motion, &ctx, &visits[..visits.len() - 1], &|_| Tensor::randn([bs, nf, self.cfg.latent as i64], (Kind::Float, dev)))
+            });
+            chain.where_self(&t.eq(0).view([-1, 1, 1]), &hm_t)
+        } else {
+            hm_t
+        };
         let hm_hat = self.hmf_x0(&hm_t, &ts, &motion, &ctx, train);
         let mask_valid = Tensor::cat(&[b.past_waypoints.select(-1, self.cfg.coords as i64), b.future_valid.shallow_clone()], 1);
         let mask_unobserved = &mask_valid * &future_mask;
         let mse = s.x0_mse(&hm0, &hm_p, &hm_hat, t, &mask_valid);
         let tt = s.t_t_loss(&hm_p);
         let gt = Tensor::cat(&[b.past_waypoints.narrow(-1, 0, self.cfg.coords as i64), b.future_waypoints.shallow_clone()], 1);
-        let np = self.cfg.window.n_past as i64;
         // interaction BCE on the future tokens (labels masked by validity, as the public code)
         let contact = match (self.interaction_states(&hm_hat.narrow(1, np, self.cfg.window.n_future as i64)), &b.conditions.future_contact) {
             (Some(p), Some(y)) => Some(crate::losses::contact_bce(&(p * &b.future_valid), &(y * &b.future_valid))),
@@ -566,42 +623,108 @@ impl UniHand {
         let bs = past_waypoints.size()[0];
         let dev = past_waypoints.device();
         let (np, nf) = (self.cfg.window.n_past as i64, self.cfg.window.n_future as i64);
-        let s = &self.schedule;
-        let (observed, _) = self.masks(bs, dev);
         let d = self.cfg.latent as i64;
         let zeros_f = Tensor::zeros([bs, nf, d], (Kind::Float, dev));
         // EMF: past EM latents anchored, future from noise.
         let em_past = self.encode_egomotion(past_egomotion);
-        let em_anchor = Tensor::cat(&[em_past.shallow_clone(), zeros_f.shallow_clone()], 1);
-        let mut em = Tensor::cat(&[em_past.shallow_clone(), noise(Branch::Emf, 0)], 1);
-        if self.cfg.use_emf {
-            for (k, &ti) in s.gap_indices(self.cfg.emf_gap).iter().enumerate() {
-                let t = Tensor::full([bs], ti, (Kind::Int64, dev));
-                let x0 = self.emf_x0(&em, &s.scale_timesteps(&t));
-                let eps = Tensor::cat(&[Tensor::zeros([bs, np, d], (Kind::Float, dev)), noise(Branch::Emf, k + 1)], 1);
-                em = s.p_sample(&x0, &em, &t, &eps, &em_anchor, &observed);
-            }
-        }
+        let em = self.sample_emf(&em_past, &|k| noise(Branch::Emf, k));
+        let em_anchor = Tensor::cat(&[em_past, zeros_f.shallow_clone()], 1);
         let motion = self.motion_condition(&em_anchor, &em);
         // HMF: past HM latents anchored.
         let anchor = self.anchor(past_waypoints);
         let hm_past = self.encode_hand(past_visual, past_waypoints, &anchor, cond);
         let ctx = self.contexts(cond);
         let hm_anchor = Tensor::cat(&[hm_past.shallow_clone(), zeros_f], 1);
-        let mut hm = Tensor::cat(&[hm_past, noise(Branch::Hmf, 0)], 1);
-        let visits = s.gap_indices(self.cfg.hmf_gap);
-        let (rs, map) = if self.cfg.respaced_sampling { s.respaced(&visits) } else { (s.clone(), (0..s.num_timesteps() as i64).collect()) };
-        for (k, &ti) in visits.iter().enumerate() {
-            let t = Tensor::full([bs], ti, (Kind::Int64, dev));
-            let x0 = self.hmf_x0(&hm, &s.scale_timesteps(&t), &motion, &ctx, false);
-            let eps = Tensor::cat(&[Tensor::zeros([bs, np, d], (Kind::Float, dev)), noise(Branch::Hmf, k + 1)], 1);
-            // the posterior of the visited level (its index in the respaced schedule, or t itself)
-            let pk = map.iter().position(|&m| m == ti).expect("visited timestep in the map") as i64;
-            hm = rs.p_sample(&x0, &hm, &Tensor::full([bs], pk, (Kind::Int64, dev)), &eps, &hm_anchor, &observed);
-        }
+        let hm = Tensor::cat(&[hm_past, noise(Branch::Hmf, 0)], 1);
+        let visits = self.schedule.gap_indices(self.cfg.hmf_gap);
+        let hm = self.hmf_visits(hm, &hm_anchor, &motion, &ctx, &visits, &|k| noise(Branch::Hmf, k + 1));
         let waypoints = self.decode(&hm.narrow(1, np, nf), &anchor);
         let contact = self.interaction_states(&hm.narrow(1, np, nf));
         Forecast { waypoints, hm_latents: hm, contact }
+    }
+
+    /// EMF sampling with the step rule: past EM latents [B, N_p, f] anchored, future tokens from
+    /// `noise(0)`, one visit per sampled timestep (`noise(k + 1)` its posterior noise). Returns
+    /// all L tokens. Without EMF (the ablation) the future tokens are the initial noise, which
+    /// [`motion_condition`](Self::motion_condition) then ignores.
+    fn sample_emf(&self, em_past: &Tensor, noise: &dyn Fn(usize) -> Tensor) -> Tensor {
+        let (bs, dev) = (em_past.size()[0], em_past.device());
+        let (np, nf, d) = (self.cfg.window.n_past as i64, self.cfg.window.n_future as i64, self.cfg.latent as i64);
+        let s = &self.schedule;
+        let (observed, _) = self.masks(bs, dev);
+        let em_anchor = Tensor::cat(&[em_past.shallow_clone(), Tensor::zeros([bs, nf, d], (Kind::Float, dev))], 1);
+        let mut em = Tensor::cat(&[em_past.shallow_clone(), noise(0)], 1);
+        if self.cfg.use_emf {
+            let visits = s.gap_indices(self.cfg.emf_gap);
+            let (rs, map) = self.posterior_schedule(&visits);
+            for (k, &ti) in visits.iter().enumerate() {
+                let t = Tensor::full([bs], ti, (Kind::Int64, dev));
+                let x0 = self.emf_x0(&em, &s.scale_timesteps(&t));
+                let eps = Tensor::cat(&[Tensor::zeros([bs, np, d], (Kind::Float, dev)), noise(k + 1)], 1);
+                em = rs.p_sample(&x0, &em, &Self::level(&map, ti, bs, dev), &eps, &em_anchor, &observed);
+            }
+        }
+        em
+    }
+
+    /// HMF visits of the step rule from state `hm` [B, L, f]: at each visited t the denoiser's
+    /// x0, the posterior step (`noise(k)` its noise for visit k), past tokens reset to `anchor`.
+    fn hmf_visits(&self, mut hm: Tensor, anchor: &Tensor, motion: &Tensor, ctx: &Contexts, visits: &[i64], noise: &dyn Fn(usize) -> Tensor) -> Tensor {
+        let (bs, dev) = (hm.size()[0], hm.device());
+        let (np, d) = (self.cfg.window.n_past as i64, self.cfg.latent as i64);
+        let s = &self.schedule;
+        let (observed, _) = self.masks(bs, dev);
+        let (rs, map) = self.posterior_schedule(&s.gap_indices(self.cfg.hmf_gap));
+        for (k, &ti) in visits.iter().enumerate() {
+            let t = Tensor::full([bs], ti, (Kind::Int64, dev));
+            let x0 = self.hmf_x0(&hm, &s.scale_timesteps(&t), motion, ctx, false);
+            let eps = Tensor::cat(&[Tensor::zeros([bs, np, d], (Kind::Float, dev)), noise(k)], 1);
+            hm = rs.p_sample(&x0, &hm, &Self::level(&map, ti, bs, dev), &eps, anchor, &observed);
+        }
+        hm
+    }
+
+    /// One-shot forecast (a diagnostic, not the public step rule): both denoisers' x0 at
+    /// t = T - 1 with the future tokens at the noise mean (zeros), no further visit. It shows
+    /// what the denoiser forecasts from the past and the egomotion alone, without the t = 0
+    /// visit a model trained only at t = T - 1 has never seen. Returns waypoints [B, N_f, 2],
+    /// the future HM x0 [B, N_f, f] and the future EM latents it conditioned on [B, N_f, f].
+    pub fn forecast_x0(&self, past_waypoints: &Tensor, past_egomotion: &Tensor, past_visual: &Tensor, cond: &Conditions) -> (Tensor, Tensor, Tensor) {
+        let (bs, dev) = (past_waypoints.size()[0], past_waypoints.device());
+        let (np, nf, d) = (self.cfg.window.n_past as i64, self.cfg.window.n_future as i64, self.cfg.latent as i64);
+        let zeros_f = Tensor::zeros([bs, nf, d], (Kind::Float, dev));
+        let ts = self.schedule.scale_timesteps(&Tensor::full([bs], self.cfg.diffusion_steps as i64 - 1, (Kind::Int64, dev)));
+        let em_in = Tensor::cat(&[self.encode_egomotion(past_egomotion), zeros_f.shallow_clone()], 1);
+        let em = if self.cfg.use_emf { self.emf_x0(&em_in, &ts) } else { em_in.shallow_clone() };
+        let em_future = self.motion_condition(&em_in, &em).narrow(1, np, nf);
+        let (wp, hm) = self.denoise_future(past_waypoints, past_egomotion, past_visual, cond, &zeros_f, &em_future, self.cfg.diffusion_steps as i64 - 1);
+        (wp, hm, em_future)
+    }
+
+    /// A diagnostic: the HMF denoiser's x0 at timestep `t` for given future HM tokens and future
+    /// EM latents (past tokens encoded from the inputs). Returns waypoints and the future HM x0.
+    pub fn denoise_future(&self, past_waypoints: &Tensor, past_egomotion: &Tensor, past_visual: &Tensor, cond: &Conditions, hm_future: &Tensor, em_future: &Tensor, t: i64) -> (Tensor, Tensor) {
+        let (bs, dev) = (past_waypoints.size()[0], past_waypoints.device());
+        let (np, nf) = (self.cfg.window.n_past as i64, self.cfg.window.n_future as i64);
+        let ts = self.schedule.scale_timesteps(&Tensor::full([bs], t, (Kind::Int64, dev)));
+        let motion = Tensor::cat(&[self.encode_egomotion(past_egomotion), em_future.shallow_clone()], 1);
+        let anchor = self.anchor(past_waypoints);
+        let hm_past = self.encode_hand(past_visual, past_waypoints, &anchor, cond);
+        let x0 = self.hmf_x0(&Tensor::cat(&[hm_past, hm_future.shallow_clone()], 1), &ts, &motion, &self.contexts(cond), false).narrow(1, np, nf);
+        (self.decode(&x0, &anchor), x0)
+    }
+
+    /// The schedule whose posterior each visit takes, and the map from its levels to timesteps:
+    /// the full schedule (public rule) or the one respaced over the visits.
+    fn posterior_schedule(&self, visits: &[i64]) -> (Schedule, Vec<i64>) {
+        let s = &self.schedule;
+        if self.cfg.respaced_sampling { s.respaced(visits) } else { (s.clone(), (0..s.num_timesteps() as i64).collect()) }
+    }
+
+    /// The posterior level of visited timestep `ti` (its index in the map), for a batch.
+    fn level(map: &[i64], ti: i64, bs: i64, dev: tch::Device) -> Tensor {
+        let pk = map.iter().position(|&m| m == ti).expect("visited timestep in the map") as i64;
+        Tensor::full([bs], pk, (Kind::Int64, dev))
     }
 
     /// Number of noise tensors a sampling run draws per branch (initial + one per visit).
@@ -636,11 +759,12 @@ mod tests {
     fn input_scales_default_to_the_public_form_and_act_as_documented() {
         // a config written before the fields existed loads with the public form
         let mut j = serde_json::to_value(UniHandConfig::quick(8)).unwrap();
-        for k in ["egomotion_scale", "displacement_scale", "forecast_fraction"] {
+        for k in ["egomotion_scale", "displacement_scale", "forecast_fraction", "visit_training", "sampled_motion", "rollout_training"] {
             j.as_object_mut().unwrap().remove(k);
         }
         let old: UniHandConfig = serde_json::from_value(j).unwrap();
         assert_eq!((old.egomotion_scale, old.displacement_scale, old.forecast_fraction), (None, None, 0.0));
+        assert!(!old.visit_training && !old.sampled_motion && !old.rollout_training);
         let vs = VarStore::new(tch::Device::Cpu);
         let cfg = UniHandConfig { egomotion_scale: Some(10.0), displacement_scale: Some(4.0), ..UniHandConfig::quick(8) };
         let m = UniHand::new(&vs.root(), &cfg);

@@ -135,17 +135,17 @@ pub fn open_checkpoint(dir: &Path, adjust: impl FnOnce(&mut UniHandConfig)) -> R
     Ok((vs, model))
 }
 
-/// Trains on the supervised windows of `train`; writes `model.safetensors`, `adam.safetensors`,
-/// `config.json`, `state.json` into `dir` after every epoch; `resume` continues from them.
 /// One optimiser step on a batch: timesteps from the loss-aware sampler, the loss, AdamW, the
 /// sampler's update. Returns the loss.
-fn train_step(model: &UniHand, vs: &VarStore, opt: &mut AdamW, sampler: &mut LossAwareSampler, b: &WindowBatch, rng: &mut rand_chacha::ChaCha8Rng, decay: &dyn Fn(&str) -> f64) -> f64 {
+pub fn train_step(model: &UniHand, vs: &VarStore, opt: &mut AdamW, sampler: &mut LossAwareSampler, b: &WindowBatch, rng: &mut rand_chacha::ChaCha8Rng, decay: &dyn Fn(&str) -> f64) -> f64 {
     let n = b.past_waypoints.size()[0] as usize;
     let (mut t, mut w) = sampler.sample(n, rng);
-    // forecast training: the first rows at the first sampling visit's timestep, weight 1
+    // forecast training: the first rows at the first sampling visit's timestep (or at a
+    // uniformly drawn visit), weight 1
     let forced = (n as f64 * model.cfg.forecast_fraction).round() as usize;
+    let visits = if model.cfg.visit_training { model.schedule.gap_indices(model.cfg.hmf_gap) } else { vec![model.cfg.diffusion_steps as i64 - 1] };
     for k in 0..forced.min(n) {
-        (t[k], w[k]) = (model.cfg.diffusion_steps as i64 - 1, 1.0);
+        (t[k], w[k]) = (visits[rand::Rng::gen_range(rng, 0..visits.len())], 1.0);
     }
     let (loss, per) = model.training_loss(b, &Tensor::from_slice(&t), &Tensor::from_slice(&w), true);
     opt.step(vs, &loss, decay);
@@ -189,6 +189,8 @@ pub fn select(b: &WindowBatch, idx: &Tensor) -> WindowBatch {
     }
 }
 
+/// Trains on the supervised windows of `train`; writes `model.safetensors`, `adam.safetensors`,
+/// `config.json`, `state.json` into `dir` after every epoch; `resume` continues from them.
 pub fn train(model: &UniHand, vs: &VarStore, train: &WindowSet, seed: u64, dir: &Path, resume: bool, progress: &mut dyn FnMut(usize, usize, f64)) -> Result<HmfState, HmfTrainError> {
     let cfg = &model.cfg;
     let _rng = rulstm::train::torch_rng();

@@ -80,7 +80,7 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
     if let Some(g) = a.hmf_gap {
         cfg.hmf_gap = g;
     }
-    cfg.respaced_sampling = a.respaced_sampling;
+    cfg.respaced_sampling |= a.respaced_sampling;
     cfg.visual_input = !a.hands_only;
     if let Some(v) = a.detach_latent_target {
         cfg.detach_latent_target = v;

@@ -239,10 +239,10 @@ pub fn run(a: RunArgs) -> Result<RunOutcome> {
         lines.push("- Uni-Hand's EM and HM latents normalised (LayerNorm without affine after the encoders), not in the public code".into());
     }
     if own.as_ref().is_some_and(|o| o.hm_cfg.respaced_sampling) {
-        lines.push("- Uni-Hand HMF sampled with the posterior respaced over the visited timesteps, not the public code's one-step posterior".into());
+        lines.push("- Uni-Hand sampled (both branches) with the posterior respaced over the visited timesteps, not the public code's one-step posterior".into());
     }
     match own.as_ref().map(|o| &o.hm_cfg) {
-        Some(c) => lines.push(format!("- Uni-Hand preset `{}` (latent {}, EMF {} layers, HMF {} EAM layers, d_state {}, HMF gap {}, {} epochs x {:?} windows, lr {}, anchored waypoints {}, x0 target detached {}, trajectory terms x {}); visual input: the data root's rgb features instead of GLIP", c.preset, c.latent, c.emf_layers, c.hmf_layers, c.d_state, c.hmf_gap, c.epochs, c.max_windows_per_epoch, c.lr, c.anchored_waypoints, c.detach_latent_target, c.loss.trajectory)),
+        Some(c) => lines.push(format!("- Uni-Hand preset `{}` (latent {}, EMF {} layers, HMF {} EAM layers, d_state {}, HMF gap {}, {} epochs x {:?} windows, lr {}, anchored waypoints {}, x0 target detached {}, trajectory terms x {}; egomotion scale {:?}, displacement scale {:?}, forecast fraction {} at {}, HMF conditioned on {}, rollout training {}); visual input: the data root's rgb features instead of GLIP", c.preset, c.latent, c.emf_layers, c.hmf_layers, c.d_state, c.hmf_gap, c.epochs, c.max_windows_per_epoch, c.lr, c.anchored_waypoints, c.detach_latent_target, c.loss.trajectory, c.egomotion_scale, c.displacement_scale, c.forecast_fraction, if c.visit_training { "the sampler's visits" } else { "t = T - 1" }, if c.sampled_motion { "EMF's sampled forecast" } else { "EMF's x0 at its own t (public form)" }, c.rollout_training)),
         None => lines.push(format!("- HM features from the given cache {} (its meta: {})", cache_dir.display(), serde_json::to_string(&cache.meta.unihand_config).unwrap_or_default())),
     }
     lines.push("- model selection and reporting on the validation split (the reference's EK55 protocol; the test split has no labels)".into());
@@ -308,12 +308,13 @@ fn own_cache(a: &RunArgs, root: &experiments::data_root::DataRoot, task: rulstm:
         RunPreset::Quick => hmf::model::UniHandConfig::quick(root.rgb.dim()),
         RunPreset::Paper => hmf::model::UniHandConfig::paper(root.rgb.dim()),
     };
-    hm_cfg.respaced_sampling = a.respaced_sampling;
+    hm_cfg.respaced_sampling |= a.respaced_sampling;
     hm_cfg.normalised_latents = a.normalised_latents;
     hm_cfg.visual_input = a.control != Control::HandsOnly;
     let fp = experiments::cache_job::data_fingerprint(&root);
     // one trained model per (preset, data, training config); sampling settings do not retrain
-    let arch = hmf::model::UniHandConfig { respaced_sampling: false, hmf_gap: 0, emf_gap: 0, ..hm_cfg.clone() };
+    // (respaced sampling stays in: with sampled motion and rollout training it shapes training)
+    let arch = hmf::model::UniHandConfig { hmf_gap: 0, emf_gap: 0, ..hm_cfg.clone() };
     let cfg_hash = experiments::cache_job::fingerprint(&[serde_json::to_string(&arch)?.as_bytes()]);
     let hm_dir = PathBuf::from(".cache/unihand").join(format!("{}-{fp}-{}", hm_cfg.preset, &cfg_hash[..8]));
     let t_hm = std::time::Instant::now();
