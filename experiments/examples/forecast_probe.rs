@@ -1,9 +1,14 @@
-//! Diagnostic: Uni-Hand's forecast learning curve. Trains the quick preset (plus overrides from
-//! the environment) in memory on every supervised training window and, every EVERY batches,
-//! prints the one-shot forecast ADE (respaced, gap 999) on 2,000 validation windows, the same with
-//! the past egomotion replaced by "no motion" (how much the forecast uses the head), and the
-//! stationary floor. Env: EGO, DISP (input scales), FF (forecast fraction), LR, BATCH, EPOCHS,
-//! EVERY, MSEW (x0-MSE weight), TRAJW, HANDS_ONLY=1, NORM=1, GAP (eval gap, default 999).
+//! Diagnostic: Uni-Hand's forecast learning curve (docs/unihand.md, "What session 5 changed").
+//! Trains in memory on every supervised training window and, every EVERY batches, prints on 2,000
+//! validation windows: the sampled ADE (step rule, gap GAP, respaced unless PUBLIC_RULE=1), the
+//! same with the past egomotion replaced by "no motion" (how much the forecast uses the head),
+//! the one-shot x0 at t = T - 1 (`UniHand::forecast_x0`), its t = 0 visit, the t = 0 visit on the
+//! true future latents, and the stationary floor. The one-shot columns condition the HMF on EMF's
+//! x0 at T - 1; with SAMPLED=1 it trained on EMF's sampled forecast instead, so read them as a
+//! diagnostic only. Starts from `quick`; every knob below overrides the preset's (unset = off):
+//! EGO, DISP (input scales), FF (forecast fraction), VISITS=1, SAMPLED=1, ROLLOUT=1, LR, BATCH,
+//! EPOCHS, EVERY, MSEW (x0-MSE weight), TRAJW, HANDS_ONLY=1, NORM=1, GAP (default 999).
+//! The new `quick`: EGO=10 DISP=10 FF=1 VISITS=1 SAMPLED=1 ROLLOUT=1.
 //! cargo run --release -p experiments --example forecast_probe -- DATA
 use experiments::data_root::DataRoot;
 use hmf::dataset::WindowSet;
