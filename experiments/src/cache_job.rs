@@ -222,14 +222,28 @@ pub fn build(root: &DataRoot, model: &UniHand, meta: CacheMeta, segments: &[ruls
 /// the scale of the branch's own features whatever the latents' scale; steps without a usable
 /// hand stay zero. Returns the two sets and the (mean, std) per channel.
 pub fn standardised(train: &Tensor, val: &Tensor) -> (Tensor, Tensor, Vec<f32>, Vec<f32>) {
+    rescaled(train, val, true)
+}
+
+/// Removes the **training** split's per-channel mean (over its valid steps) from the added
+/// features and keeps their scale. Why: the latents' mean is a constant offset, and the branch's
+/// input dropout multiplies it by a Bernoulli mask, so during training it becomes noise of
+/// variance mean^2 p / (1 - p) per channel that the evaluation never sees. Steps without a usable
+/// hand stay zero. Returns the two sets and the (mean, std) per channel.
+pub fn centred(train: &Tensor, val: &Tensor) -> (Tensor, Tensor, Vec<f32>, Vec<f32>) {
+    rescaled(train, val, false)
+}
+
+fn rescaled(train: &Tensor, val: &Tensor, scale: bool) -> (Tensor, Tensor, Vec<f32>, Vec<f32>) {
     let d = train.size()[2];
     let flat = train.reshape([-1, d]);
     let valid = flat.abs().sum_dim_intlist(-1, false, Kind::Float).gt(0.0);
     let rows = flat.index_select(0, &valid.nonzero().squeeze_dim(1));
     let (mean, std) = if rows.size()[0] > 1 { (rows.mean_dim(0, false, Kind::Float), rows.std_dim(0, true, false).clamp_min(1e-6)) } else { (Tensor::zeros([d], (Kind::Float, tch::Device::Cpu)), Tensor::ones([d], (Kind::Float, tch::Device::Cpu))) };
+    let divisor = if scale { std.shallow_clone() } else { Tensor::ones([d], (Kind::Float, tch::Device::Cpu)) };
     let apply = |a: &Tensor| {
         let keep = a.abs().sum_dim_intlist(-1, true, Kind::Float).gt(0.0).to_kind(Kind::Float);
-        ((a - &mean) / &std) * keep
+        ((a - &mean) / &divisor) * keep
     };
     (apply(train), apply(val), Vec::<f32>::try_from(&mean).expect("f32"), Vec::<f32>::try_from(&std).expect("f32"))
 }
@@ -270,4 +284,23 @@ pub fn added_features(cache: &HmCache, set: &SequenceSet, task: Task) -> Result<
         }
     }
     Ok(Tensor::from_slice(&out).view([set.len() as i64, t as i64, d as i64]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn centring_removes_the_training_mean_of_valid_steps_and_keeps_scale_and_gaps() {
+        // [2 clips, 2 steps, 2 channels]; the last step of clip 1 has no usable hand (zeros)
+        let train = Tensor::from_slice(&[1f32, 10., 3., 14., 5., 12., 0., 0.]).view([2, 2, 2]);
+        let val = Tensor::from_slice(&[4f32, 13., 0., 0.]).view([1, 2, 2]);
+        let (t, v, mean, _) = centred(&train, &val);
+        assert_eq!(mean, vec![3.0, 12.0]);
+        assert_eq!(Vec::<f32>::try_from(t.reshape([-1])).unwrap(), vec![-2., -2., 0., 2., 2., 0., 0., 0.]);
+        assert_eq!(Vec::<f32>::try_from(v.reshape([-1])).unwrap(), vec![1., 1., 0., 0.]);
+        let (ts, _, _, std) = standardised(&train, &val);
+        assert!((std[0] - 2.0).abs() < 1e-6 && (std[1] - 2.0).abs() < 1e-6);
+        assert_eq!(Vec::<f32>::try_from(ts.reshape([-1])).unwrap(), vec![-1., -1., 0., 1., 1., 0., 0., 0.]);
+    }
 }

@@ -54,6 +54,18 @@ fn run_writes_report_tables_and_plots() {
     assert_eq!(col(&json, "vanilla_mean"), col(&j3, "vanilla_mean"));
     assert_ne!(col(&json, "enhanced_mean"), col(&j3, "enhanced_mean"));
     assert!(std::fs::read_to_string(adapted.join("report.md")).unwrap().contains("learned linear adapter"));
+    // quick centres the HM features by default (a listed deviation); --hm-scaling raw adds them as
+    // cached and changes only the enhanced arm
+    assert_eq!(json["hm_scaling"], "centred");
+    assert!(report.contains("centred per channel"), "{report}");
+    let raw = dir.path().join("raw");
+    let o = exp(dir.path(), &["run", "anticipation", "--data", data.to_str().unwrap(), "--seeds", "2", "--epochs", "2", "--hm-scaling", "raw", "--out", raw.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let j4: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(raw.join("results.json")).unwrap()).unwrap();
+    assert_eq!(j4["hm_scaling"], "raw");
+    assert_eq!(col(&json, "vanilla_mean"), col(&j4, "vanilla_mean"));
+    assert_ne!(col(&json, "enhanced_mean"), col(&j4, "enhanced_mean"));
+    assert!(!std::fs::read_to_string(raw.join("report.md")).unwrap().contains("centred per channel"));
 }
 
 #[test]

@@ -21,6 +21,21 @@ pub enum Branch {
     Flow,
 }
 
+/// How the HM features enter the addition x + a.
+#[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum HmScaling {
+    /// As cached (the paper's fusion).
+    Raw,
+    /// Minus the training split's per-channel mean, scale kept. The latents' mean is a constant
+    /// offset that the branch's input dropout turns into training-only noise (variance
+    /// mean^2 p / (1 - p) per channel); measured on `small`: raw features made the enhanced arm
+    /// significantly worse where the hands carry nothing, centred ones do not (docs/runs.md).
+    Centred,
+    /// Centred and divided by the training split's per-channel standard deviation.
+    Standardised,
+}
+
 /// Controls: runs where a real gain must vanish or survive (the negative control world is
 /// `--hand-signal 0`).
 #[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug, serde::Serialize)]
@@ -73,10 +88,10 @@ pub struct RunArgs {
     /// (not the public code's rule; listed as a deviation).
     #[arg(long)]
     pub respaced_sampling: bool,
-    /// Opt-in: standardise the HM features per channel with training-split statistics before the
-    /// addition (the paper adds them raw; a listed deviation).
-    #[arg(long)]
-    pub standardise_hm: bool,
+    /// How the HM features are scaled before the addition (default: the preset's; quick centres
+    /// them, paper adds them raw as the paper does). See `HmScaling`.
+    #[arg(long, value_enum)]
+    pub hm_scaling: Option<HmScaling>,
     /// Opt-in: Uni-Hand's encoders end in a LayerNorm without affine (normalised latents; not in
     /// the public code; a listed deviation).
     #[arg(long)]
@@ -106,7 +121,7 @@ pub struct RunOutcome {
 impl RunArgs {
     /// The default arguments of a task and branch (what the CLI gives with no other flag).
     pub fn new(task: Task, branch: Branch, out: PathBuf) -> Self {
-        RunArgs { task, branch, data: None, seeds: 5, out: Some(out), preset: RunPreset::Quick, hand_signal: 1.0, epochs: None, hidden: None, batch_size: None, lr: None, dropout: None, respaced_sampling: false, standardise_hm: false, normalised_latents: false, hm_adapter: false, cache: None, control: Control::None }
+        RunArgs { task, branch, data: None, seeds: 5, out: Some(out), preset: RunPreset::Quick, hand_signal: 1.0, epochs: None, hidden: None, batch_size: None, lr: None, dropout: None, respaced_sampling: false, hm_scaling: None, normalised_latents: false, hm_adapter: false, cache: None, control: Control::None }
     }
 }
 
@@ -170,10 +185,22 @@ pub fn run(a: RunArgs) -> Result<RunOutcome> {
     };
     let cache_dir = cache.dir.clone();
     let (mut add_train, mut add_val) = (experiments::cache_job::added_features(&cache, &bd.train, task)?, experiments::cache_job::added_features(&cache, &bd.val, task)?);
-    if a.standardise_hm {
-        let (t, v, _, std) = experiments::cache_job::standardised(&add_train, &add_val);
-        eprintln!("HM features standardised per channel (training split): mean channel std before {:.4}", std.iter().sum::<f32>() / std.len().max(1) as f32);
-        (add_train, add_val) = (t, v);
+    let scaling = a.hm_scaling.unwrap_or(match a.preset {
+        RunPreset::Quick => HmScaling::Centred,
+        RunPreset::Paper => HmScaling::Raw,
+    });
+    match scaling {
+        HmScaling::Raw => {}
+        HmScaling::Centred => {
+            let (t, v, mean, _) = experiments::cache_job::centred(&add_train, &add_val);
+            eprintln!("HM features centred per channel (training split): norm of the removed mean {:.4}", mean.iter().map(|m| m * m).sum::<f32>().sqrt());
+            (add_train, add_val) = (t, v);
+        }
+        HmScaling::Standardised => {
+            let (t, v, _, std) = experiments::cache_job::standardised(&add_train, &add_val);
+            eprintln!("HM features standardised per channel (training split): mean channel std before {:.4}", std.iter().sum::<f32>() / std.len().max(1) as f32);
+            (add_train, add_val) = (t, v);
+        }
     }
     if a.control == Control::ShuffledCache {
         add_train = experiments::cache_job::shuffled(&add_train, 11);
@@ -229,8 +256,10 @@ pub fn run(a: RunArgs) -> Result<RunOutcome> {
     for d in preset.deviations(task) {
         lines.push(format!("- {d}"));
     }
-    if a.standardise_hm {
-        lines.push("- HM features standardised per channel with training-split statistics before the addition (the paper adds them raw)".into());
+    match scaling {
+        HmScaling::Raw => {}
+        HmScaling::Centred => lines.push("- HM features centred per channel (training-split mean removed, scale kept) before the addition (the paper adds them raw)".into()),
+        HmScaling::Standardised => lines.push("- HM features standardised per channel with training-split statistics before the addition (the paper adds them raw)".into()),
     }
     if a.hm_adapter {
         lines.push("- HM features enter the enhanced branch through a learned linear adapter (x + W a + b), not added raw".into());
@@ -248,7 +277,7 @@ pub fn run(a: RunArgs) -> Result<RunOutcome> {
     lines.push("- model selection and reporting on the validation split (the reference's EK55 protocol; the test split has no labels)".into());
     std::fs::write(out.join("report.md"), lines.join("\n") + "\n").with_context(|| format!("writing {}", out.join("report.md").display()))?;
     let json = serde_json::json!({
-        "task": format!("{:?}", a.task), "branch": branch, "control": a.control, "data": data, "seeds": a.seeds, "preset": preset,
+        "task": format!("{:?}", a.task), "branch": branch, "control": a.control, "hm_scaling": scaling, "data": data, "seeds": a.seeds, "preset": preset,
         "deviations": preset.deviations(task), "results": results, "comparison": comparison.rows, "unihand": own.as_ref().map(|o| &o.hm_cfg), "trajectories": own.as_ref().map(|o| &o.trajectories), "cache": cache_dir,
         "provenance": experiments::report::provenance(serde_json::json!({"world": std::fs::read_to_string(data.join("world.json")).ok()})),
     });
