@@ -51,7 +51,7 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
         PathBuf::from(format!("runs/{}-reproduce", date.trim()))
     });
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-    let mut index = vec!["# Reproduction of every table".to_string(), String::new(), "Each row links a run folder with its report, results.json/csv and plots. All numbers on the built-in world are synthetic.".to_string(), String::new(), "| run | what it shows | best step: difference [95 % CI] (points) | Holm p | wall time |".to_string(), "|---|---|---|---|---|".to_string()];
+    let mut index = vec!["# Reproduction of every table".to_string(), String::new(), "Each row links a run folder with its report, results.json/csv and plots. All numbers on the built-in world are synthetic.".to_string(), String::new(), "| run | what it shows | best step: difference [95 % CI] (points) | Holm p | steps with a significant gain / loss (Holm 5 %) | all intervals within | wall time |".to_string(), "|---|---|---|---|---|---|---|".to_string()];
     let mut verdicts = Vec::new();
     for (name, what, args) in plan(&out, a.seeds) {
         if a.only.as_deref().is_some_and(|o| !name.contains(o)) {
@@ -62,7 +62,12 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
         let best = r.rows.iter().max_by(|x, y| x.diff_mean.partial_cmp(&y.diff_mean).unwrap_or(std::cmp::Ordering::Equal));
         let cell = best.map(|b| format!("{}: {:+.2} [{:+.2}, {:+.2}]", b.step, b.diff_mean, b.diff_ci95.0, b.diff_ci95.1)).unwrap_or_default();
         let holm = best.map(|b| format!("{:.3}", b.p_holm)).unwrap_or_default();
-        index.push(format!("| [{name}]({name}/report.md) | {what} | {cell} | {holm} | {:.0} s |", r.seconds));
+        // what the controls are judged on: every step's interval, not only the best one
+        let gains = r.rows.iter().filter(|x| x.p_holm < 0.05 && x.diff_mean > 0.0).count();
+        let losses = r.rows.iter().filter(|x| x.p_holm < 0.05 && x.diff_mean < 0.0).count();
+        let lo = r.rows.iter().map(|x| x.diff_ci95.0).fold(f64::INFINITY, f64::min);
+        let hi = r.rows.iter().map(|x| x.diff_ci95.1).fold(f64::NEG_INFINITY, f64::max);
+        index.push(format!("| [{name}]({name}/report.md) | {what} | {cell} | {holm} | {gains} / {losses} of {} | [{lo:+.2}, {hi:+.2}] | {:.0} s |", r.rows.len(), r.seconds));
         verdicts.push(format!("- **{name}**: {}", r.verdict));
         std::fs::write(out.join("README.md"), index.join("\n") + "\n\n## Verdicts\n\n" + &verdicts.join("\n") + "\n")?;
     }
