@@ -23,6 +23,44 @@ pub fn mean_ci(v: &[f64]) -> MeanCi {
     MeanCi { mean: m, lo: m - h, hi: m + h, n: v.len() }
 }
 
+/// How far the head moves over each window's future: the canvas translation of its last future
+/// frame minus that of its last past frame (the true future egomotion, which only evaluation may
+/// read). NaN where either homography is unknown.
+pub fn future_head_motion(set: &WindowSet, idx: &[i64], n_past: usize) -> Vec<f64> {
+    let e = set.batch.egomotion.index_select(0, &Tensor::from_slice(idx)).to_kind(Kind::Double);
+    let (past, last) = (e.select(1, n_past as i64 - 1), e.select(1, -1));
+    let rows = |m: &Tensor| Vec::<f64>::try_from(m.flatten(0, -1)).expect("f64");
+    let (p, l) = (rows(&past), rows(&last));
+    p.chunks(9)
+        .zip(l.chunks(9))
+        .map(|(p, l)| if p[8] == 0.0 || l[8] == 0.0 { f64::NAN } else { (l[2] - p[2]).hypot(l[5] - p[5]) })
+        .collect()
+}
+
+/// One stratum of a paired gain: the score range it covers and the gain's mean and interval.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Stratum {
+    pub score_lo: f64,
+    pub score_hi: f64,
+    pub gain: MeanCi,
+}
+
+/// Paired per-window `gain`s within `strata` equal-count groups of ascending `score` (NaN
+/// scores left out): where a gain comes from, e.g. terciles of the future head motion.
+pub fn gain_by_strata(gain: &[f64], score: &[f64], strata: usize) -> Vec<Stratum> {
+    let mut order: Vec<usize> = (0..gain.len().min(score.len())).filter(|&i| score[i].is_finite()).collect();
+    order.sort_by(|&a, &b| score[a].total_cmp(&score[b]));
+    let n = order.len();
+    (0..strata)
+        .filter_map(|k| {
+            let part = &order[k * n / strata..(k + 1) * n / strata];
+            let (first, last) = (part.first()?, part.last()?);
+            let g: Vec<f64> = part.iter().map(|&i| gain[i]).collect();
+            Some(Stratum { score_lo: score[*first], score_hi: score[*last], gain: mean_ci(&g) })
+        })
+        .collect()
+}
+
 /// ADE and FDE of one method.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct TrajectoryErrors {
@@ -233,5 +271,20 @@ mod tests {
         let gt = val.batch.future_waypoints.shallow_clone();
         let (m, s) = (errors(&mlp.predict(&val, &vi, 10), &gt).ade.mean, errors(&stationary(&val, &vi, 4), &gt).ade.mean);
         assert!(m < 0.3 * s, "MLP ADE {m} against stationary {s}");
+    }
+
+    #[test]
+    fn future_head_motion_reads_the_last_rows_and_strata_split_by_score() {
+        let set = velocity_world(3, 0);
+        let _ = set.batch.egomotion.get(1).get(13).get(5).fill_(0.3);
+        let _ = set.batch.egomotion.get(2).get(13).zero_();
+        let m = future_head_motion(&set, &[0, 1, 2], 10);
+        assert!(m[0].abs() < 1e-9 && (m[1] - 0.3).abs() < 1e-6 && m[2].is_nan(), "{m:?}");
+        let score = [5.0, 1.0, f64::NAN, 3.0, 2.0, 6.0, 4.0];
+        let gain = [50.0, 10.0, 99.0, 30.0, 20.0, 60.0, 40.0];
+        let st = gain_by_strata(&gain, &score, 3);
+        assert_eq!(st.len(), 3);
+        assert_eq!((st[0].score_lo, st[0].score_hi, st[0].gain.mean, st[0].gain.n), (1.0, 2.0, 15.0, 2));
+        assert_eq!((st[2].score_lo, st[2].score_hi, st[2].gain.mean), (5.0, 6.0, 55.0));
     }
 }

@@ -42,8 +42,16 @@ pub struct SynthArgs {
     /// so future egomotion cannot be foreseen from the past.
     #[arg(long)]
     pub no_head_lead: bool,
+    /// Control world: the head moves as it did 20 s earlier in the story, so head motion keeps
+    /// its kind and size but carries nothing about the hands (neither leads nor moves with them).
+    #[arg(long)]
+    pub independent_head: bool,
 }
 
+
+/// Long against a segment cycle (gap 1-3 s plus duration 1-4 s): the delayed head's turns fall
+/// about four actions away from the hands' current one.
+const INDEPENDENT_HEAD_DELAY_S: f64 = 20.0;
 
 pub fn synth_world(a: &SynthArgs) -> Result<synth::WorldSummary> {
     let mut cfg = WorldConfig::preset(a.preset, a.seed, a.hand_signal);
@@ -51,6 +59,9 @@ pub fn synth_world(a: &SynthArgs) -> Result<synth::WorldSummary> {
     if a.no_head_lead {
         cfg.story.head_lead_s = 0.0;
         cfg.story.head_settle_s = 0.0;
+    }
+    if a.independent_head {
+        cfg.story.head_delay_s = INDEPENDENT_HEAD_DELAY_S;
     }
     let world = match a.preset {
         Preset::Ek55 => {

@@ -155,7 +155,13 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
         let dfde: Vec<f64> = fo.iter().zip(&fw).map(|(o, w)| o - w).collect();
         let (ga, gf) = (hmf::eval::mean_ci(&dade), hmf::eval::mean_ci(&dfde));
         println!("EMF gain (w/o EMF minus Uni-Hand, paired over {} windows): ADE {:+.4} [{:+.4}, {:+.4}], FDE {:+.4} [{:+.4}, {:+.4}]", dade.len(), ga.mean, ga.lo, ga.hi, gf.mean, gf.lo, gf.hi);
-        reports.insert("emf_gain".into(), serde_json::json!({"ade": ga, "fde": gf}));
+        // where the gain comes from: terciles of how far the head truly moves over the future
+        let head = hmf::eval::future_head_motion(&val_set, &idx, cfg.window.n_past);
+        let strata = hmf::eval::gain_by_strata(&dade, &head, 3);
+        for (name, s) in ["still", "middle", "moving"].iter().zip(&strata) {
+            println!("  future head motion {:.4}-{:.4} ({name}, {} windows): EMF gain ADE {:+.4} [{:+.4}, {:+.4}]", s.score_lo, s.score_hi, s.gain.n, s.gain.mean, s.gain.lo, s.gain.hi);
+        }
+        reports.insert("emf_gain".into(), serde_json::json!({"ade": ga, "fde": gf, "ade_by_future_head_motion": strata}));
     }
     std::fs::write(a.out.join("trajectory_eval.json"), serde_json::to_string_pretty(&serde_json::json!({"config": cfg, "seed": a.seed, "reports": reports, "seconds": t0.elapsed().as_secs_f64()}))?)?;
     eprintln!("wrote {} ({:.1} s)", a.out.join("trajectory_eval.json").display(), t0.elapsed().as_secs_f64());

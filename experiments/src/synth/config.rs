@@ -30,6 +30,10 @@ pub struct StoryParams {
     pub head_lead_s: f64,
     /// The head has finished turning this long before the start (s).
     pub head_settle_s: f64,
+    /// Control: the head moves as the story had it this long earlier (s), so its motion keeps its
+    /// kind and size but is unrelated to what the hands do now. 0 (the default) couples them.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub head_delay_s: f64,
     /// The hand starts reaching this long before the start and arrives at the start (s).
     pub hand_lead_s: f64,
     /// Head and hand return to neutral/rest over this long after the action ends (s).
@@ -71,6 +75,12 @@ pub struct StoryParams {
     pub coverage_after_s: f64,
 }
 
+// Default-valued controls are left out of `world.json`, so adding one keeps existing worlds' files
+// (and the caches keyed by them) unchanged.
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
+}
+
 impl Default for StoryParams {
     fn default() -> Self {
         StoryParams {
@@ -78,6 +88,7 @@ impl Default for StoryParams {
             head_gain: 0.6,
             head_lead_s: 2.0,
             head_settle_s: 0.5,
+            head_delay_s: 0.0,
             hand_lead_s: 1.25,
             return_s: 0.75,
             head_jitter: 0.01,

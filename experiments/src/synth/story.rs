@@ -210,8 +210,18 @@ impl VideoStory {
         [u.params.head_gain * (p.target[0] - 0.5), u.params.head_gain * (p.target[1] - 0.5)]
     }
 
-    /// The true state at time t (s).
+    /// The true state at time t (s). With the `head_delay_s` control the head is the story's
+    /// head of that much earlier (the hands stay at t).
     pub fn state(&self, u: &Universe, t: f64) -> State {
+        let mut st = self.coupled_state(u, t);
+        if u.params.head_delay_s != 0.0 {
+            st.head = self.coupled_state(u, t - u.params.head_delay_s).head;
+        }
+        st
+    }
+
+    /// The state at time t with head and hands moving together, as the story tells it.
+    fn coupled_state(&self, u: &Universe, t: f64) -> State {
         let prm = &u.params;
         let s = u.hand_signal;
         let rest = [prm.rest_left, prm.rest_right];
@@ -321,4 +331,31 @@ pub fn zipf_weights(n: usize, s: f64) -> Vec<f64> {
     let w: Vec<f64> = (0..n).map(|k| 1.0 / ((k + 1) as f64).powf(s)).collect();
     let z: f64 = w.iter().sum();
     w.into_iter().map(|v| v / z).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::synth::{Preset, World, WorldConfig};
+
+    #[test]
+    fn the_independent_head_control_delays_only_the_head() {
+        let coupled = World::synthetic(WorldConfig::preset(Preset::Tiny, 3, 1.0)).unwrap();
+        let mut cfg = WorldConfig::preset(Preset::Tiny, 3, 1.0);
+        cfg.story.head_delay_s = 20.0;
+        let delayed = World::synthetic(cfg).unwrap();
+        let (a, b) = (&coupled.videos[0], &delayed.videos[0]);
+        let mut moved = 0;
+        for k in 0..400 {
+            let t = 0.1 * k as f64;
+            let (now, then, ctl) = (a.state(&coupled.universe, t), a.state(&coupled.universe, t - 20.0), b.state(&delayed.universe, t));
+            assert_eq!(ctl.hands, now.hands, "hands at t = {t}");
+            assert_eq!(ctl.contact, now.contact);
+            assert_eq!(ctl.head, then.head, "head at t = {t}");
+            moved += (ctl.head != now.head) as usize;
+        }
+        assert!(moved > 300, "the delayed head equals the coupled one at {} of 400 times", 400 - moved);
+        // the default leaves world.json as it was before the control existed
+        assert!(!serde_json::to_string(&coupled.config).unwrap().contains("head_delay_s"));
+        assert!(serde_json::to_string(&delayed.config).unwrap().contains("head_delay_s"));
+    }
 }
