@@ -38,8 +38,8 @@ pub struct SynthArgs {
     /// With --preset ek55: keep only the first N videos (by name), for a quick look.
     #[arg(long)]
     pub max_videos: Option<usize>,
-    /// Control world: the head does not lead the hand (it turns only once the action starts),
-    /// so future egomotion cannot be foreseen from the past.
+    /// Control world: the head does not lead the hand (it turns only once the action starts);
+    /// it still moves with the hand (that step, and the return after the action).
     #[arg(long)]
     pub no_head_lead: bool,
     /// Control world: the head moves as it did 20 s earlier in the story, so head motion keeps
