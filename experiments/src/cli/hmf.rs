@@ -65,6 +65,15 @@ pub struct TrainHmfArgs {
 }
 
 
+/// The trained variants: Uni-Hand, and with `--ablation` its w/o-EMF model.
+fn variants_named(ablation: bool) -> Vec<(&'static str, bool)> {
+    if ablation {
+        vec![("unihand", true), ("without_emf", false)]
+    } else {
+        vec![("unihand", true)]
+    }
+}
+
 pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
     use experiments::unihand_job;
     use hmf::model::UniHandConfig;
@@ -117,8 +126,7 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
     let mlp = hmf::eval::MlpBaseline::train(&train_set, &train_idx, cfg.window.n_past, cfg.window.n_future, 256, 10, a.seed as i64);
     let mut reports = serde_json::Map::new();
     let mut val_preds = Vec::new();
-    let variants: Vec<(&str, bool)> = if a.ablation { vec![("unihand", true), ("without_emf", false)] } else { vec![("unihand", true)] };
-    for (name, use_emf) in variants {
+    for (name, use_emf) in variants_named(a.ablation) {
         let c = UniHandConfig { use_emf, ..cfg.clone() };
         let bar = indicatif::ProgressBar::new((c.epochs * train_set.supervised().len().div_ceil(c.batch_size)) as u64);
         bar.set_style(indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} steps, loss {prefix}, eta {eta}").expect("template"));
@@ -146,9 +154,19 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
         reports.insert(name.into(), serde_json::to_value(&rep)?);
         val_preds.push(hmf::forecast::forecast(&tr.model, &val_set, &idx, a.seed).0);
     }
+    // per-window errors on the evaluation windows (chosen without the seed), so runs of other
+    // seeds or variants can be paired window by window
+    let gt = val_set.batch.future_waypoints.index_select(0, &tch::Tensor::from_slice(&idx));
+    let keys: Vec<&hmf::windows::WindowKey> = idx.iter().map(|&i| &val_set.keys[i as usize]).collect();
+    let mut per_window = serde_json::Map::new();
+    per_window.insert("windows".into(), serde_json::to_value(&keys)?);
+    for ((name, _), pred) in variants_named(a.ablation).iter().zip(&val_preds) {
+        let (ade, fde) = hmf::eval::per_window_errors(pred, &gt);
+        per_window.insert((*name).into(), serde_json::json!({"ade": ade, "fde": fde}));
+    }
+    reports.insert("per_window".into(), serde_json::Value::Object(per_window));
     if let [with, without] = val_preds.as_slice() {
         // the EMF gain, paired over the same validation windows
-        let gt = val_set.batch.future_waypoints.index_select(0, &tch::Tensor::from_slice(&idx));
         let (aw, fw) = hmf::eval::per_window_errors(with, &gt);
         let (ao, fo) = hmf::eval::per_window_errors(without, &gt);
         let dade: Vec<f64> = ao.iter().zip(&aw).map(|(o, w)| o - w).collect();
