@@ -12,3 +12,13 @@ fn bench_unihand_quick_writes_its_results() {
         assert!(text.contains(needle), "missing {needle:?} in\n{text}");
     }
 }
+
+#[test]
+fn bench_emf_names_an_unknown_world_before_building_anything() {
+    let out = tempfile::tempdir().unwrap();
+    let st = Command::new(env!("CARGO_BIN_EXE_experiments")).args(["bench", "emf", "--emf-worlds", "head-leads,sideways", "--out"]).arg(out.path()).current_dir(out.path()).output().unwrap();
+    assert!(!st.status.success());
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert!(err.contains("unknown world \"sideways\""), "{err}");
+    assert!(!out.path().join(".cache").exists(), "a world was written before the check");
+}

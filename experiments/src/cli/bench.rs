@@ -40,6 +40,12 @@ pub struct BenchArgs {
     /// Epochs of both models in `emf`.
     #[arg(long, default_value_t = 6)]
     pub emf_epochs: usize,
+    /// Training seeds of both models in `emf` (seed 0's runs in `<world>/`, others in `<world>-seed<S>/`).
+    #[arg(long, value_delimiter = ',', default_value = "0")]
+    pub emf_seeds: Vec<u64>,
+    /// Only these worlds in `emf` (head-leads, no-head-lead, independent-head); all by default.
+    #[arg(long, value_delimiter = ',')]
+    pub emf_worlds: Option<Vec<String>>,
     /// Where the result lines go (`bench-<which>.txt`).
     #[arg(long, default_value = "runs/bench")]
     pub out: PathBuf,
@@ -66,7 +72,7 @@ pub fn bench(a: BenchArgs) -> Result<()> {
     }
     if a.which == Which::Emf {
         lines.push("## emf".into());
-        lines.extend(emf_controls(&a.out.join("emf"), a.emf_epochs)?);
+        lines.extend(emf_controls(&a.out.join("emf"), a.emf_epochs, &a.emf_seeds, a.emf_worlds.as_deref())?);
     }
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let file = a.out.join(format!("bench-{:?}.txt", a.which).to_lowercase());
@@ -77,9 +83,12 @@ pub fn bench(a: BenchArgs) -> Result<()> {
 }
 
 /// #4's EMF criterion: the paired EMF gain (w/o EMF minus Uni-Hand) must exclude 0 where the head
-/// leads the hand and contain 0 on a control world, here split by terciles of future head motion.
-fn emf_controls(out: &std::path::Path, epochs: usize) -> Result<Vec<String>> {
+/// leads the hand and contain 0 on a control world; split by terciles of future head motion. With
+/// several `seeds`, each seed trains both models again, and the seed-to-seed difference of each
+/// model (paired over the same windows) shows how much of a gain one training run can fake.
+fn emf_controls(out: &std::path::Path, epochs: usize, seeds: &[u64], only: Option<&[String]>) -> Result<Vec<String>> {
     use clap::Parser;
+    use hmf::eval::{mean_ci, MeanCi, Stratum};
     // each step parsed as a user would type it, so the CLI's defaults apply
     #[derive(Parser)]
     struct TrainHmf {
@@ -91,37 +100,66 @@ fn emf_controls(out: &std::path::Path, epochs: usize) -> Result<Vec<String>> {
         #[command(flatten)]
         args: super::data::SynthArgs,
     }
+    let f = |c: &MeanCi| format!("{:+.4} [{:+.4}, {:+.4}]", c.mean, c.lo, c.hi);
     let worlds = [("head leads", "small-seed0-hs1", None), ("no head lead", "small-seed0-hs1-nohead", Some("--no-head-lead")), ("independent head", "small-seed0-hs1-indephead", Some("--independent-head"))];
     let mut lines = vec![
-        format!("EMF gain = w/o EMF minus Uni-Hand, paired over the same validation windows (quick, {epochs} epochs each; 95 % intervals)"),
-        "| world | Uni-Hand ADE | w/o EMF ADE | EMF gain ADE | EMF gain FDE | gain ADE by future head motion (still / middle / moving) | criterion |".into(),
-        "|---|---|---|---|---|---|---|".into(),
+        format!("EMF gain = w/o EMF minus Uni-Hand, paired over the same validation windows (quick, {epochs} epochs each; 95 % intervals over windows)"),
+        "| world | training seed | Uni-Hand ADE | w/o EMF ADE | EMF gain ADE | EMF gain FDE | gain ADE by future head motion (still / middle / moving) | criterion |".into(),
+        "|---|---|---|---|---|---|---|---|".into(),
     ];
-    for (label, dir, flag) in worlds {
+    let mut noise = Vec::new();
+    if let Some(w) = only.and_then(|o| o.iter().find(|w| !worlds.iter().any(|(l, _, _)| l.replace(' ', "-") == **w))) {
+        anyhow::bail!("--emf-worlds: unknown world {w:?} (head-leads, no-head-lead, independent-head)");
+    }
+    for (label, dir, flag) in worlds.into_iter().filter(|(l, _, _)| only.is_none_or(|o| o.contains(&l.replace(' ', "-")))) {
         let data = std::path::Path::new(".cache/worlds").join(dir);
         let mut synth = vec!["experiments", "--out", data.to_str().context("world path")?];
         synth.extend(flag);
         super::data::synth_world(&Synth::try_parse_from(synth)?.args)?;
-        let run = out.join(dir);
-        let epochs = epochs.to_string();
-        let t = TrainHmf::try_parse_from(["train-hmf", "--data", data.to_str().context("world path")?, "--out", run.to_str().context("output path")?, "--epochs", &epochs, "--ablation", "--resume"])?;
-        super::hmf::train_hmf(t.args)?;
-        let file = run.join("trajectory_eval.json");
-        let j: serde_json::Value = serde_json::from_slice(&std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?)?;
-        let ci = |v: &serde_json::Value| -> Result<hmf::eval::MeanCi> { serde_json::from_value(v.clone()).with_context(|| format!("{}: an interval", file.display())) };
-        let r = &j["reports"];
-        let (with, without) = (ci(&r["unihand"]["unihand"]["ade"])?, ci(&r["without_emf"]["unihand"]["ade"])?);
-        let (ga, gf) = (ci(&r["emf_gain"]["ade"])?, ci(&r["emf_gain"]["fde"])?);
-        let strata: Vec<hmf::eval::Stratum> = serde_json::from_value(r["emf_gain"]["ade_by_future_head_motion"].clone()).with_context(|| format!("{}: emf_gain.ade_by_future_head_motion", file.display()))?;
-        let f = |c: &hmf::eval::MeanCi| format!("{:+.4} [{:+.4}, {:+.4}]", c.mean, c.lo, c.hi);
-        let by: Vec<String> = strata.iter().map(|s| f(&s.gain)).collect();
-        let verdict = match flag {
-            None if ga.lo > 0.0 => "met: EMF helps",
-            None => "not met: no gain",
-            Some(_) if ga.lo <= 0.0 && ga.hi >= 0.0 => "met: the gain vanishes",
-            Some(_) => "not met: the interval excludes 0",
-        };
-        lines.push(format!("| {label} (`{dir}`) | {:.4} | {:.4} | {} | {} | {} | {verdict} |", with.mean, without.mean, f(&ga), f(&gf), by.join(" / ")));
+        let mut first: Option<serde_json::Value> = None;
+        for &seed in seeds {
+            // seed 0 keeps the plain folder name (the runs written before seeds were added)
+            let run = if seed == 0 { out.join(dir) } else { out.join(format!("{dir}-seed{seed}")) };
+            let (epochs, seed_arg) = (epochs.to_string(), seed.to_string());
+            let t = TrainHmf::try_parse_from(["train-hmf", "--data", data.to_str().context("world path")?, "--out", run.to_str().context("output path")?, "--epochs", &epochs, "--seed", &seed_arg, "--ablation", "--resume"])?;
+            super::hmf::train_hmf(t.args)?;
+            let file = run.join("trajectory_eval.json");
+            let j: serde_json::Value = serde_json::from_slice(&std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?)?;
+            let r = j["reports"].clone();
+            let ci = |v: &serde_json::Value, what: &str| -> Result<MeanCi> { serde_json::from_value(v.clone()).with_context(|| format!("{}: {what}", file.display())) };
+            let (with, without) = (ci(&r["unihand"]["unihand"]["ade"], "unihand ADE")?, ci(&r["without_emf"]["unihand"]["ade"], "without_emf ADE")?);
+            let (ga, gf) = (ci(&r["emf_gain"]["ade"], "emf_gain.ade")?, ci(&r["emf_gain"]["fde"], "emf_gain.fde")?);
+            let strata: Vec<Stratum> = serde_json::from_value(r["emf_gain"]["ade_by_future_head_motion"].clone()).with_context(|| format!("{}: emf_gain.ade_by_future_head_motion", file.display()))?;
+            let by: Vec<String> = strata.iter().map(|s| f(&s.gain)).collect();
+            let verdict = match flag {
+                None if ga.lo > 0.0 => "met: EMF helps",
+                None => "not met: no gain",
+                Some(_) if ga.lo <= 0.0 && ga.hi >= 0.0 => "met: the gain vanishes",
+                Some(_) => "not met: the interval excludes 0",
+            };
+            lines.push(format!("| {label} (`{dir}`) | {seed} | {:.4} | {:.4} | {} | {} | {} | {verdict} |", with.mean, without.mean, f(&ga), f(&gf), by.join(" / ")));
+            match &first {
+                None => first = Some(r),
+                Some(r0) => {
+                    for model in ["unihand", "without_emf"] {
+                        let ade = |r: &serde_json::Value| -> Result<Vec<f64>> { serde_json::from_value(r["per_window"][model]["ade"].clone()).with_context(|| format!("{}: per_window.{model}.ade (re-run the evaluation with this version)", file.display())) };
+                        let (a0, a1) = (ade(r0)?, ade(&r)?);
+                        if r0["per_window"]["windows"] != r["per_window"]["windows"] {
+                            anyhow::bail!("{}: evaluated on other windows than seed {}", file.display(), seeds[0]);
+                        }
+                        let d: Vec<f64> = a0.iter().zip(&a1).map(|(x, y)| x - y).collect();
+                        noise.push(format!("| {label} | {model} | {} - {seed} | {} |", seeds[0], f(&mean_ci(&d))));
+                    }
+                }
+            }
+        }
+    }
+    if !noise.is_empty() {
+        lines.push(String::new());
+        lines.push("Training-seed noise: the same model trained with another seed, ADE difference paired over the same windows".into());
+        lines.push("| world | model | seeds | ADE difference |".into());
+        lines.push("|---|---|---|---|".into());
+        lines.extend(noise);
     }
     Ok(lines)
 }
