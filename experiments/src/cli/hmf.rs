@@ -16,6 +16,10 @@ pub struct TrainHmfArgs {
     pub preset: RunPreset,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Seed of the evaluation's diffusion noise (default: --seed), to tell sampling noise from
+    /// training noise.
+    #[arg(long)]
+    pub sampling_seed: Option<u64>,
     /// Override the preset's epochs.
     #[arg(long)]
     pub epochs: Option<usize>,
@@ -124,6 +128,7 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
     let idx: Vec<i64> = sup.iter().copied().step_by((sup.len() / a.eval_windows.max(1)).max(1)).take(a.eval_windows).collect();
     let train_idx = train_set.supervised();
     let mlp = hmf::eval::MlpBaseline::train(&train_set, &train_idx, cfg.window.n_past, cfg.window.n_future, 256, 10, a.seed as i64);
+    let sampling_seed = a.sampling_seed.unwrap_or(a.seed);
     let mut reports = serde_json::Map::new();
     let mut val_preds = Vec::new();
     for (name, use_emf) in variants_named(a.ablation) {
@@ -136,11 +141,11 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
             bar.inc(1);
         })?;
         bar.finish_and_clear();
-        let rep = unihand_job::evaluate(&tr.model, &val_set, &idx, Some(&mlp), a.seed).map_err(anyhow::Error::msg)?;
+        let rep = unihand_job::evaluate(&tr.model, &val_set, &idx, Some(&mlp), sampling_seed).map_err(anyhow::Error::msg)?;
         // the same number of training windows, spread over the split: the train-vs-validation gap
         let step = (train_idx.len() / idx.len().max(1)).max(1);
         let tidx: Vec<i64> = train_idx.iter().step_by(step).take(idx.len()).copied().collect();
-        let trep = unihand_job::evaluate(&tr.model, &train_set, &tidx, Some(&mlp), a.seed).map_err(anyhow::Error::msg)?;
+        let trep = unihand_job::evaluate(&tr.model, &train_set, &tidx, Some(&mlp), sampling_seed).map_err(anyhow::Error::msg)?;
         let f = |e: &hmf::eval::MeanCi| format!("{:.4} [{:.4}, {:.4}]", e.mean, e.lo, e.hi);
         println!("{name}: epochs {}, final loss {:.4}; {} validation windows", tr.state.epochs_done, tr.state.losses.last().copied().unwrap_or(f64::NAN), rep.windows);
         println!("  {name:12} ADE {}  FDE {}", f(&rep.unihand.ade), f(&rep.unihand.fde));
@@ -152,7 +157,7 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
         println!("  on {} training windows (the train-vs-validation gap): {name} ADE {}, MLP ADE {}", trep.windows, f(&trep.unihand.ade), trep.mlp.as_ref().map(|m| f(&m.ade)).unwrap_or_default());
         reports.insert(format!("{name}_on_training"), serde_json::to_value(&trep)?);
         reports.insert(name.into(), serde_json::to_value(&rep)?);
-        val_preds.push(hmf::forecast::forecast(&tr.model, &val_set, &idx, a.seed).0);
+        val_preds.push(hmf::forecast::forecast(&tr.model, &val_set, &idx, sampling_seed).0);
     }
     // per-window errors on the evaluation windows (chosen without the seed), so runs of other
     // seeds or variants can be paired window by window
@@ -181,7 +186,7 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
         }
         reports.insert("emf_gain".into(), serde_json::json!({"ade": ga, "fde": gf, "ade_by_future_head_motion": strata}));
     }
-    std::fs::write(a.out.join("trajectory_eval.json"), serde_json::to_string_pretty(&serde_json::json!({"config": cfg, "seed": a.seed, "reports": reports, "seconds": t0.elapsed().as_secs_f64()}))?)?;
+    std::fs::write(a.out.join("trajectory_eval.json"), serde_json::to_string_pretty(&serde_json::json!({"config": cfg, "seed": a.seed, "sampling_seed": sampling_seed, "reports": reports, "seconds": t0.elapsed().as_secs_f64()}))?)?;
     eprintln!("wrote {} ({:.1} s)", a.out.join("trajectory_eval.json").display(), t0.elapsed().as_secs_f64());
     Ok(())
 }
