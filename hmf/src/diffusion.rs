@@ -160,15 +160,13 @@ impl Schedule {
         x_start.where_self(&observed.unsqueeze(-1).eq(1.0), &s)
     }
 
-    /// The visited timesteps of the gap loop: T-1, T-1-g, ... ; a final visit at t = 0 is added
-    /// when the stride does not land on it, so the output is always the denoiser's x0 at t = 0.
-    /// (g = 9 with T = 1000: 112 visits, the public setting; g = 999: t = 999 then 0.)
+    /// The visited timesteps of the gap loop, as the public `p_sample_loop` visits them: T-1,
+    /// T-1-g, ... down to the last one >= 0. It reaches t = 0 only when g divides T-1 (g = 9:
+    /// 112 visits, the public setting; g = 999: t = 999 then 0); otherwise (g = 50: 999 ... 49)
+    /// the last visit still adds its posterior noise, as in the reference. With the respaced
+    /// posterior ([`respaced`](Self::respaced)) the last visit is level 0 and adds none.
     pub fn gap_indices(&self, gap: usize) -> Vec<i64> {
-        let mut v: Vec<i64> = (0..self.num_timesteps() as i64).rev().step_by(gap.max(1)).collect();
-        if v.last() != Some(&0) {
-            v.push(0);
-        }
-        v
+        (0..self.num_timesteps() as i64).rev().step_by(gap.max(1)).collect()
     }
 
     /// Mean over tokens and channels of ((target - out) * mask_valid)^2 per sample, with the
@@ -254,5 +252,26 @@ impl LossAwareSampler {
     }
     pub fn restore(&mut self, losses: Vec<Vec<f64>>) {
         self.losses = losses;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gap_loop_visits_as_the_reference() {
+        let s = Schedule::sqrt_spaced(1000);
+        // a gap that divides T - 1 ends at t = 0
+        let v9 = s.gap_indices(9);
+        assert_eq!((v9.len(), v9[0], v9[111]), (112, 999, 0));
+        assert_eq!(s.gap_indices(999), vec![999, 0]);
+        // one that does not never reaches t = 0: the reference's last step still adds noise
+        let v50 = s.gap_indices(50);
+        assert_eq!(v50, (0..20).map(|k| 999 - 50 * k).collect::<Vec<i64>>());
+        assert_eq!(*v50.last().unwrap(), 49);
+        // the respaced posterior makes that last visit its level 0 (no noise added)
+        let (_, map) = s.respaced(&v50);
+        assert_eq!((map[0], map.len()), (49, 20));
     }
 }

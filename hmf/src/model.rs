@@ -98,9 +98,10 @@ pub struct UniHandConfig {
     /// future egomotion, 0.075 with EMF's forecast).
     #[serde(default)]
     pub sampled_motion: bool,
-    /// Rollout training (not in the public code): rows trained at t = 0 (the sampler's last
-    /// visit) see the sampler's own state there, every earlier visit run without gradient from
-    /// noise, instead of the noised true latents. The last visit then learns to refine the
+    /// Rollout training (not in the public code): rows trained at the sampler's last visit
+    /// (t = 0 when the HMF gap divides T - 1, as in both presets) see the sampler's own state
+    /// there, every earlier visit run without gradient from noise, instead of the noised true
+    /// latents. The last visit then learns to refine the
     /// denoiser's forecast (a blurred conditional mean, off the manifold of true latents) rather
     /// than to map true latents to themselves. Measured without it: a one-shot forecast of ADE
     /// 0.092 came out of its t = 0 visit at 0.104.
@@ -582,16 +583,18 @@ impl UniHand {
             self.motion_condition(&em0, &em_hat)
         };
         let hm_t = if self.cfg.rollout_training {
-            // rows at t = 0 start from the sampler's own state there: every earlier visit run
-            // (no gradient) from noise, as at inference, instead of the noised true latents
+            // rows at the sampler's last visit (t = 0 when the gap divides T - 1) start from the
+            // sampler's own state there: every earlier visit run (no gradient) from noise, as at
+            // inference, instead of the noised true latents
             let visits = s.gap_indices(self.cfg.hmf_gap);
+            let last = *visits.last().expect("at least one visit");
             let nf = self.cfg.window.n_future as i64;
             let anchor_tokens = Tensor::cat(&[hm0.narrow(1, 0, np), Tensor::zeros([bs, nf, self.cfg.latent as i64], (Kind::Float, dev))], 1);
             let chain = tch::no_grad(|| {
                 let start = Tensor::cat(&[hm0.narrow(1, 0, np), Tensor::randn([bs, nf, self.cfg.latent as i64], (Kind::Float, dev))], 1);
                 self.hmf_visits(start, &anchor_tokens, &motion, &ctx, &visits[..visits.len() - 1], &|_| Tensor::randn([bs, nf, self.cfg.latent as i64], (Kind::Float, dev)))
             });
-            chain.where_self(&t.eq(0).view([-1, 1, 1]), &hm_t)
+            chain.where_self(&t.eq(last).view([-1, 1, 1]), &hm_t)
         } else {
             hm_t
         };
