@@ -62,20 +62,37 @@ fn schedules_match_exactly() {
 #[test]
 fn timestep_embedding_matches_bit_for_bit() {
     let g = npz("timestep_embedding.npz");
+    let max_period = cfg("timestep_embedding.npz")["max_period"].as_f64().unwrap();
     for d in cfg("timestep_embedding.npz")["dims"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize) {
-        let e = timestep_embedding(&g["t"], d, 10000.0);
+        let e = timestep_embedding(&g["t"], d, max_period);
         // tch ops in the reference order; float32 exp may differ by 1 ulp between libtorch
         // builds / CPU kernels (seen here at dim 1024: 1 ulp in the frequencies, 5.8e-5 in cos/sin
         // near t = 1000), so the golden README's tolerance of 1e-4 applies.
         let d_emb = max_diff(&e, &g[&format!("emb_dim{d}")]);
         assert!(d_emb <= 1e-4, "dim {d}: embedding differs by {d_emb}");
     }
-    assert_eq!(max_diff(&timestep_embedding(&g["t_int"], 16, 10000.0), &g["emb_int_dim16"]), 0.0);
+    // integer timesteps: every `emb_int_dim<d>` array the manifest lists, same tolerance (the
+    // reference casts them to float32 first, so they follow the float rows' kernels)
+    let ints = int_embedding_dims();
+    assert!(!ints.is_empty(), "the manifest lists no emb_int_dim<d> array");
+    for d in ints {
+        let d_emb = max_diff(&timestep_embedding(&g["t_int"], d, max_period), &g[&format!("emb_int_dim{d}")]);
+        assert!(d_emb <= 1e-4, "integer timesteps, dim {d}: embedding differs by {d_emb}");
+    }
+}
+
+/// The dims of the `emb_int_dim<d>` arrays in the manifest's listing of timestep_embedding.npz.
+fn int_embedding_dims() -> Vec<usize> {
+    let m = testkit::golden_manifest("unihand");
+    let arrays = m["files"]["timestep_embedding.npz"]["arrays"].as_object().expect("manifest lists the arrays of timestep_embedding.npz").clone();
+    let mut dims: Vec<usize> = arrays.keys().filter_map(|k| k.strip_prefix("emb_int_dim")?.parse().ok()).collect();
+    dims.sort_unstable();
+    dims
 }
 
 fn mamba_from(g: &HashMap<String, Tensor>, c: &serde_json::Value, prefix: &str) -> (nn::VarStore, Mamba) {
     let u = |k: &str| c[k].as_u64().unwrap() as usize;
-    let mc = MambaConfig { d_model: u("d_model"), n_layers: u("n_layers"), d_state: u("d_state"), expand_factor: u("expand_factor"), d_conv: u("d_conv"), rms_norm_eps: c["rms_norm_eps"].as_f64().unwrap(), dt_min: 1e-3, dt_max: 0.1 };
+    let mc = MambaConfig { d_model: u("d_model"), n_layers: u("n_layers"), d_state: u("d_state"), expand_factor: u("expand_factor"), d_conv: u("d_conv"), rms_norm_eps: c["rms_norm_eps"].as_f64().unwrap(), dt_min: c["dt_min"].as_f64().unwrap(), dt_max: c["dt_max"].as_f64().unwrap() };
     assert_eq!(mc.dt_rank(), u("dt_rank"));
     let mut vs = nn::VarStore::new(Device::Cpu);
     let m = Mamba::new(&vs.root(), &mc);
@@ -140,7 +157,9 @@ fn partial_noising_posterior_gap_loop_and_training_terms_match() {
 
     // the gap loop with the stub denoiser 0.5 tanh(x) + 0.0005 ts
     let gap = g["loop_gap"].int64_value(&[0]) as usize;
+    assert_eq!(gap as u64, c["gap"].as_u64().unwrap(), "loop_gap vs the manifest's gap");
     let idx = s.gap_indices(gap);
+    assert_eq!(idx.len() as u64, c["loop_steps"].as_u64().unwrap(), "visits of gap {gap} vs the manifest's loop_steps");
     assert_eq!(idx, Vec::<i64>::try_from(&g["loop_indices"]).unwrap());
     let b = g["loop_x_init"].size()[0];
     let mut x = g["loop_x_init"].shallow_clone();

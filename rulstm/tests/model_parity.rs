@@ -43,10 +43,12 @@ fn forward_context_and_sequence_completion_match_reference() {
     let scp = tch::no_grad(|| m.forward(&g["input"], Unroll::SequenceCompletion, 0, false));
     let d = max_diff(&scp.logits, &g["logits_sequence_completion"]);
     assert!(d < 1e-5, "sequence-completion logits differ by {d}");
-    // computing only the last steps gives the same numbers for them
+    // computing only the scored (anticipation) steps gives the same numbers for them
+    let (_, train) = cfg_of("rulstm_train_steps.npz");
+    let s_ant = train["S_ant"].as_u64().unwrap() as i64;
     let t = g["logits"].size()[1];
-    let tail = tch::no_grad(|| m.forward(&g["input"], Unroll::Repeat, (t - 8) as usize, false));
-    let d = max_diff(&tail.logits, &g["logits"].narrow(1, t - 8, 8));
+    let tail = tch::no_grad(|| m.forward(&g["input"], Unroll::Repeat, (t - s_ant) as usize, false));
+    let d = max_diff(&tail.logits, &g["logits"].narrow(1, t - s_ant, s_ant));
     assert!(d < 1e-6, "tail logits differ by {d}");
 }
 
