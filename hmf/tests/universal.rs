@@ -1,6 +1,9 @@
-//! Part 2: each universal part of Uni-Hand shown to do its job on a skill world built so that
-//! only that part can solve it (hmf::skill_worlds, docs/universal.md). The numbers print with
-//! `cargo test -p hmf --test universal -- --nocapture`.
+//! Each universal part of Uni-Hand shown to do its job on a skill world built so that only that
+//! part can solve it (hmf::skill_worlds, docs/universal.md). Every learned behaviour is judged
+//! over several training seeds: a seed's gain is the mean paired difference over the validation
+//! windows, and the verdict is the t interval of those gains over seeds (testkit::SeedGains), so
+//! it does not rest on one training run, whose float32 kernels differ between CPUs. The numbers
+//! and the seed-to-seed spread print with `cargo test -p hmf --test universal -- --nocapture`.
 
 use hmf::contact::{median_timing, timing_errors, transition_step};
 use hmf::eval::{mean_ci, per_window_errors, MeanCi};
@@ -9,6 +12,7 @@ use hmf::skill_worlds::{self, SkillWorldConfig};
 use hmf::voxel::VoxelConfig;
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
+use testkit::SeedGains;
 
 /// A small Uni-Hand for the skill worlds (trained in seconds).
 fn cfg(world: &SkillWorldConfig) -> UniHandConfig {
@@ -33,23 +37,37 @@ fn train(c: &UniHandConfig, data: &WindowBatch, seed: u64) -> (VarStore, UniHand
     (vs, model)
 }
 
-/// Samples forecasts of a batch with its conditions (noise from a fixed seed).
-fn forecast(model: &UniHand, b: &WindowBatch, cond: &Conditions) -> hmf::model::Forecast {
+/// Training seeds of every skill test; each seed also draws its own sampling noise.
+const SEEDS: [u64; 3] = [11, 12, 13];
+
+/// The joints world's seeds: one more, since the wrist's gain is the smallest of all criteria
+/// (its motion is the closest to the joints' average, which a model without indicators learns).
+const JOINT_SEEDS: [u64; 4] = [11, 12, 13, 14];
+
+/// Samples forecasts of a batch with its conditions (noise from `seed`).
+fn forecast(model: &UniHand, b: &WindowBatch, cond: &Conditions, seed: u64) -> hmf::model::Forecast {
     let np = model.cfg.window.n_past as i64;
     let (n, nf, d) = (b.past_waypoints.size()[0], model.cfg.window.n_future as i64, model.cfg.latent as i64);
     model.check_conditions(cond, n).expect("conditions fit the config");
-    tch::manual_seed(7);
+    tch::manual_seed(seed as i64 + 1000);
     let draws: Vec<Vec<Tensor>> = [Branch::Emf, Branch::Hmf].iter().map(|&br| (0..model.noise_draws(br)).map(|_| Tensor::randn([n, nf, d], (Kind::Float, Device::Cpu))).collect()).collect();
     let noise = |br: Branch, k: usize| draws[br as usize][k].shallow_clone();
     tch::no_grad(|| model.sample_with(&b.past_waypoints, &b.egomotion.narrow(1, 0, np), &b.visual.narrow(1, 0, np), cond, &noise))
 }
 
-fn ade(model: &UniHand, b: &WindowBatch, cond: &Conditions) -> Vec<f64> {
-    per_window_errors(&forecast(model, b, cond).waypoints, &b.future_waypoints).0
+fn ade(model: &UniHand, b: &WindowBatch, cond: &Conditions, seed: u64) -> Vec<f64> {
+    per_window_errors(&forecast(model, b, cond, seed).waypoints, &b.future_waypoints).0
 }
 
 fn paired(worse: &[f64], better: &[f64]) -> MeanCi {
     mean_ci(&worse.iter().zip(better).map(|(w, b)| w - b).collect::<Vec<_>>())
+}
+
+/// The seed-level verdict of one comparison: prints it and fails unless it holds.
+fn judge(what: &str, gains: Vec<f64>) {
+    let g = SeedGains::new(gains);
+    println!("  {what}: {g}");
+    assert!(g.holds(), "{what}: the gain over {} training seeds is not above 0: {g}", g.gains.len());
 }
 
 fn show(name: &str, m: &MeanCi) -> String {
@@ -104,19 +122,25 @@ fn voxels_see_the_obstacle() {
     let vox = VoxelConfig::quick();
     let (train_set, val) = (skill_worlds::obstacle(&w, &vox, 1536, 1).batch, skill_worlds::obstacle(&w, &vox, 400, 2).batch);
     let c = UniHandConfig { coords: 3, egomotion_dim: 12, voxel: Some(vox), ..cfg(&w) };
-    let (_vs, m) = train(&c, &train_set, 11);
-    let with = ade(&m, &val, &val.conditions);
-    let zeroed = Conditions { voxels: val.conditions.voxels.as_ref().map(|v| v.zeros_like()), ..Default::default() };
-    let without = ade(&m, &val, &zeroed);
-    let gain = paired(&without, &with);
     // the same model trained with no voxel context: what the waypoints and egomotion alone allow
-    let (_vs2, blind) = train(&UniHandConfig { voxel: None, ..c.clone() }, &WindowBatch { conditions: Conditions::default(), ..hmf::train::select(&train_set, &Tensor::arange(train_set.past_waypoints.size()[0], (Kind::Int64, Device::Cpu))) }, 11);
-    let blind_ade = ade(&blind, &val, &Conditions::default());
-    let over_blind = paired(&blind_ade, &with);
-    println!("obstacle world (3D, metres, {} validation windows): {}, voxel context zeroed {}, ADE rise {}", with.len(), show("ADE", &mean_ci(&with)), show("ADE", &mean_ci(&without)), show("", &gain));
-    println!("  trained without voxels {}, gain of the voxel context {}", show("ADE", &mean_ci(&blind_ade)), show("", &over_blind));
-    assert!(gain.lo > 0.0, "zeroing the voxels must raise ADE: {gain:?}");
-    assert!(over_blind.lo > 0.0, "the voxel context must beat a model trained without it: {over_blind:?}");
+    let blind_set = WindowBatch { conditions: Conditions::default(), ..hmf::train::select(&train_set, &Tensor::arange(train_set.past_waypoints.size()[0], (Kind::Int64, Device::Cpu))) };
+    let blind_cfg = UniHandConfig { voxel: None, ..c.clone() };
+    let zeroed = Conditions { voxels: val.conditions.voxels.as_ref().map(|v| v.zeros_like()), ..Default::default() };
+    let (mut rise, mut over_blind) = (Vec::new(), Vec::new());
+    println!("obstacle world (3D, metres, {} validation windows):", val.past_waypoints.size()[0]);
+    for seed in SEEDS {
+        let (_vs, m) = train(&c, &train_set, seed);
+        let with = ade(&m, &val, &val.conditions, seed);
+        let without = ade(&m, &val, &zeroed, seed);
+        let (_vs2, blind) = train(&blind_cfg, &blind_set, seed);
+        let blind_ade = ade(&blind, &val, &Conditions::default(), seed);
+        let (g_zero, g_blind) = (paired(&without, &with), paired(&blind_ade, &with));
+        println!("  seed {seed}: {}, voxel context zeroed {}, trained without voxels {}", show("ADE", &mean_ci(&with)), show("ADE", &mean_ci(&without)), show("ADE", &mean_ci(&blind_ade)));
+        rise.push(g_zero.mean);
+        over_blind.push(g_blind.mean);
+    }
+    judge("ADE rise when the voxels are zeroed", rise);
+    judge("gain of the voxel context over a model trained without it", over_blind);
 }
 
 #[test]
@@ -125,13 +149,17 @@ fn the_instruction_decides_the_target() {
     let w = SkillWorldConfig::default();
     let (train_set, val) = (skill_worlds::instruction(&w, 1536, 1), skill_worlds::instruction(&w, 400, 2));
     let c = UniHandConfig { text_dim: Some(w.text_dim), ..cfg(&w) };
-    let (_vs, m) = train(&c, &train_set.batch, 12);
-    let with = ade(&m, &val.batch, &val.batch.conditions);
     let swapped = Conditions { text: Some(skill_worlds::swapped_text(&w, &val)), ..Default::default() };
-    let other = ade(&m, &val.batch, &swapped);
-    let rise = paired(&other, &with);
-    println!("instruction world (2D, {} validation windows): {}, instruction swapped {}, ADE rise {}", with.len(), show("ADE", &mean_ci(&with)), show("ADE", &mean_ci(&other)), show("", &rise));
-    assert!(rise.lo > 0.0, "swapping the instruction must raise ADE: {rise:?}");
+    let mut rise = Vec::new();
+    println!("instruction world (2D, {} validation windows):", val.batch.past_waypoints.size()[0]);
+    for seed in SEEDS {
+        let (_vs, m) = train(&c, &train_set.batch, seed);
+        let with = ade(&m, &val.batch, &val.batch.conditions, seed);
+        let other = ade(&m, &val.batch, &swapped, seed);
+        println!("  seed {seed}: {}, instruction swapped {}", show("ADE", &mean_ci(&with)), show("ADE", &mean_ci(&other)));
+        rise.push(paired(&other, &with).mean);
+    }
+    judge("ADE rise when the instruction is swapped", rise);
 }
 
 #[test]
@@ -140,19 +168,25 @@ fn target_indicators_tell_the_joint() {
     let w = SkillWorldConfig::default();
     let with_ind = (skill_worlds::joints(&w, 512, 1, true), skill_worlds::joints(&w, 150, 2, true));
     let without_ind = (skill_worlds::joints(&w, 512, 1, false), skill_worlds::joints(&w, 150, 2, false));
-    let (_v1, m_with) = train(&UniHandConfig { targets: w.joints.len(), ..cfg(&w) }, &with_ind.0.batch, 13);
-    let (_v2, m_without) = train(&cfg(&w), &without_ind.0.batch, 13);
-    let a_with = ade(&m_with, &with_ind.1.batch, &with_ind.1.batch.conditions);
-    let a_without = ade(&m_without, &without_ind.1.batch, &without_ind.1.batch.conditions);
-    let mut gains = Vec::new();
-    for (j, (name, _, _)) in w.joints.iter().enumerate() {
-        let pick = |v: &[f64]| -> Vec<f64> { v.iter().zip(&with_ind.1.joint).filter(|(_, &k)| k == j).map(|(x, _)| *x).collect() };
-        let gain = paired(&pick(&a_without), &pick(&a_with));
-        println!("joints world, {name}: {}, without indicators {}, gain {}", show("ADE", &mean_ci(&pick(&a_with))), show("ADE", &mean_ci(&pick(&a_without))), show("", &gain));
-        gains.push((name.clone(), gain));
+    let mut gains = vec![Vec::new(); w.joints.len()];
+    // lr 1e-3: at the skill worlds' 3e-3, one seed in three (13) stalled for all 24 epochs on the
+    // plateau where the indicators are ignored (loss 0.70 against 0.03; ADE that of the model
+    // without indicators); at 1e-3 six seeds of six learned them
+    let base = UniHandConfig { lr: 1e-3, ..cfg(&w) };
+    println!("joints world (2D, {} validation windows per joint):", with_ind.1.joint.iter().filter(|&&k| k == 0).count());
+    for seed in JOINT_SEEDS {
+        let (_v1, m_with) = train(&UniHandConfig { targets: w.joints.len(), ..base.clone() }, &with_ind.0.batch, seed);
+        let (_v2, m_without) = train(&base, &without_ind.0.batch, seed);
+        let a_with = ade(&m_with, &with_ind.1.batch, &with_ind.1.batch.conditions, seed);
+        let a_without = ade(&m_without, &without_ind.1.batch, &without_ind.1.batch.conditions, seed);
+        for (j, (name, _, _)) in w.joints.iter().enumerate() {
+            let pick = |v: &[f64]| -> Vec<f64> { v.iter().zip(&with_ind.1.joint).filter(|(_, &k)| k == j).map(|(x, _)| *x).collect() };
+            println!("  seed {seed}, {name}: {}, without indicators {}", show("ADE", &mean_ci(&pick(&a_with))), show("ADE", &mean_ci(&pick(&a_without))));
+            gains[j].push(paired(&pick(&a_without), &pick(&a_with)).mean);
+        }
     }
-    for (name, gain) in gains {
-        assert!(gain.lo > 0.0, "{name}: indicators must lower ADE: {gain:?}");
+    for ((name, _, _), g) in w.joints.iter().zip(gains) {
+        judge(&format!("{name}: ADE gain of the target indicators"), g);
     }
 }
 
@@ -162,26 +196,32 @@ fn contact_timing_beats_the_median() {
     let w = SkillWorldConfig::default();
     let (train_set, val) = (skill_worlds::contact(&w, 1536, 1), skill_worlds::contact(&w, 400, 2));
     let c = UniHandConfig { contact: true, ..cfg(&w) };
-    let (_vs, m) = train(&c, &train_set.batch, 14);
     let labels = |s: &skill_worlds::SkillSet| -> Vec<usize> {
         let y = Vec::<f32>::try_from(s.batch.conditions.future_contact.as_ref().expect("labels").flatten(0, -1)).expect("f32");
         y.chunks(w.n_future).zip(&s.holding).map(|(r, &h)| transition_step(r, h)).collect()
     };
     let (truth, train_truth) = (labels(&val), labels(&train_set));
-    let fc = forecast(&m, &val.batch, &val.batch.conditions);
-    let stationary = m.anchor(&val.batch.past_waypoints).unsqueeze(1).expand([-1, w.n_future as i64, -1], false);
-    println!("contact world trajectories: {}, stationary {}", show("ADE", &mean_ci(&per_window_errors(&fc.waypoints, &val.batch.future_waypoints).0)), show("ADE", &mean_ci(&per_window_errors(&stationary, &val.batch.future_waypoints).0)));
-    let p = fc.contact.expect("interaction states");
-    let p = Vec::<f32>::try_from(p.flatten(0, -1)).expect("f32");
-    let pred: Vec<usize> = p.chunks(w.n_future).zip(&val.holding).map(|(r, &h)| transition_step(r, h)).collect();
-    for (name, hold) in [("contact onset", false), ("separation", true)] {
-        let pick = |v: &[usize], holding: &[bool]| -> Vec<usize> { v.iter().zip(holding).filter(|(_, &h)| h == hold).map(|(x, _)| *x).collect() };
-        let median = median_timing(&pick(&train_truth, &train_set.holding));
-        let t = pick(&truth, &val.holding);
-        let model_err = timing_errors(&pick(&pred, &val.holding), &t);
-        let base_err = timing_errors(&vec![median; t.len()], &t);
-        let gain = paired(&base_err, &model_err);
-        println!("contact world, {name} ({} windows, steps of 0.25 s): {}, median-timing baseline ({median}) {}, gain {}", t.len(), show("MAE", &mean_ci(&model_err)), show("MAE", &mean_ci(&base_err)), show("", &gain));
-        assert!(gain.lo > 0.0, "{name}: the interaction-state decoder must beat the median: {gain:?}");
+    let kinds = [("contact onset", false), ("separation", true)];
+    let pick = |v: &[usize], holding: &[bool], hold: bool| -> Vec<usize> { v.iter().zip(holding).filter(|(_, &h)| h == hold).map(|(x, _)| *x).collect() };
+    let mut gains = vec![Vec::new(); kinds.len()];
+    println!("contact world (2D, {} validation windows, steps of 0.25 s):", truth.len());
+    for seed in SEEDS {
+        let (_vs, m) = train(&c, &train_set.batch, seed);
+        let fc = forecast(&m, &val.batch, &val.batch.conditions, seed);
+        let stationary = m.anchor(&val.batch.past_waypoints).unsqueeze(1).expand([-1, w.n_future as i64, -1], false);
+        println!("  seed {seed}: trajectories {}, stationary {}", show("ADE", &mean_ci(&per_window_errors(&fc.waypoints, &val.batch.future_waypoints).0)), show("ADE", &mean_ci(&per_window_errors(&stationary, &val.batch.future_waypoints).0)));
+        let p = Vec::<f32>::try_from(fc.contact.expect("interaction states").flatten(0, -1)).expect("f32");
+        let pred: Vec<usize> = p.chunks(w.n_future).zip(&val.holding).map(|(r, &h)| transition_step(r, h)).collect();
+        for (k, &(name, hold)) in kinds.iter().enumerate() {
+            let median = median_timing(&pick(&train_truth, &train_set.holding, hold));
+            let t = pick(&truth, &val.holding, hold);
+            let model_err = timing_errors(&pick(&pred, &val.holding, hold), &t);
+            let base_err = timing_errors(&vec![median; t.len()], &t);
+            println!("  seed {seed}, {name} ({} windows): {}, median-timing baseline ({median}) {}", t.len(), show("MAE", &mean_ci(&model_err)), show("MAE", &mean_ci(&base_err)));
+            gains[k].push(paired(&base_err, &model_err).mean);
+        }
+    }
+    for ((name, _), g) in kinds.iter().zip(gains) {
+        judge(&format!("{name}: timing MAE gain of the interaction-state decoder over the median"), g);
     }
 }
