@@ -7,7 +7,7 @@
 //! threads or resume.
 
 use crate::data_root::DataRoot;
-use feature_cache::hm_cache::{CacheMeta, HmCache, HmCacheWriter, Sequences, ShardData, SCHEMA_VERSION};
+use feature_cache::hm_cache::{CacheMeta, HmCache, HmCacheWriter, Sequences, ShardData, StepStatus, SCHEMA_VERSION};
 use feature_cache::pooling::Pooling;
 use hmf::dataset::{build_windows, Moment};
 use hmf::forecast::forecast;
@@ -119,6 +119,8 @@ pub struct BuildSummary {
     pub windows: usize,
     pub usable_windows: usize,
     pub visual_fallbacks: usize,
+    /// Windows not built because a frame lies before the video's first stored visual feature.
+    pub no_visual_history: usize,
     pub seconds: f64,
 }
 
@@ -148,13 +150,14 @@ pub fn build(root: &DataRoot, model: &UniHand, meta: CacheMeta, segments: &[ruls
     let l = np + nf;
     let (from, to) = meta.pooling.token_range(np, nf);
     let s_count = moments.len();
-    let mut summary = BuildSummary { clips: done.len(), computed: 0, dropped_by_sampler: segments.len() - kept.len(), recomputed_shards: w.dropped.clone(), windows: 0, usable_windows: 0, visual_fallbacks: 0, seconds: 0.0 };
+    let mut summary = BuildSummary { clips: done.len(), computed: 0, dropped_by_sampler: segments.len() - kept.len(), recomputed_shards: w.dropped.clone(), windows: 0, usable_windows: 0, visual_fallbacks: 0, no_visual_history: 0, seconds: 0.0 };
     for chunk in todo.chunks(opts.clips_per_shard.max(1)) {
         let set = build_windows(&root.tracks, root.homographies.as_ref(), &root.rgb, chunk, &moments, &model.cfg.window)?;
         hmf::forecast::check_width(model, &set).map_err(CacheJobError::Width)?;
         summary.windows += set.len();
         summary.usable_windows += set.usable.iter().filter(|&&u| u).count();
         summary.visual_fallbacks += set.stats.visual_fallbacks;
+        summary.no_visual_history += set.stats.no_visual_history;
         let idx: Vec<i64> = (0..set.len() as i64).collect();
         // mean over samples of the full latent sequences [n, L, d]
         let mut latents = Tensor::zeros([set.len() as i64, l as i64, d as i64], (Kind::Float, tch::Device::Cpu));
@@ -170,14 +173,23 @@ pub fn build(root: &DataRoot, model: &UniHand, meta: CacheMeta, segments: &[ruls
         let n = chunk.len();
         let mut feats = vec![0f32; n * s_count * d];
         let mut count = vec![0u32; n * s_count];
+        // every step records the sampler's frame and, until a window says otherwise, that no
+        // window ends there (its past would reach before the video's first frame)
         let mut frames = vec![0u32; n * s_count];
+        let mut status = vec![StepStatus::TooLittleHistory; n * s_count];
+        for (c, seg) in chunk.iter().enumerate() {
+            for (step, &m) in moments.iter().enumerate() {
+                frames[c * s_count + step] = sampler_frame(seg, m, &sc);
+            }
+        }
         let mut seq = full.as_ref().map(|_| (vec![0f32; n * s_count * 2 * l * d], vec![false; n * s_count * 2]));
         for (w_i, (sid, m)) in set.segment_ids.iter().zip(&set.moments).enumerate() {
             let c = pos[sid.as_str()];
             let step = moments.iter().position(|x| x == m).expect("a cached moment");
             let slot = c * s_count + step;
             let hand = set.keys[w_i].side as usize;
-            frames[slot] = set.keys[w_i].end_frame;
+            debug_assert_eq!(frames[slot], set.keys[w_i].end_frame, "a window ends at its step's sampler frame");
+            status[slot] = StepStatus::NoUsableHand;
             if !set.usable[w_i] {
                 continue;
             }
@@ -194,6 +206,9 @@ pub fn build(root: &DataRoot, model: &UniHand, meta: CacheMeta, segments: &[ruls
             }
         }
         for (slot, &c) in count.iter().enumerate() {
+            if c > 0 {
+                status[slot] = StepStatus::Valid;
+            }
             if c > 1 {
                 for k in 0..d {
                     feats[slot * d + k] /= c as f32;
@@ -204,7 +219,7 @@ pub fn build(root: &DataRoot, model: &UniHand, meta: CacheMeta, segments: &[ruls
             ids: chunk.iter().map(|s| s.id.clone()).collect(),
             videos: chunk.iter().map(|s| s.video.clone()).collect(),
             features: feats,
-            valid: count.iter().map(|&c| c > 0).collect(),
+            status,
             frames,
             sequences: seq.map(|(values, usable)| Sequences { seq_len: l, values, usable }),
         };
@@ -215,6 +230,15 @@ pub fn build(root: &DataRoot, model: &UniHand, meta: CacheMeta, segments: &[ruls
     }
     summary.seconds = t0.elapsed().as_secs_f64();
     Ok(summary)
+}
+
+/// The frame RU-LSTM's sampler reads for a segment at a cached step: the anticipation window's
+/// frame (padded as the reference pads it) or the early-recognition frame.
+pub fn sampler_frame(s: &rulstm::Segment, m: Moment, sc: &rulstm::SamplerConfig) -> u32 {
+    match m {
+        Moment::Anticipation(k) => rulstm::anticipation_frames(s.start_frame, sc).frames[k].max(0) as u32,
+        Moment::EarlyRecognition(j) => rulstm::early_recognition_frames(s.start_frame, s.end_frame, 8)[j],
+    }
 }
 
 /// Standardises added features per channel with the **training** split's statistics (mean and
@@ -278,7 +302,7 @@ pub fn added_features(cache: &HmCache, set: &SequenceSet, task: Task) -> Result<
     for (i, id) in set.ids.iter().enumerate() {
         let c = cache.get(id)?;
         for s in 0..t {
-            if c.valid[from + s] {
+            if c.valid(from + s) {
                 out[(i * t + s) * d..(i * t + s + 1) * d].copy_from_slice(&c.features[(from + s) * d..(from + s + 1) * d]);
             }
         }

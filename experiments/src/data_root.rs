@@ -60,10 +60,12 @@ impl DataRoot {
         Ok(DataRoot { path, annotations, rgb, flow, obj, tracks, homographies })
     }
 
-    /// Checks that every frame RU-LSTM's samplers read for the kept segments is in the rgb and
-    /// flow stores, naming the first missing key.
+    /// Reads every frame RU-LSTM's samplers read for the kept segments from the rgb and flow
+    /// stores (and obj when present) and checks each value as `run` does (a whole number of
+    /// float32 of the store's width, all finite), naming the first missing or bad key.
     pub fn check_sampler_frames(&self) -> Result<usize, DataRootError> {
         let cfg = rulstm::SamplerConfig::default();
+        let stores: Vec<&FeatureStore> = [Some(&self.rgb), Some(&self.flow), self.obj.as_ref()].into_iter().flatten().collect();
         let mut n = 0;
         for (split, segs) in [("training", &self.annotations.training), ("validation", &self.annotations.validation)] {
             for s in segs.iter() {
@@ -72,19 +74,16 @@ impl DataRoot {
                     continue;
                 }
                 let er = rulstm::early_recognition_frames(s.start_frame, s.end_frame, 8);
-                for f in past.frames.iter().map(|&f| f as u32).chain(er) {
-                    for store in [&self.rgb, &self.flow] {
-                        if !store.contains(&s.video, f)? {
-                            return Err(DataRootError::MissingFrame {
-                                store: store.path().to_path_buf(),
-                                split,
-                                segment_id: s.id.clone(),
-                                key: feature_cache::frame_key(&s.video, f),
-                            });
-                        }
-                    }
-                    n += 1;
+                let frames: Vec<u32> = past.frames.iter().map(|&f| f as u32).chain(er).collect();
+                let keys: Vec<(&str, u32)> = frames.iter().map(|&f| (s.video.as_str(), f)).collect();
+                for store in &stores {
+                    let mut values = vec![0f32; keys.len() * store.dim()];
+                    store.get_many(&keys, &mut values).map_err(|e| match e {
+                        feature_cache::StoreError::MissingKey { store, key } => DataRootError::MissingFrame { store, split, segment_id: s.id.clone(), key },
+                        e => DataRootError::Store(e),
+                    })?;
                 }
+                n += frames.len();
             }
         }
         Ok(n)

@@ -193,7 +193,7 @@ fn export_round_trips_and_h5py_reads_the_shards() {
         let f = cache.get(clip).unwrap();
         for (k, &fr) in f.frames.iter().enumerate() {
             let e = candidates.entry((f.video.clone(), fr)).or_default();
-            if f.valid[k] {
+            if f.valid(k) {
                 e.push(f.features[k * d..(k + 1) * d].to_vec());
             }
         }
@@ -210,11 +210,7 @@ fn export_round_trips_and_h5py_reads_the_shards() {
     let e = err(&["cache", "export", "--cache", s(&c), "--out", s(&lm)]);
     assert!(e.contains("already exists"), "{e}");
 
-    // h5py, when Python has it (CI installs it and sets UNIHAND_REQUIRE_H5PY=1)
-    let probe = Command::new("python3").args(["-c", "import h5py"]).output();
-    if !probe.map(|o| o.status.success()).unwrap_or(false) {
-        assert!(std::env::var("UNIHAND_REQUIRE_H5PY").is_err(), "UNIHAND_REQUIRE_H5PY is set but python3 cannot import h5py");
-        eprintln!("h5py check skipped: python3 with h5py not found");
+    if !python_has(&["h5py"]) {
         return;
     }
     let script = r#"
@@ -244,6 +240,52 @@ print(json.dumps(out))
         assert_eq!(frames, r.frames);
         assert_eq!(p["seq_shape"], serde_json::json!([22, 2, 14, d]));
     }
+}
+
+/// Whether python3 imports `modules`. The test script sets UNIHAND_REQUIRE_PYTHON=1 after set-up
+/// installed them, so there a missing module fails the test instead of skipping it.
+fn python_has(modules: &[&str]) -> bool {
+    let ok = Command::new("python3").args(["-c", &format!("import {}", modules.join(", "))]).output().map(|o| o.status.success()).unwrap_or(false);
+    if !ok {
+        assert!(std::env::var("UNIHAND_REQUIRE_PYTHON").is_err(), "UNIHAND_REQUIRE_PYTHON is set but python3 cannot import {modules:?} (scripts/setup.sh installs them)");
+        eprintln!("Python check skipped: python3 cannot import {modules:?}");
+    }
+    ok
+}
+
+/// Clips that start early in their video (the first action within 1.5-9 s, so some steps'
+/// windows reach before frame 1): the export holds a key for every frame the reference's
+/// samplers read, and the reference's own reader (Python lmdb, np.frombuffer, its sampler
+/// formulas, in scripts/check_export.py) finds each, equal to the cache under the shared-frame
+/// rule and zeros where a step has no feature.
+#[test]
+fn the_reference_reader_finds_every_key_of_the_export() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("early");
+    ok(&["data", "synth", "--preset", "tiny", "--seed", "6", "--first-start-s", "1.5,9", "--out", s(&data)]);
+    let hm = dir.path().join("hm");
+    ok(&["train-hmf", "--data", s(&data), "--out", s(&hm), "--epochs", "1", "--eval-windows", "32"]);
+    let c = dir.path().join("c");
+    ok(&["cache", "build", "--data", s(&data), "--checkpoint", s(&hm.join("unihand")), "--out", s(&c), "--split", "both"]);
+    let cache = HmCache::open(&c).unwrap();
+    let early: usize = cache.clips().iter().filter(|id| cache.get(id).unwrap().status.contains(&feature_cache::hm_cache::StepStatus::TooLittleHistory)).count();
+    assert!(early > 0, "no clip of the world starts early enough to lack a window");
+    let lm = dir.path().join("export");
+    let msg = ok(&["cache", "export", "--cache", s(&c), "--out", s(&lm), "--training", s(&data.join("training.csv"))]);
+    assert!(msg.contains("too little history") && msg.contains("training mean per task"), "{msg}");
+    if !python_has(&["numpy", "h5py", "lmdb"]) {
+        return;
+    }
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/check_export.py");
+    let (train, val) = (data.join("training.csv"), data.join("validation.csv"));
+    let o = Command::new("python3").args([s(&script), s(&lm), s(&c), s(&train), s(&val), "--training", s(&train)]).output().unwrap();
+    let out = String::from_utf8_lossy(&o.stdout);
+    eprintln!("{out}");
+    assert!(o.status.success(), "{out}\n{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(r["clips"].as_u64(), Some(cache.len() as u64), "every cached clip checked");
+    assert!(r["early_clips"].as_u64().unwrap() > 0 && r["zero_keys"].as_u64().unwrap() > 0, "{r}");
+    assert_eq!(r["training_mean_ok"], serde_json::json!(true));
 }
 
 /// A real full disk: a small tmpfs (needs root; skipped with a notice elsewhere unless

@@ -112,7 +112,7 @@ fn bad_inputs_fail_before_training() {
     let mut w = HmCacheWriter::open(&c, meta, false).unwrap();
     let segs: Vec<&rulstm::Segment> = ann.training.iter().chain(&ann.validation).collect();
     let n = segs.len();
-    w.write_shard(&ShardData { ids: segs.iter().map(|s| s.id.clone()).collect(), videos: segs.iter().map(|s| s.video.clone()).collect(), features: vec![0.5; n * 14 * 5], valid: vec![true; n * 14], frames: vec![1; n * 14], sequences: None }).unwrap();
+    w.write_shard(&ShardData { ids: segs.iter().map(|s| s.id.clone()).collect(), videos: segs.iter().map(|s| s.video.clone()).collect(), features: vec![0.5; n * 14 * 5], status: vec![feature_cache::hm_cache::StepStatus::Valid; n * 14], frames: vec![1; n * 14], sequences: None }).unwrap();
     let out = dir.path().join("r3");
     let o = exp(dir.path(), &["run", "anticipation", "--data", data.to_str().unwrap(), "--cache", c.to_str().unwrap(), "--out", out.to_str().unwrap()]);
     let e = String::from_utf8_lossy(&o.stderr);

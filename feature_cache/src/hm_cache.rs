@@ -1,12 +1,13 @@
 //! The HM-latent cache: per clip (annotation id), one pooled HM feature per RU-LSTM step
-//! (14 anticipation + 8 early-recognition), the frame it belongs to and a validity flag, in
-//! HDF5 shards that h5py reads with nothing extra (deflate + shuffle).
+//! (14 anticipation + 8 early-recognition), the frame RU-LSTM's sampler reads for it and its
+//! status (valid, or why not), in HDF5 shards that h5py reads with nothing extra.
 //!
-//! Layout of a cache folder (schema 1, documented in `docs/hm_cache.md`):
+//! Layout of a cache folder (schema 2, documented in `docs/hm_cache.md`):
 //! - `cache.json`: [`CacheMeta`] (also stored in every shard as the attribute `meta`).
 //! - `shards.json`: the index of finished shards (file, clips, bytes, FNV-1a hash).
 //! - `shard-NNNNN.h5`: datasets `clip_ids` [n] and `videos` [n] (UTF-8 strings), `features`
-//!   f32 [n, S, d], `valid` u8 [n, S], `frames` u32 [n, S]; with `pooling.sequences`, also
+//!   f32 [n, S, d], `valid` u8 [n, S], `invalid_reason` u8 [n, S] ([`StepStatus`] codes),
+//!   `frames` u32 [n, S] (the sampler's frame of every step, valid or not); with `pooling.sequences`, also
 //!   `sequences` f32 [n, S, 2, L, d] and `sequence_usable` u8 [n, S, 2] (hands left, right).
 //!
 //! Safety: HDF5 1.10 is not crash-safe, so each shard is written under `.partial` and renamed
@@ -21,7 +22,48 @@ use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
-pub const SCHEMA_VERSION: u32 = 1;
+/// 2: `frames` holds the sampler's frame of every step (schema 1 wrote 0 where no window could be
+/// built) and `invalid_reason` says why a step is invalid. Older caches are refused, not misread.
+pub const SCHEMA_VERSION: u32 = 2;
+
+/// What a cached step holds: a feature, or zeros and the reason.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[repr(u8)]
+pub enum StepStatus {
+    Valid = 0,
+    /// No Uni-Hand window ends at the step: its past reaches before the video's first frame, or
+    /// before the first frame the visual store holds (a clip that starts within the window's
+    /// history of the video start).
+    TooLittleHistory = 1,
+    /// A window was built, but no hand the pooling uses had a usable one (no usable past
+    /// detection, or outside `hands_coverage.csv`).
+    NoUsableHand = 2,
+}
+
+impl StepStatus {
+    pub fn is_valid(self) -> bool {
+        self == StepStatus::Valid
+    }
+    pub fn code(self) -> u8 {
+        self as u8
+    }
+    pub fn from_code(code: u8) -> Option<Self> {
+        match code {
+            0 => Some(StepStatus::Valid),
+            1 => Some(StepStatus::TooLittleHistory),
+            2 => Some(StepStatus::NoUsableHand),
+            _ => None,
+        }
+    }
+    /// The name written in the export's validity sidecar and summary.
+    pub fn name(self) -> &'static str {
+        match self {
+            StepStatus::Valid => "valid",
+            StepStatus::TooLittleHistory => "too little history",
+            StepStatus::NoUsableHand => "no usable hand",
+        }
+    }
+}
 
 /// What a cache holds and how it was made; a cache is refused when this differs from the request.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -56,6 +98,8 @@ pub enum CacheError {
     NoCache { dir: PathBuf },
     #[error("{what}: {message}")]
     Shape { what: String, message: String },
+    #[error("{dir}: cache schema {found}, this build reads schema {expected} (schema 1 did not keep the sampler's frame of invalid steps); rebuild it with `experiments cache build --force`")]
+    Schema { dir: PathBuf, found: u32, expected: u32 },
 }
 
 fn h5(file: &Path) -> impl Fn(hdf5::Error) -> CacheError + '_ {
@@ -152,11 +196,11 @@ pub struct Sequences {
 pub struct ShardData {
     pub ids: Vec<String>,
     pub videos: Vec<String>,
-    /// [n, S, d]
+    /// [n, S, d]; zeros where a step is not valid
     pub features: Vec<f32>,
     /// [n, S]
-    pub valid: Vec<bool>,
-    /// [n, S]
+    pub status: Vec<StepStatus>,
+    /// [n, S]: the frame RU-LSTM's sampler reads for each step, valid or not
     pub frames: Vec<u32>,
     pub sequences: Option<Sequences>,
 }
@@ -173,8 +217,8 @@ impl ShardData {
         if self.features.len() != n * s * d {
             return bad("features", self.features.len(), n * s * d);
         }
-        if self.valid.len() != n * s {
-            return bad("valid", self.valid.len(), n * s);
+        if self.status.len() != n * s {
+            return bad("status", self.status.len(), n * s);
         }
         if self.frames.len() != n * s {
             return bad("frames", self.frames.len(), n * s);
@@ -292,8 +336,10 @@ impl HmCacheWriter {
             file.new_dataset_builder().with_data(&strings(&data.videos)).create("videos").map_err(h5(&part))?;
             let feats = Array3::from_shape_vec((n, s, d), data.features.clone()).expect("shape checked");
             file.new_dataset_builder().chunk((n.clamp(1, 64), s, d)).shuffle().deflate(4).with_data(&feats).create("features").map_err(h5(&part))?;
-            let v = Array2::from_shape_vec((n, s), data.valid.iter().map(|&b| b as u8).collect()).expect("shape checked");
+            let v = Array2::from_shape_vec((n, s), data.status.iter().map(|st| st.is_valid() as u8).collect()).expect("shape checked");
             file.new_dataset_builder().with_data(&v).create("valid").map_err(h5(&part))?;
+            let r = Array2::from_shape_vec((n, s), data.status.iter().map(|st| st.code()).collect()).expect("shape checked");
+            file.new_dataset_builder().with_data(&r).create("invalid_reason").map_err(h5(&part))?;
             let fr = Array2::from_shape_vec((n, s), data.frames.clone()).expect("shape checked");
             file.new_dataset_builder().with_data(&fr).create("frames").map_err(h5(&part))?;
             if let Some(q) = &data.sequences {
@@ -348,14 +394,31 @@ fn read_ids(file: &Path) -> Result<Vec<String>, CacheError> {
     read_strings(&f, "clip_ids", file)
 }
 
+fn read_status(f: &hdf5::File, file: &Path, sel: Option<usize>) -> Result<Vec<StepStatus>, CacheError> {
+    let c = corrupt(file);
+    let ds = f.dataset("invalid_reason").map_err(&c)?;
+    let codes: Vec<u8> = match sel {
+        Some(row) => ds.read_slice::<u8, _, ndarray::Ix2>(s![row..row + 1, ..]).map_err(&c)?.iter().copied().collect(),
+        None => ds.read_raw().map_err(&c)?,
+    };
+    codes.into_iter().map(|k| StepStatus::from_code(k).ok_or_else(|| CacheError::Corrupt { file: file.to_path_buf(), message: format!("`invalid_reason` holds the unknown code {k}") })).collect()
+}
+
 /// The cached steps of one clip.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ClipFeatures {
     pub video: String,
     /// [S, d]
     pub features: Vec<f32>,
-    pub valid: Vec<bool>,
+    pub status: Vec<StepStatus>,
+    /// The sampler's frame of every step.
     pub frames: Vec<u32>,
+}
+
+impl ClipFeatures {
+    pub fn valid(&self, step: usize) -> bool {
+        self.status[step].is_valid()
+    }
 }
 
 /// What [`HmCache::verify`] found.
@@ -387,6 +450,9 @@ impl HmCache {
             return Err(CacheError::NoCache { dir });
         }
         let meta: CacheMeta = serde_json::from_str(&std::fs::read_to_string(&mp).map_err(io(&mp))?).map_err(|e| CacheError::Corrupt { file: mp.clone(), message: e.to_string() })?;
+        if meta.schema_version != SCHEMA_VERSION {
+            return Err(CacheError::Schema { dir, found: meta.schema_version, expected: SCHEMA_VERSION });
+        }
         let entries = read_index(&dir)?;
         for e in entries.values() {
             let p = dir.join(&e.file);
@@ -439,10 +505,10 @@ impl HmCache {
         let c = corrupt(file);
         let f = hdf5::File::open(file).map_err(&c)?;
         let feats: Array3<f32> = f.dataset("features").map_err(&c)?.read_slice(s![row..row + 1, .., ..]).map_err(&c)?;
-        let valid: Array2<u8> = f.dataset("valid").map_err(&c)?.read_slice(s![row..row + 1, ..]).map_err(&c)?;
+        let status = read_status(&f, file, Some(row))?;
         let frames: Array2<u32> = f.dataset("frames").map_err(&c)?.read_slice(s![row..row + 1, ..]).map_err(&c)?;
         let videos = read_strings(&f, "videos", file)?;
-        Ok(ClipFeatures { video: videos[row].clone(), features: feats.iter().copied().collect(), valid: valid.iter().map(|&v| v != 0).collect(), frames: frames.iter().copied().collect() })
+        Ok(ClipFeatures { video: videos[row].clone(), features: feats.iter().copied().collect(), status, frames: frames.iter().copied().collect() })
     }
 
     /// Every dataset of shard `k`, shape-checked against the meta.
@@ -453,7 +519,7 @@ impl HmCache {
         let ids = read_strings(&f, "clip_ids", file)?;
         let videos = read_strings(&f, "videos", file)?;
         let features: Vec<f32> = f.dataset("features").map_err(&c)?.read_raw().map_err(&c)?;
-        let valid: Vec<u8> = f.dataset("valid").map_err(&c)?.read_raw().map_err(&c)?;
+        let status = read_status(&f, file, None)?;
         let frames: Vec<u32> = f.dataset("frames").map_err(&c)?.read_raw().map_err(&c)?;
         let sequences = if self.meta.pooling.sequences {
             let ds = f.dataset("sequences").map_err(&c)?;
@@ -463,7 +529,7 @@ impl HmCache {
         } else {
             None
         };
-        let data = ShardData { ids, videos, features, valid: valid.into_iter().map(|b| b != 0).collect(), frames, sequences };
+        let data = ShardData { ids, videos, features, status, frames, sequences };
         data.check(&self.meta).map_err(|e| CacheError::Corrupt { file: file.clone(), message: e.to_string() })?;
         Ok(data)
     }
@@ -485,8 +551,12 @@ impl HmCache {
                 return Err(CacheError::Corrupt { file: file.clone(), message: format!("non-finite feature of clip `{}` at step {}", data.ids[i / (s * d)], (i / d) % s) });
             }
             r.clips += data.ids.len();
-            r.steps += data.valid.len();
-            r.valid_steps += data.valid.iter().filter(|&&v| v).count();
+            let valid: Vec<u8> = hdf5::File::open(file).and_then(|f| f.dataset("valid")?.read_raw()).map_err(corrupt(file))?;
+            if valid.iter().zip(&data.status).any(|(&v, st)| (v != 0) != st.is_valid()) {
+                return Err(CacheError::Corrupt { file: file.clone(), message: "`valid` disagrees with `invalid_reason`".into() });
+            }
+            r.steps += data.status.len();
+            r.valid_steps += data.status.iter().filter(|st| st.is_valid()).count();
             r.bytes += std::fs::metadata(file).map_err(io(file))?.len();
         }
         Ok(r)
@@ -507,7 +577,7 @@ mod tests {
             ids: ids.iter().map(|s| s.to_string()).collect(),
             videos: ids.iter().map(|_| "V".to_string()).collect(),
             features: (first..first + n * 2 * d).map(|x| x as f32).collect(),
-            valid: (0..n * 2).map(|i| i != 1).collect(),
+            status: (0..n * 2).map(|i| if i == 1 { StepStatus::NoUsableHand } else { StepStatus::Valid }).collect(),
             frames: (0..n * 2).map(|i| 5 + i as u32).collect(),
             sequences: None,
         }
@@ -525,7 +595,8 @@ mod tests {
         assert_eq!(c.len(), 2);
         let g = c.get("c2").unwrap();
         assert_eq!(g.features, (6..12).map(|x| x as f32).collect::<Vec<_>>());
-        assert_eq!((g.valid, g.frames, g.video), (vec![true, true], vec![7, 8], "V".to_string()));
+        assert_eq!((g.status, g.frames, g.video), (vec![StepStatus::Valid, StepStatus::Valid], vec![7, 8], "V".to_string()));
+        assert_eq!(c.get("c1").unwrap().status, vec![StepStatus::Valid, StepStatus::NoUsableHand]);
         assert!(c.get("c3").unwrap_err().to_string().contains("`c3` is not in the cache"));
         assert_eq!(c.verify().unwrap().clips, 2);
         // a rerun resumes: the done clips are known, the stale partial is gone
@@ -544,6 +615,19 @@ mod tests {
         assert!(c.check(&meta(4)).is_err() && c.check(&meta(3)).is_ok());
         HmCacheWriter::open(d.path(), meta(4), true).unwrap();
         assert_eq!(HmCache::open(d.path()).unwrap().len(), 0);
+    }
+
+    #[test]
+    fn an_older_schema_is_refused_by_name() {
+        let d = tempfile::tempdir().unwrap();
+        HmCacheWriter::open(d.path(), meta(2), false).unwrap().write_shard(&shard(&["a"], 0, 2)).unwrap();
+        let p = d.path().join("cache.json");
+        let text = std::fs::read_to_string(&p).unwrap().replace(&format!("\"schema_version\": {SCHEMA_VERSION}"), "\"schema_version\": 1");
+        std::fs::write(&p, text).unwrap();
+        let e = HmCache::open(d.path()).err().unwrap().to_string();
+        assert!(e.contains("cache schema 1") && e.contains("--force"), "{e}");
+        // the writer refuses it too, unless forced
+        assert!(HmCacheWriter::open(d.path(), meta(2), false).err().unwrap().to_string().contains("schema version"));
     }
 
     #[test]

@@ -263,6 +263,13 @@ impl FeatureStoreWriter {
         wtxn.commit().map_err(lmdb)
     }
 
+    /// Writes a file beside `data.mdb` (a summary or sidecar), so that it appears with the store
+    /// on `finish` and never without it.
+    pub fn write_sidecar(&self, name: &str, bytes: &[u8]) -> Result<(), StoreError> {
+        let p = self.tmp_path.join(name);
+        std::fs::write(&p, bytes).map_err(|e| StoreError::Open { store: self.final_path.clone(), message: format!("writing {}: {e}", p.display()) })
+    }
+
     /// Commits what is pending and moves the store to its final name.
     pub fn finish(mut self) -> Result<PathBuf, StoreError> {
         self.flush()?;

@@ -62,15 +62,26 @@ pub fn build_windows(
         .filter(|s| anticipation_frames(s.start_frame, &sc).valid)
         .flat_map(|s| moments.iter().flat_map(move |&m| Side::BOTH.into_iter().map(move |side| (s, m, side))))
         .collect();
+    let no_visual = std::sync::atomic::AtomicUsize::new(0);
     let built: Vec<Option<(Window, String, Moment)>> = jobs
         .par_iter()
         .map(|&(s, m, side)| match moment_frames(s, m, cfg, &sc) {
             None => Ok(None),
-            Some((past, future)) => src.build(cfg, &s.video, side, &past, &future).map(|w| Some((w, s.id.clone(), m))),
+            Some((past, future)) => match src.build(cfg, &s.video, side, &past, &future) {
+                Ok(w) => Ok(Some((w, s.id.clone(), m))),
+                // nothing stored at or before a window frame: no causal visual input, no window
+                Err(WindowError::NoVisual { .. }) => {
+                    no_visual.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    Ok(None)
+                }
+                Err(e) => Err(e),
+            },
         })
         .collect::<Result<_, _>>()?;
     let built: Vec<(Window, String, Moment)> = built.into_iter().flatten().collect();
-    Ok(assemble(built, cfg, visual.dim()))
+    let mut set = assemble(built, cfg, visual.dim());
+    set.stats.no_visual_history = no_visual.into_inner();
+    Ok(set)
 }
 
 fn assemble(built: Vec<(Window, String, Moment)>, cfg: &WindowConfig, d: usize) -> WindowSet {

@@ -100,6 +100,11 @@ pub struct WindowStats {
     pub missed: usize,
     pub unknown: usize,
     pub visual_fallbacks: usize,
+    /// Windows not built because a frame lies before the video's first stored visual feature (a
+    /// clip that starts early in its video, read from a store that holds only sampler frames): a
+    /// later frame would break causality, and zeros would look real.
+    #[serde(default)]
+    pub no_visual_history: usize,
     pub egomotion_gaps: usize,
 }
 
@@ -108,6 +113,7 @@ impl std::ops::AddAssign for WindowStats {
         self.missed += o.missed;
         self.unknown += o.unknown;
         self.visual_fallbacks += o.visual_fallbacks;
+        self.no_visual_history += o.no_visual_history;
         self.egomotion_gaps += o.egomotion_gaps;
     }
 }

@@ -44,25 +44,68 @@ fn tiny_world_round_trips_and_is_deterministic() {
     assert!(generate(&w, &a, &|_| {}).unwrap_err().to_string().contains("different world"));
 }
 
-#[test]
-fn a_missing_frame_is_named() {
-    let d = tempfile::tempdir().unwrap();
-    let a = world(d.path(), "a", Preset::Tiny, 1, 1.0);
-    // replace the rgb store by one that lacks every frame of the first video
-    let root = DataRoot::open(&a).unwrap();
-    let first = root.annotations.training[0].video.clone();
-    let mut w = feature_cache::FeatureStoreWriter::create(d.path().join("rgb2"), root.rgb.dim()).unwrap();
-    for s in root.annotations.training.iter().chain(&root.annotations.validation).filter(|s| s.video != first) {
+/// Replaces the rgb store of data root `a` by a copy of its sampler frames in which `edit` may
+/// drop a frame (None) or change its raw bytes.
+fn rewrite_rgb(a: &Path, edit: &dyn Fn(&str, u32, Vec<f32>) -> Option<Vec<u8>>) {
+    let root = DataRoot::open(a).unwrap();
+    let tmp = a.with_file_name("rgb.rewritten");
+    let mut w = feature_cache::FeatureStoreWriter::create(&tmp, root.rgb.dim()).unwrap();
+    let mut seen = BTreeSet::new();
+    for s in root.annotations.training.iter().chain(&root.annotations.validation) {
         for f in sampler_frames(s.start_frame, s.end_frame, 0) {
-            w.put(&s.video, f, &root.rgb.get(&s.video, f).unwrap()).unwrap();
+            if seen.insert((s.video.clone(), f)) {
+                if let Some(bytes) = edit(&s.video, f, root.rgb.get(&s.video, f).unwrap()) {
+                    w.put_raw(&feature_cache::frame_key(&s.video, f), bytes).unwrap();
+                }
+            }
         }
     }
     w.finish().unwrap();
     drop(root);
     std::fs::remove_dir_all(a.join("rgb")).unwrap();
-    std::fs::rename(d.path().join("rgb2"), a.join("rgb")).unwrap();
+    std::fs::rename(&tmp, a.join("rgb")).unwrap();
+}
+
+fn le_bytes(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+#[test]
+fn a_missing_frame_is_named() {
+    let d = tempfile::tempdir().unwrap();
+    let a = world(d.path(), "a", Preset::Tiny, 1, 1.0);
+    // every frame of the first video gone from rgb
+    let first = DataRoot::open(&a).unwrap().annotations.training[0].video.clone();
+    rewrite_rgb(&a, &|video, _, v| (video != first).then(|| le_bytes(&v)));
     let e = DataRoot::open(&a).unwrap().check_sampler_frames().unwrap_err().to_string();
     assert!(e.contains(&format!("{first}_frame_")) && e.contains("rgb"), "{e}");
+}
+
+#[test]
+fn data_check_reads_the_values_it_lists() {
+    let d = tempfile::tempdir().unwrap();
+    let a = world(d.path(), "a", Preset::Tiny, 1, 1.0);
+    let s = DataRoot::open(&a).unwrap().annotations.validation[2].clone();
+    let target = sampler_frames(s.start_frame, s.end_frame, 0)[5];
+    let key = feature_cache::frame_key(&s.video, target);
+    // one value a float short, then one NaN: `data check` names the key, as `run` would
+    rewrite_rgb(&a, &|video, f, mut v| {
+        if (video, f) == (s.video.as_str(), target) {
+            v.pop();
+        }
+        Some(le_bytes(&v))
+    });
+    let e = DataRoot::open(&a).unwrap().check_sampler_frames().unwrap_err().to_string();
+    assert!(e.contains(&key) && e.contains("floats where the store holds"), "{e}");
+    let b = world(d.path(), "b", Preset::Tiny, 1, 1.0);
+    rewrite_rgb(&b, &|video, f, mut v| {
+        if (video, f) == (s.video.as_str(), target) {
+            v[3] = f32::NAN;
+        }
+        Some(le_bytes(&v))
+    });
+    let e = DataRoot::open(&b).unwrap().check_sampler_frames().unwrap_err().to_string();
+    assert!(e.contains(&key) && e.contains("non-finite value NaN at index 3"), "{e}");
 }
 
 #[test]

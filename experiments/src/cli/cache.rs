@@ -24,7 +24,8 @@ pub enum CacheCommand {
         #[arg(long)]
         verify: bool,
     },
-    /// Write the cache as an RU-LSTM-style LMDB modality (one vector per frame key).
+    /// Write the cache as an RU-LSTM-style LMDB modality (one vector per frame key the samplers
+    /// read, zeros where a step has no feature), with validity.csv and export.json beside it.
     Export {
         #[arg(long)]
         cache: PathBuf,
@@ -34,6 +35,10 @@ pub enum CacheCommand {
         /// Which steps to export.
         #[arg(long, value_enum, default_value_t = StepSet::All)]
         steps: StepSet,
+        /// RU-LSTM's training.csv: adds training_mean.json, the per-task mean of the training
+        /// clips' valid steps (the quick preset subtracts it before the addition).
+        #[arg(long)]
+        training: Option<PathBuf>,
     },
 }
 
@@ -117,8 +122,12 @@ pub fn cache(cmd: CacheCommand) -> Result<()> {
     match cmd {
         CacheCommand::Build(a) => build_cmd(a),
         CacheCommand::Inspect { cache, clip, verify } => inspect(&cache, clip.as_deref(), verify),
-        CacheCommand::Export { cache, out, steps } => {
+        CacheCommand::Export { cache, out, steps, training } => {
             let c = HmCache::open(&cache)?;
+            let training: Option<std::collections::BTreeSet<String>> = match &training {
+                Some(p) => Some(rulstm::annotations::read_split(p)?.into_iter().map(|s| s.id).collect()),
+                None => None,
+            };
             let s_count = c.meta.steps.len();
             let steps: Vec<usize> = (0..s_count)
                 .filter(|&k| match steps {
@@ -127,17 +136,23 @@ pub fn cache(cmd: CacheCommand) -> Result<()> {
                     StepSet::EarlyRecognition => c.meta.steps[k].starts_with("early recognition"),
                 })
                 .collect();
-            let s = feature_cache::export::export_lmdb(&c, &out, &steps)?;
+            let s = feature_cache::export::export_lmdb(&c, &out, &steps, training.as_ref())?;
+            let reasons: Vec<String> = s.zero_frames_by_reason.iter().map(|(r, n)| format!("{n} {r}")).collect();
             println!(
-                "{}: {} frames of width {} ({} written as zeros: no usable hand); {} frames shared by several steps, {} of them with differing values (max |diff| {:.3e}; the first clip in id order wins)",
+                "{}: {} frames of width {} ({} written as zeros: {}); {} frames shared by several steps, {} of them with differing values (max |diff| {:.3e}; the first clip in id order wins); per-key validity in validity.csv",
                 s.store.display(),
                 s.frames,
                 c.meta.dim,
                 s.zero_frames,
+                if reasons.is_empty() { "none".to_string() } else { reasons.join(", ") },
                 s.shared_frames,
                 s.differing_frames,
                 s.max_difference
             );
+            match &s.training_mean {
+                Some(m) => println!("training mean per task in training_mean.json: {}", m.iter().map(|(t, m)| format!("{t} over {} valid steps", m.rows)).collect::<Vec<_>>().join(", ")),
+                None => println!("no training mean written (pass --training training.csv to include it)"),
+            }
             Ok(())
         }
     }
@@ -199,7 +214,7 @@ fn build_cmd(a: BuildArgs) -> Result<()> {
         eprintln!("note: recomputed the clips of missing or damaged shards {}", s.recomputed_shards.join(", "));
     }
     println!(
-        "{}: {} clips ({} computed now, {} dropped by RU-LSTM's sampler); {} windows, {} usable, {} visual fallbacks; {:.1} s ({:.2} clips/s), peak memory {:.2} GB",
+        "{}: {} clips ({} computed now, {} dropped by RU-LSTM's sampler); {} windows, {} usable, {} visual fallbacks, {} windows not built (a frame before the video's first stored visual feature); {:.1} s ({:.2} clips/s), peak memory {:.2} GB",
         a.out.display(),
         s.clips,
         s.computed,
@@ -207,6 +222,7 @@ fn build_cmd(a: BuildArgs) -> Result<()> {
         s.windows,
         s.usable_windows,
         s.visual_fallbacks,
+        s.no_visual_history,
         s.seconds,
         s.computed as f64 / s.seconds.max(1e-9),
         peak
@@ -230,7 +246,7 @@ fn inspect(dir: &std::path::Path, clip: Option<&str>, verify: bool) -> Result<()
         let d = m.dim;
         for (k, name) in m.steps.iter().enumerate() {
             let norm = f.features[k * d..(k + 1) * d].iter().map(|v| v * v).sum::<f32>().sqrt();
-            println!("  {name:28} frame {:>8}  {}  |feature| {norm:.4}", f.frames[k], if f.valid[k] { "valid  " } else { "invalid" });
+            println!("  {name:28} frame {:>8}  {:18}  |feature| {norm:.4}", f.frames[k], f.status[k].name());
         }
     }
     Ok(())

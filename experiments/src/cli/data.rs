@@ -46,6 +46,11 @@ pub struct SynthArgs {
     /// its kind and size but carries nothing about the hands (neither leads nor moves with them).
     #[arg(long)]
     pub independent_head: bool,
+    /// The first action of each video starts uniformly in MIN,MAX seconds (default 6.5,9). Below
+    /// about 6 s some steps' Uni-Hand windows reach before the video's first frame, as in EK
+    /// clips that start early in their video.
+    #[arg(long, value_delimiter = ',', value_name = "MIN,MAX")]
+    pub first_start_s: Option<Vec<f64>>,
 }
 
 
@@ -62,6 +67,13 @@ pub fn synth_world(a: &SynthArgs) -> Result<synth::WorldSummary> {
     }
     if a.independent_head {
         cfg.story.head_delay_s = INDEPENDENT_HEAD_DELAY_S;
+    }
+    if let Some(r) = &a.first_start_s {
+        let &[lo, hi] = r.as_slice() else { anyhow::bail!("--first-start-s takes two values, MIN,MAX (seconds); got {r:?}") };
+        if !(lo.is_finite() && hi.is_finite() && 0.0 < lo && lo < hi) {
+            anyhow::bail!("--first-start-s {lo},{hi}: need 0 < MIN < MAX (seconds)");
+        }
+        cfg.story.first_start_s = [lo, hi];
     }
     let world = match a.preset {
         Preset::Ek55 => {
@@ -101,7 +113,7 @@ pub fn data(cmd: DataCommand) -> Result<()> {
         DataCommand::Check { data } => {
             let root = open_root(&data)?;
             let n = root.check_sampler_frames().with_context(|| format!("checking sampler frames of {}", data.display()))?;
-            println!("{}: valid data root; {} frames read by the samplers are present in rgb and flow", data.display(), n);
+            println!("{}: valid data root; {} frames read by the samplers are present and well-formed (width, finite values) in rgb, flow{}", data.display(), n, if root.obj.is_some() { " and obj" } else { "" });
         }
     }
     Ok(())

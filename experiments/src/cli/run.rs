@@ -151,7 +151,7 @@ pub fn run(a: RunArgs) -> Result<RunOutcome> {
         None => {
             let d = PathBuf::from(format!(".cache/worlds/small-seed0-hs{}", a.hand_signal));
             std::fs::create_dir_all(".cache/worlds").context("creating .cache/worlds")?;
-            synth_world(&SynthArgs { out: d.clone(), preset: Preset::Small, seed: 0, hand_signal: a.hand_signal, ek55_csvs: None, max_videos: None, no_head_lead: false, independent_head: false })?;
+            synth_world(&SynthArgs { out: d.clone(), preset: Preset::Small, seed: 0, hand_signal: a.hand_signal, ek55_csvs: None, max_videos: None, no_head_lead: false, independent_head: false, first_start_s: None })?;
             d
         }
     };
