@@ -19,7 +19,11 @@ fi
 command -v cargo >/dev/null || { echo "setup: cargo not found; install Rust (rustup) first" >&2; exit 1; }
 command -v python3 >/dev/null || { echo "setup: python3 not found; it is needed to fetch libtorch with pip" >&2; exit 1; }
 bash "$root/scripts/libtorch.sh" >/dev/null
-# h5py, for the test that reads the HM cache from Python (optional for everything else)
-if ! python3 -c "import h5py" >/dev/null 2>&1; then
-  python3 -m pip install -q h5py >&2 2>/dev/null || echo "setup: could not install h5py; the h5py check will be skipped" >&2
-fi
+# Python readers the tests use for sure: NumPy (scripts/golden_variant.py), h5py (reading the HM
+# cache) and lmdb 1.4.1 (reading the LMDB export as the reference RU-LSTM does)
+for spec in numpy:numpy h5py:h5py lmdb:lmdb==1.4.1; do
+  mod="${spec%%:*}"; req="${spec#*:}"
+  if ! python3 -c "import $mod" >/dev/null 2>&1; then
+    python3 -m pip install -q "$req" >&2 || { echo "setup: could not install $req with pip" >&2; exit 1; }
+  fi
+done

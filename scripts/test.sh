@@ -1,12 +1,24 @@
 #!/usr/bin/env bash
 # The whole test suite from a fresh clone: set-up, then every crate's tests and the end-to-end
-# tests in tests/. Extra arguments go to `cargo test`.
+# tests in tests/, then the parity tests once more against a golden set with other sizes (so that
+# no test hides a size of the public set). Extra arguments go to the first `cargo test`.
+# Verdicts do not depend on the thread count: `OMP_NUM_THREADS=1 bash scripts/test.sh` passes too.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 bash scripts/setup.sh
-# Checks that depend on the machine run for sure where it can run them: h5py reading the cache,
-# and a real full disk (a tmpfs mount, root only). Elsewhere those tests say they were skipped.
-if python3 -c "import h5py" >/dev/null 2>&1; then export UNIHAND_REQUIRE_H5PY=1; fi
+# The Python interop tests (h5py reads the cache, lmdb reads the export) run for sure: set-up
+# installed their modules. A real full disk (a tmpfs mount) needs root; elsewhere that test says
+# it was skipped.
+export UNIHAND_REQUIRE_PYTHON=1
 if [[ "$(id -u)" -eq 0 ]]; then export UNIHAND_REQUIRE_MOUNT=1; fi
+echo "test: libtorch threads: ${OMP_NUM_THREADS:-all cores ($(nproc))}" >&2
 cargo test --workspace --locked --no-fail-fast "$@"
+
+shared="${UNIHAND_SHARED:-$root/../shared}"
+variant="$(mktemp -d)"
+trap 'rm -rf "$variant"' EXIT
+python3 scripts/golden_variant.py "$shared" "$variant" >/dev/null
+echo "test: parity tests against the variant golden set in $variant (other sizes, gap 50)" >&2
+UNIHAND_SHARED="$variant" cargo test --locked --no-fail-fast -p hmf --test golden_parity
+UNIHAND_SHARED="$variant" cargo test --locked --no-fail-fast -p rulstm --test model_parity --test metrics_parity --test sampler_parity
