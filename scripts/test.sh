@@ -20,5 +20,5 @@ variant="$(mktemp -d)"
 trap 'rm -rf "$variant"' EXIT
 python3 scripts/golden_variant.py "$shared" "$variant" >/dev/null
 echo "test: parity tests against the variant golden set in $variant (other sizes, gap 50)" >&2
-UNIHAND_SHARED="$variant" cargo test --locked --no-fail-fast -p hmf --test golden_parity
-UNIHAND_SHARED="$variant" cargo test --locked --no-fail-fast -p rulstm --test model_parity --test metrics_parity --test sampler_parity
+# --workspace keeps the feature set of the run above, so nothing is rebuilt
+UNIHAND_SHARED="$variant" cargo test --locked --no-fail-fast --workspace --test golden_parity --test model_parity --test metrics_parity --test sampler_parity

@@ -286,6 +286,19 @@ fn the_reference_reader_finds_every_key_of_the_export() {
     assert_eq!(r["clips"].as_u64(), Some(cache.len() as u64), "every cached clip checked");
     assert!(r["early_clips"].as_u64().unwrap() > 0 && r["zero_keys"].as_u64().unwrap() > 0, "{r}");
     assert_eq!(r["training_mean_ok"], serde_json::json!(true));
+
+    // a test split (4 columns, no labels): its own cache, export and reference read
+    let test_csv = dir.path().join("test_split.csv");
+    let rows: String = std::fs::read_to_string(&val).unwrap().lines().map(|l| l.split(", ").take(4).collect::<Vec<_>>().join(", ") + "\n").collect();
+    std::fs::write(&test_csv, rows).unwrap();
+    let (ct, lt) = (dir.path().join("c_test"), dir.path().join("export_test"));
+    ok(&["cache", "build", "--data", s(&data), "--checkpoint", s(&hm.join("unihand")), "--out", s(&ct), "--segments", s(&test_csv)]);
+    ok(&["cache", "export", "--cache", s(&ct), "--out", s(&lt)]);
+    let o = Command::new("python3").args([s(&script), s(&lt), s(&ct), s(&test_csv)]).output().unwrap();
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{out}\n{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(r["clips"].as_u64(), Some(HmCache::open(&ct).unwrap().len() as u64), "{r}");
 }
 
 /// A real full disk: a small tmpfs (needs root; skipped with a notice elsewhere unless

@@ -69,6 +69,10 @@ pub struct BuildArgs {
     pub out: PathBuf,
     #[arg(long, value_enum, default_value_t = Split::Both)]
     pub split: Split,
+    /// Instead of --split, the clips of this RU-LSTM CSV (7 columns, or the 4 of a test split
+    /// such as EK55's test_seen.csv: id, video, start, end).
+    #[arg(long, conflicts_with = "split")]
+    pub segments: Option<PathBuf>,
     /// Clips per shard (also the extraction batch; does not change any value).
     #[arg(long, default_value_t = 256)]
     pub clips_per_shard: usize,
@@ -189,10 +193,11 @@ fn build_cmd(a: BuildArgs) -> Result<()> {
     };
     let meta = requested_meta(&root, &model, &a.checkpoint, a.seed, pooling, steps);
     let ann = &root.annotations;
-    let mut segments: Vec<rulstm::Segment> = match a.split {
-        Split::Training => ann.training.clone(),
-        Split::Validation => ann.validation.clone(),
-        Split::Both => ann.training.iter().chain(&ann.validation).cloned().collect(),
+    let mut segments: Vec<rulstm::Segment> = match (&a.segments, a.split) {
+        (Some(csv), _) => rulstm::read_split(csv)?,
+        (None, Split::Training) => ann.training.clone(),
+        (None, Split::Validation) => ann.validation.clone(),
+        (None, Split::Both) => ann.training.iter().chain(&ann.validation).cloned().collect(),
     };
     if let Some(n) = a.max_clips {
         segments.truncate(n);
