@@ -4,8 +4,21 @@
 //! minutes a clip on 2 cores).
 
 fn main() {
-    let ws = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("workspace").to_path_buf();
-    let base: usize = std::env::var("CACHE_BENCH_CLIPS").ok().and_then(|v| v.parse().ok()).unwrap_or(64);
-    let paper = std::env::var("CACHE_BENCH_PAPER").ok().map(|v| v.split(',').filter_map(|x| x.parse().ok()).collect());
-    experiments::bench::cache(std::path::Path::new(env!("CARGO_BIN_EXE_experiments")), &ws, base, paper);
+    let ws = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("workspace")
+        .to_path_buf();
+    let base: usize = std::env::var("CACHE_BENCH_CLIPS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(64);
+    let paper = std::env::var("CACHE_BENCH_PAPER")
+        .ok()
+        .map(|v| v.split(',').filter_map(|x| x.parse().ok()).collect());
+    experiments::bench::cache(
+        std::path::Path::new(env!("CARGO_BIN_EXE_experiments")),
+        &ws,
+        base,
+        paper,
+    );
 }

@@ -32,7 +32,14 @@ fn without_egomotion(set: &WindowSet) -> WindowSet {
         segment_ids: set.segment_ids.clone(),
         moments: set.moments.clone(),
         usable: set.usable.clone(),
-        batch: WindowBatch { past_waypoints: b.past_waypoints.shallow_clone(), egomotion: e, visual: b.visual.shallow_clone(), future_waypoints: b.future_waypoints.shallow_clone(), future_valid: b.future_valid.shallow_clone(), conditions: Default::default() },
+        batch: WindowBatch {
+            past_waypoints: b.past_waypoints.shallow_clone(),
+            egomotion: e,
+            visual: b.visual.shallow_clone(),
+            future_waypoints: b.future_waypoints.shallow_clone(),
+            future_valid: b.future_valid.shallow_clone(),
+            conditions: Default::default(),
+        },
         stats: set.stats,
     }
 }
@@ -59,25 +66,49 @@ fn main() {
     let every: usize = env("EVERY").unwrap_or(200);
     eprintln!("{}", serde_json::to_string(&cfg).unwrap());
     let t0 = std::time::Instant::now();
-    let train = experiments::unihand_job::windows(&root, &root.annotations.training, &cfg).expect("train windows");
-    let val = experiments::unihand_job::windows(&root, &root.annotations.validation, &cfg).expect("val windows");
+    let train = experiments::unihand_job::windows(&root, &root.annotations.training, &cfg)
+        .expect("train windows");
+    let val = experiments::unihand_job::windows(&root, &root.annotations.validation, &cfg)
+        .expect("val windows");
     let val_still = without_egomotion(&val);
     let sup = val.supervised();
-    let idx: Vec<i64> = sup.iter().copied().step_by((sup.len() / 2000).max(1)).collect();
-    let gt = val.batch.future_waypoints.index_select(0, &Tensor::from_slice(&idx));
-    let floor = hmf::eval::errors(&hmf::eval::stationary(&val, &idx, 4), &gt).ade.mean;
+    let idx: Vec<i64> = sup
+        .iter()
+        .copied()
+        .step_by((sup.len() / 2000).max(1))
+        .collect();
+    let gt = val
+        .batch
+        .future_waypoints
+        .index_select(0, &Tensor::from_slice(&idx));
+    let floor = hmf::eval::errors(&hmf::eval::stationary(&val, &idx, 4), &gt)
+        .ade
+        .mean;
     let tr = train.supervised();
-    eprintln!("windows ready in {:.0} s: {} training, {} validation evaluated, stationary ADE {floor:.4}", t0.elapsed().as_secs_f64(), tr.len(), idx.len());
+    eprintln!(
+        "windows ready in {:.0} s: {} training, {} validation evaluated, stationary ADE {floor:.4}",
+        t0.elapsed().as_secs_f64(),
+        tr.len(),
+        idx.len()
+    );
 
     let vs = tch::nn::VarStore::new(tch::Device::Cpu);
     tch::manual_seed(0);
     let model = UniHand::new(&vs.root(), &cfg);
     let mut opt = hmf::train::AdamW::new(cfg.lr);
     let mut sampler = hmf::diffusion::LossAwareSampler::new(cfg.diffusion_steps);
-    let decay = |name: &str| if UniHand::is_denoiser_param(name) { 0.0 } else { cfg.weight_decay };
+    let decay = |name: &str| {
+        if UniHand::is_denoiser_param(name) {
+            0.0
+        } else {
+            cfg.weight_decay
+        }
+    };
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let eval = |seen: usize, loss: f64| {
-        let ade = |set: &WindowSet| hmf::eval::errors(&hmf::forecast::forecast(&model, set, &idx, 0).0, &gt).ade;
+        let ade = |set: &WindowSet| {
+            hmf::eval::errors(&hmf::forecast::forecast(&model, set, &idx, 0).0, &gt).ade
+        };
         let one_shot = |set: &WindowSet| {
             let b = set.select(&Tensor::from_slice(&idx));
             let (pe, pv) = (b.egomotion.narrow(1, 0, 10), b.visual.narrow(1, 0, 10));
@@ -86,13 +117,32 @@ fn main() {
                 let (wp, hm, em) = model.forecast_x0(&b.past_waypoints, &pe, &pv, &c);
                 // the t = 0 visit on the one-shot x0; on the true future latents, with the true
                 // and with the forecast future egomotion
-                let refined = model.denoise_future(&b.past_waypoints, &pe, &pv, &c, &hm, &em, 0).0;
-                let fut3 = Tensor::cat(&[b.future_waypoints.shallow_clone(), b.future_valid.unsqueeze(-1)], -1);
+                let refined = model
+                    .denoise_future(&b.past_waypoints, &pe, &pv, &c, &hm, &em, 0)
+                    .0;
+                let fut3 = Tensor::cat(
+                    &[
+                        b.future_waypoints.shallow_clone(),
+                        b.future_valid.unsqueeze(-1),
+                    ],
+                    -1,
+                );
                 let anchor = model.anchor(&b.past_waypoints);
-                let hm_true = model.encode_hand(&b.visual, &Tensor::cat(&[b.past_waypoints.shallow_clone(), fut3], 1), &anchor, &c).narrow(1, 10, 4);
+                let hm_true = model
+                    .encode_hand(
+                        &b.visual,
+                        &Tensor::cat(&[b.past_waypoints.shallow_clone(), fut3], 1),
+                        &anchor,
+                        &c,
+                    )
+                    .narrow(1, 10, 4);
                 let em_true = model.encode_egomotion(&b.egomotion).narrow(1, 10, 4);
-                let t0_true = model.denoise_future(&b.past_waypoints, &pe, &pv, &c, &hm_true, &em_true, 0).0;
-                let t0_true_hm = model.denoise_future(&b.past_waypoints, &pe, &pv, &c, &hm_true, &em, 0).0;
+                let t0_true = model
+                    .denoise_future(&b.past_waypoints, &pe, &pv, &c, &hm_true, &em_true, 0)
+                    .0;
+                let t0_true_hm = model
+                    .denoise_future(&b.past_waypoints, &pe, &pv, &c, &hm_true, &em, 0)
+                    .0;
                 let e = |p: &Tensor| hmf::eval::errors(p, &gt).ade.mean;
                 format!("one-shot {:.4}  its t=0 visit {:.4}  t=0 on truth {:.4} (forecast egomotion {:.4})", e(&wp), e(&refined), e(&t0_true), e(&t0_true_hm))
             })
@@ -103,9 +153,20 @@ fn main() {
     let (mut seen, mut run_loss, mut n) = (0usize, 0.0, 0usize);
     for epoch in 0..epochs {
         let mut order = tr.clone();
-        rand::seq::SliceRandom::shuffle(order.as_mut_slice(), &mut rand_chacha::ChaCha8Rng::seed_from_u64(epoch as u64));
+        rand::seq::SliceRandom::shuffle(
+            order.as_mut_slice(),
+            &mut rand_chacha::ChaCha8Rng::seed_from_u64(epoch as u64),
+        );
         for (bi, chunk) in order.chunks(cfg.batch_size).enumerate() {
-            run_loss += hmf::train::train_step(&model, &vs, &mut opt, &mut sampler, &train.select(&Tensor::from_slice(chunk)), &mut rng, &decay);
+            run_loss += hmf::train::train_step(
+                &model,
+                &vs,
+                &mut opt,
+                &mut sampler,
+                &train.select(&Tensor::from_slice(chunk)),
+                &mut rng,
+                &decay,
+            );
             n += 1;
             seen += chunk.len();
             if (bi + 1) % every == 0 {

@@ -28,30 +28,64 @@ pub struct RuLstmPreset {
 impl RuLstmPreset {
     /// The reference's settings.
     pub fn paper(task: Task) -> Self {
-        RuLstmPreset { name: "paper".into(), hidden: 1024, dropout: 0.8, epochs: if task == Task::EarlyRecognition { 200 } else { 100 }, scp_epochs: 100, batch_size: 128, lr: 0.01, momentum: 0.9 }
+        RuLstmPreset {
+            name: "paper".into(),
+            hidden: 1024,
+            dropout: 0.8,
+            epochs: if task == Task::EarlyRecognition {
+                200
+            } else {
+                100
+            },
+            scp_epochs: 100,
+            batch_size: 128,
+            lr: 0.01,
+            momentum: 0.9,
+        }
     }
     /// Minutes on 2 cores on the `small` world: a smaller model, fewer but more (smaller) batches
     /// and a higher rate so that 10 epochs converge, lighter dropout for 64-d inputs, no SCP.
     /// Chosen for convergence of the vanilla arm (validation top-5 at 1 s, one seed), before any
     /// enhanced arm existed.
     pub fn quick(_task: Task) -> Self {
-        RuLstmPreset { name: "quick".into(), hidden: 128, dropout: 0.5, epochs: 10, scp_epochs: 0, batch_size: 32, lr: 0.03, momentum: 0.9 }
+        RuLstmPreset {
+            name: "quick".into(),
+            hidden: 128,
+            dropout: 0.5,
+            epochs: 10,
+            scp_epochs: 0,
+            batch_size: 32,
+            lr: 0.03,
+            momentum: 0.9,
+        }
     }
     /// Every difference from the paper's settings, for the report.
     pub fn deviations(&self, task: Task) -> Vec<String> {
         let p = Self::paper(task);
         let mut d = Vec::new();
         if self.hidden != p.hidden {
-            d.push(format!("RU-LSTM hidden size {} (paper {})", self.hidden, p.hidden));
+            d.push(format!(
+                "RU-LSTM hidden size {} (paper {})",
+                self.hidden, p.hidden
+            ));
         }
         if self.epochs != p.epochs {
-            d.push(format!("{} training epochs (paper {})", self.epochs, p.epochs));
+            d.push(format!(
+                "{} training epochs (paper {})",
+                self.epochs, p.epochs
+            ));
         }
         if self.scp_epochs != p.scp_epochs {
-            d.push(format!("{} sequence-completion pre-training epochs (paper {})", self.scp_epochs, p.scp_epochs));
+            d.push(format!(
+                "{} sequence-completion pre-training epochs (paper {})",
+                self.scp_epochs, p.scp_epochs
+            ));
         }
         if self.batch_size != p.batch_size {
-            d.push(format!("batch size {} (paper {})", self.batch_size, p.batch_size));
+            d.push(format!(
+                "batch size {} (paper {})",
+                self.batch_size, p.batch_size
+            ));
         }
         if self.lr != p.lr {
             d.push(format!("learning rate {} (paper {})", self.lr, p.lr));
@@ -79,7 +113,11 @@ pub struct BranchData {
     pub val: SequenceSet,
 }
 
-pub fn load_branch(root: &DataRoot, branch: &str, task: Task) -> Result<BranchData, rulstm::dataset::DatasetError> {
+pub fn load_branch(
+    root: &DataRoot,
+    branch: &str,
+    task: Task,
+) -> Result<BranchData, rulstm::dataset::DatasetError> {
     let store = match branch {
         "flow" => &root.flow,
         _ => &root.rgb,
@@ -88,7 +126,14 @@ pub fn load_branch(root: &DataRoot, branch: &str, task: Task) -> Result<BranchDa
     let sc = SamplerConfig::default();
     Ok(BranchData {
         train: SequenceSet::load("training", &root.annotations.training, store, task, c, &sc)?,
-        val: SequenceSet::load("validation", &root.annotations.validation, store, task, c, &sc)?,
+        val: SequenceSet::load(
+            "validation",
+            &root.annotations.validation,
+            store,
+            task,
+            c,
+            &sc,
+        )?,
     })
 }
 
@@ -96,22 +141,82 @@ pub fn load_branch(root: &DataRoot, branch: &str, task: Task) -> Result<BranchDa
 /// validation. Checkpoints go to `ckpt/` so an interrupted run resumes. With `adapted` (the
 /// training and validation HM features), the branch enters them through its learned adapter:
 /// x + W a + b.
-pub fn train_arm(root: &DataRoot, data: &BranchData, arm: &str, preset: &RuLstmPreset, seed: u64, ckpt: &Path, adapted: Option<(&tch::Tensor, &tch::Tensor)>) -> Result<ArmResult, rulstm::train::TrainError> {
+pub fn train_arm(
+    root: &DataRoot,
+    data: &BranchData,
+    arm: &str,
+    preset: &RuLstmPreset,
+    seed: u64,
+    ckpt: &Path,
+    adapted: Option<(&tch::Tensor, &tch::Tensor)>,
+) -> Result<ArmResult, rulstm::train::TrainError> {
     let t0 = std::time::Instant::now();
     let vs = nn::VarStore::new(Device::Cpu);
-    let cfg = RuLstmConfig { feat_in: data.train.dim(), hidden: preset.hidden, num_class: root.annotations.actions.num_actions(), dropout: preset.dropout };
+    let cfg = RuLstmConfig {
+        feat_in: data.train.dim(),
+        hidden: preset.hidden,
+        num_class: root.annotations.actions.num_actions(),
+        dropout: preset.dropout,
+    };
     let model = {
         let _rng = rulstm::train::torch_rng();
         tch::manual_seed(seed as i64);
         Branch::new(&vs.root(), &cfg, adapted.map(|(t, _)| t.size()[2] as usize))
     };
     let added = (adapted.map(|a| a.0), adapted.map(|a| a.1));
-    let base = TrainConfig { epochs: preset.epochs, batch_size: preset.batch_size, lr: preset.lr, momentum: preset.momentum, seed, unroll: Unroll::Repeat, stop_after: None };
+    let base = TrainConfig {
+        epochs: preset.epochs,
+        batch_size: preset.batch_size,
+        lr: preset.lr,
+        momentum: preset.momentum,
+        seed,
+        unroll: Unroll::Repeat,
+        stop_after: None,
+    };
     if preset.scp_epochs > 0 {
-        let scp = TrainConfig { epochs: preset.scp_epochs, unroll: Unroll::SequenceCompletion, ..base.clone() };
-        fit(&model, &vs, &[&data.train], &[&data.val], added, &root.annotations.actions, &scp, Some(&ckpt.join("scp")), true, &mut |_, _| {})?;
+        let scp = TrainConfig {
+            epochs: preset.scp_epochs,
+            unroll: Unroll::SequenceCompletion,
+            ..base.clone()
+        };
+        fit(
+            &model,
+            &vs,
+            &[&data.train],
+            &[&data.val],
+            added,
+            &root.annotations.actions,
+            &scp,
+            Some(&ckpt.join("scp")),
+            true,
+            &mut |_, _| {},
+        )?;
     }
-    let state = fit(&model, &vs, &[&data.train], &[&data.val], added, &root.annotations.actions, &base, Some(&ckpt.join("fine")), true, &mut |_, _| {})?;
-    let metrics = evaluate_sets(&model, &[&data.val], added.1, &root.annotations.actions, root.annotations.many_shot.as_ref(), 512);
-    Ok(ArmResult { arm: arm.into(), seed, metrics, state, seconds: t0.elapsed().as_secs_f64() })
+    let state = fit(
+        &model,
+        &vs,
+        &[&data.train],
+        &[&data.val],
+        added,
+        &root.annotations.actions,
+        &base,
+        Some(&ckpt.join("fine")),
+        true,
+        &mut |_, _| {},
+    )?;
+    let metrics = evaluate_sets(
+        &model,
+        &[&data.val],
+        added.1,
+        &root.annotations.actions,
+        root.annotations.many_shot.as_ref(),
+        512,
+    );
+    Ok(ArmResult {
+        arm: arm.into(),
+        seed,
+        metrics,
+        state,
+        seconds: t0.elapsed().as_secs_f64(),
+    })
 }

@@ -16,7 +16,14 @@ fn checkpoint(cfg: &UniHandConfig, dir: &Path) {
     hmf::train::save_checkpoint(&vs, cfg, dir).expect("checkpoint written");
 }
 
-fn run(exe: &Path, data: &Path, ck: &Path, out: &Path, clips: usize, per_shard: usize) -> (f64, f64, f64) {
+fn run(
+    exe: &Path,
+    data: &Path,
+    ck: &Path,
+    out: &Path,
+    clips: usize,
+    per_shard: usize,
+) -> (f64, f64, f64) {
     let _ = std::fs::remove_dir_all(out);
     let st = Command::new(exe)
         .args(["cache", "build", "--data"])
@@ -25,12 +32,24 @@ fn run(exe: &Path, data: &Path, ck: &Path, out: &Path, clips: usize, per_shard: 
         .arg(ck)
         .arg("--out")
         .arg(out)
-        .args(["--split", "training", "--max-clips", &clips.to_string(), "--clips-per-shard", &per_shard.to_string()])
+        .args([
+            "--split",
+            "training",
+            "--max-clips",
+            &clips.to_string(),
+            "--clips-per-shard",
+            &per_shard.to_string(),
+        ])
         .status()
         .expect("experiments runs");
     assert!(st.success());
-    let j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("build.json")).unwrap()).unwrap();
-    (j["clips_per_s"].as_f64().unwrap(), j["peak_rss_gb"].as_f64().unwrap(), j["summary"]["seconds"].as_f64().unwrap())
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("build.json")).unwrap()).unwrap();
+    (
+        j["clips_per_s"].as_f64().unwrap(),
+        j["peak_rss_gb"].as_f64().unwrap(),
+        j["summary"]["seconds"].as_f64().unwrap(),
+    )
 }
 
 /// Builds caches of `base`, 2 `base` and 4 `base` clips with the quick preset (and, with
@@ -40,19 +59,45 @@ pub fn cache(exe: &Path, ws: &Path, base: usize, paper: Option<Vec<usize>>) -> V
     let mut lines = Vec::new();
     macro_rules! say { ($($t:tt)*) => {{ let l = format!($($t)*); println!("{l}"); lines.push(l); }} }
     let data = ws.join(".cache/worlds/small-seed0-hs1");
-    generate(&World::synthetic(WorldConfig::preset(Preset::Small, 0, 1.0)).unwrap(), &data, &|_| {}).unwrap();
+    generate(
+        &World::synthetic(WorldConfig::preset(Preset::Small, 0, 1.0)).unwrap(),
+        &data,
+        &|_| {},
+    )
+    .unwrap();
     let feat = crate::data_root::DataRoot::open(&data).unwrap().rgb.dim();
     let tmp = tempfile::tempdir().unwrap();
-    let mut presets: Vec<(&str, UniHandConfig, Vec<usize>, usize)> = vec![("quick", UniHandConfig::quick(feat), vec![base, 2 * base, 4 * base], 32)];
+    let mut presets: Vec<(&str, UniHandConfig, Vec<usize>, usize)> = vec![(
+        "quick",
+        UniHandConfig::quick(feat),
+        vec![base, 2 * base, 4 * base],
+        32,
+    )];
     if let Some(sizes) = paper {
-        presets.push(("paper", UniHandConfig::paper(feat), if sizes.is_empty() { vec![1] } else { sizes }, 1));
+        presets.push((
+            "paper",
+            UniHandConfig::paper(feat),
+            if sizes.is_empty() { vec![1] } else { sizes },
+            1,
+        ));
     }
-    say!("world: small ({}), {} threads", data.display(), tch::get_num_threads());
+    say!(
+        "world: small ({}), {} threads",
+        data.display(),
+        tch::get_num_threads()
+    );
     for (name, cfg, sizes, per_shard) in presets {
         let ck: PathBuf = tmp.path().join(name);
         checkpoint(&cfg, &ck);
         for n in sizes {
-            let (cps, peak, secs) = run(exe, &data, &ck, &tmp.path().join(format!("{name}-{n}")), n, per_shard);
+            let (cps, peak, secs) = run(
+                exe,
+                &data,
+                &ck,
+                &tmp.path().join(format!("{name}-{n}")),
+                n,
+                per_shard,
+            );
             say!("{name}: {n} clips ({per_shard} per shard, 44 windows each): {secs:.1} s, {cps:.2} clips/s, peak memory {peak:.3} GB");
         }
     }

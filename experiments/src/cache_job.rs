@@ -7,7 +7,9 @@
 //! threads or resume.
 
 use crate::data_root::DataRoot;
-use feature_cache::hm_cache::{CacheMeta, HmCache, HmCacheWriter, Sequences, ShardData, StepStatus, SCHEMA_VERSION};
+use feature_cache::hm_cache::{
+    CacheMeta, HmCache, HmCacheWriter, Sequences, ShardData, StepStatus, SCHEMA_VERSION,
+};
 use feature_cache::pooling::Pooling;
 use hmf::dataset::{build_windows, Moment};
 use hmf::forecast::forecast;
@@ -42,10 +44,18 @@ pub enum StepSet {
 impl StepSet {
     /// The moments of the set, in cache order.
     pub fn moments(self) -> Vec<Moment> {
-        crate::unihand_job::cache_moments().into_iter().filter(|m| self.holds(*m)).collect()
+        crate::unihand_job::cache_moments()
+            .into_iter()
+            .filter(|m| self.holds(*m))
+            .collect()
     }
     fn holds(self, m: Moment) -> bool {
-        matches!((self, m), (StepSet::All, _) | (StepSet::Anticipation, Moment::Anticipation(_)) | (StepSet::EarlyRecognition, Moment::EarlyRecognition(_)))
+        matches!(
+            (self, m),
+            (StepSet::All, _)
+                | (StepSet::Anticipation, Moment::Anticipation(_))
+                | (StepSet::EarlyRecognition, Moment::EarlyRecognition(_))
+        )
     }
     /// The step names stored in the cache's meta.
     pub fn names(self) -> Vec<String> {
@@ -56,7 +66,10 @@ impl StepSet {
 /// The name of a cached step, e.g. "anticipation 1.00 s", "early recognition 12.5 %".
 pub fn step_name(m: Moment) -> String {
     match m {
-        Moment::Anticipation(k) => format!("anticipation {:.2} s", rulstm::SamplerConfig::default().time_stamps()[k]),
+        Moment::Anticipation(k) => format!(
+            "anticipation {:.2} s",
+            rulstm::SamplerConfig::default().time_stamps()[k]
+        ),
         Moment::EarlyRecognition(j) => format!("early recognition {:.1} %", 12.5 * (j + 1) as f64),
     }
 }
@@ -69,12 +82,28 @@ pub fn fingerprint(parts: &[&[u8]]) -> String {
 /// A data root's fingerprint: the annotation CSVs, hands.csv size and world.json if present.
 pub fn data_fingerprint(root: &DataRoot) -> String {
     let read = |n: &str| std::fs::read(root.path.join(n)).unwrap_or_default();
-    let hands = std::fs::metadata(root.path.join("hands.csv")).map(|m| m.len()).unwrap_or(0).to_le_bytes();
-    fingerprint(&[&read("training.csv"), &read("validation.csv"), &read("actions.csv"), &read("world.json"), &hands])
+    let hands = std::fs::metadata(root.path.join("hands.csv"))
+        .map(|m| m.len())
+        .unwrap_or(0)
+        .to_le_bytes();
+    fingerprint(&[
+        &read("training.csv"),
+        &read("validation.csv"),
+        &read("actions.csv"),
+        &read("world.json"),
+        &hands,
+    ])
 }
 
 /// The meta a cache of this model, data and pooling must carry.
-pub fn requested_meta(root: &DataRoot, model: &UniHand, checkpoint: &Path, seed: u64, pooling: Pooling, steps: StepSet) -> CacheMeta {
+pub fn requested_meta(
+    root: &DataRoot,
+    model: &UniHand,
+    checkpoint: &Path,
+    seed: u64,
+    pooling: Pooling,
+    steps: StepSet,
+) -> CacheMeta {
     let ck = std::fs::read(checkpoint.join("model.safetensors")).unwrap_or_default();
     CacheMeta {
         schema_version: SCHEMA_VERSION,
@@ -101,7 +130,11 @@ pub struct BuildOptions {
 
 impl Default for BuildOptions {
     fn default() -> Self {
-        BuildOptions { clips_per_shard: 256, force: false, fail_at_shard: None }
+        BuildOptions {
+            clips_per_shard: 256,
+            force: false,
+            fail_at_shard: None,
+        }
     }
 }
 
@@ -129,30 +162,73 @@ pub fn sample_seed(seed: u64, k: usize) -> u64 {
     if k == 0 {
         seed
     } else {
-        crate::synth::story::stable_hash(&[&seed.to_le_bytes(), &(k as u64).to_le_bytes(), b"sample"])
+        crate::synth::story::stable_hash(&[
+            &seed.to_le_bytes(),
+            &(k as u64).to_le_bytes(),
+            b"sample",
+        ])
     }
 }
 
 /// Builds (or resumes) the cache of `segments` into `dir`.
-pub fn build(root: &DataRoot, model: &UniHand, meta: CacheMeta, segments: &[rulstm::Segment], dir: &Path, opts: &BuildOptions, progress: &mut dyn FnMut(usize, usize)) -> Result<BuildSummary, CacheJobError> {
+pub fn build(
+    root: &DataRoot,
+    model: &UniHand,
+    meta: CacheMeta,
+    segments: &[rulstm::Segment],
+    dir: &Path,
+    opts: &BuildOptions,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<BuildSummary, CacheJobError> {
     let t0 = std::time::Instant::now();
     let mut w = HmCacheWriter::open(dir, meta.clone(), opts.force)?;
     w.fail_at_shard = opts.fail_at_shard;
     let done = w.done_clips()?;
     let sc = rulstm::SamplerConfig::default();
-    let kept: Vec<&rulstm::Segment> = segments.iter().filter(|s| rulstm::anticipation_frames(s.start_frame, &sc).valid).collect();
-    let todo: Vec<rulstm::Segment> = kept.iter().filter(|s| !done.contains(&s.id)).map(|s| (*s).clone()).collect();
-    let moments: Vec<Moment> = crate::unihand_job::cache_moments().into_iter().filter(|m| meta.steps.contains(&step_name(*m))).collect();
+    let kept: Vec<&rulstm::Segment> = segments
+        .iter()
+        .filter(|s| rulstm::anticipation_frames(s.start_frame, &sc).valid)
+        .collect();
+    let todo: Vec<rulstm::Segment> = kept
+        .iter()
+        .filter(|s| !done.contains(&s.id))
+        .map(|s| (*s).clone())
+        .collect();
+    let moments: Vec<Moment> = crate::unihand_job::cache_moments()
+        .into_iter()
+        .filter(|m| meta.steps.contains(&step_name(*m)))
+        .collect();
     if moments.len() != meta.steps.len() {
-        return Err(CacheJobError::Steps(format!("{}: the requested steps {:?} are not all RU-LSTM steps", dir.display(), meta.steps)));
+        return Err(CacheJobError::Steps(format!(
+            "{}: the requested steps {:?} are not all RU-LSTM steps",
+            dir.display(),
+            meta.steps
+        )));
     }
     let (np, nf, d) = (model.cfg.window.n_past, model.cfg.window.n_future, meta.dim);
     let l = np + nf;
     let (from, to) = meta.pooling.token_range(np, nf);
     let s_count = moments.len();
-    let mut summary = BuildSummary { clips: done.len(), computed: 0, dropped_by_sampler: segments.len() - kept.len(), recomputed_shards: w.dropped.clone(), windows: 0, usable_windows: 0, visual_fallbacks: 0, no_visual_history: 0, seconds: 0.0 };
+    let mut summary = BuildSummary {
+        clips: done.len(),
+        computed: 0,
+        dropped_by_sampler: segments.len() - kept.len(),
+        recomputed_shards: w.dropped.clone(),
+        windows: 0,
+        usable_windows: 0,
+        visual_fallbacks: 0,
+        no_visual_history: 0,
+        seconds: 0.0,
+    };
     for chunk in todo.chunks(opts.clips_per_shard.max(1)) {
-        let set = build_windows(&root.tracks, root.homographies.as_ref(), &root.rgb, chunk, &moments, &model.cfg.window)?;
+        let set = build_windows(
+            &root.tracks,
+            root.homographies.as_ref(),
+            &root.rgb,
+            chunk,
+            &moments,
+            &model.cfg.window,
+        )?;
         hmf::forecast::check_width(model, &set).map_err(CacheJobError::Width)?;
         summary.windows += set.len();
         summary.usable_windows += set.usable.iter().filter(|&&u| u).count();
@@ -160,16 +236,30 @@ pub fn build(root: &DataRoot, model: &UniHand, meta: CacheMeta, segments: &[ruls
         summary.no_visual_history += set.stats.no_visual_history;
         let idx: Vec<i64> = (0..set.len() as i64).collect();
         // mean over samples of the full latent sequences [n, L, d]
-        let mut latents = Tensor::zeros([set.len() as i64, l as i64, d as i64], (Kind::Float, tch::Device::Cpu));
+        let mut latents = Tensor::zeros(
+            [set.len() as i64, l as i64, d as i64],
+            (Kind::Float, tch::Device::Cpu),
+        );
         for k in 0..meta.pooling.samples.max(1) {
             let (_, lat) = forecast(model, &set, &idx, sample_seed(meta.seed, k));
             latents += lat;
         }
         let latents = latents / meta.pooling.samples.max(1) as f64;
-        let pooled = latents.narrow(1, from as i64, (to - from) as i64).mean_dim(1, false, Kind::Float); // [n, d]
+        let pooled =
+            latents
+                .narrow(1, from as i64, (to - from) as i64)
+                .mean_dim(1, false, Kind::Float); // [n, d]
         let pooled = Vec::<f32>::try_from(pooled.flatten(0, -1)).expect("f32");
-        let full = if meta.pooling.sequences { Some(Vec::<f32>::try_from(latents.flatten(0, -1)).expect("f32")) } else { None };
-        let pos: HashMap<&str, usize> = chunk.iter().enumerate().map(|(i, s)| (s.id.as_str(), i)).collect();
+        let full = if meta.pooling.sequences {
+            Some(Vec::<f32>::try_from(latents.flatten(0, -1)).expect("f32"))
+        } else {
+            None
+        };
+        let pos: HashMap<&str, usize> = chunk
+            .iter()
+            .enumerate()
+            .map(|(i, s)| (s.id.as_str(), i))
+            .collect();
         let n = chunk.len();
         let mut feats = vec![0f32; n * s_count * d];
         let mut count = vec![0u32; n * s_count];
@@ -182,20 +272,32 @@ pub fn build(root: &DataRoot, model: &UniHand, meta: CacheMeta, segments: &[ruls
                 frames[c * s_count + step] = sampler_frame(seg, m, &sc);
             }
         }
-        let mut seq = full.as_ref().map(|_| (vec![0f32; n * s_count * 2 * l * d], vec![false; n * s_count * 2]));
+        let mut seq = full.as_ref().map(|_| {
+            (
+                vec![0f32; n * s_count * 2 * l * d],
+                vec![false; n * s_count * 2],
+            )
+        });
         for (w_i, (sid, m)) in set.segment_ids.iter().zip(&set.moments).enumerate() {
             let c = pos[sid.as_str()];
-            let step = moments.iter().position(|x| x == m).expect("a cached moment");
+            let step = moments
+                .iter()
+                .position(|x| x == m)
+                .expect("a cached moment");
             let slot = c * s_count + step;
             let hand = set.keys[w_i].side as usize;
-            debug_assert_eq!(frames[slot], set.keys[w_i].end_frame, "a window ends at its step's sampler frame");
+            debug_assert_eq!(
+                frames[slot], set.keys[w_i].end_frame,
+                "a window ends at its step's sampler frame"
+            );
             status[slot] = StepStatus::NoUsableHand;
             if !set.usable[w_i] {
                 continue;
             }
             if let (Some((vals, usable)), Some(full)) = (seq.as_mut(), full.as_ref()) {
                 let h = slot * 2 + hand;
-                vals[h * l * d..(h + 1) * l * d].copy_from_slice(&full[w_i * l * d..(w_i + 1) * l * d]);
+                vals[h * l * d..(h + 1) * l * d]
+                    .copy_from_slice(&full[w_i * l * d..(w_i + 1) * l * d]);
                 usable[h] = true;
             }
             if meta.pooling.uses_hand(hand) {
@@ -221,7 +323,11 @@ pub fn build(root: &DataRoot, model: &UniHand, meta: CacheMeta, segments: &[ruls
             features: feats,
             status,
             frames,
-            sequences: seq.map(|(values, usable)| Sequences { seq_len: l, values, usable }),
+            sequences: seq.map(|(values, usable)| Sequences {
+                seq_len: l,
+                values,
+                usable,
+            }),
         };
         w.write_shard(&data)?;
         summary.computed += n;
@@ -236,8 +342,12 @@ pub fn build(root: &DataRoot, model: &UniHand, meta: CacheMeta, segments: &[ruls
 /// frame (padded as the reference pads it) or the early-recognition frame.
 pub fn sampler_frame(s: &rulstm::Segment, m: Moment, sc: &rulstm::SamplerConfig) -> u32 {
     match m {
-        Moment::Anticipation(k) => rulstm::anticipation_frames(s.start_frame, sc).frames[k].max(0) as u32,
-        Moment::EarlyRecognition(j) => rulstm::early_recognition_frames(s.start_frame, s.end_frame, 8)[j],
+        Moment::Anticipation(k) => {
+            rulstm::anticipation_frames(s.start_frame, sc).frames[k].max(0) as u32
+        }
+        Moment::EarlyRecognition(j) => {
+            rulstm::early_recognition_frames(s.start_frame, s.end_frame, 8)[j]
+        }
     }
 }
 
@@ -263,13 +373,36 @@ fn rescaled(train: &Tensor, val: &Tensor, scale: bool) -> (Tensor, Tensor, Vec<f
     let flat = train.reshape([-1, d]);
     let valid = flat.abs().sum_dim_intlist(-1, false, Kind::Float).gt(0.0);
     let rows = flat.index_select(0, &valid.nonzero().squeeze_dim(1));
-    let (mean, std) = if rows.size()[0] > 1 { (rows.mean_dim(0, false, Kind::Float), rows.std_dim(0, true, false).clamp_min(1e-6)) } else { (Tensor::zeros([d], (Kind::Float, tch::Device::Cpu)), Tensor::ones([d], (Kind::Float, tch::Device::Cpu))) };
-    let divisor = if scale { std.shallow_clone() } else { Tensor::ones([d], (Kind::Float, tch::Device::Cpu)) };
+    let (mean, std) = if rows.size()[0] > 1 {
+        (
+            rows.mean_dim(0, false, Kind::Float),
+            rows.std_dim(0, true, false).clamp_min(1e-6),
+        )
+    } else {
+        (
+            Tensor::zeros([d], (Kind::Float, tch::Device::Cpu)),
+            Tensor::ones([d], (Kind::Float, tch::Device::Cpu)),
+        )
+    };
+    let divisor = if scale {
+        std.shallow_clone()
+    } else {
+        Tensor::ones([d], (Kind::Float, tch::Device::Cpu))
+    };
     let apply = |a: &Tensor| {
-        let keep = a.abs().sum_dim_intlist(-1, true, Kind::Float).gt(0.0).to_kind(Kind::Float);
+        let keep = a
+            .abs()
+            .sum_dim_intlist(-1, true, Kind::Float)
+            .gt(0.0)
+            .to_kind(Kind::Float);
         ((a - &mean) / &divisor) * keep
     };
-    (apply(train), apply(val), Vec::<f32>::try_from(&mean).expect("f32"), Vec::<f32>::try_from(&std).expect("f32"))
+    (
+        apply(train),
+        apply(val),
+        Vec::<f32>::try_from(&mean).expect("f32"),
+        Vec::<f32>::try_from(&std).expect("f32"),
+    )
 }
 
 /// The added features with their clips permuted (the shuffled-cache control): every clip gets
@@ -285,7 +418,11 @@ pub fn shuffled(added: &Tensor, seed: u64) -> Tensor {
 
 /// The cached features of a set's sequences as an added tensor [N, T, d] (zeros where a step is
 /// invalid), for the task's steps. Fails fast on a missing clip or a width mismatch.
-pub fn added_features(cache: &HmCache, set: &SequenceSet, task: Task) -> Result<Tensor, CacheJobError> {
+pub fn added_features(
+    cache: &HmCache,
+    set: &SequenceSet,
+    task: Task,
+) -> Result<Tensor, CacheJobError> {
     let d = cache.meta.dim;
     if d != set.dim() {
         return Err(CacheJobError::Width(format!("{}: cache width {d} does not match the {} branch features' width {} (opt in to the learned adapter for different widths)", cache.dir.display(), set.split, set.dim())));
@@ -294,7 +431,20 @@ pub fn added_features(cache: &HmCache, set: &SequenceSet, task: Task) -> Result<
         Task::Anticipation => ("anticipation", 14usize),
         Task::EarlyRecognition => ("early recognition", 8),
     };
-    let from = cache.meta.steps.iter().position(|n| n.starts_with(prefix)).filter(|_| cache.meta.steps.iter().filter(|n| n.starts_with(prefix)).count() == t);
+    let from = cache
+        .meta
+        .steps
+        .iter()
+        .position(|n| n.starts_with(prefix))
+        .filter(|_| {
+            cache
+                .meta
+                .steps
+                .iter()
+                .filter(|n| n.starts_with(prefix))
+                .count()
+                == t
+        });
     let Some(from) = from else {
         return Err(CacheJobError::Steps(format!("{}: the cache holds no {prefix} steps (its steps: {}); build it with --steps all or --steps {}", cache.dir.display(), cache.meta.steps.len(), prefix.replace(' ', "-"))));
     };
@@ -303,7 +453,8 @@ pub fn added_features(cache: &HmCache, set: &SequenceSet, task: Task) -> Result<
         let c = cache.get(id)?;
         for s in 0..t {
             if c.valid(from + s) {
-                out[(i * t + s) * d..(i * t + s + 1) * d].copy_from_slice(&c.features[(from + s) * d..(from + s + 1) * d]);
+                out[(i * t + s) * d..(i * t + s + 1) * d]
+                    .copy_from_slice(&c.features[(from + s) * d..(from + s + 1) * d]);
             }
         }
     }
@@ -321,10 +472,19 @@ mod tests {
         let val = Tensor::from_slice(&[4f32, 13., 0., 0.]).view([1, 2, 2]);
         let (t, v, mean, _) = centred(&train, &val);
         assert_eq!(mean, vec![3.0, 12.0]);
-        assert_eq!(Vec::<f32>::try_from(t.reshape([-1])).unwrap(), vec![-2., -2., 0., 2., 2., 0., 0., 0.]);
-        assert_eq!(Vec::<f32>::try_from(v.reshape([-1])).unwrap(), vec![1., 1., 0., 0.]);
+        assert_eq!(
+            Vec::<f32>::try_from(t.reshape([-1])).unwrap(),
+            vec![-2., -2., 0., 2., 2., 0., 0., 0.]
+        );
+        assert_eq!(
+            Vec::<f32>::try_from(v.reshape([-1])).unwrap(),
+            vec![1., 1., 0., 0.]
+        );
         let (ts, _, _, std) = standardised(&train, &val);
         assert!((std[0] - 2.0).abs() < 1e-6 && (std[1] - 2.0).abs() < 1e-6);
-        assert_eq!(Vec::<f32>::try_from(ts.reshape([-1])).unwrap(), vec![-1., -1., 0., 1., 1., 0., 0., 0.]);
+        assert_eq!(
+            Vec::<f32>::try_from(ts.reshape([-1])).unwrap(),
+            vec![-1., -1., 0., 1., 1., 0., 0., 0.]
+        );
     }
 }

@@ -19,7 +19,12 @@ pub enum DataRootError {
     #[error(transparent)]
     Input(#[from] hmf::InputError),
     #[error("{store}: features of `{key}` in `{split}` ({segment_id}) are missing; the samplers need them")]
-    MissingFrame { store: PathBuf, split: &'static str, segment_id: String, key: String },
+    MissingFrame {
+        store: PathBuf,
+        split: &'static str,
+        segment_id: String,
+        key: String,
+    },
     #[error(transparent)]
     Cache(#[from] feature_cache::hm_cache::CacheError),
     #[error("HM cache: clip {clip} has no step at frame {frame}")]
@@ -47,17 +52,40 @@ impl DataRoot {
         }
         let need = |name: &str| -> Result<PathBuf, DataRootError> {
             let p = path.join(name);
-            if p.exists() { Ok(p) } else { Err(DataRootError::Missing(p)) }
+            if p.exists() {
+                Ok(p)
+            } else {
+                Err(DataRootError::Missing(p))
+            }
         };
         let annotations = Annotations::read(&path)?;
         let rgb = FeatureStore::open(need("rgb")?)?;
         let flow = FeatureStore::open(need("flow")?)?;
-        let obj = if path.join("obj").exists() { Some(FeatureStore::open(path.join("obj"))?) } else { None };
+        let obj = if path.join("obj").exists() {
+            Some(FeatureStore::open(path.join("obj"))?)
+        } else {
+            None
+        };
         let coverage = path.join("hands_coverage.csv");
-        let tracks = HandTracks::read(need("hands.csv")?, coverage.exists().then_some(coverage.as_path()))?;
+        let tracks = HandTracks::read(
+            need("hands.csv")?,
+            coverage.exists().then_some(coverage.as_path()),
+        )?;
         let hp = path.join("homographies.csv");
-        let homographies = if hp.exists() { Some(Homographies::read(&hp)?) } else { None };
-        Ok(DataRoot { path, annotations, rgb, flow, obj, tracks, homographies })
+        let homographies = if hp.exists() {
+            Some(Homographies::read(&hp)?)
+        } else {
+            None
+        };
+        Ok(DataRoot {
+            path,
+            annotations,
+            rgb,
+            flow,
+            obj,
+            tracks,
+            homographies,
+        })
     }
 
     /// Reads every frame RU-LSTM's samplers read for the kept segments from the rgb and flow
@@ -65,9 +93,15 @@ impl DataRoot {
     /// float32 of the store's width, all finite), naming the first missing or bad key.
     pub fn check_sampler_frames(&self) -> Result<usize, DataRootError> {
         let cfg = rulstm::SamplerConfig::default();
-        let stores: Vec<&FeatureStore> = [Some(&self.rgb), Some(&self.flow), self.obj.as_ref()].into_iter().flatten().collect();
+        let stores: Vec<&FeatureStore> = [Some(&self.rgb), Some(&self.flow), self.obj.as_ref()]
+            .into_iter()
+            .flatten()
+            .collect();
         let mut n = 0;
-        for (split, segs) in [("training", &self.annotations.training), ("validation", &self.annotations.validation)] {
+        for (split, segs) in [
+            ("training", &self.annotations.training),
+            ("validation", &self.annotations.validation),
+        ] {
             for s in segs.iter() {
                 let past = rulstm::anticipation_frames(s.start_frame, &cfg);
                 if !past.valid {
@@ -75,11 +109,19 @@ impl DataRoot {
                 }
                 let er = rulstm::early_recognition_frames(s.start_frame, s.end_frame, 8);
                 let frames: Vec<u32> = past.frames.iter().map(|&f| f as u32).chain(er).collect();
-                let keys: Vec<(&str, u32)> = frames.iter().map(|&f| (s.video.as_str(), f)).collect();
+                let keys: Vec<(&str, u32)> =
+                    frames.iter().map(|&f| (s.video.as_str(), f)).collect();
                 for store in &stores {
                     let mut values = vec![0f32; keys.len() * store.dim()];
                     store.get_many(&keys, &mut values).map_err(|e| match e {
-                        feature_cache::StoreError::MissingKey { store, key } => DataRootError::MissingFrame { store, split, segment_id: s.id.clone(), key },
+                        feature_cache::StoreError::MissingKey { store, key } => {
+                            DataRootError::MissingFrame {
+                                store,
+                                split,
+                                segment_id: s.id.clone(),
+                                key,
+                            }
+                        }
                         e => DataRootError::Store(e),
                     })?;
                 }

@@ -8,7 +8,11 @@ use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
 #[derive(Parser)]
-#[command(name = "experiments", version, about = "Uni-Hand hand-motion features for RU-LSTM: data, training, caches, runs and reports")]
+#[command(
+    name = "experiments",
+    version,
+    about = "Uni-Hand hand-motion features for RU-LSTM: data, training, caches, runs and reports"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -51,7 +55,11 @@ enum Command {
 fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Data(c) => cli::data::data(c),
-        Command::Probe { data, time, hm_cache } => cli::data::probe(&data, time, hm_cache.as_deref()),
+        Command::Probe {
+            data,
+            time,
+            hm_cache,
+        } => cli::data::probe(&data, time, hm_cache.as_deref()),
         Command::Run(a) => cli::run::run(a).map(|_| ()),
         Command::Reproduce(a) => cli::reproduce::reproduce(a),
         Command::TrainHmf(a) => cli::hmf::train_hmf(a),

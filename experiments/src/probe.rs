@@ -43,7 +43,9 @@ pub struct ProbeResult {
 
 /// Step index of an anticipation time (e.g. 1.0 s -> step 10 of 14).
 pub fn step_of(time_s: f64, cfg: &SamplerConfig) -> Option<usize> {
-    cfg.time_stamps().iter().position(|t| (t - time_s).abs() < 1e-9)
+    cfg.time_stamps()
+        .iter()
+        .position(|t| (t - time_s).abs() < 1e-9)
 }
 
 /// Causal summary of hands and head at frame `f` (only rows at frames <= f and homographies whose
@@ -59,13 +61,22 @@ pub fn track_summary(root: &DataRoot, video: &str, f: u32, past: &[u32]) -> [f32
         }
     };
     for (k, side) in Side::BOTH.iter().enumerate() {
-        let dets = root.tracks.detections(video, *side, 0, f.saturating_sub(45), f);
-        let Some(&(lf, last)) = dets.iter().rev().find(|(fr, _)| *fr + 15 >= f) else { continue };
+        let dets = root
+            .tracks
+            .detections(video, *side, 0, f.saturating_sub(45), f);
+        let Some(&(lf, last)) = dets.iter().rev().find(|(fr, _)| *fr + 15 >= f) else {
+            continue;
+        };
         let Some(h) = to_f(lf) else { continue };
         let (x, y) = apply(&h, last.x as f64, last.y as f64);
         let target = f.saturating_sub(30);
-        let earlier = dets.iter().filter(|(fr, _)| *fr + 6 >= target && *fr <= target + 6).min_by_key(|(fr, _)| fr.abs_diff(target));
-        let (dx, dy) = match earlier.and_then(|(ef, e)| to_f(*ef).map(|h| apply(&h, e.x as f64, e.y as f64))) {
+        let earlier = dets
+            .iter()
+            .filter(|(fr, _)| *fr + 6 >= target && *fr <= target + 6)
+            .min_by_key(|(fr, _)| fr.abs_diff(target));
+        let (dx, dy) = match earlier
+            .and_then(|(ef, e)| to_f(*ef).map(|h| apply(&h, e.x as f64, e.y as f64)))
+        {
             Some((ex, ey)) => (x - ex, y - ey),
             None => (0.0, 0.0),
         };
@@ -86,7 +97,13 @@ pub fn track_summary(root: &DataRoot, video: &str, f: u32, past: &[u32]) -> [f32
 }
 
 /// Builds a probe's design matrix for the kept segments of a split at anticipation `step`.
-fn design(root: &DataRoot, segs: &[Segment], step: usize, inputs: ProbeInputs, hm: Option<&HmCache>) -> Result<(Vec<f32>, Vec<i64>, Vec<String>, usize), DataRootError> {
+fn design(
+    root: &DataRoot,
+    segs: &[Segment],
+    step: usize,
+    inputs: ProbeInputs,
+    hm: Option<&HmCache>,
+) -> Result<(Vec<f32>, Vec<i64>, Vec<String>, usize), DataRootError> {
     let cfg = SamplerConfig::default();
     let d = root.rgb.dim()
         + match inputs {
@@ -104,15 +121,23 @@ fn design(root: &DataRoot, segs: &[Segment], step: usize, inputs: ProbeInputs, h
         let frames: Vec<u32> = past.frames.iter().map(|&f| f as u32).collect();
         let f = frames[step];
         let mut v = root.rgb.get(&s.video, f)?;
-        let hm_row = |s: &Segment| -> Result<Vec<f32>, DataRootError> {
-            let cache = hm.expect("an HM probe has a cache");
-            let c = cache.get(&s.id)?;
-            let dh = c.features.len() / c.frames.len().max(1);
-            let k = c.frames.iter().position(|&cf| cf == f).ok_or_else(|| DataRootError::HmStep { clip: s.id.clone(), frame: f })?;
-            Ok(c.features[k * dh..(k + 1) * dh].to_vec())
-        };
+        let hm_row =
+            |s: &Segment| -> Result<Vec<f32>, DataRootError> {
+                let cache = hm.expect("an HM probe has a cache");
+                let c = cache.get(&s.id)?;
+                let dh = c.features.len() / c.frames.len().max(1);
+                let k = c.frames.iter().position(|&cf| cf == f).ok_or_else(|| {
+                    DataRootError::HmStep {
+                        clip: s.id.clone(),
+                        frame: f,
+                    }
+                })?;
+                Ok(c.features[k * dh..(k + 1) * dh].to_vec())
+            };
         match inputs {
-            ProbeInputs::FeaturesAndTracks => v.extend(track_summary(root, &s.video, f, &frames[..=step])),
+            ProbeInputs::FeaturesAndTracks => {
+                v.extend(track_summary(root, &s.video, f, &frames[..=step]))
+            }
             ProbeInputs::FeaturesAndHm => v.extend(hm_row(s)?),
             ProbeInputs::FeaturesPlusHm => v.iter_mut().zip(hm_row(s)?).for_each(|(a, b)| *a += b),
             ProbeInputs::Features => {}
@@ -126,7 +151,15 @@ fn design(root: &DataRoot, segs: &[Segment], step: usize, inputs: ProbeInputs, h
 
 /// Fits a multinomial logistic regression (full-batch Adam, L2 on the weights only: the bias
 /// must be free to learn the long-tailed class prior) and returns top-5 hits on `(xe, ye)`.
-fn fit_and_score(xt: &Tensor, yt: &Tensor, xe: &Tensor, ye: &Tensor, classes: i64, l2: f64, seed: i64) -> Vec<bool> {
+fn fit_and_score(
+    xt: &Tensor,
+    yt: &Tensor,
+    xe: &Tensor,
+    ye: &Tensor,
+    classes: i64,
+    l2: f64,
+    seed: i64,
+) -> Vec<bool> {
     let _rng = rulstm::train::torch_rng();
     tch::manual_seed(seed);
     let d = xt.size()[1];
@@ -134,7 +167,8 @@ fn fit_and_score(xt: &Tensor, yt: &Tensor, xe: &Tensor, ye: &Tensor, classes: i6
     let lin = nn::linear(vs.root(), d, classes, Default::default());
     let mut opt = nn::Adam::default().build(&vs, 0.02).expect("adam");
     for _ in 0..300 {
-        let loss = xt.apply(&lin).cross_entropy_for_logits(yt) + l2 * lin.ws.pow_tensor_scalar(2).sum(Kind::Float);
+        let loss = xt.apply(&lin).cross_entropy_for_logits(yt)
+            + l2 * lin.ws.pow_tensor_scalar(2).sum(Kind::Float);
         opt.backward_step(&loss);
     }
     let logits = tch::no_grad(|| xe.apply(&lin));
@@ -154,13 +188,24 @@ fn share(hits: &[bool]) -> f64 {
 /// [`SUMMARY_SCALE_GRID`] (scaling an input down penalises its weights more; 0 drops it, so the
 /// second probe nests the first). Ties go to the stronger penalty. Then the probe is refitted
 /// on all training clips.
-pub fn run_probe(root: &DataRoot, time_s: f64, inputs: ProbeInputs, seed: i64) -> Result<ProbeResult, DataRootError> {
+pub fn run_probe(
+    root: &DataRoot,
+    time_s: f64,
+    inputs: ProbeInputs,
+    seed: i64,
+) -> Result<ProbeResult, DataRootError> {
     run_probe_with(root, time_s, inputs, None, seed)
 }
 
 /// [`run_probe`] with an HM cache for the HM inputs (its extra columns are scaled like the track
 /// summary; the additive form has none).
-pub fn run_probe_with(root: &DataRoot, time_s: f64, inputs: ProbeInputs, hm: Option<&HmCache>, seed: i64) -> Result<ProbeResult, DataRootError> {
+pub fn run_probe_with(
+    root: &DataRoot,
+    time_s: f64,
+    inputs: ProbeInputs,
+    hm: Option<&HmCache>,
+    seed: i64,
+) -> Result<ProbeResult, DataRootError> {
     let cfg = SamplerConfig::default();
     let step = step_of(time_s, &cfg).expect("time is one of the sampler's time stamps");
     let classes = root.annotations.actions.num_actions() as i64;
@@ -178,7 +223,15 @@ pub fn run_probe_with(root: &DataRoot, time_s: f64, inputs: ProbeInputs, hm: Opt
         Tensor::from_slice(&(0..n).filter(|k| k % 5 != 4).collect::<Vec<i64>>()),
     );
     let held_out = |x: &Tensor, l2: f64| {
-        share(&fit_and_score(&x.index_select(0, &fi), &yt.index_select(0, &fi), &x.index_select(0, &hi), &yt.index_select(0, &hi), classes, l2, seed))
+        share(&fit_and_score(
+            &x.index_select(0, &fi),
+            &yt.index_select(0, &fi),
+            &x.index_select(0, &hi),
+            &yt.index_select(0, &hi),
+            classes,
+            l2,
+            seed,
+        ))
     };
     let visual = root.rgb.dim() as i64;
     let xt_visual = xt.narrow(1, 0, visual);
@@ -191,7 +244,10 @@ pub fn run_probe_with(root: &DataRoot, time_s: f64, inputs: ProbeInputs, hm: Opt
     }
     let l2 = best.1;
     let mut scale = 1.0;
-    if matches!(inputs, ProbeInputs::FeaturesAndTracks | ProbeInputs::FeaturesAndHm) {
+    if matches!(
+        inputs,
+        ProbeInputs::FeaturesAndTracks | ProbeInputs::FeaturesAndHm
+    ) {
         let mut best_scale = (f64::NEG_INFINITY, 1.0);
         for &g in SUMMARY_SCALE_GRID.iter() {
             let acc = held_out(&scale_summary(&xt, visual, g), l2);
@@ -201,9 +257,18 @@ pub fn run_probe_with(root: &DataRoot, time_s: f64, inputs: ProbeInputs, hm: Opt
         }
         scale = best_scale.1;
     }
-    let (xt, xv) = (scale_summary(&xt, visual, scale), scale_summary(&xv, visual, scale));
+    let (xt, xv) = (
+        scale_summary(&xt, visual, scale),
+        scale_summary(&xv, visual, scale),
+    );
     let top5_hits = fit_and_score(&xt, &yt, &xv, &yv, classes, l2, seed);
-    Ok(ProbeResult { top5_accuracy: share(&top5_hits), top5_hits, segment_ids: ids, l2, summary_scale: scale })
+    Ok(ProbeResult {
+        top5_accuracy: share(&top5_hits),
+        top5_hits,
+        segment_ids: ids,
+        l2,
+        summary_scale: scale,
+    })
 }
 
 /// Scales the columns after the first `visual` ones.
@@ -212,5 +277,8 @@ fn scale_summary(x: &Tensor, visual: i64, g: f64) -> Tensor {
     if d == visual {
         return x.shallow_clone();
     }
-    Tensor::cat(&[x.narrow(1, 0, visual), x.narrow(1, visual, d - visual) * g], 1)
+    Tensor::cat(
+        &[x.narrow(1, 0, visual), x.narrow(1, visual, d - visual) * g],
+        1,
+    )
 }

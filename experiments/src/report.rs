@@ -7,7 +7,11 @@ use serde_json::json;
 pub fn mean_std(v: &[f64]) -> (f64, f64) {
     let n = v.len() as f64;
     let m = v.iter().sum::<f64>() / n;
-    let s = if v.len() > 1 { (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() } else { 0.0 };
+    let s = if v.len() > 1 {
+        (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)).sqrt()
+    } else {
+        0.0
+    };
     (m, s)
 }
 
@@ -26,10 +30,18 @@ impl Steps {
 
 /// Top-5 verb / noun / action accuracy per step, mean ± std over seeds, one row per step.
 pub fn top5_table(results: &[ArmResult], step_header: &str, which: Steps) -> String {
-    let Some(first) = results.first() else { return String::new() };
+    let Some(first) = results.first() else {
+        return String::new();
+    };
     let mut out = format!("| {step_header} | verb top-5 (%) | noun top-5 (%) | action top-5 (%) |\n|---|---|---|---|\n");
     let n = first.metrics.step_labels.len();
-    for (s, label) in first.metrics.step_labels.iter().enumerate().filter(|(s, _)| which.keep(*s, n)) {
+    for (s, label) in first
+        .metrics
+        .step_labels
+        .iter()
+        .enumerate()
+        .filter(|(s, _)| which.keep(*s, n))
+    {
         let cell = |f: &dyn Fn(&ArmResult) -> f64| {
             let v: Vec<f64> = results.iter().map(|r| 100.0 * f(r)).collect();
             let (m, sd) = mean_std(&v);
@@ -67,7 +79,14 @@ pub fn results_csv(results: &[ArmResult]) -> String {
 
 /// The checkout's git commit, or "unknown" outside a repository.
 pub fn git_commit() -> String {
-    std::process::Command::new("git").args(["rev-parse", "HEAD"]).output().ok().filter(|o| o.status.success()).and_then(|o| String::from_utf8(o.stdout).ok()).map(|s| s.trim().to_string()).unwrap_or_else(|| "unknown".into())
+    std::process::Command::new("git")
+        .args(["rev-parse", "HEAD"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .and_then(|o| String::from_utf8(o.stdout).ok())
+        .map(|s| s.trim().to_string())
+        .unwrap_or_else(|| "unknown".into())
 }
 
 /// The provenance block of `results.json`.
@@ -113,18 +132,47 @@ pub struct Comparison {
 /// Enhanced minus vanilla per step: mean ± std over seeds, the paired difference with a 95 % t
 /// interval over seeds and a paired t-test, Holm across the steps; per seed an exact McNemar test
 /// on the clips' top-5 hits (never pooled over seeds).
-pub fn paired_table(vanilla: &[ArmResult], enhanced: &[ArmResult], step_header: &str, which: Steps) -> Comparison {
-    use crate::stats::{cluster_bootstrap, holm, mcnemar_exact, minimum_detectable_effect, paired_t};
-    let steps = vanilla.first().map(|r| r.metrics.step_labels.clone()).unwrap_or_default();
+pub fn paired_table(
+    vanilla: &[ArmResult],
+    enhanced: &[ArmResult],
+    step_header: &str,
+    which: Steps,
+) -> Comparison {
+    use crate::stats::{
+        cluster_bootstrap, holm, mcnemar_exact, minimum_detectable_effect, paired_t,
+    };
+    let steps = vanilla
+        .first()
+        .map(|r| r.metrics.step_labels.clone())
+        .unwrap_or_default();
     let mut rows = Vec::new();
-    for (s, &label) in steps.iter().enumerate().filter(|(s, _)| which.keep(*s, steps.len())) {
-        let v: Vec<f64> = vanilla.iter().map(|r| 100.0 * r.metrics.top5.action[s]).collect();
-        let e: Vec<f64> = enhanced.iter().map(|r| 100.0 * r.metrics.top5.action[s]).collect();
+    for (s, &label) in steps
+        .iter()
+        .enumerate()
+        .filter(|(s, _)| which.keep(*s, steps.len()))
+    {
+        let v: Vec<f64> = vanilla
+            .iter()
+            .map(|r| 100.0 * r.metrics.top5.action[s])
+            .collect();
+        let e: Vec<f64> = enhanced
+            .iter()
+            .map(|r| 100.0 * r.metrics.top5.action[s])
+            .collect();
         let d: Vec<f64> = e.iter().zip(&v).map(|(a, b)| a - b).collect();
         let t = paired_t(&d);
-        let hits = |r: &ArmResult| -> Vec<bool> { r.metrics.top5_hits.action.iter().map(|h| h[s]).collect() };
-        let (hv, he): (Vec<Vec<bool>>, Vec<Vec<bool>>) = (vanilla.iter().map(hits).collect(), enhanced.iter().map(hits).collect());
-        let mc = hv.iter().zip(&he).map(|(a, b)| mcnemar_exact(a, b).2).collect();
+        let hits = |r: &ArmResult| -> Vec<bool> {
+            r.metrics.top5_hits.action.iter().map(|h| h[s]).collect()
+        };
+        let (hv, he): (Vec<Vec<bool>>, Vec<Vec<bool>>) = (
+            vanilla.iter().map(hits).collect(),
+            enhanced.iter().map(hits).collect(),
+        );
+        let mc = hv
+            .iter()
+            .zip(&he)
+            .map(|(a, b)| mcnemar_exact(a, b).2)
+            .collect();
         let (pooled, ci) = cluster_bootstrap(&hv, &he, 2000, s as u64);
         let ((vm, vs), (em, es)) = (mean_std(&v), mean_std(&e));
         rows.push(ComparisonRow {
@@ -155,9 +203,21 @@ pub fn paired_table(vanilla: &[ArmResult], enhanced: &[ArmResult], step_header: 
             r.mcnemar_p.iter().map(|p| format!("{p:.1e}")).collect::<Vec<_>>().join(", ")
         ));
     }
-    let sig: Vec<String> = rows.iter().filter(|r| r.p_holm < 0.05 && r.diff_mean > 0.0).map(|r| format!("{}", r.step)).collect();
-    let harm: Vec<String> = rows.iter().filter(|r| r.p_holm < 0.05 && r.diff_mean < 0.0).map(|r| format!("{} ({:+.2})", r.step, r.diff_mean)).collect();
-    let best = rows.iter().max_by(|a, b| a.diff_mean.partial_cmp(&b.diff_mean).unwrap_or(std::cmp::Ordering::Equal));
+    let sig: Vec<String> = rows
+        .iter()
+        .filter(|r| r.p_holm < 0.05 && r.diff_mean > 0.0)
+        .map(|r| format!("{}", r.step))
+        .collect();
+    let harm: Vec<String> = rows
+        .iter()
+        .filter(|r| r.p_holm < 0.05 && r.diff_mean < 0.0)
+        .map(|r| format!("{} ({:+.2})", r.step, r.diff_mean))
+        .collect();
+    let best = rows.iter().max_by(|a, b| {
+        a.diff_mean
+            .partial_cmp(&b.diff_mean)
+            .unwrap_or(std::cmp::Ordering::Equal)
+    });
     let verdict = match best {
         None => String::new(),
         Some(b) if sig.is_empty() => format!("Verdict: no step shows a gain that survives Holm's correction at 5 % over {} seeds; the largest mean difference is {:+.2} points at {} (95 % CI {:+.2} .. {:+.2}).", vanilla.len(), b.diff_mean, b.step, b.diff_ci95.0, b.diff_ci95.1),
@@ -166,7 +226,15 @@ pub fn paired_table(vanilla: &[ArmResult], enhanced: &[ArmResult], step_header: 
     let verdict = if harm.is_empty() {
         verdict
     } else {
-        format!("{verdict} The enhanced arm is significantly worse after Holm at {} step(s): {}.", harm.len(), harm.join(", "))
+        format!(
+            "{verdict} The enhanced arm is significantly worse after Holm at {} step(s): {}.",
+            harm.len(),
+            harm.join(", ")
+        )
     };
-    Comparison { rows, table, verdict }
+    Comparison {
+        rows,
+        table,
+        verdict,
+    }
 }

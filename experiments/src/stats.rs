@@ -17,17 +17,33 @@ pub struct PairedT {
 pub fn paired_t(diffs: &[f64]) -> PairedT {
     let n = diffs.len();
     let mean = diffs.iter().sum::<f64>() / n as f64;
-    let var = if n > 1 { diffs.iter().map(|d| (d - mean).powi(2)).sum::<f64>() / (n - 1) as f64 } else { f64::NAN };
+    let var = if n > 1 {
+        diffs.iter().map(|d| (d - mean).powi(2)).sum::<f64>() / (n - 1) as f64
+    } else {
+        f64::NAN
+    };
     let sd = var.sqrt();
     let se = sd / (n as f64).sqrt();
     if n < 2 || se == 0.0 || !se.is_finite() {
         let p = if mean == 0.0 { 1.0 } else { 0.0 };
-        return PairedT { n, mean, sd, ci95: (mean, mean), p };
+        return PairedT {
+            n,
+            mean,
+            sd,
+            ci95: (mean, mean),
+            p,
+        };
     }
     let t = StudentsT::new(0.0, 1.0, (n - 1) as f64).expect("n >= 2");
     let q = t.inverse_cdf(0.975);
     let p = 2.0 * (1.0 - t.cdf((mean / se).abs()));
-    PairedT { n, mean, sd, ci95: (mean - q * se, mean + q * se), p }
+    PairedT {
+        n,
+        mean,
+        sd,
+        ci95: (mean - q * se, mean + q * se),
+        p,
+    }
 }
 
 /// Exact two-sided McNemar test on paired binary outcomes: a binomial test of the discordant
@@ -63,16 +79,34 @@ pub fn holm(p: &[f64]) -> Vec<f64> {
 /// resampled with replacement, each keeping all its seeds together (a clip is one cluster), so
 /// the interval reflects the clip sample as well as the seeds. `vanilla[s][c]`, `enhanced[s][c]`
 /// are seed s's hit on clip c. Returns (pooled difference, 95 % percentile interval).
-pub fn cluster_bootstrap(vanilla: &[Vec<bool>], enhanced: &[Vec<bool>], reps: usize, seed: u64) -> (f64, (f64, f64)) {
+pub fn cluster_bootstrap(
+    vanilla: &[Vec<bool>],
+    enhanced: &[Vec<bool>],
+    reps: usize,
+    seed: u64,
+) -> (f64, (f64, f64)) {
     use rand::{Rng, SeedableRng};
     let seeds = vanilla.len();
     let clips = vanilla.first().map_or(0, |v| v.len());
     // per clip: the sum over seeds of (enhanced - vanilla)
-    let per_clip: Vec<f64> = (0..clips).map(|c| (0..seeds).map(|s| enhanced[s][c] as u8 as f64 - vanilla[s][c] as u8 as f64).sum()).collect();
+    let per_clip: Vec<f64> = (0..clips)
+        .map(|c| {
+            (0..seeds)
+                .map(|s| enhanced[s][c] as u8 as f64 - vanilla[s][c] as u8 as f64)
+                .sum()
+        })
+        .collect();
     let denom = (seeds * clips) as f64;
     let point = per_clip.iter().sum::<f64>() / denom;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let mut stats: Vec<f64> = (0..reps).map(|_| (0..clips).map(|_| per_clip[rng.gen_range(0..clips)]).sum::<f64>() / denom).collect();
+    let mut stats: Vec<f64> = (0..reps)
+        .map(|_| {
+            (0..clips)
+                .map(|_| per_clip[rng.gen_range(0..clips)])
+                .sum::<f64>()
+                / denom
+        })
+        .collect();
     stats.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
     let q = |p: f64| stats[((p * (reps - 1) as f64).round() as usize).min(reps - 1)];
     (point, (q(0.025), q(0.975)))
@@ -84,7 +118,9 @@ pub fn cluster_bootstrap(vanilla: &[Vec<bool>], enhanced: &[Vec<bool>], reps: us
 pub fn paired_t_power(effect: f64, n: usize, alpha: f64) -> f64 {
     use statrs::distribution::{ChiSquared, Continuous, Normal};
     let df = (n - 1) as f64;
-    let crit = StudentsT::new(0.0, 1.0, df).expect("df > 0").inverse_cdf(1.0 - alpha / 2.0);
+    let crit = StudentsT::new(0.0, 1.0, df)
+        .expect("df > 0")
+        .inverse_cdf(1.0 - alpha / 2.0);
     let ncp = effect * (n as f64).sqrt();
     let z = Normal::new(0.0, 1.0).expect("standard normal");
     let chi = ChiSquared::new(df).expect("df > 0");
@@ -95,8 +131,22 @@ pub fn paired_t_power(effect: f64, n: usize, alpha: f64) -> f64 {
     let mut acc = 0.0;
     for k in 0..=steps {
         let v = k as f64 * h;
-        let w = if k == 0 || k == steps { 1.0 } else if k % 2 == 1 { 4.0 } else { 2.0 };
-        let f = if v == 0.0 { if df < 2.0 { 0.0 } else { chi.pdf(v) } } else { chi.pdf(v) };
+        let w = if k == 0 || k == steps {
+            1.0
+        } else if k % 2 == 1 {
+            4.0
+        } else {
+            2.0
+        };
+        let f = if v == 0.0 {
+            if df < 2.0 {
+                0.0
+            } else {
+                chi.pdf(v)
+            }
+        } else {
+            chi.pdf(v)
+        };
         let c = crit * (v / df).sqrt();
         acc += w * f * ((1.0 - z.cdf(c - ncp)) + z.cdf(-c - ncp));
     }

@@ -12,11 +12,25 @@ use tch::{nn, Device, Tensor};
 
 /// Every moment the cache uses: the 14 anticipation steps and the 8 early-recognition steps.
 pub fn cache_moments() -> Vec<Moment> {
-    (0..14).map(Moment::Anticipation).chain((0..8).map(Moment::EarlyRecognition)).collect()
+    (0..14)
+        .map(Moment::Anticipation)
+        .chain((0..8).map(Moment::EarlyRecognition))
+        .collect()
 }
 
-pub fn windows(root: &DataRoot, split: &[rulstm::Segment], cfg: &UniHandConfig) -> Result<WindowSet, hmf::windows::WindowError> {
-    build_windows(&root.tracks, root.homographies.as_ref(), &root.rgb, split, &cache_moments(), &cfg.window)
+pub fn windows(
+    root: &DataRoot,
+    split: &[rulstm::Segment],
+    cfg: &UniHandConfig,
+) -> Result<WindowSet, hmf::windows::WindowError> {
+    build_windows(
+        &root.tracks,
+        root.homographies.as_ref(),
+        &root.rgb,
+        split,
+        &cache_moments(),
+        &cfg.window,
+    )
 }
 
 /// A trained model with its variables.
@@ -26,7 +40,14 @@ pub struct Trained {
     pub state: hmf::train::HmfState,
 }
 
-pub fn train(train_set: &WindowSet, cfg: &UniHandConfig, seed: u64, dir: &Path, resume: bool, progress: &mut dyn FnMut(usize, usize, f64)) -> Result<Trained, hmf::train::HmfTrainError> {
+pub fn train(
+    train_set: &WindowSet,
+    cfg: &UniHandConfig,
+    seed: u64,
+    dir: &Path,
+    resume: bool,
+    progress: &mut dyn FnMut(usize, usize, f64),
+) -> Result<Trained, hmf::train::HmfTrainError> {
     let vs = nn::VarStore::new(Device::Cpu);
     let model = {
         let _rng = rulstm::train::torch_rng();
@@ -48,9 +69,18 @@ pub struct TrajectoryReport {
     pub mlp: Option<TrajectoryErrors>,
 }
 
-pub fn evaluate(model: &UniHand, set: &WindowSet, idx: &[i64], mlp: Option<&MlpBaseline>, seed: u64) -> Result<TrajectoryReport, String> {
+pub fn evaluate(
+    model: &UniHand,
+    set: &WindowSet,
+    idx: &[i64],
+    mlp: Option<&MlpBaseline>,
+    seed: u64,
+) -> Result<TrajectoryReport, String> {
     hmf::forecast::check_width(model, set)?;
-    let gt = set.batch.future_waypoints.index_select(0, &Tensor::from_slice(idx));
+    let gt = set
+        .batch
+        .future_waypoints
+        .index_select(0, &Tensor::from_slice(idx));
     let (pred, _) = forecast(model, set, idx, seed);
     let nf = model.cfg.window.n_future;
     Ok(TrajectoryReport {
@@ -65,10 +95,24 @@ pub fn evaluate(model: &UniHand, set: &WindowSet, idx: &[i64], mlp: Option<&MlpB
 /// Panels of a few validation windows for the trajectory plot: past, ground truth, Uni-Hand and
 /// constant velocity, on the canvas. Picks supervised windows at the 1 s anticipation step whose
 /// hand moves most over the future (the informative ones), at most `n`.
-pub fn trajectory_panels(root: &DataRoot, model: &UniHand, segments: &[rulstm::Segment], n: usize, seed: u64) -> Result<Vec<crate::plots::TrajectoryPanel>, String> {
+pub fn trajectory_panels(
+    root: &DataRoot,
+    model: &UniHand,
+    segments: &[rulstm::Segment],
+    n: usize,
+    seed: u64,
+) -> Result<Vec<crate::plots::TrajectoryPanel>, String> {
     let moment = Moment::Anticipation(10); // 1.00 s before the action
     let take: Vec<rulstm::Segment> = segments.iter().take(60).cloned().collect();
-    let set = build_windows(&root.tracks, root.homographies.as_ref(), &root.rgb, &take, &[moment], &model.cfg.window).map_err(|e| e.to_string())?;
+    let set = build_windows(
+        &root.tracks,
+        root.homographies.as_ref(),
+        &root.rgb,
+        &take,
+        &[moment],
+        &model.cfg.window,
+    )
+    .map_err(|e| e.to_string())?;
     hmf::forecast::check_width(model, &set)?;
     let sup = set.supervised();
     if sup.is_empty() {
@@ -78,14 +122,30 @@ pub fn trajectory_panels(root: &DataRoot, model: &UniHand, segments: &[rulstm::S
     let gt = set.batch.future_waypoints.index_select(0, &idx_t);
     let past = set.batch.past_waypoints.index_select(0, &idx_t);
     let np = model.cfg.window.n_past as i64;
-    let motion = Vec::<f64>::try_from((gt.select(1, -1) - past.select(1, np - 1).narrow(-1, 0, 2)).square().sum_dim_intlist(-1, false, tch::Kind::Double).sqrt()).map_err(|e| e.to_string())?;
+    let motion = Vec::<f64>::try_from(
+        (gt.select(1, -1) - past.select(1, np - 1).narrow(-1, 0, 2))
+            .square()
+            .sum_dim_intlist(-1, false, tch::Kind::Double)
+            .sqrt(),
+    )
+    .map_err(|e| e.to_string())?;
     let mut order: Vec<usize> = (0..sup.len()).collect();
-    order.sort_by(|&a, &b| motion[b].partial_cmp(&motion[a]).unwrap_or(std::cmp::Ordering::Equal));
+    order.sort_by(|&a, &b| {
+        motion[b]
+            .partial_cmp(&motion[a])
+            .unwrap_or(std::cmp::Ordering::Equal)
+    });
     order.truncate(n);
     let pick: Vec<i64> = order.iter().map(|&k| sup[k]).collect();
     let (pred, _) = forecast(model, &set, &pick, seed);
     let cv = constant_velocity(&set, &pick, model.cfg.window.n_future);
-    let pts = |t: &Tensor| -> Vec<(f64, f64)> { Vec::<f32>::try_from(t.flatten(0, -1)).unwrap_or_default().chunks(2).map(|c| (c[0] as f64, c[1] as f64)).collect() };
+    let pts = |t: &Tensor| -> Vec<(f64, f64)> {
+        Vec::<f32>::try_from(t.flatten(0, -1))
+            .unwrap_or_default()
+            .chunks(2)
+            .map(|c| (c[0] as f64, c[1] as f64))
+            .collect()
+    };
     Ok(pick
         .iter()
         .enumerate()
@@ -93,12 +153,20 @@ pub fn trajectory_panels(root: &DataRoot, model: &UniHand, segments: &[rulstm::S
             let key = &set.keys[w as usize];
             let p = set.batch.past_waypoints.get(w);
             let valid = Vec::<f32>::try_from(p.select(1, 2)).unwrap_or_default();
-            let past: Vec<(f64, f64)> = pts(&p.narrow(1, 0, 2)).into_iter().zip(valid).filter(|(_, v)| *v > 0.5).map(|(x, _)| x).collect();
+            let past: Vec<(f64, f64)> = pts(&p.narrow(1, 0, 2))
+                .into_iter()
+                .zip(valid)
+                .filter(|(_, v)| *v > 0.5)
+                .map(|(x, _)| x)
+                .collect();
             crate::plots::TrajectoryPanel {
                 title: format!("{} frame {} {:?} hand", key.video, key.end_frame, key.side),
                 past,
                 future: pts(&set.batch.future_waypoints.get(w)),
-                forecasts: vec![("Uni-Hand".into(), pts(&pred.get(k as i64))), ("constant velocity".into(), pts(&cv.get(k as i64)))],
+                forecasts: vec![
+                    ("Uni-Hand".into(), pts(&pred.get(k as i64))),
+                    ("constant velocity".into(), pts(&cv.get(k as i64))),
+                ],
             }
         })
         .collect())
@@ -119,19 +187,41 @@ impl TrajectoryTable {
         let f = |e: &hmf::eval::MeanCi| format!("{:.4} [{:.4}, {:.4}]", e.mean, e.lo, e.hi);
         let mut out = String::from("| method | validation ADE | validation FDE | training ADE | training FDE |\n|---|---|---|---|---|\n");
         let (v, t) = (&self.validation, &self.training);
-        let mut row = |name: &str, a: &TrajectoryErrors, b: &TrajectoryErrors| out.push_str(&format!("| {name} | {} | {} | {} | {} |\n", f(&a.ade), f(&a.fde), f(&b.ade), f(&b.fde)));
+        let mut row = |name: &str, a: &TrajectoryErrors, b: &TrajectoryErrors| {
+            out.push_str(&format!(
+                "| {name} | {} | {} | {} | {} |\n",
+                f(&a.ade),
+                f(&a.fde),
+                f(&b.ade),
+                f(&b.fde)
+            ))
+        };
         row("Uni-Hand", &v.unihand, &t.unihand);
         row("constant velocity (CVH)", &v.cvh, &t.cvh);
-        row("stationary (last position held)", &v.stationary, &t.stationary);
+        row(
+            "stationary (last position held)",
+            &v.stationary,
+            &t.stationary,
+        );
         if let (Some(a), Some(b)) = (&v.mlp, &t.mlp) {
-            row(&format!("MLP ({} training windows)", self.mlp_training_windows), a, b);
+            row(
+                &format!("MLP ({} training windows)", self.mlp_training_windows),
+                a,
+                b,
+            );
         }
         out.push_str(&format!("\n{} validation and {} training windows. Uni-Hand's train-minus-validation ADE gap: {:+.4}.\n", v.windows, t.windows, t.unihand.ade.mean - v.unihand.ade.mean));
         out
     }
 }
 
-pub fn trajectory_table(model: &UniHand, train: &WindowSet, val: &WindowSet, n: usize, seed: u64) -> Result<TrajectoryTable, String> {
+pub fn trajectory_table(
+    model: &UniHand,
+    train: &WindowSet,
+    val: &WindowSet,
+    n: usize,
+    seed: u64,
+) -> Result<TrajectoryTable, String> {
     let spread = |set: &WindowSet, n: usize| -> Vec<i64> {
         let sup = set.supervised();
         let step = (sup.len() / n.max(1)).max(1);
@@ -141,6 +231,18 @@ pub fn trajectory_table(model: &UniHand, train: &WindowSet, val: &WindowSet, n: 
     // `small`, 20,000 windows or a single epoch leave the MLP no better than holding still
     let mlp_idx = train.supervised();
     let np = model.cfg.window.n_past;
-    let mlp = MlpBaseline::train(train, &mlp_idx, np, model.cfg.window.n_future, 256, 5, seed as i64);
-    Ok(TrajectoryTable { validation: evaluate(model, val, &spread(val, n), Some(&mlp), seed)?, training: evaluate(model, train, &spread(train, n), Some(&mlp), seed)?, mlp_training_windows: mlp_idx.len() })
+    let mlp = MlpBaseline::train(
+        train,
+        &mlp_idx,
+        np,
+        model.cfg.window.n_future,
+        256,
+        5,
+        seed as i64,
+    );
+    Ok(TrajectoryTable {
+        validation: evaluate(model, val, &spread(val, n), Some(&mlp), seed)?,
+        training: evaluate(model, train, &spread(train, n), Some(&mlp), seed)?,
+        mlp_training_windows: mlp_idx.len(),
+    })
 }

@@ -7,12 +7,29 @@ use std::path::Path;
 use std::process::{Command, Output};
 
 fn exp(cwd: &Path, args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_experiments")).current_dir(cwd).args(args).env("RUST_BACKTRACE", "0").output().expect("the experiments binary runs")
+    Command::new(env!("CARGO_BIN_EXE_experiments"))
+        .current_dir(cwd)
+        .args(args)
+        .env("RUST_BACKTRACE", "0")
+        .output()
+        .expect("the experiments binary runs")
 }
 
 fn tiny(dir: &Path) -> std::path::PathBuf {
     let data = dir.join("tiny");
-    let o = exp(dir, &["data", "synth", "--preset", "tiny", "--seed", "6", "--out", data.to_str().unwrap()]);
+    let o = exp(
+        dir,
+        &[
+            "data",
+            "synth",
+            "--preset",
+            "tiny",
+            "--seed",
+            "6",
+            "--out",
+            data.to_str().unwrap(),
+        ],
+    );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     data
 }
@@ -22,50 +39,143 @@ fn run_writes_report_tables_and_plots() {
     let dir = tempfile::tempdir().unwrap();
     let data = tiny(dir.path());
     let out = dir.path().join("report");
-    let o = exp(dir.path(), &["run", "anticipation", "--data", data.to_str().unwrap(), "--seeds", "2", "--epochs", "2", "--out", out.to_str().unwrap()]);
+    let o = exp(
+        dir.path(),
+        &[
+            "run",
+            "anticipation",
+            "--data",
+            data.to_str().unwrap(),
+            "--seeds",
+            "2",
+            "--epochs",
+            "2",
+            "--out",
+            out.to_str().unwrap(),
+        ],
+    );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
-    for needle in ["Verdict:", "cluster bootstrap", "Hand trajectories", "stationary", "Deviations from the paper", "| 1 |"] {
-        assert!(report.contains(needle), "report.md lacks `{needle}`:\n{report}");
+    for needle in [
+        "Verdict:",
+        "cluster bootstrap",
+        "Hand trajectories",
+        "stationary",
+        "Deviations from the paper",
+        "| 1 |",
+    ] {
+        assert!(
+            report.contains(needle),
+            "report.md lacks `{needle}`:\n{report}"
+        );
     }
-    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
     assert_eq!(json["comparison"].as_array().unwrap().len(), 8);
     assert_eq!(json["results"].as_array().unwrap().len(), 4);
     assert!(json["provenance"]["experiments_version"].is_string());
     let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
     assert_eq!(csv.lines().count(), 1 + 4 * 8 * 6);
-    for png in ["accuracy_vs_anticipation_time.png", "forecast_trajectories.png"] {
+    for png in [
+        "accuracy_vs_anticipation_time.png",
+        "forecast_trajectories.png",
+    ] {
         let bytes = std::fs::read(out.join(png)).unwrap();
-        assert!(bytes.starts_with(b"\x89PNG") && bytes.len() > 10_000, "{png}: {} bytes", bytes.len());
+        assert!(
+            bytes.starts_with(b"\x89PNG") && bytes.len() > 10_000,
+            "{png}: {} bytes",
+            bytes.len()
+        );
     }
     // the same run again reuses Uni-Hand and the cache, and gives the same numbers
     let again = dir.path().join("again");
-    let o = exp(dir.path(), &["run", "anticipation", "--data", data.to_str().unwrap(), "--seeds", "2", "--epochs", "2", "--out", again.to_str().unwrap()]);
+    let o = exp(
+        dir.path(),
+        &[
+            "run",
+            "anticipation",
+            "--data",
+            data.to_str().unwrap(),
+            "--seeds",
+            "2",
+            "--epochs",
+            "2",
+            "--out",
+            again.to_str().unwrap(),
+        ],
+    );
     assert!(o.status.success());
-    let j2: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(again.join("results.json")).unwrap()).unwrap();
+    let j2: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(again.join("results.json")).unwrap())
+            .unwrap();
     assert_eq!(json["comparison"], j2["comparison"]);
     // --hm-adapter changes only the enhanced arm (same seeds: the vanilla arm is identical) and
     // is listed as a deviation
     let adapted = dir.path().join("adapted");
-    let o = exp(dir.path(), &["run", "anticipation", "--data", data.to_str().unwrap(), "--seeds", "2", "--epochs", "2", "--hm-adapter", "--out", adapted.to_str().unwrap()]);
+    let o = exp(
+        dir.path(),
+        &[
+            "run",
+            "anticipation",
+            "--data",
+            data.to_str().unwrap(),
+            "--seeds",
+            "2",
+            "--epochs",
+            "2",
+            "--hm-adapter",
+            "--out",
+            adapted.to_str().unwrap(),
+        ],
+    );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let j3: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(adapted.join("results.json")).unwrap()).unwrap();
-    let col = |j: &serde_json::Value, k: &str| -> Vec<f64> { j["comparison"].as_array().unwrap().iter().map(|r| r[k].as_f64().unwrap()).collect() };
+    let j3: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(adapted.join("results.json")).unwrap())
+            .unwrap();
+    let col = |j: &serde_json::Value, k: &str| -> Vec<f64> {
+        j["comparison"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| r[k].as_f64().unwrap())
+            .collect()
+    };
     assert_eq!(col(&json, "vanilla_mean"), col(&j3, "vanilla_mean"));
     assert_ne!(col(&json, "enhanced_mean"), col(&j3, "enhanced_mean"));
-    assert!(std::fs::read_to_string(adapted.join("report.md")).unwrap().contains("learned linear adapter"));
+    assert!(std::fs::read_to_string(adapted.join("report.md"))
+        .unwrap()
+        .contains("learned linear adapter"));
     // quick centres the HM features by default (a listed deviation); --hm-scaling raw adds them as
     // cached and changes only the enhanced arm
     assert_eq!(json["hm_scaling"], "centred");
     assert!(report.contains("centred per channel"), "{report}");
     let raw = dir.path().join("raw");
-    let o = exp(dir.path(), &["run", "anticipation", "--data", data.to_str().unwrap(), "--seeds", "2", "--epochs", "2", "--hm-scaling", "raw", "--out", raw.to_str().unwrap()]);
+    let o = exp(
+        dir.path(),
+        &[
+            "run",
+            "anticipation",
+            "--data",
+            data.to_str().unwrap(),
+            "--seeds",
+            "2",
+            "--epochs",
+            "2",
+            "--hm-scaling",
+            "raw",
+            "--out",
+            raw.to_str().unwrap(),
+        ],
+    );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let j4: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(raw.join("results.json")).unwrap()).unwrap();
+    let j4: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(raw.join("results.json")).unwrap()).unwrap();
     assert_eq!(j4["hm_scaling"], "raw");
     assert_eq!(col(&json, "vanilla_mean"), col(&j4, "vanilla_mean"));
     assert_ne!(col(&json, "enhanced_mean"), col(&j4, "enhanced_mean"));
-    assert!(!std::fs::read_to_string(raw.join("report.md")).unwrap().contains("centred per channel"));
+    assert!(!std::fs::read_to_string(raw.join("report.md"))
+        .unwrap()
+        .contains("centred per channel"));
 }
 
 #[test]
@@ -93,29 +203,89 @@ fn bad_inputs_fail_before_training() {
     lines[2] = cells.join(",");
     std::fs::write(bad.join("training.csv"), lines.join("\n") + "\n").unwrap();
     let out = dir.path().join("r1");
-    let o = exp(dir.path(), &["run", "anticipation", "--data", bad.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let o = exp(
+        dir.path(),
+        &[
+            "run",
+            "anticipation",
+            "--data",
+            bad.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+    );
     let e = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && e.contains("training.csv:3") && e.contains("start_frame"), "{e}");
+    assert!(
+        !o.status.success() && e.contains("training.csv:3") && e.contains("start_frame"),
+        "{e}"
+    );
     assert!(!out.join("checkpoints").exists());
 
     // a missing cache
     let out = dir.path().join("r2");
-    let o = exp(dir.path(), &["run", "anticipation", "--data", data.to_str().unwrap(), "--cache", "no-such-cache", "--out", out.to_str().unwrap()]);
+    let o = exp(
+        dir.path(),
+        &[
+            "run",
+            "anticipation",
+            "--data",
+            data.to_str().unwrap(),
+            "--cache",
+            "no-such-cache",
+            "--out",
+            out.to_str().unwrap(),
+        ],
+    );
     let e = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && e.contains("no-such-cache") && e.contains("no cache here"), "{e}");
+    assert!(
+        !o.status.success() && e.contains("no-such-cache") && e.contains("no cache here"),
+        "{e}"
+    );
     assert!(!out.join("checkpoints").exists());
 
     // a cache of another width than the rgb features (16 in the tiny world)
     let c = dir.path().join("narrow");
     let ann = rulstm::Annotations::read(&data).unwrap();
-    let meta = CacheMeta { schema_version: SCHEMA_VERSION, pooling: Default::default(), unihand_config: serde_json::json!({}), checkpoint_hash: "x".into(), data_fingerprint: "y".into(), seed: 0, dim: 5, steps: experiments::cache_job::StepSet::Anticipation.names() };
+    let meta = CacheMeta {
+        schema_version: SCHEMA_VERSION,
+        pooling: Default::default(),
+        unihand_config: serde_json::json!({}),
+        checkpoint_hash: "x".into(),
+        data_fingerprint: "y".into(),
+        seed: 0,
+        dim: 5,
+        steps: experiments::cache_job::StepSet::Anticipation.names(),
+    };
     let mut w = HmCacheWriter::open(&c, meta, false).unwrap();
     let segs: Vec<&rulstm::Segment> = ann.training.iter().chain(&ann.validation).collect();
     let n = segs.len();
-    w.write_shard(&ShardData { ids: segs.iter().map(|s| s.id.clone()).collect(), videos: segs.iter().map(|s| s.video.clone()).collect(), features: vec![0.5; n * 14 * 5], status: vec![feature_cache::hm_cache::StepStatus::Valid; n * 14], frames: vec![1; n * 14], sequences: None }).unwrap();
+    w.write_shard(&ShardData {
+        ids: segs.iter().map(|s| s.id.clone()).collect(),
+        videos: segs.iter().map(|s| s.video.clone()).collect(),
+        features: vec![0.5; n * 14 * 5],
+        status: vec![feature_cache::hm_cache::StepStatus::Valid; n * 14],
+        frames: vec![1; n * 14],
+        sequences: None,
+    })
+    .unwrap();
     let out = dir.path().join("r3");
-    let o = exp(dir.path(), &["run", "anticipation", "--data", data.to_str().unwrap(), "--cache", c.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let o = exp(
+        dir.path(),
+        &[
+            "run",
+            "anticipation",
+            "--data",
+            data.to_str().unwrap(),
+            "--cache",
+            c.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+    );
     let e = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && e.contains("cache width 5") && e.contains("width 16"), "{e}");
+    assert!(
+        !o.status.success() && e.contains("cache width 5") && e.contains("width 16"),
+        "{e}"
+    );
     assert!(!out.join("checkpoints").exists());
 }

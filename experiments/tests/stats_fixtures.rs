@@ -2,11 +2,17 @@
 //! (`scripts/stats_fixtures.py` writes `fixtures/stats_scipy.json`), and the cluster bootstrap
 //! against its normal approximation.
 
-use experiments::stats::{cluster_bootstrap, holm, mcnemar_exact, minimum_detectable_effect, paired_t, paired_t_power};
+use experiments::stats::{
+    cluster_bootstrap, holm, mcnemar_exact, minimum_detectable_effect, paired_t, paired_t_power,
+};
 
 fn fixture() -> serde_json::Value {
-    let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/stats_scipy.json");
-    serde_json::from_str(&std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))).unwrap()
+    let p =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/stats_scipy.json");
+    serde_json::from_str(
+        &std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display())),
+    )
+    .unwrap()
 }
 
 fn f(v: &serde_json::Value) -> f64 {
@@ -21,7 +27,10 @@ fn paired_t_holm_and_binomial_match_scipy() {
         let r = paired_t(&d);
         assert!((r.mean - f(&c["mean"])).abs() < 1e-12);
         assert!((r.p - f(&c["p"])).abs() < 1e-9, "{} vs {}", r.p, c["p"]);
-        assert!((r.ci95.0 - f(&c["ci95"][0])).abs() < 1e-9 && (r.ci95.1 - f(&c["ci95"][1])).abs() < 1e-9);
+        assert!(
+            (r.ci95.0 - f(&c["ci95"][0])).abs() < 1e-9
+                && (r.ci95.1 - f(&c["ci95"][1])).abs() < 1e-9
+        );
     }
     for c in fx["holm"].as_array().unwrap() {
         let p: Vec<f64> = c["p"].as_array().unwrap().iter().map(f).collect();
@@ -30,12 +39,19 @@ fn paired_t_holm_and_binomial_match_scipy() {
         }
     }
     for c in fx["binomtest"].as_array().unwrap() {
-        let (k, n) = (c["k"].as_u64().unwrap() as usize, c["n"].as_u64().unwrap() as usize);
+        let (k, n) = (
+            c["k"].as_u64().unwrap() as usize,
+            c["n"].as_u64().unwrap() as usize,
+        );
         // k pairs favour a, n - k favour b
         let a: Vec<bool> = (0..n).map(|i| i < k).collect();
         let b: Vec<bool> = (0..n).map(|i| i >= k).collect();
         let (_, _, p) = mcnemar_exact(&a, &b);
-        assert!((p - f(&c["p"])).abs() < 1e-9, "k {k} n {n}: {p} vs {}", c["p"]);
+        assert!(
+            (p - f(&c["p"])).abs() < 1e-9,
+            "k {k} n {n}: {p} vs {}",
+            c["p"]
+        );
     }
 }
 
@@ -43,13 +59,22 @@ fn paired_t_holm_and_binomial_match_scipy() {
 fn power_and_minimum_detectable_effect_match_statsmodels() {
     let fx = fixture();
     for c in fx["power_at"].as_array().unwrap() {
-        let p = paired_t_power(f(&c["effect"]), c["n"].as_u64().unwrap() as usize, f(&c["alpha"]));
+        let p = paired_t_power(
+            f(&c["effect"]),
+            c["n"].as_u64().unwrap() as usize,
+            f(&c["alpha"]),
+        );
         assert!((p - f(&c["power"])).abs() < 1e-5, "{p} vs {}", c["power"]);
     }
     for c in fx["power"].as_array().unwrap() {
         let n = c["n"].as_u64().unwrap() as usize;
         let e = minimum_detectable_effect(2.0, n, f(&c["alpha"]), f(&c["power"]));
-        assert!((e / 2.0 - f(&c["effect"])).abs() < 1e-4, "n {n}: {} vs {}", e / 2.0, c["effect"]);
+        assert!(
+            (e / 2.0 - f(&c["effect"])).abs() < 1e-4,
+            "n {n}: {} vs {}",
+            e / 2.0,
+            c["effect"]
+        );
     }
 }
 
@@ -60,14 +85,34 @@ fn cluster_bootstrap_agrees_with_its_normal_approximation() {
     let (seeds, clips) = (5, 2000);
     // clips differ in difficulty (shared by the seeds of a clip), the enhanced arm hits 3 points more often
     let difficulty: Vec<f64> = (0..clips).map(|_| rng.gen_range(0.1..0.9)).collect();
-    let v: Vec<Vec<bool>> = (0..seeds).map(|_| difficulty.iter().map(|&p| rng.gen_bool(p)).collect()).collect();
-    let e: Vec<Vec<bool>> = (0..seeds).map(|_| difficulty.iter().map(|&p| rng.gen_bool((p + 0.03).min(1.0))).collect()).collect();
+    let v: Vec<Vec<bool>> = (0..seeds)
+        .map(|_| difficulty.iter().map(|&p| rng.gen_bool(p)).collect())
+        .collect();
+    let e: Vec<Vec<bool>> = (0..seeds)
+        .map(|_| {
+            difficulty
+                .iter()
+                .map(|&p| rng.gen_bool((p + 0.03).min(1.0)))
+                .collect()
+        })
+        .collect();
     let (point, (lo, hi)) = cluster_bootstrap(&v, &e, 4000, 7);
-    let per_clip: Vec<f64> = (0..clips).map(|c| (0..seeds).map(|s| e[s][c] as u8 as f64 - v[s][c] as u8 as f64).sum::<f64>() / seeds as f64).collect();
+    let per_clip: Vec<f64> = (0..clips)
+        .map(|c| {
+            (0..seeds)
+                .map(|s| e[s][c] as u8 as f64 - v[s][c] as u8 as f64)
+                .sum::<f64>()
+                / seeds as f64
+        })
+        .collect();
     let m = per_clip.iter().sum::<f64>() / clips as f64;
     let sd = (per_clip.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (clips - 1) as f64).sqrt();
     let half = 1.96 * sd / (clips as f64).sqrt();
     assert!((point - m).abs() < 1e-12);
-    assert!(((hi - lo) / 2.0 - half).abs() < 0.1 * half, "bootstrap half-width {} vs normal {half}", (hi - lo) / 2.0);
+    assert!(
+        ((hi - lo) / 2.0 - half).abs() < 0.1 * half,
+        "bootstrap half-width {} vs normal {half}",
+        (hi - lo) / 2.0
+    );
     assert!(lo < point && point < hi);
 }

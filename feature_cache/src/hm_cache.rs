@@ -87,7 +87,12 @@ pub enum CacheError {
     #[error("{file}: HDF5: {message}")]
     Hdf5 { file: PathBuf, message: String },
     #[error("{dir}: the cache was made with another {field} (cache: {cache}; requested: {requested}); pass --force to rebuild it")]
-    Mismatch { dir: PathBuf, field: String, cache: String, requested: String },
+    Mismatch {
+        dir: PathBuf,
+        field: String,
+        cache: String,
+        requested: String,
+    },
     #[error("{dir}: clip `{clip}` is not in the cache (build the cache for its split, or check the annotation id)")]
     MissingClip { dir: PathBuf, clip: String },
     #[error("{file}: corrupt shard: {message}; delete it and rerun `experiments cache build` to recompute its clips")]
@@ -99,19 +104,32 @@ pub enum CacheError {
     #[error("{what}: {message}")]
     Shape { what: String, message: String },
     #[error("{dir}: cache schema {found}, this build reads schema {expected} (schema 1 did not keep the sampler's frame of invalid steps); rebuild it with `experiments cache build --force`")]
-    Schema { dir: PathBuf, found: u32, expected: u32 },
+    Schema {
+        dir: PathBuf,
+        found: u32,
+        expected: u32,
+    },
 }
 
 fn h5(file: &Path) -> impl Fn(hdf5::Error) -> CacheError + '_ {
-    move |e| CacheError::Hdf5 { file: file.to_path_buf(), message: e.to_string() }
+    move |e| CacheError::Hdf5 {
+        file: file.to_path_buf(),
+        message: e.to_string(),
+    }
 }
 
 fn io(file: &Path) -> impl Fn(std::io::Error) -> CacheError + '_ {
-    move |e| CacheError::Io { file: file.to_path_buf(), message: e.to_string() }
+    move |e| CacheError::Io {
+        file: file.to_path_buf(),
+        message: e.to_string(),
+    }
 }
 
 fn corrupt(file: &Path) -> impl Fn(hdf5::Error) -> CacheError + '_ {
-    move |e| CacheError::Corrupt { file: file.to_path_buf(), message: e.to_string() }
+    move |e| CacheError::Corrupt {
+        file: file.to_path_buf(),
+        message: e.to_string(),
+    }
 }
 
 fn shard_name(k: usize) -> String {
@@ -139,16 +157,35 @@ fn write_atomic(path: &Path, text: &str) -> Result<(), CacheError> {
 /// Compares two metas field by field, naming the first that differs.
 fn first_difference(a: &CacheMeta, b: &CacheMeta) -> Option<(String, String, String)> {
     let fields = [
-        ("schema version", a.schema_version.to_string(), b.schema_version.to_string()),
+        (
+            "schema version",
+            a.schema_version.to_string(),
+            b.schema_version.to_string(),
+        ),
         ("pooling", a.pooling.describe(), b.pooling.describe()),
-        ("Uni-Hand config", a.unihand_config.to_string(), b.unihand_config.to_string()),
-        ("checkpoint", a.checkpoint_hash.clone(), b.checkpoint_hash.clone()),
-        ("data fingerprint", a.data_fingerprint.clone(), b.data_fingerprint.clone()),
+        (
+            "Uni-Hand config",
+            a.unihand_config.to_string(),
+            b.unihand_config.to_string(),
+        ),
+        (
+            "checkpoint",
+            a.checkpoint_hash.clone(),
+            b.checkpoint_hash.clone(),
+        ),
+        (
+            "data fingerprint",
+            a.data_fingerprint.clone(),
+            b.data_fingerprint.clone(),
+        ),
         ("seed", a.seed.to_string(), b.seed.to_string()),
         ("width", a.dim.to_string(), b.dim.to_string()),
         ("steps", a.steps.join("|"), b.steps.join("|")),
     ];
-    fields.into_iter().find(|(_, x, y)| x != y).map(|(f, x, y)| (f.to_string(), x, y))
+    fields
+        .into_iter()
+        .find(|(_, x, y)| x != y)
+        .map(|(f, x, y)| (f.to_string(), x, y))
 }
 
 /// One entry of `shards.json`.
@@ -166,18 +203,32 @@ fn read_index(dir: &Path) -> Result<BTreeMap<String, ShardEntry>, CacheError> {
         return Ok(BTreeMap::new());
     }
     let text = std::fs::read_to_string(&p).map_err(io(&p))?;
-    let v: Vec<ShardEntry> = serde_json::from_str(&text).map_err(|e| CacheError::Corrupt { file: p.clone(), message: e.to_string() })?;
+    let v: Vec<ShardEntry> = serde_json::from_str(&text).map_err(|e| CacheError::Corrupt {
+        file: p.clone(),
+        message: e.to_string(),
+    })?;
     Ok(v.into_iter().map(|e| (e.file.clone(), e)).collect())
 }
 
 fn write_index(dir: &Path, index: &BTreeMap<String, ShardEntry>) -> Result<(), CacheError> {
     let v: Vec<&ShardEntry> = index.values().collect();
-    write_atomic(&dir.join("shards.json"), &serde_json::to_string_pretty(&v).expect("index serialises"))
+    write_atomic(
+        &dir.join("shards.json"),
+        &serde_json::to_string_pretty(&v).expect("index serialises"),
+    )
 }
 
 fn entry_of(file: &Path, clips: usize) -> Result<ShardEntry, CacheError> {
     let bytes = std::fs::metadata(file).map_err(io(file))?.len();
-    Ok(ShardEntry { file: file.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(), clips, bytes, fnv64: file_hash(file)? })
+    Ok(ShardEntry {
+        file: file
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default(),
+        clips,
+        bytes,
+        fnv64: file_hash(file)?,
+    })
 }
 
 /// The full latent sequences of a shard's windows (with `pooling.sequences`).
@@ -209,7 +260,17 @@ impl ShardData {
     fn check(&self, meta: &CacheMeta) -> Result<(), CacheError> {
         let (n, s, d) = (self.ids.len(), meta.steps.len(), meta.dim);
         let bad = |field: &str, found: usize, expected: usize| {
-            Err(CacheError::Shape { what: format!("shard `{field}`"), message: format!("{found} values where {n} clips x {s} steps{} need {expected}", if field == "features" { format!(" x width {d}") } else { String::new() }) })
+            Err(CacheError::Shape {
+                what: format!("shard `{field}`"),
+                message: format!(
+                    "{found} values where {n} clips x {s} steps{} need {expected}",
+                    if field == "features" {
+                        format!(" x width {d}")
+                    } else {
+                        String::new()
+                    }
+                ),
+            })
         };
         if self.videos.len() != n {
             return bad("videos", self.videos.len(), n);
@@ -224,16 +285,32 @@ impl ShardData {
             return bad("frames", self.frames.len(), n * s);
         }
         match (&self.sequences, meta.pooling.sequences) {
-            (Some(q), true) if q.values.len() == n * s * 2 * q.seq_len * d && q.usable.len() == n * s * 2 => Ok(()),
+            (Some(q), true)
+                if q.values.len() == n * s * 2 * q.seq_len * d && q.usable.len() == n * s * 2 =>
+            {
+                Ok(())
+            }
             (None, false) => Ok(()),
-            (Some(_), true) => Err(CacheError::Shape { what: "shard `sequences`".into(), message: "not [n, S, 2, L, d] with usable [n, S, 2]".into() }),
-            (q, _) => Err(CacheError::Shape { what: "shard `sequences`".into(), message: format!("present: {}, but the pooling says sequences = {}", q.is_some(), meta.pooling.sequences) }),
+            (Some(_), true) => Err(CacheError::Shape {
+                what: "shard `sequences`".into(),
+                message: "not [n, S, 2, L, d] with usable [n, S, 2]".into(),
+            }),
+            (q, _) => Err(CacheError::Shape {
+                what: "shard `sequences`".into(),
+                message: format!(
+                    "present: {}, but the pooling says sequences = {}",
+                    q.is_some(),
+                    meta.pooling.sequences
+                ),
+            }),
         }
     }
 }
 
 fn strings(v: &[String]) -> Array1<VarLenUnicode> {
-    v.iter().map(|i| VarLenUnicode::from_str(i).expect("clip ids and videos are valid strings")).collect()
+    v.iter()
+        .map(|i| VarLenUnicode::from_str(i).expect("clip ids and videos are valid strings"))
+        .collect()
 }
 
 /// Writes shards of a cache.
@@ -258,10 +335,18 @@ impl HmCacheWriter {
         let mp = dir.join("cache.json");
         if mp.exists() {
             let text = std::fs::read_to_string(&mp).map_err(io(&mp))?;
-            let old: CacheMeta = serde_json::from_str(&text).map_err(|e| CacheError::Corrupt { file: mp.clone(), message: e.to_string() })?;
+            let old: CacheMeta = serde_json::from_str(&text).map_err(|e| CacheError::Corrupt {
+                file: mp.clone(),
+                message: e.to_string(),
+            })?;
             if let Some((field, cache, requested)) = first_difference(&old, &meta) {
                 if !force {
-                    return Err(CacheError::Mismatch { dir, field, cache, requested });
+                    return Err(CacheError::Mismatch {
+                        dir,
+                        field,
+                        cache,
+                        requested,
+                    });
                 }
                 for e in std::fs::read_dir(&dir).map_err(io(&dir))?.flatten() {
                     let _ = std::fs::remove_file(e.path());
@@ -274,7 +359,10 @@ impl HmCacheWriter {
                 let _ = std::fs::remove_file(e.path());
             }
         }
-        write_atomic(&mp, &serde_json::to_string_pretty(&meta).expect("meta serialises"))?;
+        write_atomic(
+            &mp,
+            &serde_json::to_string_pretty(&meta).expect("meta serialises"),
+        )?;
         // Reconcile the index with the files: a listed shard that is gone or damaged is dropped
         // (its clips get recomputed); a finished shard the index missed (a crash between the
         // rename and the index update) is added.
@@ -283,7 +371,9 @@ impl HmCacheWriter {
         let files = shard_files(&dir)?;
         for name in index.keys().cloned().collect::<Vec<_>>() {
             let p = dir.join(&name);
-            let ok = p.exists() && std::fs::metadata(&p).map(|m| m.len()).ok() == Some(index[&name].bytes) && read_ids(&p).is_ok();
+            let ok = p.exists()
+                && std::fs::metadata(&p).map(|m| m.len()).ok() == Some(index[&name].bytes)
+                && read_ids(&p).is_ok();
             if !ok {
                 index.remove(&name);
                 let _ = std::fs::remove_file(&p);
@@ -291,7 +381,10 @@ impl HmCacheWriter {
             }
         }
         for f in &files {
-            let name = f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let name = f
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
             if !index.contains_key(&name) && f.exists() {
                 match read_ids(f) {
                     Ok(ids) => {
@@ -305,8 +398,26 @@ impl HmCacheWriter {
             }
         }
         write_index(&dir, &index)?;
-        let next_shard = shard_files(&dir)?.iter().filter_map(|p| p.file_name()?.to_string_lossy().strip_prefix("shard-")?.strip_suffix(".h5")?.parse::<usize>().ok()).max().map_or(0, |k| k + 1);
-        Ok(HmCacheWriter { dir, meta, next_shard, index, dropped, fail_at_shard: None })
+        let next_shard = shard_files(&dir)?
+            .iter()
+            .filter_map(|p| {
+                p.file_name()?
+                    .to_string_lossy()
+                    .strip_prefix("shard-")?
+                    .strip_suffix(".h5")?
+                    .parse::<usize>()
+                    .ok()
+            })
+            .max()
+            .map_or(0, |k| k + 1);
+        Ok(HmCacheWriter {
+            dir,
+            meta,
+            next_shard,
+            index,
+            dropped,
+            fail_at_shard: None,
+        })
     }
 
     /// Clips already in finished shards (skipped by a resumed build).
@@ -328,36 +439,97 @@ impl HmCacheWriter {
         if self.fail_at_shard == Some(k) {
             // a half-written shard, as a crash would leave it
             std::fs::write(&part, b"\x89HDF\r\n\x1a\n truncated").map_err(io(&part))?;
-            return Err(CacheError::Io { file: part, message: "injected failure (test hook)".into() });
+            return Err(CacheError::Io {
+                file: part,
+                message: "injected failure (test hook)".into(),
+            });
         }
         let written = (|| -> Result<(), CacheError> {
             let file = hdf5::File::create(&part).map_err(h5(&part))?;
-            file.new_dataset_builder().with_data(&strings(&data.ids)).create("clip_ids").map_err(h5(&part))?;
-            file.new_dataset_builder().with_data(&strings(&data.videos)).create("videos").map_err(h5(&part))?;
-            let feats = Array3::from_shape_vec((n, s, d), data.features.clone()).expect("shape checked");
-            file.new_dataset_builder().chunk((n.clamp(1, 64), s, d)).shuffle().deflate(4).with_data(&feats).create("features").map_err(h5(&part))?;
-            let v = Array2::from_shape_vec((n, s), data.status.iter().map(|st| st.is_valid() as u8).collect()).expect("shape checked");
-            file.new_dataset_builder().with_data(&v).create("valid").map_err(h5(&part))?;
-            let r = Array2::from_shape_vec((n, s), data.status.iter().map(|st| st.code()).collect()).expect("shape checked");
-            file.new_dataset_builder().with_data(&r).create("invalid_reason").map_err(h5(&part))?;
+            file.new_dataset_builder()
+                .with_data(&strings(&data.ids))
+                .create("clip_ids")
+                .map_err(h5(&part))?;
+            file.new_dataset_builder()
+                .with_data(&strings(&data.videos))
+                .create("videos")
+                .map_err(h5(&part))?;
+            let feats =
+                Array3::from_shape_vec((n, s, d), data.features.clone()).expect("shape checked");
+            file.new_dataset_builder()
+                .chunk((n.clamp(1, 64), s, d))
+                .shuffle()
+                .deflate(4)
+                .with_data(&feats)
+                .create("features")
+                .map_err(h5(&part))?;
+            let v = Array2::from_shape_vec(
+                (n, s),
+                data.status.iter().map(|st| st.is_valid() as u8).collect(),
+            )
+            .expect("shape checked");
+            file.new_dataset_builder()
+                .with_data(&v)
+                .create("valid")
+                .map_err(h5(&part))?;
+            let r =
+                Array2::from_shape_vec((n, s), data.status.iter().map(|st| st.code()).collect())
+                    .expect("shape checked");
+            file.new_dataset_builder()
+                .with_data(&r)
+                .create("invalid_reason")
+                .map_err(h5(&part))?;
             let fr = Array2::from_shape_vec((n, s), data.frames.clone()).expect("shape checked");
-            file.new_dataset_builder().with_data(&fr).create("frames").map_err(h5(&part))?;
+            file.new_dataset_builder()
+                .with_data(&fr)
+                .create("frames")
+                .map_err(h5(&part))?;
             if let Some(q) = &data.sequences {
                 let l = q.seq_len;
-                let vals = ArrayD::from_shape_vec(IxDyn(&[n, s, 2, l, d]), q.values.clone()).expect("shape checked");
-                file.new_dataset_builder().chunk(vec![n.clamp(1, 16), s, 2, l, d]).shuffle().deflate(4).with_data(&vals).create("sequences").map_err(h5(&part))?;
-                let u = ArrayD::from_shape_vec(IxDyn(&[n, s, 2]), q.usable.iter().map(|&b| b as u8).collect()).expect("shape checked");
-                file.new_dataset_builder().with_data(&u).create("sequence_usable").map_err(h5(&part))?;
+                let vals = ArrayD::from_shape_vec(IxDyn(&[n, s, 2, l, d]), q.values.clone())
+                    .expect("shape checked");
+                file.new_dataset_builder()
+                    .chunk(vec![n.clamp(1, 16), s, 2, l, d])
+                    .shuffle()
+                    .deflate(4)
+                    .with_data(&vals)
+                    .create("sequences")
+                    .map_err(h5(&part))?;
+                let u = ArrayD::from_shape_vec(
+                    IxDyn(&[n, s, 2]),
+                    q.usable.iter().map(|&b| b as u8).collect(),
+                )
+                .expect("shape checked");
+                file.new_dataset_builder()
+                    .with_data(&u)
+                    .create("sequence_usable")
+                    .map_err(h5(&part))?;
             }
-            let meta = VarLenUnicode::from_str(&serde_json::to_string(&self.meta).expect("meta")).expect("utf-8");
-            file.new_attr::<VarLenUnicode>().shape(()).create("meta").map_err(h5(&part))?.as_writer().write_scalar(&meta).map_err(h5(&part))?;
-            file.new_attr::<u32>().shape(()).create("schema_version").map_err(h5(&part))?.as_writer().write_scalar(&SCHEMA_VERSION).map_err(h5(&part))?;
+            let meta = VarLenUnicode::from_str(&serde_json::to_string(&self.meta).expect("meta"))
+                .expect("utf-8");
+            file.new_attr::<VarLenUnicode>()
+                .shape(())
+                .create("meta")
+                .map_err(h5(&part))?
+                .as_writer()
+                .write_scalar(&meta)
+                .map_err(h5(&part))?;
+            file.new_attr::<u32>()
+                .shape(())
+                .create("schema_version")
+                .map_err(h5(&part))?
+                .as_writer()
+                .write_scalar(&SCHEMA_VERSION)
+                .map_err(h5(&part))?;
             file.flush().map_err(h5(&part))?;
             file.close().map_err(h5(&part))?;
             // read back before the rename: a write that failed silently (a full disk) never counts
             let back = read_ids(&part)?;
             if back != data.ids {
-                return Err(CacheError::Corrupt { file: part.clone(), message: "clip ids did not read back".into() });
+                return Err(CacheError::Corrupt {
+                    file: part.clone(),
+                    message: "clip ids did not read back".into(),
+                });
             }
             Ok(())
         })();
@@ -378,14 +550,22 @@ fn shard_files(dir: &Path) -> Result<Vec<PathBuf>, CacheError> {
         .map_err(io(dir))?
         .flatten()
         .map(|e| e.path())
-        .filter(|p| p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("shard-") && n.to_string_lossy().ends_with(".h5")))
+        .filter(|p| {
+            p.file_name().is_some_and(|n| {
+                n.to_string_lossy().starts_with("shard-") && n.to_string_lossy().ends_with(".h5")
+            })
+        })
         .collect();
     v.sort();
     Ok(v)
 }
 
 fn read_strings(f: &hdf5::File, name: &str, file: &Path) -> Result<Vec<String>, CacheError> {
-    let v: Vec<VarLenUnicode> = f.dataset(name).map_err(corrupt(file))?.read_raw().map_err(corrupt(file))?;
+    let v: Vec<VarLenUnicode> = f
+        .dataset(name)
+        .map_err(corrupt(file))?
+        .read_raw()
+        .map_err(corrupt(file))?;
     Ok(v.into_iter().map(|s| s.as_str().to_string()).collect())
 }
 
@@ -394,14 +574,31 @@ fn read_ids(file: &Path) -> Result<Vec<String>, CacheError> {
     read_strings(&f, "clip_ids", file)
 }
 
-fn read_status(f: &hdf5::File, file: &Path, sel: Option<usize>) -> Result<Vec<StepStatus>, CacheError> {
+fn read_status(
+    f: &hdf5::File,
+    file: &Path,
+    sel: Option<usize>,
+) -> Result<Vec<StepStatus>, CacheError> {
     let c = corrupt(file);
     let ds = f.dataset("invalid_reason").map_err(&c)?;
     let codes: Vec<u8> = match sel {
-        Some(row) => ds.read_slice::<u8, _, ndarray::Ix2>(s![row..row + 1, ..]).map_err(&c)?.iter().copied().collect(),
+        Some(row) => ds
+            .read_slice::<u8, _, ndarray::Ix2>(s![row..row + 1, ..])
+            .map_err(&c)?
+            .iter()
+            .copied()
+            .collect(),
         None => ds.read_raw().map_err(&c)?,
     };
-    codes.into_iter().map(|k| StepStatus::from_code(k).ok_or_else(|| CacheError::Corrupt { file: file.to_path_buf(), message: format!("`invalid_reason` holds the unknown code {k}") })).collect()
+    codes
+        .into_iter()
+        .map(|k| {
+            StepStatus::from_code(k).ok_or_else(|| CacheError::Corrupt {
+                file: file.to_path_buf(),
+                message: format!("`invalid_reason` holds the unknown code {k}"),
+            })
+        })
+        .collect()
 }
 
 /// The cached steps of one clip.
@@ -449,16 +646,33 @@ impl HmCache {
         if !mp.exists() {
             return Err(CacheError::NoCache { dir });
         }
-        let meta: CacheMeta = serde_json::from_str(&std::fs::read_to_string(&mp).map_err(io(&mp))?).map_err(|e| CacheError::Corrupt { file: mp.clone(), message: e.to_string() })?;
+        let meta: CacheMeta = serde_json::from_str(&std::fs::read_to_string(&mp).map_err(io(&mp))?)
+            .map_err(|e| CacheError::Corrupt {
+                file: mp.clone(),
+                message: e.to_string(),
+            })?;
         if meta.schema_version != SCHEMA_VERSION {
-            return Err(CacheError::Schema { dir, found: meta.schema_version, expected: SCHEMA_VERSION });
+            return Err(CacheError::Schema {
+                dir,
+                found: meta.schema_version,
+                expected: SCHEMA_VERSION,
+            });
         }
         let entries = read_index(&dir)?;
         for e in entries.values() {
             let p = dir.join(&e.file);
-            let len = std::fs::metadata(&p).map(|m| m.len()).map_err(|_| CacheError::MissingShard { file: p.clone(), clips: e.clips })?;
+            let len =
+                std::fs::metadata(&p)
+                    .map(|m| m.len())
+                    .map_err(|_| CacheError::MissingShard {
+                        file: p.clone(),
+                        clips: e.clips,
+                    })?;
             if len != e.bytes {
-                return Err(CacheError::Corrupt { file: p, message: format!("{len} bytes where shards.json recorded {}", e.bytes) });
+                return Err(CacheError::Corrupt {
+                    file: p,
+                    message: format!("{len} bytes where shards.json recorded {}", e.bytes),
+                });
             }
         }
         let shards = shard_files(&dir)?;
@@ -468,14 +682,25 @@ impl HmCache {
                 index.insert(id, (k, row));
             }
         }
-        Ok(HmCache { dir, meta, index, shards, entries })
+        Ok(HmCache {
+            dir,
+            meta,
+            index,
+            shards,
+            entries,
+        })
     }
 
     /// Refuses a cache whose meta differs from the request, naming the field.
     pub fn check(&self, requested: &CacheMeta) -> Result<(), CacheError> {
         match first_difference(&self.meta, requested) {
             None => Ok(()),
-            Some((field, cache, requested)) => Err(CacheError::Mismatch { dir: self.dir.clone(), field, cache, requested }),
+            Some((field, cache, requested)) => Err(CacheError::Mismatch {
+                dir: self.dir.clone(),
+                field,
+                cache,
+                requested,
+            }),
         }
     }
 
@@ -500,15 +725,34 @@ impl HmCache {
 
     /// The cached steps of one clip.
     pub fn get(&self, clip: &str) -> Result<ClipFeatures, CacheError> {
-        let &(k, row) = self.index.get(clip).ok_or_else(|| CacheError::MissingClip { dir: self.dir.clone(), clip: clip.to_string() })?;
+        let &(k, row) = self
+            .index
+            .get(clip)
+            .ok_or_else(|| CacheError::MissingClip {
+                dir: self.dir.clone(),
+                clip: clip.to_string(),
+            })?;
         let file = &self.shards[k];
         let c = corrupt(file);
         let f = hdf5::File::open(file).map_err(&c)?;
-        let feats: Array3<f32> = f.dataset("features").map_err(&c)?.read_slice(s![row..row + 1, .., ..]).map_err(&c)?;
+        let feats: Array3<f32> = f
+            .dataset("features")
+            .map_err(&c)?
+            .read_slice(s![row..row + 1, .., ..])
+            .map_err(&c)?;
         let status = read_status(&f, file, Some(row))?;
-        let frames: Array2<u32> = f.dataset("frames").map_err(&c)?.read_slice(s![row..row + 1, ..]).map_err(&c)?;
+        let frames: Array2<u32> = f
+            .dataset("frames")
+            .map_err(&c)?
+            .read_slice(s![row..row + 1, ..])
+            .map_err(&c)?;
         let videos = read_strings(&f, "videos", file)?;
-        Ok(ClipFeatures { video: videos[row].clone(), features: feats.iter().copied().collect(), status, frames: frames.iter().copied().collect() })
+        Ok(ClipFeatures {
+            video: videos[row].clone(),
+            features: feats.iter().copied().collect(),
+            status,
+            frames: frames.iter().copied().collect(),
+        })
     }
 
     /// Every dataset of shard `k`, shape-checked against the meta.
@@ -524,36 +768,82 @@ impl HmCache {
         let sequences = if self.meta.pooling.sequences {
             let ds = f.dataset("sequences").map_err(&c)?;
             let seq_len = ds.shape().get(3).copied().unwrap_or(0);
-            let usable: Vec<u8> = f.dataset("sequence_usable").map_err(&c)?.read_raw().map_err(&c)?;
-            Some(Sequences { seq_len, values: ds.read_raw().map_err(&c)?, usable: usable.into_iter().map(|b| b != 0).collect() })
+            let usable: Vec<u8> = f
+                .dataset("sequence_usable")
+                .map_err(&c)?
+                .read_raw()
+                .map_err(&c)?;
+            Some(Sequences {
+                seq_len,
+                values: ds.read_raw().map_err(&c)?,
+                usable: usable.into_iter().map(|b| b != 0).collect(),
+            })
         } else {
             None
         };
-        let data = ShardData { ids, videos, features, status, frames, sequences };
-        data.check(&self.meta).map_err(|e| CacheError::Corrupt { file: file.clone(), message: e.to_string() })?;
+        let data = ShardData {
+            ids,
+            videos,
+            features,
+            status,
+            frames,
+            sequences,
+        };
+        data.check(&self.meta).map_err(|e| CacheError::Corrupt {
+            file: file.clone(),
+            message: e.to_string(),
+        })?;
         Ok(data)
     }
 
     /// Reads every shard whole: hashes against the index, shapes against the meta, finite values.
     pub fn verify(&self) -> Result<VerifyReport, CacheError> {
-        let mut r = VerifyReport { shards: self.shards.len(), clips: 0, valid_steps: 0, steps: 0, bytes: 0 };
+        let mut r = VerifyReport {
+            shards: self.shards.len(),
+            clips: 0,
+            valid_steps: 0,
+            steps: 0,
+            bytes: 0,
+        };
         for (k, file) in self.shards.iter().enumerate() {
-            let name = file.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let name = file
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
             if let Some(e) = self.entries.get(&name) {
                 let h = file_hash(file)?;
                 if h != e.fnv64 {
-                    return Err(CacheError::Corrupt { file: file.clone(), message: format!("content hash {h} differs from shards.json's {}", e.fnv64) });
+                    return Err(CacheError::Corrupt {
+                        file: file.clone(),
+                        message: format!("content hash {h} differs from shards.json's {}", e.fnv64),
+                    });
                 }
             }
             let data = self.shard(k)?;
             if let Some(i) = data.features.iter().position(|v| !v.is_finite()) {
                 let (s, d) = (self.meta.steps.len(), self.meta.dim);
-                return Err(CacheError::Corrupt { file: file.clone(), message: format!("non-finite feature of clip `{}` at step {}", data.ids[i / (s * d)], (i / d) % s) });
+                return Err(CacheError::Corrupt {
+                    file: file.clone(),
+                    message: format!(
+                        "non-finite feature of clip `{}` at step {}",
+                        data.ids[i / (s * d)],
+                        (i / d) % s
+                    ),
+                });
             }
             r.clips += data.ids.len();
-            let valid: Vec<u8> = hdf5::File::open(file).and_then(|f| f.dataset("valid")?.read_raw()).map_err(corrupt(file))?;
-            if valid.iter().zip(&data.status).any(|(&v, st)| (v != 0) != st.is_valid()) {
-                return Err(CacheError::Corrupt { file: file.clone(), message: "`valid` disagrees with `invalid_reason`".into() });
+            let valid: Vec<u8> = hdf5::File::open(file)
+                .and_then(|f| f.dataset("valid")?.read_raw())
+                .map_err(corrupt(file))?;
+            if valid
+                .iter()
+                .zip(&data.status)
+                .any(|(&v, st)| (v != 0) != st.is_valid())
+            {
+                return Err(CacheError::Corrupt {
+                    file: file.clone(),
+                    message: "`valid` disagrees with `invalid_reason`".into(),
+                });
             }
             r.steps += data.status.len();
             r.valid_steps += data.status.iter().filter(|st| st.is_valid()).count();
@@ -568,7 +858,16 @@ mod tests {
     use super::*;
 
     fn meta(dim: usize) -> CacheMeta {
-        CacheMeta { schema_version: SCHEMA_VERSION, pooling: Pooling::default(), unihand_config: serde_json::json!({"latent": dim}), checkpoint_hash: "abc".into(), data_fingerprint: "d1".into(), seed: 0, dim, steps: vec!["a".into(), "b".into()] }
+        CacheMeta {
+            schema_version: SCHEMA_VERSION,
+            pooling: Pooling::default(),
+            unihand_config: serde_json::json!({"latent": dim}),
+            checkpoint_hash: "abc".into(),
+            data_fingerprint: "d1".into(),
+            seed: 0,
+            dim,
+            steps: vec!["a".into(), "b".into()],
+        }
     }
 
     fn shard(ids: &[&str], first: usize, d: usize) -> ShardData {
@@ -577,7 +876,15 @@ mod tests {
             ids: ids.iter().map(|s| s.to_string()).collect(),
             videos: ids.iter().map(|_| "V".to_string()).collect(),
             features: (first..first + n * 2 * d).map(|x| x as f32).collect(),
-            status: (0..n * 2).map(|i| if i == 1 { StepStatus::NoUsableHand } else { StepStatus::Valid }).collect(),
+            status: (0..n * 2)
+                .map(|i| {
+                    if i == 1 {
+                        StepStatus::NoUsableHand
+                    } else {
+                        StepStatus::Valid
+                    }
+                })
+                .collect(),
             frames: (0..n * 2).map(|i| 5 + i as u32).collect(),
             sequences: None,
         }
@@ -595,21 +902,45 @@ mod tests {
         assert_eq!(c.len(), 2);
         let g = c.get("c2").unwrap();
         assert_eq!(g.features, (6..12).map(|x| x as f32).collect::<Vec<_>>());
-        assert_eq!((g.status, g.frames, g.video), (vec![StepStatus::Valid, StepStatus::Valid], vec![7, 8], "V".to_string()));
-        assert_eq!(c.get("c1").unwrap().status, vec![StepStatus::Valid, StepStatus::NoUsableHand]);
-        assert!(c.get("c3").unwrap_err().to_string().contains("`c3` is not in the cache"));
+        assert_eq!(
+            (g.status, g.frames, g.video),
+            (
+                vec![StepStatus::Valid, StepStatus::Valid],
+                vec![7, 8],
+                "V".to_string()
+            )
+        );
+        assert_eq!(
+            c.get("c1").unwrap().status,
+            vec![StepStatus::Valid, StepStatus::NoUsableHand]
+        );
+        assert!(c
+            .get("c3")
+            .unwrap_err()
+            .to_string()
+            .contains("`c3` is not in the cache"));
         assert_eq!(c.verify().unwrap().clips, 2);
         // a rerun resumes: the done clips are known, the stale partial is gone
         let mut w = HmCacheWriter::open(d.path(), meta(3), false).unwrap();
-        assert_eq!(w.done_clips().unwrap().into_iter().collect::<Vec<_>>(), vec!["c1".to_string(), "c2".to_string()]);
+        assert_eq!(
+            w.done_clips().unwrap().into_iter().collect::<Vec<_>>(),
+            vec!["c1".to_string(), "c2".to_string()]
+        );
         w.write_shard(&shard(&["c3"], 100, 3)).unwrap();
         assert_eq!(HmCache::open(d.path()).unwrap().len(), 3);
         // a shard of the wrong shape is refused before anything is written
         let mut bad = shard(&["c4"], 0, 3);
         bad.features.pop();
-        assert!(w.write_shard(&bad).unwrap_err().to_string().contains("`features`"));
+        assert!(w
+            .write_shard(&bad)
+            .unwrap_err()
+            .to_string()
+            .contains("`features`"));
         // another meta is refused by name, unless forced
-        let e = HmCacheWriter::open(d.path(), meta(4), false).err().unwrap().to_string();
+        let e = HmCacheWriter::open(d.path(), meta(4), false)
+            .err()
+            .unwrap()
+            .to_string();
         assert!(e.contains("Uni-Hand config") || e.contains("width"), "{e}");
         let c = HmCache::open(d.path()).unwrap();
         assert!(c.check(&meta(4)).is_err() && c.check(&meta(3)).is_ok());
@@ -620,14 +951,24 @@ mod tests {
     #[test]
     fn an_older_schema_is_refused_by_name() {
         let d = tempfile::tempdir().unwrap();
-        HmCacheWriter::open(d.path(), meta(2), false).unwrap().write_shard(&shard(&["a"], 0, 2)).unwrap();
+        HmCacheWriter::open(d.path(), meta(2), false)
+            .unwrap()
+            .write_shard(&shard(&["a"], 0, 2))
+            .unwrap();
         let p = d.path().join("cache.json");
-        let text = std::fs::read_to_string(&p).unwrap().replace(&format!("\"schema_version\": {SCHEMA_VERSION}"), "\"schema_version\": 1");
+        let text = std::fs::read_to_string(&p).unwrap().replace(
+            &format!("\"schema_version\": {SCHEMA_VERSION}"),
+            "\"schema_version\": 1",
+        );
         std::fs::write(&p, text).unwrap();
         let e = HmCache::open(d.path()).err().unwrap().to_string();
         assert!(e.contains("cache schema 1") && e.contains("--force"), "{e}");
         // the writer refuses it too, unless forced
-        assert!(HmCacheWriter::open(d.path(), meta(2), false).err().unwrap().to_string().contains("schema version"));
+        assert!(HmCacheWriter::open(d.path(), meta(2), false)
+            .err()
+            .unwrap()
+            .to_string()
+            .contains("schema version"));
     }
 
     #[test]
@@ -639,14 +980,20 @@ mod tests {
         }
         std::fs::remove_file(d.path().join("shard-00001.h5")).unwrap();
         let e = HmCache::open(d.path()).err().unwrap().to_string();
-        assert!(e.contains("shard-00001.h5") && e.contains("missing") && e.contains("2 clips"), "{e}");
+        assert!(
+            e.contains("shard-00001.h5") && e.contains("missing") && e.contains("2 clips"),
+            "{e}"
+        );
         // damage another: truncated to half its size
         let p = d.path().join("shard-00002.h5");
         let bytes = std::fs::read(&p).unwrap();
         std::fs::write(&p, &bytes[..bytes.len() / 2]).unwrap();
         // the writer drops both and the rerun recomputes their clips
         let w = HmCacheWriter::open(d.path(), meta(2), false).unwrap();
-        assert_eq!(w.dropped, vec!["shard-00001.h5".to_string(), "shard-00002.h5".to_string()]);
+        assert_eq!(
+            w.dropped,
+            vec!["shard-00001.h5".to_string(), "shard-00002.h5".to_string()]
+        );
         assert_eq!(w.done_clips().unwrap().len(), 2);
         assert_eq!(HmCache::open(d.path()).unwrap().len(), 2);
         // flipped bytes of the same length are caught by verify's hash
@@ -655,7 +1002,11 @@ mod tests {
         let n = bytes.len();
         bytes[n - 9] ^= 0xff;
         std::fs::write(&p, &bytes).unwrap();
-        let e = HmCache::open(d.path()).unwrap().verify().unwrap_err().to_string();
+        let e = HmCache::open(d.path())
+            .unwrap()
+            .verify()
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("shard-00000.h5") && e.contains("hash"), "{e}");
     }
 
@@ -666,7 +1017,11 @@ mod tests {
         m.pooling.sequences = true;
         let mut w = HmCacheWriter::open(d.path(), m, false).unwrap();
         let mut s = shard(&["a"], 0, 2);
-        s.sequences = Some(Sequences { seq_len: 3, values: (0..2 * 2 * 3 * 2).map(|x| x as f32).collect(), usable: vec![true, false, true, true] });
+        s.sequences = Some(Sequences {
+            seq_len: 3,
+            values: (0..2 * 2 * 3 * 2).map(|x| x as f32).collect(),
+            usable: vec![true, false, true, true],
+        });
         w.write_shard(&s).unwrap();
         let c = HmCache::open(d.path()).unwrap();
         assert_eq!(c.shard(0).unwrap(), s);

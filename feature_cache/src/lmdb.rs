@@ -22,11 +22,26 @@ pub enum StoreError {
     #[error("{store}: missing key `{key}`")]
     MissingKey { store: PathBuf, key: String },
     #[error("{store}: key `{key}`: value of {found} bytes is not a whole number of f32 ({expected} floats expected)")]
-    BadBytes { store: PathBuf, key: String, found: usize, expected: usize },
+    BadBytes {
+        store: PathBuf,
+        key: String,
+        found: usize,
+        expected: usize,
+    },
     #[error("{store}: key `{key}`: {found} floats where the store holds {expected} per frame")]
-    WrongLength { store: PathBuf, key: String, expected: usize, found: usize },
+    WrongLength {
+        store: PathBuf,
+        key: String,
+        expected: usize,
+        found: usize,
+    },
     #[error("{store}: key `{key}`: non-finite value {value} at index {index}")]
-    NonFinite { store: PathBuf, key: String, index: usize, value: f32 },
+    NonFinite {
+        store: PathBuf,
+        key: String,
+        index: usize,
+        value: f32,
+    },
 }
 
 /// The LMDB key of a frame: `{video}_frame_{frame:010d}.jpg` (1-based frames at 30 fps).
@@ -52,7 +67,11 @@ pub struct FeatureStore {
 
 impl std::fmt::Debug for FeatureStore {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("FeatureStore").field("path", &self.path).field("dim", &self.dim).field("len", &self.len).finish()
+        f.debug_struct("FeatureStore")
+            .field("path", &self.path)
+            .field("dim", &self.dim)
+            .field("len", &self.len)
+            .finish()
     }
 }
 
@@ -62,7 +81,10 @@ impl FeatureStore {
     pub fn open(path: impl AsRef<Path>) -> Result<Self, StoreError> {
         let path = path.as_ref().to_path_buf();
         if !path.join("data.mdb").is_file() {
-            return Err(StoreError::Open { store: path.clone(), message: "no data.mdb in this folder".into() });
+            return Err(StoreError::Open {
+                store: path.clone(),
+                message: "no data.mdb in this folder".into(),
+            });
         }
         // SAFETY: read-only and NO_LOCK, as the reference; nothing in this process writes to it.
         let env = unsafe {
@@ -71,13 +93,29 @@ impl FeatureStore {
                 .flags(EnvFlags::READ_ONLY | EnvFlags::NO_LOCK)
                 .open(&path)
         }
-        .map_err(|e| StoreError::Open { store: path.clone(), message: e.to_string() })?;
-        let mut store = FeatureStore { path, env, dim: 0, len: 0 };
+        .map_err(|e| StoreError::Open {
+            store: path.clone(),
+            message: e.to_string(),
+        })?;
+        let mut store = FeatureStore {
+            path,
+            env,
+            dim: 0,
+            len: 0,
+        };
         let (dim, len) = store.with_db(|db, rtxn, path| {
-            let len = db.len(rtxn).map_err(|source| StoreError::Lmdb { store: path.to_path_buf(), source })? as usize;
-            let first = db.first(rtxn).map_err(|source| StoreError::Lmdb { store: path.to_path_buf(), source })?;
+            let len = db.len(rtxn).map_err(|source| StoreError::Lmdb {
+                store: path.to_path_buf(),
+                source,
+            })? as usize;
+            let first = db.first(rtxn).map_err(|source| StoreError::Lmdb {
+                store: path.to_path_buf(),
+                source,
+            })?;
             let Some((key, value)) = first else {
-                return Err(StoreError::Empty { store: path.to_path_buf() });
+                return Err(StoreError::Empty {
+                    store: path.to_path_buf(),
+                });
             };
             if value.len() % 4 != 0 {
                 return Err(StoreError::BadBytes {
@@ -113,14 +151,23 @@ impl FeatureStore {
         &self,
         f: impl FnOnce(Database<'_, Bytes, Bytes>, &RoTxn<'_>, &Path) -> Result<R, StoreError>,
     ) -> Result<R, StoreError> {
-        let lmdb = |source| StoreError::Lmdb { store: self.path.clone(), source };
+        let lmdb = |source| StoreError::Lmdb {
+            store: self.path.clone(),
+            source,
+        };
         let rtxn = self.env.read_txn().map_err(lmdb)?;
         let db: Database<Bytes, Bytes> = self
             .env
-            .open_databases_and_commit(rtxn, |dbo, rtxn| dbo.open_database(rtxn, None).map(CommitOrAbort::<_, ()>::Commit))
+            .open_databases_and_commit(rtxn, |dbo, rtxn| {
+                dbo.open_database(rtxn, None)
+                    .map(CommitOrAbort::<_, ()>::Commit)
+            })
             .map_err(lmdb)?
             .unwrap_commit()
-            .ok_or_else(|| StoreError::Open { store: self.path.clone(), message: "no unnamed database".into() })?;
+            .ok_or_else(|| StoreError::Open {
+                store: self.path.clone(),
+                message: "no unnamed database".into(),
+            })?;
         let rtxn = self.env.read_txn().map_err(lmdb)?;
         f(db, &rtxn, &self.path)
     }
@@ -134,15 +181,30 @@ impl FeatureStore {
 
     /// Reads several frames in one transaction into `out` (row-major, `keys.len() x dim`).
     pub fn get_many(&self, keys: &[(&str, u32)], out: &mut [f32]) -> Result<(), StoreError> {
-        assert_eq!(out.len(), keys.len() * self.dim, "output buffer must hold keys.len() x dim floats");
+        assert_eq!(
+            out.len(),
+            keys.len() * self.dim,
+            "output buffer must hold keys.len() x dim floats"
+        );
         self.with_db(|db, rtxn, path| {
             for (k, &(video, frame)) in keys.iter().enumerate() {
                 let key = frame_key(video, frame);
                 let value = db
                     .get(rtxn, key.as_bytes())
-                    .map_err(|source| StoreError::Lmdb { store: path.to_path_buf(), source })?
-                    .ok_or_else(|| StoreError::MissingKey { store: path.to_path_buf(), key: key.clone() })?;
-                decode_into(path, &key, value, &mut out[k * self.dim..(k + 1) * self.dim])?;
+                    .map_err(|source| StoreError::Lmdb {
+                        store: path.to_path_buf(),
+                        source,
+                    })?
+                    .ok_or_else(|| StoreError::MissingKey {
+                        store: path.to_path_buf(),
+                        key: key.clone(),
+                    })?;
+                decode_into(
+                    path,
+                    &key,
+                    value,
+                    &mut out[k * self.dim..(k + 1) * self.dim],
+                )?;
             }
             Ok(())
         })
@@ -153,7 +215,10 @@ impl FeatureStore {
         self.with_db(|db, rtxn, path| {
             db.get(rtxn, frame_key(video, frame).as_bytes())
                 .map(|v| v.is_some())
-                .map_err(|source| StoreError::Lmdb { store: path.to_path_buf(), source })
+                .map_err(|source| StoreError::Lmdb {
+                    store: path.to_path_buf(),
+                    source,
+                })
         })
     }
 
@@ -162,7 +227,10 @@ impl FeatureStore {
     pub fn frames_of(&self, video: &str) -> Result<Vec<u32>, StoreError> {
         let prefix = format!("{video}_frame_");
         self.with_db(|db, rtxn, path| {
-            let lmdb = |source| StoreError::Lmdb { store: path.to_path_buf(), source };
+            let lmdb = |source| StoreError::Lmdb {
+                store: path.to_path_buf(),
+                source,
+            };
             let mut frames = Vec::new();
             for item in db.prefix_iter(rtxn, prefix.as_bytes()).map_err(lmdb)? {
                 let (key, _) = item.map_err(lmdb)?;
@@ -180,17 +248,32 @@ impl FeatureStore {
 
 fn decode_into(path: &Path, key: &str, value: &[u8], out: &mut [f32]) -> Result<(), StoreError> {
     if value.len() % 4 != 0 {
-        return Err(StoreError::BadBytes { store: path.to_path_buf(), key: key.to_string(), found: value.len(), expected: out.len() });
+        return Err(StoreError::BadBytes {
+            store: path.to_path_buf(),
+            key: key.to_string(),
+            found: value.len(),
+            expected: out.len(),
+        });
     }
     if value.len() / 4 != out.len() {
-        return Err(StoreError::WrongLength { store: path.to_path_buf(), key: key.to_string(), expected: out.len(), found: value.len() / 4 });
+        return Err(StoreError::WrongLength {
+            store: path.to_path_buf(),
+            key: key.to_string(),
+            expected: out.len(),
+            found: value.len() / 4,
+        });
     }
     // Values may be unaligned: decode per element instead of casting the slice.
     for (o, c) in out.iter_mut().zip(value.chunks_exact(4)) {
         *o = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
     }
     if let Some((index, &value)) = out.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-        return Err(StoreError::NonFinite { store: path.to_path_buf(), key: key.to_string(), index, value });
+        return Err(StoreError::NonFinite {
+            store: path.to_path_buf(),
+            key: key.to_string(),
+            index,
+            value,
+        });
     }
     Ok(())
 }
@@ -212,26 +295,57 @@ impl FeatureStoreWriter {
     pub fn create(path: impl AsRef<Path>, dim: usize) -> Result<Self, StoreError> {
         let final_path = path.as_ref().to_path_buf();
         if final_path.exists() {
-            return Err(StoreError::Open { store: final_path, message: "already exists".into() });
+            return Err(StoreError::Open {
+                store: final_path,
+                message: "already exists".into(),
+            });
         }
-        let name = final_path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let name = final_path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
         let tmp_path = final_path.with_file_name(format!(".{name}.partial"));
         let _ = std::fs::remove_dir_all(&tmp_path);
-        std::fs::create_dir_all(&tmp_path).map_err(|e| StoreError::Open { store: tmp_path.clone(), message: e.to_string() })?;
+        std::fs::create_dir_all(&tmp_path).map_err(|e| StoreError::Open {
+            store: tmp_path.clone(),
+            message: e.to_string(),
+        })?;
         // SAFETY: a fresh folder that only this writer uses.
-        let env = unsafe { EnvOpenOptions::new().map_size(1 << 38).open(&tmp_path) }
-            .map_err(|e| StoreError::Open { store: tmp_path.clone(), message: e.to_string() })?;
-        Ok(FeatureStoreWriter { final_path, tmp_path, env, dim, pending: Vec::new(), batch: 4096 })
+        let env =
+            unsafe { EnvOpenOptions::new().map_size(1 << 38).open(&tmp_path) }.map_err(|e| {
+                StoreError::Open {
+                    store: tmp_path.clone(),
+                    message: e.to_string(),
+                }
+            })?;
+        Ok(FeatureStoreWriter {
+            final_path,
+            tmp_path,
+            env,
+            dim,
+            pending: Vec::new(),
+            batch: 4096,
+        })
     }
 
     /// Adds one frame's vector (checked for length and finiteness).
     pub fn put(&mut self, video: &str, frame: u32, value: &[f32]) -> Result<(), StoreError> {
         let key = frame_key(video, frame);
         if value.len() != self.dim {
-            return Err(StoreError::WrongLength { store: self.final_path.clone(), key, expected: self.dim, found: value.len() });
+            return Err(StoreError::WrongLength {
+                store: self.final_path.clone(),
+                key,
+                expected: self.dim,
+                found: value.len(),
+            });
         }
         if let Some((index, &v)) = value.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-            return Err(StoreError::NonFinite { store: self.final_path.clone(), key, index, value: v });
+            return Err(StoreError::NonFinite {
+                store: self.final_path.clone(),
+                key,
+                index,
+                value: v,
+            });
         }
         let bytes: Vec<u8> = value.iter().flat_map(|v| v.to_le_bytes()).collect();
         self.pending.push((key, bytes));
@@ -249,11 +363,17 @@ impl FeatureStoreWriter {
     }
 
     fn flush(&mut self) -> Result<(), StoreError> {
-        let lmdb = |source| StoreError::Lmdb { store: self.tmp_path.clone(), source };
+        let lmdb = |source| StoreError::Lmdb {
+            store: self.tmp_path.clone(),
+            source,
+        };
         let wtxn = self.env.write_txn().map_err(lmdb)?;
         let db: Database<Bytes, Bytes> = self
             .env
-            .create_databases_and_commit(wtxn, |dbo, wtxn| dbo.create_database(wtxn, None).map(CommitOrAbort::<_, ()>::Commit))
+            .create_databases_and_commit(wtxn, |dbo, wtxn| {
+                dbo.create_database(wtxn, None)
+                    .map(CommitOrAbort::<_, ()>::Commit)
+            })
             .map_err(lmdb)?
             .unwrap_commit();
         let mut wtxn = self.env.write_txn().map_err(lmdb)?;
@@ -267,16 +387,25 @@ impl FeatureStoreWriter {
     /// on `finish` and never without it.
     pub fn write_sidecar(&self, name: &str, bytes: &[u8]) -> Result<(), StoreError> {
         let p = self.tmp_path.join(name);
-        std::fs::write(&p, bytes).map_err(|e| StoreError::Open { store: self.final_path.clone(), message: format!("writing {}: {e}", p.display()) })
+        std::fs::write(&p, bytes).map_err(|e| StoreError::Open {
+            store: self.final_path.clone(),
+            message: format!("writing {}: {e}", p.display()),
+        })
     }
 
     /// Commits what is pending and moves the store to its final name.
     pub fn finish(mut self) -> Result<PathBuf, StoreError> {
         self.flush()?;
-        self.env.force_sync().map_err(|source| StoreError::Lmdb { store: self.tmp_path.clone(), source })?;
+        self.env.force_sync().map_err(|source| StoreError::Lmdb {
+            store: self.tmp_path.clone(),
+            source,
+        })?;
         let (tmp, fin) = (self.tmp_path.clone(), self.final_path.clone());
         drop(self);
-        std::fs::rename(&tmp, &fin).map_err(|e| StoreError::Open { store: fin.clone(), message: format!("rename from {}: {e}", tmp.display()) })?;
+        std::fs::rename(&tmp, &fin).map_err(|e| StoreError::Open {
+            store: fin.clone(),
+            message: format!("rename from {}: {e}", tmp.display()),
+        })?;
         Ok(fin)
     }
 }
@@ -296,7 +425,10 @@ mod tests {
     #[test]
     fn keys_round_trip() {
         assert_eq!(frame_key("P01_01", 52), "P01_01_frame_0000000052.jpg");
-        assert_eq!(parse_frame_key("P01_01_frame_0000000052.jpg"), Some(("P01_01", 52)));
+        assert_eq!(
+            parse_frame_key("P01_01_frame_0000000052.jpg"),
+            Some(("P01_01", 52))
+        );
         assert_eq!(parse_frame_key("P01_01.jpg"), None);
     }
 
@@ -306,7 +438,11 @@ mod tests {
         let p = store_with(
             d.path(),
             "rgb",
-            &[("P01_01", 7, vec![1.0, 2.0, 3.0]), ("P01_01", 52, vec![4.0, 5.0, 6.0]), ("P01_10", 3, vec![0.0, -1.0, 0.5])],
+            &[
+                ("P01_01", 7, vec![1.0, 2.0, 3.0]),
+                ("P01_01", 52, vec![4.0, 5.0, 6.0]),
+                ("P01_10", 3, vec![0.0, -1.0, 0.5]),
+            ],
         );
         let s = FeatureStore::open(&p).unwrap();
         assert_eq!((s.dim(), s.len()), (3, 3));
@@ -314,10 +450,14 @@ mod tests {
         assert_eq!(s.frames_of("P01_01").unwrap(), vec![7, 52]);
         assert!(s.frames_of("P01_1").unwrap().is_empty());
         let mut out = vec![0.0; 6];
-        s.get_many(&[("P01_10", 3), ("P01_01", 7)], &mut out).unwrap();
+        s.get_many(&[("P01_10", 3), ("P01_01", 7)], &mut out)
+            .unwrap();
         assert_eq!(out, vec![0.0, -1.0, 0.5, 1.0, 2.0, 3.0]);
         let e = s.get("P01_01", 8).unwrap_err().to_string();
-        assert!(e.contains("missing key `P01_01_frame_0000000008.jpg`") && e.contains("rgb"), "{e}");
+        assert!(
+            e.contains("missing key `P01_01_frame_0000000008.jpg`") && e.contains("rgb"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -325,22 +465,53 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let mut w = FeatureStoreWriter::create(d.path().join("flow"), 2).unwrap();
         w.put("V", 1, &[1.0, 2.0]).unwrap();
-        assert!(w.put("V", 2, &[1.0]).unwrap_err().to_string().contains("1 floats where the store holds 2"));
-        assert!(w.put("V", 2, &[f32::NAN, 0.0]).unwrap_err().to_string().contains("non-finite"));
-        w.put_raw(&frame_key("V", 3), [1f32, 2.0, 3.0].iter().flat_map(|v| v.to_le_bytes()).collect()).unwrap();
-        w.put_raw(&frame_key("V", 4), [f32::INFINITY, 2.0].iter().flat_map(|v| v.to_le_bytes()).collect()).unwrap();
+        assert!(w
+            .put("V", 2, &[1.0])
+            .unwrap_err()
+            .to_string()
+            .contains("1 floats where the store holds 2"));
+        assert!(w
+            .put("V", 2, &[f32::NAN, 0.0])
+            .unwrap_err()
+            .to_string()
+            .contains("non-finite"));
+        w.put_raw(
+            &frame_key("V", 3),
+            [1f32, 2.0, 3.0]
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect(),
+        )
+        .unwrap();
+        w.put_raw(
+            &frame_key("V", 4),
+            [f32::INFINITY, 2.0]
+                .iter()
+                .flat_map(|v| v.to_le_bytes())
+                .collect(),
+        )
+        .unwrap();
         w.put_raw(&frame_key("V", 5), vec![0u8; 7]).unwrap();
         let s = FeatureStore::open(w.finish().unwrap()).unwrap();
         let e = s.get("V", 3).unwrap_err().to_string();
-        assert!(e.contains("V_frame_0000000003.jpg") && e.contains("3 floats where the store holds 2"), "{e}");
-        assert!(s.get("V", 4).unwrap_err().to_string().contains("non-finite value inf at index 0"));
+        assert!(
+            e.contains("V_frame_0000000003.jpg") && e.contains("3 floats where the store holds 2"),
+            "{e}"
+        );
+        assert!(s
+            .get("V", 4)
+            .unwrap_err()
+            .to_string()
+            .contains("non-finite value inf at index 0"));
         assert!(s.get("V", 5).unwrap_err().to_string().contains("7 bytes"));
     }
 
     #[test]
     fn open_errors_name_the_folder() {
         let d = tempfile::tempdir().unwrap();
-        let e = FeatureStore::open(d.path().join("nope")).unwrap_err().to_string();
+        let e = FeatureStore::open(d.path().join("nope"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("nope") && e.contains("data.mdb"), "{e}");
     }
 }

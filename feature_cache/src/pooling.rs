@@ -51,7 +51,12 @@ fn one() -> usize {
 
 impl Default for Pooling {
     fn default() -> Self {
-        Pooling { tokens: TokenPooling::default(), hands: HandPooling::default(), samples: 1, sequences: false }
+        Pooling {
+            tokens: TokenPooling::default(),
+            hands: HandPooling::default(),
+            samples: 1,
+            sequences: false,
+        }
     }
 }
 
@@ -65,7 +70,11 @@ impl Pooling {
             name(serde_json::to_value(self.hands).expect("enum serialises")),
             self.samples,
             if self.samples == 1 { "" } else { "s" },
-            if self.sequences { " / full sequences stored" } else { "" }
+            if self.sequences {
+                " / full sequences stored"
+            } else {
+                ""
+            }
         )
     }
 
@@ -96,11 +105,42 @@ mod tests {
     fn ranges_hands_and_serde_defaults() {
         let p = Pooling::default();
         assert_eq!(p.token_range(10, 4), (10, 14));
-        assert_eq!(Pooling { tokens: TokenPooling::LastPast, ..p }.token_range(10, 4), (9, 10));
-        assert_eq!(Pooling { tokens: TokenPooling::AllMean, ..p }.token_range(10, 4), (0, 14));
-        assert!(Pooling { hands: HandPooling::Right, ..p }.uses_hand(1) && !Pooling { hands: HandPooling::Right, ..p }.uses_hand(0));
+        assert_eq!(
+            Pooling {
+                tokens: TokenPooling::LastPast,
+                ..p
+            }
+            .token_range(10, 4),
+            (9, 10)
+        );
+        assert_eq!(
+            Pooling {
+                tokens: TokenPooling::AllMean,
+                ..p
+            }
+            .token_range(10, 4),
+            (0, 14)
+        );
+        assert!(
+            Pooling {
+                hands: HandPooling::Right,
+                ..p
+            }
+            .uses_hand(1)
+                && !Pooling {
+                    hands: HandPooling::Right,
+                    ..p
+                }
+                .uses_hand(0)
+        );
         let back: Pooling = serde_json::from_str(r#"{"tokens":"last-past"}"#).unwrap();
-        assert_eq!(back, Pooling { tokens: TokenPooling::LastPast, ..Pooling::default() });
+        assert_eq!(
+            back,
+            Pooling {
+                tokens: TokenPooling::LastPast,
+                ..Pooling::default()
+            }
+        );
         assert_eq!(p.describe(), "tokens future-mean / hands mean / 1 sample");
     }
 }

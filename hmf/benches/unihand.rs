@@ -6,7 +6,11 @@ use hmf::model::UniHandConfig;
 fn main() {
     let env = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<usize>().ok());
     let preset = std::env::var("UNIHAND_BENCH_PRESET").unwrap_or_else(|_| "paper".into());
-    let mut cfg = if preset == "quick" { UniHandConfig::quick(64) } else { UniHandConfig::paper(1024) };
+    let mut cfg = if preset == "quick" {
+        UniHandConfig::quick(64)
+    } else {
+        UniHandConfig::paper(1024)
+    };
     if let Some(s) = env("UNIHAND_BENCH_DSTATE") {
         cfg.d_state = s;
     }

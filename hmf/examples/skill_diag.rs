@@ -15,12 +15,33 @@ use tch::{Device, Kind, Tensor};
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let world = args.first().cloned().unwrap_or_else(|| "instruction".into());
+    let world = args
+        .first()
+        .cloned()
+        .unwrap_or_else(|| "instruction".into());
     let flag = |f: &str| args.iter().any(|a| a == f);
-    let val = |k: &str| args.iter().find_map(|a| a.strip_prefix(&format!("{k}=")).and_then(|v| v.parse::<f64>().ok()));
+    let val = |k: &str| {
+        args.iter().find_map(|a| {
+            a.strip_prefix(&format!("{k}="))
+                .and_then(|v| v.parse::<f64>().ok())
+        })
+    };
     let w = SkillWorldConfig::default();
     let vox = VoxelConfig::quick();
-    let mut c = UniHandConfig { latent: 32, emf_layers: 1, hmf_layers: 1, d_state: 4, decoder_hidden: vec![32, 16], hmf_gap: 333, lr: val("lr").unwrap_or(3e-3), epochs: val("epochs").unwrap_or(24.0) as usize, batch_size: 64, dropout: 0.0, max_windows_per_epoch: None, ..UniHandConfig::quick(w.feat_dim) };
+    let mut c = UniHandConfig {
+        latent: 32,
+        emf_layers: 1,
+        hmf_layers: 1,
+        d_state: 4,
+        decoder_hidden: vec![32, 16],
+        hmf_gap: 333,
+        lr: val("lr").unwrap_or(3e-3),
+        epochs: val("epochs").unwrap_or(24.0) as usize,
+        batch_size: 64,
+        dropout: 0.0,
+        max_windows_per_epoch: None,
+        ..UniHandConfig::quick(w.feat_dim)
+    };
     c.normalised_latents = flag("normalised");
     if flag("nodetach") {
         c.detach_latent_target = false;
@@ -34,23 +55,35 @@ fn main() {
     let (train, valid): (WindowBatch, WindowBatch) = match world.as_str() {
         "instruction" => {
             c.text_dim = Some(w.text_dim);
-            (skill_worlds::instruction(&w, 1536, 1).batch, skill_worlds::instruction(&w, 400, 2).batch)
+            (
+                skill_worlds::instruction(&w, 1536, 1).batch,
+                skill_worlds::instruction(&w, 400, 2).batch,
+            )
         }
         "joints" => {
             c.targets = w.joints.len();
-            (skill_worlds::joints(&w, 512, 1, true).batch, skill_worlds::joints(&w, 150, 2, true).batch)
+            (
+                skill_worlds::joints(&w, 512, 1, true).batch,
+                skill_worlds::joints(&w, 150, 2, true).batch,
+            )
         }
         "obstacle" => {
             c.coords = 3;
             c.egomotion_dim = 12;
             c.voxel = Some(vox.clone());
-            (skill_worlds::obstacle(&w, &vox, 1536, 1).batch, skill_worlds::obstacle(&w, &vox, 400, 2).batch)
+            (
+                skill_worlds::obstacle(&w, &vox, 1536, 1).batch,
+                skill_worlds::obstacle(&w, &vox, 400, 2).batch,
+            )
         }
         "contact" => {
             c.contact = true;
             c.loss.contact = val("contactw").unwrap_or(200.0);
             let n = val("n").unwrap_or(1536.0) as usize;
-            (skill_worlds::contact(&w, n, 1).batch, skill_worlds::contact(&w, 400, 2).batch)
+            (
+                skill_worlds::contact(&w, n, 1).batch,
+                skill_worlds::contact(&w, 400, 2).batch,
+            )
         }
         other => panic!("unknown world {other}"),
     };
@@ -65,27 +98,88 @@ fn main() {
         let t = hmf::train::select(&train, &idx);
         let (n, nf, d) = (400, c.window.n_future as i64, c.latent as i64);
         tch::manual_seed(7);
-        let draws: Vec<Vec<Tensor>> = [Branch::Emf, Branch::Hmf].iter().map(|&br| (0..m.noise_draws(br)).map(|_| Tensor::randn([n, nf, d], (Kind::Float, Device::Cpu))).collect()).collect();
+        let draws: Vec<Vec<Tensor>> = [Branch::Emf, Branch::Hmf]
+            .iter()
+            .map(|&br| {
+                (0..m.noise_draws(br))
+                    .map(|_| Tensor::randn([n, nf, d], (Kind::Float, Device::Cpu)))
+                    .collect()
+            })
+            .collect();
         let noise = |br: Branch, k: usize| draws[br as usize][k].shallow_clone();
-        let f = tch::no_grad(|| m.sample_with(&t.past_waypoints, &t.egomotion.narrow(1, 0, np), &t.visual.narrow(1, 0, np), &t.conditions, &noise));
+        let f = tch::no_grad(|| {
+            m.sample_with(
+                &t.past_waypoints,
+                &t.egomotion.narrow(1, 0, np),
+                &t.visual.narrow(1, 0, np),
+                &t.conditions,
+                &noise,
+            )
+        });
         mean_ci(&per_window_errors(&f.waypoints, &t.future_waypoints).0).mean
     };
-    let (n, nf, d) = (valid.past_waypoints.size()[0], c.window.n_future as i64, c.latent as i64);
+    let (n, nf, d) = (
+        valid.past_waypoints.size()[0],
+        c.window.n_future as i64,
+        c.latent as i64,
+    );
     tch::manual_seed(7);
-    let draws: Vec<Vec<Tensor>> = [Branch::Emf, Branch::Hmf].iter().map(|&br| (0..m.noise_draws(br)).map(|_| Tensor::randn([n, nf, d], (Kind::Float, Device::Cpu))).collect()).collect();
+    let draws: Vec<Vec<Tensor>> = [Branch::Emf, Branch::Hmf]
+        .iter()
+        .map(|&br| {
+            (0..m.noise_draws(br))
+                .map(|_| Tensor::randn([n, nf, d], (Kind::Float, Device::Cpu)))
+                .collect()
+        })
+        .collect();
     let noise = |br: Branch, k: usize| draws[br as usize][k].shallow_clone();
-    let f = tch::no_grad(|| m.sample_with(&valid.past_waypoints, &valid.egomotion.narrow(1, 0, np), &valid.visual.narrow(1, 0, np), &valid.conditions, &noise));
+    let f = tch::no_grad(|| {
+        m.sample_with(
+            &valid.past_waypoints,
+            &valid.egomotion.narrow(1, 0, np),
+            &valid.visual.narrow(1, 0, np),
+            &valid.conditions,
+            &noise,
+        )
+    });
     let ade = mean_ci(&per_window_errors(&f.waypoints, &valid.future_waypoints).0);
-    let anchor = m.anchor(&valid.past_waypoints).unsqueeze(1).expand([-1, nf, -1], false);
+    let anchor = m
+        .anchor(&valid.past_waypoints)
+        .unsqueeze(1)
+        .expand([-1, nf, -1], false);
     let stat = mean_ci(&per_window_errors(&anchor, &valid.future_waypoints).0);
     // spread of clean future latents across windows (encoder of the true future)
-    let fut = Tensor::cat(&[valid.future_waypoints.shallow_clone(), valid.future_valid.unsqueeze(-1)], -1);
+    let fut = Tensor::cat(
+        &[
+            valid.future_waypoints.shallow_clone(),
+            valid.future_valid.unsqueeze(-1),
+        ],
+        -1,
+    );
     let wp = Tensor::cat(&[valid.past_waypoints.shallow_clone(), fut], 1);
-    let hm = tch::no_grad(|| m.encode_hand(&valid.visual, &wp, &m.anchor(&valid.past_waypoints), &valid.conditions));
+    let hm = tch::no_grad(|| {
+        m.encode_hand(
+            &valid.visual,
+            &wp,
+            &m.anchor(&valid.past_waypoints),
+            &valid.conditions,
+        )
+    });
     let recon = tch::no_grad(|| m.decode(&hm.narrow(1, np, nf), &m.anchor(&valid.past_waypoints)));
-    println!("autoencoder (decode of the clean future latents): ADE {:.4}", mean_ci(&per_window_errors(&recon, &valid.future_waypoints).0).mean);
-    let spread = hm.std_dim(0, true, false).mean(Kind::Float).double_value(&[]);
-    let norm = hm.square().sum_dim_intlist(-1, false, Kind::Float).sqrt().mean(Kind::Float).double_value(&[]);
+    println!(
+        "autoencoder (decode of the clean future latents): ADE {:.4}",
+        mean_ci(&per_window_errors(&recon, &valid.future_waypoints).0).mean
+    );
+    let spread = hm
+        .std_dim(0, true, false)
+        .mean(Kind::Float)
+        .double_value(&[]);
+    let norm = hm
+        .square()
+        .sum_dim_intlist(-1, false, Kind::Float)
+        .sqrt()
+        .mean(Kind::Float)
+        .double_value(&[]);
     let sigma0 = m.schedule.sqrt_one_minus_alphas_cumprod[0];
     let _ = Conditions::default();
     println!("{world} gap={} respaced={} anchored={} normalised={} detach={} mse={} traj={} epochs={} lr={}: ADE {:.4} [{:.4}, {:.4}] (stationary {:.4}, training windows {:.4}); latent spread across windows {:.4} per channel, mean norm {:.3}, embedding noise {:.3}; final loss {:.3}; {:.0} s", c.hmf_gap, c.respaced_sampling, c.anchored_waypoints, c.normalised_latents, c.detach_latent_target, c.loss.mse, c.loss.trajectory, c.epochs, c.lr, ade.mean, ade.lo, ade.hi, stat.mean, tr_ade, spread, norm, sigma0, losses.last().unwrap_or(&f64::NAN), t0.elapsed().as_secs_f64());

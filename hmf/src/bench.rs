@@ -7,7 +7,6 @@ use crate::model::{Branch, UniHand, UniHandConfig, WindowBatch};
 use std::time::Instant;
 use tch::{nn, Device, Kind, Tensor};
 
-
 /// Runs the benchmark for a preset (`paper`: features 1024, `quick`: 64) with `reps` timed
 /// training steps after one warm-up; prints each result line and returns them.
 pub fn unihand(cfg: UniHandConfig, reps: usize) -> Vec<String> {
@@ -16,7 +15,11 @@ pub fn unihand(cfg: UniHandConfig, reps: usize) -> Vec<String> {
     let preset = cfg.preset.clone();
     let feat = cfg.feat_dim;
     let b = cfg.batch_size as i64;
-    let (np, nf, l) = (cfg.window.n_past as i64, cfg.window.n_future as i64, cfg.seq_len() as i64);
+    let (np, nf, l) = (
+        cfg.window.n_past as i64,
+        cfg.window.n_future as i64,
+        cfg.seq_len() as i64,
+    );
     say!("preset {preset}: latent {}, EMF {} layers, HMF {} EAM layers (width {}), batch {b}, L {l}, threads {}", cfg.latent, cfg.emf_layers, cfg.hmf_layers, cfg.eam_width(), tch::get_num_threads());
     tch::manual_seed(0);
     let vs = nn::VarStore::new(Device::Cpu);
@@ -51,14 +54,27 @@ pub fn unihand(cfg: UniHandConfig, reps: usize) -> Vec<String> {
     let d = cfg.latent as i64;
     let noise = |_: Branch, _: usize| Tensor::randn([b, nf, d], f);
     let st = Instant::now();
-    let _ = tch::no_grad(|| model.sample(&batch.past_waypoints, &batch.egomotion.narrow(1, 0, np), &batch.visual.narrow(1, 0, np), &noise));
+    let _ = tch::no_grad(|| {
+        model.sample(
+            &batch.past_waypoints,
+            &batch.egomotion.narrow(1, 0, np),
+            &batch.visual.narrow(1, 0, np),
+            &noise,
+        )
+    });
     let full = st.elapsed().as_secs_f64();
     let visits = model.noise_draws(Branch::Hmf) - 1 + model.noise_draws(Branch::Emf) - 1;
-    let (ev, hv) = (model.noise_draws(Branch::Emf) - 1, model.noise_draws(Branch::Hmf) - 1);
+    let (ev, hv) = (
+        model.noise_draws(Branch::Emf) - 1,
+        model.noise_draws(Branch::Hmf) - 1,
+    );
     let s_flops = crate::flops::sampling_run(&cfg, b as usize, ev, hv);
     say!("full sampling run ({visits} denoiser visits: HMF gap {}, EMF gap {}): {full:.3} s = {:.4} s per visit on average; {:.1} GFLOP/s ({:.0} % of peak)", cfg.hmf_gap, cfg.emf_gap, full / visits as f64, s_flops / full / 1e9, 100.0 * s_flops / full / 1e9 / peak);
     let visit = crate::flops::hmf_call(&cfg, b as f64);
     say!("one HMF visit counts {:.2} GFLOP", visit / 1e9);
-    say!("peak memory (VmHWM): {:.2} GB", rulstm::machine::peak_rss_gb());
+    say!(
+        "peak memory (VmHWM): {:.2} GB",
+        rulstm::machine::peak_rss_gb()
+    );
     lines
 }

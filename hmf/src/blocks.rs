@@ -20,7 +20,18 @@ fn mlp_with(p: nn::Path, sizes: &[usize], zero_last: bool) -> nn::Sequential {
     let mut s = nn::seq();
     for (k, w) in sizes.windows(2).enumerate() {
         let zero = zero_last && k + 2 == sizes.len();
-        let c = if zero { nn::LinearConfig { ws_init: nn::Init::Randn { mean: 0.0, stdev: 1e-3 }, bs_init: Some(nn::Init::Const(0.0)), bias: true } } else { Default::default() };
+        let c = if zero {
+            nn::LinearConfig {
+                ws_init: nn::Init::Randn {
+                    mean: 0.0,
+                    stdev: 1e-3,
+                },
+                bs_init: Some(nn::Init::Const(0.0)),
+                bias: true,
+            }
+        } else {
+            Default::default()
+        };
         s = s.add(nn::linear(&p / k, w[0] as i64, w[1] as i64, c));
         if k + 2 < sizes.len() {
             s = s.add_fn(|x| x.relu());
@@ -41,11 +52,39 @@ pub struct TokenInput {
 
 impl TokenInput {
     pub fn new(p: nn::Path, d: usize, len: usize) -> Self {
-        let time = nn::seq().add(nn::linear(&p / "time" / 0, d as i64, 2 * d as i64, Default::default())).add_fn(|x| x.silu()).add(nn::linear(&p / "time" / 2, 2 * d as i64, d as i64, Default::default()));
-        TokenInput { time, pos: p.var("position", &[len as i64, d as i64], nn::Init::Randn { mean: 0.0, stdev: 0.02 }), ln: nn::layer_norm(&p / "ln", vec![d as i64], Default::default()), dim: d }
+        let time = nn::seq()
+            .add(nn::linear(
+                &p / "time" / 0,
+                d as i64,
+                2 * d as i64,
+                Default::default(),
+            ))
+            .add_fn(|x| x.silu())
+            .add(nn::linear(
+                &p / "time" / 2,
+                2 * d as i64,
+                d as i64,
+                Default::default(),
+            ));
+        TokenInput {
+            time,
+            pos: p.var(
+                "position",
+                &[len as i64, d as i64],
+                nn::Init::Randn {
+                    mean: 0.0,
+                    stdev: 0.02,
+                },
+            ),
+            ln: nn::layer_norm(&p / "ln", vec![d as i64], Default::default()),
+            dim: d,
+        }
     }
     pub fn forward(&self, x: &Tensor, ts: &Tensor) -> Tensor {
-        let temb = self.time.forward(&timestep_embedding(ts, self.dim, 10000.0)).unsqueeze(1);
+        let temb = self
+            .time
+            .forward(&timestep_embedding(ts, self.dim, 10000.0))
+            .unsqueeze(1);
         self.ln.forward(&(x + temb + &self.pos))
     }
 }
@@ -63,16 +102,29 @@ pub struct Attention {
 impl Attention {
     pub fn new(p: nn::Path, d: usize, heads: usize) -> Self {
         let l = |n: &str| nn::linear(&p / n, d as i64, d as i64, Default::default());
-        Attention { q: l("q"), k: l("k"), v: l("v"), o: l("o"), heads: heads as i64 }
+        Attention {
+            q: l("q"),
+            k: l("k"),
+            v: l("v"),
+            o: l("o"),
+            heads: heads as i64,
+        }
     }
     pub fn forward(&self, x: &Tensor, ctx: &Tensor, train: bool, dropout: f64) -> Tensor {
         let (b, lq, d) = x.size3().expect("[B, L, D]");
         let lk = ctx.size()[1];
         let dh = d / self.heads;
         let split = |t: Tensor, l: i64| t.view([b, l, self.heads, dh]).transpose(1, 2);
-        let (q, k, v) = (split(self.q.forward(x), lq), split(self.k.forward(ctx), lk), split(self.v.forward(ctx), lk));
-        let att = (q.matmul(&k.transpose(-2, -1)) / (dh as f64).sqrt()).softmax(-1, Kind::Float).dropout(dropout, train);
-        self.o.forward(&att.matmul(&v).transpose(1, 2).reshape([b, lq, d]))
+        let (q, k, v) = (
+            split(self.q.forward(x), lq),
+            split(self.k.forward(ctx), lk),
+            split(self.v.forward(ctx), lk),
+        );
+        let att = (q.matmul(&k.transpose(-2, -1)) / (dh as f64).sqrt())
+            .softmax(-1, Kind::Float)
+            .dropout(dropout, train);
+        self.o
+            .forward(&att.matmul(&v).transpose(1, 2).reshape([b, lq, d]))
     }
 }
 
@@ -89,7 +141,14 @@ pub struct TransformerStage {
 }
 
 impl TransformerStage {
-    pub fn new(p: nn::Path, d: usize, heads: usize, ratio: usize, dropout: f64, cross: bool) -> Self {
+    pub fn new(
+        p: nn::Path,
+        d: usize,
+        heads: usize,
+        ratio: usize,
+        dropout: f64,
+        cross: bool,
+    ) -> Self {
         let ln = |n: &str| nn::layer_norm(&p / n, vec![d as i64], Default::default());
         TransformerStage {
             ln1: ln("ln1"),
@@ -102,11 +161,19 @@ impl TransformerStage {
     }
     pub fn forward(&self, h: &Tensor, context: Option<&Tensor>, train: bool) -> Tensor {
         let x = self.ln1.forward(h);
-        let mut h = h + self.self_attn.forward(&x, &x, train, self.dropout).dropout(self.dropout, train);
+        let mut h = h + self
+            .self_attn
+            .forward(&x, &x, train, self.dropout)
+            .dropout(self.dropout, train);
         if let (Some((ln2, cross)), Some(ctx)) = (&self.cross, context) {
-            h = &h + cross.forward(&ln2.forward(&h), ctx, train, self.dropout).dropout(self.dropout, train);
+            h = &h
+                + cross
+                    .forward(&ln2.forward(&h), ctx, train, self.dropout)
+                    .dropout(self.dropout, train);
         }
-        &h + self.mlp.forward(&self.ln3.forward(&h)).dropout(self.dropout, train)
+        &h + self
+            .mlp
+            .forward(&self.ln3.forward(&h))
+            .dropout(self.dropout, train)
     }
 }
-

@@ -8,7 +8,11 @@
 
 /// The first future step (1-based) whose state differs from `from`, or N_f + 1.
 pub fn transition_step(states: &[f32], from: bool) -> usize {
-    states.iter().position(|&p| (p >= 0.5) != from).map(|k| k + 1).unwrap_or(states.len() + 1)
+    states
+        .iter()
+        .position(|&p| (p >= 0.5) != from)
+        .map(|k| k + 1)
+        .unwrap_or(states.len() + 1)
 }
 
 /// The median of training timings (lower median), the baseline that ignores the window.
@@ -20,7 +24,10 @@ pub fn median_timing(train: &[usize]) -> usize {
 
 /// Per-window absolute timing errors in steps.
 pub fn timing_errors(pred: &[usize], truth: &[usize]) -> Vec<f64> {
-    pred.iter().zip(truth).map(|(&p, &t)| (p as f64 - t as f64).abs()).collect()
+    pred.iter()
+        .zip(truth)
+        .map(|(&p, &t)| (p as f64 - t as f64).abs())
+        .collect()
 }
 
 #[cfg(test)]

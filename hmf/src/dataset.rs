@@ -4,7 +4,10 @@
 use crate::homography::Homographies;
 use crate::model::WindowBatch;
 use crate::tracks::{HandTracks, Side};
-use crate::windows::{anticipation_window_frames, frame_window_frames, Window, WindowConfig, WindowError, WindowKey, WindowSource, WindowStats};
+use crate::windows::{
+    anticipation_window_frames, frame_window_frames, Window, WindowConfig, WindowError, WindowKey,
+    WindowSource, WindowStats,
+};
 use feature_cache::FeatureStore;
 use rayon::prelude::*;
 use rulstm::sampler::{anticipation_frames, early_recognition_frames, SamplerConfig};
@@ -32,17 +35,32 @@ pub struct WindowSet {
 }
 
 /// Frames of a segment's window at a moment.
-pub fn moment_frames(s: &Segment, m: Moment, cfg: &WindowConfig, sc: &SamplerConfig) -> Option<(Vec<u32>, Vec<u32>)> {
+pub fn moment_frames(
+    s: &Segment,
+    m: Moment,
+    cfg: &WindowConfig,
+    sc: &SamplerConfig,
+) -> Option<(Vec<u32>, Vec<u32>)> {
     match m {
         Moment::Anticipation(k) => anticipation_window_frames(s.start_frame, k, cfg, sc),
-        Moment::EarlyRecognition(j) => frame_window_frames(early_recognition_frames(s.start_frame, s.end_frame, 8)[j], cfg, sc),
+        Moment::EarlyRecognition(j) => frame_window_frames(
+            early_recognition_frames(s.start_frame, s.end_frame, 8)[j],
+            cfg,
+            sc,
+        ),
     }
 }
 
 /// The stored frames of every video a set of segments touches (for the visual fallback).
-pub fn stored_frames(store: &FeatureStore, segments: &[Segment]) -> Result<HashMap<String, Vec<u32>>, feature_cache::StoreError> {
+pub fn stored_frames(
+    store: &FeatureStore,
+    segments: &[Segment],
+) -> Result<HashMap<String, Vec<u32>>, feature_cache::StoreError> {
     let videos: BTreeSet<&str> = segments.iter().map(|s| s.video.as_str()).collect();
-    videos.into_par_iter().map(|v| store.frames_of(v).map(|f| (v.to_string(), f))).collect()
+    videos
+        .into_par_iter()
+        .map(|v| store.frames_of(v).map(|f| (v.to_string(), f)))
+        .collect()
 }
 
 /// Builds the windows of `segments` at `moments` for both hands.
@@ -56,11 +74,20 @@ pub fn build_windows(
 ) -> Result<WindowSet, WindowError> {
     let sc = SamplerConfig::default();
     let stored = stored_frames(visual, segments)?;
-    let src = WindowSource { tracks, homographies, visual, stored: &stored };
+    let src = WindowSource {
+        tracks,
+        homographies,
+        visual,
+        stored: &stored,
+    };
     let jobs: Vec<(&Segment, Moment, Side)> = segments
         .iter()
         .filter(|s| anticipation_frames(s.start_frame, &sc).valid)
-        .flat_map(|s| moments.iter().flat_map(move |&m| Side::BOTH.into_iter().map(move |side| (s, m, side))))
+        .flat_map(|s| {
+            moments
+                .iter()
+                .flat_map(move |&m| Side::BOTH.into_iter().map(move |side| (s, m, side)))
+        })
         .collect();
     let no_visual = std::sync::atomic::AtomicUsize::new(0);
     let built: Vec<Option<(Window, String, Moment)>> = jobs
@@ -88,7 +115,12 @@ fn assemble(built: Vec<(Window, String, Moment)>, cfg: &WindowConfig, d: usize) 
     let n = built.len() as i64;
     let (np, nf, l) = (cfg.n_past as i64, cfg.n_future as i64, cfg.len() as i64);
     let mut stats = WindowStats::default();
-    let cat = |f: &dyn Fn(&Window) -> &Vec<f32>| -> Vec<f32> { built.iter().flat_map(|(w, _, _)| f(w).iter().copied()).collect() };
+    let cat = |f: &dyn Fn(&Window) -> &Vec<f32>| -> Vec<f32> {
+        built
+            .iter()
+            .flat_map(|(w, _, _)| f(w).iter().copied())
+            .collect()
+    };
     let batch = WindowBatch {
         past_waypoints: Tensor::from_slice(&cat(&|w| &w.past_waypoints)).view([n, np, 3]),
         egomotion: Tensor::from_slice(&cat(&|w| &w.egomotion)).view([n, l, 9]),
@@ -97,7 +129,10 @@ fn assemble(built: Vec<(Window, String, Moment)>, cfg: &WindowConfig, d: usize) 
         future_valid: Tensor::from_slice(&cat(&|w| &w.future_valid)).view([n, nf]),
         // contact labels where the track file has them (the interaction-state decoder's targets)
         conditions: crate::model::Conditions {
-            future_contact: built.iter().any(|(w, _, _)| w.contact_labelled).then(|| Tensor::from_slice(&cat(&|w| &w.future_contact)).view([n, nf])),
+            future_contact: built
+                .iter()
+                .any(|(w, _, _)| w.contact_labelled)
+                .then(|| Tensor::from_slice(&cat(&|w| &w.future_contact)).view([n, nf])),
             ..Default::default()
         },
     };
@@ -130,8 +165,16 @@ impl WindowSet {
     /// Indices of windows with a usable past and every future target present (for training and
     /// trajectory evaluation).
     pub fn supervised(&self) -> Vec<i64> {
-        let full = Vec::<f32>::try_from(self.batch.future_valid.sum_dim_intlist(1, false, tch::Kind::Float)).expect("f32");
+        let full = Vec::<f32>::try_from(self.batch.future_valid.sum_dim_intlist(
+            1,
+            false,
+            tch::Kind::Float,
+        ))
+        .expect("f32");
         let nf = self.batch.future_valid.size()[1] as f32;
-        (0..self.len()).filter(|&i| self.usable[i] && full[i] == nf).map(|i| i as i64).collect()
+        (0..self.len())
+            .filter(|&i| self.usable[i] && full[i] == nf)
+            .map(|i| i as i64)
+            .collect()
     }
 }

@@ -35,7 +35,12 @@ pub struct Schedule {
 
 /// The raw "sqrt" betas: beta_i = min(1 - abar((i+1)/T) / abar(i/T), 0.999).
 pub fn sqrt_betas(t: usize) -> Vec<f64> {
-    (0..t).map(|i| (1.0 - sqrt_alpha_bar((i + 1) as f64 / t as f64) / sqrt_alpha_bar(i as f64 / t as f64)).min(0.999)).collect()
+    (0..t)
+        .map(|i| {
+            (1.0 - sqrt_alpha_bar((i + 1) as f64 / t as f64) / sqrt_alpha_bar(i as f64 / t as f64))
+                .min(0.999)
+        })
+        .collect()
 }
 
 impl Schedule {
@@ -49,8 +54,14 @@ impl Schedule {
             p *= a;
             ac.push(p);
         }
-        let prev: Vec<f64> = std::iter::once(1.0).chain(ac[..n - 1].iter().copied()).collect();
-        let next: Vec<f64> = ac[1..].iter().copied().chain(std::iter::once(0.0)).collect();
+        let prev: Vec<f64> = std::iter::once(1.0)
+            .chain(ac[..n - 1].iter().copied())
+            .collect();
+        let next: Vec<f64> = ac[1..]
+            .iter()
+            .copied()
+            .chain(std::iter::once(0.0))
+            .collect();
         let map = |f: &dyn Fn(usize) -> f64| (0..n).map(f).collect::<Vec<f64>>();
         let pv = map(&|i| betas[i] * (1.0 - prev[i]) / (1.0 - ac[i]));
         let model_variance = map(&|i| if i == 0 { pv[1] } else { betas[i] });
@@ -124,7 +135,9 @@ impl Schedule {
     pub fn extract(&self, arr: &[f64], t: &Tensor) -> Tensor {
         let idx = Vec::<i64>::try_from(t).expect("int64 timesteps");
         let v: Vec<f32> = idx.iter().map(|&i| arr[i as usize] as f32).collect();
-        Tensor::from_slice(&v).view([-1, 1, 1]).to_device(t.device())
+        Tensor::from_slice(&v)
+            .view([-1, 1, 1])
+            .to_device(t.device())
     }
 
     /// The float timesteps the denoiser receives (`rescale_timesteps`: t * 1000 / T).
@@ -134,8 +147,15 @@ impl Schedule {
 
     /// Partial noising: sqrt(abar_t) x0 + sqrt(1 - abar_t) eps where `mask` is 1 (future
     /// tokens), x0 exactly where it is 0. `mask` is [B, L].
-    pub fn q_sample(&self, x_start: &Tensor, t: &Tensor, noise: &Tensor, mask: Option<&Tensor>) -> Tensor {
-        let xt = self.extract(&self.sqrt_alphas_cumprod, t) * x_start + self.extract(&self.sqrt_one_minus_alphas_cumprod, t) * noise;
+    pub fn q_sample(
+        &self,
+        x_start: &Tensor,
+        t: &Tensor,
+        noise: &Tensor,
+        mask: Option<&Tensor>,
+    ) -> Tensor {
+        let xt = self.extract(&self.sqrt_alphas_cumprod, t) * x_start
+            + self.extract(&self.sqrt_one_minus_alphas_cumprod, t) * noise;
         match mask {
             None => xt,
             Some(m) => x_start.where_self(&m.unsqueeze(-1).eq(0.0), &xt),
@@ -143,9 +163,20 @@ impl Schedule {
     }
 
     /// `p_mean_variance` given the denoiser's x0 prediction: (mean, variance, log variance, x0).
-    pub fn p_mean_variance(&self, x0_hat: &Tensor, x_t: &Tensor, t: &Tensor, clip: bool) -> (Tensor, Tensor, Tensor, Tensor) {
-        let x0 = if clip { x0_hat.clamp(-1.0, 1.0) } else { x0_hat.shallow_clone() };
-        let mean = self.extract(&self.posterior_mean_coef1, t) * &x0 + self.extract(&self.posterior_mean_coef2, t) * x_t;
+    pub fn p_mean_variance(
+        &self,
+        x0_hat: &Tensor,
+        x_t: &Tensor,
+        t: &Tensor,
+        clip: bool,
+    ) -> (Tensor, Tensor, Tensor, Tensor) {
+        let x0 = if clip {
+            x0_hat.clamp(-1.0, 1.0)
+        } else {
+            x0_hat.shallow_clone()
+        };
+        let mean = self.extract(&self.posterior_mean_coef1, t) * &x0
+            + self.extract(&self.posterior_mean_coef2, t) * x_t;
         let var = self.extract(&self.model_variance, t).expand_as(x_t);
         let logv = self.extract(&self.model_log_variance, t).expand_as(x_t);
         (mean, var, logv, x0)
@@ -153,7 +184,15 @@ impl Schedule {
 
     /// `p_sample`: mean + [t != 0] exp(0.5 log var) noise, then the observed tokens (`observed`
     /// = 1) re-anchored to `x_start`.
-    pub fn p_sample(&self, x0_hat: &Tensor, x_t: &Tensor, t: &Tensor, noise: &Tensor, x_start: &Tensor, observed: &Tensor) -> Tensor {
+    pub fn p_sample(
+        &self,
+        x0_hat: &Tensor,
+        x_t: &Tensor,
+        t: &Tensor,
+        noise: &Tensor,
+        x_start: &Tensor,
+        observed: &Tensor,
+    ) -> Tensor {
         let (mean, _, logv, _) = self.p_mean_variance(x0_hat, x_t, t, false);
         let nonzero = t.ne(0).to_kind(Kind::Float).view([-1, 1, 1]);
         let s = mean + nonzero * (logv * 0.5).exp() * noise;
@@ -166,22 +205,40 @@ impl Schedule {
     /// the last visit still adds its posterior noise, as in the reference. With the respaced
     /// posterior ([`respaced`](Self::respaced)) the last visit is level 0 and adds none.
     pub fn gap_indices(&self, gap: usize) -> Vec<i64> {
-        (0..self.num_timesteps() as i64).rev().step_by(gap.max(1)).collect()
+        (0..self.num_timesteps() as i64)
+            .rev()
+            .step_by(gap.max(1))
+            .collect()
     }
 
     /// Mean over tokens and channels of ((target - out) * mask_valid)^2 per sample, with the
     /// unperturbed x0 as target where t = 0 (DiffuSeq's `training_losses_seq2seq`).
-    pub fn x0_mse(&self, x_start: &Tensor, x_start_perturbed: &Tensor, out: &Tensor, t: &Tensor, mask_valid: &Tensor) -> Tensor {
+    pub fn x0_mse(
+        &self,
+        x_start: &Tensor,
+        x_start_perturbed: &Tensor,
+        out: &Tensor,
+        t: &Tensor,
+        mask_valid: &Tensor,
+    ) -> Tensor {
         let m = mask_valid.unsqueeze(-1);
-        let mse = (x_start_perturbed * &m - out * &m).square().mean_dim(&[1i64, 2][..], false, Kind::Float);
-        let t0 = (x_start * &m - out * &m).square().mean_dim(&[1i64, 2][..], false, Kind::Float);
+        let mse = (x_start_perturbed * &m - out * &m).square().mean_dim(
+            &[1i64, 2][..],
+            false,
+            Kind::Float,
+        );
+        let t0 = (x_start * &m - out * &m)
+            .square()
+            .mean_dim(&[1i64, 2][..], false, Kind::Float);
         t0.where_self(&t.eq(0), &mse)
     }
 
     /// The tT prior term: mean of (sqrt(abar_{T-1}) x0)^2 per sample.
     pub fn t_t_loss(&self, x_start: &Tensor) -> Tensor {
         let c = self.sqrt_alphas_cumprod[self.num_timesteps() - 1] as f32;
-        (x_start * c as f64).square().mean_dim(&[1i64, 2][..], false, Kind::Float)
+        (x_start * c as f64)
+            .square()
+            .mean_dim(&[1i64, 2][..], false, Kind::Float)
     }
 }
 
@@ -212,7 +269,10 @@ pub struct LossAwareSampler {
 
 impl LossAwareSampler {
     pub fn new(num_timesteps: usize) -> Self {
-        LossAwareSampler { history: 10, losses: vec![Vec::new(); num_timesteps] }
+        LossAwareSampler {
+            history: 10,
+            losses: vec![Vec::new(); num_timesteps],
+        }
     }
 
     fn weights(&self) -> Vec<f64> {
@@ -220,9 +280,15 @@ impl LossAwareSampler {
         if self.losses.iter().any(|l| l.len() < self.history) {
             return vec![1.0 / n as f64; n];
         }
-        let w: Vec<f64> = self.losses.iter().map(|l| (l.iter().map(|x| x * x).sum::<f64>() / l.len() as f64).sqrt()).collect();
+        let w: Vec<f64> = self
+            .losses
+            .iter()
+            .map(|l| (l.iter().map(|x| x * x).sum::<f64>() / l.len() as f64).sqrt())
+            .collect();
         let s: f64 = w.iter().sum();
-        w.iter().map(|x| x / s * (1.0 - 1e-3) + 1e-3 / n as f64).collect()
+        w.iter()
+            .map(|x| x / s * (1.0 - 1e-3) + 1e-3 / n as f64)
+            .collect()
     }
 
     /// Draws `batch` timesteps with a generator; returns (t, importance weights).
@@ -230,8 +296,13 @@ impl LossAwareSampler {
         let p = self.weights();
         let dist = rand::distributions::WeightedIndex::new(&p).expect("positive weights");
         let n = p.len() as f64;
-        let t: Vec<i64> = (0..batch).map(|_| rand::distributions::Distribution::sample(&dist, rng) as i64).collect();
-        let w = t.iter().map(|&i| (1.0 / (n * p[i as usize])) as f32).collect();
+        let t: Vec<i64> = (0..batch)
+            .map(|_| rand::distributions::Distribution::sample(&dist, rng) as i64)
+            .collect();
+        let w = t
+            .iter()
+            .map(|&i| (1.0 / (n * p[i as usize])) as f32)
+            .collect();
         (t, w)
     }
 

@@ -11,17 +11,48 @@ pub enum InputError {
         source: std::io::Error,
     },
     #[error("{file}:{line}: malformed CSV: {message}")]
-    Csv { file: PathBuf, line: u64, message: String },
+    Csv {
+        file: PathBuf,
+        line: u64,
+        message: String,
+    },
     #[error("{file}: missing column `{column}` in the header (found: {found})")]
-    MissingColumn { file: PathBuf, column: &'static str, found: String },
+    MissingColumn {
+        file: PathBuf,
+        column: &'static str,
+        found: String,
+    },
     #[error("{file}:{line}: expected {expected} columns as in the header, found {found}")]
-    ColumnCount { file: PathBuf, line: u64, expected: usize, found: usize },
+    ColumnCount {
+        file: PathBuf,
+        line: u64,
+        expected: usize,
+        found: usize,
+    },
     #[error("{file}:{line}: field `{field}`: {reason} (value {value:?})")]
-    Field { file: PathBuf, line: u64, field: &'static str, value: String, reason: String },
+    Field {
+        file: PathBuf,
+        line: u64,
+        field: &'static str,
+        value: String,
+        reason: String,
+    },
     #[error("{file}:{line}: duplicate row for {what} (first on line {first_line})")]
-    Duplicate { file: PathBuf, line: u64, what: String, first_line: u64 },
+    Duplicate {
+        file: PathBuf,
+        line: u64,
+        what: String,
+        first_line: u64,
+    },
     #[error("{file}:{line}: homography {frame} -> {ref_frame} of {video}: {reason}")]
-    BadHomography { file: PathBuf, line: u64, video: String, frame: u32, ref_frame: u32, reason: String },
+    BadHomography {
+        file: PathBuf,
+        line: u64,
+        video: String,
+        frame: u32,
+        ref_frame: u32,
+        reason: String,
+    },
     #[error("homographies of {video}: no chain of rows links frame {from} to frame {to}")]
     NoHomographyPath { video: String, from: u32, to: u32 },
 }

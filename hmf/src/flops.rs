@@ -11,7 +11,13 @@ fn linear(rows: f64, i: usize, o: usize) -> f64 {
 
 /// One Mamba layer over `rows` = B x L tokens.
 pub fn mamba_layer(cfg: &MambaConfig, rows: f64) -> f64 {
-    let (d, ei, r, n, k) = (cfg.d_model, cfg.d_inner(), cfg.dt_rank(), cfg.d_state, cfg.d_conv);
+    let (d, ei, r, n, k) = (
+        cfg.d_model,
+        cfg.d_inner(),
+        cfg.dt_rank(),
+        cfg.d_state,
+        cfg.d_conv,
+    );
     linear(rows, d, 2 * ei) // in_proj
         + 2.0 * rows * (ei * k) as f64 // depthwise conv
         + linear(rows, ei, r + 2 * n) // x_proj
@@ -32,7 +38,11 @@ fn encoders(cfg: &UniHandConfig, b: f64, decodes: f64) -> f64 {
     let mut dec = vec![d];
     dec.extend(&cfg.decoder_hidden);
     dec.push(2);
-    mlp(rows, &[9, d, d]) + linear(rows, cfg.feat_dim, d) + mlp(rows, &[if cfg.anchored_waypoints { 5 } else { 3 }, d, d]) + mlp(rows, &[2 * d, d, d]) + decodes * mlp(rows, &dec)
+    mlp(rows, &[9, d, d])
+        + linear(rows, cfg.feat_dim, d)
+        + mlp(rows, &[if cfg.anchored_waypoints { 5 } else { 3 }, d, d])
+        + mlp(rows, &[2 * d, d, d])
+        + decodes * mlp(rows, &dec)
 }
 
 fn token_input(cfg: &UniHandConfig, b: f64) -> f64 {
@@ -42,18 +52,29 @@ fn token_input(cfg: &UniHandConfig, b: f64) -> f64 {
 /// One EMF denoiser call.
 pub fn emf_call(cfg: &UniHandConfig, b: f64) -> f64 {
     let rows = b * cfg.seq_len() as f64;
-    let mc = MambaConfig { d_state: cfg.d_state, ..MambaConfig::new(cfg.latent, cfg.emf_layers) };
-    token_input(cfg, b) + cfg.emf_layers as f64 * mamba_layer(&mc, rows) + linear(rows, cfg.latent, cfg.latent)
+    let mc = MambaConfig {
+        d_state: cfg.d_state,
+        ..MambaConfig::new(cfg.latent, cfg.emf_layers)
+    };
+    token_input(cfg, b)
+        + cfg.emf_layers as f64 * mamba_layer(&mc, rows)
+        + linear(rows, cfg.latent, cfg.latent)
 }
 
 /// One HMF denoiser call (egomotion-aware Mamba at width 2f, then the Transformer stage).
 pub fn hmf_call(cfg: &UniHandConfig, b: f64) -> f64 {
     let (d, l) = (cfg.latent, cfg.seq_len() as f64);
     let rows = b * l;
-    let mc = MambaConfig { d_state: cfg.d_state, ..MambaConfig::new(cfg.eam_width(), cfg.hmf_layers) };
+    let mc = MambaConfig {
+        d_state: cfg.d_state,
+        ..MambaConfig::new(cfg.eam_width(), cfg.hmf_layers)
+    };
     let attention = 4.0 * linear(rows, d, d) + 2.0 * 2.0 * b * l * l * d as f64;
     let transformer = attention + mlp(rows, &[d, cfg.mlp_ratio * d, d]);
-    token_input(cfg, b) + cfg.hmf_layers as f64 * mamba_layer(&mc, rows) + transformer + linear(rows, d, d)
+    token_input(cfg, b)
+        + cfg.hmf_layers as f64 * mamba_layer(&mc, rows)
+        + transformer
+        + linear(rows, d, d)
 }
 
 /// A training step: encoders, one EMF and one HMF call, the decoder twice; backward counted as
@@ -66,7 +87,9 @@ pub fn training_step(cfg: &UniHandConfig, b: usize) -> f64 {
 /// A full sampling run of `b` windows: the encoders, every EMF and HMF visit, the decoder once.
 pub fn sampling_run(cfg: &UniHandConfig, b: usize, emf_visits: usize, hmf_visits: usize) -> f64 {
     let b = b as f64;
-    encoders(cfg, b, 1.0) + emf_visits as f64 * emf_call(cfg, b) + hmf_visits as f64 * hmf_call(cfg, b)
+    encoders(cfg, b, 1.0)
+        + emf_visits as f64 * emf_call(cfg, b)
+        + hmf_visits as f64 * hmf_call(cfg, b)
 }
 
 #[cfg(test)]

@@ -11,7 +11,12 @@ use tch::{Kind, Tensor};
 /// The stable seed of a window's noise.
 pub fn window_seed(key: &WindowKey, seed: u64) -> u64 {
     let mut h: u64 = 0xcbf29ce484222325 ^ seed.wrapping_mul(0x9e37_79b9_7f4a_7c15);
-    for b in key.video.bytes().chain(key.end_frame.to_le_bytes()).chain([key.side as u8]) {
+    for b in key
+        .video
+        .bytes()
+        .chain(key.end_frame.to_le_bytes())
+        .chain([key.side as u8])
+    {
         h ^= b as u64;
         h = h.wrapping_mul(0x100000001b3);
     }
@@ -24,8 +29,12 @@ fn window_noise(key: &WindowKey, seed: u64, branch: Branch, draws: usize, per: u
         Branch::Emf => 0x45u64,
         Branch::Hmf => 0x48u64,
     };
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(window_seed(key, seed) ^ tag.wrapping_mul(0xdead_beef));
-    (0..draws * per).map(|_| StandardNormal.sample(&mut rng)).collect()
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
+        window_seed(key, seed) ^ tag.wrapping_mul(0xdead_beef),
+    );
+    (0..draws * per)
+        .map(|_| StandardNormal.sample(&mut rng))
+        .collect()
 }
 
 /// Windows per compute batch. Every chunk is padded to exactly this many rows, because matmul
@@ -53,7 +62,10 @@ pub fn forecast(model: &UniHand, set: &WindowSet, idx: &[i64], seed: u64) -> (Te
 pub fn check_width(model: &UniHand, set: &WindowSet) -> Result<(), String> {
     let found = set.batch.visual.size()[2] as usize;
     if found != model.cfg.feat_dim {
-        return Err(format!("visual features of width {found} do not fit the model's channel adapter (feat_dim {})", model.cfg.feat_dim));
+        return Err(format!(
+            "visual features of width {found} do not fit the model's channel adapter (feat_dim {})",
+            model.cfg.feat_dim
+        ));
     }
     Ok(())
 }
@@ -61,7 +73,11 @@ pub fn check_width(model: &UniHand, set: &WindowSet) -> Result<(), String> {
 /// One compute batch of exactly the given windows.
 fn forecast_exact(model: &UniHand, set: &WindowSet, idx: &[i64], seed: u64) -> (Tensor, Tensor) {
     let batch = idx.len();
-    let (np, nf, d) = (model.cfg.window.n_past as i64, model.cfg.window.n_future as i64, model.cfg.latent as i64);
+    let (np, nf, d) = (
+        model.cfg.window.n_past as i64,
+        model.cfg.window.n_future as i64,
+        model.cfg.latent as i64,
+    );
     let per = (nf * d) as usize;
     let (mut wps, mut lats) = (Vec::new(), Vec::new());
     tch::no_grad(|| {
@@ -71,18 +87,32 @@ fn forecast_exact(model: &UniHand, set: &WindowSet, idx: &[i64], seed: u64) -> (
             let mut noise = std::collections::HashMap::new();
             for br in [Branch::Emf, Branch::Hmf] {
                 let draws = model.noise_draws(br);
-                let all: Vec<Vec<f32>> = keys.iter().map(|k| window_noise(k, seed, br, draws, per)).collect();
+                let all: Vec<Vec<f32>> = keys
+                    .iter()
+                    .map(|k| window_noise(k, seed, br, draws, per))
+                    .collect();
                 noise.insert(br as u8, (draws, all));
             }
             let noise_fn = |br: Branch, k: usize| -> Tensor {
                 let (_, all) = &noise[&(br as u8)];
-                let flat: Vec<f32> = all.iter().flat_map(|w| w[k * per..(k + 1) * per].iter().copied()).collect();
+                let flat: Vec<f32> = all
+                    .iter()
+                    .flat_map(|w| w[k * per..(k + 1) * per].iter().copied())
+                    .collect();
                 Tensor::from_slice(&flat).view([chunk.len() as i64, nf, d])
             };
-            let out = model.sample(&b.past_waypoints, &b.egomotion.narrow(1, 0, np), &b.visual.narrow(1, 0, np), &noise_fn);
+            let out = model.sample(
+                &b.past_waypoints,
+                &b.egomotion.narrow(1, 0, np),
+                &b.visual.narrow(1, 0, np),
+                &noise_fn,
+            );
             wps.push(out.waypoints);
             lats.push(out.hm_latents);
         }
     });
-    (Tensor::cat(&wps, 0).to_kind(Kind::Float), Tensor::cat(&lats, 0))
+    (
+        Tensor::cat(&wps, 0).to_kind(Kind::Float),
+        Tensor::cat(&lats, 0),
+    )
 }

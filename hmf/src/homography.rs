@@ -14,7 +14,9 @@ use std::path::Path;
 /// treated as singular.
 const SINGULAR_DET: f64 = 1e-9;
 
-const H_FIELDS: [&str; 9] = ["h00", "h01", "h02", "h10", "h11", "h12", "h20", "h21", "h22"];
+const H_FIELDS: [&str; 9] = [
+    "h00", "h01", "h02", "h10", "h11", "h12", "h20", "h21", "h22",
+];
 
 /// One row: `frame` -> `ref_frame`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -34,7 +36,11 @@ impl Homographies {
     /// one row per (video, frame).
     pub fn read(path: impl AsRef<Path>) -> Result<Self, InputError> {
         let mut csv = NamedCsv::open(path.as_ref())?;
-        let (cv, cf, cr) = (csv.column("video_id")?, csv.column("frame")?, csv.column("ref_frame")?);
+        let (cv, cf, cr) = (
+            csv.column("video_id")?,
+            csv.column("frame")?,
+            csv.column("ref_frame")?,
+        );
         let mut ch = [0usize; 9];
         for (k, name) in H_FIELDS.iter().enumerate() {
             ch[k] = csv.column(name)?;
@@ -72,9 +78,17 @@ impl Homographies {
                 return Err(bad(format!("singular (normalised determinant {det:.3e})")));
             }
             if let Some(f) = first.insert((video.clone(), frame), line) {
-                return Err(InputError::Duplicate { file: csv.file.clone(), line, what: format!("{video} frame {frame}"), first_line: f });
+                return Err(InputError::Duplicate {
+                    file: csv.file.clone(),
+                    line,
+                    what: format!("{video} frame {frame}"),
+                    first_line: f,
+                });
             }
-            videos.entry(video).or_default().insert(frame, FrameHomography { ref_frame, h });
+            videos
+                .entry(video)
+                .or_default()
+                .insert(frame, FrameHomography { ref_frame, h });
         }
         Ok(Homographies { videos })
     }
@@ -104,14 +118,24 @@ impl Homographies {
     /// (a causal user never reads a future frame's reference).
     /// The walk stops at the first frame at or below `lowest`: a common frame of two chains
     /// lies there or nowhere in the usual layout (references point to earlier frames).
-    fn chain(&self, video: &str, frame: u32, not_after: Option<u32>, lowest: u32) -> Vec<(u32, Matrix3<f64>)> {
+    fn chain(
+        &self,
+        video: &str,
+        frame: u32,
+        not_after: Option<u32>,
+        lowest: u32,
+    ) -> Vec<(u32, Matrix3<f64>)> {
         let mut out = vec![(frame, Matrix3::identity())];
-        let Some(rows) = self.videos.get(video) else { return out };
+        let Some(rows) = self.videos.get(video) else {
+            return out;
+        };
         let mut cur = frame;
         let mut acc = Matrix3::identity();
         while cur > lowest {
             let Some(r) = rows.get(&cur) else { break };
-            if not_after.is_some_and(|n| r.ref_frame > n) || out.iter().any(|(f, _)| *f == r.ref_frame) {
+            if not_after.is_some_and(|n| r.ref_frame > n)
+                || out.iter().any(|(f, _)| *f == r.ref_frame)
+            {
                 break;
             }
             acc = r.h * acc;
@@ -124,7 +148,13 @@ impl Homographies {
     /// The homography mapping normalised coordinates of `frame` onto the `canvas` frame, by
     /// composing rows along the two reference chains up to their first common frame:
     /// H_{f->c} = H_{c->a}^{-1} H_{f->a}. Uses no row whose `ref_frame` lies after `not_after`.
-    pub fn to_canvas(&self, video: &str, frame: u32, canvas: u32, not_after: Option<u32>) -> Result<Matrix3<f64>, InputError> {
+    pub fn to_canvas(
+        &self,
+        video: &str,
+        frame: u32,
+        canvas: u32,
+        not_after: Option<u32>,
+    ) -> Result<Matrix3<f64>, InputError> {
         if frame == canvas {
             return Ok(Matrix3::identity());
         }
@@ -133,11 +163,19 @@ impl Homographies {
         let to = self.chain(video, canvas, not_after, lowest);
         for (fa, h_fa) in &from {
             if let Some((_, h_ca)) = to.iter().find(|(ca, _)| ca == fa) {
-                let inv = h_ca.try_inverse().ok_or(InputError::NoHomographyPath { video: video.into(), from: frame, to: canvas })?;
+                let inv = h_ca.try_inverse().ok_or(InputError::NoHomographyPath {
+                    video: video.into(),
+                    from: frame,
+                    to: canvas,
+                })?;
                 return Ok(inv * h_fa);
             }
         }
-        Err(InputError::NoHomographyPath { video: video.to_string(), from: frame, to: canvas })
+        Err(InputError::NoHomographyPath {
+            video: video.to_string(),
+            from: frame,
+            to: canvas,
+        })
     }
 }
 
@@ -159,9 +197,30 @@ mod tests {
     #[test]
     fn composes_chains_onto_any_canvas() {
         let rows = vec![
-            ("V".to_string(), 8, FrameHomography { ref_frame: 1, h: translation(0.1, 0.0) }),
-            ("V".to_string(), 15, FrameHomography { ref_frame: 8, h: translation(0.0, 0.2) }),
-            ("V".to_string(), 22, FrameHomography { ref_frame: 15, h: translation(0.05, 0.0) }),
+            (
+                "V".to_string(),
+                8,
+                FrameHomography {
+                    ref_frame: 1,
+                    h: translation(0.1, 0.0),
+                },
+            ),
+            (
+                "V".to_string(),
+                15,
+                FrameHomography {
+                    ref_frame: 8,
+                    h: translation(0.0, 0.2),
+                },
+            ),
+            (
+                "V".to_string(),
+                22,
+                FrameHomography {
+                    ref_frame: 15,
+                    h: translation(0.05, 0.0),
+                },
+            ),
         ];
         let hs = Homographies::from_rows(rows);
         let h = hs.to_canvas("V", 22, 8, None).unwrap();
@@ -172,7 +231,11 @@ mod tests {
         let (x, y) = apply(&h, 0.55, 0.7);
         assert!((x - 0.5).abs() < 1e-12 && (y - 0.5).abs() < 1e-12);
         assert!(hs.to_canvas("V", 22, 8, Some(14)).is_err());
-        assert!(hs.to_canvas("W", 22, 8, None).unwrap_err().to_string().contains("no chain"));
+        assert!(hs
+            .to_canvas("W", 22, 8, None)
+            .unwrap_err()
+            .to_string()
+            .contains("no chain"));
     }
 
     #[test]
@@ -180,16 +243,25 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let head = "video_id,frame,ref_frame,h00,h01,h02,h10,h11,h12,h20,h21,h22\n";
         let cases = [
-            ("V,8,1,1,0,0,0,1,0,0,0,1\nV,9,8,1,2,0,2,4,0,0,0,1\n", "singular"),
+            (
+                "V,8,1,1,0,0,0,1,0,0,0,1\nV,9,8,1,2,0,2,4,0,0,0,1\n",
+                "singular",
+            ),
             ("V,8,1,1,0,0,0,inf,0,0,0,1\n", "field `h11`: not finite"),
             ("V,8,8,1,0,0,0,1,0,0,0,1\n", "ref_frame equals frame"),
             ("V,8,1,1,0,0,0,1,0,0,0\n", "expected 12 columns"),
         ];
         for (k, (body, want)) in cases.iter().enumerate() {
             let p = d.path().join(format!("h{k}.csv"));
-            std::fs::File::create(&p).unwrap().write_all(format!("{head}{body}").as_bytes()).unwrap();
+            std::fs::File::create(&p)
+                .unwrap()
+                .write_all(format!("{head}{body}").as_bytes())
+                .unwrap();
             let e = Homographies::read(&p).unwrap_err().to_string();
-            assert!(e.contains(want) && e.contains(&format!("h{k}.csv")), "case {k}: {e}");
+            assert!(
+                e.contains(want) && e.contains(&format!("h{k}.csv")),
+                "case {k}: {e}"
+            );
         }
     }
 }

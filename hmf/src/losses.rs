@@ -25,14 +25,22 @@ fn one() -> f64 {
 
 impl Default for LossWeights {
     fn default() -> Self {
-        LossWeights { regularisation: 0.2, angle: 0.01, mse: 1.0, contact: 1.0, trajectory: 1.0 }
+        LossWeights {
+            regularisation: 0.2,
+            angle: 0.01,
+            mse: 1.0,
+            contact: 1.0,
+            trajectory: 1.0,
+        }
     }
 }
 
 /// Per-sample sum over steps and coordinates of ((a - b) * mask)^2; a, b [B, T, C], mask [B, T].
 pub fn masked_sse(a: &Tensor, b: &Tensor, mask: &Tensor) -> Tensor {
     let m = mask.unsqueeze(-1);
-    (a * &m - b * &m).square().sum_dim_intlist(&[1i64, 2][..], false, Kind::Float)
+    (a * &m - b * &m)
+        .square()
+        .sum_dim_intlist(&[1i64, 2][..], false, Kind::Float)
 }
 
 /// Cosine similarity of successive displacements [B, T-1] (torch eps 1e-8 semantics: a zero
@@ -44,8 +52,16 @@ pub fn step_cosine(pred: &Tensor, gt: &Tensor) -> Tensor {
     let dot = (&dp * &dg).sum_dim_intlist(-1, false, Kind::Float);
     // max(|d|, eps) as sqrt(max(|d|^2, eps^2)): the same value, and no infinite gradient of
     // sqrt at a zero step.
-    let np = dp.square().sum_dim_intlist(-1, false, Kind::Float).clamp_min(1e-16).sqrt();
-    let ng = dg.square().sum_dim_intlist(-1, false, Kind::Float).clamp_min(1e-16).sqrt();
+    let np = dp
+        .square()
+        .sum_dim_intlist(-1, false, Kind::Float)
+        .clamp_min(1e-16)
+        .sqrt();
+    let ng = dg
+        .square()
+        .sum_dim_intlist(-1, false, Kind::Float)
+        .clamp_min(1e-16)
+        .sqrt();
     dot / (np * ng)
 }
 
@@ -53,7 +69,10 @@ pub fn step_cosine(pred: &Tensor, gt: &Tensor) -> Tensor {
 /// when frame t is unobserved. Returns [B, T].
 pub fn angle_distance(pred: &Tensor, gt: &Tensor, mask_unobserved: &Tensor) -> Tensor {
     let c = step_cosine(pred, gt);
-    let d = Tensor::cat(&[(1.0 - c), mask_unobserved.narrow(1, 0, 1).zeros_like()], 1);
+    let d = Tensor::cat(
+        &[(1.0 - c), mask_unobserved.narrow(1, 0, 1).zeros_like()],
+        1,
+    );
     d * mask_unobserved
 }
 
@@ -89,12 +108,19 @@ pub fn total_loss(
     w: &LossWeights,
 ) -> LossTerms {
     let regularisation = masked_sse(vanilla, gt, mask_valid) * (w.regularisation * w.trajectory);
-    let angle = angle_distance(pred, gt, mask_unobserved).sum_dim_intlist(1, false, Kind::Float) * w.angle;
+    let angle =
+        angle_distance(pred, gt, mask_unobserved).sum_dim_intlist(1, false, Kind::Float) * w.angle;
     let trajectory = masked_sse(pred, gt, mask_valid) * w.trajectory;
     let per_sample = mse * w.mse + t_t + &trajectory + &regularisation + &angle;
     let mut total = (&per_sample * sampler_weights).mean(Kind::Float);
     if let Some(c) = contact {
         total = total + c * w.contact;
     }
-    LossTerms { regularisation, angle, trajectory, per_sample, total }
+    LossTerms {
+        regularisation,
+        angle,
+        trajectory,
+        per_sample,
+        total,
+    }
 }

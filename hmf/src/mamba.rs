@@ -21,7 +21,16 @@ pub struct MambaConfig {
 
 impl MambaConfig {
     pub fn new(d_model: usize, n_layers: usize) -> Self {
-        MambaConfig { d_model, n_layers, d_state: 16, expand_factor: 2, d_conv: 4, rms_norm_eps: 1e-5, dt_min: 1e-3, dt_max: 0.1 }
+        MambaConfig {
+            d_model,
+            n_layers,
+            d_state: 16,
+            expand_factor: 2,
+            d_conv: 4,
+            rms_norm_eps: 1e-5,
+            dt_min: 1e-3,
+            dt_max: 0.1,
+        }
     }
     /// E * D.
     pub fn d_inner(&self) -> usize {
@@ -42,7 +51,10 @@ pub struct RmsNorm {
 
 impl RmsNorm {
     pub fn new(p: nn::Path, d: usize, eps: f64) -> Self {
-        RmsNorm { weight: p.var("weight", &[d as i64], nn::Init::Const(1.0)), eps }
+        RmsNorm {
+            weight: p.var("weight", &[d as i64], nn::Init::Const(1.0)),
+            eps,
+        }
     }
 }
 
@@ -67,7 +79,10 @@ pub struct MambaBlock {
 }
 
 fn no_bias() -> nn::LinearConfig {
-    nn::LinearConfig { bias: false, ..Default::default() }
+    nn::LinearConfig {
+        bias: false,
+        ..Default::default()
+    }
 }
 
 impl MambaBlock {
@@ -75,20 +90,62 @@ impl MambaBlock {
     /// = softplus^-1(dt) with dt log-uniform in [dt_min, dt_max] (floored at 1e-4),
     /// A_log = log(1..N), D = 1.
     pub fn new(p: nn::Path, cfg: &MambaConfig) -> Self {
-        let (d, ei, n, r) = (cfg.d_model as i64, cfg.d_inner() as i64, cfg.d_state as i64, cfg.dt_rank() as i64);
+        let (d, ei, n, r) = (
+            cfg.d_model as i64,
+            cfg.d_inner() as i64,
+            cfg.d_state as i64,
+            cfg.dt_rank() as i64,
+        );
         let k = cfg.d_conv as i64;
         let bound = 1.0 / (k as f64).sqrt();
-        let conv_weight = (&p / "conv1d").var("weight", &[ei, 1, k], nn::Init::Uniform { lo: -bound, up: bound });
-        let conv_bias = (&p / "conv1d").var("bias", &[ei], nn::Init::Uniform { lo: -bound, up: bound });
+        let conv_weight = (&p / "conv1d").var(
+            "weight",
+            &[ei, 1, k],
+            nn::Init::Uniform {
+                lo: -bound,
+                up: bound,
+            },
+        );
+        let conv_bias = (&p / "conv1d").var(
+            "bias",
+            &[ei],
+            nn::Init::Uniform {
+                lo: -bound,
+                up: bound,
+            },
+        );
         let dt_std = (r as f64).powf(-0.5);
-        let dt_proj = nn::linear(&p / "dt_proj", r, ei, nn::LinearConfig { ws_init: nn::Init::Uniform { lo: -dt_std, up: dt_std }, ..Default::default() });
+        let dt_proj = nn::linear(
+            &p / "dt_proj",
+            r,
+            ei,
+            nn::LinearConfig {
+                ws_init: nn::Init::Uniform {
+                    lo: -dt_std,
+                    up: dt_std,
+                },
+                ..Default::default()
+            },
+        );
         tch::no_grad(|| {
             let u = Tensor::rand([ei], (Kind::Float, p.device()));
-            let dt = (u * (cfg.dt_max.ln() - cfg.dt_min.ln()) + cfg.dt_min.ln()).exp().clamp_min(1e-4);
+            let dt = (u * (cfg.dt_max.ln() - cfg.dt_min.ln()) + cfg.dt_min.ln())
+                .exp()
+                .clamp_min(1e-4);
             let inv = &dt + (-(-&dt).expm1()).log();
-            dt_proj.bs.as_ref().expect("dt_proj has a bias").shallow_clone().copy_(&inv);
+            dt_proj
+                .bs
+                .as_ref()
+                .expect("dt_proj has a bias")
+                .shallow_clone()
+                .copy_(&inv);
         });
-        let a_log = p.var_copy("A_log", &Tensor::arange_start(1, n + 1, (Kind::Float, p.device())).log().repeat([ei, 1]));
+        let a_log = p.var_copy(
+            "A_log",
+            &Tensor::arange_start(1, n + 1, (Kind::Float, p.device()))
+                .log()
+                .repeat([ei, 1]),
+        );
         MambaBlock {
             in_proj: nn::linear(&p / "in_proj", d, 2 * ei, no_bias()),
             conv_weight,
@@ -113,8 +170,8 @@ impl MambaBlock {
         let (b, c) = (&parts[1], &parts[2]); // [B, L, N]
         let delta_a = (delta.unsqueeze(-1) * &a).exp(); // [B, L, ED, N]
         let bx = (&delta * x).unsqueeze(-1) * b.unsqueeze(2); // [B, L, ED, N]
-        // unbind (one stack in the backward) rather than select per step (a full-size zero
-        // gradient per step): the scan is memory-bound, this keeps it linear in L.
+                                                              // unbind (one stack in the backward) rather than select per step (a full-size zero
+                                                              // gradient per step): the scan is memory-bound, this keeps it linear in L.
         let (da, bx, cs) = (delta_a.unbind(1), bx.unbind(1), c.unsqueeze(-1).unbind(1));
         let mut h = Tensor::zeros([x.size()[0], x.size()[2], n], (x.kind(), x.device()));
         let mut ys = Vec::with_capacity(da.len());
@@ -131,7 +188,19 @@ impl MambaBlock {
         let ei = self.cfg.d_inner() as i64;
         let xz = self.in_proj.forward(x);
         let parts = xz.split(ei, -1);
-        let xs = parts[0].transpose(1, 2).conv1d(&self.conv_weight, Some(&self.conv_bias), [1], [self.cfg.d_conv as i64 - 1], [1], ei).narrow(2, 0, l).transpose(1, 2).silu();
+        let xs = parts[0]
+            .transpose(1, 2)
+            .conv1d(
+                &self.conv_weight,
+                Some(&self.conv_bias),
+                [1],
+                [self.cfg.d_conv as i64 - 1],
+                [1],
+                ei,
+            )
+            .narrow(2, 0, l)
+            .transpose(1, 2)
+            .silu();
         let y = self.ssm(&xs);
         self.out_proj.forward(&(y * parts[1].silu()))
     }
@@ -146,7 +215,10 @@ pub struct ResidualBlock {
 
 impl ResidualBlock {
     pub fn new(p: nn::Path, cfg: &MambaConfig) -> Self {
-        ResidualBlock { mixer: MambaBlock::new(&p / "mixer", cfg), norm: RmsNorm::new(&p / "norm", cfg.d_model, cfg.rms_norm_eps) }
+        ResidualBlock {
+            mixer: MambaBlock::new(&p / "mixer", cfg),
+            norm: RmsNorm::new(&p / "norm", cfg.d_model, cfg.rms_norm_eps),
+        }
     }
     pub fn forward(&self, x: &Tensor) -> Tensor {
         self.mixer.forward(&self.norm.forward(x)) + x
@@ -162,11 +234,17 @@ pub struct Mamba {
 impl Mamba {
     pub fn new(p: &nn::Path, cfg: &MambaConfig) -> Self {
         let lp = p / "layers";
-        Mamba { layers: (0..cfg.n_layers).map(|i| ResidualBlock::new(&lp / i, cfg)).collect() }
+        Mamba {
+            layers: (0..cfg.n_layers)
+                .map(|i| ResidualBlock::new(&lp / i, cfg))
+                .collect(),
+        }
     }
 
     pub fn forward(&self, x: &Tensor) -> Tensor {
-        self.layers.iter().fold(x.shallow_clone(), |h, l| l.forward(&h))
+        self.layers
+            .iter()
+            .fold(x.shallow_clone(), |h, l| l.forward(&h))
     }
 
     /// The egomotion-aware form of the public twin-diffusion code (MMTwin's "motion-driven
@@ -175,6 +253,11 @@ impl Mamba {
     /// `keep + motion` wide and only the first `keep` output channels carry on. Returns the full
     /// last-layer output.
     pub fn forward_with_motion(&self, x: &Tensor, motion: &Tensor, keep: i64) -> Tensor {
-        self.layers.iter().fold(x.shallow_clone(), |h, l| l.forward(&Tensor::cat(&[h.narrow(-1, 0, keep), motion.shallow_clone()], -1)))
+        self.layers.iter().fold(x.shallow_clone(), |h, l| {
+            l.forward(&Tensor::cat(
+                &[h.narrow(-1, 0, keep), motion.shallow_clone()],
+                -1,
+            ))
+        })
     }
 }

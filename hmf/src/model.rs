@@ -218,7 +218,10 @@ impl UniHandConfig {
             visit_training: true,
             sampled_motion: true,
             rollout_training: true,
-            loss: LossWeights { trajectory: 30.0, ..LossWeights::default() },
+            loss: LossWeights {
+                trajectory: 30.0,
+                ..LossWeights::default()
+            },
             lr: 1e-3,
             batch_size: 128,
             epochs: 1,
@@ -230,7 +233,14 @@ impl UniHandConfig {
     /// Whether a checkpoint of `other` fits this model: everything but the sampling and
     /// training-schedule settings (gaps, epochs, windows per epoch) must agree.
     pub fn architecture_matches(&self, other: &UniHandConfig) -> bool {
-        let norm = |c: &UniHandConfig| UniHandConfig { hmf_gap: 0, emf_gap: 0, epochs: 0, max_windows_per_epoch: None, respaced_sampling: false, ..c.clone() };
+        let norm = |c: &UniHandConfig| UniHandConfig {
+            hmf_gap: 0,
+            emf_gap: 0,
+            epochs: 0,
+            max_windows_per_epoch: None,
+            respaced_sampling: false,
+            ..c.clone()
+        };
         norm(self) == norm(other)
     }
 
@@ -284,7 +294,9 @@ pub struct EmfDenoiser {
 /// The egomotion row of no motion: the flattened 3x3 identity (9) or [I | 0] (12).
 fn identity_motion(dim: usize, device: tch::Device) -> Tensor {
     let cols = if dim == 12 { 4 } else { 3 };
-    let v: Vec<f32> = (0..dim).map(|k| if k % cols == k / cols { 1.0 } else { 0.0 }).collect();
+    let v: Vec<f32> = (0..dim)
+        .map(|k| if k % cols == k / cols { 1.0 } else { 0.0 })
+        .collect();
     Tensor::from_slice(&v).to_device(device)
 }
 
@@ -320,11 +332,21 @@ impl Conditions {
     /// Rows `idx` of every present tensor.
     pub fn select(&self, idx: &Tensor) -> Conditions {
         let f = |t: &Option<Tensor>| t.as_ref().map(|t| t.index_select(0, idx));
-        Conditions { target: f(&self.target), text: f(&self.text), voxels: f(&self.voxels), future_contact: f(&self.future_contact) }
+        Conditions {
+            target: f(&self.target),
+            text: f(&self.text),
+            voxels: f(&self.voxels),
+            future_contact: f(&self.future_contact),
+        }
     }
     pub fn shallow_clone(&self) -> Conditions {
         let f = |t: &Option<Tensor>| t.as_ref().map(|t| t.shallow_clone());
-        Conditions { target: f(&self.target), text: f(&self.text), voxels: f(&self.voxels), future_contact: f(&self.future_contact) }
+        Conditions {
+            target: f(&self.target),
+            text: f(&self.text),
+            voxels: f(&self.voxels),
+            future_contact: f(&self.future_contact),
+        }
     }
 }
 
@@ -387,30 +409,74 @@ impl UniHand {
         let mut contact = dec.clone();
         dec.push(cfg.coords);
         contact.push(1);
-        let mc = |width: usize, layers: usize| MambaConfig { d_state: cfg.d_state, ..MambaConfig::new(width, layers) };
+        let mc = |width: usize, layers: usize| MambaConfig {
+            d_state: cfg.d_state,
+            ..MambaConfig::new(width, layers)
+        };
         UniHand {
             cfg: cfg.clone(),
             schedule: Schedule::sqrt_spaced(cfg.diffusion_steps),
             egomotion_encoder: mlp(p / "egomotion_encoder", &[cfg.egomotion_dim, d, d]),
-            visual_adapter: nn::linear(p / "visual_adapter", cfg.feat_dim as i64, d as i64, Default::default()),
+            visual_adapter: nn::linear(
+                p / "visual_adapter",
+                cfg.feat_dim as i64,
+                d as i64,
+                Default::default(),
+            ),
             waypoint_encoder: mlp(p / "waypoint_encoder", &[cfg.waypoint_input(), d, d]),
             fusion: mlp(p / "vl_fusion", &[cfg.fusion_input(), d, d]),
-            emf: EmfDenoiser { input: TokenInput::new(p / "emf" / "input", d, l), mamba: Mamba::new(&(p / "emf" / "mamba"), &mc(d, cfg.emf_layers)), out: nn::linear(p / "emf" / "out", d as i64, d as i64, Default::default()) },
+            emf: EmfDenoiser {
+                input: TokenInput::new(p / "emf" / "input", d, l),
+                mamba: Mamba::new(&(p / "emf" / "mamba"), &mc(d, cfg.emf_layers)),
+                out: nn::linear(p / "emf" / "out", d as i64, d as i64, Default::default()),
+            },
             hmf: HmfDenoiser {
                 input: TokenInput::new(p / "hmf" / "input", d, l),
                 eam: Mamba::new(&(p / "hmf" / "eam"), &mc(cfg.eam_width(), cfg.hmf_layers)),
                 ln: nn::layer_norm(p / "hmf" / "ln", vec![d as i64], Default::default()),
-                stage: TransformerStage::new(p / "hmf" / "stage", d, cfg.heads, cfg.mlp_ratio, cfg.dropout, cfg.structure_attention()),
-                task_stage: cfg.text_dim.map(|_| TransformerStage::new(p / "hmf" / "task_stage", d, cfg.heads, cfg.mlp_ratio, cfg.dropout, true)),
+                stage: TransformerStage::new(
+                    p / "hmf" / "stage",
+                    d,
+                    cfg.heads,
+                    cfg.mlp_ratio,
+                    cfg.dropout,
+                    cfg.structure_attention(),
+                ),
+                task_stage: cfg.text_dim.map(|_| {
+                    TransformerStage::new(
+                        p / "hmf" / "task_stage",
+                        d,
+                        cfg.heads,
+                        cfg.mlp_ratio,
+                        cfg.dropout,
+                        true,
+                    )
+                }),
                 out: nn::linear(p / "hmf" / "out", d as i64, d as i64, Default::default()),
                 latent: d as i64,
             },
             // anchored: the displacement head starts near zero, so an untrained model holds the
             // last position instead of starting metres away from it
-            decoder: if cfg.anchored_waypoints { mlp_zero_last(p / "trajectory_decoder", &dec) } else { mlp(p / "trajectory_decoder", &dec) },
-            voxel_encoder: cfg.voxel.as_ref().map(|v| VoxelEncoder::new(p / "voxel_encoder", v, d)),
-            task_projection: cfg.text_dim.map(|t| nn::linear(p / "task_projection", t as i64, (cfg.task_tokens * d) as i64, Default::default())),
-            contact_decoder: cfg.contact.then(|| mlp(p / "interaction_decoder", &contact)),
+            decoder: if cfg.anchored_waypoints {
+                mlp_zero_last(p / "trajectory_decoder", &dec)
+            } else {
+                mlp(p / "trajectory_decoder", &dec)
+            },
+            voxel_encoder: cfg
+                .voxel
+                .as_ref()
+                .map(|v| VoxelEncoder::new(p / "voxel_encoder", v, d)),
+            task_projection: cfg.text_dim.map(|t| {
+                nn::linear(
+                    p / "task_projection",
+                    t as i64,
+                    (cfg.task_tokens * d) as i64,
+                    Default::default(),
+                )
+            }),
+            contact_decoder: cfg
+                .contact
+                .then(|| mlp(p / "interaction_decoder", &contact)),
         }
     }
 
@@ -431,7 +497,13 @@ impl UniHand {
     /// The encoders' output rule: as is, or LayerNorm without affine (`normalised_latents`).
     fn normalise(&self, z: Tensor) -> Tensor {
         if self.cfg.normalised_latents {
-            z.layer_norm([self.cfg.latent as i64], None::<Tensor>, None::<Tensor>, 1e-5, false)
+            z.layer_norm(
+                [self.cfg.latent as i64],
+                None::<Tensor>,
+                None::<Tensor>,
+                1e-5,
+                false,
+            )
         } else {
             z
         }
@@ -440,24 +512,42 @@ impl UniHand {
     /// The anchor of a window: its last past waypoint [B, 2] (after the backward fill: the
     /// latest observed position at or before the window's end).
     pub fn anchor(&self, past_waypoints: &Tensor) -> Tensor {
-        past_waypoints.select(1, self.cfg.window.n_past as i64 - 1).narrow(-1, 0, self.cfg.coords as i64)
+        past_waypoints
+            .select(1, self.cfg.window.n_past as i64 - 1)
+            .narrow(-1, 0, self.cfg.coords as i64)
     }
 
     /// Checks the part-2 inputs against the config, naming the field.
     pub fn check_conditions(&self, c: &Conditions, batch: i64) -> Result<(), String> {
-        let want = |name: &str, t: &Option<Tensor>, shape: Option<Vec<i64>>| -> Result<(), String> {
+        let want = |name: &str,
+                    t: &Option<Tensor>,
+                    shape: Option<Vec<i64>>|
+         -> Result<(), String> {
             match (t, shape) {
                 (None, None) => Ok(()),
                 (Some(_), None) => Err(format!("conditions.{name} given but the config has none")),
-                (None, Some(s)) => Err(format!("conditions.{name} missing: the config expects shape {s:?}")),
-                (Some(t), Some(s)) if t.size() != s => Err(format!("conditions.{name} has shape {:?}, the config expects {s:?}", t.size())),
+                (None, Some(s)) => Err(format!(
+                    "conditions.{name} missing: the config expects shape {s:?}"
+                )),
+                (Some(t), Some(s)) if t.size() != s => Err(format!(
+                    "conditions.{name} has shape {:?}, the config expects {s:?}",
+                    t.size()
+                )),
                 _ => Ok(()),
             }
         };
-        want("target", &c.target, (self.cfg.targets > 0).then(|| vec![batch, self.cfg.targets as i64]))?;
+        want(
+            "target",
+            &c.target,
+            (self.cfg.targets > 0).then(|| vec![batch, self.cfg.targets as i64]),
+        )?;
         if let (Some(t), Some(d)) = (&c.text, self.cfg.text_dim) {
             if t.size() != vec![batch, d as i64] {
-                return Err(format!("conditions.text has shape {:?}, the config expects {:?}", t.size(), [batch, d as i64]));
+                return Err(format!(
+                    "conditions.text has shape {:?}, the config expects {:?}",
+                    t.size(),
+                    [batch, d as i64]
+                ));
             }
         } else if c.text.is_some() {
             return Err("conditions.text given but the config has no text_dim".into());
@@ -468,14 +558,34 @@ impl UniHand {
 
     fn contexts(&self, c: &Conditions) -> Contexts {
         Contexts {
-            voxel_patches: self.voxel_encoder.as_ref().zip(c.voxels.as_ref()).map(|(e, v)| e.forward(v)),
-            task: self.task_projection.as_ref().zip(c.text.as_ref()).map(|(p, t)| p.forward(t).view([t.size()[0], self.cfg.task_tokens as i64, self.cfg.latent as i64])),
+            voxel_patches: self
+                .voxel_encoder
+                .as_ref()
+                .zip(c.voxels.as_ref())
+                .map(|(e, v)| e.forward(v)),
+            task: self
+                .task_projection
+                .as_ref()
+                .zip(c.text.as_ref())
+                .map(|(p, t)| {
+                    p.forward(t).view([
+                        t.size()[0],
+                        self.cfg.task_tokens as i64,
+                        self.cfg.latent as i64,
+                    ])
+                }),
         }
     }
 
     /// VL-fusion: HM latents of (visual features, waypoints with validity, target indicator,
     /// task text) tokens; indicator and text are tiled over time.
-    pub fn encode_hand(&self, visual: &Tensor, waypoints: &Tensor, anchor: &Tensor, cond: &Conditions) -> Tensor {
+    pub fn encode_hand(
+        &self,
+        visual: &Tensor,
+        waypoints: &Tensor,
+        anchor: &Tensor,
+        cond: &Conditions,
+    ) -> Tensor {
         let (c, len) = (self.cfg.coords as i64, waypoints.size()[1]);
         let wp = if self.cfg.anchored_waypoints {
             let a = anchor.unsqueeze(1).expand([-1, len, c], false);
@@ -485,22 +595,38 @@ impl UniHand {
             waypoints.shallow_clone()
         };
         let w = self.waypoint_encoder.forward(&wp);
-        let v = if self.cfg.visual_input { self.visual_adapter.forward(visual) } else { w.zeros_like() };
+        let v = if self.cfg.visual_input {
+            self.visual_adapter.forward(visual)
+        } else {
+            w.zeros_like()
+        };
         let mut parts = vec![v, w];
         let tile = |t: &Tensor| t.unsqueeze(1).expand([-1, len, -1], false);
         if self.cfg.targets > 0 {
-            parts.push(cond.target.as_ref().map(tile).unwrap_or_else(|| Tensor::zeros([visual.size()[0], len, self.cfg.targets as i64], (Kind::Float, visual.device()))));
+            parts.push(cond.target.as_ref().map(tile).unwrap_or_else(|| {
+                Tensor::zeros(
+                    [visual.size()[0], len, self.cfg.targets as i64],
+                    (Kind::Float, visual.device()),
+                )
+            }));
         }
         if let Some(td) = self.cfg.text_dim {
             // no instruction: zeros (and the task-aware Transformer is skipped)
-            parts.push(cond.text.as_ref().map(tile).unwrap_or_else(|| Tensor::zeros([visual.size()[0], len, td as i64], (Kind::Float, visual.device()))));
+            parts.push(cond.text.as_ref().map(tile).unwrap_or_else(|| {
+                Tensor::zeros(
+                    [visual.size()[0], len, td as i64],
+                    (Kind::Float, visual.device()),
+                )
+            }));
         }
         self.normalise(self.fusion.forward(&Tensor::cat(&parts, -1)))
     }
 
     /// Interaction states of future HM latents [B, N_f, f] -> [B, N_f] probabilities.
     pub fn interaction_states(&self, hm_future: &Tensor) -> Option<Tensor> {
-        self.contact_decoder.as_ref().map(|d| d.forward(hm_future).squeeze_dim(-1).sigmoid())
+        self.contact_decoder
+            .as_ref()
+            .map(|d| d.forward(hm_future).squeeze_dim(-1).sigmoid())
     }
 
     /// Waypoints of HM latents [B, T, f] -> [B, T, 2] (plus the anchor when anchored).
@@ -515,15 +641,31 @@ impl UniHand {
 
     /// The EMF denoiser's x0 prediction of EM tokens `x` at scaled timesteps `ts`.
     fn emf_x0(&self, x: &Tensor, ts: &Tensor) -> Tensor {
-        self.emf.out.forward(&self.emf.mamba.forward(&self.emf.input.forward(x, ts)))
+        self.emf
+            .out
+            .forward(&self.emf.mamba.forward(&self.emf.input.forward(x, ts)))
     }
 
     /// The HMF denoiser's x0 prediction of HM tokens `x` at scaled timesteps `ts`, conditioned on
     /// EM latents `motion` (past clean + future predicted) in every egomotion-aware layer.
-    fn hmf_x0(&self, x: &Tensor, ts: &Tensor, motion: &Tensor, ctx: &Contexts, train: bool) -> Tensor {
+    fn hmf_x0(
+        &self,
+        x: &Tensor,
+        ts: &Tensor,
+        motion: &Tensor,
+        ctx: &Contexts,
+        train: bool,
+    ) -> Tensor {
         let h = self.hmf.input.forward(x, ts);
-        let h = self.hmf.eam.forward_with_motion(&h, motion, self.hmf.latent).narrow(-1, 0, self.hmf.latent);
-        let mut h = self.hmf.stage.forward(&self.hmf.ln.forward(&h), ctx.voxel_patches.as_ref(), train);
+        let h = self
+            .hmf
+            .eam
+            .forward_with_motion(&h, motion, self.hmf.latent)
+            .narrow(-1, 0, self.hmf.latent);
+        let mut h =
+            self.hmf
+                .stage
+                .forward(&self.hmf.ln.forward(&h), ctx.voxel_patches.as_ref(), train);
         if let (Some(tat), Some(task)) = (&self.hmf.task_stage, &ctx.task) {
             h = tat.forward(&h, Some(task), train);
         }
@@ -531,8 +673,17 @@ impl UniHand {
     }
 
     fn masks(&self, b: i64, device: tch::Device) -> (Tensor, Tensor) {
-        let (np, nf) = (self.cfg.window.n_past as i64, self.cfg.window.n_future as i64);
-        let future = Tensor::cat(&[Tensor::zeros([b, np], (Kind::Float, device)), Tensor::ones([b, nf], (Kind::Float, device))], 1);
+        let (np, nf) = (
+            self.cfg.window.n_past as i64,
+            self.cfg.window.n_future as i64,
+        );
+        let future = Tensor::cat(
+            &[
+                Tensor::zeros([b, np], (Kind::Float, device)),
+                Tensor::ones([b, nf], (Kind::Float, device)),
+            ],
+            1,
+        );
         (future.ones_like() - &future, future)
     }
 
@@ -540,7 +691,13 @@ impl UniHand {
     fn motion_condition(&self, em_past_clean: &Tensor, em_pred: &Tensor) -> Tensor {
         let np = self.cfg.window.n_past as i64;
         let nf = self.cfg.window.n_future as i64;
-        let future = if self.cfg.use_emf { em_pred.narrow(1, np, nf) } else { em_past_clean.narrow(1, np - 1, 1).expand([-1, nf, -1], false) };
+        let future = if self.cfg.use_emf {
+            em_pred.narrow(1, np, nf)
+        } else {
+            em_past_clean
+                .narrow(1, np - 1, 1)
+                .expand([-1, nf, -1], false)
+        };
         Tensor::cat(&[em_past_clean.narrow(1, 0, np), future], 1)
     }
 
@@ -548,7 +705,13 @@ impl UniHand {
     /// 0.2 regularisation on decoded clean latents + 0.01 angle, plus 5e-4 of the EM terms.
     /// `t` are the sampled timesteps, `weights` their importance weights. Returns (total loss,
     /// per-sample HM loss for the loss-aware sampler).
-    pub fn training_loss(&self, b: &WindowBatch, t: &Tensor, weights: &Tensor, train: bool) -> (Tensor, Tensor) {
+    pub fn training_loss(
+        &self,
+        b: &WindowBatch,
+        t: &Tensor,
+        weights: &Tensor,
+        train: bool,
+    ) -> (Tensor, Tensor) {
         let bs = b.visual.size()[0];
         let dev = b.visual.device();
         let s = &self.schedule;
@@ -562,9 +725,16 @@ impl UniHand {
         let em_t = s.q_sample(&em_p, t, &em_p.randn_like(), Some(&future_mask));
         let em_hat = self.emf_x0(&em_t, &ts);
         let ones = future_mask.ones_like();
-        let em_loss = (s.x0_mse(&em0, &em_p, &em_hat, t, &ones) + s.t_t_loss(&em_p)).mean(Kind::Float);
+        let em_loss =
+            (s.x0_mse(&em0, &em_p, &em_hat, t, &ones) + s.t_t_loss(&em_p)).mean(Kind::Float);
         // HMF branch
-        let fut3 = Tensor::cat(&[b.future_waypoints.shallow_clone(), b.future_valid.unsqueeze(-1)], -1);
+        let fut3 = Tensor::cat(
+            &[
+                b.future_waypoints.shallow_clone(),
+                b.future_valid.unsqueeze(-1),
+            ],
+            -1,
+        );
         let wp3 = Tensor::cat(&[b.past_waypoints.shallow_clone(), fut3], 1);
         let anchor = self.anchor(&b.past_waypoints);
         let hm0 = self.encode_hand(&b.visual, &wp3, &anchor, &b.conditions);
@@ -572,12 +742,18 @@ impl UniHand {
         let hm_p = &hm0 + hm0.randn_like() * sigma0;
         // the regulariser (decoder on clean latents) always trains the encoders
         let hm_clean = hm0.shallow_clone();
-        let (hm0, hm_p) = if self.cfg.detach_latent_target { (hm0.detach(), hm_p.detach()) } else { (hm0, hm_p) };
+        let (hm0, hm_p) = if self.cfg.detach_latent_target {
+            (hm0.detach(), hm_p.detach())
+        } else {
+            (hm0, hm_p)
+        };
         let hm_t = s.q_sample(&hm_p, t, &hm_p.randn_like(), Some(&future_mask));
         let motion = if self.cfg.sampled_motion {
             // the future motion the HMF will see at inference: EMF's own sampled forecast
             let nf = self.cfg.window.n_future as i64;
-            let em_sampled = self.sample_emf(&em0.narrow(1, 0, np), &|_| Tensor::randn([bs, nf, self.cfg.latent as i64], (Kind::Float, dev)));
+            let em_sampled = self.sample_emf(&em0.narrow(1, 0, np), &|_| {
+                Tensor::randn([bs, nf, self.cfg.latent as i64], (Kind::Float, dev))
+            });
             self.motion_condition(&em0, &em_sampled)
         } else {
             self.motion_condition(&em0, &em_hat)
@@ -589,43 +765,116 @@ impl UniHand {
             let visits = s.gap_indices(self.cfg.hmf_gap);
             let last = *visits.last().expect("at least one visit");
             let nf = self.cfg.window.n_future as i64;
-            let anchor_tokens = Tensor::cat(&[hm0.narrow(1, 0, np), Tensor::zeros([bs, nf, self.cfg.latent as i64], (Kind::Float, dev))], 1);
+            let anchor_tokens = Tensor::cat(
+                &[
+                    hm0.narrow(1, 0, np),
+                    Tensor::zeros([bs, nf, self.cfg.latent as i64], (Kind::Float, dev)),
+                ],
+                1,
+            );
             let chain = tch::no_grad(|| {
-                let start = Tensor::cat(&[hm0.narrow(1, 0, np), Tensor::randn([bs, nf, self.cfg.latent as i64], (Kind::Float, dev))], 1);
-                self.hmf_visits(start, &anchor_tokens, &motion, &ctx, &visits[..visits.len() - 1], &|_| Tensor::randn([bs, nf, self.cfg.latent as i64], (Kind::Float, dev)))
+                let start = Tensor::cat(
+                    &[
+                        hm0.narrow(1, 0, np),
+                        Tensor::randn([bs, nf, self.cfg.latent as i64], (Kind::Float, dev)),
+                    ],
+                    1,
+                );
+                self.hmf_visits(
+                    start,
+                    &anchor_tokens,
+                    &motion,
+                    &ctx,
+                    &visits[..visits.len() - 1],
+                    &|_| Tensor::randn([bs, nf, self.cfg.latent as i64], (Kind::Float, dev)),
+                )
             });
             chain.where_self(&t.eq(last).view([-1, 1, 1]), &hm_t)
         } else {
             hm_t
         };
         let hm_hat = self.hmf_x0(&hm_t, &ts, &motion, &ctx, train);
-        let mask_valid = Tensor::cat(&[b.past_waypoints.select(-1, self.cfg.coords as i64), b.future_valid.shallow_clone()], 1);
+        let mask_valid = Tensor::cat(
+            &[
+                b.past_waypoints.select(-1, self.cfg.coords as i64),
+                b.future_valid.shallow_clone(),
+            ],
+            1,
+        );
         let mask_unobserved = &mask_valid * &future_mask;
         let mse = s.x0_mse(&hm0, &hm_p, &hm_hat, t, &mask_valid);
         let tt = s.t_t_loss(&hm_p);
-        let gt = Tensor::cat(&[b.past_waypoints.narrow(-1, 0, self.cfg.coords as i64), b.future_waypoints.shallow_clone()], 1);
+        let gt = Tensor::cat(
+            &[
+                b.past_waypoints.narrow(-1, 0, self.cfg.coords as i64),
+                b.future_waypoints.shallow_clone(),
+            ],
+            1,
+        );
         // interaction BCE on the future tokens (labels masked by validity, as the public code)
-        let contact = match (self.interaction_states(&hm_hat.narrow(1, np, self.cfg.window.n_future as i64)), &b.conditions.future_contact) {
-            (Some(p), Some(y)) => Some(crate::losses::contact_bce(&(p * &b.future_valid), &(y * &b.future_valid))),
+        let contact = match (
+            self.interaction_states(&hm_hat.narrow(1, np, self.cfg.window.n_future as i64)),
+            &b.conditions.future_contact,
+        ) {
+            (Some(p), Some(y)) => Some(crate::losses::contact_bce(
+                &(p * &b.future_valid),
+                &(y * &b.future_valid),
+            )),
             _ => None,
         };
-        let terms = total_loss(&self.decode(&hm_hat, &anchor), &self.decode(&hm_clean, &anchor), &gt, &mask_valid, &mask_unobserved, &mse, &tt, weights, contact.as_ref(), &self.cfg.loss);
-        (terms.total + em_loss * self.cfg.em_loss_weight, terms.per_sample.detach())
+        let terms = total_loss(
+            &self.decode(&hm_hat, &anchor),
+            &self.decode(&hm_clean, &anchor),
+            &gt,
+            &mask_valid,
+            &mask_unobserved,
+            &mse,
+            &tt,
+            weights,
+            contact.as_ref(),
+            &self.cfg.loss,
+        );
+        (
+            terms.total + em_loss * self.cfg.em_loss_weight,
+            terms.per_sample.detach(),
+        )
     }
 
     /// Samples future waypoints and denoised HM latents. `noise(branch, visit)` returns the
     /// [B, N_f, f] noise of a visit (visit 0 = the initial future tokens), so a window's output
     /// does not depend on batching. Only frames <= the window end enter: past homographies,
     /// past waypoints, past visual features.
-    pub fn sample(&self, past_waypoints: &Tensor, past_egomotion: &Tensor, past_visual: &Tensor, noise: &dyn Fn(Branch, usize) -> Tensor) -> Forecast {
-        self.sample_with(past_waypoints, past_egomotion, past_visual, &Conditions::default(), noise)
+    pub fn sample(
+        &self,
+        past_waypoints: &Tensor,
+        past_egomotion: &Tensor,
+        past_visual: &Tensor,
+        noise: &dyn Fn(Branch, usize) -> Tensor,
+    ) -> Forecast {
+        self.sample_with(
+            past_waypoints,
+            past_egomotion,
+            past_visual,
+            &Conditions::default(),
+            noise,
+        )
     }
 
     /// [`sample`](Self::sample) with part-2 inputs (target indicator, task text, voxels).
-    pub fn sample_with(&self, past_waypoints: &Tensor, past_egomotion: &Tensor, past_visual: &Tensor, cond: &Conditions, noise: &dyn Fn(Branch, usize) -> Tensor) -> Forecast {
+    pub fn sample_with(
+        &self,
+        past_waypoints: &Tensor,
+        past_egomotion: &Tensor,
+        past_visual: &Tensor,
+        cond: &Conditions,
+        noise: &dyn Fn(Branch, usize) -> Tensor,
+    ) -> Forecast {
         let bs = past_waypoints.size()[0];
         let dev = past_waypoints.device();
-        let (np, nf) = (self.cfg.window.n_past as i64, self.cfg.window.n_future as i64);
+        let (np, nf) = (
+            self.cfg.window.n_past as i64,
+            self.cfg.window.n_future as i64,
+        );
         let d = self.cfg.latent as i64;
         let zeros_f = Tensor::zeros([bs, nf, d], (Kind::Float, dev));
         // EMF: past EM latents anchored, future from noise.
@@ -640,10 +889,16 @@ impl UniHand {
         let hm_anchor = Tensor::cat(&[hm_past.shallow_clone(), zeros_f], 1);
         let hm = Tensor::cat(&[hm_past, noise(Branch::Hmf, 0)], 1);
         let visits = self.schedule.gap_indices(self.cfg.hmf_gap);
-        let hm = self.hmf_visits(hm, &hm_anchor, &motion, &ctx, &visits, &|k| noise(Branch::Hmf, k + 1));
+        let hm = self.hmf_visits(hm, &hm_anchor, &motion, &ctx, &visits, &|k| {
+            noise(Branch::Hmf, k + 1)
+        });
         let waypoints = self.decode(&hm.narrow(1, np, nf), &anchor);
         let contact = self.interaction_states(&hm.narrow(1, np, nf));
-        Forecast { waypoints, hm_latents: hm, contact }
+        Forecast {
+            waypoints,
+            hm_latents: hm,
+            contact,
+        }
     }
 
     /// EMF sampling with the step rule: past EM latents [B, N_p, f] anchored, future tokens from
@@ -652,10 +907,20 @@ impl UniHand {
     /// [`motion_condition`](Self::motion_condition) then ignores.
     fn sample_emf(&self, em_past: &Tensor, noise: &dyn Fn(usize) -> Tensor) -> Tensor {
         let (bs, dev) = (em_past.size()[0], em_past.device());
-        let (np, nf, d) = (self.cfg.window.n_past as i64, self.cfg.window.n_future as i64, self.cfg.latent as i64);
+        let (np, nf, d) = (
+            self.cfg.window.n_past as i64,
+            self.cfg.window.n_future as i64,
+            self.cfg.latent as i64,
+        );
         let s = &self.schedule;
         let (observed, _) = self.masks(bs, dev);
-        let em_anchor = Tensor::cat(&[em_past.shallow_clone(), Tensor::zeros([bs, nf, d], (Kind::Float, dev))], 1);
+        let em_anchor = Tensor::cat(
+            &[
+                em_past.shallow_clone(),
+                Tensor::zeros([bs, nf, d], (Kind::Float, dev)),
+            ],
+            1,
+        );
         let mut em = Tensor::cat(&[em_past.shallow_clone(), noise(0)], 1);
         if self.cfg.use_emf {
             let visits = s.gap_indices(self.cfg.emf_gap);
@@ -663,8 +928,18 @@ impl UniHand {
             for (k, &ti) in visits.iter().enumerate() {
                 let t = Tensor::full([bs], ti, (Kind::Int64, dev));
                 let x0 = self.emf_x0(&em, &s.scale_timesteps(&t));
-                let eps = Tensor::cat(&[Tensor::zeros([bs, np, d], (Kind::Float, dev)), noise(k + 1)], 1);
-                em = rs.p_sample(&x0, &em, &Self::level(&map, ti, bs, dev), &eps, &em_anchor, &observed);
+                let eps = Tensor::cat(
+                    &[Tensor::zeros([bs, np, d], (Kind::Float, dev)), noise(k + 1)],
+                    1,
+                );
+                em = rs.p_sample(
+                    &x0,
+                    &em,
+                    &Self::level(&map, ti, bs, dev),
+                    &eps,
+                    &em_anchor,
+                    &observed,
+                );
             }
         }
         em
@@ -672,7 +947,15 @@ impl UniHand {
 
     /// HMF visits of the step rule from state `hm` [B, L, f]: at each visited t the denoiser's
     /// x0, the posterior step (`noise(k)` its noise for visit k), past tokens reset to `anchor`.
-    fn hmf_visits(&self, mut hm: Tensor, anchor: &Tensor, motion: &Tensor, ctx: &Contexts, visits: &[i64], noise: &dyn Fn(usize) -> Tensor) -> Tensor {
+    fn hmf_visits(
+        &self,
+        mut hm: Tensor,
+        anchor: &Tensor,
+        motion: &Tensor,
+        ctx: &Contexts,
+        visits: &[i64],
+        noise: &dyn Fn(usize) -> Tensor,
+    ) -> Tensor {
         let (bs, dev) = (hm.size()[0], hm.device());
         let (np, d) = (self.cfg.window.n_past as i64, self.cfg.latent as i64);
         let s = &self.schedule;
@@ -681,8 +964,18 @@ impl UniHand {
         for (k, &ti) in visits.iter().enumerate() {
             let t = Tensor::full([bs], ti, (Kind::Int64, dev));
             let x0 = self.hmf_x0(&hm, &s.scale_timesteps(&t), motion, ctx, false);
-            let eps = Tensor::cat(&[Tensor::zeros([bs, np, d], (Kind::Float, dev)), noise(k)], 1);
-            hm = rs.p_sample(&x0, &hm, &Self::level(&map, ti, bs, dev), &eps, anchor, &observed);
+            let eps = Tensor::cat(
+                &[Tensor::zeros([bs, np, d], (Kind::Float, dev)), noise(k)],
+                1,
+            );
+            hm = rs.p_sample(
+                &x0,
+                &hm,
+                &Self::level(&map, ti, bs, dev),
+                &eps,
+                anchor,
+                &observed,
+            );
         }
         hm
     }
@@ -692,28 +985,88 @@ impl UniHand {
     /// what the denoiser forecasts from the past and the egomotion alone, without the t = 0
     /// visit a model trained only at t = T - 1 has never seen. Returns waypoints [B, N_f, 2],
     /// the future HM x0 [B, N_f, f] and the future EM latents it conditioned on [B, N_f, f].
-    pub fn forecast_x0(&self, past_waypoints: &Tensor, past_egomotion: &Tensor, past_visual: &Tensor, cond: &Conditions) -> (Tensor, Tensor, Tensor) {
+    pub fn forecast_x0(
+        &self,
+        past_waypoints: &Tensor,
+        past_egomotion: &Tensor,
+        past_visual: &Tensor,
+        cond: &Conditions,
+    ) -> (Tensor, Tensor, Tensor) {
         let (bs, dev) = (past_waypoints.size()[0], past_waypoints.device());
-        let (np, nf, d) = (self.cfg.window.n_past as i64, self.cfg.window.n_future as i64, self.cfg.latent as i64);
+        let (np, nf, d) = (
+            self.cfg.window.n_past as i64,
+            self.cfg.window.n_future as i64,
+            self.cfg.latent as i64,
+        );
         let zeros_f = Tensor::zeros([bs, nf, d], (Kind::Float, dev));
-        let ts = self.schedule.scale_timesteps(&Tensor::full([bs], self.cfg.diffusion_steps as i64 - 1, (Kind::Int64, dev)));
-        let em_in = Tensor::cat(&[self.encode_egomotion(past_egomotion), zeros_f.shallow_clone()], 1);
-        let em = if self.cfg.use_emf { self.emf_x0(&em_in, &ts) } else { em_in.shallow_clone() };
+        let ts = self.schedule.scale_timesteps(&Tensor::full(
+            [bs],
+            self.cfg.diffusion_steps as i64 - 1,
+            (Kind::Int64, dev),
+        ));
+        let em_in = Tensor::cat(
+            &[
+                self.encode_egomotion(past_egomotion),
+                zeros_f.shallow_clone(),
+            ],
+            1,
+        );
+        let em = if self.cfg.use_emf {
+            self.emf_x0(&em_in, &ts)
+        } else {
+            em_in.shallow_clone()
+        };
         let em_future = self.motion_condition(&em_in, &em).narrow(1, np, nf);
-        let (wp, hm) = self.denoise_future(past_waypoints, past_egomotion, past_visual, cond, &zeros_f, &em_future, self.cfg.diffusion_steps as i64 - 1);
+        let (wp, hm) = self.denoise_future(
+            past_waypoints,
+            past_egomotion,
+            past_visual,
+            cond,
+            &zeros_f,
+            &em_future,
+            self.cfg.diffusion_steps as i64 - 1,
+        );
         (wp, hm, em_future)
     }
 
     /// A diagnostic: the HMF denoiser's x0 at timestep `t` for given future HM tokens and future
     /// EM latents (past tokens encoded from the inputs). Returns waypoints and the future HM x0.
-    pub fn denoise_future(&self, past_waypoints: &Tensor, past_egomotion: &Tensor, past_visual: &Tensor, cond: &Conditions, hm_future: &Tensor, em_future: &Tensor, t: i64) -> (Tensor, Tensor) {
+    pub fn denoise_future(
+        &self,
+        past_waypoints: &Tensor,
+        past_egomotion: &Tensor,
+        past_visual: &Tensor,
+        cond: &Conditions,
+        hm_future: &Tensor,
+        em_future: &Tensor,
+        t: i64,
+    ) -> (Tensor, Tensor) {
         let (bs, dev) = (past_waypoints.size()[0], past_waypoints.device());
-        let (np, nf) = (self.cfg.window.n_past as i64, self.cfg.window.n_future as i64);
-        let ts = self.schedule.scale_timesteps(&Tensor::full([bs], t, (Kind::Int64, dev)));
-        let motion = Tensor::cat(&[self.encode_egomotion(past_egomotion), em_future.shallow_clone()], 1);
+        let (np, nf) = (
+            self.cfg.window.n_past as i64,
+            self.cfg.window.n_future as i64,
+        );
+        let ts = self
+            .schedule
+            .scale_timesteps(&Tensor::full([bs], t, (Kind::Int64, dev)));
+        let motion = Tensor::cat(
+            &[
+                self.encode_egomotion(past_egomotion),
+                em_future.shallow_clone(),
+            ],
+            1,
+        );
         let anchor = self.anchor(past_waypoints);
         let hm_past = self.encode_hand(past_visual, past_waypoints, &anchor, cond);
-        let x0 = self.hmf_x0(&Tensor::cat(&[hm_past, hm_future.shallow_clone()], 1), &ts, &motion, &self.contexts(cond), false).narrow(1, np, nf);
+        let x0 = self
+            .hmf_x0(
+                &Tensor::cat(&[hm_past, hm_future.shallow_clone()], 1),
+                &ts,
+                &motion,
+                &self.contexts(cond),
+                false,
+            )
+            .narrow(1, np, nf);
         (self.decode(&x0, &anchor), x0)
     }
 
@@ -721,12 +1074,19 @@ impl UniHand {
     /// the full schedule (public rule) or the one respaced over the visits.
     fn posterior_schedule(&self, visits: &[i64]) -> (Schedule, Vec<i64>) {
         let s = &self.schedule;
-        if self.cfg.respaced_sampling { s.respaced(visits) } else { (s.clone(), (0..s.num_timesteps() as i64).collect()) }
+        if self.cfg.respaced_sampling {
+            s.respaced(visits)
+        } else {
+            (s.clone(), (0..s.num_timesteps() as i64).collect())
+        }
     }
 
     /// The posterior level of visited timestep `ti` (its index in the map), for a batch.
     fn level(map: &[i64], ti: i64, bs: i64, dev: tch::Device) -> Tensor {
-        let pk = map.iter().position(|&m| m == ti).expect("visited timestep in the map") as i64;
+        let pk = map
+            .iter()
+            .position(|&m| m == ti)
+            .expect("visited timestep in the map") as i64;
         Tensor::full([bs], pk, (Kind::Int64, dev))
     }
 
@@ -762,14 +1122,32 @@ mod tests {
     fn input_scales_default_to_the_public_form_and_act_as_documented() {
         // a config written before the fields existed loads with the public form
         let mut j = serde_json::to_value(UniHandConfig::quick(8)).unwrap();
-        for k in ["egomotion_scale", "displacement_scale", "forecast_fraction", "visit_training", "sampled_motion", "rollout_training"] {
+        for k in [
+            "egomotion_scale",
+            "displacement_scale",
+            "forecast_fraction",
+            "visit_training",
+            "sampled_motion",
+            "rollout_training",
+        ] {
             j.as_object_mut().unwrap().remove(k);
         }
         let old: UniHandConfig = serde_json::from_value(j).unwrap();
-        assert_eq!((old.egomotion_scale, old.displacement_scale, old.forecast_fraction), (None, None, 0.0));
+        assert_eq!(
+            (
+                old.egomotion_scale,
+                old.displacement_scale,
+                old.forecast_fraction
+            ),
+            (None, None, 0.0)
+        );
         assert!(!old.visit_training && !old.sampled_motion && !old.rollout_training);
         let vs = VarStore::new(tch::Device::Cpu);
-        let cfg = UniHandConfig { egomotion_scale: Some(10.0), displacement_scale: Some(4.0), ..UniHandConfig::quick(8) };
+        let cfg = UniHandConfig {
+            egomotion_scale: Some(10.0),
+            displacement_scale: Some(4.0),
+            ..UniHandConfig::quick(8)
+        };
         let m = UniHand::new(&vs.root(), &cfg);
         // the egomotion encoder sees (E - I) s: the identity motion encodes like zeros would
         let id = identity_motion(9, tch::Device::Cpu).view([1, 1, 9]);

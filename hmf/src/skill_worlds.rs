@@ -79,10 +79,19 @@ impl Default for SkillWorldConfig {
             box_points: 150,
             clutter_points: 40,
             camera_drift_m: 0.005,
-            instructions: vec![(s("pick up the cup"), [0.2, 0.3]), (s("open the left drawer"), [0.8, 0.3]), (s("turn on the tap"), [0.2, 0.75]), (s("put the plate in the rack"), [0.8, 0.75])],
+            instructions: vec![
+                (s("pick up the cup"), [0.2, 0.3]),
+                (s("open the left drawer"), [0.8, 0.3]),
+                (s("turn on the tap"), [0.2, 0.75]),
+                (s("put the plate in the rack"), [0.8, 0.75]),
+            ],
             approach_per_step: 0.15,
             text_dim: 16,
-            joints: vec![(s("wrist"), [0.0, 0.05], [0.0, 0.5]), (s("thumb"), [-0.03, -0.02], [1.0, -0.3]), (s("index"), [0.03, -0.04], [-1.0, 0.3])],
+            joints: vec![
+                (s("wrist"), [0.0, 0.05], [0.0, 0.5]),
+                (s("thumb"), [-0.03, -0.02], [1.0, -0.3]),
+                (s("index"), [0.03, -0.04], [-1.0, 0.3]),
+            ],
             closing_per_step: 0.03,
             contact_radius: 0.02,
             approach_distance: [0.04, 0.2],
@@ -119,8 +128,14 @@ struct Rows {
 impl Rows {
     fn finish(self, cfg: &SkillWorldConfig, coords: usize, ego_dim: usize) -> WindowBatch {
         let n = self.n as i64;
-        let (np, nf, l) = (cfg.n_past as i64, cfg.n_future as i64, (cfg.n_past + cfg.n_future) as i64);
-        let opt = |v: Vec<f32>, shape: Vec<i64>| (!v.is_empty()).then(|| Tensor::from_slice(&v).view(shape.as_slice()));
+        let (np, nf, l) = (
+            cfg.n_past as i64,
+            cfg.n_future as i64,
+            (cfg.n_past + cfg.n_future) as i64,
+        );
+        let opt = |v: Vec<f32>, shape: Vec<i64>| {
+            (!v.is_empty()).then(|| Tensor::from_slice(&v).view(shape.as_slice()))
+        };
         let per_row = |v: &Vec<f32>| v.len() as i64 / n.max(1);
         let g = (per_row(&self.voxels) as f64).cbrt().round() as i64;
         WindowBatch {
@@ -140,7 +155,9 @@ impl Rows {
 }
 
 fn rng(world: &str, seed: u64) -> ChaCha8Rng {
-    let h = world.bytes().fold(0xcbf29ce484222325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100000001b3));
+    let h = world.bytes().fold(0xcbf29ce484222325u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x100000001b3)
+    });
     ChaCha8Rng::seed_from_u64(h ^ seed.wrapping_mul(0x9e37_79b9_7f4a_7c15))
 }
 
@@ -151,7 +168,8 @@ fn still_scene(r: &mut Rows, cfg: &SkillWorldConfig, g: &mut ChaCha8Rng) {
     let l = cfg.n_past + cfg.n_future;
     for _ in 0..l {
         r.ego.extend(IDENTITY_H);
-        r.visual.extend((0..cfg.feat_dim).map(|_| g.gen_range(-1.0f32..1.0)));
+        r.visual
+            .extend((0..cfg.feat_dim).map(|_| g.gen_range(-1.0f32..1.0)));
     }
 }
 
@@ -162,26 +180,60 @@ pub fn obstacle(cfg: &SkillWorldConfig, voxel: &VoxelConfig, n: usize, seed: u64
     let (np, nf) = (cfg.n_past, cfg.n_future);
     let mut r = Rows::default();
     for _ in 0..n {
-        let a = [g.gen_range(-0.1..0.1), g.gen_range(-0.1..0.1), g.gen_range(0.4..0.6)];
+        let a = [
+            g.gen_range(-0.1..0.1),
+            g.gen_range(-0.1..0.1),
+            g.gen_range(0.4..0.6),
+        ];
         let side = if g.gen_bool(0.5) { 1.0 } else { -1.0 };
-        let drift = [g.gen_range(-1.0..1.0) * cfg.camera_drift_m, g.gen_range(-1.0..1.0) * cfg.camera_drift_m, 0.0];
+        let drift = [
+            g.gen_range(-1.0..1.0) * cfg.camera_drift_m,
+            g.gen_range(-1.0..1.0) * cfg.camera_drift_m,
+            0.0,
+        ];
         // camera position of past frame j relative to the canvas (frame 0)
         let cam = |j: usize| [drift[0] * j as f64, drift[1] * j as f64, 0.0];
         for _ in 0..np {
-            r.past.extend(a.iter().map(|&x| (x + noise.sample(&mut g)) as f32));
+            r.past
+                .extend(a.iter().map(|&x| (x + noise.sample(&mut g)) as f32));
             r.past.push(1.0);
         }
         for j in 0..np + nf {
             let c = cam(j.min(np - 1));
-            r.ego.extend([1.0, 0.0, 0.0, c[0] as f32, 0.0, 1.0, 0.0, c[1] as f32, 0.0, 0.0, 1.0, c[2] as f32]);
-            r.visual.extend((0..cfg.feat_dim).map(|_| g.gen_range(-1.0f32..1.0)));
+            r.ego.extend([
+                1.0,
+                0.0,
+                0.0,
+                c[0] as f32,
+                0.0,
+                1.0,
+                0.0,
+                c[1] as f32,
+                0.0,
+                0.0,
+                1.0,
+                c[2] as f32,
+            ]);
+            r.visual
+                .extend((0..cfg.feat_dim).map(|_| g.gen_range(-1.0f32..1.0)));
         }
         for k in 1..=nf {
             let u = k as f64 / nf as f64;
-            r.future.extend([a[0] + cfg.speed_m * k as f64, a[1] - side * cfg.detour_m * u, a[2]].map(|x| x as f32));
+            r.future.extend(
+                [
+                    a[0] + cfg.speed_m * k as f64,
+                    a[1] - side * cfg.detour_m * u,
+                    a[2],
+                ]
+                .map(|x| x as f32),
+            );
         }
         // the box in canvas coordinates, seen by the last past frames in their camera coordinates
-        let centre = [a[0] + cfg.box_ahead_m, a[1] + side * cfg.box_side_offset_m, a[2]];
+        let centre = [
+            a[0] + cfg.box_ahead_m,
+            a[1] + side * cfg.box_side_offset_m,
+            a[2],
+        ];
         let h = cfg.box_side_m / 2.0;
         let half = voxel.extent_m() / 2.0;
         let mut clouds: Vec<(Rigid, Vec<[f64; 3]>)> = Vec::new();
@@ -193,18 +245,38 @@ pub fn obstacle(cfg: &SkillWorldConfig, voxel: &VoxelConfig, n: usize, seed: u64
                 let face = g.gen_range(0..6);
                 let mut q = [g.gen_range(-h..h), g.gen_range(-h..h), g.gen_range(-h..h)];
                 q[face / 2] = if face % 2 == 0 { -h } else { h };
-                pts.push([centre[0] + q[0] - c[0], centre[1] + q[1] - c[1], centre[2] + q[2] - c[2]]);
+                pts.push([
+                    centre[0] + q[0] - c[0],
+                    centre[1] + q[1] - c[1],
+                    centre[2] + q[2] - c[2],
+                ]);
             }
             for _ in 0..cfg.clutter_points {
-                pts.push([a[0] + g.gen_range(-half..half) - c[0], a[1] + g.gen_range(-half..half) - c[1], a[2] + g.gen_range(-half..half) - c[2]]);
+                pts.push([
+                    a[0] + g.gen_range(-half..half) - c[0],
+                    a[1] + g.gen_range(-half..half) - c[1],
+                    a[2] + g.gen_range(-half..half) - c[2],
+                ]);
             }
-            clouds.push((Rigid { t: c, ..Rigid::IDENTITY }, pts));
+            clouds.push((
+                Rigid {
+                    t: c,
+                    ..Rigid::IDENTITY
+                },
+                pts,
+            ));
         }
-        let refs: Vec<(Rigid, &[[f64; 3]])> = clouds.iter().map(|(p, v)| (*p, v.as_slice())).collect();
+        let refs: Vec<(Rigid, &[[f64; 3]])> =
+            clouds.iter().map(|(p, v)| (*p, v.as_slice())).collect();
         r.voxels.extend(voxelise(&refs, a, voxel));
         r.n += 1;
     }
-    SkillSet { batch: r.finish(cfg, 3, 12), instruction: vec![], joint: vec![], holding: vec![] }
+    SkillSet {
+        batch: r.finish(cfg, 3, 12),
+        instruction: vec![],
+        joint: vec![],
+        holding: vec![],
+    }
 }
 
 /// The instruction world (2D, task text from the built-in encoder).
@@ -219,18 +291,33 @@ pub fn instruction(cfg: &SkillWorldConfig, n: usize, seed: u64) -> SkillSet {
         let (text, goal) = &cfg.instructions[i];
         let s = [g.gen_range(0.35..0.65), g.gen_range(0.35..0.65)];
         for _ in 0..cfg.n_past {
-            r.past.extend([(s[0] + noise.sample(&mut g)) as f32, (s[1] + noise.sample(&mut g)) as f32, 1.0]);
+            r.past.extend([
+                (s[0] + noise.sample(&mut g)) as f32,
+                (s[1] + noise.sample(&mut g)) as f32,
+                1.0,
+            ]);
         }
         for k in 1..=cfg.n_future {
             let u = cfg.approach_per_step * k as f64;
-            r.future.extend([(s[0] + (goal[0] - s[0]) * u) as f32, (s[1] + (goal[1] - s[1]) * u) as f32]);
+            r.future.extend([
+                (s[0] + (goal[0] - s[0]) * u) as f32,
+                (s[1] + (goal[1] - s[1]) * u) as f32,
+            ]);
         }
         still_scene(&mut r, cfg, &mut g);
-        r.text.extend(enc.embed(text).expect("built-in instructions are non-empty"));
+        r.text.extend(
+            enc.embed(text)
+                .expect("built-in instructions are non-empty"),
+        );
         which.push(i);
         r.n += 1;
     }
-    SkillSet { batch: r.finish(cfg, 2, 9), instruction: which, joint: vec![], holding: vec![] }
+    SkillSet {
+        batch: r.finish(cfg, 2, 9),
+        instruction: which,
+        joint: vec![],
+        holding: vec![],
+    }
 }
 
 /// Task embeddings of the instruction world's windows with every instruction replaced by the
@@ -238,7 +325,14 @@ pub fn instruction(cfg: &SkillWorldConfig, n: usize, seed: u64) -> SkillSet {
 pub fn swapped_text(cfg: &SkillWorldConfig, set: &SkillSet) -> Tensor {
     let enc = BagOfWords { dim: cfg.text_dim };
     let k = cfg.instructions.len();
-    let v: Vec<f32> = set.instruction.iter().flat_map(|&i| enc.embed(&cfg.instructions[(i + 1) % k].0).expect("non-empty")).collect();
+    let v: Vec<f32> = set
+        .instruction
+        .iter()
+        .flat_map(|&i| {
+            enc.embed(&cfg.instructions[(i + 1) % k].0)
+                .expect("non-empty")
+        })
+        .collect();
     Tensor::from_slice(&v).view([set.instruction.len() as i64, cfg.text_dim as i64])
 }
 
@@ -256,21 +350,34 @@ pub fn joints(cfg: &SkillWorldConfig, n_samples: usize, seed: u64, indicators: b
         for (j, (_, off, dir)) in cfg.joints.iter().enumerate() {
             for t in 0..cfg.n_past {
                 let back = (cfg.n_past - 1 - t) as f64;
-                r.past.extend([(c0[0] + off[0] - v[0] * back + noise.sample(&mut g)) as f32, (c0[1] + off[1] - v[1] * back + noise.sample(&mut g)) as f32, 1.0]);
+                r.past.extend([
+                    (c0[0] + off[0] - v[0] * back + noise.sample(&mut g)) as f32,
+                    (c0[1] + off[1] - v[1] * back + noise.sample(&mut g)) as f32,
+                    1.0,
+                ]);
             }
             for k in 1..=cfg.n_future {
                 let kf = k as f64;
-                r.future.extend([(c0[0] + off[0] + v[0] * kf + dir[0] * cfg.closing_per_step * kf) as f32, (c0[1] + off[1] + v[1] * kf + dir[1] * cfg.closing_per_step * kf) as f32]);
+                r.future.extend([
+                    (c0[0] + off[0] + v[0] * kf + dir[0] * cfg.closing_per_step * kf) as f32,
+                    (c0[1] + off[1] + v[1] * kf + dir[1] * cfg.closing_per_step * kf) as f32,
+                ]);
             }
             still_scene(&mut r, cfg, &mut g);
             if indicators {
-                r.target.extend((0..e).map(|k| if k == j { 1.0 } else { 0.0 }));
+                r.target
+                    .extend((0..e).map(|k| if k == j { 1.0 } else { 0.0 }));
             }
             which.push(j);
             r.n += 1;
         }
     }
-    SkillSet { batch: r.finish(cfg, 2, 9), instruction: vec![], joint: which, holding: vec![] }
+    SkillSet {
+        batch: r.finish(cfg, 2, 9),
+        instruction: vec![],
+        joint: which,
+        holding: vec![],
+    }
 }
 
 /// The contact world (2D, interaction states as labels). The hand rests in the past at distance
@@ -294,22 +401,37 @@ pub fn contact(cfg: &SkillWorldConfig, n: usize, seed: u64) -> SkillSet {
         // distance to the point (object or release point) at step k from the window's end
         let dist = |k: f64| (d - w * k).max(0.0);
         for _ in 0..np {
-            r.past.extend([(o[0] + dir[0] * d + noise.sample(&mut g)) as f32, (o[1] + dir[1] * d + noise.sample(&mut g)) as f32, 1.0]);
+            r.past.extend([
+                (o[0] + dir[0] * d + noise.sample(&mut g)) as f32,
+                (o[1] + dir[1] * d + noise.sample(&mut g)) as f32,
+                1.0,
+            ]);
         }
         for k in 1..=nf {
             let q = dist(k as f64);
-            r.future.extend([(o[0] + dir[0] * q) as f32, (o[1] + dir[1] * q) as f32]);
+            r.future
+                .extend([(o[0] + dir[0] * q) as f32, (o[1] + dir[1] * q) as f32]);
             // approaching: contact once within the radius; holding: released on arrival
             let reached = q <= cfg.contact_radius;
             r.contact.push(if reached != hold { 1.0 } else { 0.0 });
         }
         for _ in 0..np + nf {
             r.ego.extend(IDENTITY_H);
-            r.visual.extend([(d / cfg.approach_distance[1]) as f32, (w / cfg.contact_speed[1]) as f32, if hold { 1.0 } else { 0.0 }]);
-            r.visual.extend((3..cfg.feat_dim).map(|_| g.gen_range(-1.0f32..1.0)));
+            r.visual.extend([
+                (d / cfg.approach_distance[1]) as f32,
+                (w / cfg.contact_speed[1]) as f32,
+                if hold { 1.0 } else { 0.0 },
+            ]);
+            r.visual
+                .extend((3..cfg.feat_dim).map(|_| g.gen_range(-1.0f32..1.0)));
         }
         holding.push(hold);
         r.n += 1;
     }
-    SkillSet { batch: r.finish(cfg, 2, 9), instruction: vec![], joint: vec![], holding }
+    SkillSet {
+        batch: r.finish(cfg, 2, 9),
+        instruction: vec![],
+        joint: vec![],
+        holding,
+    }
 }

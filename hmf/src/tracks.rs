@@ -14,7 +14,9 @@ use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::Path;
 
 /// Which hand.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum Side {
     Left,
@@ -83,12 +85,23 @@ impl HandTracks {
     /// Reads `hands.csv` and, if `coverage` is given, `hands_coverage.csv`.
     pub fn read(hands: impl AsRef<Path>, coverage: Option<&Path>) -> Result<Self, InputError> {
         let mut csv = NamedCsv::open(hands.as_ref())?;
-        let (cv, cf, cs, cx, cy) =
-            (csv.column("video_id")?, csv.column("frame")?, csv.column("side")?, csv.column("x")?, csv.column("y")?);
-        let (cscore, cjoint, ccontact, cz) = (csv.optional("score"), csv.optional("joint"), csv.optional("contact"), csv.optional("z"));
+        let (cv, cf, cs, cx, cy) = (
+            csv.column("video_id")?,
+            csv.column("frame")?,
+            csv.column("side")?,
+            csv.column("x")?,
+            csv.column("y")?,
+        );
+        let (cscore, cjoint, ccontact, cz) = (
+            csv.optional("score"),
+            csv.optional("joint"),
+            csv.optional("contact"),
+            csv.optional("z"),
+        );
         let mut joint_ids: HashMap<String, usize> = HashMap::new();
         let mut joints: Vec<String> = Vec::new();
-        let mut tracks: HashMap<String, HashMap<TrackKey, BTreeMap<u32, Detection>>> = HashMap::new();
+        let mut tracks: HashMap<String, HashMap<TrackKey, BTreeMap<u32, Detection>>> =
+            HashMap::new();
         let mut first_line: HashMap<(String, TrackKey, u32), u64> = HashMap::new();
         let mut rows = Vec::new();
         csv.for_each(|line, rec| {
@@ -104,7 +117,9 @@ impl HandTracks {
             if frame == 0 {
                 return Err(csv.field_err(line, "frame", &rec[cf], "frames are 1-based"));
             }
-            let side: Side = rec[cs].parse().map_err(|e: String| csv.field_err(line, "side", &rec[cs], &e))?;
+            let side: Side = rec[cs]
+                .parse()
+                .map_err(|e: String| csv.field_err(line, "side", &rec[cs], &e))?;
             let x = csv.finite(line, "x", &rec[cx])? as f32;
             let y = csv.finite(line, "y", &rec[cy])? as f32;
             let z = match cz {
@@ -123,7 +138,14 @@ impl HandTracks {
                 Some(c) if !rec[c].is_empty() => match &rec[c] {
                     "0" => Some(false),
                     "1" => Some(true),
-                    v => return Err(csv.field_err(line, "contact", v, "contact must be 0 or 1 (or empty)")),
+                    v => {
+                        return Err(csv.field_err(
+                            line,
+                            "contact",
+                            v,
+                            "contact must be 0 or 1 (or empty)",
+                        ))
+                    }
                 },
                 _ => None,
             };
@@ -140,10 +162,28 @@ impl HandTracks {
                     first_line: first,
                 });
             }
-            tracks.entry(video).or_default().entry(key).or_default().insert(frame, Detection { x, y, score, z, contact });
+            tracks
+                .entry(video)
+                .or_default()
+                .entry(key)
+                .or_default()
+                .insert(
+                    frame,
+                    Detection {
+                        x,
+                        y,
+                        score,
+                        z,
+                        contact,
+                    },
+                );
         }
         let coverage = coverage.map(read_coverage).transpose()?;
-        Ok(HandTracks { joints, tracks, coverage })
+        Ok(HandTracks {
+            joints,
+            tracks,
+            coverage,
+        })
     }
 
     /// Joint names in the order of their ids.
@@ -154,7 +194,10 @@ impl HandTracks {
     /// The id of a joint, or a clear error naming the joints the file provides.
     pub fn joint_id(&self, name: &str) -> Result<usize, String> {
         self.joints.iter().position(|j| j == name).ok_or_else(|| {
-            format!("no row of hands.csv provides joint `{name}` (joints present: {})", self.joints.join(", "))
+            format!(
+                "no row of hands.csv provides joint `{name}` (joints present: {})",
+                self.joints.join(", ")
+            )
         })
     }
 
@@ -170,7 +213,9 @@ impl HandTracks {
     pub fn is_tracked(&self, video: &str, frame: u32) -> bool {
         match &self.coverage {
             None => true,
-            Some(c) => c.get(video).is_some_and(|r| r.iter().any(|&(a, b)| a <= frame && frame <= b)),
+            Some(c) => c
+                .get(video)
+                .is_some_and(|r| r.iter().any(|&(a, b)| a <= frame && frame <= b)),
         }
     }
 
@@ -179,14 +224,26 @@ impl HandTracks {
         if !self.is_tracked(video, frame) {
             return Observation::Unknown;
         }
-        match self.tracks.get(video).and_then(|v| v.get(&(side, joint))).and_then(|t| t.get(&frame)) {
+        match self
+            .tracks
+            .get(video)
+            .and_then(|v| v.get(&(side, joint)))
+            .and_then(|t| t.get(&frame))
+        {
             Some(d) => Observation::Detected(*d),
             None => Observation::Missed,
         }
     }
 
     /// The detections of one track in a frame range (inclusive), ascending.
-    pub fn detections(&self, video: &str, side: Side, joint: usize, from: u32, to: u32) -> Vec<(u32, Detection)> {
+    pub fn detections(
+        &self,
+        video: &str,
+        side: Side,
+        joint: usize,
+        from: u32,
+        to: u32,
+    ) -> Vec<(u32, Detection)> {
         self.tracks
             .get(video)
             .and_then(|v| v.get(&(side, joint)))
@@ -196,7 +253,11 @@ impl HandTracks {
 
     /// Number of detection rows.
     pub fn len(&self) -> usize {
-        self.tracks.values().flat_map(|v| v.values()).map(|t| t.len()).sum()
+        self.tracks
+            .values()
+            .flat_map(|v| v.values())
+            .map(|t| t.len())
+            .sum()
     }
     pub fn is_empty(&self) -> bool {
         self.len() == 0
@@ -204,14 +265,22 @@ impl HandTracks {
 
     /// Joints present for each side, for summaries.
     pub fn sides_and_joints(&self) -> BTreeSet<(Side, String)> {
-        self.tracks.values().flat_map(|v| v.keys()).map(|(s, j)| (*s, self.joints[*j].clone())).collect()
+        self.tracks
+            .values()
+            .flat_map(|v| v.keys())
+            .map(|(s, j)| (*s, self.joints[*j].clone()))
+            .collect()
     }
 }
 
 /// Reads `hands_coverage.csv` (`video_id,start_frame,end_frame`, inclusive ranges).
 pub fn read_coverage(path: &Path) -> Result<HashMap<String, Vec<(u32, u32)>>, InputError> {
     let mut csv = NamedCsv::open(path)?;
-    let (cv, cs, ce) = (csv.column("video_id")?, csv.column("start_frame")?, csv.column("end_frame")?);
+    let (cv, cs, ce) = (
+        csv.column("video_id")?,
+        csv.column("start_frame")?,
+        csv.column("end_frame")?,
+    );
     let mut rows = Vec::new();
     csv.for_each(|line, rec| {
         rows.push((line, rec.clone()));
@@ -236,30 +305,51 @@ mod tests {
 
     fn file(dir: &Path, name: &str, text: &str) -> std::path::PathBuf {
         let p = dir.join(name);
-        std::fs::File::create(&p).unwrap().write_all(text.as_bytes()).unwrap();
+        std::fs::File::create(&p)
+            .unwrap()
+            .write_all(text.as_bytes())
+            .unwrap();
         p
     }
 
     #[test]
     fn reads_columns_by_name_with_defaults() {
         let d = tempfile::tempdir().unwrap();
-        let h = file(d.path(), "hands.csv", "frame,x,y,side,video_id\n10,0.5,0.6,left,P01_01\n12,1.02,-0.01,right,P01_01\n");
+        let h = file(
+            d.path(),
+            "hands.csv",
+            "frame,x,y,side,video_id\n10,0.5,0.6,left,P01_01\n12,1.02,-0.01,right,P01_01\n",
+        );
         let t = HandTracks::read(&h, None).unwrap();
         assert_eq!(t.joints(), &["center".to_string()]);
-        let Observation::Detected(det) = t.observe("P01_01", Side::Left, 0, 10) else { panic!() };
-        assert_eq!((det.x, det.y, det.score, det.contact), (0.5, 0.6, 1.0, None));
+        let Observation::Detected(det) = t.observe("P01_01", Side::Left, 0, 10) else {
+            panic!()
+        };
+        assert_eq!(
+            (det.x, det.y, det.score, det.contact),
+            (0.5, 0.6, 1.0, None)
+        );
         assert_eq!(t.observe("P01_01", Side::Left, 0, 11), Observation::Missed);
-        assert!(t.joint_id("wrist").unwrap_err().contains("joints present: center"));
+        assert!(t
+            .joint_id("wrist")
+            .unwrap_err()
+            .contains("joints present: center"));
     }
 
     #[test]
     fn coverage_separates_missed_from_unknown() {
         let d = tempfile::tempdir().unwrap();
         let h = file(d.path(), "hands.csv", "video_id,frame,side,x,y,score,joint,contact\nV,10,left,0.5,0.5,0.9,wrist,1\nV,10,left,0.4,0.5,0.9,center,0\n");
-        let c = file(d.path(), "hands_coverage.csv", "video_id,start_frame,end_frame\nV,5,20\n");
+        let c = file(
+            d.path(),
+            "hands_coverage.csv",
+            "video_id,start_frame,end_frame\nV,5,20\n",
+        );
         let t = HandTracks::read(&h, Some(&c)).unwrap();
         let w = t.joint_id("wrist").unwrap();
-        assert!(matches!(t.observe("V", Side::Left, w, 10), Observation::Detected(d) if d.contact == Some(true)));
+        assert!(
+            matches!(t.observe("V", Side::Left, w, 10), Observation::Detected(d) if d.contact == Some(true))
+        );
         assert_eq!(t.observe("V", Side::Right, w, 10), Observation::Missed);
         assert_eq!(t.observe("V", Side::Left, w, 21), Observation::Unknown);
         assert_eq!(t.observe("W", Side::Left, w, 10), Observation::Unknown);
@@ -269,18 +359,39 @@ mod tests {
     fn rejects_bad_rows() {
         let d = tempfile::tempdir().unwrap();
         let cases = [
-            ("video_id,frame,side,x,y\nV,3,middle,0.5,0.5\n", "field `side`"),
-            ("video_id,frame,side,x,y\nV,3,left,nan,0.5\n", "field `x`: not finite"),
-            ("video_id,frame,side,x,y\nV,3,left,0.5\n", "expected 5 columns"),
-            ("video_id,frame,side,x\nV,3,left,0.5\n", "missing column `y`"),
+            (
+                "video_id,frame,side,x,y\nV,3,middle,0.5,0.5\n",
+                "field `side`",
+            ),
+            (
+                "video_id,frame,side,x,y\nV,3,left,nan,0.5\n",
+                "field `x`: not finite",
+            ),
+            (
+                "video_id,frame,side,x,y\nV,3,left,0.5\n",
+                "expected 5 columns",
+            ),
+            (
+                "video_id,frame,side,x\nV,3,left,0.5\n",
+                "missing column `y`",
+            ),
             ("video_id,frame,side,x,y\nV,0,left,0.5,0.5\n", "1-based"),
-            ("video_id,frame,side,x,y,contact\nV,3,left,0.5,0.5,2\n", "contact must be 0 or 1"),
-            ("video_id,frame,side,x,y\nV,3,left,0.5,0.5\nV,3,left,0.6,0.5\n", "duplicate row"),
+            (
+                "video_id,frame,side,x,y,contact\nV,3,left,0.5,0.5,2\n",
+                "contact must be 0 or 1",
+            ),
+            (
+                "video_id,frame,side,x,y\nV,3,left,0.5,0.5\nV,3,left,0.6,0.5\n",
+                "duplicate row",
+            ),
         ];
         for (k, (text, want)) in cases.iter().enumerate() {
             let p = file(d.path(), &format!("h{k}.csv"), text);
             let e = HandTracks::read(&p, None).unwrap_err().to_string();
-            assert!(e.contains(want) && e.contains(&format!("h{k}.csv")), "case {k}: {e}");
+            assert!(
+                e.contains(want) && e.contains(&format!("h{k}.csv")),
+                "case {k}: {e}"
+            );
         }
     }
 }

@@ -24,7 +24,14 @@ pub struct AdamW {
 
 impl AdamW {
     pub fn new(lr: f64) -> Self {
-        AdamW { lr, betas: (0.9, 0.999), eps: 1e-8, step: 0, m: HashMap::new(), v: HashMap::new() }
+        AdamW {
+            lr,
+            betas: (0.9, 0.999),
+            eps: 1e-8,
+            step: 0,
+            m: HashMap::new(),
+            v: HashMap::new(),
+        }
     }
 
     /// zero_grad, backward, update; `decay(name)` gives each variable's weight decay.
@@ -80,7 +87,10 @@ pub struct HmfState {
 }
 
 fn ck(path: &Path, e: impl std::fmt::Display) -> HmfTrainError {
-    HmfTrainError::Checkpoint { path: path.to_path_buf(), message: e.to_string() }
+    HmfTrainError::Checkpoint {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
 }
 
 fn save(path: &Path, named: &[(String, Tensor)]) -> Result<(), HmfTrainError> {
@@ -96,7 +106,11 @@ fn sorted(map: impl IntoIterator<Item = (String, Tensor)>) -> Vec<(String, Tenso
 }
 
 /// Loads weights into `vs`, refusing a checkpoint whose config does not match `cfg`.
-pub fn load_checkpoint(vs: &VarStore, dir: &Path, cfg: &UniHandConfig) -> Result<(), HmfTrainError> {
+pub fn load_checkpoint(
+    vs: &VarStore,
+    dir: &Path,
+    cfg: &UniHandConfig,
+) -> Result<(), HmfTrainError> {
     let cp = dir.join("config.json");
     let text = std::fs::read_to_string(&cp).map_err(|e| ck(&cp, e))?;
     let saved: UniHandConfig = serde_json::from_str(&text).map_err(|e| ck(&cp, e))?;
@@ -104,10 +118,15 @@ pub fn load_checkpoint(vs: &VarStore, dir: &Path, cfg: &UniHandConfig) -> Result
         return Err(ck(&cp, format!("checkpoint config does not match the requested model (checkpoint preset {}, latent {}, feat_dim {}; requested preset {}, latent {}, feat_dim {})", saved.preset, saved.latent, saved.feat_dim, cfg.preset, cfg.latent, cfg.feat_dim)));
     }
     let wp = dir.join("model.safetensors");
-    let named: HashMap<String, Tensor> = Tensor::read_safetensors(&wp).map_err(|e| ck(&wp, e))?.into_iter().collect();
+    let named: HashMap<String, Tensor> = Tensor::read_safetensors(&wp)
+        .map_err(|e| ck(&wp, e))?
+        .into_iter()
+        .collect();
     tch::no_grad(|| {
         for (name, mut v) in vs.variables() {
-            let src = named.get(&name).ok_or_else(|| ck(&wp, format!("no tensor `{name}`")))?;
+            let src = named
+                .get(&name)
+                .ok_or_else(|| ck(&wp, format!("no tensor `{name}`")))?;
             v.copy_(src);
         }
         Ok(())
@@ -116,15 +135,26 @@ pub fn load_checkpoint(vs: &VarStore, dir: &Path, cfg: &UniHandConfig) -> Result
 
 /// Writes a model's weights and config as a checkpoint folder that [`open_checkpoint`] reads
 /// (what `train` writes after every epoch, without the optimiser state).
-pub fn save_checkpoint(vs: &VarStore, cfg: &UniHandConfig, dir: &Path) -> Result<(), HmfTrainError> {
+pub fn save_checkpoint(
+    vs: &VarStore,
+    cfg: &UniHandConfig,
+    dir: &Path,
+) -> Result<(), HmfTrainError> {
     std::fs::create_dir_all(dir).map_err(|e| ck(dir, e))?;
     save(&dir.join("model.safetensors"), &sorted(vs.variables()))?;
-    std::fs::write(dir.join("config.json"), serde_json::to_string_pretty(cfg).expect("config serialises")).map_err(|e| ck(dir, e))
+    std::fs::write(
+        dir.join("config.json"),
+        serde_json::to_string_pretty(cfg).expect("config serialises"),
+    )
+    .map_err(|e| ck(dir, e))
 }
 
 /// Opens a trained model from a checkpoint folder (its `config.json` and `model.safetensors`).
 /// `adjust` may change sampling settings (gaps, respaced sampling) but not the architecture.
-pub fn open_checkpoint(dir: &Path, adjust: impl FnOnce(&mut UniHandConfig)) -> Result<(VarStore, UniHand), HmfTrainError> {
+pub fn open_checkpoint(
+    dir: &Path,
+    adjust: impl FnOnce(&mut UniHandConfig),
+) -> Result<(VarStore, UniHand), HmfTrainError> {
     let cp = dir.join("config.json");
     let text = std::fs::read_to_string(&cp).map_err(|e| ck(&cp, e))?;
     let mut cfg: UniHandConfig = serde_json::from_str(&text).map_err(|e| ck(&cp, e))?;
@@ -137,19 +167,35 @@ pub fn open_checkpoint(dir: &Path, adjust: impl FnOnce(&mut UniHandConfig)) -> R
 
 /// One optimiser step on a batch: timesteps from the loss-aware sampler, the loss, AdamW, the
 /// sampler's update. Returns the loss.
-pub fn train_step(model: &UniHand, vs: &VarStore, opt: &mut AdamW, sampler: &mut LossAwareSampler, b: &WindowBatch, rng: &mut rand_chacha::ChaCha8Rng, decay: &dyn Fn(&str) -> f64) -> f64 {
+pub fn train_step(
+    model: &UniHand,
+    vs: &VarStore,
+    opt: &mut AdamW,
+    sampler: &mut LossAwareSampler,
+    b: &WindowBatch,
+    rng: &mut rand_chacha::ChaCha8Rng,
+    decay: &dyn Fn(&str) -> f64,
+) -> f64 {
     let n = b.past_waypoints.size()[0] as usize;
     let (mut t, mut w) = sampler.sample(n, rng);
     // forecast training: the first rows at the first sampling visit's timestep (or at a
     // uniformly drawn visit), weight 1
     let forced = (n as f64 * model.cfg.forecast_fraction).round() as usize;
-    let visits = if model.cfg.visit_training { model.schedule.gap_indices(model.cfg.hmf_gap) } else { vec![model.cfg.diffusion_steps as i64 - 1] };
+    let visits = if model.cfg.visit_training {
+        model.schedule.gap_indices(model.cfg.hmf_gap)
+    } else {
+        vec![model.cfg.diffusion_steps as i64 - 1]
+    };
     for k in 0..forced.min(n) {
         (t[k], w[k]) = (visits[rand::Rng::gen_range(rng, 0..visits.len())], 1.0);
     }
-    let (loss, per) = model.training_loss(b, &Tensor::from_slice(&t), &Tensor::from_slice(&w), true);
+    let (loss, per) =
+        model.training_loss(b, &Tensor::from_slice(&t), &Tensor::from_slice(&w), true);
     opt.step(vs, &loss, decay);
-    sampler.update(&t, &Vec::<f64>::try_from(per.to_kind(Kind::Double)).expect("f64"));
+    sampler.update(
+        &t,
+        &Vec::<f64>::try_from(per.to_kind(Kind::Double)).expect("f64"),
+    );
     loss.double_value(&[])
 }
 
@@ -161,16 +207,31 @@ pub fn fit(model: &UniHand, vs: &VarStore, data: &WindowBatch, seed: u64) -> Vec
     tch::manual_seed(seed as i64 & 0x7fff_ffff);
     let mut opt = AdamW::new(cfg.lr);
     let mut sampler = LossAwareSampler::new(cfg.diffusion_steps);
-    let decay = |name: &str| if UniHand::is_denoiser_param(name) { 0.0 } else { cfg.weight_decay };
+    let decay = |name: &str| {
+        if UniHand::is_denoiser_param(name) {
+            0.0
+        } else {
+            cfg.weight_decay
+        }
+    };
     let n = data.past_waypoints.size()[0];
     let mut losses = Vec::new();
     for epoch in 0..cfg.epochs {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ (epoch as u64).wrapping_mul(0x9e37_79b9));
+        let mut rng =
+            rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ (epoch as u64).wrapping_mul(0x9e37_79b9));
         let mut order: Vec<i64> = (0..n).collect();
         rand::seq::SliceRandom::shuffle(order.as_mut_slice(), &mut rng);
         let mut total = 0.0;
         for chunk in order.chunks(cfg.batch_size) {
-            total += train_step(model, vs, &mut opt, &mut sampler, &select(data, &Tensor::from_slice(chunk)), &mut rng, &decay);
+            total += train_step(
+                model,
+                vs,
+                &mut opt,
+                &mut sampler,
+                &select(data, &Tensor::from_slice(chunk)),
+                &mut rng,
+                &decay,
+            );
         }
         losses.push(total / order.len().div_ceil(cfg.batch_size) as f64);
     }
@@ -191,13 +252,24 @@ pub fn select(b: &WindowBatch, idx: &Tensor) -> WindowBatch {
 
 /// Trains on the supervised windows of `train`; writes `model.safetensors`, `adam.safetensors`,
 /// `config.json`, `state.json` into `dir` after every epoch; `resume` continues from them.
-pub fn train(model: &UniHand, vs: &VarStore, train: &WindowSet, seed: u64, dir: &Path, resume: bool, progress: &mut dyn FnMut(usize, usize, f64)) -> Result<HmfState, HmfTrainError> {
+pub fn train(
+    model: &UniHand,
+    vs: &VarStore,
+    train: &WindowSet,
+    seed: u64,
+    dir: &Path,
+    resume: bool,
+    progress: &mut dyn FnMut(usize, usize, f64),
+) -> Result<HmfState, HmfTrainError> {
     let cfg = &model.cfg;
     let _rng = rulstm::train::torch_rng();
     std::fs::create_dir_all(dir).map_err(|e| ck(dir, e))?;
     let found = train.batch.visual.size()[2] as usize;
     if found != cfg.feat_dim {
-        return Err(HmfTrainError::FeatureWidth { expected: cfg.feat_dim, found });
+        return Err(HmfTrainError::FeatureWidth {
+            expected: cfg.feat_dim,
+            found,
+        });
     }
     let idx = train.supervised();
     if idx.is_empty() {
@@ -205,10 +277,19 @@ pub fn train(model: &UniHand, vs: &VarStore, train: &WindowSet, seed: u64, dir: 
     }
     let mut opt = AdamW::new(cfg.lr);
     let mut sampler = LossAwareSampler::new(cfg.diffusion_steps);
-    let mut state = HmfState { config: cfg.clone(), seed, epochs_done: 0, losses: Vec::new(), adam_step: 0, sampler: Vec::new() };
+    let mut state = HmfState {
+        config: cfg.clone(),
+        seed,
+        epochs_done: 0,
+        losses: Vec::new(),
+        adam_step: 0,
+        sampler: Vec::new(),
+    };
     let sp = dir.join("state.json");
     if resume && sp.exists() {
-        let prev: HmfState = serde_json::from_str(&std::fs::read_to_string(&sp).map_err(|e| ck(&sp, e))?).map_err(|e| ck(&sp, e))?;
+        let prev: HmfState =
+            serde_json::from_str(&std::fs::read_to_string(&sp).map_err(|e| ck(&sp, e))?)
+                .map_err(|e| ck(&sp, e))?;
         load_checkpoint(vs, dir, cfg)?;
         let ap = dir.join("adam.safetensors");
         for (name, t) in Tensor::read_safetensors(&ap).map_err(|e| ck(&ap, e))? {
@@ -222,12 +303,29 @@ pub fn train(model: &UniHand, vs: &VarStore, train: &WindowSet, seed: u64, dir: 
         sampler.restore(prev.sampler.clone());
         state = prev;
     }
-    std::fs::write(dir.join("config.json"), serde_json::to_string_pretty(cfg).expect("config serialises")).map_err(|e| ck(dir, e))?;
-    let decay = |name: &str| if UniHand::is_denoiser_param(name) { 0.0 } else { cfg.weight_decay };
-    let batches = cfg.max_windows_per_epoch.unwrap_or(idx.len()).min(idx.len()).div_ceil(cfg.batch_size);
+    std::fs::write(
+        dir.join("config.json"),
+        serde_json::to_string_pretty(cfg).expect("config serialises"),
+    )
+    .map_err(|e| ck(dir, e))?;
+    let decay = |name: &str| {
+        if UniHand::is_denoiser_param(name) {
+            0.0
+        } else {
+            cfg.weight_decay
+        }
+    };
+    let batches = cfg
+        .max_windows_per_epoch
+        .unwrap_or(idx.len())
+        .min(idx.len())
+        .div_ceil(cfg.batch_size);
     for epoch in state.epochs_done..cfg.epochs {
-        tch::manual_seed((seed.wrapping_mul(104_729).wrapping_add(epoch as u64) & 0x7fff_ffff_ffff) as i64);
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ (epoch as u64).wrapping_mul(0x9e37_79b9));
+        tch::manual_seed(
+            (seed.wrapping_mul(104_729).wrapping_add(epoch as u64) & 0x7fff_ffff_ffff) as i64,
+        );
+        let mut rng =
+            rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ (epoch as u64).wrapping_mul(0x9e37_79b9));
         let mut order = idx.clone();
         rand::seq::SliceRandom::shuffle(order.as_mut_slice(), &mut rng);
         if let Some(n) = cfg.max_windows_per_epoch {
@@ -235,7 +333,15 @@ pub fn train(model: &UniHand, vs: &VarStore, train: &WindowSet, seed: u64, dir: 
         }
         let mut total = 0.0;
         for (bi, chunk) in order.chunks(cfg.batch_size).enumerate() {
-            let l = train_step(model, vs, &mut opt, &mut sampler, &train.select(&Tensor::from_slice(chunk)), &mut rng, &decay);
+            let l = train_step(
+                model,
+                vs,
+                &mut opt,
+                &mut sampler,
+                &train.select(&Tensor::from_slice(chunk)),
+                &mut rng,
+                &decay,
+            );
             total += l;
             progress(epoch, bi, l);
         }
@@ -244,11 +350,24 @@ pub fn train(model: &UniHand, vs: &VarStore, train: &WindowSet, seed: u64, dir: 
         state.adam_step = opt.step;
         state.sampler = sampler.state().clone();
         save(&dir.join("model.safetensors"), &sorted(vs.variables()))?;
-        let mut adam: Vec<(String, Tensor)> = opt.m.iter().map(|(k, v)| (format!("m/{k}"), v.shallow_clone())).collect();
-        adam.extend(opt.v.iter().map(|(k, v)| (format!("v/{k}"), v.shallow_clone())));
+        let mut adam: Vec<(String, Tensor)> = opt
+            .m
+            .iter()
+            .map(|(k, v)| (format!("m/{k}"), v.shallow_clone()))
+            .collect();
+        adam.extend(
+            opt.v
+                .iter()
+                .map(|(k, v)| (format!("v/{k}"), v.shallow_clone())),
+        );
         save(&dir.join("adam.safetensors"), &sorted(adam))?;
         let tmp = sp.with_extension("tmp");
-        std::fs::write(&tmp, serde_json::to_string(&state).expect("state serialises")).and_then(|_| std::fs::rename(&tmp, &sp)).map_err(|e| ck(&sp, e))?;
+        std::fs::write(
+            &tmp,
+            serde_json::to_string(&state).expect("state serialises"),
+        )
+        .and_then(|_| std::fs::rename(&tmp, &sp))
+        .map_err(|e| ck(&sp, e))?;
     }
     Ok(state)
 }

@@ -44,21 +44,64 @@ pub struct VoxelConfig {
 impl VoxelConfig {
     /// 20^3 at 0.05 m; 20 -> 10 -> 5 -> 3 cells per side, so 27 patches.
     pub fn paper() -> Self {
-        VoxelConfig { grid: 20, cell_m: 0.05, convs: vec![Conv3dSpec { channels: 32, kernel: 4, stride: 2, padding: 1 }, Conv3dSpec { channels: 64, kernel: 4, stride: 2, padding: 1 }] }
+        VoxelConfig {
+            grid: 20,
+            cell_m: 0.05,
+            convs: vec![
+                Conv3dSpec {
+                    channels: 32,
+                    kernel: 4,
+                    stride: 2,
+                    padding: 1,
+                },
+                Conv3dSpec {
+                    channels: 64,
+                    kernel: 4,
+                    stride: 2,
+                    padding: 1,
+                },
+            ],
+        }
     }
 
     /// Small channels for tests and the quick preset (same grid and patch count).
     pub fn quick() -> Self {
-        VoxelConfig { convs: vec![Conv3dSpec { channels: 8, kernel: 4, stride: 2, padding: 1 }, Conv3dSpec { channels: 16, kernel: 4, stride: 2, padding: 1 }], ..Self::paper() }
+        VoxelConfig {
+            convs: vec![
+                Conv3dSpec {
+                    channels: 8,
+                    kernel: 4,
+                    stride: 2,
+                    padding: 1,
+                },
+                Conv3dSpec {
+                    channels: 16,
+                    kernel: 4,
+                    stride: 2,
+                    padding: 1,
+                },
+            ],
+            ..Self::paper()
+        }
     }
 
     fn last(&self) -> Conv3dSpec {
-        Conv3dSpec { channels: 0, kernel: 3, stride: 1, padding: 0 }
+        Conv3dSpec {
+            channels: 0,
+            kernel: 3,
+            stride: 1,
+            padding: 0,
+        }
     }
 
     /// Cells per side after every convolution: floor((n + 2p - k) / s) + 1.
     pub fn patch_side(&self) -> usize {
-        self.convs.iter().chain([&self.last()]).fold(self.grid, |n, c| (n + 2 * c.padding - c.kernel) / c.stride + 1)
+        self.convs
+            .iter()
+            .chain([&self.last()])
+            .fold(self.grid, |n, c| {
+                (n + 2 * c.padding - c.kernel) / c.stride + 1
+            })
     }
 
     /// Voxel patches (tokens of the structure-aware Transformer's key/value).
@@ -80,7 +123,10 @@ pub struct Rigid {
 }
 
 impl Rigid {
-    pub const IDENTITY: Rigid = Rigid { r: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], t: [0.0; 3] };
+    pub const IDENTITY: Rigid = Rigid {
+        r: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        t: [0.0; 3],
+    };
     /// The inverse transform: (R^T, -R^T t).
     pub fn inverse(&self) -> Rigid {
         let mut r = [[0.0; 3]; 3];
@@ -90,7 +136,10 @@ impl Rigid {
             }
         }
         let t = Rigid { r, t: [0.0; 3] }.apply(self.t);
-        Rigid { r, t: [-t[0], -t[1], -t[2]] }
+        Rigid {
+            r,
+            t: [-t[0], -t[1], -t[2]],
+        }
     }
     /// `self` after `other`: p -> self(other(p)).
     pub fn compose(&self, other: &Rigid) -> Rigid {
@@ -100,7 +149,10 @@ impl Rigid {
                 *v = (0..3).map(|k| self.r[i][k] * other.r[k][j]).sum();
             }
         }
-        Rigid { r, t: self.apply(other.t) }
+        Rigid {
+            r,
+            t: self.apply(other.t),
+        }
     }
     /// Row-major 3x4 [R | t], the egomotion row of a 3D window.
     pub fn flat(&self) -> [f32; 12] {
@@ -124,22 +176,51 @@ impl Rigid {
 
 /// Reads one frame's point cloud, checking shape and finiteness.
 pub fn read_cloud(file: &Path) -> Result<Vec<[f64; 3]>, VoxelError> {
-    let t = Tensor::read_npy(file).map_err(|e| VoxelError::Read { file: file.into(), why: e.to_string() })?;
+    let t = Tensor::read_npy(file).map_err(|e| VoxelError::Read {
+        file: file.into(),
+        why: e.to_string(),
+    })?;
     let shape = t.size();
     if shape.len() != 2 || shape[1] != 3 {
-        return Err(VoxelError::Shape { file: file.into(), shape });
+        return Err(VoxelError::Shape {
+            file: file.into(),
+            shape,
+        });
     }
-    let v = Vec::<f64>::try_from(t.to_kind(Kind::Double).flatten(0, -1)).map_err(|e| VoxelError::Read { file: file.into(), why: e.to_string() })?;
+    let v = Vec::<f64>::try_from(t.to_kind(Kind::Double).flatten(0, -1)).map_err(|e| {
+        VoxelError::Read {
+            file: file.into(),
+            why: e.to_string(),
+        }
+    })?;
     v.chunks(3)
         .enumerate()
-        .map(|(row, p)| if p.iter().all(|x| x.is_finite()) { Ok([p[0], p[1], p[2]]) } else { Err(VoxelError::NotFinite { file: file.into(), row }) })
+        .map(|(row, p)| {
+            if p.iter().all(|x| x.is_finite()) {
+                Ok([p[0], p[1], p[2]])
+            } else {
+                Err(VoxelError::NotFinite {
+                    file: file.into(),
+                    row,
+                })
+            }
+        })
         .collect()
 }
 
 /// Writes a point cloud as NPY float32 [n, 3] (for the synthetic world and tests).
 pub fn write_cloud(file: &Path, points: &[[f64; 3]]) -> Result<(), VoxelError> {
-    let flat: Vec<f32> = points.iter().flat_map(|p| p.iter().map(|&x| x as f32)).collect();
-    Tensor::from_slice(&flat).view([points.len() as i64, 3]).write_npy(file).map_err(|e| VoxelError::Read { file: file.into(), why: e.to_string() })
+    let flat: Vec<f32> = points
+        .iter()
+        .flat_map(|p| p.iter().map(|&x| x as f32))
+        .collect();
+    Tensor::from_slice(&flat)
+        .view([points.len() as i64, 3])
+        .write_npy(file)
+        .map_err(|e| VoxelError::Read {
+            file: file.into(),
+            why: e.to_string(),
+        })
 }
 
 /// Past clouds fused on the canvas and voxelised into occupancy [G, G, G] (index [x][y][z]),
@@ -179,13 +260,33 @@ impl VoxelEncoder {
     pub fn new(p: nn::Path, cfg: &VoxelConfig, latent: usize) -> Self {
         let mut convs = Vec::new();
         let mut cin = 1i64;
-        let last = Conv3dSpec { channels: latent, ..cfg.last() };
+        let last = Conv3dSpec {
+            channels: latent,
+            ..cfg.last()
+        };
         for (k, c) in cfg.convs.iter().chain([&last]).enumerate() {
-            let conv_cfg = nn::ConvConfig { stride: c.stride as i64, padding: c.padding as i64, ..Default::default() };
-            convs.push(nn::conv3d(&p / "conv" / k, cin, c.channels as i64, c.kernel as i64, conv_cfg));
+            let conv_cfg = nn::ConvConfig {
+                stride: c.stride as i64,
+                padding: c.padding as i64,
+                ..Default::default()
+            };
+            convs.push(nn::conv3d(
+                &p / "conv" / k,
+                cin,
+                c.channels as i64,
+                c.kernel as i64,
+                conv_cfg,
+            ));
             cin = c.channels as i64;
         }
-        let position = p.var("position", &[cfg.patches() as i64, latent as i64], nn::Init::Randn { mean: 0.0, stdev: 0.02 });
+        let position = p.var(
+            "position",
+            &[cfg.patches() as i64, latent as i64],
+            nn::Init::Randn {
+                mean: 0.0,
+                stdev: 0.02,
+            },
+        );
         VoxelEncoder { convs, position }
     }
 
@@ -216,7 +317,10 @@ mod tests {
         assert_eq!(pts.len(), 2);
         let cfg = VoxelConfig::quick();
         // a camera 0.1 m to the right of the canvas sees the canvas point (0.1, 0, 0.5) at x = 0
-        let moved = Rigid { t: [0.1, 0.0, 0.0], ..Rigid::IDENTITY };
+        let moved = Rigid {
+            t: [0.1, 0.0, 0.0],
+            ..Rigid::IDENTITY
+        };
         let occ = voxelise(&[(moved, &[[0.0, 0.0, 0.5]])], [0.0, 0.0, 0.5], &cfg);
         let g = cfg.grid;
         let cell = |x: f64| ((x + cfg.extent_m() / 2.0) / cfg.cell_m).floor() as usize;
@@ -224,11 +328,19 @@ mod tests {
         assert_eq!(occ.iter().sum::<f32>(), 1.0);
         // wrong shape: named with the file
         let bad = dir.path().join("bad.npy");
-        Tensor::zeros([4, 2], (Kind::Float, tch::Device::Cpu)).write_npy(&bad).unwrap();
+        Tensor::zeros([4, 2], (Kind::Float, tch::Device::Cpu))
+            .write_npy(&bad)
+            .unwrap();
         let e = read_cloud(&bad).unwrap_err().to_string();
-        assert!(e.contains("bad.npy") && e.contains("[n, 3]") && e.contains("[4, 2]"), "{e}");
+        assert!(
+            e.contains("bad.npy") && e.contains("[n, 3]") && e.contains("[4, 2]"),
+            "{e}"
+        );
         let nan = dir.path().join("nan.npy");
         write_cloud(&nan, &[[0.0, f64::NAN, 0.0]]).unwrap();
-        assert!(read_cloud(&nan).unwrap_err().to_string().contains("point 0 is not finite"));
+        assert!(read_cloud(&nan)
+            .unwrap_err()
+            .to_string()
+            .contains("point 0 is not finite"));
     }
 }

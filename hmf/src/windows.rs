@@ -37,7 +37,12 @@ pub struct WindowConfig {
 
 impl Default for WindowConfig {
     fn default() -> Self {
-        WindowConfig { n_past: 10, n_future: 4, track_tolerance: 3, joint: crate::tracks::CENTER.to_string() }
+        WindowConfig {
+            n_past: 10,
+            n_future: 4,
+            track_tolerance: 3,
+            joint: crate::tracks::CENTER.to_string(),
+        }
     }
 }
 
@@ -54,11 +59,19 @@ impl WindowConfig {
 /// backwards by `extra_before` steps, then `after` steps at and after the start (offsets 0,
 /// -alpha, ...), all as floor((start / fps - offset) * fps) in float64. Index `extra_before + k`
 /// is anticipation step k (k = 0..L-1).
-pub fn segment_timeline(start: u32, extra_before: usize, after: usize, cfg: &SamplerConfig) -> Vec<i64> {
+pub fn segment_timeline(
+    start: u32,
+    extra_before: usize,
+    after: usize,
+    cfg: &SamplerConfig,
+) -> Vec<i64> {
     let mut offsets = time_offsets(cfg.alpha, cfg.seq_len() + extra_before);
     offsets.extend((0..after).map(|m| -(m as f64) * cfg.alpha));
     let t = start as f64 / cfg.fps;
-    offsets.iter().map(|o| ((t - o) * cfg.fps).floor() as i64).collect()
+    offsets
+        .iter()
+        .map(|o| ((t - o) * cfg.fps).floor() as i64)
+        .collect()
 }
 
 /// Where a window is: its key (video, end frame, side) and its frames.
@@ -125,22 +138,39 @@ pub enum WindowError {
     #[error("{0}")]
     Joint(String),
     #[error("{video}: no stored visual feature at or before frame {frame} in {store}")]
-    NoVisual { video: String, frame: u32, store: String },
+    NoVisual {
+        video: String,
+        frame: u32,
+        store: String,
+    },
 }
 
 /// What the tracks say at a window frame: the nearest detection at most `tol` frames before it
 /// (never after), else missed if any of those frames was tracked, else unknown.
-pub fn observe_causal(tracks: &HandTracks, video: &str, side: Side, joint: usize, frame: u32, tol: u32) -> Observation {
+pub fn observe_causal(
+    tracks: &HandTracks,
+    video: &str,
+    side: Side,
+    joint: usize,
+    frame: u32,
+    tol: u32,
+) -> Observation {
     let mut unknown = true;
     for back in 0..=tol {
-        let Some(f) = frame.checked_sub(back) else { break };
+        let Some(f) = frame.checked_sub(back) else {
+            break;
+        };
         match tracks.observe(video, side, joint, f) {
             Observation::Detected(d) => return Observation::Detected(d),
             Observation::Missed => unknown = false,
             Observation::Unknown => {}
         }
     }
-    if unknown { Observation::Unknown } else { Observation::Missed }
+    if unknown {
+        Observation::Unknown
+    } else {
+        Observation::Missed
+    }
 }
 
 /// The inputs windows are built from.
@@ -153,7 +183,11 @@ pub struct WindowSource<'a> {
 }
 
 fn flat_h(h: &nalgebra::Matrix3<f64>) -> [f32; 9] {
-    let s = if h[(2, 2)].abs() > 1e-12 { h[(2, 2)] } else { 1.0 };
+    let s = if h[(2, 2)].abs() > 1e-12 {
+        h[(2, 2)]
+    } else {
+        1.0
+    };
     let mut o = [0f32; 9];
     for r in 0..3 {
         for c in 0..3 {
@@ -164,15 +198,34 @@ fn flat_h(h: &nalgebra::Matrix3<f64>) -> [f32; 9] {
 }
 
 impl WindowSource<'_> {
-    fn detection(&self, video: &str, side: Side, joint: usize, frame: u32, tol: u32) -> Observation {
+    fn detection(
+        &self,
+        video: &str,
+        side: Side,
+        joint: usize,
+        frame: u32,
+        tol: u32,
+    ) -> Observation {
         observe_causal(self.tracks, video, side, joint, frame, tol)
     }
 
-    fn visual_at(&self, video: &str, frame: u32, out: &mut [f32], stats: &mut WindowStats) -> Result<(), WindowError> {
+    fn visual_at(
+        &self,
+        video: &str,
+        frame: u32,
+        out: &mut [f32],
+        stats: &mut WindowStats,
+    ) -> Result<(), WindowError> {
         let frames = self.stored.get(video).map(|v| v.as_slice()).unwrap_or(&[]);
         let f = match frames.binary_search(&frame) {
             Ok(_) => frame,
-            Err(0) => return Err(WindowError::NoVisual { video: video.into(), frame, store: self.visual.path().display().to_string() }),
+            Err(0) => {
+                return Err(WindowError::NoVisual {
+                    video: video.into(),
+                    frame,
+                    store: self.visual.path().display().to_string(),
+                })
+            }
             Err(i) => {
                 stats.visual_fallbacks += 1;
                 frames[i - 1]
@@ -183,8 +236,18 @@ impl WindowSource<'_> {
     }
 
     /// Builds the window of one hand with the given past (N_p) and future (N_f) frames.
-    pub fn build(&self, cfg: &WindowConfig, video: &str, side: Side, past: &[u32], future: &[u32]) -> Result<Window, WindowError> {
-        let joint = self.tracks.joint_id(&cfg.joint).map_err(WindowError::Joint)?;
+    pub fn build(
+        &self,
+        cfg: &WindowConfig,
+        video: &str,
+        side: Side,
+        past: &[u32],
+        future: &[u32],
+    ) -> Result<Window, WindowError> {
+        let joint = self
+            .tracks
+            .joint_id(&cfg.joint)
+            .map_err(WindowError::Joint)?;
         let end = *past.last().expect("a window has past frames");
         let canvas = past[0];
         let d = self.visual.dim();
@@ -192,20 +255,29 @@ impl WindowSource<'_> {
         // Homography rows, like detections, may lie up to `track_tolerance` frames before a window
         // frame (estimated at the tracker's rate); the nearest earlier row stands in.
         let row_frame = |h: &Homographies, frame: u32| -> u32 {
-            (0..=cfg.track_tolerance).filter_map(|b| frame.checked_sub(b)).find(|&f| h.get(video, f).is_some()).unwrap_or(frame)
+            (0..=cfg.track_tolerance)
+                .filter_map(|b| frame.checked_sub(b))
+                .find(|&f| h.get(video, f).is_some())
+                .unwrap_or(frame)
         };
-        let to_canvas = |frame: u32, causal: bool, stats: &mut WindowStats| -> Option<nalgebra::Matrix3<f64>> {
-            match self.homographies {
-                None => Some(nalgebra::Matrix3::identity()),
-                Some(h) => match h.to_canvas(video, row_frame(h, frame), row_frame(h, canvas), causal.then_some(end)) {
-                    Ok(m) => Some(m),
-                    Err(_) => {
-                        stats.egomotion_gaps += 1;
-                        None
-                    }
-                },
-            }
-        };
+        let to_canvas =
+            |frame: u32, causal: bool, stats: &mut WindowStats| -> Option<nalgebra::Matrix3<f64>> {
+                match self.homographies {
+                    None => Some(nalgebra::Matrix3::identity()),
+                    Some(h) => match h.to_canvas(
+                        video,
+                        row_frame(h, frame),
+                        row_frame(h, canvas),
+                        causal.then_some(end),
+                    ) {
+                        Ok(m) => Some(m),
+                        Err(_) => {
+                            stats.egomotion_gaps += 1;
+                            None
+                        }
+                    },
+                }
+            };
         let n = past.len() + future.len();
         let mut egomotion = vec![0f32; n * 9];
         let mut visual = vec![0f32; n * d];
@@ -256,7 +328,10 @@ impl WindowSource<'_> {
                 egomotion[j * 9..j * 9 + 9].copy_from_slice(&flat_h(h));
             }
             let _ = self.visual_at(video, fr, &mut visual[j * d..(j + 1) * d], &mut stats);
-            if let (Observation::Detected(det), Some(h)) = (self.detection(video, side, joint, fr, cfg.track_tolerance), &h) {
+            if let (Observation::Detected(det), Some(h)) = (
+                self.detection(video, side, joint, fr, cfg.track_tolerance),
+                &h,
+            ) {
                 let (x, y) = apply(h, det.x as f64, det.y as f64);
                 future_waypoints[k * 2..k * 2 + 2].copy_from_slice(&[x as f32, y as f32]);
                 future_valid[k] = 1.0;
@@ -267,13 +342,34 @@ impl WindowSource<'_> {
             }
         }
         let frames = past.iter().chain(future).copied().collect();
-        Ok(Window { key: WindowKey { video: video.into(), end_frame: end, side }, frames, past_waypoints, egomotion, visual, future_waypoints, future_valid, future_contact, contact_labelled, usable, stats })
+        Ok(Window {
+            key: WindowKey {
+                video: video.into(),
+                end_frame: end,
+                side,
+            },
+            frames,
+            past_waypoints,
+            egomotion,
+            visual,
+            future_waypoints,
+            future_valid,
+            future_contact,
+            contact_labelled,
+            usable,
+            stats,
+        })
     }
 }
 
 /// The past and future frames of the window ending at anticipation step `step` of a segment
 /// starting at `start` (None where a frame would be below 1).
-pub fn anticipation_window_frames(start: u32, step: usize, cfg: &WindowConfig, sc: &SamplerConfig) -> Option<(Vec<u32>, Vec<u32>)> {
+pub fn anticipation_window_frames(
+    start: u32,
+    step: usize,
+    cfg: &WindowConfig,
+    sc: &SamplerConfig,
+) -> Option<(Vec<u32>, Vec<u32>)> {
     let extra = cfg.n_past - 1;
     let tl = segment_timeline(start, extra, cfg.n_future, sc);
     let end = extra + step;
@@ -282,12 +378,19 @@ pub fn anticipation_window_frames(start: u32, step: usize, cfg: &WindowConfig, s
     if past.iter().chain(future).any(|&f| f < 1) {
         return None;
     }
-    Some((past.iter().map(|&f| f as u32).collect(), future.iter().map(|&f| f as u32).collect()))
+    Some((
+        past.iter().map(|&f| f as u32).collect(),
+        future.iter().map(|&f| f as u32).collect(),
+    ))
 }
 
 /// Past and future frames of a window ending at an arbitrary frame f (early-recognition steps):
 /// floor((f / fps - m alpha) * fps) for m = N_p-1 .. 1, then f itself, then the future steps.
-pub fn frame_window_frames(f: u32, cfg: &WindowConfig, sc: &SamplerConfig) -> Option<(Vec<u32>, Vec<u32>)> {
+pub fn frame_window_frames(
+    f: u32,
+    cfg: &WindowConfig,
+    sc: &SamplerConfig,
+) -> Option<(Vec<u32>, Vec<u32>)> {
     let t = f as f64 / sc.fps;
     let at = |m: f64| ((t - m * sc.alpha) * sc.fps).floor() as i64;
     let mut past: Vec<i64> = (1..cfg.n_past).rev().map(|m| at(m as f64)).collect();
@@ -296,7 +399,10 @@ pub fn frame_window_frames(f: u32, cfg: &WindowConfig, sc: &SamplerConfig) -> Op
     if past.iter().chain(&future).any(|&x| x < 1) {
         return None;
     }
-    Some((past.iter().map(|&x| x as u32).collect(), future.iter().map(|&x| x as u32).collect()))
+    Some((
+        past.iter().map(|&x| x as u32).collect(),
+        future.iter().map(|&x| x as u32).collect(),
+    ))
 }
 
 #[cfg(test)]

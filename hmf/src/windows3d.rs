@@ -27,7 +27,9 @@ pub struct CameraPoses {
     poses: HashMap<(String, u32), Rigid>,
 }
 
-const POSE_FIELDS: [&str; 12] = ["r00", "r01", "r02", "r10", "r11", "r12", "r20", "r21", "r22", "tx", "ty", "tz"];
+const POSE_FIELDS: [&str; 12] = [
+    "r00", "r01", "r02", "r10", "r11", "r12", "r20", "r21", "r22", "tx", "ty", "tz",
+];
 
 impl CameraPoses {
     /// Reads `camera_poses.csv`; a rotation that is not orthonormal (tolerance 1e-3) or a
@@ -35,7 +37,10 @@ impl CameraPoses {
     pub fn read(path: &Path) -> Result<Self, InputError> {
         let mut csv = NamedCsv::open(path)?;
         let (cv, cf) = (csv.column("video_id")?, csv.column("frame")?);
-        let cols = POSE_FIELDS.iter().map(|f| csv.column(f)).collect::<Result<Vec<_>, _>>()?;
+        let cols = POSE_FIELDS
+            .iter()
+            .map(|f| csv.column(f))
+            .collect::<Result<Vec<_>, _>>()?;
         let mut rows = Vec::new();
         csv.for_each(|line, rec| {
             rows.push((line, rec.clone()));
@@ -48,11 +53,25 @@ impl CameraPoses {
             for (k, &c) in cols.iter().enumerate() {
                 v[k] = csv.finite(line, POSE_FIELDS[k], &rec[c])?;
             }
-            let pose = Rigid { r: [[v[0], v[1], v[2]], [v[3], v[4], v[5]], [v[6], v[7], v[8]]], t: [v[9], v[10], v[11]] };
-            let rrt = pose.compose(&Rigid { t: [0.0; 3], ..pose.inverse() });
-            let off = (0..3).flat_map(|i| (0..3).map(move |j| (i, j))).map(|(i, j)| (rrt.r[i][j] - if i == j { 1.0 } else { 0.0 }).abs()).fold(0.0, f64::max);
+            let pose = Rigid {
+                r: [[v[0], v[1], v[2]], [v[3], v[4], v[5]], [v[6], v[7], v[8]]],
+                t: [v[9], v[10], v[11]],
+            };
+            let rrt = pose.compose(&Rigid {
+                t: [0.0; 3],
+                ..pose.inverse()
+            });
+            let off = (0..3)
+                .flat_map(|i| (0..3).map(move |j| (i, j)))
+                .map(|(i, j)| (rrt.r[i][j] - if i == j { 1.0 } else { 0.0 }).abs())
+                .fold(0.0, f64::max);
             if off > 1e-3 {
-                return Err(csv.field_err(line, "r00", &rec[cols[0]], &format!("the rotation is not orthonormal (|R R^T - I| = {off:.2e})")));
+                return Err(csv.field_err(
+                    line,
+                    "r00",
+                    &rec[cols[0]],
+                    &format!("the rotation is not orthonormal (|R R^T - I| = {off:.2e})"),
+                ));
             }
             poses.insert((rec[cv].to_string(), frame), pose);
         }
@@ -121,8 +140,18 @@ pub struct Source3d<'a> {
 
 impl Source3d<'_> {
     /// Builds the window of one hand with the given past (N_p) and future (N_f) frames.
-    pub fn build(&self, cfg: &WindowConfig, video: &str, side: Side, past: &[u32], future: &[u32]) -> Result<Window3d, Window3dError> {
-        let joint = self.tracks.joint_id(&cfg.joint).map_err(Window3dError::Joint)?;
+    pub fn build(
+        &self,
+        cfg: &WindowConfig,
+        video: &str,
+        side: Side,
+        past: &[u32],
+        future: &[u32],
+    ) -> Result<Window3d, Window3dError> {
+        let joint = self
+            .tracks
+            .joint_id(&cfg.joint)
+            .map_err(Window3dError::Joint)?;
         let mut stats = Window3dStats::default();
         let canvas_inv = self.poses.get(video, past[0]).map(|p| p.inverse());
         let to_canvas = |frame: u32, stats: &mut Window3dStats| -> Option<Rigid> {
@@ -137,10 +166,19 @@ impl Source3d<'_> {
         let d = self.visual.dim();
         let n = past.len() + future.len();
         let (mut egomotion, mut visual) = (vec![0f32; n * 12], vec![0f32; n * d]);
-        let point = |frame: u32, m: &Option<Rigid>, stats: &mut Window3dStats, count: bool| -> Result<Option<([f32; 3], Option<bool>)>, Window3dError> {
-            match (observe_causal(self.tracks, video, side, joint, frame, cfg.track_tolerance), m) {
+        let point = |frame: u32,
+                     m: &Option<Rigid>,
+                     stats: &mut Window3dStats,
+                     count: bool|
+         -> Result<Option<([f32; 3], Option<bool>)>, Window3dError> {
+            match (
+                observe_causal(self.tracks, video, side, joint, frame, cfg.track_tolerance),
+                m,
+            ) {
                 (Observation::Detected(det), Some(m)) => {
-                    let z = det.z.ok_or_else(|| Window3dError::Not3d { file: self.tracks_file.into() })?;
+                    let z = det.z.ok_or_else(|| Window3dError::Not3d {
+                        file: self.tracks_file.into(),
+                    })?;
                     let q = m.apply([det.x as f64, det.y as f64, z as f64]);
                     Ok(Some(([q[0] as f32, q[1] as f32, q[2] as f32], det.contact)))
                 }
@@ -163,7 +201,8 @@ impl Source3d<'_> {
                 egomotion[j * 12..(j + 1) * 12].copy_from_slice(&m.flat());
             }
             transforms.push(m);
-            self.visual.get_many(&[(video, fr)], &mut visual[j * d..(j + 1) * d])?;
+            self.visual
+                .get_many(&[(video, fr)], &mut visual[j * d..(j + 1) * d])?;
             let row = match point(fr, &m, &mut stats, true)? {
                 Some((p, _)) => {
                     last = Some(p);
@@ -174,14 +213,20 @@ impl Source3d<'_> {
             };
             past_waypoints[j * 4..(j + 1) * 4].copy_from_slice(&row);
         }
-        let (mut future_waypoints, mut future_valid, mut future_contact) = (vec![0f32; future.len() * 3], vec![0f32; future.len()], vec![0f32; future.len()]);
+        let (mut future_waypoints, mut future_valid, mut future_contact) = (
+            vec![0f32; future.len() * 3],
+            vec![0f32; future.len()],
+            vec![0f32; future.len()],
+        );
         for (k, &fr) in future.iter().enumerate() {
             let j = past.len() + k;
             let m = to_canvas(fr, &mut stats);
             if let Some(m) = &m {
                 egomotion[j * 12..(j + 1) * 12].copy_from_slice(&m.flat());
             }
-            let _ = self.visual.get_many(&[(video, fr)], &mut visual[j * d..(j + 1) * d]);
+            let _ = self
+                .visual
+                .get_many(&[(video, fr)], &mut visual[j * d..(j + 1) * d]);
             if let Some((p, contact)) = point(fr, &m, &mut stats, false)? {
                 future_waypoints[k * 3..(k + 1) * 3].copy_from_slice(&p);
                 future_valid[k] = 1.0;
@@ -192,20 +237,42 @@ impl Source3d<'_> {
             None => None,
             Some((dir, vcfg, fused)) => {
                 let mut clouds = Vec::new();
-                for (j, &fr) in past.iter().enumerate().skip(past.len().saturating_sub(*fused)) {
+                for (j, &fr) in past
+                    .iter()
+                    .enumerate()
+                    .skip(past.len().saturating_sub(*fused))
+                {
                     let file = dir.join(video).join(format!("{fr}.npy"));
                     match (&transforms[j], file.exists()) {
                         (Some(m), true) => clouds.push((*m, read_cloud(&file)?)),
                         _ => stats.missing_clouds += 1,
                     }
                 }
-                let refs: Vec<(Rigid, &[[f64; 3]])> = clouds.iter().map(|(m, p)| (*m, p.as_slice())).collect();
-                let centre = last.map(|p| [p[0] as f64, p[1] as f64, p[2] as f64]).unwrap_or([0.0; 3]);
+                let refs: Vec<(Rigid, &[[f64; 3]])> =
+                    clouds.iter().map(|(m, p)| (*m, p.as_slice())).collect();
+                let centre = last
+                    .map(|p| [p[0] as f64, p[1] as f64, p[2] as f64])
+                    .unwrap_or([0.0; 3]);
                 Some(voxelise(&refs, centre, vcfg))
             }
         };
         let end = *past.last().expect("a window has past frames");
-        Ok(Window3d { key: WindowKey { video: video.into(), end_frame: end, side }, past_waypoints, egomotion, visual, future_waypoints, future_valid, future_contact, voxels, usable, stats })
+        Ok(Window3d {
+            key: WindowKey {
+                video: video.into(),
+                end_frame: end,
+                side,
+            },
+            past_waypoints,
+            egomotion,
+            visual,
+            future_waypoints,
+            future_valid,
+            future_contact,
+            voxels,
+            usable,
+            stats,
+        })
     }
 }
 
@@ -213,17 +280,28 @@ impl Source3d<'_> {
 pub fn batch(windows: &[Window3d], cfg: &WindowConfig, feat_dim: usize) -> WindowBatch {
     let n = windows.len() as i64;
     let (np, nf, l) = (cfg.n_past as i64, cfg.n_future as i64, cfg.len() as i64);
-    let cat = |f: &dyn Fn(&Window3d) -> &[f32]| -> Vec<f32> { windows.iter().flat_map(|w| f(w).iter().copied()).collect() };
-    let voxels = windows.iter().map(|w| w.voxels.as_deref()).collect::<Option<Vec<&[f32]>>>().filter(|v| !v.is_empty()).map(|v| {
-        let g = (v[0].len() as f64).cbrt().round() as i64;
-        Tensor::from_slice(&v.concat()).view([n, 1, g, g, g])
-    });
+    let cat = |f: &dyn Fn(&Window3d) -> &[f32]| -> Vec<f32> {
+        windows.iter().flat_map(|w| f(w).iter().copied()).collect()
+    };
+    let voxels = windows
+        .iter()
+        .map(|w| w.voxels.as_deref())
+        .collect::<Option<Vec<&[f32]>>>()
+        .filter(|v| !v.is_empty())
+        .map(|v| {
+            let g = (v[0].len() as f64).cbrt().round() as i64;
+            Tensor::from_slice(&v.concat()).view([n, 1, g, g, g])
+        });
     WindowBatch {
         past_waypoints: Tensor::from_slice(&cat(&|w| &w.past_waypoints)).view([n, np, 4]),
         egomotion: Tensor::from_slice(&cat(&|w| &w.egomotion)).view([n, l, 12]),
         visual: Tensor::from_slice(&cat(&|w| &w.visual)).view([n, l, feat_dim as i64]),
         future_waypoints: Tensor::from_slice(&cat(&|w| &w.future_waypoints)).view([n, nf, 3]),
         future_valid: Tensor::from_slice(&cat(&|w| &w.future_valid)).view([n, nf]),
-        conditions: Conditions { voxels, future_contact: Some(Tensor::from_slice(&cat(&|w| &w.future_contact)).view([n, nf])), ..Default::default() },
+        conditions: Conditions {
+            voxels,
+            future_contact: Some(Tensor::from_slice(&cat(&|w| &w.future_contact)).view([n, nf])),
+            ..Default::default()
+        },
     }
 }

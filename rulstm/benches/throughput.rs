@@ -2,6 +2,9 @@
 //! Run: `cargo bench -p rulstm --bench throughput` (env RULSTM_BENCH_REPS, default 3).
 
 fn main() {
-    let reps: usize = std::env::var("RULSTM_BENCH_REPS").ok().and_then(|v| v.parse().ok()).unwrap_or(3);
+    let reps: usize = std::env::var("RULSTM_BENCH_REPS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(3);
     rulstm::bench::throughput(reps);
 }

@@ -65,10 +65,16 @@ impl ActionTable {
 }
 
 fn io_err(file: &Path) -> impl FnOnce(std::io::Error) -> AnnotationError + '_ {
-    move |source| AnnotationError::Io { file: file.to_path_buf(), source }
+    move |source| AnnotationError::Io {
+        file: file.to_path_buf(),
+        source,
+    }
 }
 
-fn csv_reader(path: &Path, has_headers: bool) -> Result<csv::Reader<std::fs::File>, AnnotationError> {
+fn csv_reader(
+    path: &Path,
+    has_headers: bool,
+) -> Result<csv::Reader<std::fs::File>, AnnotationError> {
     let file = std::fs::File::open(path).map_err(io_err(path))?;
     Ok(csv::ReaderBuilder::new()
         .has_headers(has_headers)
@@ -79,7 +85,11 @@ fn csv_reader(path: &Path, has_headers: bool) -> Result<csv::Reader<std::fs::Fil
 
 fn csv_error(file: &Path, e: csv::Error) -> AnnotationError {
     let line = e.position().map(|p| p.line()).unwrap_or(0);
-    AnnotationError::Csv { file: file.to_path_buf(), line, message: e.to_string() }
+    AnnotationError::Csv {
+        file: file.to_path_buf(),
+        line,
+        message: e.to_string(),
+    }
 }
 
 /// Parses an unsigned integer field, naming file, line and field on failure.
@@ -119,7 +129,9 @@ pub fn read_split(path: impl AsRef<Path>) -> Result<Vec<Segment>, AnnotationErro
             return Err(AnnotationError::ColumnCount {
                 file: path.to_path_buf(),
                 line,
-                expected: "7 (id, video, start_frame, end_frame, verb, noun, action) or 4 (test split)".into(),
+                expected:
+                    "7 (id, video, start_frame, end_frame, verb, noun, action) or 4 (test split)"
+                        .into(),
                 found: rec.len(),
             });
         }
@@ -172,12 +184,24 @@ pub fn read_split(path: impl AsRef<Path>) -> Result<Vec<Segment>, AnnotationErro
                 first_line: first,
             });
         }
-        out.push(Segment { id, video, start_frame, end_frame, labels });
+        out.push(Segment {
+            id,
+            video,
+            start_frame,
+            end_frame,
+            labels,
+        });
     }
     Ok(out)
 }
 
-fn field_err(file: &Path, line: u64, field: &'static str, value: &str, reason: &str) -> AnnotationError {
+fn field_err(
+    file: &Path,
+    line: u64,
+    field: &'static str,
+    value: &str,
+    reason: &str,
+) -> AnnotationError {
     AnnotationError::Field {
         file: file.to_path_buf(),
         line,
@@ -195,10 +219,12 @@ fn header_columns<const N: usize>(
 ) -> Result<[usize; N], AnnotationError> {
     let mut idx = [0usize; N];
     for (k, name) in names.iter().enumerate() {
-        idx[k] = headers.iter().position(|h| h == *name).ok_or_else(|| AnnotationError::MissingColumn {
-            file: path.to_path_buf(),
-            column: name,
-            found: headers.iter().collect::<Vec<_>>().join(","),
+        idx[k] = headers.iter().position(|h| h == *name).ok_or_else(|| {
+            AnnotationError::MissingColumn {
+                file: path.to_path_buf(),
+                column: name,
+                found: headers.iter().collect::<Vec<_>>().join(","),
+            }
         })?;
     }
     Ok(idx)
@@ -245,12 +271,17 @@ pub fn read_actions(path: impl AsRef<Path>) -> Result<ActionTable, AnnotationErr
             ));
         }
     }
-    Ok(ActionTable { actions: rows.into_iter().map(|(_, a)| a).collect() })
+    Ok(ActionTable {
+        actions: rows.into_iter().map(|(_, a)| a).collect(),
+    })
 }
 
 /// Reads a many-shot list (`EPIC_many_shot_verbs.csv`: `verb_class,verb`; nouns: `noun_class,noun`).
 /// `class_column` is `verb_class` or `noun_class`.
-pub fn read_many_shot(path: impl AsRef<Path>, class_column: &'static str) -> Result<BTreeSet<usize>, AnnotationError> {
+pub fn read_many_shot(
+    path: impl AsRef<Path>,
+    class_column: &'static str,
+) -> Result<BTreeSet<usize>, AnnotationError> {
     let path = path.as_ref();
     let mut rdr = csv_reader(path, true)?;
     let headers = rdr.headers().map_err(|e| csv_error(path, e))?.clone();
@@ -287,13 +318,21 @@ impl ManyShot {
             .filter(|a| verbs.contains(&a.verb) || nouns.contains(&a.noun))
             .map(|a| a.id)
             .collect();
-        ManyShot { verbs, nouns, actions }
+        ManyShot {
+            verbs,
+            nouns,
+            actions,
+        }
     }
 }
 
 /// Checks that every labelled segment's (verb, noun, action) lies in the action table and agrees
 /// with it. `file` names the split for the message.
-pub fn check_labels(file: &Path, segments: &[Segment], table: &ActionTable) -> Result<(), AnnotationError> {
+pub fn check_labels(
+    file: &Path,
+    segments: &[Segment],
+    table: &ActionTable,
+) -> Result<(), AnnotationError> {
     for (k, s) in segments.iter().enumerate() {
         let Some(l) = s.labels else { continue };
         let line = k as u64 + 1;
@@ -312,7 +351,10 @@ pub fn check_labels(file: &Path, segments: &[Segment], table: &ActionTable) -> R
                 line,
                 "action",
                 &l.action.to_string(),
-                &format!("actions.csv says verb {} noun {}, the row says verb {} noun {}", a.verb, a.noun, l.verb, l.noun),
+                &format!(
+                    "actions.csv says verb {} noun {}, the row says verb {} noun {}",
+                    a.verb, a.noun, l.verb, l.noun
+                ),
             ));
         }
     }
@@ -340,18 +382,28 @@ impl Annotations {
             if split.iter().any(|s| s.labels.is_none()) {
                 return Err(AnnotationError::Invalid {
                     file: p(name),
-                    message: "labelled split expected (7 columns), found a test split (4 columns)".into(),
+                    message: "labelled split expected (7 columns), found a test split (4 columns)"
+                        .into(),
                 });
             }
             check_labels(&p(name), split, &actions)?;
         }
         let (mv, mn) = (p("EPIC_many_shot_verbs.csv"), p("EPIC_many_shot_nouns.csv"));
         let many_shot = if mv.exists() && mn.exists() {
-            Some(ManyShot::from_lists(read_many_shot(&mv, "verb_class")?, read_many_shot(&mn, "noun_class")?, &actions))
+            Some(ManyShot::from_lists(
+                read_many_shot(&mv, "verb_class")?,
+                read_many_shot(&mn, "noun_class")?,
+                &actions,
+            ))
         } else {
             None
         };
-        Ok(Annotations { training, validation, actions, many_shot })
+        Ok(Annotations {
+            training,
+            validation,
+            actions,
+            many_shot,
+        })
     }
 }
 
@@ -362,19 +414,37 @@ mod tests {
 
     fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
         let p = dir.join(name);
-        std::fs::File::create(&p).unwrap().write_all(text.as_bytes()).unwrap();
+        std::fs::File::create(&p)
+            .unwrap()
+            .write_all(text.as_bytes())
+            .unwrap();
         p
     }
 
     #[test]
     fn reads_ek55_and_ek100_style_rows() {
         let d = tempdir();
-        let p = write(&d, "a.csv", "00330, P01_02, 0000000152, 0000000205, 000, 004, 0194\n");
+        let p = write(
+            &d,
+            "a.csv",
+            "00330, P01_02, 0000000152, 0000000205, 000, 004, 0194\n",
+        );
         let s = read_split(&p).unwrap();
         assert_eq!(s[0].id, "00330");
         assert_eq!((s[0].start_frame, s[0].end_frame), (152, 205));
-        assert_eq!(s[0].labels, Some(Labels { verb: 0, noun: 4, action: 194 }));
-        let p = write(&d, "b.csv", "P01_01_0,P01_01,8,202,0,10,7\nP01_01_1,P01_01,262,370,1,10,8\n");
+        assert_eq!(
+            s[0].labels,
+            Some(Labels {
+                verb: 0,
+                noun: 4,
+                action: 194
+            })
+        );
+        let p = write(
+            &d,
+            "b.csv",
+            "P01_01_0,P01_01,8,202,0,10,7\nP01_01_1,P01_01,262,370,1,10,8\n",
+        );
         let s = read_split(&p).unwrap();
         assert_eq!(s[1].id, "P01_01_1");
         let p = write(&d, "t.csv", "01924, P01_11, 0000000001, 0000000056\n");
@@ -384,33 +454,67 @@ mod tests {
     #[test]
     fn rejects_bad_rows_naming_line_and_field() {
         let d = tempdir();
-        let p = write(&d, "bad.csv", "0, P01, 1, 5, 0, 1, 2\n1, P01, x7, 9, 0, 1, 2\n");
+        let p = write(
+            &d,
+            "bad.csv",
+            "0, P01, 1, 5, 0, 1, 2\n1, P01, x7, 9, 0, 1, 2\n",
+        );
         let e = read_split(&p).unwrap_err().to_string();
-        assert!(e.contains("bad.csv:2") && e.contains("start_frame") && e.contains("x7"), "{e}");
+        assert!(
+            e.contains("bad.csv:2") && e.contains("start_frame") && e.contains("x7"),
+            "{e}"
+        );
         let p = write(&d, "cols.csv", "0, P01, 1, 5, 0, 1, 2\n1, P01, 1, 9, 0\n");
         let e = read_split(&p).unwrap_err().to_string();
         assert!(e.contains("cols.csv:2") && e.contains("found 5"), "{e}");
         let p = write(&d, "mixed.csv", "0, P01, 1, 5, 0, 1, 2\n1, P01, 1, 9\n");
-        assert!(read_split(&p).unwrap_err().to_string().contains("mixed.csv:2"));
-        let p = write(&d, "dup.csv", "0, P01, 1, 5, 0, 1, 2\n0, P01, 7, 9, 0, 1, 2\n");
-        assert!(read_split(&p).unwrap_err().to_string().contains("duplicate segment id"));
+        assert!(read_split(&p)
+            .unwrap_err()
+            .to_string()
+            .contains("mixed.csv:2"));
+        let p = write(
+            &d,
+            "dup.csv",
+            "0, P01, 1, 5, 0, 1, 2\n0, P01, 7, 9, 0, 1, 2\n",
+        );
+        assert!(read_split(&p)
+            .unwrap_err()
+            .to_string()
+            .contains("duplicate segment id"));
         let p = write(&d, "neg.csv", "0, P01, 9, 5, 0, 1, 2\n");
-        assert!(read_split(&p).unwrap_err().to_string().contains("end_frame"));
+        assert!(read_split(&p)
+            .unwrap_err()
+            .to_string()
+            .contains("end_frame"));
     }
 
     #[test]
     fn actions_by_column_name_in_either_order() {
         let d = tempdir();
-        let a = write(&d, "a1.csv", "id,action,verb,noun\n0, take_pan,0,1\n1, open_fridge,2,10\n");
-        let b = write(&d, "a2.csv", "id,verb,noun,action\n1,2,10,open fridge\n0,0,1,take pan\n");
+        let a = write(
+            &d,
+            "a1.csv",
+            "id,action,verb,noun\n0, take_pan,0,1\n1, open_fridge,2,10\n",
+        );
+        let b = write(
+            &d,
+            "a2.csv",
+            "id,verb,noun,action\n1,2,10,open fridge\n0,0,1,take pan\n",
+        );
         let (a, b) = (read_actions(a).unwrap(), read_actions(b).unwrap());
         assert_eq!(a.actions[1].verb, 2);
         assert_eq!(b.actions[1].noun, 10);
         assert_eq!((a.num_verbs(), a.num_nouns()), (3, 11));
         let gap = write(&d, "gap.csv", "id,action,verb,noun\n0,a,0,1\n2,b,2,10\n");
-        assert!(read_actions(gap).unwrap_err().to_string().contains("0..C-1"));
+        assert!(read_actions(gap)
+            .unwrap_err()
+            .to_string()
+            .contains("0..C-1"));
         let miss = write(&d, "miss.csv", "id,action,verb\n0,a,0\n");
-        assert!(read_actions(miss).unwrap_err().to_string().contains("missing column `noun`"));
+        assert!(read_actions(miss)
+            .unwrap_err()
+            .to_string()
+            .contains("missing column `noun`"));
     }
 
     fn tempdir() -> PathBuf {

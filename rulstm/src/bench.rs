@@ -15,7 +15,6 @@ use tch::{nn, Device, Kind, Tensor};
 const REF_TRAIN_S: f64 = 4.4;
 const REF_EVAL_S: f64 = 1.2;
 
-
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());
     v[v.len() / 2]
@@ -28,7 +27,11 @@ fn forward_flops(b: f64, f: f64, h: f64, c: f64, shared_input: bool) -> f64 {
     let g = 4.0 * h;
     let rolling = 14.0 * 2.0 * b * (f + h) * g;
     let block_steps = (2..=9).sum::<usize>() as f64;
-    let unroll_in = if shared_input { 8.0 * 2.0 * b * f * g } else { block_steps * 2.0 * b * f * g };
+    let unroll_in = if shared_input {
+        8.0 * 2.0 * b * f * g
+    } else {
+        block_steps * 2.0 * b * f * g
+    };
     let unroll_h = block_steps * 2.0 * b * h * g;
     rolling + unroll_in + unroll_h + 8.0 * 2.0 * b * h * c
 }
@@ -39,13 +42,22 @@ pub fn throughput(reps: usize) -> Vec<String> {
     let mut lines = Vec::new();
     macro_rules! say { ($($t:tt)*) => {{ let l = format!($($t)*); println!("{l}"); lines.push(l); }} }
     let (b, t, f, h, c) = (128i64, 14i64, 1024usize, 1024usize, 2513usize);
-    say!("threads: {} (tch::get_num_threads), MKL: {}", tch::get_num_threads(), tch::utils::has_mkl());
+    say!(
+        "threads: {} (tch::get_num_threads), MKL: {}",
+        tch::get_num_threads(),
+        tch::utils::has_mkl()
+    );
     let peak = crate::machine::matmul_peak_gflops();
     say!("measured matmul peak (1024^3 f32): {peak:.1} GFLOP/s");
 
     tch::manual_seed(0);
     let vs = nn::VarStore::new(Device::Cpu);
-    let cfg = RuLstmConfig { feat_in: f, hidden: h, num_class: c, dropout: 0.8 };
+    let cfg = RuLstmConfig {
+        feat_in: f,
+        hidden: h,
+        num_class: c,
+        dropout: 0.8,
+    };
     let m = RuLstm::new(&vs.root(), &cfg);
     let mut opt = Sgd::new(&vs, 0.01, 0.9);
     let xb = Tensor::randn([b, t, f as i64], (Kind::Float, Device::Cpu));
@@ -76,6 +88,9 @@ pub fn throughput(reps: usize) -> Vec<String> {
     let eval_flops = forward_flops(bf, ff, hf, cf, true);
     say!("training step (batch {b}, 14 steps, dropout 0.8, 8 scored outputs): {tr:.3} s = {:.1} samples/s; reference {REF_TRAIN_S} s -> {:.2}x; {:.1} GFLOP/s ({:.0} % of peak)", bf / tr, REF_TRAIN_S / tr, train_flops / tr / 1e9, 100.0 * train_flops / tr / 1e9 / peak);
     say!("evaluation batch (batch {b}): {ev:.3} s = {:.1} samples/s; reference {REF_EVAL_S} s -> {:.2}x; {:.1} GFLOP/s ({:.0} % of peak)", bf / ev, REF_EVAL_S / ev, eval_flops / ev / 1e9, 100.0 * eval_flops / ev / 1e9 / peak);
-    say!("peak memory (VmHWM): {:.2} GB", crate::machine::peak_rss_gb());
+    say!(
+        "peak memory (VmHWM): {:.2} GB",
+        crate::machine::peak_rss_gb()
+    );
     lines
 }

@@ -7,7 +7,14 @@ use tch::Tensor;
 
 /// A model that maps per-modality inputs [B, T, F_m] to logits of the steps `first_step..T`.
 pub trait SequenceModel {
-    fn logits(&self, inputs: &[Tensor], added: Option<&Tensor>, unroll: Unroll, first_step: usize, train: bool) -> Tensor;
+    fn logits(
+        &self,
+        inputs: &[Tensor],
+        added: Option<&Tensor>,
+        unroll: Unroll,
+        first_step: usize,
+        train: bool,
+    ) -> Tensor;
 }
 
 /// One RU-LSTM branch. With `adapter`, added features of width A enter as x + W a (a learned
@@ -21,13 +28,30 @@ pub struct Branch {
 
 impl Branch {
     pub fn new(p: &nn::Path, cfg: &RuLstmConfig, adapter_from: Option<usize>) -> Self {
-        let adapter = adapter_from.map(|a| nn::linear(p / "adapter", a as i64, cfg.feat_in as i64, Default::default()));
-        Branch { net: RuLstm::new(p, cfg), adapter }
+        let adapter = adapter_from.map(|a| {
+            nn::linear(
+                p / "adapter",
+                a as i64,
+                cfg.feat_in as i64,
+                Default::default(),
+            )
+        });
+        Branch {
+            net: RuLstm::new(p, cfg),
+            adapter,
+        }
     }
 }
 
 impl SequenceModel for Branch {
-    fn logits(&self, inputs: &[Tensor], added: Option<&Tensor>, unroll: Unroll, first_step: usize, train: bool) -> Tensor {
+    fn logits(
+        &self,
+        inputs: &[Tensor],
+        added: Option<&Tensor>,
+        unroll: Unroll,
+        first_step: usize,
+        train: bool,
+    ) -> Tensor {
         let x = match (&self.adapter, added) {
             (Some(ad), Some(a)) => &inputs[0] + ad.forward(a),
             _ => inputs[0].shallow_clone(),
@@ -37,7 +61,14 @@ impl SequenceModel for Branch {
 }
 
 impl SequenceModel for RuLstmFusion {
-    fn logits(&self, inputs: &[Tensor], _added: Option<&Tensor>, unroll: Unroll, first_step: usize, train: bool) -> Tensor {
+    fn logits(
+        &self,
+        inputs: &[Tensor],
+        _added: Option<&Tensor>,
+        unroll: Unroll,
+        first_step: usize,
+        train: bool,
+    ) -> Tensor {
         self.forward(inputs, unroll, first_step, train).logits
     }
 }

@@ -43,8 +43,15 @@ pub enum DatasetError {
     Store(#[from] StoreError),
     #[error("{split}: every one of its {n} segments is discarded by the sampler (no frame >= 1); nothing to train or evaluate")]
     AllDiscarded { split: String, n: usize },
-    #[error("{split}: segment {id}: action label {label} outside the {classes} classes of actions.csv")]
-    LabelOutOfRange { split: String, id: String, label: usize, classes: usize },
+    #[error(
+        "{split}: segment {id}: action label {label} outside the {classes} classes of actions.csv"
+    )]
+    LabelOutOfRange {
+        split: String,
+        id: String,
+        label: usize,
+        classes: usize,
+    },
     #[error("{split}: segment {id} has no labels (a test split cannot be trained or scored)")]
     Unlabelled { split: String, id: String },
     #[error("added features: {0}")]
@@ -80,21 +87,39 @@ pub fn frames_for(task: Task, s: &Segment, cfg: &SamplerConfig) -> Option<Vec<u3
 
 impl SequenceSet {
     /// Loads the sequences of `segments` from a store (rayon over segments).
-    pub fn load(split: &str, segments: &[Segment], store: &FeatureStore, task: Task, classes: usize, cfg: &SamplerConfig) -> Result<Self, DatasetError> {
+    pub fn load(
+        split: &str,
+        segments: &[Segment],
+        store: &FeatureStore,
+        task: Task,
+        classes: usize,
+        cfg: &SamplerConfig,
+    ) -> Result<Self, DatasetError> {
         let mut kept = Vec::new();
         for s in segments {
             let Some(l) = s.labels else {
-                return Err(DatasetError::Unlabelled { split: split.into(), id: s.id.clone() });
+                return Err(DatasetError::Unlabelled {
+                    split: split.into(),
+                    id: s.id.clone(),
+                });
             };
             if l.action >= classes {
-                return Err(DatasetError::LabelOutOfRange { split: split.into(), id: s.id.clone(), label: l.action, classes });
+                return Err(DatasetError::LabelOutOfRange {
+                    split: split.into(),
+                    id: s.id.clone(),
+                    label: l.action,
+                    classes,
+                });
             }
             if let Some(f) = frames_for(task, s, cfg) {
                 kept.push((s, f, l.action));
             }
         }
         if kept.is_empty() {
-            return Err(DatasetError::AllDiscarded { split: split.into(), n: segments.len() });
+            return Err(DatasetError::AllDiscarded {
+                split: split.into(),
+                n: segments.len(),
+            });
         }
         let d = store.dim();
         let t = kept[0].1.len();
@@ -143,7 +168,10 @@ impl SequenceSet {
             )));
         }
         if added.isfinite().logical_not().any().int64_value(&[]) != 0 {
-            return Err(DatasetError::Added(format!("non-finite values in the features added to {}", self.split)));
+            return Err(DatasetError::Added(format!(
+                "non-finite values in the features added to {}",
+                self.split
+            )));
         }
         self.features = &self.features + added;
         Ok(())
@@ -169,13 +197,19 @@ impl SequenceSet {
     pub fn batches(&self, batch: usize, shuffle: Option<(u64, usize)>) -> Vec<Vec<i64>> {
         let mut idx: Vec<i64> = (0..self.len() as i64).collect();
         if let Some((seed, epoch)) = shuffle {
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed.wrapping_mul(1_000_003).wrapping_add(epoch as u64));
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
+                seed.wrapping_mul(1_000_003).wrapping_add(epoch as u64),
+            );
             idx.shuffle(&mut rng);
         }
         idx.chunks(batch).map(|c| c.to_vec()).collect()
     }
 
     pub fn labels_tensor(&self, idx: &[i64]) -> Tensor {
-        Tensor::from_slice(&idx.iter().map(|&i| self.labels[i as usize] as i64).collect::<Vec<_>>())
+        Tensor::from_slice(
+            &idx.iter()
+                .map(|&i| self.labels[i as usize] as i64)
+                .collect::<Vec<_>>(),
+        )
     }
 }

@@ -6,16 +6,18 @@ pub mod annotations;
 pub mod error;
 pub mod sampler;
 
-pub use annotations::{read_actions, read_many_shot, read_split, ActionTable, Annotations, Labels, ManyShot, Segment};
+pub use annotations::{
+    read_actions, read_many_shot, read_split, ActionTable, Annotations, Labels, ManyShot, Segment,
+};
 pub use error::AnnotationError;
 pub use sampler::{anticipation_frames, early_recognition_frames, SampledFrames, SamplerConfig};
 pub mod model;
 pub mod weights;
 
 pub use model::{RuLstm, RuLstmConfig, RuLstmFusion, Unroll};
-pub mod train;
-pub mod metrics;
-pub mod dataset;
-pub mod branch;
-pub mod machine;
 pub mod bench;
+pub mod branch;
+pub mod dataset;
+pub mod machine;
+pub mod metrics;
+pub mod train;

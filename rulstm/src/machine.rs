@@ -7,12 +7,20 @@ use tch::{Device, Kind, Tensor};
 /// This process's peak resident memory (VmHWM) in GB; 0 where /proc is not available.
 pub fn peak_rss_gb() -> f64 {
     let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0) / 1e6
+    s.lines()
+        .find(|l| l.starts_with("VmHWM:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|v| v.parse::<f64>().ok())
+        .unwrap_or(0.0)
+        / 1e6
 }
 
 /// The measured f32 matmul rate of this machine (1024^3 products, 10 repetitions), GFLOP/s.
 pub fn matmul_peak_gflops() -> f64 {
-    let (x, y) = (Tensor::randn([1024, 1024], (Kind::Float, Device::Cpu)), Tensor::randn([1024, 1024], (Kind::Float, Device::Cpu)));
+    let (x, y) = (
+        Tensor::randn([1024, 1024], (Kind::Float, Device::Cpu)),
+        Tensor::randn([1024, 1024], (Kind::Float, Device::Cpu)),
+    );
     let _ = x.matmul(&y);
     let st = Instant::now();
     for _ in 0..10 {

@@ -17,8 +17,17 @@ pub struct StepScores {
 
 impl StepScores {
     pub fn new(n: usize, steps: usize, classes: usize, data: Vec<f32>) -> Self {
-        assert_eq!(data.len(), n * steps * classes, "scores must hold n x steps x classes values");
-        StepScores { n, steps, classes, data }
+        assert_eq!(
+            data.len(),
+            n * steps * classes,
+            "scores must hold n x steps x classes values"
+        );
+        StepScores {
+            n,
+            steps,
+            classes,
+            data,
+        }
     }
     pub fn row(&self, i: usize, s: usize) -> &[f32] {
         let o = (i * self.steps + s) * self.classes;
@@ -49,7 +58,12 @@ impl StepScores {
                 out.push(list.iter().map(|&a| row[a]).sum::<f32>());
             }
         }
-        StepScores { n: self.n, steps: self.steps, classes: indexes.len(), data: out }
+        StepScores {
+            n: self.n,
+            steps: self.steps,
+            classes: indexes.len(),
+            data: out,
+        }
     }
 
     /// Classes ranked by score, best first (`argsort()[::-1]`: among equal scores the larger
@@ -57,14 +71,25 @@ impl StepScores {
     pub fn ranking(&self, i: usize, s: usize, k: usize) -> Vec<usize> {
         let row = self.row(i, s);
         let mut idx: Vec<usize> = (0..self.classes).collect();
-        idx.sort_by(|&a, &b| row[b].partial_cmp(&row[a]).unwrap_or(std::cmp::Ordering::Equal).then(b.cmp(&a)));
+        idx.sort_by(|&a, &b| {
+            row[b]
+                .partial_cmp(&row[a])
+                .unwrap_or(std::cmp::Ordering::Equal)
+                .then(b.cmp(&a))
+        });
         idx.truncate(k);
         idx
     }
 
     /// hits[i][s]: whether the label of sample i is in its top k at step s.
     pub fn topk_hits(&self, labels: &[usize], k: usize) -> Vec<Vec<bool>> {
-        (0..self.n).map(|i| (0..self.steps).map(|s| self.ranking(i, s, k).contains(&labels[i])).collect()).collect()
+        (0..self.n)
+            .map(|i| {
+                (0..self.steps)
+                    .map(|s| self.ranking(i, s, k).contains(&labels[i]))
+                    .collect()
+            })
+            .collect()
     }
 }
 
@@ -75,8 +100,17 @@ pub fn marginal_indexes(table: &ActionTable, verb: bool) -> Vec<Vec<usize>> {
     let max = table.actions.iter().map(key).max().unwrap_or(0);
     (0..=max)
         .map(|v| {
-            let l: Vec<usize> = table.actions.iter().filter(|a| key(a) == v).map(|a| a.id).collect();
-            if l.is_empty() { vec![0] } else { l }
+            let l: Vec<usize> = table
+                .actions
+                .iter()
+                .filter(|a| key(a) == v)
+                .map(|a| a.id)
+                .collect();
+            if l.is_empty() {
+                vec![0]
+            } else {
+                l
+            }
         })
         .collect()
 }
@@ -85,11 +119,17 @@ pub fn marginal_indexes(table: &ActionTable, verb: bool) -> Vec<Vec<usize>> {
 pub fn topk_accuracy(hits: &[Vec<bool>]) -> Vec<f64> {
     let n = hits.len();
     let steps = hits.first().map_or(0, |h| h.len());
-    (0..steps).map(|s| hits.iter().filter(|h| h[s]).count() as f64 / n as f64).collect()
+    (0..steps)
+        .map(|s| hits.iter().filter(|h| h[s]).count() as f64 / n as f64)
+        .collect()
 }
 
 /// Mean top-k recall per step over `classes ∩ labels` (all present classes when `None`).
-pub fn mean_topk_recall(hits: &[Vec<bool>], labels: &[usize], classes: Option<&BTreeSet<usize>>) -> Vec<f64> {
+pub fn mean_topk_recall(
+    hits: &[Vec<bool>],
+    labels: &[usize],
+    classes: Option<&BTreeSet<usize>>,
+) -> Vec<f64> {
     let present: BTreeSet<usize> = labels.iter().copied().collect();
     let cls: Vec<usize> = match classes {
         Some(c) => c.intersection(&present).copied().collect(),
@@ -117,7 +157,10 @@ pub fn mean_topk_recall(hits: &[Vec<bool>], labels: &[usize], classes: Option<&B
 /// Mean time to action at top-5 (`utils.tta`): per sample the anticipation time of the earliest
 /// step whose top 5 holds the label, 0 s when none does. `times` are the steps' times in seconds.
 pub fn mean_tta(hits5: &[Vec<bool>], times: &[f64]) -> f64 {
-    let total: f64 = hits5.iter().map(|h| h.iter().position(|&x| x).map_or(0.0, |s| times[s])).sum();
+    let total: f64 = hits5
+        .iter()
+        .map(|h| h.iter().position(|&x| x).map_or(0.0, |s| times[s]))
+        .sum();
     total / hits5.len() as f64
 }
 
@@ -148,21 +191,51 @@ pub struct Metrics {
 pub use crate::annotations::ManyShot;
 
 /// Computes all metrics from action scores (logits) and action labels.
-pub fn evaluate(scores: &StepScores, actions: &[usize], table: &ActionTable, many_shot: Option<&ManyShot>, step_labels: &[f64], tta_times: Option<&[f64]>) -> Metrics {
+pub fn evaluate(
+    scores: &StepScores,
+    actions: &[usize],
+    table: &ActionTable,
+    many_shot: Option<&ManyShot>,
+    step_labels: &[f64],
+    tta_times: Option<&[f64]>,
+) -> Metrics {
     let probs = scores.softmax();
     let verb_scores = probs.marginalize(&marginal_indexes(table, true));
     let noun_scores = probs.marginalize(&marginal_indexes(table, false));
     let verbs: Vec<usize> = actions.iter().map(|&a| table.actions[a].verb).collect();
     let nouns: Vec<usize> = actions.iter().map(|&a| table.actions[a].noun).collect();
     let hits = |s: &StepScores, l: &[usize], k| s.topk_hits(l, k);
-    let h1 = Vna { verb: hits(&verb_scores, &verbs, 1), noun: hits(&noun_scores, &nouns, 1), action: hits(scores, actions, 1) };
-    let h5 = Vna { verb: hits(&verb_scores, &verbs, 5), noun: hits(&noun_scores, &nouns, 5), action: hits(scores, actions, 5) };
-    let acc = |h: &Vna<Vec<Vec<bool>>>| Vna { verb: topk_accuracy(&h.verb), noun: topk_accuracy(&h.noun), action: topk_accuracy(&h.action) };
+    let h1 = Vna {
+        verb: hits(&verb_scores, &verbs, 1),
+        noun: hits(&noun_scores, &nouns, 1),
+        action: hits(scores, actions, 1),
+    };
+    let h5 = Vna {
+        verb: hits(&verb_scores, &verbs, 5),
+        noun: hits(&noun_scores, &nouns, 5),
+        action: hits(scores, actions, 5),
+    };
+    let acc = |h: &Vna<Vec<Vec<bool>>>| Vna {
+        verb: topk_accuracy(&h.verb),
+        noun: topk_accuracy(&h.noun),
+        action: topk_accuracy(&h.action),
+    };
     let many_shot_recall5 = many_shot.map(|m| Vna {
         verb: mean_topk_recall(&h5.verb, &verbs, Some(&m.verbs)),
         noun: mean_topk_recall(&h5.noun, &nouns, Some(&m.nouns)),
         action: mean_topk_recall(&h5.action, actions, Some(&m.actions)),
     });
-    let tta5 = tta_times.map(|t| Vna { verb: mean_tta(&h5.verb, t), noun: mean_tta(&h5.noun, t), action: mean_tta(&h5.action, t) });
-    Metrics { step_labels: step_labels.to_vec(), top1: acc(&h1), top5: acc(&h5), many_shot_recall5, tta5, top5_hits: h5 }
+    let tta5 = tta_times.map(|t| Vna {
+        verb: mean_tta(&h5.verb, t),
+        noun: mean_tta(&h5.noun, t),
+        action: mean_tta(&h5.action, t),
+    });
+    Metrics {
+        step_labels: step_labels.to_vec(),
+        top1: acc(&h1),
+        top5: acc(&h5),
+        many_shot_recall5,
+        tta5,
+        top5_hits: h5,
+    }
 }

@@ -104,18 +104,32 @@ impl RuLstm {
         RuLstm {
             rolling: Lstm::new(p / "rolling_lstm" / "lstm", cfg.feat_in, cfg.hidden),
             unrolling: Lstm::new(p / "unrolling_lstm", cfg.feat_in, cfg.hidden),
-            classifier: nn::linear(p / "classifier" / "1", cfg.hidden as i64, cfg.num_class as i64, Default::default()),
+            classifier: nn::linear(
+                p / "classifier" / "1",
+                cfg.hidden as i64,
+                cfg.num_class as i64,
+                Default::default(),
+            ),
             cfg: cfg.clone(),
         }
     }
 
     /// Rolling-unrolling forward on inputs [B, T, F] (batch first), returning the outputs of the
     /// steps `first_step..T`. `train` switches the dropouts on.
-    pub fn forward(&self, inputs: &Tensor, unroll: Unroll, first_step: usize, train: bool) -> RuLstmOutput {
+    pub fn forward(
+        &self,
+        inputs: &Tensor,
+        unroll: Unroll,
+        first_step: usize,
+        train: bool,
+    ) -> RuLstmOutput {
         let p = self.cfg.dropout;
         let (b, t_len, _) = inputs.size3().expect("inputs are [batch, time, features]");
         let t0 = first_step as i64;
-        assert!(t0 < t_len, "first_step {first_step} must be below the sequence length {t_len}");
+        assert!(
+            t0 < t_len,
+            "first_step {first_step} must be below the sequence length {t_len}"
+        );
         let x = inputs.transpose(0, 1); // [T, B, F]
         let hd = self.cfg.hidden as i64;
 
@@ -123,7 +137,10 @@ impl RuLstm {
         let gx_roll = self.rolling.project(&x.dropout(p, train));
         let mut h = Tensor::zeros([b, hd], (x.kind(), x.device()));
         let mut c = h.zeros_like();
-        let (mut hs, mut cs) = (Vec::with_capacity(t_len as usize), Vec::with_capacity(t_len as usize));
+        let (mut hs, mut cs) = (
+            Vec::with_capacity(t_len as usize),
+            Vec::with_capacity(t_len as usize),
+        );
         for t in 0..t_len {
             let (nh, nc) = self.rolling.step(&gx_roll.get(t), &h, &c);
             hs.push(nh.shallow_clone());
@@ -143,7 +160,8 @@ impl RuLstm {
         let mut uc = Tensor::cat(&cs[t0 as usize..], 0);
         // Without dropout every copy of x_t projects to the same gates: project once.
         // Unrolls t0.. read only inputs t0..T.
-        let shared_proj = (!train || p == 0.0).then(|| self.unrolling.project(&x.narrow(0, t0, n_out)));
+        let shared_proj =
+            (!train || p == 0.0).then(|| self.unrolling.project(&x.narrow(0, t0, n_out)));
         let mut finals: Vec<Option<Tensor>> = (0..n_out).map(|_| None).collect();
         for k in 0..unroll_len(t0) {
             let active = (t0..t_len).filter(|&t| unroll_len(t) > k).count() as i64;
@@ -156,11 +174,15 @@ impl RuLstm {
             };
             let gx = match &shared_proj {
                 Some(proj) => proj.narrow(0, first_input - t0, active),
-                None => self.unrolling.project(&x.narrow(0, first_input, active).dropout(p, true)),
+                None => self
+                    .unrolling
+                    .project(&x.narrow(0, first_input, active).dropout(p, true)),
             }
             .reshape([active * b, 4 * hd]);
             let rows = active * b;
-            let (nh, nc) = self.unrolling.step(&gx, &uh.narrow(0, 0, rows), &uc.narrow(0, 0, rows));
+            let (nh, nc) = self
+                .unrolling
+                .step(&gx, &uh.narrow(0, 0, rows), &uc.narrow(0, 0, rows));
             for j in 0..active {
                 if unroll_len(t0 + j) == k + 1 {
                     finals[j as usize] = Some(nh.narrow(0, j * b, b));
@@ -169,7 +191,13 @@ impl RuLstm {
             uh = nh;
             uc = nc;
         }
-        let unrolled = Tensor::stack(&finals.into_iter().map(|f| f.expect("every unroll finishes")).collect::<Vec<_>>(), 1); // [B, n_out, H]
+        let unrolled = Tensor::stack(
+            &finals
+                .into_iter()
+                .map(|f| f.expect("every unroll finishes"))
+                .collect::<Vec<_>>(),
+            1,
+        ); // [B, n_out, H]
         let logits = unrolled.dropout(p, train).apply(&self.classifier);
         let context = Tensor::cat(&[unrolled, roll_c], 2);
         RuLstmOutput { logits, context }
@@ -199,7 +227,11 @@ pub struct FusionOutput {
 impl RuLstmFusion {
     pub fn new(p: &nn::Path, branches: &[RuLstmConfig], dropout: f64) -> Self {
         let bp = p / "branches";
-        let branches: Vec<RuLstm> = branches.iter().enumerate().map(|(i, c)| RuLstm::new(&(&bp / i), c)).collect();
+        let branches: Vec<RuLstm> = branches
+            .iter()
+            .enumerate()
+            .map(|(i, c)| RuLstm::new(&(&bp / i), c))
+            .collect();
         let in_size: i64 = branches.iter().map(|b| b.cfg.context_dim() as i64).sum();
         let mp = p / "MATT";
         let n = branches.len() as i64;
@@ -208,13 +240,34 @@ impl RuLstmFusion {
             nn::linear(&mp / "3", in_size / 4, in_size / 8, Default::default()),
             nn::linear(&mp / "6", in_size / 8, n, Default::default()),
         ];
-        RuLstmFusion { branches, matt, dropout }
+        RuLstmFusion {
+            branches,
+            matt,
+            dropout,
+        }
     }
 
-    pub fn forward(&self, inputs: &[Tensor], unroll: Unroll, first_step: usize, train: bool) -> FusionOutput {
+    pub fn forward(
+        &self,
+        inputs: &[Tensor],
+        unroll: Unroll,
+        first_step: usize,
+        train: bool,
+    ) -> FusionOutput {
         assert_eq!(inputs.len(), self.branches.len(), "one input per branch");
-        let outs: Vec<RuLstmOutput> = self.branches.iter().zip(inputs).map(|(b, x)| b.forward(x, unroll, first_step, train)).collect();
-        let ctx = Tensor::cat(&outs.iter().map(|o| o.context.shallow_clone()).collect::<Vec<_>>(), 2);
+        let outs: Vec<RuLstmOutput> = self
+            .branches
+            .iter()
+            .zip(inputs)
+            .map(|(b, x)| b.forward(x, unroll, first_step, train))
+            .collect();
+        let ctx = Tensor::cat(
+            &outs
+                .iter()
+                .map(|o| o.context.shallow_clone())
+                .collect::<Vec<_>>(),
+            2,
+        );
         let (b, t, d) = ctx.size3().expect("context is [B, T, D]");
         let p = self.dropout;
         let a = ctx.reshape([b * t, d]);
@@ -225,7 +278,12 @@ impl RuLstmFusion {
         let branch_logits: Vec<Tensor> = outs.into_iter().map(|o| o.logits).collect();
         let stacked = Tensor::stack(&branch_logits, -1); // [B, T, C, n]
         let logits = (stacked * matt_weights.unsqueeze(2)).sum_dim_intlist(-1, false, Kind::Float);
-        FusionOutput { logits, matt_logits, matt_weights, branch_logits }
+        FusionOutput {
+            logits,
+            matt_logits,
+            matt_weights,
+            branch_logits,
+        }
     }
 }
 
@@ -234,5 +292,7 @@ impl RuLstmFusion {
 pub fn anticipation_loss(logits: &Tensor, labels: &Tensor) -> Tensor {
     let (b, s, c) = logits.size3().expect("logits are [B, S, C]");
     let targets = labels.view([-1, 1]).expand([b, s], false).reshape([b * s]);
-    logits.reshape([b * s, c]).cross_entropy_for_logits(&targets)
+    logits
+        .reshape([b * s, c])
+        .cross_entropy_for_logits(&targets)
 }

@@ -17,7 +17,12 @@ pub struct SamplerConfig {
 
 impl Default for SamplerConfig {
     fn default() -> Self {
-        SamplerConfig { alpha: 0.25, s_enc: 6, s_ant: 8, fps: 30.0 }
+        SamplerConfig {
+            alpha: 0.25,
+            s_enc: 6,
+            s_ant: 8,
+            fps: 30.0,
+        }
     }
 }
 
@@ -67,7 +72,10 @@ pub struct SampledFrames {
 /// offsets `ts` (oldest first), padded with the first valid frame.
 pub fn sample_frames_past(point: u32, offsets: &[f64], fps: f64) -> SampledFrames {
     let end_time_stamp = point as f64 / fps;
-    let mut frames: Vec<i64> = offsets.iter().map(|ts| ((end_time_stamp - ts) * fps).floor() as i64).collect();
+    let mut frames: Vec<i64> = offsets
+        .iter()
+        .map(|ts| ((end_time_stamp - ts) * fps).floor() as i64)
+        .collect();
     let min_valid = frames.iter().copied().filter(|&f| f >= 1).min();
     if let Some(m) = min_valid {
         for f in frames.iter_mut() {
@@ -91,7 +99,13 @@ pub fn early_recognition_frames(start_frame: u32, end_frame: u32, n: usize) -> V
     let (s, e) = (start_frame as f64, end_frame as f64);
     let step = (e - s) / n as f64;
     (1..=n)
-        .map(|i| if i == n { end_frame } else { (i as f64 * step + s) as u32 })
+        .map(|i| {
+            if i == n {
+                end_frame
+            } else {
+                (i as f64 * step + s) as u32
+            }
+        })
         .collect()
 }
 
@@ -104,7 +118,10 @@ mod tests {
         let c = SamplerConfig::default();
         assert_eq!(c.time_stamps().first(), Some(&3.5));
         assert_eq!(c.time_stamps().last(), Some(&0.25));
-        assert_eq!(c.anticipation_times(), vec![2.0, 1.75, 1.5, 1.25, 1.0, 0.75, 0.5, 0.25]);
+        assert_eq!(
+            c.anticipation_times(),
+            vec![2.0, 1.75, 1.5, 1.25, 1.0, 0.75, 0.5, 0.25]
+        );
     }
 
     #[test]

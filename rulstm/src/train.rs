@@ -53,7 +53,11 @@ pub struct Sgd {
 
 impl Sgd {
     pub fn new(_vs: &VarStore, lr: f64, momentum: f64) -> Self {
-        Sgd { lr, momentum, buffers: HashMap::new() }
+        Sgd {
+            lr,
+            momentum,
+            buffers: HashMap::new(),
+        }
     }
 
     /// zero_grad, backward, step.
@@ -100,7 +104,15 @@ pub struct TrainConfig {
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        TrainConfig { epochs: 100, batch_size: 128, lr: 0.01, momentum: 0.9, seed: 0, unroll: Unroll::Repeat, stop_after: None }
+        TrainConfig {
+            epochs: 100,
+            batch_size: 128,
+            lr: 0.01,
+            momentum: 0.9,
+            seed: 0,
+            unroll: Unroll::Repeat,
+            stop_after: None,
+        }
     }
 }
 
@@ -134,7 +146,13 @@ pub struct RunState {
 pub fn selection_score(task: Task, m: &Metrics) -> f64 {
     match task {
         // top-5 action accuracy at 1 s: the 5th of the 8 anticipation outputs (2.0 .. 0.25 s)
-        Task::Anticipation => m.top5.action[m.step_labels.iter().position(|t| (t - 1.0).abs() < 1e-9).unwrap_or(4)],
+        Task::Anticipation => {
+            m.top5.action[m
+                .step_labels
+                .iter()
+                .position(|t| (t - 1.0).abs() < 1e-9)
+                .unwrap_or(4)]
+        }
         Task::EarlyRecognition => *m.top1.action.last().unwrap_or(&0.0),
     }
 }
@@ -145,7 +163,12 @@ fn scored_first_step(sets: &[&SequenceSet], cfg: &SamplerConfig) -> usize {
 }
 
 /// Logits of the scored steps for every sequence, in order, in eval mode.
-pub fn predict(model: &dyn SequenceModel, sets: &[&SequenceSet], added: Option<&Tensor>, batch: usize) -> StepScores {
+pub fn predict(
+    model: &dyn SequenceModel,
+    sets: &[&SequenceSet],
+    added: Option<&Tensor>,
+    batch: usize,
+) -> StepScores {
     let cfg = SamplerConfig::default();
     let first = scored_first_step(sets, &cfg);
     let n = sets[0].len();
@@ -154,19 +177,31 @@ pub fn predict(model: &dyn SequenceModel, sets: &[&SequenceSet], added: Option<&
     tch::no_grad(|| {
         for idx in sets[0].batches(batch, None) {
             let it = Tensor::from_slice(&idx);
-            let inputs: Vec<Tensor> = sets.iter().map(|s| s.features.index_select(0, &it)).collect();
+            let inputs: Vec<Tensor> = sets
+                .iter()
+                .map(|s| s.features.index_select(0, &it))
+                .collect();
             let a = added.map(|a| a.index_select(0, &it));
             let l = model.logits(&inputs, a.as_ref(), Unroll::Repeat, first, false);
             let (_, s, c) = l.size3().expect("logits [B, S, C]");
             dims = (s as usize, c as usize);
-            data.extend(Vec::<f32>::try_from(l.to_kind(Kind::Float).flatten(0, -1)).expect("f32 logits"));
+            data.extend(
+                Vec::<f32>::try_from(l.to_kind(Kind::Float).flatten(0, -1)).expect("f32 logits"),
+            );
         }
     });
     StepScores::new(n, dims.0, dims.1, data)
 }
 
 /// Evaluates a model on a labelled set.
-pub fn evaluate_sets(model: &dyn SequenceModel, sets: &[&SequenceSet], added: Option<&Tensor>, table: &ActionTable, many_shot: Option<&ManyShot>, batch: usize) -> Metrics {
+pub fn evaluate_sets(
+    model: &dyn SequenceModel,
+    sets: &[&SequenceSet],
+    added: Option<&Tensor>,
+    table: &ActionTable,
+    many_shot: Option<&ManyShot>,
+    batch: usize,
+) -> Metrics {
     let cfg = SamplerConfig::default();
     let scores = predict(model, sets, added, batch);
     let task = sets[0].task;
@@ -177,13 +212,24 @@ pub fn evaluate_sets(model: &dyn SequenceModel, sets: &[&SequenceSet], added: Op
 
 fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
     let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).and_then(|_| std::fs::rename(&tmp, path)).map_err(|e| TrainError::Checkpoint { path: path.to_path_buf(), message: e.to_string() })
+    std::fs::write(&tmp, bytes)
+        .and_then(|_| std::fs::rename(&tmp, path))
+        .map_err(|e| TrainError::Checkpoint {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })
 }
 
 fn save_tensors(path: &Path, named: &[(String, Tensor)]) -> Result<(), TrainError> {
     let tmp = path.with_extension("tmp");
-    Tensor::write_safetensors(named, &tmp).map_err(|e| TrainError::Checkpoint { path: path.to_path_buf(), message: e.to_string() })?;
-    std::fs::rename(&tmp, path).map_err(|e| TrainError::Checkpoint { path: path.to_path_buf(), message: e.to_string() })
+    Tensor::write_safetensors(named, &tmp).map_err(|e| TrainError::Checkpoint {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    std::fs::rename(&tmp, path).map_err(|e| TrainError::Checkpoint {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })
 }
 
 fn vars_named(vs: &VarStore) -> Vec<(String, Tensor)> {
@@ -193,13 +239,26 @@ fn vars_named(vs: &VarStore) -> Vec<(String, Tensor)> {
 }
 
 fn load_vars(vs: &VarStore, path: &Path) -> Result<(), TrainError> {
-    let named = Tensor::read_safetensors(path).map_err(|e| TrainError::Checkpoint { path: path.to_path_buf(), message: e.to_string() })?;
+    let named = Tensor::read_safetensors(path).map_err(|e| TrainError::Checkpoint {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
     let by: HashMap<String, Tensor> = named.into_iter().collect();
     tch::no_grad(|| {
         for (name, mut v) in vs.variables() {
-            let src = by.get(&name).ok_or_else(|| TrainError::Checkpoint { path: path.to_path_buf(), message: format!("no tensor `{name}` (checkpoint of another model?)") })?;
+            let src = by.get(&name).ok_or_else(|| TrainError::Checkpoint {
+                path: path.to_path_buf(),
+                message: format!("no tensor `{name}` (checkpoint of another model?)"),
+            })?;
             if src.size() != v.size() {
-                return Err(TrainError::Checkpoint { path: path.to_path_buf(), message: format!("`{name}` has shape {:?}, the model needs {:?}", src.size(), v.size()) });
+                return Err(TrainError::Checkpoint {
+                    path: path.to_path_buf(),
+                    message: format!(
+                        "`{name}` has shape {:?}, the model needs {:?}",
+                        src.size(),
+                        v.size()
+                    ),
+                });
             }
             v.copy_(src);
         }
@@ -225,20 +284,38 @@ pub fn fit(
     progress: &mut dyn FnMut(&EpochRecord, usize),
 ) -> Result<RunState, TrainError> {
     if train.is_empty() || train.iter().any(|s| s.len() != train[0].len()) {
-        return Err(TrainError::Inputs("one training set per branch, all of the same sequences".into()));
+        return Err(TrainError::Inputs(
+            "one training set per branch, all of the same sequences".into(),
+        ));
     }
     let _rng = torch_rng();
     let sc = SamplerConfig::default();
     let task = train[0].task;
     let first = scored_first_step(train, &sc);
     let mut opt = Sgd::new(vs, cfg.lr, cfg.momentum);
-    let mut state = RunState { config: cfg.clone(), epochs_done: 0, best_epoch: 0, best_score: f64::NEG_INFINITY, history: Vec::new() };
+    let mut state = RunState {
+        config: cfg.clone(),
+        epochs_done: 0,
+        best_epoch: 0,
+        best_score: f64::NEG_INFINITY,
+        history: Vec::new(),
+    };
     if let Some(dir) = ckpt_dir {
-        std::fs::create_dir_all(dir).map_err(|e| TrainError::Checkpoint { path: dir.to_path_buf(), message: e.to_string() })?;
+        std::fs::create_dir_all(dir).map_err(|e| TrainError::Checkpoint {
+            path: dir.to_path_buf(),
+            message: e.to_string(),
+        })?;
         let sp = dir.join("state.json");
         if resume && sp.exists() {
-            let text = std::fs::read_to_string(&sp).map_err(|e| TrainError::Checkpoint { path: sp.clone(), message: e.to_string() })?;
-            let prev: RunState = serde_json::from_str(&text).map_err(|e| TrainError::Checkpoint { path: sp.clone(), message: e.to_string() })?;
+            let text = std::fs::read_to_string(&sp).map_err(|e| TrainError::Checkpoint {
+                path: sp.clone(),
+                message: e.to_string(),
+            })?;
+            let prev: RunState =
+                serde_json::from_str(&text).map_err(|e| TrainError::Checkpoint {
+                    path: sp.clone(),
+                    message: e.to_string(),
+                })?;
             let mut want = cfg.clone();
             want.epochs = prev.config.epochs;
             if prev.config != want {
@@ -247,10 +324,16 @@ pub fn fit(
             load_vars(vs, &dir.join("last.safetensors"))?;
             let mom = dir.join("last.momentum.safetensors");
             if mom.exists() {
-                let named = Tensor::read_safetensors(&mom).map_err(|e| TrainError::Checkpoint { path: mom.clone(), message: e.to_string() })?;
+                let named = Tensor::read_safetensors(&mom).map_err(|e| TrainError::Checkpoint {
+                    path: mom.clone(),
+                    message: e.to_string(),
+                })?;
                 opt.buffers = named.into_iter().collect();
             }
-            state = RunState { config: cfg.clone(), ..prev };
+            state = RunState {
+                config: cfg.clone(),
+                ..prev
+            };
         }
     }
     let mut ran = 0;
@@ -259,11 +342,16 @@ pub fn fit(
         if cfg.stop_after.is_some_and(|n| ran >= n) {
             break;
         }
-        tch::manual_seed((cfg.seed.wrapping_mul(7919).wrapping_add(epoch as u64) & 0x7fff_ffff_ffff) as i64);
+        tch::manual_seed(
+            (cfg.seed.wrapping_mul(7919).wrapping_add(epoch as u64) & 0x7fff_ffff_ffff) as i64,
+        );
         let (mut total, mut count) = (0.0, 0usize);
         for idx in train[0].batches(cfg.batch_size, Some((cfg.seed, epoch))) {
             let it = Tensor::from_slice(&idx);
-            let inputs: Vec<Tensor> = train.iter().map(|s| s.features.index_select(0, &it)).collect();
+            let inputs: Vec<Tensor> = train
+                .iter()
+                .map(|s| s.features.index_select(0, &it))
+                .collect();
             let a = added.0.map(|a| a.index_select(0, &it));
             let logits = model.logits(&inputs, a.as_ref(), cfg.unroll, first, true);
             let loss = anticipation_loss(&logits, &train[0].labels_tensor(&idx));
@@ -272,7 +360,11 @@ pub fn fit(
             count += idx.len();
         }
         let m = evaluate_sets(model, val, added.1, table, None, 512);
-        let rec = EpochRecord { epoch, train_loss: total / count as f64, selection_score: selection_score(task, &m) };
+        let rec = EpochRecord {
+            epoch,
+            train_loss: total / count as f64,
+            selection_score: selection_score(task, &m),
+        };
         let improved = rec.selection_score > state.best_score;
         if improved {
             state.best_score = rec.selection_score;
@@ -283,16 +375,30 @@ pub fn fit(
         if let Some(dir) = ckpt_dir {
             let vars = vars_named(vs);
             save_tensors(&dir.join("last.safetensors"), &vars)?;
-            let mut mom: Vec<(String, Tensor)> = opt.buffers.iter().map(|(k, v)| (k.clone(), v.shallow_clone())).collect();
+            let mut mom: Vec<(String, Tensor)> = opt
+                .buffers
+                .iter()
+                .map(|(k, v)| (k.clone(), v.shallow_clone()))
+                .collect();
             mom.sort_by(|a, b| a.0.cmp(&b.0));
             save_tensors(&dir.join("last.momentum.safetensors"), &mom)?;
             if improved {
                 save_tensors(&dir.join("best.safetensors"), &vars)?;
             }
-            atomic_write(&dir.join("state.json"), serde_json::to_string_pretty(&state).expect("state serialises").as_bytes())?;
+            atomic_write(
+                &dir.join("state.json"),
+                serde_json::to_string_pretty(&state)
+                    .expect("state serialises")
+                    .as_bytes(),
+            )?;
         } else if improved {
             // keep the best weights in memory
-            best_in_memory = Some(vars_named(vs).into_iter().map(|(k, v)| (k, v.detach().copy())).collect());
+            best_in_memory = Some(
+                vars_named(vs)
+                    .into_iter()
+                    .map(|(k, v)| (k, v.detach().copy()))
+                    .collect(),
+            );
         }
         ran += 1;
         progress(&rec, cfg.epochs);
@@ -300,7 +406,9 @@ pub fn fit(
     // Leave the best epoch's weights in the model.
     if state.epochs_done == cfg.epochs {
         match ckpt_dir {
-            Some(dir) if dir.join("best.safetensors").exists() => load_vars(vs, &dir.join("best.safetensors"))?,
+            Some(dir) if dir.join("best.safetensors").exists() => {
+                load_vars(vs, &dir.join("best.safetensors"))?
+            }
             _ => {
                 if let Some(best) = best_in_memory {
                     let by: HashMap<String, Tensor> = best.into_iter().collect();

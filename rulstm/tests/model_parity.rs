@@ -8,14 +8,25 @@ use tch::{nn, Device, Kind, Tensor};
 
 fn npz(name: &str) -> HashMap<String, Tensor> {
     let p = testkit::golden_dir("rulstm").join(name);
-    Tensor::read_npz(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display())).into_iter().collect()
+    Tensor::read_npz(&p)
+        .unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+        .into_iter()
+        .collect()
 }
 
 fn cfg_of(file: &str) -> (RuLstmConfig, serde_json::Value) {
     let m = testkit::golden_manifest("rulstm");
     let c = m[file]["config"].clone();
     let u = |k: &str| c[k].as_u64().unwrap() as usize;
-    (RuLstmConfig { feat_in: u("feat_in"), hidden: u("hidden"), num_class: u("num_class"), dropout: c["dropout"].as_f64().unwrap() }, c)
+    (
+        RuLstmConfig {
+            feat_in: u("feat_in"),
+            hidden: u("hidden"),
+            num_class: u("num_class"),
+            dropout: c["dropout"].as_f64().unwrap(),
+        },
+        c,
+    )
 }
 
 fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
@@ -24,7 +35,10 @@ fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
 }
 
 fn load(vs: &mut nn::VarStore, t: &HashMap<String, Tensor>, prefix: &str) {
-    let named: Vec<(String, Tensor)> = t.iter().map(|(k, v)| (k.clone(), v.shallow_clone())).collect();
+    let named: Vec<(String, Tensor)> = t
+        .iter()
+        .map(|(k, v)| (k.clone(), v.shallow_clone()))
+        .collect();
     load_into(vs, &named, prefix, std::path::Path::new("golden")).unwrap();
 }
 
@@ -61,7 +75,13 @@ fn three_sgd_steps_match_reference() {
     let steps = c["steps"].as_u64().unwrap() as i64;
     let mut vs = nn::VarStore::new(Device::Cpu);
     let m = RuLstm::new(&vs.root(), &cfg);
-    let init: HashMap<String, Tensor> = g.iter().filter_map(|(k, v)| k.strip_prefix("init/").map(|n| (n.to_string(), v.shallow_clone()))).collect();
+    let init: HashMap<String, Tensor> = g
+        .iter()
+        .filter_map(|(k, v)| {
+            k.strip_prefix("init/")
+                .map(|n| (n.to_string(), v.shallow_clone()))
+        })
+        .collect();
     load(&mut vs, &init, "");
     let mut opt = rulstm::train::Sgd::new(&vs, lr, mom);
     let want_loss = Vec::<f32>::try_from(&g["loss"]).unwrap();
@@ -72,7 +92,11 @@ fn three_sgd_steps_match_reference() {
         let t = out.logits.size()[1];
         let loss = anticipation_loss(&out.logits.narrow(1, t - s_ant, s_ant), &y);
         let l = loss.double_value(&[]);
-        assert!((l - want_loss[s as usize] as f64).abs() < 1e-5, "step {s}: loss {l} vs {}", want_loss[s as usize]);
+        assert!(
+            (l - want_loss[s as usize] as f64).abs() < 1e-5,
+            "step {s}: loss {l} vs {}",
+            want_loss[s as usize]
+        );
         opt.step(&vs, &loss);
     }
     for (name, var) in vs.variables() {
@@ -87,14 +111,34 @@ fn fusion_matches_reference() {
     let m = testkit::golden_manifest("rulstm");
     let c = &m["fusion_forward.npz"]["config"];
     let g = npz("fusion_forward.npz");
-    let (hidden, classes, dropout) = (c["hidden"].as_u64().unwrap() as usize, c["num_class"].as_u64().unwrap() as usize, c["dropout"].as_f64().unwrap());
-    let cfgs: Vec<RuLstmConfig> = c["branch_feat_in"].as_array().unwrap().iter().map(|f| RuLstmConfig { feat_in: f.as_u64().unwrap() as usize, hidden, num_class: classes, dropout }).collect();
+    let (hidden, classes, dropout) = (
+        c["hidden"].as_u64().unwrap() as usize,
+        c["num_class"].as_u64().unwrap() as usize,
+        c["dropout"].as_f64().unwrap(),
+    );
+    let cfgs: Vec<RuLstmConfig> = c["branch_feat_in"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| RuLstmConfig {
+            feat_in: f.as_u64().unwrap() as usize,
+            hidden,
+            num_class: classes,
+            dropout,
+        })
+        .collect();
     let mut vs = nn::VarStore::new(Device::Cpu);
     let f = RuLstmFusion::new(&vs.root(), &cfgs, dropout);
     load(&mut vs, &g, "");
-    let inputs: Vec<Tensor> = (0..cfgs.len()).map(|i| g[&format!("input_{i}")].shallow_clone()).collect();
+    let inputs: Vec<Tensor> = (0..cfgs.len())
+        .map(|i| g[&format!("input_{i}")].shallow_clone())
+        .collect();
     let out = tch::no_grad(|| f.forward(&inputs, Unroll::Repeat, 0, false));
-    for (got, want) in [(&out.logits, "fused_logits"), (&out.matt_logits, "matt_logits"), (&out.matt_weights, "matt_weights")] {
+    for (got, want) in [
+        (&out.logits, "fused_logits"),
+        (&out.matt_logits, "matt_logits"),
+        (&out.matt_weights, "matt_weights"),
+    ] {
         let d = max_diff(got, &g[want]);
         assert!(d < 1e-5, "{want} differs by {d}");
     }

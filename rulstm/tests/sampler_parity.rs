@@ -6,17 +6,29 @@ use rulstm::sampler::{early_recognition_frames, sample_frames_past, time_offsets
 #[test]
 fn anticipation_sampler_matches_reference_exactly() {
     let manifest = testkit::golden_manifest("rulstm");
-    let configs = manifest["sampler.csv"]["configs"].as_array().expect("configs in manifest");
-    let mut rdr = csv::Reader::from_path(testkit::golden_dir("rulstm").join("sampler.csv")).unwrap();
+    let configs = manifest["sampler.csv"]["configs"]
+        .as_array()
+        .expect("configs in manifest");
+    let mut rdr =
+        csv::Reader::from_path(testkit::golden_dir("rulstm").join("sampler.csv")).unwrap();
     let mut checked = vec![0usize; configs.len()];
     let mut valid = vec![0usize; configs.len()];
     for rec in rdr.records() {
         let rec = rec.unwrap();
         let cid: usize = rec[0].parse().unwrap();
         let c = &configs[cid];
-        let (alpha, l, fps) = (c["alpha"].as_f64().unwrap(), c["L"].as_u64().unwrap() as usize, c["fps"].as_f64().unwrap());
+        let (alpha, l, fps) = (
+            c["alpha"].as_f64().unwrap(),
+            c["L"].as_u64().unwrap() as usize,
+            c["fps"].as_f64().unwrap(),
+        );
         let offsets = time_offsets(alpha, l);
-        let stamps: Vec<f64> = c["time_stamps"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+        let stamps: Vec<f64> = c["time_stamps"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
         assert_eq!(offsets, stamps, "config {cid} offsets");
         let start: u32 = rec[1].parse().unwrap();
         let got = sample_frames_past(start, &offsets, fps);
@@ -35,7 +47,9 @@ fn anticipation_sampler_matches_reference_exactly() {
 
 #[test]
 fn early_recognition_frames_match_reference_exactly() {
-    let mut rdr = csv::Reader::from_path(testkit::golden_dir("rulstm").join("early_recognition.csv")).unwrap();
+    let mut rdr =
+        csv::Reader::from_path(testkit::golden_dir("rulstm").join("early_recognition.csv"))
+            .unwrap();
     let headers = rdr.headers().unwrap().clone();
     let n = headers.iter().filter(|h| h.starts_with('f')).count();
     let mut rows = 0;

@@ -6,7 +6,10 @@ use std::path::{Path, PathBuf};
 
 /// The workspace root (the folder of the top-level `Cargo.toml`).
 pub fn workspace_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("tests/ has a parent").to_path_buf()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("tests/ has a parent")
+        .to_path_buf()
 }
 
 /// `../shared` relative to the workspace root, or `$UNIHAND_SHARED`.
@@ -20,7 +23,11 @@ pub fn shared_dir() -> PathBuf {
 /// `shared/golden/<set>` (e.g. `rulstm`, `unihand`); panics with a clear message when absent.
 pub fn golden_dir(set: &str) -> PathBuf {
     let d = shared_dir().join("golden").join(set);
-    assert!(d.is_dir(), "golden set {} not found (set UNIHAND_SHARED to the folder holding golden/)", d.display());
+    assert!(
+        d.is_dir(),
+        "golden set {} not found (set UNIHAND_SHARED to the folder holding golden/)",
+        d.display()
+    );
     d
 }
 
@@ -58,12 +65,23 @@ impl SeedGains {
     pub fn new(gains: Vec<f64>) -> Self {
         use statrs::distribution::{ContinuousCDF, StudentsT};
         let n = gains.len();
-        assert!(n >= 2, "a seed-level verdict needs at least 2 seeds, got {n}");
+        assert!(
+            n >= 2,
+            "a seed-level verdict needs at least 2 seeds, got {n}"
+        );
         let mean = gains.iter().sum::<f64>() / n as f64;
         let sd = (gains.iter().map(|g| (g - mean).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt();
-        let t = StudentsT::new(0.0, 1.0, (n - 1) as f64).expect("n - 1 > 0 degrees of freedom").inverse_cdf(0.975);
+        let t = StudentsT::new(0.0, 1.0, (n - 1) as f64)
+            .expect("n - 1 > 0 degrees of freedom")
+            .inverse_cdf(0.975);
         let h = t * sd / (n as f64).sqrt();
-        SeedGains { gains, mean, sd, lo: mean - h, hi: mean + h }
+        SeedGains {
+            gains,
+            mean,
+            sd,
+            lo: mean - h,
+            hi: mean + h,
+        }
     }
 
     /// The gain is positive at the seed level: its interval over seeds excludes 0.
@@ -75,7 +93,16 @@ impl SeedGains {
 impl std::fmt::Display for SeedGains {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let per: Vec<String> = self.gains.iter().map(|g| format!("{g:+.4}")).collect();
-        write!(f, "gain {:+.4} [{:+.4}, {:+.4}] over {} seeds (seed-to-seed sd {:.4}; per seed {})", self.mean, self.lo, self.hi, self.gains.len(), self.sd, per.join(" "))
+        write!(
+            f,
+            "gain {:+.4} [{:+.4}, {:+.4}] over {} seeds (seed-to-seed sd {:.4}; per seed {})",
+            self.mean,
+            self.lo,
+            self.hi,
+            self.gains.len(),
+            self.sd,
+            per.join(" ")
+        )
     }
 }
 
@@ -88,7 +115,10 @@ mod tests {
         let g = SeedGains::new(vec![1.0, 2.0, 3.0]);
         assert_eq!((g.mean, g.sd), (2.0, 1.0));
         // t(0.975, 2) = 4.3027
-        assert!((g.lo - (2.0 - 4.302_652_7 / 3f64.sqrt())).abs() < 1e-6, "{g}");
+        assert!(
+            (g.lo - (2.0 - 4.302_652_7 / 3f64.sqrt())).abs() < 1e-6,
+            "{g}"
+        );
         assert!(!g.holds());
         assert!(SeedGains::new(vec![0.05, 0.06, 0.055]).holds());
         assert!(!SeedGains::new(vec![0.05, 0.06, -0.01]).holds());

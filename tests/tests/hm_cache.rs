@@ -12,22 +12,57 @@ use tch::{nn, Device};
 
 fn tiny(dir: &Path) -> PathBuf {
     let out = dir.join("tiny");
-    generate(&World::synthetic(WorldConfig::preset(Preset::Tiny, 6, 1.0)).unwrap(), &out, &|_| {}).unwrap();
+    generate(
+        &World::synthetic(WorldConfig::preset(Preset::Tiny, 6, 1.0)).unwrap(),
+        &out,
+        &|_| {},
+    )
+    .unwrap();
     out
 }
 
 fn model(feat: usize) -> (nn::VarStore, UniHand) {
     tch::manual_seed(3);
     let vs = nn::VarStore::new(Device::Cpu);
-    let cfg = UniHandConfig { latent: 16, decoder_hidden: vec![16, 8], ..UniHandConfig::quick(feat) };
+    let cfg = UniHandConfig {
+        latent: 16,
+        decoder_hidden: vec![16, 8],
+        ..UniHandConfig::quick(feat)
+    };
     let m = UniHand::new(&vs.root(), &cfg);
     (vs, m)
 }
 
-fn build_into(root: &DataRoot, m: &UniHand, dir: &Path, per_shard: usize, fail: Option<usize>) -> Result<usize, experiments::cache_job::CacheJobError> {
-    let mut meta = requested_meta(root, m, Path::new("/nonexistent"), 0, Default::default(), experiments::cache_job::StepSet::All);
+fn build_into(
+    root: &DataRoot,
+    m: &UniHand,
+    dir: &Path,
+    per_shard: usize,
+    fail: Option<usize>,
+) -> Result<usize, experiments::cache_job::CacheJobError> {
+    let mut meta = requested_meta(
+        root,
+        m,
+        Path::new("/nonexistent"),
+        0,
+        Default::default(),
+        experiments::cache_job::StepSet::All,
+    );
     meta.data_fingerprint = "fixed".into(); // perturbed copies are compared on purpose
-    build(root, m, meta, &root.annotations.validation, dir, &BuildOptions { clips_per_shard: per_shard, force: false, fail_at_shard: fail }, &mut |_, _| {}).map(|s| s.computed)
+    build(
+        root,
+        m,
+        meta,
+        &root.annotations.validation,
+        dir,
+        &BuildOptions {
+            clips_per_shard: per_shard,
+            force: false,
+            fail_at_shard: fail,
+        },
+        &mut |_, _| {},
+    )
+    .map(|s| s.computed)
 }
 
 #[test]
@@ -40,10 +75,30 @@ fn cache_features_fit_the_branch_or_are_refused_by_width() {
     build_into(&root, &m, &a, 5, None).unwrap();
     let ca = HmCache::open(&a).unwrap();
     // a cache of another width than the branch is refused by name
-    let obj = rulstm::dataset::SequenceSet::load("validation", &root.annotations.validation, root.obj.as_ref().unwrap(), rulstm::dataset::Task::Anticipation, root.annotations.actions.num_actions(), &rulstm::SamplerConfig::default()).unwrap();
-    let e = experiments::cache_job::added_features(&ca, &obj, rulstm::dataset::Task::Anticipation).unwrap_err().to_string();
+    let obj = rulstm::dataset::SequenceSet::load(
+        "validation",
+        &root.annotations.validation,
+        root.obj.as_ref().unwrap(),
+        rulstm::dataset::Task::Anticipation,
+        root.annotations.actions.num_actions(),
+        &rulstm::SamplerConfig::default(),
+    )
+    .unwrap();
+    let e = experiments::cache_job::added_features(&ca, &obj, rulstm::dataset::Task::Anticipation)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("cache width 16") && e.contains("width 8"), "{e}");
-    let rgb = rulstm::dataset::SequenceSet::load("validation", &root.annotations.validation, &root.rgb, rulstm::dataset::Task::Anticipation, root.annotations.actions.num_actions(), &rulstm::SamplerConfig::default()).unwrap();
-    let added = experiments::cache_job::added_features(&ca, &rgb, rulstm::dataset::Task::Anticipation).unwrap();
+    let rgb = rulstm::dataset::SequenceSet::load(
+        "validation",
+        &root.annotations.validation,
+        &root.rgb,
+        rulstm::dataset::Task::Anticipation,
+        root.annotations.actions.num_actions(),
+        &rulstm::SamplerConfig::default(),
+    )
+    .unwrap();
+    let added =
+        experiments::cache_job::added_features(&ca, &rgb, rulstm::dataset::Task::Anticipation)
+            .unwrap();
     assert_eq!(added.size(), rgb.features.size());
 }

@@ -13,7 +13,12 @@ use tch::{nn, Device, Tensor};
 
 fn tiny(dir: &Path) -> std::path::PathBuf {
     let out = dir.join("tiny");
-    generate(&World::synthetic(WorldConfig::preset(Preset::Tiny, 3, 1.0)).unwrap(), &out, &|_| {}).unwrap();
+    generate(
+        &World::synthetic(WorldConfig::preset(Preset::Tiny, 3, 1.0)).unwrap(),
+        &out,
+        &|_| {},
+    )
+    .unwrap();
     out
 }
 
@@ -33,23 +38,66 @@ fn data(root: &Path, task: Task) -> Data {
     Data { ann, train, val }
 }
 
-fn run(d: &Data, epochs: usize, stop_after: Option<usize>, ckpt: Option<&Path>, resume: bool, added: Option<(&Tensor, &Tensor)>) -> (Vec<(String, Tensor)>, rulstm::metrics::Metrics, rulstm::train::RunState) {
+fn run(
+    d: &Data,
+    epochs: usize,
+    stop_after: Option<usize>,
+    ckpt: Option<&Path>,
+    resume: bool,
+    added: Option<(&Tensor, &Tensor)>,
+) -> (
+    Vec<(String, Tensor)>,
+    rulstm::metrics::Metrics,
+    rulstm::train::RunState,
+) {
     let vs = nn::VarStore::new(Device::Cpu);
-    let cfg = RuLstmConfig { feat_in: d.train.dim(), hidden: 24, num_class: d.ann.actions.num_actions(), dropout: 0.8 };
+    let cfg = RuLstmConfig {
+        feat_in: d.train.dim(),
+        hidden: 24,
+        num_class: d.ann.actions.num_actions(),
+        dropout: 0.8,
+    };
     let model = {
         let _rng = rulstm::train::torch_rng();
         tch::manual_seed(11);
         Branch::new(&vs.root(), &cfg, None)
     };
-    let tc = TrainConfig { epochs, batch_size: 16, seed: 11, stop_after, ..Default::default() };
-    let (mut tr, mut va) = (d.train.features.shallow_clone(), d.val.features.shallow_clone());
+    let tc = TrainConfig {
+        epochs,
+        batch_size: 16,
+        seed: 11,
+        stop_after,
+        ..Default::default()
+    };
+    let (mut tr, mut va) = (
+        d.train.features.shallow_clone(),
+        d.val.features.shallow_clone(),
+    );
     if let Some((a, b)) = added {
         tr = &tr + a;
         va = &va + b;
     }
-    let train = SequenceSet { features: tr, ..clone_set(&d.train) };
-    let val = SequenceSet { features: va, ..clone_set(&d.val) };
-    let state = fit(&model, &vs, &[&train], &[&val], (None, None), &d.ann.actions, &tc, ckpt, resume, &mut |_, _| {}).unwrap();
+    let train = SequenceSet {
+        features: tr,
+        ..clone_set(&d.train)
+    };
+    let val = SequenceSet {
+        features: va,
+        ..clone_set(&d.val)
+    };
+    let state = fit(
+        &model,
+        &vs,
+        &[&train],
+        &[&val],
+        (None, None),
+        &d.ann.actions,
+        &tc,
+        ckpt,
+        resume,
+        &mut |_, _| {},
+    )
+    .unwrap();
     let m = evaluate_sets(&model, &[&val], None, &d.ann.actions, None, 64);
     let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
     vars.sort_by(|a, b| a.0.cmp(&b.0));
@@ -101,7 +149,10 @@ fn early_recognition_sequences_have_eight_steps() {
     let d = data(&tiny(dir.path()), Task::EarlyRecognition);
     assert_eq!(d.train.features.size()[1], 8);
     let (_, m, _) = run(&d, 1, None, None, false, None);
-    assert_eq!(m.step_labels, vec![0.125, 0.25, 0.375, 0.5, 0.625, 0.75, 0.875, 1.0]);
+    assert_eq!(
+        m.step_labels,
+        vec![0.125, 0.25, 0.375, 0.5, 0.625, 0.75, 0.875, 1.0]
+    );
     assert!(m.tta5.is_none());
 }
 
@@ -110,24 +161,45 @@ fn bad_inputs_are_refused_by_name() {
     let dir = tempfile::tempdir().unwrap();
     let root = tiny(dir.path());
     let mut d = data(&root, Task::Anticipation);
-    let wrong = Tensor::zeros([d.train.len() as i64, 14, 5], (tch::Kind::Float, Device::Cpu));
+    let wrong = Tensor::zeros(
+        [d.train.len() as i64, 14, 5],
+        (tch::Kind::Float, Device::Cpu),
+    );
     let e = d.train.add(&wrong).unwrap_err().to_string();
     assert!(e.contains("width 5 vs 16") && e.contains("adapter"), "{e}");
     let nan = d.train.features.full_like(f64::NAN);
-    assert!(d.train.add(&nan).unwrap_err().to_string().contains("non-finite"));
+    assert!(d
+        .train
+        .add(&nan)
+        .unwrap_err()
+        .to_string()
+        .contains("non-finite"));
     let store = feature_cache::FeatureStore::open(root.join("rgb")).unwrap();
     let sc = SamplerConfig::default();
-    let e = SequenceSet::load("training", &d.ann.training, &store, Task::Anticipation, 3, &sc).unwrap_err().to_string();
+    let e = SequenceSet::load(
+        "training",
+        &d.ann.training,
+        &store,
+        Task::Anticipation,
+        3,
+        &sc,
+    )
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("outside the 3 classes"), "{e}");
     let mut early = d.ann.training.clone();
     for s in early.iter_mut() {
         s.start_frame = 2;
     }
-    let e = SequenceSet::load("training", &early, &store, Task::Anticipation, 1000, &sc).unwrap_err().to_string();
+    let e = SequenceSet::load("training", &early, &store, Task::Anticipation, 1000, &sc)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("every one of its"), "{e}");
     let mut moved = d.ann.validation.clone();
     moved[0].start_frame += 1;
-    let e = SequenceSet::load("validation", &moved, &store, Task::Anticipation, 1000, &sc).unwrap_err().to_string();
+    let e = SequenceSet::load("validation", &moved, &store, Task::Anticipation, 1000, &sc)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("missing key"), "{e}");
 }
 
@@ -143,21 +215,66 @@ fn fusion_of_three_branches_trains_end_to_end() {
     let mut val = Vec::new();
     for m in ["rgb", "flow", "obj"] {
         let store = feature_cache::FeatureStore::open(root.join(m)).unwrap();
-        train.push(SequenceSet::load("training", &ann.training, &store, Task::Anticipation, c, &sc).unwrap());
-        val.push(SequenceSet::load("validation", &ann.validation, &store, Task::Anticipation, c, &sc).unwrap());
+        train.push(
+            SequenceSet::load(
+                "training",
+                &ann.training,
+                &store,
+                Task::Anticipation,
+                c,
+                &sc,
+            )
+            .unwrap(),
+        );
+        val.push(
+            SequenceSet::load(
+                "validation",
+                &ann.validation,
+                &store,
+                Task::Anticipation,
+                c,
+                &sc,
+            )
+            .unwrap(),
+        );
     }
     let vs = nn::VarStore::new(Device::Cpu);
-    let cfgs: Vec<RuLstmConfig> = train.iter().map(|s| RuLstmConfig { feat_in: s.dim(), hidden: 16, num_class: c, dropout: 0.5 }).collect();
+    let cfgs: Vec<RuLstmConfig> = train
+        .iter()
+        .map(|s| RuLstmConfig {
+            feat_in: s.dim(),
+            hidden: 16,
+            num_class: c,
+            dropout: 0.5,
+        })
+        .collect();
     let fusion = {
         let _rng = rulstm::train::torch_rng();
         tch::manual_seed(5);
         RuLstmFusion::new(&vs.root(), &cfgs, 0.5)
     };
     let before: Vec<Tensor> = fusion.matt.iter().map(|l| l.ws.detach().copy()).collect();
-    let tc = TrainConfig { epochs: 2, batch_size: 8, seed: 5, ..Default::default() };
+    let tc = TrainConfig {
+        epochs: 2,
+        batch_size: 8,
+        seed: 5,
+        ..Default::default()
+    };
     let tr: Vec<&SequenceSet> = train.iter().collect();
     let va: Vec<&SequenceSet> = val.iter().collect();
-    let state = fit(&fusion, &vs, &tr, &va, (None, None), &ann.actions, &tc, None, false, &mut |_, _| {}).unwrap();
+    let state = fit(
+        &fusion,
+        &vs,
+        &tr,
+        &va,
+        (None, None),
+        &ann.actions,
+        &tc,
+        None,
+        false,
+        &mut |_, _| {},
+    )
+    .unwrap();
     assert_eq!(state.history.len(), 2);
     assert!(state.history.iter().all(|r| r.train_loss.is_finite()));
     // MATT and every branch were updated by the joint training

@@ -12,16 +12,31 @@ use tch::{nn, Device, Kind, Tensor};
 
 fn tiny(dir: &Path) -> std::path::PathBuf {
     let out = dir.join("tiny");
-    generate(&World::synthetic(WorldConfig::preset(Preset::Tiny, 4, 1.0)).unwrap(), &out, &|_| {}).unwrap();
+    generate(
+        &World::synthetic(WorldConfig::preset(Preset::Tiny, 4, 1.0)).unwrap(),
+        &out,
+        &|_| {},
+    )
+    .unwrap();
     out
 }
 
 fn moments() -> Vec<Moment> {
-    (0..14).map(Moment::Anticipation).chain((0..8).map(Moment::EarlyRecognition)).collect()
+    (0..14)
+        .map(Moment::Anticipation)
+        .chain((0..8).map(Moment::EarlyRecognition))
+        .collect()
 }
 
 fn tiny_cfg(feat: usize) -> UniHandConfig {
-    UniHandConfig { latent: 16, decoder_hidden: vec![16, 8], hmf_gap: 333, epochs: 1, batch_size: 32, ..UniHandConfig::quick(feat) }
+    UniHandConfig {
+        latent: 16,
+        decoder_hidden: vec![16, 8],
+        hmf_gap: 333,
+        epochs: 1,
+        batch_size: 32,
+        ..UniHandConfig::quick(feat)
+    }
 }
 
 #[test]
@@ -29,19 +44,47 @@ fn windows_train_step_sampling_and_checkpoints() {
     let dir = tempfile::tempdir().unwrap();
     let root = tiny(dir.path());
     let ann = rulstm::Annotations::read(&root).unwrap();
-    let tracks = HandTracks::read(root.join("hands.csv"), Some(&root.join("hands_coverage.csv"))).unwrap();
+    let tracks = HandTracks::read(
+        root.join("hands.csv"),
+        Some(&root.join("hands_coverage.csv")),
+    )
+    .unwrap();
     let homs = Homographies::read(root.join("homographies.csv")).unwrap();
     let rgb = feature_cache::FeatureStore::open(root.join("rgb")).unwrap();
     let cfg = tiny_cfg(rgb.dim());
-    let set = build_windows(&tracks, Some(&homs), &rgb, &ann.training, &moments(), &cfg.window).unwrap();
+    let set = build_windows(
+        &tracks,
+        Some(&homs),
+        &rgb,
+        &ann.training,
+        &moments(),
+        &cfg.window,
+    )
+    .unwrap();
     assert_eq!(set.len(), ann.training.len() * 22 * 2);
     // the world's contact column reaches the windows as interaction-state labels (0/1)
-    let contact = set.batch.conditions.future_contact.as_ref().expect("contact labels from hands.csv");
-    assert_eq!(contact.size(), vec![set.len() as i64, cfg.window.n_future as i64]);
+    let contact = set
+        .batch
+        .conditions
+        .future_contact
+        .as_ref()
+        .expect("contact labels from hands.csv");
+    assert_eq!(
+        contact.size(),
+        vec![set.len() as i64, cfg.window.n_future as i64]
+    );
     let ones = contact.sum(tch::Kind::Float).double_value(&[]);
-    assert!(ones > 0.0 && ones < (set.len() * cfg.window.n_future) as f64, "{ones}");
+    assert!(
+        ones > 0.0 && ones < (set.len() * cfg.window.n_future) as f64,
+        "{ones}"
+    );
     let idx = set.supervised();
-    assert!(idx.len() > set.len() / 2, "{} of {} windows supervised", idx.len(), set.len());
+    assert!(
+        idx.len() > set.len() / 2,
+        "{} of {} windows supervised",
+        idx.len(),
+        set.len()
+    );
 
     // every trainable parameter receives a non-zero gradient in one training step
     tch::manual_seed(0);
@@ -49,7 +92,12 @@ fn windows_train_step_sampling_and_checkpoints() {
     let model = UniHand::new(&vs.root(), &cfg);
     let b = set.select(&Tensor::from_slice(&idx[..32]));
     let t = Tensor::from_slice(&(0..32).map(|k| (k * 31 % 1000) as i64).collect::<Vec<_>>());
-    let (loss, _) = model.training_loss(&b, &t, &Tensor::ones([32], (Kind::Float, Device::Cpu)), true);
+    let (loss, _) = model.training_loss(
+        &b,
+        &t,
+        &Tensor::ones([32], (Kind::Float, Device::Cpu)),
+        true,
+    );
     loss.backward();
     let mut without = Vec::new();
     for (name, v) in vs.variables() {
@@ -58,21 +106,37 @@ fn windows_train_step_sampling_and_checkpoints() {
             without.push(name);
         }
     }
-    assert!(without.is_empty(), "parameters without gradient: {without:?}");
+    assert!(
+        without.is_empty(),
+        "parameters without gradient: {without:?}"
+    );
 
     // training runs, checkpoints, and a checkpoint of another config is refused
     let ck = dir.path().join("hmf");
     let state = hmf::train::train(&model, &vs, &set, 0, &ck, false, &mut |_, _, _| {}).unwrap();
     assert_eq!(state.epochs_done, 1);
     assert!(state.losses[0].is_finite());
-    let other = UniHandConfig { latent: 24, ..cfg.clone() };
+    let other = UniHandConfig {
+        latent: 24,
+        ..cfg.clone()
+    };
     let vs2 = nn::VarStore::new(Device::Cpu);
     let _m2 = UniHand::new(&vs2.root(), &other);
-    let e = hmf::train::load_checkpoint(&vs2, &ck, &other).unwrap_err().to_string();
+    let e = hmf::train::load_checkpoint(&vs2, &ck, &other)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("does not match"), "{e}");
 
     // sampling: a window's output does not depend on the batch it is in
-    let val = build_windows(&tracks, Some(&homs), &rgb, &ann.validation, &moments(), &cfg.window).unwrap();
+    let val = build_windows(
+        &tracks,
+        Some(&homs),
+        &rgb,
+        &ann.validation,
+        &moments(),
+        &cfg.window,
+    )
+    .unwrap();
     let some: Vec<i64> = (0..12).collect();
     let (w1, l1) = forecast(&model, &val, &some, 7);
     let (w2, l2) = forecast(&model, &val, &some[5..], 7);
@@ -82,12 +146,41 @@ fn windows_train_step_sampling_and_checkpoints() {
     assert_eq!(l1.size(), vec![12, 14, 16]);
 
     // bad input: features of another width, a joint no row provides
-    let wide = UniHandConfig { feat_dim: cfg.feat_dim + 1, ..cfg.clone() };
+    let wide = UniHandConfig {
+        feat_dim: cfg.feat_dim + 1,
+        ..cfg.clone()
+    };
     let vs3 = nn::VarStore::new(Device::Cpu);
     let m3 = UniHand::new(&vs3.root(), &wide);
-    let e = hmf::train::train(&m3, &vs3, &set, 0, &dir.path().join("wide"), false, &mut |_, _, _| {}).unwrap_err().to_string();
-    assert!(e.contains("do not fit") && e.contains(&format!("feat_dim {}", cfg.feat_dim + 1)), "{e}");
+    let e = hmf::train::train(
+        &m3,
+        &vs3,
+        &set,
+        0,
+        &dir.path().join("wide"),
+        false,
+        &mut |_, _, _| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("do not fit") && e.contains(&format!("feat_dim {}", cfg.feat_dim + 1)),
+        "{e}"
+    );
     assert!(hmf::forecast::check_width(&m3, &val).is_err());
-    let e = build_windows(&tracks, Some(&homs), &rgb, &ann.training, &moments(), &hmf::windows::WindowConfig { joint: "wrist".into(), ..cfg.window.clone() }).err().unwrap().to_string();
+    let e = build_windows(
+        &tracks,
+        Some(&homs),
+        &rgb,
+        &ann.training,
+        &moments(),
+        &hmf::windows::WindowConfig {
+            joint: "wrist".into(),
+            ..cfg.window.clone()
+        },
+    )
+    .err()
+    .unwrap()
+    .to_string();
     assert!(e.contains("joint `wrist`"), "{e}");
 }

@@ -52,7 +52,12 @@ pub struct BenchArgs {
 }
 
 pub fn bench(a: BenchArgs) -> Result<()> {
-    let mut lines = vec![format!("# experiments bench {:?} ({} threads, git {})", a.which, tch::get_num_threads(), experiments::report::git_commit())];
+    let mut lines = vec![format!(
+        "# experiments bench {:?} ({} threads, git {})",
+        a.which,
+        tch::get_num_threads(),
+        experiments::report::git_commit()
+    )];
     if matches!(a.which, Which::Rulstm | Which::All) {
         lines.push("## rulstm".into());
         lines.extend(rulstm::bench::throughput(a.reps));
@@ -68,16 +73,30 @@ pub fn bench(a: BenchArgs) -> Result<()> {
     if matches!(a.which, Which::Cache | Which::All) {
         let exe = std::env::current_exe().context("locating the experiments binary")?;
         lines.push("## cache".into());
-        lines.extend(experiments::bench::cache(&exe, &std::env::current_dir()?, a.cache_clips, a.cache_paper.clone()));
+        lines.extend(experiments::bench::cache(
+            &exe,
+            &std::env::current_dir()?,
+            a.cache_clips,
+            a.cache_paper.clone(),
+        ));
     }
     if a.which == Which::Emf {
         lines.push("## emf".into());
-        lines.extend(emf_controls(&a.out.join("emf"), a.emf_epochs, &a.emf_seeds, a.emf_worlds.as_deref())?);
+        lines.extend(emf_controls(
+            &a.out.join("emf"),
+            a.emf_epochs,
+            &a.emf_seeds,
+            a.emf_worlds.as_deref(),
+        )?);
     }
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let file = a.out.join(format!("bench-{:?}.txt", a.which).to_lowercase());
+    let file = a
+        .out
+        .join(format!("bench-{:?}.txt", a.which).to_lowercase());
     let tmp = file.with_extension("tmp");
-    std::fs::write(&tmp, lines.join("\n") + "\n").and_then(|_| std::fs::rename(&tmp, &file)).with_context(|| format!("writing {}", file.display()))?;
+    std::fs::write(&tmp, lines.join("\n") + "\n")
+        .and_then(|_| std::fs::rename(&tmp, &file))
+        .with_context(|| format!("writing {}", file.display()))?;
     eprintln!("wrote {}", file.display());
     Ok(())
 }
@@ -86,7 +105,12 @@ pub fn bench(a: BenchArgs) -> Result<()> {
 /// leads the hand and contain 0 on a control world; split by terciles of future head motion. With
 /// several `seeds`, each seed trains both models again, and the seed-to-seed difference of each
 /// model (paired over the same windows) shows how much of a gain one training run can fake.
-fn emf_controls(out: &std::path::Path, epochs: usize, seeds: &[u64], only: Option<&[String]>) -> Result<Vec<String>> {
+fn emf_controls(
+    out: &std::path::Path,
+    epochs: usize,
+    seeds: &[u64],
+    only: Option<&[String]>,
+) -> Result<Vec<String>> {
     use clap::Parser;
     use hmf::eval::{mean_ci, MeanCi, Stratum};
     // each step parsed as a user would type it, so the CLI's defaults apply
@@ -101,17 +125,37 @@ fn emf_controls(out: &std::path::Path, epochs: usize, seeds: &[u64], only: Optio
         args: super::data::SynthArgs,
     }
     let f = |c: &MeanCi| format!("{:+.4} [{:+.4}, {:+.4}]", c.mean, c.lo, c.hi);
-    let worlds = [("head leads", "small-seed0-hs1", None), ("no head lead", "small-seed0-hs1-nohead", Some("--no-head-lead")), ("independent head", "small-seed0-hs1-indephead", Some("--independent-head"))];
+    let worlds = [
+        ("head leads", "small-seed0-hs1", None),
+        (
+            "no head lead",
+            "small-seed0-hs1-nohead",
+            Some("--no-head-lead"),
+        ),
+        (
+            "independent head",
+            "small-seed0-hs1-indephead",
+            Some("--independent-head"),
+        ),
+    ];
     let mut lines = vec![
         format!("EMF gain = w/o EMF minus Uni-Hand, paired over the same validation windows (quick, {epochs} epochs each; 95 % intervals over windows)"),
         "| world | training seed | Uni-Hand ADE | w/o EMF ADE | EMF gain ADE | EMF gain FDE | gain ADE by future head motion (still / middle / moving) | criterion |".into(),
         "|---|---|---|---|---|---|---|---|".into(),
     ];
     let mut noise = Vec::new();
-    if let Some(w) = only.and_then(|o| o.iter().find(|w| !worlds.iter().any(|(l, _, _)| l.replace(' ', "-") == **w))) {
-        anyhow::bail!("--emf-worlds: unknown world {w:?} (head-leads, no-head-lead, independent-head)");
+    if let Some(w) = only.and_then(|o| {
+        o.iter()
+            .find(|w| !worlds.iter().any(|(l, _, _)| l.replace(' ', "-") == **w))
+    }) {
+        anyhow::bail!(
+            "--emf-worlds: unknown world {w:?} (head-leads, no-head-lead, independent-head)"
+        );
     }
-    for (label, dir, flag) in worlds.into_iter().filter(|(l, _, _)| only.is_none_or(|o| o.contains(&l.replace(' ', "-")))) {
+    for (label, dir, flag) in worlds
+        .into_iter()
+        .filter(|(l, _, _)| only.is_none_or(|o| o.contains(&l.replace(' ', "-"))))
+    {
         let data = std::path::Path::new(".cache/worlds").join(dir);
         let mut synth = vec!["experiments", "--out", data.to_str().context("world path")?];
         synth.extend(flag);
@@ -119,17 +163,48 @@ fn emf_controls(out: &std::path::Path, epochs: usize, seeds: &[u64], only: Optio
         let mut first: Option<serde_json::Value> = None;
         for &seed in seeds {
             // seed 0 keeps the plain folder name (the runs written before seeds were added)
-            let run = if seed == 0 { out.join(dir) } else { out.join(format!("{dir}-seed{seed}")) };
+            let run = if seed == 0 {
+                out.join(dir)
+            } else {
+                out.join(format!("{dir}-seed{seed}"))
+            };
             let (epochs, seed_arg) = (epochs.to_string(), seed.to_string());
-            let t = TrainHmf::try_parse_from(["train-hmf", "--data", data.to_str().context("world path")?, "--out", run.to_str().context("output path")?, "--epochs", &epochs, "--seed", &seed_arg, "--ablation", "--resume"])?;
+            let t = TrainHmf::try_parse_from([
+                "train-hmf",
+                "--data",
+                data.to_str().context("world path")?,
+                "--out",
+                run.to_str().context("output path")?,
+                "--epochs",
+                &epochs,
+                "--seed",
+                &seed_arg,
+                "--ablation",
+                "--resume",
+            ])?;
             super::hmf::train_hmf(t.args)?;
             let file = run.join("trajectory_eval.json");
-            let j: serde_json::Value = serde_json::from_slice(&std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?)?;
+            let j: serde_json::Value = serde_json::from_slice(
+                &std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?,
+            )?;
             let r = j["reports"].clone();
-            let ci = |v: &serde_json::Value, what: &str| -> Result<MeanCi> { serde_json::from_value(v.clone()).with_context(|| format!("{}: {what}", file.display())) };
-            let (with, without) = (ci(&r["unihand"]["unihand"]["ade"], "unihand ADE")?, ci(&r["without_emf"]["unihand"]["ade"], "without_emf ADE")?);
-            let (ga, gf) = (ci(&r["emf_gain"]["ade"], "emf_gain.ade")?, ci(&r["emf_gain"]["fde"], "emf_gain.fde")?);
-            let strata: Vec<Stratum> = serde_json::from_value(r["emf_gain"]["ade_by_future_head_motion"].clone()).with_context(|| format!("{}: emf_gain.ade_by_future_head_motion", file.display()))?;
+            let ci = |v: &serde_json::Value, what: &str| -> Result<MeanCi> {
+                serde_json::from_value(v.clone())
+                    .with_context(|| format!("{}: {what}", file.display()))
+            };
+            let (with, without) = (
+                ci(&r["unihand"]["unihand"]["ade"], "unihand ADE")?,
+                ci(&r["without_emf"]["unihand"]["ade"], "without_emf ADE")?,
+            );
+            let (ga, gf) = (
+                ci(&r["emf_gain"]["ade"], "emf_gain.ade")?,
+                ci(&r["emf_gain"]["fde"], "emf_gain.fde")?,
+            );
+            let strata: Vec<Stratum> =
+                serde_json::from_value(r["emf_gain"]["ade_by_future_head_motion"].clone())
+                    .with_context(|| {
+                        format!("{}: emf_gain.ade_by_future_head_motion", file.display())
+                    })?;
             let by: Vec<String> = strata.iter().map(|s| f(&s.gain)).collect();
             let verdict = match flag {
                 None if ga.lo > 0.0 => "met: EMF helps",
@@ -137,18 +212,35 @@ fn emf_controls(out: &std::path::Path, epochs: usize, seeds: &[u64], only: Optio
                 Some(_) if ga.lo <= 0.0 && ga.hi >= 0.0 => "met: the gain vanishes",
                 Some(_) => "not met: the interval excludes 0",
             };
-            lines.push(format!("| {label} (`{dir}`) | {seed} | {:.4} | {:.4} | {} | {} | {} | {verdict} |", with.mean, without.mean, f(&ga), f(&gf), by.join(" / ")));
+            lines.push(format!(
+                "| {label} (`{dir}`) | {seed} | {:.4} | {:.4} | {} | {} | {} | {verdict} |",
+                with.mean,
+                without.mean,
+                f(&ga),
+                f(&gf),
+                by.join(" / ")
+            ));
             match &first {
                 None => first = Some(r),
                 Some(r0) => {
                     for model in ["unihand", "without_emf"] {
-                        let ade = |r: &serde_json::Value| -> Result<Vec<f64>> { serde_json::from_value(r["per_window"][model]["ade"].clone()).with_context(|| format!("{}: per_window.{model}.ade (re-run the evaluation with this version)", file.display())) };
+                        let ade = |r: &serde_json::Value| -> Result<Vec<f64>> {
+                            serde_json::from_value(r["per_window"][model]["ade"].clone()).with_context(|| format!("{}: per_window.{model}.ade (re-run the evaluation with this version)", file.display()))
+                        };
                         let (a0, a1) = (ade(r0)?, ade(&r)?);
                         if r0["per_window"]["windows"] != r["per_window"]["windows"] {
-                            anyhow::bail!("{}: evaluated on other windows than seed {}", file.display(), seeds[0]);
+                            anyhow::bail!(
+                                "{}: evaluated on other windows than seed {}",
+                                file.display(),
+                                seeds[0]
+                            );
                         }
                         let d: Vec<f64> = a0.iter().zip(&a1).map(|(x, y)| x - y).collect();
-                        noise.push(format!("| {label} | {model} | {} - {seed} | {} |", seeds[0], f(&mean_ci(&d))));
+                        noise.push(format!(
+                            "| {label} | {model} | {} - {seed} | {} |",
+                            seeds[0],
+                            f(&mean_ci(&d))
+                        ));
                     }
                 }
             }

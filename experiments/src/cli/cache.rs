@@ -125,11 +125,25 @@ pub enum Hands {
 pub fn cache(cmd: CacheCommand) -> Result<()> {
     match cmd {
         CacheCommand::Build(a) => build_cmd(a),
-        CacheCommand::Inspect { cache, clip, verify } => inspect(&cache, clip.as_deref(), verify),
-        CacheCommand::Export { cache, out, steps, training } => {
+        CacheCommand::Inspect {
+            cache,
+            clip,
+            verify,
+        } => inspect(&cache, clip.as_deref(), verify),
+        CacheCommand::Export {
+            cache,
+            out,
+            steps,
+            training,
+        } => {
             let c = HmCache::open(&cache)?;
             let training: Option<std::collections::BTreeSet<String>> = match &training {
-                Some(p) => Some(rulstm::annotations::read_split(p)?.into_iter().map(|s| s.id).collect()),
+                Some(p) => Some(
+                    rulstm::annotations::read_split(p)?
+                        .into_iter()
+                        .map(|s| s.id)
+                        .collect(),
+                ),
                 None => None,
             };
             let s_count = c.meta.steps.len();
@@ -141,7 +155,11 @@ pub fn cache(cmd: CacheCommand) -> Result<()> {
                 })
                 .collect();
             let s = feature_cache::export::export_lmdb(&c, &out, &steps, training.as_ref())?;
-            let reasons: Vec<String> = s.zero_frames_by_reason.iter().map(|(r, n)| format!("{n} {r}")).collect();
+            let reasons: Vec<String> = s
+                .zero_frames_by_reason
+                .iter()
+                .map(|(r, n)| format!("{n} {r}"))
+                .collect();
             println!(
                 "{}: {} frames of width {} ({} written as zeros: {}); {} frames shared by several steps, {} of them with differing values (max |diff| {:.3e}; the first clip in id order wins); per-key validity in validity.csv",
                 s.store.display(),
@@ -154,8 +172,16 @@ pub fn cache(cmd: CacheCommand) -> Result<()> {
                 s.max_difference
             );
             match &s.training_mean {
-                Some(m) => println!("training mean per task in training_mean.json: {}", m.iter().map(|(t, m)| format!("{t} over {} valid steps", m.rows)).collect::<Vec<_>>().join(", ")),
-                None => println!("no training mean written (pass --training training.csv to include it)"),
+                Some(m) => println!(
+                    "training mean per task in training_mean.json: {}",
+                    m.iter()
+                        .map(|(t, m)| format!("{t} over {} valid steps", m.rows))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+                None => println!(
+                    "no training mean written (pass --training training.csv to include it)"
+                ),
             }
             Ok(())
         }
@@ -168,7 +194,11 @@ fn build_cmd(a: BuildArgs) -> Result<()> {
     }
     let root = open_root(&a.data)?;
     let respaced = a.respaced_sampling;
-    let (_vs, model) = hmf::train::open_checkpoint(&a.checkpoint, |c| c.respaced_sampling |= respaced).with_context(|| format!("opening the Uni-Hand checkpoint {}", a.checkpoint.display()))?;
+    let (_vs, model) =
+        hmf::train::open_checkpoint(&a.checkpoint, |c| c.respaced_sampling |= respaced)
+            .with_context(|| {
+                format!("opening the Uni-Hand checkpoint {}", a.checkpoint.display())
+            })?;
     if model.cfg.feat_dim != root.rgb.dim() {
         bail!("{}: the checkpoint's channel adapter takes {}-d visual features, but {} holds {}-d features", a.checkpoint.display(), model.cfg.feat_dim, root.rgb.path().display(), root.rgb.dim());
     }
@@ -197,26 +227,55 @@ fn build_cmd(a: BuildArgs) -> Result<()> {
         (Some(csv), _) => rulstm::read_split(csv)?,
         (None, Split::Training) => ann.training.clone(),
         (None, Split::Validation) => ann.validation.clone(),
-        (None, Split::Both) => ann.training.iter().chain(&ann.validation).cloned().collect(),
+        (None, Split::Both) => ann
+            .training
+            .iter()
+            .chain(&ann.validation)
+            .cloned()
+            .collect(),
     };
     if let Some(n) = a.max_clips {
         segments.truncate(n);
     }
     let bar = indicatif::ProgressBar::new(segments.len() as u64);
-    bar.set_style(indicatif::ProgressStyle::with_template("HM cache [{bar:30}] {pos}/{len} clips, eta {eta}").expect("template"));
-    let opts = BuildOptions { clips_per_shard: a.clips_per_shard, force: a.force, fail_at_shard: a.fail_at_shard };
-    let result = build(&root, &model, meta, &segments, &a.out, &opts, &mut |done, total| {
-        bar.set_length(total as u64);
-        bar.set_position(done as u64);
-    });
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("HM cache [{bar:30}] {pos}/{len} clips, eta {eta}")
+            .expect("template"),
+    );
+    let opts = BuildOptions {
+        clips_per_shard: a.clips_per_shard,
+        force: a.force,
+        fail_at_shard: a.fail_at_shard,
+    };
+    let result = build(
+        &root,
+        &model,
+        meta,
+        &segments,
+        &a.out,
+        &opts,
+        &mut |done, total| {
+            bar.set_length(total as u64);
+            bar.set_position(done as u64);
+        },
+    );
     bar.finish_and_clear();
-    let s = result.with_context(|| format!("building the HM cache in {} (finished shards are kept; rerun to resume)", a.out.display()))?;
+    let s = result.with_context(|| {
+        format!(
+            "building the HM cache in {} (finished shards are kept; rerun to resume)",
+            a.out.display()
+        )
+    })?;
     let peak = rulstm::machine::peak_rss_gb();
     let json = serde_json::json!({"summary": s, "peak_rss_gb": peak, "clips_per_s": s.computed as f64 / s.seconds.max(1e-9), "checkpoint": a.checkpoint, "data": a.data, "clips_per_shard": a.clips_per_shard, "provenance": experiments::report::provenance(serde_json::Value::Null)});
     let p = a.out.join("build.json");
-    std::fs::write(&p, serde_json::to_string_pretty(&json)?).with_context(|| format!("writing {}", p.display()))?;
+    std::fs::write(&p, serde_json::to_string_pretty(&json)?)
+        .with_context(|| format!("writing {}", p.display()))?;
     if !s.recomputed_shards.is_empty() {
-        eprintln!("note: recomputed the clips of missing or damaged shards {}", s.recomputed_shards.join(", "));
+        eprintln!(
+            "note: recomputed the clips of missing or damaged shards {}",
+            s.recomputed_shards.join(", ")
+        );
     }
     println!(
         "{}: {} clips ({} computed now, {} dropped by RU-LSTM's sampler); {} windows, {} usable, {} visual fallbacks, {} windows not built (a frame before the video's first stored visual feature); {:.1} s ({:.2} clips/s), peak memory {:.2} GB",
@@ -238,20 +297,47 @@ fn build_cmd(a: BuildArgs) -> Result<()> {
 fn inspect(dir: &std::path::Path, clip: Option<&str>, verify: bool) -> Result<()> {
     let c = HmCache::open(dir)?;
     let m = &c.meta;
-    println!("{}: schema {}, {} clips in {} shards, width {}, {} steps", dir.display(), m.schema_version, c.len(), c.shard_count(), m.dim, m.steps.len());
+    println!(
+        "{}: schema {}, {} clips in {} shards, width {}, {} steps",
+        dir.display(),
+        m.schema_version,
+        c.len(),
+        c.shard_count(),
+        m.dim,
+        m.steps.len()
+    );
     println!("pooling: {}", m.pooling.describe());
-    println!("checkpoint {}, data {}, seed {}", m.checkpoint_hash, m.data_fingerprint, m.seed);
+    println!(
+        "checkpoint {}, data {}, seed {}",
+        m.checkpoint_hash, m.data_fingerprint, m.seed
+    );
     if verify {
         let r = c.verify()?;
-        println!("verified: {} shards, {} clips, {} of {} steps valid ({:.1} %), {:.1} MB", r.shards, r.clips, r.valid_steps, r.steps, 100.0 * r.valid_steps as f64 / r.steps.max(1) as f64, r.bytes as f64 / 1e6);
+        println!(
+            "verified: {} shards, {} clips, {} of {} steps valid ({:.1} %), {:.1} MB",
+            r.shards,
+            r.clips,
+            r.valid_steps,
+            r.steps,
+            100.0 * r.valid_steps as f64 / r.steps.max(1) as f64,
+            r.bytes as f64 / 1e6
+        );
     }
     if let Some(id) = clip {
         let f = c.get(id)?;
         println!("clip {id} (video {}):", f.video);
         let d = m.dim;
         for (k, name) in m.steps.iter().enumerate() {
-            let norm = f.features[k * d..(k + 1) * d].iter().map(|v| v * v).sum::<f32>().sqrt();
-            println!("  {name:28} frame {:>8}  {:18}  |feature| {norm:.4}", f.frames[k], f.status[k].name());
+            let norm = f.features[k * d..(k + 1) * d]
+                .iter()
+                .map(|v| v * v)
+                .sum::<f32>()
+                .sqrt();
+            println!(
+                "  {name:28} frame {:>8}  {:18}  |feature| {norm:.4}",
+                f.frames[k],
+                f.status[k].name()
+            );
         }
     }
     Ok(())

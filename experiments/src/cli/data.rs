@@ -53,7 +53,6 @@ pub struct SynthArgs {
     pub first_start_s: Option<Vec<f64>>,
 }
 
-
 /// Long against a segment cycle (gap 1-3 s plus duration 1-4 s): the delayed head's turns fall
 /// about four actions away from the hands' current one.
 const INDEPENDENT_HEAD_DELAY_S: f64 = 20.0;
@@ -69,7 +68,9 @@ pub fn synth_world(a: &SynthArgs) -> Result<synth::WorldSummary> {
         cfg.story.head_delay_s = INDEPENDENT_HEAD_DELAY_S;
     }
     if let Some(r) = &a.first_start_s {
-        let &[lo, hi] = r.as_slice() else { anyhow::bail!("--first-start-s takes two values, MIN,MAX (seconds); got {r:?}") };
+        let &[lo, hi] = r.as_slice() else {
+            anyhow::bail!("--first-start-s takes two values, MIN,MAX (seconds); got {r:?}")
+        };
         if !(lo.is_finite() && hi.is_finite() && 0.0 < lo && lo < hi) {
             anyhow::bail!("--first-start-s {lo},{hi}: need 0 < MIN < MAX (seconds)");
         }
@@ -77,8 +78,11 @@ pub fn synth_world(a: &SynthArgs) -> Result<synth::WorldSummary> {
     }
     let world = match a.preset {
         Preset::Ek55 => {
-            let dir = a.ek55_csvs.clone().context("--preset ek55 needs --ek55-csvs DIR (the real EK55 split CSVs of RU-LSTM)")?;
-            World::ek55(cfg, &dir).with_context(|| format!("reading EK55 CSVs in {}", dir.display()))?
+            let dir = a.ek55_csvs.clone().context(
+                "--preset ek55 needs --ek55-csvs DIR (the real EK55 split CSVs of RU-LSTM)",
+            )?;
+            World::ek55(cfg, &dir)
+                .with_context(|| format!("reading EK55 CSVs in {}", dir.display()))?
         }
         _ => World::synthetic(cfg)?,
     };
@@ -104,7 +108,6 @@ pub fn synth_world(a: &SynthArgs) -> Result<synth::WorldSummary> {
     Ok(summary)
 }
 
-
 pub fn data(cmd: DataCommand) -> Result<()> {
     match cmd {
         DataCommand::Synth(a) => {
@@ -112,7 +115,9 @@ pub fn data(cmd: DataCommand) -> Result<()> {
         }
         DataCommand::Check { data } => {
             let root = open_root(&data)?;
-            let n = root.check_sampler_frames().with_context(|| format!("checking sampler frames of {}", data.display()))?;
+            let n = root
+                .check_sampler_frames()
+                .with_context(|| format!("checking sampler frames of {}", data.display()))?;
             println!("{}: valid data root; {} frames read by the samplers are present and well-formed (width, finite values) in rgb, flow{}", data.display(), n, if root.obj.is_some() { " and obj" } else { "" });
         }
     }
@@ -121,11 +126,18 @@ pub fn data(cmd: DataCommand) -> Result<()> {
 
 pub fn probe(data: &std::path::Path, time: f64, hm_cache: Option<&std::path::Path>) -> Result<()> {
     let root = open_root(data)?;
-    let (a, b) = (run_probe(&root, time, ProbeInputs::Features, 0)?, run_probe(&root, time, ProbeInputs::FeaturesAndTracks, 0)?);
+    let (a, b) = (
+        run_probe(&root, time, ProbeInputs::Features, 0)?,
+        run_probe(&root, time, ProbeInputs::FeaturesAndTracks, 0)?,
+    );
     print_probe_pair(time, "features+tracks", &a, &b);
     if let Some(dir) = hm_cache {
-        let cache = feature_cache::hm_cache::HmCache::open(dir).with_context(|| format!("opening the HM cache {}", dir.display()))?;
-        for (name, inputs) in [("features (+) HM concatenated", ProbeInputs::FeaturesAndHm), ("features + HM added", ProbeInputs::FeaturesPlusHm)] {
+        let cache = feature_cache::hm_cache::HmCache::open(dir)
+            .with_context(|| format!("opening the HM cache {}", dir.display()))?;
+        for (name, inputs) in [
+            ("features (+) HM concatenated", ProbeInputs::FeaturesAndHm),
+            ("features + HM added", ProbeInputs::FeaturesPlusHm),
+        ] {
             let c = experiments::probe::run_probe_with(&root, time, inputs, Some(&cache), 0)?;
             print_probe_pair(time, name, &a, &c);
         }
@@ -134,7 +146,12 @@ pub fn probe(data: &std::path::Path, time: f64, hm_cache: Option<&std::path::Pat
 }
 
 pub fn print_probe_pair(time: f64, name: &str, a: &ProbeResult, b: &ProbeResult) -> String {
-    let d: Vec<f64> = a.top5_hits.iter().zip(&b.top5_hits).map(|(x, y)| *y as u8 as f64 - *x as u8 as f64).collect();
+    let d: Vec<f64> = a
+        .top5_hits
+        .iter()
+        .zip(&b.top5_hits)
+        .map(|(x, y)| *y as u8 as f64 - *x as u8 as f64)
+        .collect();
     let t = paired_t(&d);
     let (ob, oa, p) = mcnemar_exact(&a.top5_hits, &b.top5_hits);
     let s = format!(
@@ -149,4 +166,3 @@ pub fn print_probe_pair(time: f64, name: &str, a: &ProbeResult, b: &ProbeResult)
     println!("{s}");
     s
 }
-

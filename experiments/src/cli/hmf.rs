@@ -68,7 +68,6 @@ pub struct TrainHmfArgs {
     pub forecast_fraction: Option<f64>,
 }
 
-
 /// The trained variants: Uni-Hand, and with `--ablation` its w/o-EMF model.
 fn variants_named(ablation: bool) -> Vec<(&'static str, bool)> {
     if ablation {
@@ -119,50 +118,124 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
     if let Some(w) = a.x0_mse_weight {
         cfg.loss.mse = w;
     }
-    let train_set = unihand_job::windows(&root, &root.annotations.training, &cfg).context("building training windows")?;
-    let val_set = unihand_job::windows(&root, &root.annotations.validation, &cfg).context("building validation windows")?;
-    eprintln!("windows: {} training ({} supervised), {} validation; {:?}; {:.1} s", train_set.len(), train_set.supervised().len(), val_set.len(), train_set.stats, t0.elapsed().as_secs_f64());
+    let train_set = unihand_job::windows(&root, &root.annotations.training, &cfg)
+        .context("building training windows")?;
+    let val_set = unihand_job::windows(&root, &root.annotations.validation, &cfg)
+        .context("building validation windows")?;
+    eprintln!(
+        "windows: {} training ({} supervised), {} validation; {:?}; {:.1} s",
+        train_set.len(),
+        train_set.supervised().len(),
+        val_set.len(),
+        train_set.stats,
+        t0.elapsed().as_secs_f64()
+    );
     std::fs::create_dir_all(&a.out)?;
     // evaluation windows spread over the whole validation split
     let sup = val_set.supervised();
-    let idx: Vec<i64> = sup.iter().copied().step_by((sup.len() / a.eval_windows.max(1)).max(1)).take(a.eval_windows).collect();
+    let idx: Vec<i64> = sup
+        .iter()
+        .copied()
+        .step_by((sup.len() / a.eval_windows.max(1)).max(1))
+        .take(a.eval_windows)
+        .collect();
     let train_idx = train_set.supervised();
-    let mlp = hmf::eval::MlpBaseline::train(&train_set, &train_idx, cfg.window.n_past, cfg.window.n_future, 256, 10, a.seed as i64);
+    let mlp = hmf::eval::MlpBaseline::train(
+        &train_set,
+        &train_idx,
+        cfg.window.n_past,
+        cfg.window.n_future,
+        256,
+        10,
+        a.seed as i64,
+    );
     let sampling_seed = a.sampling_seed.unwrap_or(a.seed);
     let mut reports = serde_json::Map::new();
     let mut val_preds = Vec::new();
     for (name, use_emf) in variants_named(a.ablation) {
-        let c = UniHandConfig { use_emf, ..cfg.clone() };
-        let bar = indicatif::ProgressBar::new((c.epochs * train_set.supervised().len().div_ceil(c.batch_size)) as u64);
-        bar.set_style(indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} steps, loss {prefix}, eta {eta}").expect("template"));
+        let c = UniHandConfig {
+            use_emf,
+            ..cfg.clone()
+        };
+        let bar = indicatif::ProgressBar::new(
+            (c.epochs * train_set.supervised().len().div_ceil(c.batch_size)) as u64,
+        );
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{msg} [{bar:30}] {pos}/{len} steps, loss {prefix}, eta {eta}",
+            )
+            .expect("template"),
+        );
         bar.set_message(name.to_string());
-        let tr = unihand_job::train(&train_set, &c, a.seed, &a.out.join(name), a.resume, &mut |_, _, l| {
-            bar.set_prefix(format!("{l:.3}"));
-            bar.inc(1);
-        })?;
+        let tr = unihand_job::train(
+            &train_set,
+            &c,
+            a.seed,
+            &a.out.join(name),
+            a.resume,
+            &mut |_, _, l| {
+                bar.set_prefix(format!("{l:.3}"));
+                bar.inc(1);
+            },
+        )?;
         bar.finish_and_clear();
-        let rep = unihand_job::evaluate(&tr.model, &val_set, &idx, Some(&mlp), sampling_seed).map_err(anyhow::Error::msg)?;
+        let rep = unihand_job::evaluate(&tr.model, &val_set, &idx, Some(&mlp), sampling_seed)
+            .map_err(anyhow::Error::msg)?;
         // the same number of training windows, spread over the split: the train-vs-validation gap
         let step = (train_idx.len() / idx.len().max(1)).max(1);
-        let tidx: Vec<i64> = train_idx.iter().step_by(step).take(idx.len()).copied().collect();
-        let trep = unihand_job::evaluate(&tr.model, &train_set, &tidx, Some(&mlp), sampling_seed).map_err(anyhow::Error::msg)?;
+        let tidx: Vec<i64> = train_idx
+            .iter()
+            .step_by(step)
+            .take(idx.len())
+            .copied()
+            .collect();
+        let trep = unihand_job::evaluate(&tr.model, &train_set, &tidx, Some(&mlp), sampling_seed)
+            .map_err(anyhow::Error::msg)?;
         let f = |e: &hmf::eval::MeanCi| format!("{:.4} [{:.4}, {:.4}]", e.mean, e.lo, e.hi);
-        println!("{name}: epochs {}, final loss {:.4}; {} validation windows", tr.state.epochs_done, tr.state.losses.last().copied().unwrap_or(f64::NAN), rep.windows);
-        println!("  {name:12} ADE {}  FDE {}", f(&rep.unihand.ade), f(&rep.unihand.fde));
-        println!("  {:12} ADE {}  FDE {}", "CVH", f(&rep.cvh.ade), f(&rep.cvh.fde));
-        println!("  {:12} ADE {}  FDE {}", "stationary", f(&rep.stationary.ade), f(&rep.stationary.fde));
+        println!(
+            "{name}: epochs {}, final loss {:.4}; {} validation windows",
+            tr.state.epochs_done,
+            tr.state.losses.last().copied().unwrap_or(f64::NAN),
+            rep.windows
+        );
+        println!(
+            "  {name:12} ADE {}  FDE {}",
+            f(&rep.unihand.ade),
+            f(&rep.unihand.fde)
+        );
+        println!(
+            "  {:12} ADE {}  FDE {}",
+            "CVH",
+            f(&rep.cvh.ade),
+            f(&rep.cvh.fde)
+        );
+        println!(
+            "  {:12} ADE {}  FDE {}",
+            "stationary",
+            f(&rep.stationary.ade),
+            f(&rep.stationary.fde)
+        );
         if let Some(m) = &rep.mlp {
             println!("  {:12} ADE {}  FDE {}", "MLP", f(&m.ade), f(&m.fde));
         }
-        println!("  on {} training windows (the train-vs-validation gap): {name} ADE {}, MLP ADE {}", trep.windows, f(&trep.unihand.ade), trep.mlp.as_ref().map(|m| f(&m.ade)).unwrap_or_default());
+        println!(
+            "  on {} training windows (the train-vs-validation gap): {name} ADE {}, MLP ADE {}",
+            trep.windows,
+            f(&trep.unihand.ade),
+            trep.mlp.as_ref().map(|m| f(&m.ade)).unwrap_or_default()
+        );
         reports.insert(format!("{name}_on_training"), serde_json::to_value(&trep)?);
         reports.insert(name.into(), serde_json::to_value(&rep)?);
         val_preds.push(hmf::forecast::forecast(&tr.model, &val_set, &idx, sampling_seed).0);
     }
     // per-window errors on the evaluation windows (chosen without the seed), so runs of other
     // seeds or variants can be paired window by window
-    let gt = val_set.batch.future_waypoints.index_select(0, &tch::Tensor::from_slice(&idx));
-    let keys: Vec<&hmf::windows::WindowKey> = idx.iter().map(|&i| &val_set.keys[i as usize]).collect();
+    let gt = val_set
+        .batch
+        .future_waypoints
+        .index_select(0, &tch::Tensor::from_slice(&idx));
+    let keys: Vec<&hmf::windows::WindowKey> =
+        idx.iter().map(|&i| &val_set.keys[i as usize]).collect();
     let mut per_window = serde_json::Map::new();
     per_window.insert("windows".into(), serde_json::to_value(&keys)?);
     for ((name, _), pred) in variants_named(a.ablation).iter().zip(&val_preds) {
@@ -184,9 +257,21 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
         for (name, s) in ["still", "middle", "moving"].iter().zip(&strata) {
             println!("  future head motion {:.4}-{:.4} ({name}, {} windows): EMF gain ADE {:+.4} [{:+.4}, {:+.4}]", s.score_lo, s.score_hi, s.gain.n, s.gain.mean, s.gain.lo, s.gain.hi);
         }
-        reports.insert("emf_gain".into(), serde_json::json!({"ade": ga, "fde": gf, "ade_by_future_head_motion": strata}));
+        reports.insert(
+            "emf_gain".into(),
+            serde_json::json!({"ade": ga, "fde": gf, "ade_by_future_head_motion": strata}),
+        );
     }
-    std::fs::write(a.out.join("trajectory_eval.json"), serde_json::to_string_pretty(&serde_json::json!({"config": cfg, "seed": a.seed, "sampling_seed": sampling_seed, "reports": reports, "seconds": t0.elapsed().as_secs_f64()}))?)?;
-    eprintln!("wrote {} ({:.1} s)", a.out.join("trajectory_eval.json").display(), t0.elapsed().as_secs_f64());
+    std::fs::write(
+        a.out.join("trajectory_eval.json"),
+        serde_json::to_string_pretty(
+            &serde_json::json!({"config": cfg, "seed": a.seed, "sampling_seed": sampling_seed, "reports": reports, "seconds": t0.elapsed().as_secs_f64()}),
+        )?,
+    )?;
+    eprintln!(
+        "wrote {} ({:.1} s)",
+        a.out.join("trajectory_eval.json").display(),
+        t0.elapsed().as_secs_f64()
+    );
     Ok(())
 }

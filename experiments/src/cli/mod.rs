@@ -19,9 +19,13 @@ pub enum RunPreset {
 }
 
 pub fn open_root(data: &Path) -> Result<DataRoot> {
-    let root = DataRoot::open(data).with_context(|| format!("opening data root {}", data.display()))?;
+    let root =
+        DataRoot::open(data).with_context(|| format!("opening data root {}", data.display()))?;
     if root.homographies.is_none() {
-        eprintln!("note: {} has no homographies.csv; egomotion is the identity", data.display());
+        eprintln!(
+            "note: {} has no homographies.csv; egomotion is the identity",
+            data.display()
+        );
     }
     Ok(root)
 }

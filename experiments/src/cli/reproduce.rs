@@ -26,28 +26,73 @@ fn plan(out: &std::path::Path, seeds: usize) -> Vec<(&'static str, &'static str,
         a
     };
     let mut v = vec![
-        ("anticipation-rgb", "Table: top-5 verb/noun/action per anticipation time, RGB", mk("anticipation-rgb", Task::Anticipation, Branch::Rgb)),
-        ("anticipation-flow", "Table: top-5 verb/noun/action per anticipation time, flow", mk("anticipation-flow", Task::Anticipation, Branch::Flow)),
-        ("early-recognition-rgb", "Table: top-5 action per observation rate, RGB", mk("early-recognition-rgb", Task::EarlyRecognition, Branch::Rgb)),
-        ("early-recognition-flow", "Table: top-5 action per observation rate, flow", mk("early-recognition-flow", Task::EarlyRecognition, Branch::Flow)),
-        ("recognition-rgb", "Table: top-5 action at 100 % observed, RGB", mk("recognition-rgb", Task::Recognition, Branch::Rgb)),
-        ("recognition-flow", "Table: top-5 action at 100 % observed, flow", mk("recognition-flow", Task::Recognition, Branch::Flow)),
+        (
+            "anticipation-rgb",
+            "Table: top-5 verb/noun/action per anticipation time, RGB",
+            mk("anticipation-rgb", Task::Anticipation, Branch::Rgb),
+        ),
+        (
+            "anticipation-flow",
+            "Table: top-5 verb/noun/action per anticipation time, flow",
+            mk("anticipation-flow", Task::Anticipation, Branch::Flow),
+        ),
+        (
+            "early-recognition-rgb",
+            "Table: top-5 action per observation rate, RGB",
+            mk("early-recognition-rgb", Task::EarlyRecognition, Branch::Rgb),
+        ),
+        (
+            "early-recognition-flow",
+            "Table: top-5 action per observation rate, flow",
+            mk(
+                "early-recognition-flow",
+                Task::EarlyRecognition,
+                Branch::Flow,
+            ),
+        ),
+        (
+            "recognition-rgb",
+            "Table: top-5 action at 100 % observed, RGB",
+            mk("recognition-rgb", Task::Recognition, Branch::Rgb),
+        ),
+        (
+            "recognition-flow",
+            "Table: top-5 action at 100 % observed, flow",
+            mk("recognition-flow", Task::Recognition, Branch::Flow),
+        ),
     ];
     let mut hs0 = mk("control-hand-signal-0", Task::Anticipation, Branch::Rgb);
     hs0.hand_signal = 0.0;
-    v.push(("control-hand-signal-0", "Control: hands and head carry no signal; the gain's CI must contain 0", hs0));
+    v.push((
+        "control-hand-signal-0",
+        "Control: hands and head carry no signal; the gain's CI must contain 0",
+        hs0,
+    ));
     let mut sh = mk("control-shuffled-cache", Task::Anticipation, Branch::Rgb);
     sh.control = Control::ShuffledCache;
-    v.push(("control-shuffled-cache", "Control: HM features permuted across clips; the gain's CI must contain 0", sh));
+    v.push((
+        "control-shuffled-cache",
+        "Control: HM features permuted across clips; the gain's CI must contain 0",
+        sh,
+    ));
     let mut ho = mk("control-hands-only", Task::Anticipation, Branch::Rgb);
     ho.control = Control::HandsOnly;
-    v.push(("control-hands-only", "Control: Uni-Hand without visual input; most of the gain must remain", ho));
+    v.push((
+        "control-hands-only",
+        "Control: Uni-Hand without visual input; most of the gain must remain",
+        ho,
+    ));
     v
 }
 
 pub fn reproduce(a: ReproduceArgs) -> Result<()> {
     let out = a.out.clone().unwrap_or_else(|| {
-        let date = std::process::Command::new("date").arg("+%Y-%m-%d").output().ok().and_then(|o| String::from_utf8(o.stdout).ok()).unwrap_or_default();
+        let date = std::process::Command::new("date")
+            .arg("+%Y-%m-%d")
+            .output()
+            .ok()
+            .and_then(|o| String::from_utf8(o.stdout).ok())
+            .unwrap_or_default();
         PathBuf::from(format!("runs/{}-reproduce", date.trim()))
     });
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
@@ -59,17 +104,47 @@ pub fn reproduce(a: ReproduceArgs) -> Result<()> {
         }
         eprintln!("reproduce: {name}");
         let r = run(args).with_context(|| format!("reproduce: run {name}"))?;
-        let best = r.rows.iter().max_by(|x, y| x.diff_mean.partial_cmp(&y.diff_mean).unwrap_or(std::cmp::Ordering::Equal));
-        let cell = best.map(|b| format!("{}: {:+.2} [{:+.2}, {:+.2}]", b.step, b.diff_mean, b.diff_ci95.0, b.diff_ci95.1)).unwrap_or_default();
+        let best = r.rows.iter().max_by(|x, y| {
+            x.diff_mean
+                .partial_cmp(&y.diff_mean)
+                .unwrap_or(std::cmp::Ordering::Equal)
+        });
+        let cell = best
+            .map(|b| {
+                format!(
+                    "{}: {:+.2} [{:+.2}, {:+.2}]",
+                    b.step, b.diff_mean, b.diff_ci95.0, b.diff_ci95.1
+                )
+            })
+            .unwrap_or_default();
         let holm = best.map(|b| format!("{:.3}", b.p_holm)).unwrap_or_default();
         // what the controls are judged on: every step's interval, not only the best one
-        let gains = r.rows.iter().filter(|x| x.p_holm < 0.05 && x.diff_mean > 0.0).count();
-        let losses = r.rows.iter().filter(|x| x.p_holm < 0.05 && x.diff_mean < 0.0).count();
-        let lo = r.rows.iter().map(|x| x.diff_ci95.0).fold(f64::INFINITY, f64::min);
-        let hi = r.rows.iter().map(|x| x.diff_ci95.1).fold(f64::NEG_INFINITY, f64::max);
+        let gains = r
+            .rows
+            .iter()
+            .filter(|x| x.p_holm < 0.05 && x.diff_mean > 0.0)
+            .count();
+        let losses = r
+            .rows
+            .iter()
+            .filter(|x| x.p_holm < 0.05 && x.diff_mean < 0.0)
+            .count();
+        let lo = r
+            .rows
+            .iter()
+            .map(|x| x.diff_ci95.0)
+            .fold(f64::INFINITY, f64::min);
+        let hi = r
+            .rows
+            .iter()
+            .map(|x| x.diff_ci95.1)
+            .fold(f64::NEG_INFINITY, f64::max);
         index.push(format!("| [{name}]({name}/report.md) | {what} | {cell} | {holm} | {gains} / {losses} of {} | [{lo:+.2}, {hi:+.2}] | {:.0} s |", r.rows.len(), r.seconds));
         verdicts.push(format!("- **{name}**: {}", r.verdict));
-        std::fs::write(out.join("README.md"), index.join("\n") + "\n\n## Verdicts\n\n" + &verdicts.join("\n") + "\n")?;
+        std::fs::write(
+            out.join("README.md"),
+            index.join("\n") + "\n\n## Verdicts\n\n" + &verdicts.join("\n") + "\n",
+        )?;
     }
     eprintln!("wrote {}", out.join("README.md").display());
     Ok(())

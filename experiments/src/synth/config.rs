@@ -177,19 +177,38 @@ impl WorldConfig {
                 ..base
             },
             // Videos, segments and classes come from the real CSVs.
-            Preset::Ek55 => WorldConfig { kitchens: 0, train_videos: 0, val_videos: 0, segments_per_video: 0, verbs: 0, nouns: 0, actions: 0, feat_dim: 1024, obj_dim: 352, ..base },
+            Preset::Ek55 => WorldConfig {
+                kitchens: 0,
+                train_videos: 0,
+                val_videos: 0,
+                segments_per_video: 0,
+                verbs: 0,
+                nouns: 0,
+                actions: 0,
+                feat_dim: 1024,
+                obj_dim: 352,
+                ..base
+            },
         }
     }
 
     pub fn validate(&self) -> Result<(), String> {
         if !(0.0..=1.0).contains(&self.hand_signal) {
-            return Err(format!("--hand-signal must lie in [0, 1], got {}", self.hand_signal));
+            return Err(format!(
+                "--hand-signal must lie in [0, 1], got {}",
+                self.hand_signal
+            ));
         }
-        if self.preset != Preset::Ek55 && (self.verbs == 0 || self.nouns == 0 || self.actions == 0 || self.kitchens == 0) {
+        if self.preset != Preset::Ek55
+            && (self.verbs == 0 || self.nouns == 0 || self.actions == 0 || self.kitchens == 0)
+        {
             return Err("a world needs at least one kitchen, verb, noun and action".into());
         }
         if self.preset != Preset::Ek55 && self.actions > self.verbs * self.nouns {
-            return Err(format!("{} actions cannot be distinct (verb, noun) pairs of {} verbs and {} nouns", self.actions, self.verbs, self.nouns));
+            return Err(format!(
+                "{} actions cannot be distinct (verb, noun) pairs of {} verbs and {} nouns",
+                self.actions, self.verbs, self.nouns
+            ));
         }
         Ok(())
     }

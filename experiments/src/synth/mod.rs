@@ -20,7 +20,10 @@ use story::{rng_for, zipf_weights, Modality, Universe, VideoStory, FPS};
 #[derive(Debug, thiserror::Error)]
 pub enum SynthError {
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error(transparent)]
     Store(#[from] feature_cache::StoreError),
     #[error(transparent)]
@@ -32,7 +35,10 @@ pub enum SynthError {
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> SynthError + '_ {
-    move |source| SynthError::Io { path: path.to_path_buf(), source }
+    move |source| SynthError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 /// One labelled segment row of a split.
@@ -80,7 +86,10 @@ impl World {
         let c = &config;
         let mut rng = rng_for(c.seed, &[b"actions"]);
         // Distinct (verb, noun) pairs; verbs and nouns themselves long-tailed.
-        let (wv, wn) = (WeightedIndex::new(zipf_weights(c.verbs, 0.8)).unwrap(), WeightedIndex::new(zipf_weights(c.nouns, 0.6)).unwrap());
+        let (wv, wn) = (
+            WeightedIndex::new(zipf_weights(c.verbs, 0.8)).unwrap(),
+            WeightedIndex::new(zipf_weights(c.nouns, 0.6)).unwrap(),
+        );
         let mut pairs: Vec<(usize, usize)> = Vec::new();
         while pairs.len() < c.actions {
             let p = (wv.sample(&mut rng), wn.sample(&mut rng));
@@ -88,8 +97,20 @@ impl World {
                 pairs.push(p);
             }
         }
-        let actions: Vec<(String, usize, usize)> = pairs.iter().map(|&(v, n)| (format!("verb{v}_noun{n}"), v, n)).collect();
-        let universe = Universe::new(c.seed, c.hand_signal, c.story.clone(), c.kitchens, c.verbs, c.nouns, pairs, [c.feat_dim, c.feat_dim, c.obj_dim]);
+        let actions: Vec<(String, usize, usize)> = pairs
+            .iter()
+            .map(|&(v, n)| (format!("verb{v}_noun{n}"), v, n))
+            .collect();
+        let universe = Universe::new(
+            c.seed,
+            c.hand_signal,
+            c.story.clone(),
+            c.kitchens,
+            c.verbs,
+            c.nouns,
+            pairs,
+            [c.feat_dim, c.feat_dim, c.obj_dim],
+        );
         let freq = WeightedIndex::new(zipf_weights(c.actions, c.story.action_zipf)).unwrap();
         let prm = &c.story;
         let (mut training, mut validation, mut videos) = (Vec::new(), Vec::new(), Vec::new());
@@ -105,14 +126,32 @@ impl World {
                 let (s, e) = ((t * FPS).round() as u32, ((t + dur) * FPS).round() as u32);
                 let a = freq.sample(&mut vr);
                 rows.push((s, e, a));
-                let seg = SegmentRow { id: next_id, video: name.clone(), start_frame: s, end_frame: e, action: a };
+                let seg = SegmentRow {
+                    id: next_id,
+                    video: name.clone(),
+                    start_frame: s,
+                    end_frame: e,
+                    action: a,
+                };
                 next_id += 1;
-                if v < c.train_videos { training.push(seg) } else { validation.push(seg) }
+                if v < c.train_videos {
+                    training.push(seg)
+                } else {
+                    validation.push(seg)
+                }
                 t += dur + vr.gen_range(prm.gap_s[0]..prm.gap_s[1]);
             }
             videos.push(VideoStory::new(&universe, &name, kitchen, rows));
         }
-        Ok(World { config, universe, videos, training, validation, actions, many_shot: None })
+        Ok(World {
+            config,
+            universe,
+            videos,
+            training,
+            validation,
+            actions,
+            many_shot: None,
+        })
     }
 
     /// Builds the `ek55` world on the real EK55 CSVs in `csv_dir`: real videos, segment timings
@@ -137,7 +176,14 @@ impl World {
         };
         let (mut training, mut validation) = (to_rows(&train), to_rows(&val));
         if let Some(n) = config.max_videos {
-            let keep: BTreeSet<String> = training.iter().chain(&validation).map(|s| s.video.clone()).collect::<BTreeSet<_>>().into_iter().take(n).collect();
+            let keep: BTreeSet<String> = training
+                .iter()
+                .chain(&validation)
+                .map(|s| s.video.clone())
+                .collect::<BTreeSet<_>>()
+                .into_iter()
+                .take(n)
+                .collect();
             training.retain(|s| keep.contains(&s.video));
             validation.retain(|s| keep.contains(&s.video));
         }
@@ -147,7 +193,11 @@ impl World {
             let k = s.video.split('_').next().unwrap_or(&s.video).to_string();
             let n = kitchens.len();
             kitchens.entry(k).or_insert(n);
-            per_video.entry(s.video.clone()).or_default().push((s.start_frame, s.end_frame, s.action));
+            per_video.entry(s.video.clone()).or_default().push((
+                s.start_frame,
+                s.end_frame,
+                s.action,
+            ));
         }
         config.kitchens = kitchens.len();
         config.verbs = table.num_verbs();
@@ -155,7 +205,16 @@ impl World {
         config.actions = table.num_actions();
         let pairs: Vec<(usize, usize)> = table.actions.iter().map(|a| (a.verb, a.noun)).collect();
         let c = &config;
-        let universe = Universe::new(c.seed, c.hand_signal, c.story.clone(), c.kitchens, c.verbs, c.nouns, pairs, [c.feat_dim, c.feat_dim, c.obj_dim]);
+        let universe = Universe::new(
+            c.seed,
+            c.hand_signal,
+            c.story.clone(),
+            c.kitchens,
+            c.verbs,
+            c.nouns,
+            pairs,
+            [c.feat_dim, c.feat_dim, c.obj_dim],
+        );
         let videos = per_video
             .into_iter()
             .map(|(name, rows)| {
@@ -163,8 +222,20 @@ impl World {
                 VideoStory::new(&universe, &name, k, rows)
             })
             .collect();
-        let actions = table.actions.iter().map(|a| (a.name.clone(), a.verb, a.noun)).collect();
-        Ok(World { config, universe, videos, training, validation, actions, many_shot: Some((mv, mn)) })
+        let actions = table
+            .actions
+            .iter()
+            .map(|a| (a.name.clone(), a.verb, a.noun))
+            .collect();
+        Ok(World {
+            config,
+            universe,
+            videos,
+            training,
+            validation,
+            actions,
+            many_shot: Some((mv, mn)),
+        })
     }
 }
 
@@ -178,7 +249,12 @@ pub fn sampler_frames(start: u32, end: u32, extra_past_steps: usize) -> Vec<u32>
     if !sample_frames_past(start, &sc.time_stamps(), sc.fps).valid {
         return Vec::new();
     }
-    let mut f: Vec<u32> = past.frames.iter().filter(|&&f| f >= 1).map(|&f| f as u32).collect();
+    let mut f: Vec<u32> = past
+        .frames
+        .iter()
+        .filter(|&&f| f >= 1)
+        .map(|&f| f as u32)
+        .collect();
     f.extend(early_recognition_frames(start, end, 8));
     f
 }
@@ -195,7 +271,11 @@ fn dir_size(p: &Path) -> u64 {
                 Ok(m) => m,
                 Err(_) => continue,
             };
-            n += if m.is_dir() { dir_size(&e.path()) } else { m.len() };
+            n += if m.is_dir() {
+                dir_size(&e.path())
+            } else {
+                m.len()
+            };
         }
     }
     n
@@ -203,21 +283,33 @@ fn dir_size(p: &Path) -> u64 {
 
 /// Writes the world into `out` atomically: everything goes to a sibling `.partial` folder that is
 /// renamed when complete. When `out` already holds this exact world, nothing is redone.
-pub fn generate(world: &World, out: &Path, progress: &dyn Fn(&str)) -> Result<WorldSummary, SynthError> {
+pub fn generate(
+    world: &World,
+    out: &Path,
+    progress: &dyn Fn(&str),
+) -> Result<WorldSummary, SynthError> {
     let t0 = std::time::Instant::now();
     if out.exists() {
         let summary = out.join("world.json");
         if let Ok(text) = std::fs::read_to_string(&summary) {
             if let Ok(s) = serde_json::from_str::<WorldSummary>(&text) {
                 if s.config == world.config {
-                    progress(&format!("{}: this world is already there; nothing to do", out.display()));
+                    progress(&format!(
+                        "{}: this world is already there; nothing to do",
+                        out.display()
+                    ));
                     return Ok(s);
                 }
             }
         }
-        return Err(SynthError::Exists { path: out.to_path_buf() });
+        return Err(SynthError::Exists {
+            path: out.to_path_buf(),
+        });
     }
-    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "world".into());
+    let name = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "world".into());
     let tmp = out.with_file_name(format!(".{name}.partial"));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
@@ -230,7 +322,10 @@ pub fn generate(world: &World, out: &Path, progress: &dyn Fn(&str)) -> Result<Wo
         rows.iter()
             .map(|s| {
                 let (_, v, n) = &world.actions[s.action];
-                format!("{:05}, {}, {:010}, {:010}, {:03}, {:03}, {:04}\n", s.id, s.video, s.start_frame, s.end_frame, v, n, s.action)
+                format!(
+                    "{:05}, {}, {:010}, {:010}, {:03}, {:03}, {:04}\n",
+                    s.id, s.video, s.start_frame, s.end_frame, v, n, s.action
+                )
             })
             .collect()
     };
@@ -245,14 +340,36 @@ pub fn generate(world: &World, out: &Path, progress: &dyn Fn(&str)) -> Result<Wo
         Some(m) => m.clone(),
         None => many_shot_from_counts(&world.training, &world.actions),
     };
-    write_text(&tmp.join("EPIC_many_shot_verbs.csv"), &format!("verb_class,verb\n{}", many_v.iter().map(|v| format!("{v},verb{v}\n")).collect::<String>()))?;
-    write_text(&tmp.join("EPIC_many_shot_nouns.csv"), &format!("noun_class,noun\n{}", many_n.iter().map(|n| format!("{n},noun{n}\n")).collect::<String>()))?;
+    write_text(
+        &tmp.join("EPIC_many_shot_verbs.csv"),
+        &format!(
+            "verb_class,verb\n{}",
+            many_v
+                .iter()
+                .map(|v| format!("{v},verb{v}\n"))
+                .collect::<String>()
+        ),
+    )?;
+    write_text(
+        &tmp.join("EPIC_many_shot_nouns.csv"),
+        &format!(
+            "noun_class,noun\n{}",
+            many_n
+                .iter()
+                .map(|n| format!("{n},noun{n}\n"))
+                .collect::<String>()
+        ),
+    )?;
 
     // Frames: what the samplers read (features) and the tracker grid inside the coverage.
-    let segs_of_video: BTreeMap<&str, Vec<&SegmentRow>> = world.training.iter().chain(&world.validation).fold(BTreeMap::new(), |mut m, s| {
-        m.entry(s.video.as_str()).or_insert_with(Vec::new).push(s);
-        m
-    });
+    let segs_of_video: BTreeMap<&str, Vec<&SegmentRow>> = world
+        .training
+        .iter()
+        .chain(&world.validation)
+        .fold(BTreeMap::new(), |mut m, s| {
+            m.entry(s.video.as_str()).or_insert_with(Vec::new).push(s);
+            m
+        });
     let step = (FPS / prm.track_fps).round().max(1.0) as u32;
     struct VideoFrames {
         stored: BTreeSet<u32>,
@@ -266,7 +383,11 @@ pub fn generate(world: &World, out: &Path, progress: &dyn Fn(&str)) -> Result<Wo
             let mut stored = BTreeSet::new();
             let mut ranges: Vec<(u32, u32)> = Vec::new();
             for s in segs_of_video.get(v.name.as_str()).into_iter().flatten() {
-                stored.extend(sampler_frames(s.start_frame, s.end_frame, c.extra_past_steps));
+                stored.extend(sampler_frames(
+                    s.start_frame,
+                    s.end_frame,
+                    c.extra_past_steps,
+                ));
                 let a = (s.start_frame as f64 - prm.coverage_before_s * FPS).max(1.0) as u32;
                 let b = s.end_frame + (prm.coverage_after_s * FPS) as u32;
                 ranges.push((a, b));
@@ -279,11 +400,19 @@ pub fn generate(world: &World, out: &Path, progress: &dyn Fn(&str)) -> Result<Wo
                     _ => coverage.push((a, b)),
                 }
             }
-            let mut grid: BTreeSet<u32> = stored.iter().copied().filter(|f| coverage.iter().any(|r| r.0 <= *f && *f <= r.1)).collect();
+            let mut grid: BTreeSet<u32> = stored
+                .iter()
+                .copied()
+                .filter(|f| coverage.iter().any(|r| r.0 <= *f && *f <= r.1))
+                .collect();
             for &(a, b) in &coverage {
                 grid.extend((a.div_ceil(step) * step..=b).step_by(step as usize));
             }
-            VideoFrames { stored, grid, coverage }
+            VideoFrames {
+                stored,
+                grid,
+                coverage,
+            }
         })
         .collect();
 
@@ -299,7 +428,17 @@ pub fn generate(world: &World, out: &Path, progress: &dyn Fn(&str)) -> Result<Wo
         let computed: Vec<Vec<(u32, Vec<Vec<f32>>)>> = vids
             .par_iter()
             .zip(fr.par_iter())
-            .map(|(v, f)| f.stored.iter().map(|&fr| (fr, Modality::ALL.iter().map(|m| v.feature(u, *m, fr)).collect())).collect())
+            .map(|(v, f)| {
+                f.stored
+                    .iter()
+                    .map(|&fr| {
+                        (
+                            fr,
+                            Modality::ALL.iter().map(|m| v.feature(u, *m, fr)).collect(),
+                        )
+                    })
+                    .collect()
+            })
             .collect();
         for (v, rows) in vids.iter().zip(computed) {
             for (frame, vecs) in rows {
@@ -309,7 +448,11 @@ pub fn generate(world: &World, out: &Path, progress: &dyn Fn(&str)) -> Result<Wo
                 stored_frames += 1;
             }
         }
-        progress(&format!("features: {}/{} videos", (ci * chunk + vids.len()), world.videos.len()));
+        progress(&format!(
+            "features: {}/{} videos",
+            (ci * chunk + vids.len()),
+            world.videos.len()
+        ));
     }
     for w in writers {
         w.finish()?;
@@ -324,7 +467,11 @@ pub fn generate(world: &World, out: &Path, progress: &dyn Fn(&str)) -> Result<Wo
     writeln!(cov, "video_id,start_frame,end_frame").map_err(io(&cp))?;
     let gp = tmp.join("homographies.csv");
     let mut hom = std::io::BufWriter::new(std::fs::File::create(&gp).map_err(io(&gp))?);
-    writeln!(hom, "video_id,frame,ref_frame,h00,h01,h02,h10,h11,h12,h20,h21,h22").map_err(io(&gp))?;
+    writeln!(
+        hom,
+        "video_id,frame,ref_frame,h00,h01,h02,h10,h11,h12,h20,h21,h22"
+    )
+    .map_err(io(&gp))?;
     let (mut hand_rows, mut hom_rows) = (0usize, 0usize);
     let texts: Vec<(String, String, String, usize, usize)> = world
         .videos
@@ -344,7 +491,10 @@ pub fn generate(world: &World, out: &Path, progress: &dyn Fn(&str)) -> Result<Wo
                     for side in 0..2 {
                         if let Some((x, y, score)) = v.detect(u, &st, side, fr) {
                             let name = if side == 0 { "left" } else { "right" };
-                            h.push_str(&format!("{},{fr},{name},{x:.5},{y:.5},{score:.3},center,{}\n", v.name, st.contact[side] as u8));
+                            h.push_str(&format!(
+                                "{},{fr},{name},{x:.5},{y:.5},{score:.3},center,{}\n",
+                                v.name, st.contact[side] as u8
+                            ));
                             nh += 1;
                         }
                     }
@@ -370,7 +520,13 @@ pub fn generate(world: &World, out: &Path, progress: &dyn Fn(&str)) -> Result<Wo
         hom_rows += ng;
     }
     for (w, p) in [(hands, &hp), (hom, &gp), (cov, &cp)] {
-        w.into_inner().map_err(|e| SynthError::Io { path: p.clone(), source: e.into_error() })?.sync_all().map_err(io(p))?;
+        w.into_inner()
+            .map_err(|e| SynthError::Io {
+                path: p.clone(),
+                source: e.into_error(),
+            })?
+            .sync_all()
+            .map_err(io(p))?;
     }
 
     let summary = WorldSummary {
@@ -385,21 +541,35 @@ pub fn generate(world: &World, out: &Path, progress: &dyn Fn(&str)) -> Result<Wo
         bytes_on_disk: dir_size(&tmp),
         seconds: t0.elapsed().as_secs_f64(),
     };
-    write_text(&tmp.join("world.json"), &serde_json::to_string_pretty(&summary).expect("summary serialises"))?;
+    write_text(
+        &tmp.join("world.json"),
+        &serde_json::to_string_pretty(&summary).expect("summary serialises"),
+    )?;
     std::fs::rename(&tmp, out).map_err(io(out))?;
     Ok(summary)
 }
 
 /// Many-shot classes of a synthetic world: EK55's rule (more than 100 training instances),
 /// with the threshold scaled to the size of the training split (EK55: 23,493 segments).
-pub fn many_shot_from_counts(training: &[SegmentRow], actions: &[(String, usize, usize)]) -> (BTreeSet<usize>, BTreeSet<usize>) {
+pub fn many_shot_from_counts(
+    training: &[SegmentRow],
+    actions: &[(String, usize, usize)],
+) -> (BTreeSet<usize>, BTreeSet<usize>) {
     let thr = 100.0 * training.len() as f64 / 23_493.0;
-    let (mut cv, mut cn) = (BTreeMap::<usize, usize>::new(), BTreeMap::<usize, usize>::new());
+    let (mut cv, mut cn) = (
+        BTreeMap::<usize, usize>::new(),
+        BTreeMap::<usize, usize>::new(),
+    );
     for s in training {
         let (_, v, n) = &actions[s.action];
         *cv.entry(*v).or_default() += 1;
         *cn.entry(*n).or_default() += 1;
     }
-    let pick = |m: BTreeMap<usize, usize>| m.into_iter().filter(|(_, c)| *c as f64 > thr).map(|(k, _)| k).collect();
+    let pick = |m: BTreeMap<usize, usize>| {
+        m.into_iter()
+            .filter(|(_, c)| *c as f64 > thr)
+            .map(|(k, _)| k)
+            .collect()
+    };
     (pick(cv), pick(cn))
 }

@@ -104,7 +104,9 @@ impl Universe {
         dims: [usize; 3],
     ) -> Self {
         let mut rng = rng_for(seed, &[b"universe"]);
-        let canonical: Vec<[f64; 2]> = (0..nouns).map(|_| [rng.gen_range(0.1..0.9), rng.gen_range(0.15..0.75)]).collect();
+        let canonical: Vec<[f64; 2]> = (0..nouns)
+            .map(|_| [rng.gen_range(0.1..0.9), rng.gen_range(0.15..0.75)])
+            .collect();
         let layouts = (0..kitchens)
             .map(|_| {
                 canonical
@@ -112,7 +114,10 @@ impl Universe {
                     .map(|c| {
                         let jx: f64 = StandardNormal.sample(&mut rng);
                         let jy: f64 = StandardNormal.sample(&mut rng);
-                        [c[0] + params.layout_jitter * jx, c[1] + params.layout_jitter * jy]
+                        [
+                            c[0] + params.layout_jitter * jx,
+                            c[1] + params.layout_jitter * jy,
+                        ]
                     })
                     .collect()
             })
@@ -128,13 +133,29 @@ impl Universe {
                 weights: m.weights(),
             })
             .collect();
-        let verb_arc = (0..verbs).map(|_| rng.gen_range(-1.0..1.0) * params.verb_arc_max).collect();
+        let verb_arc = (0..verbs)
+            .map(|_| rng.gen_range(-1.0..1.0) * params.verb_arc_max)
+            .collect();
         let verb_wiggle = (0..verbs)
             .map(|_| {
-                (rng.gen_range(0.2..1.0) * params.verb_wiggle_max, rng.gen_range(0.5..3.0), rng.gen_range(0.0..std::f64::consts::PI))
+                (
+                    rng.gen_range(0.2..1.0) * params.verb_wiggle_max,
+                    rng.gen_range(0.5..3.0),
+                    rng.gen_range(0.0..std::f64::consts::PI),
+                )
             })
             .collect();
-        Universe { params, hand_signal, seed, layouts, embed, verb_arc, verb_wiggle, action_verb_noun, dims }
+        Universe {
+            params,
+            hand_signal,
+            seed,
+            layouts,
+            embed,
+            verb_arc,
+            verb_wiggle,
+            action_verb_noun,
+            dims,
+        }
     }
 }
 
@@ -192,22 +213,47 @@ impl VideoStory {
                 let decoy = rng.gen_range(0..nouns);
                 let (c, d) = (u.layouts[kitchen][noun], u.layouts[kitchen][decoy]);
                 let right_hand = rng.gen_bool(u.params.right_hand_prob);
-                Performance { start_frame, end_frame, action, verb, noun, target: lerp2(d, c, s), right_hand }
+                Performance {
+                    start_frame,
+                    end_frame,
+                    action,
+                    verb,
+                    noun,
+                    target: lerp2(d, c, s),
+                    right_hand,
+                }
             })
             .collect();
-        let mut j = || (rng.gen_range(0.05..0.4), rng.gen_range(0.0..std::f64::consts::TAU), u.params.head_jitter);
+        let mut j = || {
+            (
+                rng.gen_range(0.05..0.4),
+                rng.gen_range(0.0..std::f64::consts::TAU),
+                u.params.head_jitter,
+            )
+        };
         let jitter = [j(), j(), j()];
-        VideoStory { name: name.to_string(), kitchen, segments, jitter }
+        VideoStory {
+            name: name.to_string(),
+            kitchen,
+            segments,
+            jitter,
+        }
     }
 
     /// Index of the most recent segment started at or before t, and of the next one after t.
     fn around(&self, t: f64) -> (Option<usize>, Option<usize>) {
         let next = self.segments.partition_point(|p| p.start() <= t);
-        (next.checked_sub(1), (next < self.segments.len()).then_some(next))
+        (
+            next.checked_sub(1),
+            (next < self.segments.len()).then_some(next),
+        )
     }
 
     fn head_target(&self, u: &Universe, p: &Performance) -> [f64; 2] {
-        [u.params.head_gain * (p.target[0] - 0.5), u.params.head_gain * (p.target[1] - 0.5)]
+        [
+            u.params.head_gain * (p.target[0] - 0.5),
+            u.params.head_gain * (p.target[1] - 0.5),
+        ]
     }
 
     /// The true state at time t (s). With the `head_delay_s` control the head is the story's
@@ -234,7 +280,11 @@ impl VideoStory {
             let p = &self.segments[i];
             let side = p.right_hand as usize;
             let (amp, freq, ang) = u.verb_wiggle[p.verb];
-            let ret = if t <= p.end() { 0.0 } else { smoothstep((t - p.end()) / prm.return_s) };
+            let ret = if t <= p.end() {
+                0.0
+            } else {
+                smoothstep((t - p.end()) / prm.return_s)
+            };
             head = lerp2(self.head_target(u, p), [0.0, 0.0], ret);
             let w = s * amp * (std::f64::consts::TAU * freq * (t - p.start())).sin();
             let holding = [p.target[0] + w * ang.cos(), p.target[1] + w * ang.sin()];
@@ -246,7 +296,8 @@ impl VideoStory {
             let p = &self.segments[j];
             let tau = p.start() - t;
             if tau < prm.head_lead_s {
-                let u_head = smoothstep((prm.head_lead_s - tau) / (prm.head_lead_s - prm.head_settle_s));
+                let u_head =
+                    smoothstep((prm.head_lead_s - tau) / (prm.head_lead_s - prm.head_settle_s));
                 head = lerp2(head, self.head_target(u, p), u_head);
             }
             if tau < prm.hand_lead_s {
@@ -267,7 +318,11 @@ impl VideoStory {
             head[0] += a * (std::f64::consts::TAU * f * t + phase).sin();
             head[1] += a * (std::f64::consts::TAU * f * 1.3 * t + phase * 0.7).cos();
         }
-        State { head, hands, contact }
+        State {
+            head,
+            hands,
+            contact,
+        }
     }
 
     /// The feature vector of a modality at a frame:
@@ -276,8 +331,18 @@ impl VideoStory {
         let e = &u.embed[m as usize];
         let prm = &u.params;
         let t = frame as f64 / FPS;
-        let mut rng = rng_for(u.seed, &[b"feat", m.name().as_bytes(), self.name.as_bytes(), &frame.to_le_bytes()]);
-        let mut x: Vec<f32> = (0..e.scenes[0].len()).map(|_| e.noise * rng.sample::<f32, _>(StandardNormal)).collect();
+        let mut rng = rng_for(
+            u.seed,
+            &[
+                b"feat",
+                m.name().as_bytes(),
+                self.name.as_bytes(),
+                &frame.to_le_bytes(),
+            ],
+        );
+        let mut x: Vec<f32> = (0..e.scenes[0].len())
+            .map(|_| e.noise * rng.sample::<f32, _>(StandardNormal))
+            .collect();
         let add = |x: &mut Vec<f32>, p: &Performance, w: f32| {
             let (wv, wn) = e.weights;
             for (k, xv) in x.iter_mut().enumerate() {
@@ -297,17 +362,37 @@ impl VideoStory {
         if let Some(j) = next {
             let p = &self.segments[j];
             let tau = p.start() - t;
-            add(&mut x, p, (prm.cue_scale * (-tau / prm.cue_tau_s).exp()) as f32);
+            add(
+                &mut x,
+                p,
+                (prm.cue_scale * (-tau / prm.cue_tau_s).exp()) as f32,
+            );
         }
         x
     }
 
     /// A noisy detection of one hand at a frame, or `None` when the detector misses it.
-    pub fn detect(&self, u: &Universe, st: &State, side: usize, frame: u32) -> Option<(f64, f64, f64)> {
+    pub fn detect(
+        &self,
+        u: &Universe,
+        st: &State,
+        side: usize,
+        frame: u32,
+    ) -> Option<(f64, f64, f64)> {
         let prm = &u.params;
-        let mut rng = rng_for(u.seed, &[b"det", self.name.as_bytes(), &frame.to_le_bytes(), &[side as u8]]);
-        let x = st.hands[side][0] - st.head[0] + prm.detection_noise * rng.sample::<f64, _>(StandardNormal);
-        let y = st.hands[side][1] - st.head[1] + prm.detection_noise * rng.sample::<f64, _>(StandardNormal);
+        let mut rng = rng_for(
+            u.seed,
+            &[
+                b"det",
+                self.name.as_bytes(),
+                &frame.to_le_bytes(),
+                &[side as u8],
+            ],
+        );
+        let x = st.hands[side][0] - st.head[0]
+            + prm.detection_noise * rng.sample::<f64, _>(StandardNormal);
+        let y = st.hands[side][1] - st.head[1]
+            + prm.detection_noise * rng.sample::<f64, _>(StandardNormal);
         let score = rng.gen_range(prm.score_min..1.0);
         let missed = rng.gen_bool(prm.miss_prob);
         let visible = (-0.1..=1.1).contains(&x) && (-0.1..=1.1).contains(&y);
@@ -317,8 +402,14 @@ impl VideoStory {
     /// The estimated homography from `frame` into `ref_frame`: the true image shift
     /// o(frame) - o(ref) plus estimation noise on the translation terms.
     pub fn homography(&self, u: &Universe, frame: u32, ref_frame: u32) -> [f64; 9] {
-        let (a, b) = (self.state(u, frame as f64 / FPS).head, self.state(u, ref_frame as f64 / FPS).head);
-        let mut rng = rng_for(u.seed, &[b"hom", self.name.as_bytes(), &frame.to_le_bytes()]);
+        let (a, b) = (
+            self.state(u, frame as f64 / FPS).head,
+            self.state(u, ref_frame as f64 / FPS).head,
+        );
+        let mut rng = rng_for(
+            u.seed,
+            &[b"hom", self.name.as_bytes(), &frame.to_le_bytes()],
+        );
         let n = u.params.homography_noise;
         let dx = a[0] - b[0] + n * rng.sample::<f64, _>(StandardNormal);
         let dy = a[1] - b[1] + n * rng.sample::<f64, _>(StandardNormal);
@@ -347,15 +438,27 @@ mod tests {
         let mut moved = 0;
         for k in 0..400 {
             let t = 0.1 * k as f64;
-            let (now, then, ctl) = (a.state(&coupled.universe, t), a.state(&coupled.universe, t - 20.0), b.state(&delayed.universe, t));
+            let (now, then, ctl) = (
+                a.state(&coupled.universe, t),
+                a.state(&coupled.universe, t - 20.0),
+                b.state(&delayed.universe, t),
+            );
             assert_eq!(ctl.hands, now.hands, "hands at t = {t}");
             assert_eq!(ctl.contact, now.contact);
             assert_eq!(ctl.head, then.head, "head at t = {t}");
             moved += (ctl.head != now.head) as usize;
         }
-        assert!(moved > 300, "the delayed head equals the coupled one at {} of 400 times", 400 - moved);
+        assert!(
+            moved > 300,
+            "the delayed head equals the coupled one at {} of 400 times",
+            400 - moved
+        );
         // the default leaves world.json as it was before the control existed
-        assert!(!serde_json::to_string(&coupled.config).unwrap().contains("head_delay_s"));
-        assert!(serde_json::to_string(&delayed.config).unwrap().contains("head_delay_s"));
+        assert!(!serde_json::to_string(&coupled.config)
+            .unwrap()
+            .contains("head_delay_s"));
+        assert!(serde_json::to_string(&delayed.config)
+            .unwrap()
+            .contains("head_delay_s"));
     }
 }
