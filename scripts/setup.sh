@@ -17,6 +17,9 @@ if ((${#need[@]})); then
   DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq "${need[@]}" >&2
 fi
 command -v cargo >/dev/null || { echo "setup: cargo not found; install Rust (rustup) first" >&2; exit 1; }
+for comp in rustfmt clippy; do
+  cargo "${comp/rustfmt/fmt}" --version >/dev/null 2>&1 || rustup component add "$comp" >&2 || { echo "setup: cargo $comp missing; install it with rustup component add $comp" >&2; exit 1; }
+done
 command -v python3 >/dev/null || { echo "setup: python3 not found; it is needed to fetch libtorch with pip" >&2; exit 1; }
 bash "$root/scripts/libtorch.sh" >/dev/null
 # Python readers the tests use for sure: NumPy (scripts/golden_variant.py), h5py (reading the HM

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# The whole test suite from a fresh clone: set-up, then every crate's tests and the end-to-end
-# tests in tests/, then the parity tests once more against a golden set with other sizes (so that
+# The whole test suite from a fresh clone: set-up, rustfmt and clippy, then every crate's tests
+# and the end-to-end tests in tests/, then the parity tests once more against a golden set with other sizes (so that
 # no test hides a size of the public set). Extra arguments go to the first `cargo test`.
 # Verdicts do not depend on the thread count: `OMP_NUM_THREADS=1 bash scripts/test.sh` passes too.
 set -euo pipefail
@@ -12,6 +12,9 @@ bash scripts/setup.sh
 # it was skipped.
 export UNIHAND_REQUIRE_PYTHON=1
 if [[ "$(id -u)" -eq 0 ]]; then export UNIHAND_REQUIRE_MOUNT=1; fi
+# formatting and lints first: they fail in seconds, the tests take minutes
+cargo fmt --all --check
+cargo clippy --locked --workspace --all-targets -- -D warnings
 echo "test: libtorch threads: ${OMP_NUM_THREADS:-all cores ($(nproc))}" >&2
 cargo test --workspace --locked --no-fail-fast "$@"
 

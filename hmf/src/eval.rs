@@ -356,8 +356,7 @@ mod tests {
         let _ = ego.narrow(2, 0, 1).fill_(1.0);
         let _ = ego.narrow(2, 4, 1).fill_(1.0);
         let _ = ego.narrow(2, 8, 1).fill_(1.0);
-        let _ = ego
-            .narrow(2, 2, 1)
+        ego.narrow(2, 2, 1)
             .copy_(&(v.narrow(2, 0, 1).expand([n, 14, 1], false)));
         let keys = (0..n)
             .map(|i| WindowKey {

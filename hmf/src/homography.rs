@@ -74,7 +74,8 @@ impl Homographies {
             }
             let norm = h.norm();
             let det = (h / norm).determinant();
-            if !(det.abs() > SINGULAR_DET) {
+            // a NaN determinant counts as singular
+            if det.is_nan() || det.abs() <= SINGULAR_DET {
                 return Err(bad(format!("singular (normalised determinant {det:.3e})")));
             }
             if let Some(f) = first.insert((video.clone(), frame), line) {

@@ -114,7 +114,7 @@ pub fn total_loss(
     let per_sample = mse * w.mse + t_t + &trajectory + &regularisation + &angle;
     let mut total = (&per_sample * sampler_weights).mean(Kind::Float);
     if let Some(c) = contact {
-        total = total + c * w.contact;
+        total += c * w.contact;
     }
     LossTerms {
         regularisation,

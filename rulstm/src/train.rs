@@ -336,9 +336,8 @@ pub fn fit(
             };
         }
     }
-    let mut ran = 0;
     let mut best_in_memory: Option<Vec<(String, Tensor)>> = None;
-    for epoch in state.epochs_done..cfg.epochs {
+    for (ran, epoch) in (state.epochs_done..cfg.epochs).enumerate() {
         if cfg.stop_after.is_some_and(|n| ran >= n) {
             break;
         }
@@ -400,7 +399,6 @@ pub fn fit(
                     .collect(),
             );
         }
-        ran += 1;
         progress(&rec, cfg.epochs);
     }
     // Leave the best epoch's weights in the model.

@@ -498,7 +498,7 @@ fn own_cache(
     hm_cfg.respaced_sampling |= a.respaced_sampling;
     hm_cfg.normalised_latents = a.normalised_latents;
     hm_cfg.visual_input = a.control != Control::HandsOnly;
-    let fp = experiments::cache_job::data_fingerprint(&root);
+    let fp = experiments::cache_job::data_fingerprint(root);
     // one trained model per (preset, data, training config); sampling settings do not retrain
     // (respaced sampling stays in: with sampled motion and rollout training it shapes training)
     let arch = hmf::model::UniHandConfig {
@@ -511,7 +511,7 @@ fn own_cache(
         PathBuf::from(".cache/unihand").join(format!("{}-{fp}-{}", hm_cfg.preset, &cfg_hash[..8]));
     let t_hm = std::time::Instant::now();
     let train_windows =
-        experiments::unihand_job::windows(&root, &root.annotations.training, &hm_cfg)
+        experiments::unihand_job::windows(root, &root.annotations.training, &hm_cfg)
             .context("building Uni-Hand training windows")?;
     let steps = hm_cfg.epochs
         * hm_cfg
@@ -541,7 +541,7 @@ fn own_cache(
     // the hand-trajectory table: validation windows, and as many training windows (the gap)
     let t_traj = std::time::Instant::now();
     let val_windows =
-        experiments::unihand_job::windows(&root, &root.annotations.validation, &hm_cfg)
+        experiments::unihand_job::windows(root, &root.annotations.validation, &hm_cfg)
             .context("building Uni-Hand validation windows")?;
     let trajectories = experiments::unihand_job::trajectory_table(
         &trained.model,
@@ -573,7 +573,7 @@ fn own_cache(
         experiments::cache_job::StepSet::EarlyRecognition
     };
     let meta = experiments::cache_job::requested_meta(
-        &root,
+        root,
         &trained.model,
         &hm_dir,
         0,
@@ -602,7 +602,7 @@ fn own_cache(
             .expect("template"),
     );
     let built = experiments::cache_job::build(
-        &root,
+        root,
         &trained.model,
         meta.clone(),
         &all,
