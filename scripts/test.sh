@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The whole test suite from a fresh clone: set-up, rustfmt and clippy, then every crate's tests
-# and the end-to-end tests in tests/, then the parity tests once more against a golden set with other sizes (so that
-# no test hides a size of the public set). Extra arguments go to the first `cargo test`.
+# and the end-to-end tests in tests/, then the parity tests once more against a golden set with
+# other sizes (so that no test hides a size of the public set). Extra arguments go to the first `cargo test`.
 # Verdicts do not depend on the thread count: `OMP_NUM_THREADS=1 bash scripts/test.sh` passes too.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
