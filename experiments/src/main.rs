@@ -29,7 +29,7 @@ enum Command {
         #[arg(long)]
         data: PathBuf,
         /// Anticipation time in seconds (one of 2.0, 1.75, ..., 0.25).
-        #[arg(long, default_value_t = 1.0)]
+        #[arg(long, default_value_t = 1.0, value_parser = cli::anticipation_time)]
         time: f64,
         /// Also probe with this HM cache's features of the same step: concatenated (what they
         /// carry beyond the features) and added (as the enhanced arm sees them).

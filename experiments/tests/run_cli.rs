@@ -289,3 +289,48 @@ fn bad_inputs_fail_before_training() {
     );
     assert!(!out.join("checkpoints").exists());
 }
+
+/// Flags out of their range fail at once with the flag named (no panic, no empty report).
+#[test]
+fn out_of_range_flags_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    for (args, flag, why) in [
+        (
+            vec!["run", "anticipation", "--seeds", "0"],
+            "--seeds",
+            "must be at least 1",
+        ),
+        (
+            vec!["run", "anticipation", "--batch-size", "0"],
+            "--batch-size",
+            "must be at least 1",
+        ),
+        (
+            vec!["run", "anticipation", "--epochs", "0"],
+            "--epochs",
+            "must be at least 1",
+        ),
+        (
+            vec!["reproduce", "--seeds", "0"],
+            "--seeds",
+            "must be at least 1",
+        ),
+        (
+            vec!["train-hmf", "--data", "x", "--out", "y", "--epochs", "0"],
+            "--epochs",
+            "must be at least 1",
+        ),
+        (
+            vec!["probe", "--data", "x", "--time", "0.3"],
+            "--time",
+            "not an anticipation time",
+        ),
+    ] {
+        let o = exp(dir.path(), &args);
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && e.contains(flag) && e.contains(why) && !e.contains("panicked"),
+            "{args:?}: {e}"
+        );
+    }
+}

@@ -275,6 +275,18 @@ impl ShardData {
         if self.videos.len() != n {
             return bad("videos", self.videos.len(), n);
         }
+        // HDF5 strings end at a NUL byte: such an id would not read back as written
+        if let Some(id) = self
+            .ids
+            .iter()
+            .chain(&self.videos)
+            .find(|s| s.contains('\0'))
+        {
+            return Err(CacheError::Shape {
+                what: "shard `clip_ids`/`videos`".into(),
+                message: format!("{id:?} holds a NUL byte, which an HDF5 string cannot store"),
+            });
+        }
         if self.features.len() != n * s * d {
             return bad("features", self.features.len(), n * s * d);
         }
@@ -928,6 +940,12 @@ mod tests {
         );
         w.write_shard(&shard(&["c3"], 100, 3)).unwrap();
         assert_eq!(HmCache::open(d.path()).unwrap().len(), 3);
+        // a clip id with a NUL byte is refused by name, not a panic
+        let e = w
+            .write_shard(&shard(&["c\0x"], 0, 3))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("NUL byte") && e.contains("c\\0x"), "{e}");
         // a shard of the wrong shape is refused before anything is written
         let mut bad = shard(&["c4"], 0, 3);
         bad.features.pop();

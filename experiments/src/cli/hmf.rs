@@ -21,7 +21,7 @@ pub struct TrainHmfArgs {
     #[arg(long)]
     pub sampling_seed: Option<u64>,
     /// Override the preset's epochs.
-    #[arg(long)]
+    #[arg(long, value_parser = super::positive)]
     pub epochs: Option<usize>,
     /// Use at most this many validation windows for the evaluation.
     #[arg(long, default_value_t = 4000)]

@@ -12,6 +12,32 @@ use clap::ValueEnum;
 use experiments::data_root::DataRoot;
 use std::path::Path;
 
+/// A count flag that must be at least 1 (`--seeds`, `--epochs`, `--batch-size`, ...).
+pub fn positive(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(0) => Err("must be at least 1".into()),
+        Ok(n) => Ok(n),
+        Err(e) => Err(format!("not a whole number: {e}")),
+    }
+}
+
+/// An anticipation time that is one of the sampler's time stamps (2.0, 1.75, ..., 0.25 s).
+pub fn anticipation_time(s: &str) -> Result<f64, String> {
+    let t: f64 = s.parse().map_err(|e| format!("not a number: {e}"))?;
+    let cfg = rulstm::SamplerConfig::default();
+    match experiments::probe::step_of(t, &cfg) {
+        Some(_) => Ok(t),
+        None => Err(format!(
+            "{t} s is not an anticipation time of the sampler (one of {})",
+            cfg.anticipation_times()
+                .iter()
+                .map(|x| format!("{x}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        )),
+    }
+}
+
 #[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
 pub enum RunPreset {
     Quick,

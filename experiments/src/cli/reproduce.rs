@@ -11,7 +11,7 @@ pub struct ReproduceArgs {
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Seeds per arm in every run.
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = 5, value_parser = super::positive)]
     pub seeds: usize,
     /// Only the runs whose name contains this (e.g. `control`, `flow`).
     #[arg(long)]

@@ -59,7 +59,7 @@ pub struct RunArgs {
     #[arg(long)]
     pub data: Option<PathBuf>,
     /// Seeds per arm.
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = 5, value_parser = super::positive)]
     pub seeds: usize,
     /// Output folder (default runs/<date>-<task>-<branch>/).
     #[arg(long)]
@@ -70,13 +70,13 @@ pub struct RunArgs {
     #[arg(long, default_value_t = 1.0)]
     pub hand_signal: f64,
     /// Override the preset's RU-LSTM training epochs.
-    #[arg(long)]
+    #[arg(long, value_parser = super::positive)]
     pub epochs: Option<usize>,
     /// Override the preset's RU-LSTM hidden size.
-    #[arg(long)]
+    #[arg(long, value_parser = super::positive)]
     pub hidden: Option<usize>,
     /// Override the preset's batch size.
-    #[arg(long)]
+    #[arg(long, value_parser = super::positive)]
     pub batch_size: Option<usize>,
     /// Override the preset's learning rate.
     #[arg(long)]
