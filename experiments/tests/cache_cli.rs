@@ -43,8 +43,13 @@ fn s(p: &Path) -> &str {
 
 /// A tiny world and a Uni-Hand checkpoint trained on it for one epoch, through the CLI.
 fn world_and_checkpoint(dir: &Path) -> (PathBuf, PathBuf) {
+    world_and_checkpoint_with(dir, &[])
+}
+
+/// [`world_and_checkpoint`] with more `data synth` flags.
+fn world_and_checkpoint_with(dir: &Path, synth: &[&str]) -> (PathBuf, PathBuf) {
     let data = dir.join("tiny");
-    ok(&[
+    let mut a = vec![
         "data",
         "synth",
         "--preset",
@@ -53,7 +58,9 @@ fn world_and_checkpoint(dir: &Path) -> (PathBuf, PathBuf) {
         "6",
         "--out",
         s(&data),
-    ]);
+    ];
+    a.extend_from_slice(synth);
+    ok(&a);
     let hm = dir.join("hm");
     ok(&[
         "train-hmf",
@@ -403,31 +410,7 @@ fn python_has(modules: &[&str]) -> bool {
 #[test]
 fn the_reference_reader_finds_every_key_of_the_export() {
     let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("early");
-    ok(&[
-        "data",
-        "synth",
-        "--preset",
-        "tiny",
-        "--seed",
-        "6",
-        "--first-start-s",
-        "1.5,9",
-        "--out",
-        s(&data),
-    ]);
-    let hm = dir.path().join("hm");
-    ok(&[
-        "train-hmf",
-        "--data",
-        s(&data),
-        "--out",
-        s(&hm),
-        "--epochs",
-        "1",
-        "--eval-windows",
-        "32",
-    ]);
+    let (data, ck) = world_and_checkpoint_with(dir.path(), &["--first-start-s", "1.5,9"]);
     let c = dir.path().join("c");
     ok(&[
         "cache",
@@ -435,7 +418,7 @@ fn the_reference_reader_finds_every_key_of_the_export() {
         "--data",
         s(&data),
         "--checkpoint",
-        s(&hm.join("unihand")),
+        s(&ck),
         "--out",
         s(&c),
         "--split",
@@ -523,7 +506,7 @@ fn the_reference_reader_finds_every_key_of_the_export() {
         "--data",
         s(&data),
         "--checkpoint",
-        s(&hm.join("unihand")),
+        s(&ck),
         "--out",
         s(&ct),
         "--segments",

@@ -129,33 +129,28 @@ fn data_check_reads_the_values_it_lists() {
     let target = sampler_frames(s.start_frame, s.end_frame, 0)[5];
     let key = feature_cache::frame_key(&s.video, target);
     // one value a float short, then one NaN: `data check` names the key, as `run` would
-    rewrite_rgb(&a, &|video, f, mut v| {
-        if (video, f) == (s.video.as_str(), target) {
-            v.pop();
-        }
-        Some(le_bytes(&v))
+    let broken = |name: &str, edit: &dyn Fn(&mut Vec<f32>)| -> String {
+        let root = world(d.path(), name, Preset::Tiny, 1, 1.0);
+        rewrite_rgb(&root, &|video, f, mut v| {
+            if (video, f) == (s.video.as_str(), target) {
+                edit(&mut v);
+            }
+            Some(le_bytes(&v))
+        });
+        DataRoot::open(&root)
+            .unwrap()
+            .check_sampler_frames()
+            .unwrap_err()
+            .to_string()
+    };
+    let e = broken("short", &|v| {
+        v.pop();
     });
-    let e = DataRoot::open(&a)
-        .unwrap()
-        .check_sampler_frames()
-        .unwrap_err()
-        .to_string();
     assert!(
         e.contains(&key) && e.contains("floats where the store holds"),
         "{e}"
     );
-    let b = world(d.path(), "b", Preset::Tiny, 1, 1.0);
-    rewrite_rgb(&b, &|video, f, mut v| {
-        if (video, f) == (s.video.as_str(), target) {
-            v[3] = f32::NAN;
-        }
-        Some(le_bytes(&v))
-    });
-    let e = DataRoot::open(&b)
-        .unwrap()
-        .check_sampler_frames()
-        .unwrap_err()
-        .to_string();
+    let e = broken("nan", &|v| v[3] = f32::NAN);
     assert!(
         e.contains(&key) && e.contains("non-finite value NaN at index 3"),
         "{e}"
