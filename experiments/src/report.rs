@@ -89,6 +89,28 @@ pub fn git_commit() -> String {
         .unwrap_or_else(|| "unknown".into())
 }
 
+/// Today's UTC date as `YYYY-MM-DD`, from the system clock (for default run folder names).
+pub fn utc_date() -> String {
+    let days = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs() / 86_400);
+    civil_date(days as i64)
+}
+
+/// The proleptic Gregorian date of a day count since 1970-01-01 (H. Hinnant's `civil_from_days`).
+pub fn civil_date(days: i64) -> String {
+    let z = days + 719_468;
+    let (era, doe) = (z.div_euclid(146_097), z.rem_euclid(146_097));
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let (d, m) = (
+        doy - (153 * mp + 2) / 5 + 1,
+        if mp < 10 { mp + 3 } else { mp - 9 },
+    );
+    format!("{:04}-{m:02}-{d:02}", yoe + era * 400 + (m <= 2) as i64)
+}
+
 /// The provenance block of `results.json`.
 pub fn provenance(extra: serde_json::Value) -> serde_json::Value {
     let commit = git_commit();
@@ -236,5 +258,26 @@ pub fn paired_table(
         rows,
         table,
         verdict,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn civil_dates_match_the_calendar() {
+        let got: Vec<String> = [0, 59, 11_016, 20_804, 20_805]
+            .iter()
+            .map(|&d| super::civil_date(d))
+            .collect();
+        assert_eq!(
+            got,
+            [
+                "1970-01-01",
+                "1970-03-01",
+                "2000-02-29",
+                "2026-12-17",
+                "2026-12-18"
+            ]
+        );
     }
 }

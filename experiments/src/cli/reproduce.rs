@@ -87,12 +87,7 @@ fn plan(out: &std::path::Path, seeds: usize) -> Vec<(&'static str, &'static str,
 
 pub fn reproduce(a: ReproduceArgs) -> Result<()> {
     let out = a.out.clone().unwrap_or_else(|| {
-        let date = std::process::Command::new("date")
-            .arg("+%Y-%m-%d")
-            .output()
-            .ok()
-            .and_then(|o| String::from_utf8(o.stdout).ok())
-            .unwrap_or_default();
+        let date = experiments::report::utc_date();
         PathBuf::from(format!("runs/{}-reproduce", date.trim()))
     });
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;

@@ -205,12 +205,7 @@ pub fn run(a: RunArgs) -> Result<RunOutcome> {
     }
     let branch = format!("{:?}", a.branch).to_lowercase();
     let out = a.out.clone().unwrap_or_else(|| {
-        let date = std::process::Command::new("date")
-            .arg("+%Y-%m-%d")
-            .output()
-            .ok()
-            .and_then(|o| String::from_utf8(o.stdout).ok())
-            .unwrap_or_default();
+        let date = experiments::report::utc_date();
         PathBuf::from(format!(
             "runs/{}-{}-{}",
             date.trim(),
