@@ -2,10 +2,10 @@
 """Writes a variant of the golden sets with other sizes, to check that the parity tests read every
 size and name from the manifests (`UNIHAND_SHARED=OUT cargo test ... --test golden_parity`).
 
-    python3 scripts/golden_variant.py SHARED OUT
+    python3 scripts/golden_variant.py FIXTURES OUT
 
-SHARED holds golden/ (the public sets); OUT receives golden/{unihand,rulstm} and a link to
-SHARED/data. What changes, in golden/unihand only:
+FIXTURES holds golden/ (the public sets; tests/fixtures or any folder laid out like it); OUT
+receives golden/{unihand,rulstm} and a link to FIXTURES/data. What changes, in golden/unihand only:
   * timestep_embedding.npz: dims 12, 20 and 9 (odd), 7 float timesteps, `emb_int_dim12`;
   * q_sample_partial.npz: B = 3, L = 7, D = 5, other timesteps and masks, and gap 50, which
     does not divide 999: the loop visits 999, 949, ..., 49 (20 steps) and never reaches t = 0.
@@ -117,18 +117,18 @@ def listing(arrays):
 def main():
     if len(sys.argv) != 3:
         sys.exit(__doc__)
-    shared, out = Path(sys.argv[1]), Path(sys.argv[2])
-    src, dst = shared / "golden", out / "golden"
+    fixtures, out = Path(sys.argv[1]), Path(sys.argv[2])
+    src, dst = fixtures / "golden", out / "golden"
     if dst.exists():
         shutil.rmtree(dst)
     for name in ("rulstm", "unihand"):
-        # shared/ is read-only: copy the bytes, not the modes
+        # the source may be read-only (a mounted copy): copy the bytes, not the modes
         shutil.copytree(src / name, dst / name, copy_function=shutil.copyfile)
         for p in [dst / name, *(dst / name).iterdir()]:
             p.chmod(0o755 if p.is_dir() else 0o644)
     data = out / "data"
     if not data.exists():
-        data.symlink_to((shared / "data").resolve())
+        data.symlink_to((fixtures / "data").resolve())
     uni = dst / "unihand"
     manifest = json.loads((uni / "manifest.json").read_text())
     rng = np.random.default_rng(20261216)

@@ -18,10 +18,10 @@ cargo clippy --locked --workspace --all-targets -- -D warnings
 echo "test: libtorch threads: ${OMP_NUM_THREADS:-all cores ($(nproc))}" >&2
 cargo test --workspace --locked --no-fail-fast "$@"
 
-shared="${UNIHAND_SHARED:-$root/../shared}"
+fixtures="${UNIHAND_SHARED:-$root/tests/fixtures}"
 variant="$(mktemp -d)"
 trap 'rm -rf "$variant"' EXIT
-python3 scripts/golden_variant.py "$shared" "$variant" >/dev/null
+python3 scripts/golden_variant.py "$fixtures" "$variant" >/dev/null
 echo "test: parity tests against the variant golden set in $variant (other sizes, gap 50)" >&2
 # --workspace keeps the feature set of the run above, so nothing is rebuilt
 UNIHAND_SHARED="$variant" cargo test --locked --no-fail-fast --workspace --test golden_parity --test model_parity --test metrics_parity --test sampler_parity

@@ -1,11 +1,11 @@
-//! The real EK55 split CSVs of RU-LSTM (`shared/data/ek55/`) parse, agree with the action table,
+//! The real EK55 split CSVs of RU-LSTM (`tests/fixtures/data/ek55/`) parse, agree with the action table,
 //! and the reference sampler drops exactly the rows the reference drops.
 
 use rulstm::{anticipation_frames, read_actions, read_many_shot, read_split, SamplerConfig};
 
 #[test]
 fn real_ek55_csvs_parse_and_sampler_drops_reference_rows() {
-    let d = testkit::shared_data("ek55");
+    let d = testkit::fixture_data("ek55");
     let train = read_split(d.join("training.csv")).unwrap();
     let val = read_split(d.join("validation.csv")).unwrap();
     let actions = read_actions(d.join("actions.csv")).unwrap();

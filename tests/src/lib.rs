@@ -1,8 +1,12 @@
-//! The one helper every crate's tests use to find shared fixtures: `../shared/` next to the
-//! workspace root (override with `UNIHAND_SHARED`). Sizes are always read from a fixture's
-//! manifest, never written into a test, so any golden set placed there runs.
+//! The one helper every crate's tests use to find their fixtures: `tests/fixtures/` of this
+//! repository (golden sets in `golden/<set>`, real annotation files in `data/<name>`), or the
+//! folder named by `UNIHAND_SHARED`, which must hold the same names. Sizes are always read from a
+//! fixture's manifest, never written into a test, so any golden set placed there runs.
 
 use std::path::{Path, PathBuf};
+
+/// The environment variable that points the tests at another folder of fixtures.
+pub const FIXTURES_ENV: &str = "UNIHAND_SHARED";
 
 /// The workspace root (the folder of the top-level `Cargo.toml`).
 pub fn workspace_root() -> PathBuf {
@@ -12,20 +16,21 @@ pub fn workspace_root() -> PathBuf {
         .to_path_buf()
 }
 
-/// `../shared` relative to the workspace root, or `$UNIHAND_SHARED`.
-pub fn shared_dir() -> PathBuf {
-    match std::env::var_os("UNIHAND_SHARED") {
+/// `$UNIHAND_SHARED` when set, else the repository's own `tests/fixtures`.
+pub fn fixtures_dir() -> PathBuf {
+    match std::env::var_os(FIXTURES_ENV) {
         Some(p) => PathBuf::from(p),
-        None => workspace_root().join("..").join("shared"),
+        None => workspace_root().join("tests").join("fixtures"),
     }
 }
 
-/// `shared/golden/<set>` (e.g. `rulstm`, `unihand`); panics with a clear message when absent.
+/// `golden/<set>` of the fixtures (e.g. `rulstm`, `unihand`); panics with a clear message when
+/// absent.
 pub fn golden_dir(set: &str) -> PathBuf {
-    let d = shared_dir().join("golden").join(set);
+    let d = fixtures_dir().join("golden").join(set);
     assert!(
         d.is_dir(),
-        "golden set {} not found (set UNIHAND_SHARED to the folder holding golden/)",
+        "golden set {} not found ({FIXTURES_ENV} must name a folder holding golden/{set})",
         d.display()
     );
     d
@@ -38,10 +43,14 @@ pub fn golden_manifest(set: &str) -> serde_json::Value {
     serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
 }
 
-/// `shared/data/<name>` (e.g. `ek55`, the real RU-LSTM split CSVs).
-pub fn shared_data(name: &str) -> PathBuf {
-    let d = shared_dir().join("data").join(name);
-    assert!(d.is_dir(), "shared data {} not found", d.display());
+/// `data/<name>` of the fixtures (e.g. `ek55`, the real RU-LSTM split CSVs).
+pub fn fixture_data(name: &str) -> PathBuf {
+    let d = fixtures_dir().join("data").join(name);
+    assert!(
+        d.is_dir(),
+        "fixture data {} not found ({FIXTURES_ENV} must name a folder holding data/{name})",
+        d.display()
+    );
     d
 }
 

@@ -159,7 +159,7 @@ fn data_check_reads_the_values_it_lists() {
 
 #[test]
 fn ek55_preset_writes_only_sampler_frames_and_drops_reference_rows() {
-    let csvs = suite_tests::shared_data("ek55");
+    let csvs = suite_tests::fixture_data("ek55");
     let full = World::ek55(WorldConfig::preset(Preset::Ek55, 0, 1.0), &csvs).unwrap();
     let dropped = |rows: &[experiments::synth::SegmentRow]| {
         rows.iter()
