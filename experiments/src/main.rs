@@ -20,7 +20,7 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Data roots: write the synthetic world, or validate a data root.
+    /// Data roots: write the synthetic world, validate a data root, import EPIC-KITCHENS hand detections.
     #[command(subcommand)]
     Data(cli::data::DataCommand),
     /// Linear probes at one anticipation time: features alone vs features plus hand tracks and egomotion.

@@ -2,6 +2,7 @@
 //! modules, its windows and the dual-branch diffusion model.
 
 mod csvutil;
+pub mod ek;
 pub mod error;
 pub mod homography;
 pub mod tracks;

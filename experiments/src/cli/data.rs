@@ -17,6 +17,101 @@ pub enum DataCommand {
         #[arg(long)]
         data: PathBuf,
     },
+    /// Write hands.csv, hands_coverage.csv and hand_objects.csv into a data root from
+    /// EPIC-KITCHENS hand-object detections (one <video_id>.pkl per video), on the 30 fps grid.
+    ImportHands(ImportHandsArgs),
+}
+
+#[derive(Args, Clone)]
+pub struct ImportHandsArgs {
+    /// Folder of EK100 hand-object detection files, <video_id>.pkl (every one is imported).
+    #[arg(long)]
+    pub detections: PathBuf,
+    /// EK's video-info CSV, for each video's native fps (EPIC_100_video_info.csv or EK55's
+    /// EPIC_video_info.csv).
+    #[arg(long)]
+    pub video_info: PathBuf,
+    /// The data root that receives the hand files.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Keep a hand box when its score is at least this (the release recommends 0.5).
+    #[arg(long, default_value_t = 0.5, value_parser = unit_interval)]
+    pub hand_threshold: f32,
+    /// An object box can be a hand's object when its score is at least this.
+    #[arg(long, default_value_t = 0.5, value_parser = unit_interval)]
+    pub object_threshold: f32,
+    /// Import only these videos (comma-separated ids).
+    #[arg(long, value_delimiter = ',')]
+    pub videos: Option<Vec<String>>,
+    /// Replace hand files that the data root already has.
+    #[arg(long)]
+    pub overwrite: bool,
+}
+
+fn unit_interval(s: &str) -> std::result::Result<f32, String> {
+    let v: f32 = s.parse().map_err(|e| format!("{e}"))?;
+    if (0.0..=1.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!("{v} is not in [0, 1]"))
+    }
+}
+
+pub fn import_hands(a: &ImportHandsArgs) -> Result<hmf::ek::FolderImport> {
+    let cfg = hmf::ek::ImportConfig {
+        hand_threshold: a.hand_threshold,
+        object_threshold: a.object_threshold,
+        ..Default::default()
+    };
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("import-hands {bar:30} {pos}/{len} videos {msg}")
+            .expect("a valid template"),
+    );
+    let total = std::fs::read_dir(&a.detections)
+        .map(|d| {
+            d.flatten()
+                .filter(|e| e.path().extension().is_some_and(|x| x == "pkl"))
+                .count()
+        })
+        .unwrap_or(0);
+    bar.set_length(a.videos.as_ref().map_or(total, |v| v.len()) as u64);
+    let out = hmf::ek::import_folder(
+        &a.detections,
+        &a.video_info,
+        &a.data,
+        &cfg,
+        a.videos.as_deref(),
+        a.overwrite,
+        &|s| {
+            bar.inc(1);
+            bar.set_message(s.video.clone());
+        },
+    )
+    .with_context(|| format!("importing hand detections into {}", a.data.display()))?;
+    bar.finish_and_clear();
+    let sum = |f: fn(&hmf::ek::VideoSummary) -> u64| out.videos.iter().map(f).sum::<u64>();
+    let native = sum(|s| s.native_frames);
+    eprintln!(
+        "{}: {} videos ({} resumed), {} native frames -> {} grid frames at {} fps; rows kept: {} left, {} right; {} grid frames without a hand; {} rows in contact, {} with an object; {} of {} hand boxes below the threshold {}; {:.1} s ({:.0} native frames/s)",
+        a.data.display(),
+        out.videos.len(),
+        out.resumed,
+        native,
+        sum(|s| s.grid_frames),
+        cfg.grid_fps,
+        sum(|s| s.left_rows),
+        sum(|s| s.right_rows),
+        sum(|s| s.grid_frames_without_hand),
+        sum(|s| s.rows_in_contact),
+        sum(|s| s.rows_with_object),
+        sum(|s| s.native_hand_boxes_below_threshold),
+        sum(|s| s.native_hand_boxes),
+        cfg.hand_threshold,
+        out.seconds,
+        native as f64 / out.seconds.max(1e-9)
+    );
+    Ok(out)
 }
 
 #[derive(Args, Clone)]
@@ -119,6 +214,9 @@ pub fn data(cmd: DataCommand) -> Result<()> {
                 .check_sampler_frames()
                 .with_context(|| format!("checking sampler frames of {}", data.display()))?;
             println!("{}: valid data root; {} frames read by the samplers are present and well-formed (width, finite values) in rgb, flow{}", data.display(), n, if root.obj.is_some() { " and obj" } else { "" });
+        }
+        DataCommand::ImportHands(a) => {
+            import_hands(&a)?;
         }
     }
     Ok(())
