@@ -13,7 +13,9 @@ pub enum Which {
     Unihand,
     /// HM-cache build speed and peak memory over 1x, 2x, 4x clips.
     Cache,
-    /// All three above.
+    /// EPIC-KITCHENS hand-detection import (`data import-hands`) on a generated full-length file.
+    Import,
+    /// All four above.
     All,
     /// The EMF ablation on the world where the head leads and on its two control worlds
     /// (`train-hmf --ablation`, resumable under --out; about 20 min per world at 6 epochs here).
@@ -46,6 +48,9 @@ pub struct BenchArgs {
     /// Only these worlds in `emf` (head-leads, no-head-lead, independent-head); all by default.
     #[arg(long, value_delimiter = ',')]
     pub emf_worlds: Option<Vec<String>>,
+    /// Native frames of the generated detections file for `import`.
+    #[arg(long, default_value_t = 100_000, value_parser = clap::value_parser!(u64).range(1..))]
+    pub import_frames: u64,
     /// Where the result lines go (`bench-<which>.txt`).
     #[arg(long, default_value = "runs/bench")]
     pub out: PathBuf,
@@ -78,6 +83,15 @@ pub fn bench(a: BenchArgs) -> Result<()> {
             &std::env::current_dir()?,
             a.cache_clips,
             a.cache_paper.clone(),
+        ));
+    }
+    if matches!(a.which, Which::Import | Which::All) {
+        let exe = std::env::current_exe().context("locating the experiments binary")?;
+        lines.push("## import".into());
+        lines.extend(experiments::import_bench::import(
+            &exe,
+            &std::env::current_dir()?,
+            a.import_frames as usize,
         ));
     }
     if a.which == Which::Emf {

@@ -93,7 +93,7 @@ pub fn import_hands(a: &ImportHandsArgs) -> Result<hmf::ek::FolderImport> {
     let sum = |f: fn(&hmf::ek::VideoSummary) -> u64| out.videos.iter().map(f).sum::<u64>();
     let native = sum(|s| s.native_frames);
     eprintln!(
-        "{}: {} videos ({} resumed), {} native frames -> {} grid frames at {} fps; rows kept: {} left, {} right; {} grid frames without a hand; {} rows in contact, {} with an object; {} of {} hand boxes below the threshold {}; {:.1} s ({:.0} native frames/s)",
+        "{}: {} videos ({} resumed), {} native frames -> {} grid frames at {} fps; rows kept: {} left, {} right; {} grid frames without a hand; {} rows in contact, {} with an object; {} of {} hand boxes below the threshold {}; {:.1} s ({:.0} native frames/s), peak memory {:.3} GB",
         a.data.display(),
         out.videos.len(),
         out.resumed,
@@ -109,7 +109,8 @@ pub fn import_hands(a: &ImportHandsArgs) -> Result<hmf::ek::FolderImport> {
         sum(|s| s.native_hand_boxes),
         cfg.hand_threshold,
         out.seconds,
-        native as f64 / out.seconds.max(1e-9)
+        native as f64 / out.seconds.max(1e-9),
+        rulstm::machine::peak_rss_gb()
     );
     Ok(out)
 }

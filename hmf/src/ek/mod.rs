@@ -13,7 +13,27 @@ pub use import::{
 };
 pub use video_info::{read_video_info, Fps};
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+
+/// Writes `frames` as the release does: a pickled list of serialized `Detections` messages,
+/// element i for native frame i + 1 (for tests, benchmarks and synthetic data roots).
+pub fn write_detections(path: &Path, frames: &[proto::Detections]) -> Result<(), ImportError> {
+    use prost::Message;
+    let list: Vec<serde_bytes::ByteBuf> = frames
+        .iter()
+        .map(|d| serde_bytes::ByteBuf::from(d.encode_to_vec()))
+        .collect();
+    let bytes = serde_pickle::to_vec(&list, serde_pickle::SerOptions::new()).map_err(|e| {
+        ImportError::Write {
+            file: path.to_path_buf(),
+            source: std::io::Error::other(e.to_string()),
+        }
+    })?;
+    std::fs::write(path, bytes).map_err(|source| ImportError::Write {
+        file: path.to_path_buf(),
+        source,
+    })
+}
 
 /// Errors of importing detections; each names the file and, where there is one, the element
 /// (0-based list index; native frame = element + 1), CSV line or field.
