@@ -194,5 +194,5 @@ fn imported_detections_drive_train_hmf_and_cache_build() {
         "validation",
     ]);
     let c = feature_cache::hm_cache::HmCache::open(&cache).unwrap();
-    assert!(c.len() > 0);
+    assert!(!c.is_empty());
 }
