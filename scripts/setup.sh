@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
 # One-time set-up on a fresh Debian 12 machine with Rust, Python/pip and root: system packages
-# for the -sys crates and a CPU-only libtorch (scripts/libtorch.sh). Idempotent and quiet when
-# everything is already there.
+# for the -sys crates (HDF5; OpenCV's core, imgproc, imgcodecs, features2d, calib3d and flann, and
+# clang for the opencv crate's bindings) and a CPU-only libtorch (scripts/libtorch.sh). Idempotent
+# and quiet when everything is already there.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 
 need=()
-for pkg in libhdf5-dev pkg-config; do
+for pkg in libhdf5-dev pkg-config libopencv-core-dev libopencv-imgproc-dev libopencv-imgcodecs-dev \
+  libopencv-features2d-dev libopencv-calib3d-dev libopencv-flann-dev clang libclang-dev; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need+=("$pkg")
 done
 if ((${#need[@]})); then
@@ -14,7 +16,7 @@ if ((${#need[@]})); then
   [[ "$(id -u)" -ne 0 ]] && sudo="sudo"
   echo "setup: installing ${need[*]} with apt-get" >&2
   $sudo apt-get update -qq >&2
-  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq "${need[@]}" >&2
+  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "${need[@]}" >&2
 fi
 command -v cargo >/dev/null || { echo "setup: cargo not found; install Rust (rustup) first" >&2; exit 1; }
 for comp in rustfmt clippy; do

@@ -5,7 +5,7 @@ pub mod arms;
 pub mod bench;
 pub mod cache_job;
 pub mod data_root;
-pub mod import_bench;
+pub mod ek_bench;
 pub mod plots;
 pub mod probe;
 pub mod report;

@@ -15,7 +15,9 @@ pub enum Which {
     Cache,
     /// EPIC-KITCHENS hand-detection import (`data import-hands`) on a generated full-length file.
     Import,
-    /// All four above.
+    /// Homographies on real RGB frames (see --frames).
+    Homographies,
+    /// All five above.
     All,
     /// The EMF ablation on the world where the head leads and on its two control worlds
     /// (`train-hmf --ablation`, resumable under --out; about 20 min per world at 6 epochs here).
@@ -51,6 +53,13 @@ pub struct BenchArgs {
     /// Native frames of the generated detections file for `import`.
     #[arg(long, default_value_t = 100_000, value_parser = clap::value_parser!(u64).range(1..))]
     pub import_frames: u64,
+    /// Frames for `homographies`: a folder of <video>/frame_%010d.jpg (default: the fixtures'
+    /// real EPIC-KITCHENS frames).
+    #[arg(long, default_value = "tests/fixtures/data/ek_frames")]
+    pub frames: PathBuf,
+    /// The video folder of --frames to use.
+    #[arg(long, default_value = "P01_01")]
+    pub frames_video: String,
     /// Where the result lines go (`bench-<which>.txt`).
     #[arg(long, default_value = "runs/bench")]
     pub out: PathBuf,
@@ -88,10 +97,18 @@ pub fn bench(a: BenchArgs) -> Result<()> {
     if matches!(a.which, Which::Import | Which::All) {
         let exe = std::env::current_exe().context("locating the experiments binary")?;
         lines.push("## import".into());
-        lines.extend(experiments::import_bench::import(
+        lines.extend(experiments::ek_bench::import(
             &exe,
             &std::env::current_dir()?,
             a.import_frames as usize,
+        ));
+    }
+    if matches!(a.which, Which::Homographies | Which::All) {
+        lines.push("## homographies".into());
+        lines.extend(experiments::ek_bench::homographies(
+            &a.frames,
+            &a.frames_video,
+            a.reps,
         ));
     }
     if a.which == Which::Emf {

@@ -20,6 +20,201 @@ pub enum DataCommand {
     /// Write hands.csv, hands_coverage.csv and hand_objects.csv into a data root from
     /// EPIC-KITCHENS hand-object detections (one <video_id>.pkl per video), on the 30 fps grid.
     ImportHands(ImportHandsArgs),
+    /// Estimate homographies between the RGB frames a data root's windows read
+    /// (DIR/<video_id>/frame_%010d.jpg at native fps) into its homographies.csv, or with
+    /// --all-frames between every consecutive pair of images into --out.
+    Homographies(HomographiesArgs),
+}
+
+#[derive(Args, Clone)]
+pub struct HomographiesArgs {
+    /// Folder of EK's rgb_frames: one folder of frame_%010d.jpg per video.
+    #[arg(long)]
+    pub frames: PathBuf,
+    /// The data root: its splits give the frames, homographies.csv receives the rows.
+    #[arg(long, required_unless_present = "all_frames")]
+    pub data: Option<PathBuf>,
+    /// EK's video-info CSV (native fps per video), for the 30 fps grid -> native frame rule.
+    #[arg(long, required_unless_present = "all_frames")]
+    pub video_info: Option<PathBuf>,
+    /// EK100 hand-object detections (<video_id>.pkl): hand and object boxes are masked out.
+    #[arg(long)]
+    pub detections: Option<PathBuf>,
+    /// Boxes at or above these scores are masked.
+    #[arg(long, default_value_t = 0.5, value_parser = unit_interval)]
+    pub hand_threshold: f32,
+    #[arg(long, default_value_t = 0.5, value_parser = unit_interval)]
+    pub object_threshold: f32,
+    /// Consecutive window frames further apart than this (seconds) are not paired.
+    #[arg(long, default_value_t = 0.5)]
+    pub max_gap_s: f64,
+    /// Only these videos (comma-separated ids).
+    #[arg(long, value_delimiter = ',')]
+    pub videos: Option<Vec<String>>,
+    /// Every consecutive pair of the images in each video folder, rows numbered by native frame,
+    /// into --out (never into a data root).
+    #[arg(long, requires = "out", conflicts_with = "data")]
+    pub all_frames: bool,
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Replace an existing output file.
+    #[arg(long)]
+    pub overwrite: bool,
+}
+
+struct DetectionMasks {
+    dir: PathBuf,
+    hand: f32,
+    object: f32,
+}
+
+impl egomotion::Masks for DetectionMasks {
+    fn video(&self, video: &str) -> std::result::Result<Vec<Vec<[f32; 4]>>, String> {
+        let pkl = self.dir.join(format!("{video}.pkl"));
+        hmf::ek::frame_boxes(&pkl, video, self.hand, self.object).map_err(|e| e.to_string())
+    }
+}
+
+/// Every frame a window of the data root's splits reads (training, validation and every
+/// `test_*.csv`), per video: Uni-Hand's default window at every anticipation and
+/// early-recognition moment.
+fn window_frames(
+    root: &experiments::data_root::DataRoot,
+) -> Result<std::collections::BTreeMap<String, std::collections::BTreeSet<u32>>> {
+    use hmf::dataset::{moment_frames, Moment};
+    let (cfg, sc) = (
+        hmf::windows::WindowConfig::default(),
+        rulstm::SamplerConfig::default(),
+    );
+    let moments: Vec<Moment> = (0..14)
+        .map(Moment::Anticipation)
+        .chain((0..8).map(Moment::EarlyRecognition))
+        .collect();
+    let mut out: std::collections::BTreeMap<String, std::collections::BTreeSet<u32>> =
+        Default::default();
+    let mut tests = Vec::new();
+    for e in std::fs::read_dir(&root.path)?.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        if name.starts_with("test_") && name.ends_with(".csv") {
+            tests.extend(rulstm::read_split(e.path())?);
+        }
+    }
+    let a = &root.annotations;
+    for s in a.training.iter().chain(&a.validation).chain(&tests) {
+        for &m in &moments {
+            if let Some((past, future)) = moment_frames(s, m, &cfg, &sc) {
+                out.entry(s.video.clone())
+                    .or_default()
+                    .extend(past.into_iter().chain(future));
+            }
+        }
+    }
+    Ok(out)
+}
+
+pub fn homographies(a: &HomographiesArgs) -> Result<egomotion::FolderSummary> {
+    let cfg = egomotion::EstimatorConfig::default();
+    let (plans, out): (Vec<(String, egomotion::VideoPlan)>, PathBuf) = if a.all_frames {
+        let mut videos: Vec<String> = std::fs::read_dir(&a.frames)
+            .with_context(|| format!("listing {}", a.frames.display()))?
+            .flatten()
+            .filter(|e| e.path().is_dir())
+            .filter_map(|e| e.file_name().to_str().map(str::to_string))
+            .collect();
+        videos.sort();
+        if let Some(only) = &a.videos {
+            videos.retain(|v| only.contains(v));
+        }
+        let out = a.out.clone().context("--all-frames writes to --out FILE")?;
+        (
+            videos
+                .into_iter()
+                .map(|v| (v, egomotion::VideoPlan::AllFrames))
+                .collect(),
+            out,
+        )
+    } else {
+        let data = a
+            .data
+            .as_ref()
+            .context("--data ROOT is needed without --all-frames")?;
+        let info = a
+            .video_info
+            .as_ref()
+            .context("--video-info CSV is needed without --all-frames")?;
+        let root = open_root(data)?;
+        let rates = hmf::ek::read_video_info(info)?;
+        let max_gap = (a.max_gap_s * 30.0).round().max(1.0) as u32;
+        let mut plans = Vec::new();
+        for (video, frames) in window_frames(&root)? {
+            if a.videos.as_ref().is_some_and(|only| !only.contains(&video)) {
+                continue;
+            }
+            let fps = rates.get(&video).with_context(|| {
+                format!(
+                    "{}: no row for video {video} (needed for its native frame rate)",
+                    info.display()
+                )
+            })?;
+            let frames: Vec<u32> = frames.into_iter().collect();
+            let native = frames
+                .iter()
+                .map(|&f| fps.native_frame(f as u64, 30))
+                .collect();
+            plans.push((
+                video,
+                egomotion::VideoPlan::Grid {
+                    frames,
+                    native,
+                    max_gap,
+                },
+            ));
+        }
+        (plans, data.join("homographies.csv"))
+    };
+    let masks = a.detections.as_ref().map(|dir| DetectionMasks {
+        dir: dir.clone(),
+        hand: a.hand_threshold,
+        object: a.object_threshold,
+    });
+    let bar = indicatif::ProgressBar::new(plans.len() as u64);
+    let s = egomotion::estimate_folder(
+        &a.frames,
+        &plans,
+        &cfg,
+        masks.as_ref().map(|m| m as &dyn egomotion::Masks),
+        &out,
+        a.overwrite,
+        &|v| {
+            bar.inc(1);
+            bar.set_message(v.video.clone());
+        },
+    )
+    .with_context(|| format!("estimating homographies into {}", out.display()))?;
+    bar.finish_and_clear();
+    let sum = |f: fn(&egomotion::VideoSummary) -> u64| s.videos.iter().map(f).sum::<u64>();
+    let summary = format!(
+        "{}: {} videos ({} resumed), {} frames read, {} pairs -> {} rows; failed: {} too few matches, {} too few inliers, {} degenerate (no row: the chain breaks there); {} gaps over {} s not paired; masks {}; {:.1} s, {:.1} frames/s",
+        out.display(),
+        s.videos.len(),
+        s.resumed,
+        sum(|v| v.frames_read),
+        sum(|v| v.pairs),
+        sum(|v| v.rows),
+        sum(|v| v.too_few_matches),
+        sum(|v| v.too_few_inliers),
+        sum(|v| v.degenerate),
+        sum(|v| v.gaps_skipped),
+        a.max_gap_s,
+        if s.masked { "on" } else { "off" },
+        s.seconds,
+        s.frames_per_s
+    );
+    eprintln!("{summary}");
+    let json = out.with_extension("json");
+    std::fs::write(&json, serde_json::to_string_pretty(&s)?)
+        .with_context(|| format!("writing {}", json.display()))?;
+    Ok(s)
 }
 
 #[derive(Args, Clone)]
@@ -218,6 +413,9 @@ pub fn data(cmd: DataCommand) -> Result<()> {
         }
         DataCommand::ImportHands(a) => {
             import_hands(&a)?;
+        }
+        DataCommand::Homographies(a) => {
+            homographies(&a)?;
         }
     }
     Ok(())

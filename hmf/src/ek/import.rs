@@ -205,11 +205,12 @@ pub fn import_video(
     hands: &mut impl Write,
     objects: &mut impl Write,
 ) -> Result<VideoSummary, ImportError> {
-    let file = std::fs::File::open(pkl).map_err(|source| ImportError::Io {
-        file: pkl.to_path_buf(),
-        source,
-    })?;
-    let source_bytes = file.metadata().map(|m| m.len()).unwrap_or(0);
+    let source_bytes = std::fs::metadata(pkl)
+        .map_err(|source| ImportError::Io {
+            file: pkl.to_path_buf(),
+            source,
+        })?
+        .len();
     let mut counts = VideoSummary {
         video: video.to_string(),
         fps: fps.as_f64(),
@@ -222,28 +223,13 @@ pub fn import_video(
     };
     let mut grid = 1u64;
     let mut grid_native = fps.native_frame(grid, cfg.grid_fps);
-    let mut failure = None;
-    let on_element = |i: usize, bytes: &[u8]| -> Result<(), ImportError> {
+    for_each_frame(pkl, video, |i, d| {
         let at = |message: String| ImportError::Message {
             file: pkl.to_path_buf(),
             element: i,
             message,
         };
-        let d = Detections::decode(bytes)
-            .map_err(|e| at(format!("not a valid Detections message: {e}")))?;
         let native = i as u64 + 1;
-        if d.frame_number as i64 != native as i64 {
-            return Err(at(format!(
-                "frame_number {} where the list position gives {native}",
-                d.frame_number
-            )));
-        }
-        if !d.video_id.is_empty() && d.video_id != video {
-            return Err(at(format!(
-                "video_id {:?} in the file for video {video:?}",
-                d.video_id
-            )));
-        }
         let kept = reduce_frame(&d, cfg, &mut counts).map_err(at)?;
         counts.native_frames = native;
         while grid_native == native {
@@ -276,6 +262,44 @@ pub fn import_video(
             grid_native = fps.native_frame(grid, cfg.grid_fps);
         }
         Ok(())
+    })?;
+    Ok(counts)
+}
+
+/// Decodes every element of a detections pickle in order, checking that it is a `Detections`
+/// message of native frame element + 1 for `video`, and hands it to `on_frame`.
+pub fn for_each_frame(
+    pkl: &Path,
+    video: &str,
+    mut on_frame: impl FnMut(usize, Detections) -> Result<(), ImportError>,
+) -> Result<(), ImportError> {
+    let file = std::fs::File::open(pkl).map_err(|source| ImportError::Io {
+        file: pkl.to_path_buf(),
+        source,
+    })?;
+    let mut failure = None;
+    let on_element = |i: usize, bytes: &[u8]| -> Result<(), ImportError> {
+        let at = |message: String| ImportError::Message {
+            file: pkl.to_path_buf(),
+            element: i,
+            message,
+        };
+        let d = Detections::decode(bytes)
+            .map_err(|e| at(format!("not a valid Detections message: {e}")))?;
+        let native = i as u64 + 1;
+        if d.frame_number as i64 != native as i64 {
+            return Err(at(format!(
+                "frame_number {} where the list position gives {native}",
+                d.frame_number
+            )));
+        }
+        if !d.video_id.is_empty() && d.video_id != video {
+            return Err(at(format!(
+                "video_id {:?} in the file for video {video:?}",
+                d.video_id
+            )));
+        }
+        on_frame(i, d)
     };
     let mut de =
         serde_pickle::Deserializer::new(BufReader::new(file), serde_pickle::DeOptions::new());
@@ -289,7 +313,7 @@ pub fn import_video(
         return Err(e);
     }
     match result {
-        Ok(_) => Ok(counts),
+        Ok(_) => Ok(()),
         Err(e @ serde_pickle::Error::Syntax(serde_pickle::ErrorCode::Structure(_))) => {
             Err(ImportError::NotListOfBytes {
                 file: pkl.to_path_buf(),
@@ -301,6 +325,38 @@ pub fn import_video(
             message: e.to_string(),
         }),
     }
+}
+
+/// The hand boxes at or above `hand_threshold` and object boxes at or above `object_threshold`
+/// of every native frame (index = native frame - 1), `[left, top, right, bottom]` normalised:
+/// what homography estimation masks out.
+pub fn frame_boxes(
+    pkl: &Path,
+    video: &str,
+    hand_threshold: f32,
+    object_threshold: f32,
+) -> Result<Vec<Vec<[f32; 4]>>, ImportError> {
+    let mut out = Vec::new();
+    for_each_frame(pkl, video, |_, d| {
+        let hands = d
+            .hands
+            .iter()
+            .filter(|h| h.score >= hand_threshold)
+            .filter_map(|h| h.bbox);
+        let objects = d
+            .objects
+            .iter()
+            .filter(|o| o.score >= object_threshold)
+            .filter_map(|o| o.bbox);
+        out.push(
+            hands
+                .chain(objects)
+                .map(|b| [b.left, b.top, b.right, b.bottom])
+                .collect(),
+        );
+        Ok(())
+    })?;
+    Ok(out)
 }
 
 /// What [`import_folder`] wrote.

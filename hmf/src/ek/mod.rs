@@ -8,8 +8,8 @@ pub mod proto;
 mod video_info;
 
 pub use import::{
-    import_folder, import_video, FolderImport, ImportConfig, VideoSummary, HANDS_HEADER,
-    OBJECTS_HEADER,
+    for_each_frame, frame_boxes, import_folder, import_video, FolderImport, ImportConfig,
+    VideoSummary, HANDS_HEADER, OBJECTS_HEADER,
 };
 pub use video_info::{read_video_info, Fps};
 

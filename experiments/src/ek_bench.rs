@@ -1,7 +1,8 @@
-//! EPIC-KITCHENS hand-detection import speed and memory: `experiments data import-hands` run as a
+//! The EPIC-KITCHENS inputs' costs. `experiments bench import`: `data import-hands` run as a
 //! fresh process on a generated full-length detections file (EK's schema, one video at 59.94 fps,
 //! 0-4 hand and 0-6 object boxes a frame as the detector's 0.1 / 0.01 thresholds leave them),
-//! against a one-frame file for the process's baseline memory. Run: `experiments bench import`.
+//! against a one-frame file for the process's baseline memory. `experiments bench homographies`:
+//! homography estimation on real RGB frames (the fixtures' 11 EPIC-KITCHENS frames by default).
 
 use hmf::ek::proto::{BBox, Detections, FloatVector, HandDetection, ObjectDetection};
 use rand::{Rng, SeedableRng};
@@ -103,4 +104,39 @@ pub fn import(exe: &Path, ws: &Path, frames: usize) -> Vec<String> {
         println!("{l}");
     }
     lines
+}
+
+/// Homographies between every consecutive pair of the frames in `frames/<video>/` (one video,
+/// OpenCV on one thread), `reps` times; returns the result lines (also printed).
+pub fn homographies(frames: &Path, video: &str, reps: usize) -> Vec<String> {
+    let tmp = tempfile::tempdir().expect("a scratch folder");
+    let cfg = egomotion::EstimatorConfig::default();
+    let plans = [(video.to_string(), egomotion::VideoPlan::AllFrames)];
+    let mut rates = Vec::new();
+    let mut last = None;
+    for r in 0..reps.max(1) + 1 {
+        let out = tmp.path().join("h.csv");
+        let s = egomotion::estimate_folder(frames, &plans, &cfg, None, &out, true, &|_| {})
+            .expect("homographies estimated");
+        if r > 0 {
+            rates.push(s.frames_per_s);
+        }
+        last = Some(s);
+    }
+    let s = last.expect("one run");
+    let v = &s.videos[0];
+    let mean = rates.iter().sum::<f64>() / rates.len() as f64;
+    let line = format!(
+        "homographies: {} frames of {} ({}), {} pairs -> {} rows, mean {:.0} inliers; {mean:.1} frames/s (mean of {} runs after a warm-up; SIFT + ratio test + RANSAC + refinement, OpenCV {} on one thread)",
+        v.frames_read,
+        video,
+        frames.display(),
+        v.pairs,
+        v.rows,
+        v.mean_inliers,
+        rates.len(),
+        opencv::core::get_version_string().unwrap_or_default()
+    );
+    println!("{line}");
+    vec![line]
 }
