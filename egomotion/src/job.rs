@@ -21,7 +21,8 @@ pub enum VideoPlan {
         native: Vec<u64>,
         max_gap: u32,
     },
-    /// Every consecutive pair of the image files present, numbered by their native frames.
+    /// Every consecutive pair of the image files present (folder or tar), numbered by their
+    /// native frames.
     AllFrames,
 }
 
@@ -104,7 +105,7 @@ fn estimate_video(
         })?),
         None => None,
     };
-    let mut reader = FrameReader::new(dir, video);
+    let mut reader = FrameReader::open(dir, video)?;
     let mut s = VideoSummary {
         video: video.to_string(),
         ..Default::default()

@@ -39,7 +39,7 @@ pub enum FramesError {
         first_width: i32,
         first_height: i32,
     },
-    #[error("{dir}: no frame_%010d.jpg files")]
+    #[error("{dir}: no frame_%010d.jpg files (a folder of them, or the video's .tar beside it)")]
     NoFrames { dir: PathBuf },
     #[error("{file}: cannot read: {source}")]
     Io {

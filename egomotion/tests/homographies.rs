@@ -126,7 +126,7 @@ fn invert(m: &[f64; 9]) -> [f64; 9] {
 #[test]
 fn known_warps_of_the_real_frames_are_recovered() {
     let dir = frames_dir();
-    let mut reader = FrameReader::new(&dir, "P01_01");
+    let mut reader = FrameReader::open(&dir, "P01_01").unwrap();
     let natives = egomotion::list_frames(&dir, "P01_01").unwrap();
     let mut rng = Rng(20261217);
     let cfg = EstimatorConfig::default();
@@ -349,7 +349,7 @@ fn bad_frames_are_named() {
 fn masked_boxes_hold_no_keypoints() {
     let dir = frames_dir();
     let n = egomotion::list_frames(&dir, "P01_01").unwrap()[0];
-    let img = FrameReader::new(&dir, "P01_01").read(n).unwrap();
+    let img = FrameReader::open(&dir, "P01_01").unwrap().read(n).unwrap();
     let all = features(&img, &[]).unwrap();
     let left_half = features(&img, &[[0.0, 0.0, 0.5, 1.0]]).unwrap();
     let everything = features(&img, &[[0.0, 0.0, 0.5, 1.0], [0.5, 0.0, 1.0, 1.0]]).unwrap();
@@ -363,4 +363,67 @@ fn masked_boxes_hold_no_keypoints() {
         .points()
         .iter()
         .all(|&(x, _)| x >= 0.5 * img.cols() as f32 - 1.0));
+}
+
+#[test]
+fn frames_are_read_in_place_from_the_video_tar() {
+    let dir = tempfile::tempdir().unwrap();
+    let natives = egomotion::list_frames(&frames_dir(), "P01_01").unwrap();
+    // as EK ships them: rgb_frames/P01_01.tar holding ./frame_%010d.jpg
+    let mut tar = tar::Builder::new(std::fs::File::create(dir.path().join("P01_01.tar")).unwrap());
+    for &n in &natives {
+        let name = format!("./frame_{n:010}.jpg");
+        tar.append_path_with_name(frame_file(&frames_dir(), "P01_01", n), name)
+            .unwrap();
+    }
+    tar.finish().unwrap();
+    drop(tar);
+    assert_eq!(
+        egomotion::list_frames(dir.path(), "P01_01").unwrap(),
+        natives
+    );
+    let run = |frames: &Path, out: &Path| {
+        estimate_folder(
+            frames,
+            &[("P01_01".into(), VideoPlan::AllFrames)],
+            &EstimatorConfig::default(),
+            None,
+            out,
+            false,
+            &|_| {},
+        )
+        .unwrap()
+    };
+    let (a, b) = (
+        dir.path().join("from_tar.csv"),
+        dir.path().join("from_folder.csv"),
+    );
+    run(dir.path(), &a);
+    run(&frames_dir(), &b);
+    assert_eq!(
+        std::fs::read_to_string(&a).unwrap(),
+        std::fs::read_to_string(&b).unwrap()
+    );
+    let plan = VideoPlan::Grid {
+        frames: vec![1, 4],
+        native: vec![natives[0], 99_999],
+        max_gap: 15,
+    };
+    let e = estimate_folder(
+        dir.path(),
+        &[("P01_01".into(), plan)],
+        &EstimatorConfig::default(),
+        None,
+        &dir.path().join("h.csv"),
+        false,
+        &|_| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains(
+            "P01_01.tar:frame_0000099999.jpg: missing frame (native frame 99999 of video P01_01)"
+        ),
+        "{e}"
+    );
 }

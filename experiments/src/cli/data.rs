@@ -21,14 +21,15 @@ pub enum DataCommand {
     /// EPIC-KITCHENS hand-object detections (one <video_id>.pkl per video), on the 30 fps grid.
     ImportHands(ImportHandsArgs),
     /// Estimate homographies between the RGB frames a data root's windows read
-    /// (DIR/<video_id>/frame_%010d.jpg at native fps) into its homographies.csv, or with
+    /// (DIR/<video_id>/frame_%010d.jpg or DIR/<video_id>.tar, native fps) into its homographies.csv, or with
     /// --all-frames between every consecutive pair of images into --out.
     Homographies(HomographiesArgs),
 }
 
 #[derive(Args, Clone)]
 pub struct HomographiesArgs {
-    /// Folder of EK's rgb_frames: one folder of frame_%010d.jpg per video.
+    /// Folder of EK's rgb_frames: per video a folder of frame_%010d.jpg, or EK's <video_id>.tar
+    /// of them (read in place, not extracted).
     #[arg(long)]
     pub frames: PathBuf,
     /// The data root: its splits give the frames, homographies.csv receives the rows.
@@ -115,13 +116,21 @@ fn window_frames(
 pub fn homographies(a: &HomographiesArgs) -> Result<egomotion::FolderSummary> {
     let cfg = egomotion::EstimatorConfig::default();
     let (plans, out): (Vec<(String, egomotion::VideoPlan)>, PathBuf) = if a.all_frames {
+        // a folder of frames per video, or EK's one tar per video
         let mut videos: Vec<String> = std::fs::read_dir(&a.frames)
             .with_context(|| format!("listing {}", a.frames.display()))?
             .flatten()
-            .filter(|e| e.path().is_dir())
-            .filter_map(|e| e.file_name().to_str().map(str::to_string))
+            .filter_map(|e| {
+                let name = e.file_name().to_str()?.to_string();
+                match name.strip_suffix(".tar") {
+                    Some(stem) if e.path().is_file() => Some(stem.to_string()),
+                    _ if e.path().is_dir() => Some(name),
+                    _ => None,
+                }
+            })
             .collect();
         videos.sort();
+        videos.dedup();
         if let Some(only) = &a.videos {
             videos.retain(|v| only.contains(v));
         }
