@@ -129,7 +129,7 @@ impl Attention {
 }
 
 /// The Transformer stage after the egomotion-aware Mamba: self-attention, cross-attention to a
-/// context (voxel patches / task text in part 2; skipped while there is none), MLP.
+/// context (voxel patches / task text; skipped while there is none), MLP.
 #[derive(Debug)]
 pub struct TransformerStage {
     ln1: nn::LayerNorm,

@@ -1,4 +1,4 @@
-//! Interaction-state timing (part 2): when the hand touches (contact onset) and releases
+//! Interaction-state timing: when the hand touches (contact onset) and releases
 //! (separation) within the future, from per-step states, and the median-timing baseline.
 //!
 //! Timing is in future steps: for a window whose last past state is 0 (separated), the onset is

@@ -10,7 +10,7 @@ pub struct LossWeights {
     pub regularisation: f64,
     pub angle: f64,
     pub mse: f64,
-    /// Interaction-state BCE (part 2; a mean over steps, so 1.0 weighs it like one token).
+    /// Interaction-state BCE (a mean over steps, so 1.0 weighs it like one token).
     #[serde(default = "one")]
     pub contact: f64,
     /// Scale of the trajectory SSE and the regularisation (not in the public code, which uses

@@ -40,7 +40,7 @@ pub struct UniHandConfig {
     /// one-step posterior of each visited t.
     #[serde(default)]
     pub respaced_sampling: bool,
-    /// Build the cross-attention of the Transformer stage (part 2: voxel patches / task text as
+    /// Build the cross-attention of the Transformer stage (voxel patches / task text as
     /// key/value). Off while there is no context, so no parameter sits unused.
     #[serde(default)]
     pub cross_attention: bool,
@@ -107,31 +107,31 @@ pub struct UniHandConfig {
     /// 0.092 came out of its t = 0 visit at 0.104.
     #[serde(default)]
     pub rollout_training: bool,
-    /// Part 2. Waypoint coordinates: 2 (normalised image units on the canvas) or 3 (metres in
+    /// Waypoint coordinates: 2 (normalised image units on the canvas) or 3 (metres in
     /// the first past camera frame).
     #[serde(default = "two")]
     pub coords: usize,
-    /// Part 2. Width of one egomotion row: 9 (a flattened homography) or 12 (a flattened 3x4
+    /// Width of one egomotion row: 9 (a flattened homography) or 12 (a flattened 3x4
     /// camera motion, 3D).
     #[serde(default = "nine")]
     pub egomotion_dim: usize,
-    /// Part 2. Prediction targets e of the target indicator (one-hot over joints, tiled into
+    /// Prediction targets e of the target indicator (one-hot over joints, tiled into
     /// VL-fusion); 0: no indicator.
     #[serde(default)]
     pub targets: usize,
-    /// Part 2. Width of task-instruction embeddings (tiled into VL-fusion and the key/value of
+    /// Width of task-instruction embeddings (tiled into VL-fusion and the key/value of
     /// the task-aware Transformer); `None`: no text.
     #[serde(default)]
     pub text_dim: Option<usize>,
-    /// Part 2. Key/value tokens the task embedding is projected into for the task-aware
+    /// Key/value tokens the task embedding is projected into for the task-aware
     /// Transformer (with one token the attention weights would be constant, 1).
     #[serde(default = "four")]
     pub task_tokens: usize,
-    /// Part 2. The voxel grid and encoder (key/value of the structure-aware Transformer);
+    /// The voxel grid and encoder (key/value of the structure-aware Transformer);
     /// `None`: no voxel context.
     #[serde(default)]
     pub voxel: Option<VoxelConfig>,
-    /// Part 2. The interaction-state decoder (sigmoid per future step) and its BCE loss.
+    /// The interaction-state decoder (sigmoid per future step) and its BCE loss.
     #[serde(default)]
     pub contact: bool,
     pub loss: LossWeights,
@@ -385,7 +385,7 @@ pub struct WindowBatch {
     /// [B, N_f, 2], [B, N_f]
     pub future_waypoints: Tensor,
     pub future_valid: Tensor,
-    /// Part 2: target indicator, task text, voxels, contact labels.
+    /// The universal inputs: target indicator, task text, voxels, contact labels.
     pub conditions: Conditions,
 }
 

@@ -1,4 +1,4 @@
-//! Skill worlds (part 2): small synthetic window sets, each built so that only one part of
+//! Skill worlds: small synthetic window sets, each built so that only one part of
 //! Uni-Hand can solve it (docs/universal.md gives the equations). Every parameter is a field of
 //! [`SkillWorldConfig`], fixed before any model was trained; the draws come from ChaCha8 seeded
 //! by (world, seed), so a set is identical on every machine.

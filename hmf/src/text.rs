@@ -1,4 +1,4 @@
-//! Task instructions (part 2): an embedding per instruction, tiled into VL-fusion and used as the
+//! Task instructions: an embedding per instruction, tiled into VL-fusion and used as the
 //! key/value of the task-aware Transformer. The paper encodes instructions with CLIP, which
 //! cannot run here; embeddings are read from a file computed elsewhere (any encoder), and a
 //! deterministic built-in encoder serves tests and the synthetic world.

@@ -199,7 +199,7 @@ pub fn train_step(
     loss.double_value(&[])
 }
 
-/// Trains in memory on every row of a batch (no checkpoints): the skill worlds of part 2 and
+/// Trains in memory on every row of a batch (no checkpoints): the skill worlds (docs/universal.md) and
 /// other small studies. Returns the mean loss of each epoch.
 pub fn fit(model: &UniHand, vs: &VarStore, data: &WindowBatch, seed: u64) -> Vec<f64> {
     let cfg = &model.cfg;

@@ -1,4 +1,4 @@
-//! Voxel context (part 2, 3D): past point clouds are moved onto the canvas (the first past camera
+//! Voxel context (3D): past point clouds are moved onto the canvas (the first past camera
 //! frame), fused, voxelised (paper: 20^3 cells of 0.05 m) and encoded by 3D convolutions into
 //! voxel patches (paper: 27 x 1024), the key/value of the structure-aware Transformer.
 //!

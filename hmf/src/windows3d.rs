@@ -1,4 +1,4 @@
-//! 3D windows (part 2): waypoints in metres on the canvas = the first past camera frame, egomotion
+//! 3D windows: waypoints in metres on the canvas = the first past camera frame, egomotion
 //! as camera motions to the canvas, and the voxelised past point clouds.
 //!
 //! Files of a 3D data root (docs/universal.md):

@@ -128,7 +128,7 @@ fn show(name: &str, m: &MeanCi) -> String {
 }
 
 #[test]
-fn paper_voxel_patches_and_part2_layers() {
+fn paper_voxel_patches_and_universal_layers() {
     let _one_at_a_time = serial();
     let v = VoxelConfig::paper();
     assert_eq!((v.grid, v.patch_side(), v.patches()), (20, 3, 27));
@@ -179,7 +179,7 @@ fn paper_voxel_patches_and_part2_layers() {
 }
 
 #[test]
-fn every_part2_parameter_gets_a_gradient() {
+fn every_universal_parameter_gets_a_gradient() {
     let _one_at_a_time = serial();
     let w = SkillWorldConfig::default();
     let vox = VoxelConfig::quick();
