@@ -14,20 +14,7 @@ fn frames_dir() -> PathBuf {
 }
 
 fn golden_rows() -> Vec<(u64, u64, [f64; 9])> {
-    let text =
-        std::fs::read_to_string(testkit::golden_dir("frames").join("homographies.csv")).unwrap();
-    text.lines()
-        .skip(1)
-        .map(|l| {
-            let v: Vec<&str> = l.split(',').collect();
-            let h: Vec<f64> = v[3..].iter().map(|x| x.parse().unwrap()).collect();
-            (
-                v[1].parse().unwrap(),
-                v[2].parse().unwrap(),
-                h.try_into().unwrap(),
-            )
-        })
-        .collect()
+    read_rows(&testkit::golden_dir("frames").join("homographies.csv"))
 }
 
 fn image_size() -> (f64, f64) {
@@ -249,8 +236,8 @@ fn a_pair_that_fails_gets_no_row_and_the_chain_breaks_there() {
         std::fs::read_to_string(&out).unwrap().lines().next(),
         Some(HOMOGRAPHY_HEADER)
     );
-    // the rows read back through the data root's reader
-    let h = hmf_free_check(&out);
+    // every row is well formed
+    let h = rows_are_finite(&out);
     assert_eq!(h, rows.len());
     // a rerun without --overwrite refuses
     let e = estimate_folder(
@@ -267,8 +254,8 @@ fn a_pair_that_fails_gets_no_row_and_the_chain_breaks_there() {
     assert!(e.contains("homographies.csv exists"), "{e}");
 }
 
-/// Every row is finite with h22 = 1 (the data root's reader checks the rest).
-fn hmf_free_check(path: &Path) -> usize {
+/// Every row is finite with h22 = 1.
+fn rows_are_finite(path: &Path) -> usize {
     let rows = read_rows(path);
     for r in &rows {
         assert!(r.2.iter().all(|v| v.is_finite()) && (r.2[8] - 1.0).abs() < 1e-12);
