@@ -15,6 +15,8 @@ if [[ "$(id -u)" -eq 0 ]]; then export UNIHAND_REQUIRE_MOUNT=1; fi
 # formatting and lints first: they fail in seconds, the tests take minutes
 cargo fmt --all --check
 cargo clippy --locked --workspace --all-targets -- -D warnings
+# dependency direction: no module cycle, hmf uses only rulstm's annotation and sampler types
+python3 scripts/module_graph.py "$root"
 echo "test: libtorch threads: ${OMP_NUM_THREADS:-all cores ($(nproc))}" >&2
 cargo test --workspace --locked --no-fail-fast "$@"
 

@@ -95,7 +95,7 @@ fn main() {
     let vs = tch::nn::VarStore::new(tch::Device::Cpu);
     tch::manual_seed(0);
     let model = UniHand::new(&vs.root(), &cfg);
-    let mut opt = hmf::train::AdamW::new(cfg.lr);
+    let mut opt = common::optim::AdamW::new(cfg.lr);
     let mut sampler = hmf::diffusion::LossAwareSampler::new(cfg.diffusion_steps);
     let decay = |name: &str| {
         if UniHand::is_denoiser_param(name) {

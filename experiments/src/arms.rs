@@ -159,7 +159,7 @@ pub fn train_arm(
         dropout: preset.dropout,
     };
     let model = {
-        let _rng = rulstm::train::torch_rng();
+        let _rng = common::rng::torch_rng();
         tch::manual_seed(seed as i64);
         Branch::new(&vs.root(), &cfg, adapted.map(|(t, _)| t.size()[2] as usize))
     };

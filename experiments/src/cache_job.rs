@@ -76,7 +76,7 @@ pub fn step_name(m: Moment) -> String {
 
 /// A stable hash of byte strings, hex (the synthetic world's FNV-1a).
 pub fn fingerprint(parts: &[&[u8]]) -> String {
-    format!("{:016x}", crate::synth::story::stable_hash(parts))
+    format!("{:016x}", common::hash::fnv1a_parts(parts))
 }
 
 /// A data root's fingerprint: the annotation CSVs, hands.csv size and world.json if present.
@@ -162,11 +162,7 @@ pub fn sample_seed(seed: u64, k: usize) -> u64 {
     if k == 0 {
         seed
     } else {
-        crate::synth::story::stable_hash(&[
-            &seed.to_le_bytes(),
-            &(k as u64).to_le_bytes(),
-            b"sample",
-        ])
+        common::hash::fnv1a_parts(&[&seed.to_le_bytes(), &(k as u64).to_le_bytes(), b"sample"])
     }
 }
 

@@ -160,7 +160,7 @@ fn fit_and_score(
     l2: f64,
     seed: i64,
 ) -> Vec<bool> {
-    let _rng = rulstm::train::torch_rng();
+    let _rng = common::rng::torch_rng();
     tch::manual_seed(seed);
     let d = xt.size()[1];
     let vs = nn::VarStore::new(Device::Cpu);

@@ -50,7 +50,7 @@ pub fn train(
 ) -> Result<Trained, hmf::train::HmfTrainError> {
     let vs = nn::VarStore::new(Device::Cpu);
     let model = {
-        let _rng = rulstm::train::torch_rng();
+        let _rng = common::rng::torch_rng();
         tch::manual_seed(seed as i64);
         UniHand::new(&vs.root(), cfg)
     };

@@ -139,12 +139,9 @@ fn shard_name(k: usize) -> String {
 /// FNV-1a over a file's bytes, hex.
 fn file_hash(file: &Path) -> Result<String, CacheError> {
     let bytes = std::fs::read(file).map_err(io(file))?;
-    let mut h: u64 = 0xcbf29ce484222325;
-    for b in bytes {
-        h ^= b as u64;
-        h = h.wrapping_mul(0x100000001b3);
-    }
-    Ok(format!("{h:016x}"))
+    let mut h = fnv::FnvHasher::default();
+    std::hash::Hasher::write(&mut h, &bytes);
+    Ok(format!("{:016x}", std::hash::Hasher::finish(&h)))
 }
 
 /// Writes `text` to `path` through a temporary sibling and a rename.

@@ -8,8 +8,10 @@
 
 use hmf::eval::{mean_ci, per_window_errors};
 use hmf::model::{Branch, Conditions, UniHand, UniHandConfig, WindowBatch};
-use hmf::skill_worlds::{self, SkillWorldConfig};
+#[path = "../tests/support/skill_worlds.rs"]
+mod skill_worlds;
 use hmf::voxel::VoxelConfig;
+use skill_worlds::SkillWorldConfig;
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
@@ -95,7 +97,7 @@ fn main() {
     let np = c.window.n_past as i64;
     let tr_ade = {
         let idx = Tensor::arange(400, (Kind::Int64, Device::Cpu));
-        let t = hmf::train::select(&train, &idx);
+        let t = train.select(&idx);
         let (n, nf, d) = (400, c.window.n_future as i64, c.latent as i64);
         tch::manual_seed(7);
         let draws: Vec<Vec<Tensor>> = [Branch::Emf, Branch::Hmf]

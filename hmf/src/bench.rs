@@ -33,7 +33,7 @@ pub fn unihand(cfg: UniHandConfig, reps: usize) -> Vec<String> {
         future_valid: Tensor::ones([b, nf], f),
         conditions: Default::default(),
     };
-    let mut opt = crate::train::AdamW::new(cfg.lr);
+    let mut opt = common::optim::AdamW::new(cfg.lr);
     let t = Tensor::randint(1000, [b], (Kind::Int64, Device::Cpu));
     let w = Tensor::ones([b], f);
     let mut times = Vec::new();
@@ -46,7 +46,7 @@ pub fn unihand(cfg: UniHandConfig, reps: usize) -> Vec<String> {
         }
     }
     times.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    let peak = rulstm::machine::matmul_peak_gflops();
+    let peak = common::machine::matmul_peak_gflops();
     say!("measured matmul peak (1024^3 f32): {peak:.1} GFLOP/s");
     let tr = times[times.len() / 2];
     let tr_flops = crate::flops::training_step(&cfg, b as usize);
@@ -74,7 +74,7 @@ pub fn unihand(cfg: UniHandConfig, reps: usize) -> Vec<String> {
     say!("one HMF visit counts {:.2} GFLOP", visit / 1e9);
     say!(
         "peak memory (VmHWM): {:.2} GB",
-        rulstm::machine::peak_rss_gb()
+        common::machine::peak_rss_gb()
     );
     lines
 }

@@ -159,7 +159,7 @@ impl WindowSet {
 
     /// Rows `idx` of every tensor.
     pub fn select(&self, idx: &Tensor) -> WindowBatch {
-        crate::train::select(&self.batch, idx)
+        self.batch.select(idx)
     }
 
     /// Indices of windows with a usable past and every future target present (for training and

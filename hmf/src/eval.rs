@@ -201,10 +201,7 @@ fn mlp_inputs(set: &WindowSet, idx: &Tensor, np: i64) -> (Tensor, Tensor) {
 
 /// Whether a window's video is in the held-out tenth (a stable hash of the name).
 fn held_out_video(video: &str) -> bool {
-    video.bytes().fold(0xcbf29ce484222325u64, |h, b| {
-        (h ^ b as u64).wrapping_mul(0x100000001b3)
-    }) % 10
-        == 0
+    common::hash::fnv1a(video.as_bytes()) % 10 == 0
 }
 
 impl MlpBaseline {
@@ -217,7 +214,7 @@ impl MlpBaseline {
         max_epochs: usize,
         seed: i64,
     ) -> Self {
-        let _rng = rulstm::train::torch_rng();
+        let _rng = common::rng::torch_rng();
         tch::manual_seed(seed);
         let np = n_past as i64;
         let (fit, held): (Vec<i64>, Vec<i64>) = idx

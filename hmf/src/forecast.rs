@@ -10,17 +10,12 @@ use tch::{Kind, Tensor};
 
 /// The stable seed of a window's noise.
 pub fn window_seed(key: &WindowKey, seed: u64) -> u64 {
-    let mut h: u64 = 0xcbf29ce484222325 ^ seed.wrapping_mul(0x9e37_79b9_7f4a_7c15);
-    for b in key
-        .video
-        .bytes()
-        .chain(key.end_frame.to_le_bytes())
-        .chain([key.side as u8])
-    {
-        h ^= b as u64;
-        h = h.wrapping_mul(0x100000001b3);
-    }
-    h
+    use common::hash::{Fnv1a, OFFSET_BASIS};
+    Fnv1a::with_basis(OFFSET_BASIS ^ seed.wrapping_mul(0x9e37_79b9_7f4a_7c15))
+        .write(key.video.as_bytes())
+        .write(key.end_frame.to_le_bytes())
+        .write([key.side as u8])
+        .finish()
 }
 
 /// Every noise draw of one window for one branch: `draws` x N_f x f floats.

@@ -21,7 +21,6 @@ pub mod forecast;
 pub mod losses;
 pub mod mamba;
 pub mod model;
-pub mod skill_worlds;
 pub mod text;
 pub mod train;
 pub mod voxel;

@@ -389,6 +389,20 @@ pub struct WindowBatch {
     pub conditions: Conditions,
 }
 
+impl WindowBatch {
+    /// Rows `idx` of every tensor.
+    pub fn select(&self, idx: &Tensor) -> WindowBatch {
+        WindowBatch {
+            past_waypoints: self.past_waypoints.index_select(0, idx),
+            egomotion: self.egomotion.index_select(0, idx),
+            visual: self.visual.index_select(0, idx),
+            future_waypoints: self.future_waypoints.index_select(0, idx),
+            future_valid: self.future_valid.index_select(0, idx),
+            conditions: self.conditions.select(idx),
+        }
+    }
+}
+
 /// What sampling returns.
 #[derive(Debug)]
 pub struct Forecast {

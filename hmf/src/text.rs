@@ -132,9 +132,7 @@ impl TextEncoder for BagOfWords {
             });
         }
         for w in &words {
-            let h = w.bytes().fold(0xcbf29ce484222325u64, |h, b| {
-                (h ^ b as u64).wrapping_mul(0x100000001b3)
-            });
+            let h = common::hash::fnv1a(w.as_bytes());
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(h);
             for a in acc.iter_mut() {
                 let x: f64 = StandardNormal.sample(&mut rng);

@@ -1,69 +1,16 @@
-//! Training Uni-Hand: AdamW written out (so its moments checkpoint), the loss-aware timestep
+//! Training Uni-Hand: AdamW (`common::optim`, so its moments checkpoint), the loss-aware timestep
 //! sampler, safetensors checkpoints with a JSON config and exact resume at epoch boundaries.
 
 use crate::dataset::WindowSet;
 use crate::diffusion::LossAwareSampler;
 use crate::model::{UniHand, UniHandConfig, WindowBatch};
+use common::optim::AdamW;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use tch::nn::VarStore;
 use tch::{Kind, Tensor};
-
-/// AdamW (decoupled weight decay; Adam's bias correction) with per-name state.
-#[derive(Debug)]
-pub struct AdamW {
-    pub lr: f64,
-    pub betas: (f64, f64),
-    pub eps: f64,
-    pub step: i64,
-    pub m: HashMap<String, Tensor>,
-    pub v: HashMap<String, Tensor>,
-}
-
-impl AdamW {
-    pub fn new(lr: f64) -> Self {
-        AdamW {
-            lr,
-            betas: (0.9, 0.999),
-            eps: 1e-8,
-            step: 0,
-            m: HashMap::new(),
-            v: HashMap::new(),
-        }
-    }
-
-    /// zero_grad, backward, update; `decay(name)` gives each variable's weight decay.
-    pub fn step(&mut self, vs: &VarStore, loss: &Tensor, decay: &dyn Fn(&str) -> f64) {
-        let vars = rulstm::train::zero_grad_and_backward(vs, loss);
-        self.step += 1;
-        let (b1, b2) = self.betas;
-        let bc1 = 1.0 - b1.powi(self.step as i32);
-        let bc2 = 1.0 - b2.powi(self.step as i32);
-        tch::no_grad(|| {
-            for (name, v) in vars.iter() {
-                let g = v.grad();
-                if !g.defined() {
-                    continue;
-                }
-                let m = self.m.entry(name.clone()).or_insert_with(|| v.zeros_like());
-                let _ = m.g_mul_scalar_(b1);
-                let _ = m.g_add_(&(&g * (1.0 - b1)));
-                let vv = self.v.entry(name.clone()).or_insert_with(|| v.zeros_like());
-                let _ = vv.g_mul_scalar_(b2);
-                let _ = vv.g_add_(&(g.square() * (1.0 - b2)));
-                let mut p = v.shallow_clone();
-                let wd = decay(name);
-                if wd > 0.0 {
-                    let _ = p.g_mul_scalar_(1.0 - self.lr * wd);
-                }
-                let upd = (&*m / bc1) / ((&*vv / bc2).sqrt() + self.eps) * self.lr;
-                let _ = p.g_sub_(&upd);
-            }
-        });
-    }
-}
 
 #[derive(Debug, thiserror::Error)]
 pub enum HmfTrainError {
@@ -203,7 +150,7 @@ pub fn train_step(
 /// other small studies. Returns the mean loss of each epoch.
 pub fn fit(model: &UniHand, vs: &VarStore, data: &WindowBatch, seed: u64) -> Vec<f64> {
     let cfg = &model.cfg;
-    let _rng = rulstm::train::torch_rng();
+    let _rng = common::rng::torch_rng();
     tch::manual_seed(seed as i64 & 0x7fff_ffff);
     let mut opt = AdamW::new(cfg.lr);
     let mut sampler = LossAwareSampler::new(cfg.diffusion_steps);
@@ -228,7 +175,7 @@ pub fn fit(model: &UniHand, vs: &VarStore, data: &WindowBatch, seed: u64) -> Vec
                 vs,
                 &mut opt,
                 &mut sampler,
-                &select(data, &Tensor::from_slice(chunk)),
+                &data.select(&Tensor::from_slice(chunk)),
                 &mut rng,
                 &decay,
             );
@@ -236,18 +183,6 @@ pub fn fit(model: &UniHand, vs: &VarStore, data: &WindowBatch, seed: u64) -> Vec
         losses.push(total / order.len().div_ceil(cfg.batch_size) as f64);
     }
     losses
-}
-
-/// Rows `idx` of every tensor of a batch.
-pub fn select(b: &WindowBatch, idx: &Tensor) -> WindowBatch {
-    WindowBatch {
-        past_waypoints: b.past_waypoints.index_select(0, idx),
-        egomotion: b.egomotion.index_select(0, idx),
-        visual: b.visual.index_select(0, idx),
-        future_waypoints: b.future_waypoints.index_select(0, idx),
-        future_valid: b.future_valid.index_select(0, idx),
-        conditions: b.conditions.select(idx),
-    }
 }
 
 /// Trains on the supervised windows of `train`; writes `model.safetensors`, `adam.safetensors`,
@@ -262,7 +197,7 @@ pub fn train(
     progress: &mut dyn FnMut(usize, usize, f64),
 ) -> Result<HmfState, HmfTrainError> {
     let cfg = &model.cfg;
-    let _rng = rulstm::train::torch_rng();
+    let _rng = common::rng::torch_rng();
     std::fs::create_dir_all(dir).map_err(|e| ck(dir, e))?;
     let found = train.batch.visual.size()[2] as usize;
     if found != cfg.feat_dim {

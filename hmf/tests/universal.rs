@@ -1,5 +1,5 @@
 //! Each universal part of Uni-Hand shown to do its job on a skill world built so that only that
-//! part can solve it (hmf::skill_worlds, docs/universal.md). Every learned behaviour is judged
+//! part can solve it (tests/support/skill_worlds.rs, docs/universal.md). Every learned behaviour is judged
 //! over several training seeds: a seed's gain is the mean paired difference over the validation
 //! windows, and the verdict is the t interval of those gains over seeds (testkit::SeedGains), so
 //! it does not rest on one training run, whose float32 kernels differ between CPUs. The numbers
@@ -8,8 +8,9 @@
 use hmf::contact::{median_timing, timing_errors, transition_step};
 use hmf::eval::{mean_ci, per_window_errors, MeanCi};
 use hmf::model::{Branch, Conditions, UniHand, UniHandConfig, WindowBatch};
-use hmf::skill_worlds::{self, SkillWorldConfig};
+mod support;
 use hmf::voxel::VoxelConfig;
+use support::skill_worlds::{self, SkillWorldConfig};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 use testkit::SeedGains;
@@ -245,13 +246,10 @@ fn voxels_see_the_obstacle() {
     // the same model trained with no voxel context: what the waypoints and egomotion alone allow
     let blind_set = WindowBatch {
         conditions: Conditions::default(),
-        ..hmf::train::select(
-            &train_set,
-            &Tensor::arange(
-                train_set.past_waypoints.size()[0],
-                (Kind::Int64, Device::Cpu),
-            ),
-        )
+        ..train_set.select(&Tensor::arange(
+            train_set.past_waypoints.size()[0],
+            (Kind::Int64, Device::Cpu),
+        ))
     };
     let blind_cfg = UniHandConfig {
         voxel: None,

@@ -8,7 +8,7 @@
 //! `experiments bench rulstm`.
 
 use crate::model::{anticipation_loss, RuLstm, RuLstmConfig, Unroll};
-use crate::train::Sgd;
+use common::optim::Sgd;
 use std::time::Instant;
 use tch::{nn, Device, Kind, Tensor};
 
@@ -47,7 +47,7 @@ pub fn throughput(reps: usize) -> Vec<String> {
         tch::get_num_threads(),
         tch::utils::has_mkl()
     );
-    let peak = crate::machine::matmul_peak_gflops();
+    let peak = common::machine::matmul_peak_gflops();
     say!("measured matmul peak (1024^3 f32): {peak:.1} GFLOP/s");
 
     tch::manual_seed(0);
@@ -90,7 +90,7 @@ pub fn throughput(reps: usize) -> Vec<String> {
     say!("evaluation batch (batch {b}): {ev:.3} s = {:.1} samples/s; reference {REF_EVAL_S} s -> {:.2}x; {:.1} GFLOP/s ({:.0} % of peak)", bf / ev, REF_EVAL_S / ev, eval_flops / ev / 1e9, 100.0 * eval_flops / ev / 1e9 / peak);
     say!(
         "peak memory (VmHWM): {:.2} GB",
-        crate::machine::peak_rss_gb()
+        common::machine::peak_rss_gb()
     );
     lines
 }

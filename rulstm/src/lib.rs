@@ -18,6 +18,5 @@ pub use model::{RuLstm, RuLstmConfig, RuLstmFusion, Unroll};
 pub mod bench;
 pub mod branch;
 pub mod dataset;
-pub mod machine;
 pub mod metrics;
 pub mod train;

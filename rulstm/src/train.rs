@@ -14,77 +14,13 @@ use crate::dataset::{SequenceSet, Task};
 use crate::metrics::{evaluate, Metrics, StepScores};
 use crate::model::{anticipation_loss, Unroll};
 use crate::sampler::SamplerConfig;
+use common::optim::Sgd;
+use common::rng::torch_rng;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use tch::nn::VarStore;
 use tch::{Kind, Tensor};
-
-/// libtorch's default generator (dropout, randn, init) is process-global: code that seeds it and
-/// relies on the sequence (model construction after `manual_seed`, a training run) holds this lock,
-/// so runs in parallel threads stay repeatable.
-pub fn torch_rng() -> std::sync::MutexGuard<'static, ()> {
-    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    LOCK.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-/// Zeroes every gradient of `vs`, back-propagates `loss`, and returns the variables by name.
-pub fn zero_grad_and_backward(vs: &VarStore, loss: &Tensor) -> HashMap<String, Tensor> {
-    let vars = vs.variables();
-    for v in vars.values() {
-        let mut g = v.grad();
-        if g.defined() {
-            let _ = g.zero_();
-        }
-    }
-    loss.backward();
-    vars
-}
-
-/// SGD with momentum, PyTorch's rule without dampening or Nesterov: the buffer is the gradient at
-/// the first step, then `momentum * buf + grad`; the weight moves by `-lr * buf`. Buffers are
-/// keyed by variable name so they can be checkpointed.
-#[derive(Debug)]
-pub struct Sgd {
-    pub lr: f64,
-    pub momentum: f64,
-    pub buffers: HashMap<String, Tensor>,
-}
-
-impl Sgd {
-    pub fn new(_vs: &VarStore, lr: f64, momentum: f64) -> Self {
-        Sgd {
-            lr,
-            momentum,
-            buffers: HashMap::new(),
-        }
-    }
-
-    /// zero_grad, backward, step.
-    pub fn step(&mut self, vs: &VarStore, loss: &Tensor) {
-        let vars = zero_grad_and_backward(vs, loss);
-        tch::no_grad(|| {
-            for (name, v) in vars.iter() {
-                if !v.requires_grad() {
-                    continue;
-                }
-                let g = v.grad();
-                let g = if g.defined() { g } else { v.zeros_like() };
-                match self.buffers.get_mut(name) {
-                    None => {
-                        self.buffers.insert(name.clone(), g.detach().copy());
-                    }
-                    Some(b) => {
-                        let _ = b.g_mul_scalar_(self.momentum);
-                        let _ = b.g_add_(&g);
-                    }
-                }
-                let mut v = v.shallow_clone();
-                let _ = v.g_sub_(&(&self.buffers[name] * self.lr));
-            }
-        });
-    }
-}
 
 /// Training settings (the reference's defaults).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -83,7 +83,7 @@ fn three_sgd_steps_match_reference() {
         })
         .collect();
     load(&mut vs, &init, "");
-    let mut opt = rulstm::train::Sgd::new(&vs, lr, mom);
+    let mut opt = common::optim::Sgd::new(&vs, lr, mom);
     let want_loss = Vec::<f32>::try_from(&g["loss"]).unwrap();
     for s in 0..steps {
         let x = g["inputs"].get(s);

@@ -58,7 +58,7 @@ fn run(
         dropout: 0.8,
     };
     let model = {
-        let _rng = rulstm::train::torch_rng();
+        let _rng = common::rng::torch_rng();
         tch::manual_seed(11);
         Branch::new(&vs.root(), &cfg, None)
     };
@@ -249,7 +249,7 @@ fn fusion_of_three_branches_trains_end_to_end() {
         })
         .collect();
     let fusion = {
-        let _rng = rulstm::train::torch_rng();
+        let _rng = common::rng::torch_rng();
         tch::manual_seed(5);
         RuLstmFusion::new(&vs.root(), &cfgs, 0.5)
     };

@@ -266,7 +266,7 @@ fn build_cmd(a: BuildArgs) -> Result<()> {
             a.out.display()
         )
     })?;
-    let peak = rulstm::machine::peak_rss_gb();
+    let peak = common::machine::peak_rss_gb();
     let json = serde_json::json!({"summary": s, "peak_rss_gb": peak, "clips_per_s": s.computed as f64 / s.seconds.max(1e-9), "checkpoint": a.checkpoint, "data": a.data, "clips_per_shard": a.clips_per_shard, "provenance": experiments::report::provenance(serde_json::Value::Null)});
     let p = a.out.join("build.json");
     std::fs::write(&p, serde_json::to_string_pretty(&json)?)

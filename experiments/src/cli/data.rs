@@ -314,7 +314,7 @@ pub fn import_hands(a: &ImportHandsArgs) -> Result<hmf::ek::FolderImport> {
         cfg.hand_threshold,
         out.seconds,
         native as f64 / out.seconds.max(1e-9),
-        rulstm::machine::peak_rss_gb()
+        common::machine::peak_rss_gb()
     );
     Ok(out)
 }

@@ -8,23 +8,8 @@ use rand_distr::{Distribution, StandardNormal};
 
 pub const FPS: f64 = 30.0;
 
-/// A stable 64-bit hash (FNV-1a) of a key, so per-frame randomness does not depend on the
-/// order in which frames are generated.
-pub fn stable_hash(parts: &[&[u8]]) -> u64 {
-    let mut h: u64 = 0xcbf29ce484222325;
-    for p in parts {
-        for b in *p {
-            h ^= *b as u64;
-            h = h.wrapping_mul(0x100000001b3);
-        }
-        h ^= 0xff;
-        h = h.wrapping_mul(0x100000001b3);
-    }
-    h
-}
-
 pub fn rng_for(seed: u64, parts: &[&[u8]]) -> ChaCha8Rng {
-    ChaCha8Rng::seed_from_u64(seed ^ stable_hash(parts))
+    ChaCha8Rng::seed_from_u64(seed ^ common::hash::fnv1a_parts(parts))
 }
 
 fn gaussian_vec(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {

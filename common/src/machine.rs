@@ -1,9 +1,6 @@
 //! Facts about the machine that benchmarks and run summaries report: peak memory and the
 //! measured matmul peak.
 
-use std::time::Instant;
-use tch::{Device, Kind, Tensor};
-
 /// This process's peak resident memory (VmHWM) in GB; 0 where /proc is not available.
 pub fn peak_rss_gb() -> f64 {
     let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
@@ -17,6 +14,8 @@ pub fn peak_rss_gb() -> f64 {
 
 /// The measured f32 matmul rate of this machine (1024^3 products, 10 repetitions), GFLOP/s.
 pub fn matmul_peak_gflops() -> f64 {
+    use std::time::Instant;
+    use tch::{Device, Kind, Tensor};
     let (x, y) = (
         Tensor::randn([1024, 1024], (Kind::Float, Device::Cpu)),
         Tensor::randn([1024, 1024], (Kind::Float, Device::Cpu)),

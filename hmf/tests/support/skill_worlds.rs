@@ -17,9 +17,11 @@
 //!   or carries it to a release point; the distance, the speed and whether the hand holds are in
 //!   the visual features, so the timing of contact and separation follows from the inputs.
 
-use crate::model::{Conditions, WindowBatch};
-use crate::text::{BagOfWords, TextEncoder};
-use crate::voxel::{voxelise, Rigid, VoxelConfig};
+// included by the skill tests and by examples/skill_diag.rs, each using a part of it
+#![allow(dead_code)]
+use hmf::model::{Conditions, WindowBatch};
+use hmf::text::{BagOfWords, TextEncoder};
+use hmf::voxel::{voxelise, Rigid, VoxelConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
@@ -155,9 +157,7 @@ impl Rows {
 }
 
 fn rng(world: &str, seed: u64) -> ChaCha8Rng {
-    let h = world.bytes().fold(0xcbf29ce484222325u64, |h, b| {
-        (h ^ b as u64).wrapping_mul(0x100000001b3)
-    });
+    let h = common::hash::fnv1a(world.as_bytes());
     ChaCha8Rng::seed_from_u64(h ^ seed.wrapping_mul(0x9e37_79b9_7f4a_7c15))
 }
 

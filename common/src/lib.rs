@@ -1,0 +1,12 @@
+//! Utilities that both `hmf` (Uni-Hand) and `rulstm` (the recogniser) need, so that neither
+//! imports the other's training code for them.
+//!
+//! - [`rng`]: the lock around libtorch's process-global generator.
+//! - [`optim`]: SGD with momentum and AdamW, written out so their state is named and checkpoints.
+//! - [`machine`]: peak memory and the measured matmul peak, for benchmarks and run summaries.
+//! - [`hash`]: FNV-1a, the stable hash behind seeds, fingerprints and per-key randomness.
+
+pub mod hash;
+pub mod machine;
+pub mod optim;
+pub mod rng;
