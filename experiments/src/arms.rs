@@ -220,3 +220,71 @@ pub fn train_arm(
         seconds: t0.elapsed().as_secs_f64(),
     })
 }
+
+/// Errors of the arms stage.
+#[derive(Debug, thiserror::Error)]
+pub enum ArmsError {
+    #[error("adding the HM features to the branch's sequences: {0}")]
+    Added(#[from] rulstm::dataset::DatasetError),
+    #[error(transparent)]
+    Train(#[from] rulstm::train::TrainError),
+}
+
+/// Both arms' results, seed by seed (`vanilla[i]` and `enhanced[i]` share seed i).
+pub struct ArmResults {
+    pub vanilla: Vec<ArmResult>,
+    pub enhanced: Vec<ArmResult>,
+}
+
+impl ArmResults {
+    pub fn all(&self) -> Vec<ArmResult> {
+        self.vanilla.iter().chain(&self.enhanced).cloned().collect()
+    }
+}
+
+/// The arms stage of a run: vanilla and enhanced RU-LSTM for seeds 0..`seeds`, checkpoints under
+/// `out/checkpoints/<arm>-seed<k>/` (an interrupted run resumes). The enhanced arm's sequences
+/// hold x + a; with `adapter` the branch adds W a + b itself. `progress` after each arm and seed.
+pub fn train_arms(
+    root: &DataRoot,
+    data: &BranchData,
+    added: &crate::fusion::AddedFeatures,
+    adapter: bool,
+    preset: &RuLstmPreset,
+    seeds: usize,
+    out: &Path,
+    progress: &mut dyn FnMut(&ArmResult),
+) -> Result<ArmResults, ArmsError> {
+    let enhanced = if adapter {
+        None
+    } else {
+        Some(BranchData {
+            train: data.train.with_added(&added.train)?,
+            val: data.val.with_added(&added.val)?,
+        })
+    };
+    let mut results = ArmResults {
+        vanilla: Vec::new(),
+        enhanced: Vec::new(),
+    };
+    for seed in 0..seeds as u64 {
+        let arms = [
+            ("vanilla", data, None),
+            (
+                "enhanced",
+                enhanced.as_ref().unwrap_or(data),
+                adapter.then_some((&added.train, &added.val)),
+            ),
+        ];
+        for (arm, arm_data, adapted) in arms {
+            let ckpt = out.join("checkpoints").join(format!("{arm}-seed{seed}"));
+            let r = train_arm(root, arm_data, arm, preset, seed, &ckpt, adapted)?;
+            progress(&r);
+            match arm {
+                "vanilla" => results.vanilla.push(r),
+                _ => results.enhanced.push(r),
+            }
+        }
+    }
+    Ok(results)
+}

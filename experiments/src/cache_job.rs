@@ -1,5 +1,5 @@
-//! Building the HM-latent cache of a split with a trained Uni-Hand, and reading it back as the
-//! features added to an RU-LSTM branch.
+//! Building the HM-latent cache of a split with a trained Uni-Hand (`fusion` reads it back as
+//! the features added to an RU-LSTM branch).
 //!
 //! Causality: the feature of a step at frame f comes from the window ending at f, whose inputs are
 //! frames <= f only (see `hmf::windows`); its noise is seeded by (video, frame, hand, seed) and its
@@ -14,7 +14,6 @@ use feature_cache::pooling::Pooling;
 use hmf::dataset::{build_windows, Moment};
 use hmf::forecast::forecast;
 use hmf::model::UniHand;
-use rulstm::dataset::{SequenceSet, Task};
 use std::collections::HashMap;
 use std::path::Path;
 use tch::{Kind, Tensor};
@@ -347,140 +346,41 @@ pub fn sampler_frame(s: &rulstm::Segment, m: Moment, sc: &rulstm::SamplerConfig)
     }
 }
 
-/// Standardises added features per channel with the **training** split's statistics (mean and
-/// standard deviation over its valid steps), so the HM features enter the additive fusion at
-/// the scale of the branch's own features whatever the latents' scale; steps without a usable
-/// hand stay zero. Returns the two sets and the (mean, std) per channel.
-pub fn standardised(train: &Tensor, val: &Tensor) -> (Tensor, Tensor, Vec<f32>, Vec<f32>) {
-    rescaled(train, val, true)
-}
-
-/// Removes the **training** split's per-channel mean (over its valid steps) from the added
-/// features and keeps their scale. Why: the latents' mean is a constant offset, and the branch's
-/// input dropout multiplies it by a Bernoulli mask, so during training it becomes noise of
-/// variance mean^2 p / (1 - p) per channel that the evaluation never sees. Steps without a usable
-/// hand stay zero. Returns the two sets and the (mean, std) per channel.
-pub fn centred(train: &Tensor, val: &Tensor) -> (Tensor, Tensor, Vec<f32>, Vec<f32>) {
-    rescaled(train, val, false)
-}
-
-fn rescaled(train: &Tensor, val: &Tensor, scale: bool) -> (Tensor, Tensor, Vec<f32>, Vec<f32>) {
-    let d = train.size()[2];
-    let flat = train.reshape([-1, d]);
-    let valid = flat.abs().sum_dim_intlist(-1, false, Kind::Float).gt(0.0);
-    let rows = flat.index_select(0, &valid.nonzero().squeeze_dim(1));
-    let (mean, std) = if rows.size()[0] > 1 {
-        (
-            rows.mean_dim(0, false, Kind::Float),
-            rows.std_dim(0, true, false).clamp_min(1e-6),
-        )
-    } else {
-        (
-            Tensor::zeros([d], (Kind::Float, tch::Device::Cpu)),
-            Tensor::ones([d], (Kind::Float, tch::Device::Cpu)),
-        )
-    };
-    let divisor = if scale {
-        std.shallow_clone()
-    } else {
-        Tensor::ones([d], (Kind::Float, tch::Device::Cpu))
-    };
-    let apply = |a: &Tensor| {
-        let keep = a
-            .abs()
-            .sum_dim_intlist(-1, true, Kind::Float)
-            .gt(0.0)
-            .to_kind(Kind::Float);
-        ((a - &mean) / &divisor) * keep
-    };
-    (
-        apply(train),
-        apply(val),
-        Vec::<f32>::try_from(&mean).expect("f32"),
-        Vec::<f32>::try_from(&std).expect("f32"),
-    )
-}
-
-/// The added features with their clips permuted (the shuffled-cache control): every clip gets
-/// another clip's HM features, so what they carry about *this* clip is gone.
-pub fn shuffled(added: &Tensor, seed: u64) -> Tensor {
-    use rand::seq::SliceRandom;
-    use rand::SeedableRng;
-    let n = added.size()[0];
-    let mut perm: Vec<i64> = (0..n).collect();
-    perm.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));
-    added.index_select(0, &Tensor::from_slice(&perm))
-}
-
-/// The cached features of a set's sequences as an added tensor [N, T, d] (zeros where a step is
-/// invalid), for the task's steps. Fails fast on a missing clip or a width mismatch.
-pub fn added_features(
-    cache: &HmCache,
-    set: &SequenceSet,
-    task: Task,
-) -> Result<Tensor, CacheJobError> {
-    let d = cache.meta.dim;
-    if d != set.dim() {
-        return Err(CacheJobError::Width(format!("{}: cache width {d} does not match the {} branch features' width {} (opt in to the learned adapter for different widths)", cache.dir.display(), set.split, set.dim())));
-    }
-    let (prefix, t) = match task {
-        Task::Anticipation => ("anticipation", 14usize),
-        Task::EarlyRecognition => ("early recognition", 8),
-    };
-    let from = cache
-        .meta
-        .steps
+/// The cache stage of a run: the cache of `steps` for both splits, built with the run's Uni-Hand
+/// (from `unihand_dir`) into `.cache/hm/`, or reused when finished. It is keyed by the Uni-Hand
+/// folder (preset, data, config) and the weights: two configs that train identical weights (a new
+/// field at its default) still get their own caches. `progress(done, total)` in clips.
+pub fn build_for_run(
+    root: &DataRoot,
+    model: &UniHand,
+    unihand_dir: &Path,
+    steps: StepSet,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<(HmCache, BuildSummary), CacheJobError> {
+    let meta = requested_meta(root, model, unihand_dir, 0, Pooling::default(), steps);
+    let name = unihand_dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let dir = Path::new(".cache/hm")
+        .join(format!("{name}-{}-{:?}", meta.checkpoint_hash, steps).to_lowercase());
+    let all: Vec<rulstm::Segment> = root
+        .annotations
+        .training
         .iter()
-        .position(|n| n.starts_with(prefix))
-        .filter(|_| {
-            cache
-                .meta
-                .steps
-                .iter()
-                .filter(|n| n.starts_with(prefix))
-                .count()
-                == t
-        });
-    let Some(from) = from else {
-        return Err(CacheJobError::Steps(format!("{}: the cache holds no {prefix} steps (its steps: {}); build it with --steps all or --steps {}", cache.dir.display(), cache.meta.steps.len(), prefix.replace(' ', "-"))));
-    };
-    let mut out = vec![0f32; set.len() * t * d];
-    for (i, id) in set.ids.iter().enumerate() {
-        let c = cache.get(id)?;
-        for s in 0..t {
-            if c.valid(from + s) {
-                out[(i * t + s) * d..(i * t + s + 1) * d]
-                    .copy_from_slice(&c.features[(from + s) * d..(from + s + 1) * d]);
-            }
-        }
-    }
-    Ok(Tensor::from_slice(&out).view([set.len() as i64, t as i64, d as i64]))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn centring_removes_the_training_mean_of_valid_steps_and_keeps_scale_and_gaps() {
-        // [2 clips, 2 steps, 2 channels]; the last step of clip 1 has no usable hand (zeros)
-        let train = Tensor::from_slice(&[1f32, 10., 3., 14., 5., 12., 0., 0.]).view([2, 2, 2]);
-        let val = Tensor::from_slice(&[4f32, 13., 0., 0.]).view([1, 2, 2]);
-        let (t, v, mean, _) = centred(&train, &val);
-        assert_eq!(mean, vec![3.0, 12.0]);
-        assert_eq!(
-            Vec::<f32>::try_from(t.reshape([-1])).unwrap(),
-            vec![-2., -2., 0., 2., 2., 0., 0., 0.]
-        );
-        assert_eq!(
-            Vec::<f32>::try_from(v.reshape([-1])).unwrap(),
-            vec![1., 1., 0., 0.]
-        );
-        let (ts, _, _, std) = standardised(&train, &val);
-        assert!((std[0] - 2.0).abs() < 1e-6 && (std[1] - 2.0).abs() < 1e-6);
-        assert_eq!(
-            Vec::<f32>::try_from(ts.reshape([-1])).unwrap(),
-            vec![-1., -1., 0., 1., 1., 0., 0., 0.]
-        );
-    }
+        .chain(&root.annotations.validation)
+        .cloned()
+        .collect();
+    let summary = build(
+        root,
+        model,
+        meta.clone(),
+        &all,
+        &dir,
+        &BuildOptions::default(),
+        progress,
+    )?;
+    let cache = HmCache::open(&dir)?;
+    cache.check(&meta)?;
+    Ok((cache, summary))
 }

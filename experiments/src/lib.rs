@@ -1,11 +1,14 @@
-//! The `experiments` crate composes the suite's steps: the synthetic world, probes and (later)
-//! the Uni-Hand -> cache -> RU-LSTM pipelines, statistics and reports.
+//! The `experiments` crate composes the suite's steps: data root -> Uni-Hand windows and training
+//! (`unihand_job`) -> HM cache (`cache_job`) -> added features (`fusion`) -> RU-LSTM arms
+//! (`arms`) -> statistics (`stats`) -> report (`report`, `plots`); `run` chains them. Beside them:
+//! the synthetic world (`synth`), probes and benchmarks.
 
 pub mod arms;
 pub mod bench;
 pub mod cache_job;
 pub mod data_root;
 pub mod ek_bench;
+pub mod fusion;
 pub mod plots;
 pub mod probe;
 pub mod report;

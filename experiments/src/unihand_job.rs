@@ -7,8 +7,22 @@ use hmf::eval::{constant_velocity, errors, stationary, MlpBaseline, TrajectoryEr
 use hmf::forecast::forecast;
 use hmf::model::{UniHand, UniHandConfig};
 use serde::{Deserialize, Serialize};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use tch::{nn, Device, Tensor};
+
+/// Errors of a run's Uni-Hand stage.
+#[derive(Debug, thiserror::Error)]
+pub enum UniHandJobError {
+    #[error("building the Uni-Hand {split} windows: {source}")]
+    Windows {
+        split: &'static str,
+        source: hmf::windows::WindowError,
+    },
+    #[error(transparent)]
+    Train(#[from] hmf::train::HmfTrainError),
+    #[error("evaluating Uni-Hand's trajectories: {0}")]
+    Evaluation(String),
+}
 
 /// Every moment the cache uses: the 14 anticipation steps and the 8 early-recognition steps.
 pub fn cache_moments() -> Vec<Moment> {
@@ -93,28 +107,34 @@ pub fn evaluate(
 }
 
 /// Panels of a few validation windows for the trajectory plot: past, ground truth, Uni-Hand and
-/// constant velocity, on the canvas. Picks supervised windows at the 1 s anticipation step whose
-/// hand moves most over the future (the informative ones), at most `n`.
+/// constant velocity, on the canvas. Among the windows of `set` at the 1 s anticipation step of
+/// its first 60 segments, picks the supervised ones whose hand moves most over the future (the
+/// informative ones), at most `n`. Drawn from the windows the run already built.
 pub fn trajectory_panels(
-    root: &DataRoot,
     model: &UniHand,
-    segments: &[rulstm::Segment],
+    set: &WindowSet,
     n: usize,
     seed: u64,
 ) -> Result<Vec<crate::plots::TrajectoryPanel>, String> {
     let moment = Moment::Anticipation(10); // 1.00 s before the action
-    let take: Vec<rulstm::Segment> = segments.iter().take(60).cloned().collect();
-    let set = build_windows(
-        &root.tracks,
-        root.homographies.as_ref(),
-        &root.rgb,
-        &take,
-        &[moment],
-        &model.cfg.window,
-    )
-    .map_err(|e| e.to_string())?;
-    hmf::forecast::check_width(model, &set)?;
-    let sup = set.supervised();
+    let mut first: Vec<&str> = Vec::new();
+    for id in &set.segment_ids {
+        if first.len() == 60 {
+            break;
+        }
+        if first.last() != Some(&id.as_str()) && !first.contains(&id.as_str()) {
+            first.push(id);
+        }
+    }
+    hmf::forecast::check_width(model, set)?;
+    let sup: Vec<i64> = set
+        .supervised()
+        .into_iter()
+        .filter(|&w| {
+            set.moments[w as usize] == moment
+                && first.contains(&set.segment_ids[w as usize].as_str())
+        })
+        .collect();
     if sup.is_empty() {
         return Ok(Vec::new());
     }
@@ -137,8 +157,8 @@ pub fn trajectory_panels(
     });
     order.truncate(n);
     let pick: Vec<i64> = order.iter().map(|&k| sup[k]).collect();
-    let (pred, _) = forecast(model, &set, &pick, seed);
-    let cv = constant_velocity(&set, &pick, model.cfg.window.n_future);
+    let (pred, _) = forecast(model, set, &pick, seed);
+    let cv = constant_velocity(set, &pick, model.cfg.window.n_future);
     let pts = |t: &Tensor| -> Vec<(f64, f64)> {
         Vec::<f32>::try_from(t.flatten(0, -1))
             .unwrap_or_default()
@@ -244,5 +264,72 @@ pub fn trajectory_table(
         validation: evaluate(model, val, &spread(val, n), Some(&mlp), seed)?,
         training: evaluate(model, train, &spread(train, n), Some(&mlp), seed)?,
         mlp_training_windows: mlp_idx.len(),
+    })
+}
+
+/// The folder of a run's Uni-Hand under `.cache/unihand/`: one trained model per (preset, data,
+/// training config). Sampling settings do not retrain; respaced sampling stays in the key (with
+/// sampled motion and rollout training it shapes training).
+pub fn unihand_dir(root: &DataRoot, cfg: &UniHandConfig) -> PathBuf {
+    let arch = UniHandConfig {
+        hmf_gap: 0,
+        emf_gap: 0,
+        ..cfg.clone()
+    };
+    let arch = serde_json::to_string(&arch).expect("config serialises");
+    let cfg_hash = crate::cache_job::fingerprint(&[arch.as_bytes()]);
+    let fp = crate::cache_job::data_fingerprint(root);
+    PathBuf::from(".cache/unihand").join(format!("{}-{fp}-{}", cfg.preset, &cfg_hash[..8]))
+}
+
+/// What a run's Uni-Hand stage leaves: the model, its trajectory table and the plot's panels.
+pub struct RunUniHand {
+    pub cfg: UniHandConfig,
+    pub dir: PathBuf,
+    pub trained: Trained,
+    pub trajectories: TrajectoryTable,
+    pub panels: Vec<crate::plots::TrajectoryPanel>,
+}
+
+/// Optimiser steps a training run of `cfg` takes on `set`.
+pub fn training_steps(cfg: &UniHandConfig, set: &WindowSet) -> usize {
+    let per_epoch = cfg
+        .max_windows_per_epoch
+        .unwrap_or(usize::MAX)
+        .min(set.supervised().len());
+    cfg.epochs * per_epoch.div_ceil(cfg.batch_size)
+}
+
+/// The Uni-Hand stage of a run: trains on the training split (or reuses the model in `dir`),
+/// evaluates its trajectories against the baselines on both splits (1,500 windows each) and
+/// draws the plot's panels from the validation windows. `progress(step, steps, loss)` after
+/// each optimiser step this call takes (a resumed run takes fewer than `steps`).
+pub fn train_for_run(
+    root: &DataRoot,
+    cfg: &UniHandConfig,
+    dir: &Path,
+    progress: &mut dyn FnMut(usize, usize, f64),
+) -> Result<RunUniHand, UniHandJobError> {
+    let built = |split: &'static str, segments| {
+        windows(root, segments, cfg).map_err(|source| UniHandJobError::Windows { split, source })
+    };
+    let train_windows = built("training", &root.annotations.training)?;
+    let steps = training_steps(cfg, &train_windows);
+    let mut done = 0;
+    let trained = train(&train_windows, cfg, 0, dir, true, &mut |_, _, l| {
+        done += 1;
+        progress(done, steps, l)
+    })?;
+    let val_windows = built("validation", &root.annotations.validation)?;
+    let trajectories = trajectory_table(&trained.model, &train_windows, &val_windows, 1500, 0)
+        .map_err(UniHandJobError::Evaluation)?;
+    let panels = trajectory_panels(&trained.model, &val_windows, 6, 0)
+        .map_err(UniHandJobError::Evaluation)?;
+    Ok(RunUniHand {
+        cfg: cfg.clone(),
+        dir: dir.to_path_buf(),
+        trained,
+        trajectories,
+        panels,
     })
 }

@@ -84,7 +84,7 @@ fn cache_features_fit_the_branch_or_are_refused_by_width() {
         &rulstm::SamplerConfig::default(),
     )
     .unwrap();
-    let e = experiments::cache_job::added_features(&ca, &obj, rulstm::dataset::Task::Anticipation)
+    let e = experiments::fusion::added_features(&ca, &obj, rulstm::dataset::Task::Anticipation)
         .unwrap_err()
         .to_string();
     assert!(e.contains("cache width 16") && e.contains("width 8"), "{e}");
@@ -97,8 +97,7 @@ fn cache_features_fit_the_branch_or_are_refused_by_width() {
         &rulstm::SamplerConfig::default(),
     )
     .unwrap();
-    let added =
-        experiments::cache_job::added_features(&ca, &rgb, rulstm::dataset::Task::Anticipation)
-            .unwrap();
+    let added = experiments::fusion::added_features(&ca, &rgb, rulstm::dataset::Task::Anticipation)
+        .unwrap();
     assert_eq!(added.size(), rgb.features.size());
 }

@@ -1,8 +1,9 @@
 //! `experiments reproduce`: every table, one run each, then an index with the verdicts.
 
-use super::run::{run, Branch, Control, RunArgs, Task};
+use super::run::{run, Modality, Protocol, RunArgs};
 use anyhow::{Context, Result};
 use clap::Args;
+use experiments::fusion::Control;
 use std::path::PathBuf;
 
 #[derive(Args)]
@@ -29,53 +30,65 @@ fn plan(out: &std::path::Path, seeds: usize) -> Vec<(&'static str, &'static str,
         (
             "anticipation-rgb",
             "Table: top-5 verb/noun/action per anticipation time, RGB",
-            mk("anticipation-rgb", Task::Anticipation, Branch::Rgb),
+            mk("anticipation-rgb", Protocol::Anticipation, Modality::Rgb),
         ),
         (
             "anticipation-flow",
             "Table: top-5 verb/noun/action per anticipation time, flow",
-            mk("anticipation-flow", Task::Anticipation, Branch::Flow),
+            mk("anticipation-flow", Protocol::Anticipation, Modality::Flow),
         ),
         (
             "early-recognition-rgb",
             "Table: top-5 action per observation rate, RGB",
-            mk("early-recognition-rgb", Task::EarlyRecognition, Branch::Rgb),
+            mk(
+                "early-recognition-rgb",
+                Protocol::EarlyRecognition,
+                Modality::Rgb,
+            ),
         ),
         (
             "early-recognition-flow",
             "Table: top-5 action per observation rate, flow",
             mk(
                 "early-recognition-flow",
-                Task::EarlyRecognition,
-                Branch::Flow,
+                Protocol::EarlyRecognition,
+                Modality::Flow,
             ),
         ),
         (
             "recognition-rgb",
             "Table: top-5 action at 100 % observed, RGB",
-            mk("recognition-rgb", Task::Recognition, Branch::Rgb),
+            mk("recognition-rgb", Protocol::Recognition, Modality::Rgb),
         ),
         (
             "recognition-flow",
             "Table: top-5 action at 100 % observed, flow",
-            mk("recognition-flow", Task::Recognition, Branch::Flow),
+            mk("recognition-flow", Protocol::Recognition, Modality::Flow),
         ),
     ];
-    let mut hs0 = mk("control-hand-signal-0", Task::Anticipation, Branch::Rgb);
+    let mut hs0 = mk(
+        "control-hand-signal-0",
+        Protocol::Anticipation,
+        Modality::Rgb,
+    );
     hs0.hand_signal = 0.0;
     v.push((
         "control-hand-signal-0",
         "Control: hands and head carry no signal; the gain's CI must contain 0",
         hs0,
     ));
-    let mut sh = mk("control-shuffled-cache", Task::Anticipation, Branch::Rgb);
+    let mut sh = mk(
+        "control-shuffled-cache",
+        Protocol::Anticipation,
+        Modality::Rgb,
+    );
     sh.control = Control::ShuffledCache;
     v.push((
         "control-shuffled-cache",
         "Control: HM features permuted across clips; the gain's CI must contain 0",
         sh,
     ));
-    let mut ho = mk("control-hands-only", Task::Anticipation, Branch::Rgb);
+    let mut ho = mk("control-hands-only", Protocol::Anticipation, Modality::Rgb);
     ho.control = Control::HandsOnly;
     v.push((
         "control-hands-only",

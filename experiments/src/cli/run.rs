@@ -1,60 +1,73 @@
-//! `experiments run <task> --branch rgb|flow`: Uni-Hand, the HM cache, vanilla and enhanced
-//! RU-LSTM arms over seeds, paired statistics, the report.
+//! `experiments run <task> --branch rgb|flow`: the main job as a chain of typed stages, each
+//! owned by a library module: data root -> Uni-Hand (`unihand_job`) -> HM cache (`cache_job`) ->
+//! added features (`fusion`) -> RU-LSTM arms (`arms`) -> paired statistics and report (`report`).
 
 use super::data::{synth_world, SynthArgs};
 use super::{open_root, RunPreset};
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
+use experiments::arms::{ArmResults, BranchData, RuLstmPreset};
+use experiments::data_root::DataRoot;
+use experiments::fusion::{AddedFeatures, Control, HmScaling};
+use experiments::report::run::RunReport;
+use experiments::report::Steps;
 use experiments::synth::Preset;
-use std::path::PathBuf;
+use experiments::unihand_job::RunUniHand;
+use feature_cache::hm_cache::HmCache;
+use rulstm::dataset::Task;
+use std::path::{Path, PathBuf};
 
+/// The evaluation protocol: a paper table.
 #[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
-pub enum Task {
+pub enum Protocol {
     Anticipation,
     EarlyRecognition,
     Recognition,
 }
 
+impl Protocol {
+    /// The RU-LSTM task whose steps the protocol reads (recognition: early recognition's last).
+    pub fn task(self) -> Task {
+        match self {
+            Protocol::Anticipation => Task::Anticipation,
+            Protocol::EarlyRecognition | Protocol::Recognition => Task::EarlyRecognition,
+        }
+    }
+
+    fn steps(self) -> Steps {
+        match self {
+            Protocol::Recognition => Steps::Last,
+            _ => Steps::All,
+        }
+    }
+
+    fn name(self) -> String {
+        format!("{self:?}").to_lowercase()
+    }
+}
+
+/// The RU-LSTM branch's input modality.
 #[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
-pub enum Branch {
+pub enum Modality {
     Rgb,
     Flow,
 }
 
-/// How the HM features enter the addition x + a.
-#[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug, serde::Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum HmScaling {
-    /// As cached (the paper's fusion).
-    Raw,
-    /// Minus the training split's per-channel mean, scale kept. The latents' mean is a constant
-    /// offset that the branch's input dropout turns into training-only noise (variance
-    /// mean^2 p / (1 - p) per channel); measured on `small`: raw features made the enhanced arm
-    /// significantly worse where the hands carry nothing, centred ones do not (docs/runs.md).
-    Centred,
-    /// Centred and divided by the training split's per-channel standard deviation.
-    Standardised,
-}
-
-/// Controls: runs where a real gain must vanish or survive (the negative control world is
-/// `--hand-signal 0`).
-#[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug, serde::Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Control {
-    /// The plain comparison.
-    None,
-    /// HM features permuted across clips (within each split): a gain must vanish.
-    ShuffledCache,
-    /// Uni-Hand sees no visual features: a gain from hands and head must survive.
-    HandsOnly,
+impl Modality {
+    fn name(self) -> &'static str {
+        match self {
+            Modality::Rgb => "rgb",
+            Modality::Flow => "flow",
+        }
+    }
 }
 
 #[derive(Args)]
 pub struct RunArgs {
-    #[arg(value_enum)]
-    pub task: Task,
-    #[arg(long, value_enum, default_value_t = Branch::Rgb)]
-    pub branch: Branch,
+    #[arg(value_enum, value_name = "TASK")]
+    pub protocol: Protocol,
+    #[arg(long, value_enum, default_value_t = Modality::Rgb)]
+    pub branch: Modality,
     /// Data root; without it the built-in `small` world is generated once into .cache/worlds/.
     #[arg(long)]
     pub data: Option<PathBuf>,
@@ -119,9 +132,9 @@ pub struct RunOutcome {
 
 impl RunArgs {
     /// The default arguments of a task and branch (what the CLI gives with no other flag).
-    pub fn new(task: Task, branch: Branch, out: PathBuf) -> Self {
+    pub fn new(protocol: Protocol, branch: Modality, out: PathBuf) -> Self {
         RunArgs {
-            task,
+            protocol,
             branch,
             data: None,
             seeds: 5,
@@ -141,39 +154,144 @@ impl RunArgs {
             control: Control::None,
         }
     }
+
+    /// The RU-LSTM settings: the preset's, with the flags' overrides.
+    fn rulstm_preset(&self) -> RuLstmPreset {
+        let task = self.protocol.task();
+        let mut p = match self.preset {
+            RunPreset::Quick => RuLstmPreset::quick(task),
+            RunPreset::Paper => {
+                eprintln!("note: --preset paper uses the reference's RU-LSTM settings (hidden 1024, 100 SCP + 100 epochs); on real EK55 with a CPU that is days to weeks");
+                RuLstmPreset::paper(task)
+            }
+        };
+        p.epochs = self.epochs.unwrap_or(p.epochs);
+        p.hidden = self.hidden.unwrap_or(p.hidden);
+        p.batch_size = self.batch_size.unwrap_or(p.batch_size);
+        p.lr = self.lr.unwrap_or(p.lr);
+        p.dropout = self.dropout.unwrap_or(p.dropout);
+        p
+    }
+
+    /// The HM scaling: the flag's, else the preset's (quick centres, paper adds raw as the paper).
+    fn scaling(&self) -> HmScaling {
+        self.hm_scaling.unwrap_or(match self.preset {
+            RunPreset::Quick => HmScaling::Centred,
+            RunPreset::Paper => HmScaling::Raw,
+        })
+    }
+
+    fn unihand_config(&self, feat_dim: usize) -> hmf::model::UniHandConfig {
+        let mut cfg = match self.preset {
+            RunPreset::Quick => hmf::model::UniHandConfig::quick(feat_dim),
+            RunPreset::Paper => hmf::model::UniHandConfig::paper(feat_dim),
+        };
+        cfg.respaced_sampling |= self.respaced_sampling;
+        cfg.normalised_latents = self.normalised_latents;
+        cfg.visual_input = self.control != Control::HandsOnly;
+        cfg
+    }
+
+    fn out_dir(&self) -> PathBuf {
+        self.out.clone().unwrap_or_else(|| {
+            let date = experiments::report::utc_date();
+            PathBuf::from(format!(
+                "runs/{}-{}-{}",
+                date.trim(),
+                self.protocol.name(),
+                self.branch.name()
+            ))
+        })
+    }
 }
 
 pub fn run(a: RunArgs) -> Result<RunOutcome> {
-    use experiments::arms::{load_branch, train_arm, RuLstmPreset};
-    use rulstm::dataset::Task as RTask;
     let t0 = std::time::Instant::now();
-    let task = match a.task {
-        Task::Anticipation => RTask::Anticipation,
-        Task::EarlyRecognition | Task::Recognition => RTask::EarlyRecognition,
-    };
-    let preset = match a.preset {
-        RunPreset::Quick => RuLstmPreset::quick(task),
-        RunPreset::Paper => {
-            eprintln!("note: --preset paper uses the reference's RU-LSTM settings (hidden 1024, 100 SCP + 100 epochs); on real EK55 with a CPU that is days to weeks");
-            RuLstmPreset::paper(task)
+    let task = a.protocol.task();
+    let preset = a.rulstm_preset();
+    let (data, root) = data_root(&a)?;
+    if a.preset == RunPreset::Paper {
+        eprintln!("{}", paper_estimate(&root, &preset, a.seeds));
+    }
+    let out = a.out_dir();
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let branch = a.branch.name();
+    let sequences = experiments::arms::load_branch(&root, branch, task)
+        .with_context(|| format!("loading the {branch} sequences"))?;
+    eprintln!(
+        "{branch}: {} training / {} validation sequences of {} x {}",
+        sequences.train.len(),
+        sequences.val.len(),
+        sequences.train.features.size()[1],
+        sequences.train.dim()
+    );
+    let (cache, unihand) = match &a.cache {
+        Some(dir) => (given_cache(dir)?, None),
+        None => {
+            let unihand = unihand_stage(&a, &root)?;
+            (cache_stage(&root, &unihand, task)?, Some(unihand))
         }
     };
-    let mut preset = preset;
-    if let Some(v) = a.epochs {
-        preset.epochs = v;
+    let added = AddedFeatures::prepare(
+        &cache,
+        &sequences.train,
+        &sequences.val,
+        task,
+        a.scaling(),
+        a.control,
+    )?;
+    let arms = arms_stage(&a, &root, &sequences, &added, &preset, &out)?;
+    let comparison = experiments::report::paired_table(
+        &arms.vanilla,
+        &arms.enhanced,
+        step_header(task),
+        a.protocol.steps(),
+    );
+    let report = RunReport {
+        title: format!("{:?}, {branch} branch", a.protocol),
+        data: &data,
+        synthetic: a.data.is_none(),
+        seeds: a.seeds,
+        preset: &preset,
+        control: a.control,
+        seconds: t0.elapsed().as_secs_f64(),
+        comparison: &comparison,
+        arms: &arms,
+        step_header: step_header(task),
+        steps: a.protocol.steps(),
+        trajectories: unihand.as_ref().map(|u| &u.trajectories),
+        deviations: experiments::report::run::deviations(
+            &preset,
+            task,
+            added.scaling,
+            a.hm_adapter,
+            unihand.as_ref().map(|u| &u.cfg),
+            &cache,
+        ),
+    };
+    write_outputs(&a, &out, &report, &cache, unihand.as_ref())?;
+    println!("{}\n{}", comparison.table, comparison.verdict);
+    eprintln!(
+        "wrote {}/report.md, results.json, results.csv and plots ({:.1} s)",
+        out.display(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(RunOutcome {
+        rows: comparison.rows,
+        verdict: comparison.verdict,
+        seconds: t0.elapsed().as_secs_f64(),
+    })
+}
+
+fn step_header(task: Task) -> &'static str {
+    match task {
+        Task::Anticipation => "anticipation time (s)",
+        Task::EarlyRecognition => "observed fraction",
     }
-    if let Some(v) = a.hidden {
-        preset.hidden = v;
-    }
-    if let Some(v) = a.batch_size {
-        preset.batch_size = v;
-    }
-    if let Some(v) = a.lr {
-        preset.lr = v;
-    }
-    if let Some(v) = a.dropout {
-        preset.dropout = v;
-    }
+}
+
+/// The data root: `--data`, or the built-in `small` world generated once into .cache/worlds/.
+fn data_root(a: &RunArgs) -> Result<(PathBuf, DataRoot)> {
     let data = match &a.data {
         Some(d) => d.clone(),
         None => {
@@ -196,248 +314,168 @@ pub fn run(a: RunArgs) -> Result<RunOutcome> {
     let root = open_root(&data)?;
     let frames = root.check_sampler_frames()?;
     eprintln!(
-        "{}: valid data root ({} sampler frames present)",
-        data.display(),
-        frames
+        "{}: valid data root ({frames} sampler frames present)",
+        data.display()
     );
-    if a.preset == RunPreset::Paper {
-        eprintln!("{}", paper_estimate(&root, &preset, a.seeds));
-    }
-    let branch = format!("{:?}", a.branch).to_lowercase();
-    let out = a.out.clone().unwrap_or_else(|| {
-        let date = experiments::report::utc_date();
-        PathBuf::from(format!(
-            "runs/{}-{}-{}",
-            date.trim(),
-            format!("{:?}", a.task).to_lowercase(),
-            branch
-        ))
-    });
-    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-    let bd = load_branch(&root, &branch, task)
-        .with_context(|| format!("loading the {branch} sequences"))?;
+    Ok((data, root))
+}
+
+fn given_cache(dir: &Path) -> Result<HmCache> {
+    let cache =
+        HmCache::open(dir).with_context(|| format!("opening the HM cache {}", dir.display()))?;
     eprintln!(
-        "{branch}: {} training / {} validation sequences of {} x {}",
-        bd.train.len(),
-        bd.val.len(),
-        bd.train.features.size()[1],
-        bd.train.dim()
+        "HM cache: {} clips from {} (given with --cache; no Uni-Hand is trained)",
+        cache.len(),
+        dir.display()
     );
+    Ok(cache)
+}
 
-    // The HM features: an existing cache (--cache), or Uni-Hand (trained on the training split
-    // only, reused when already trained) and the cache it builds.
-    let (cache, own) = match &a.cache {
-        Some(dir) => {
-            let cache = feature_cache::hm_cache::HmCache::open(dir)
-                .with_context(|| format!("opening the HM cache {}", dir.display()))?;
-            eprintln!(
-                "HM cache: {} clips from {} (given with --cache; no Uni-Hand is trained)",
-                cache.len(),
-                dir.display()
-            );
-            (cache, None)
-        }
-        None => {
-            let (cache, own) = own_cache(&a, &root, task)?;
-            (cache, Some(own))
-        }
-    };
-    let cache_dir = cache.dir.clone();
-    let (mut add_train, mut add_val) = (
-        experiments::cache_job::added_features(&cache, &bd.train, task)?,
-        experiments::cache_job::added_features(&cache, &bd.val, task)?,
-    );
-    let scaling = a.hm_scaling.unwrap_or(match a.preset {
-        RunPreset::Quick => HmScaling::Centred,
-        RunPreset::Paper => HmScaling::Raw,
-    });
-    match scaling {
-        HmScaling::Raw => {}
-        HmScaling::Centred => {
-            let (t, v, mean, _) = experiments::cache_job::centred(&add_train, &add_val);
-            eprintln!(
-                "HM features centred per channel (training split): norm of the removed mean {:.4}",
-                mean.iter().map(|m| m * m).sum::<f32>().sqrt()
-            );
-            (add_train, add_val) = (t, v);
-        }
-        HmScaling::Standardised => {
-            let (t, v, _, std) = experiments::cache_job::standardised(&add_train, &add_val);
-            eprintln!("HM features standardised per channel (training split): mean channel std before {:.4}", std.iter().sum::<f32>() / std.len().max(1) as f32);
-            (add_train, add_val) = (t, v);
-        }
-    }
-    if a.control == Control::ShuffledCache {
-        add_train = experiments::cache_job::shuffled(&add_train, 11);
-        add_val = experiments::cache_job::shuffled(&add_val, 12);
-    }
-    // with the adapter the branch adds W a itself; otherwise the sequences hold x + a
-    let enhanced = if a.hm_adapter {
-        None
-    } else {
-        Some(experiments::arms::BranchData {
-            train: bd.train.with_added(&add_train)?,
-            val: bd.val.with_added(&add_val)?,
-        })
-    };
-
-    let bar = indicatif::ProgressBar::new(2 * a.seeds as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("RU-LSTM arms [{bar:30}] {pos}/{len}, eta {eta}")
-            .expect("template"),
-    );
-    let (mut vanilla, mut enh) = (Vec::new(), Vec::new());
-    for seed in 0..a.seeds as u64 {
-        for (arm, data, adapted, out_vec) in [
-            ("vanilla", &bd, None, &mut vanilla),
-            (
-                "enhanced",
-                enhanced.as_ref().unwrap_or(&bd),
-                a.hm_adapter.then_some((&add_train, &add_val)),
-                &mut enh,
-            ),
-        ] {
-            let r = train_arm(
-                &root,
-                data,
-                arm,
-                &preset,
-                seed,
-                &out.join("checkpoints").join(format!("{arm}-seed{seed}")),
-                adapted,
-            )?;
-            eprintln!(
-                "{arm} seed {seed}: best epoch {}, selection score {:.4}, {:.1} s",
-                r.state.best_epoch, r.state.best_score, r.seconds
-            );
-            out_vec.push(r);
-            bar.inc(1);
-        }
-    }
+/// Uni-Hand trained on the training split only (reused when already trained), with its
+/// trajectory table.
+fn unihand_stage(a: &RunArgs, root: &DataRoot) -> Result<RunUniHand> {
+    let cfg = a.unihand_config(root.rgb.dim());
+    let dir = experiments::unihand_job::unihand_dir(root, &cfg);
+    let t0 = std::time::Instant::now();
+    let bar = progress_bar("Uni-Hand [{bar:30}] {pos}/{len} steps, loss {prefix}, eta {eta}");
+    let unihand = experiments::unihand_job::train_for_run(root, &cfg, &dir, &mut |s, n, l| {
+        bar.set_length(n as u64);
+        bar.set_position(s as u64);
+        bar.set_prefix(format!("{l:.3}"));
+    })?;
     bar.finish_and_clear();
-    let results: Vec<experiments::arms::ArmResult> = vanilla.iter().chain(&enh).cloned().collect();
+    let (t, state) = (&unihand.trajectories.validation, &unihand.trained.state);
+    eprintln!(
+        "Uni-Hand: {} epochs, final loss {:.4}; trajectories: ADE {:.4} (CVH {:.4}, stationary {:.4}); {:.1} s ({})",
+        state.epochs_done,
+        state.losses.last().copied().unwrap_or(f64::NAN),
+        t.unihand.ade.mean,
+        t.cvh.ade.mean,
+        t.stationary.ade.mean,
+        t0.elapsed().as_secs_f64(),
+        dir.display()
+    );
+    Ok(unihand)
+}
 
-    let step_header = if task == RTask::Anticipation {
-        "anticipation time (s)"
-    } else {
-        "observed fraction"
+/// The cache of the task's steps (a run of the other task builds its own), reused when built.
+fn cache_stage(root: &DataRoot, unihand: &RunUniHand, task: Task) -> Result<HmCache> {
+    use experiments::cache_job::StepSet;
+    let steps = match task {
+        Task::Anticipation => StepSet::Anticipation,
+        Task::EarlyRecognition => StepSet::EarlyRecognition,
     };
-    let which = if a.task == Task::Recognition {
-        experiments::report::Steps::Last
-    } else {
-        experiments::report::Steps::All
+    let t0 = std::time::Instant::now();
+    let bar = progress_bar("HM cache [{bar:30}] {pos}/{len} clips, eta {eta}");
+    let model = &unihand.trained.model;
+    let (cache, summary) =
+        experiments::cache_job::build_for_run(root, model, &unihand.dir, steps, &mut |d, n| {
+            bar.set_length(n as u64);
+            bar.set_position(d as u64);
+        })?;
+    bar.finish_and_clear();
+    eprintln!(
+        "HM cache: {} clips ({} computed now) in {}, {:.1} s",
+        cache.len(),
+        summary.computed,
+        cache.dir.display(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(cache)
+}
+
+fn arms_stage(
+    a: &RunArgs,
+    root: &DataRoot,
+    sequences: &BranchData,
+    added: &AddedFeatures,
+    preset: &RuLstmPreset,
+    out: &Path,
+) -> Result<ArmResults> {
+    let bar = progress_bar("RU-LSTM arms [{bar:30}] {pos}/{len}, eta {eta}");
+    bar.set_length(2 * a.seeds as u64);
+    let arms = experiments::arms::train_arms(
+        root,
+        sequences,
+        added,
+        a.hm_adapter,
+        preset,
+        a.seeds,
+        out,
+        &mut |r| {
+            bar.println(format!(
+                "{} seed {}: best epoch {}, selection score {:.4}, {:.1} s",
+                r.arm, r.seed, r.state.best_epoch, r.state.best_score, r.seconds
+            ));
+            bar.inc(1);
+        },
+    )?;
+    bar.finish_and_clear();
+    Ok(arms)
+}
+
+fn progress_bar(template: &str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(indicatif::ProgressStyle::with_template(template).expect("template"));
+    bar
+}
+
+/// report.md, results.json (every number with provenance), results.csv and the two plots.
+fn write_outputs(
+    a: &RunArgs,
+    out: &Path,
+    report: &RunReport,
+    cache: &HmCache,
+    unihand: Option<&RunUniHand>,
+) -> Result<()> {
+    let write = |name: &str, text: String| {
+        std::fs::write(out.join(name), text)
+            .with_context(|| format!("writing {}", out.join(name).display()))
     };
-    let comparison = experiments::report::paired_table(&vanilla, &enh, step_header, which);
-    let mut lines = vec![
-        format!("# {:?}, {} branch", a.task, branch),
-        String::new(),
-        format!("Data root: `{}`{}.", data.display(), if a.data.is_none() { " (built-in synthetic `small` world: every number here is synthetic)" } else { "" }),
-        format!("Seeds: {}. Preset: {}. Control: {}. Wall time: {:.1} s.", a.seeds, preset.name, match a.control {
-            Control::None => "none",
-            Control::ShuffledCache => "shuffled cache (HM features permuted across clips; a real gain must vanish)",
-            Control::HandsOnly => "hands-only Uni-Hand (no visual input; a gain from hands and head must survive)",
-        }, t0.elapsed().as_secs_f64()),
-        String::new(),
-        "## Top-5 action accuracy, vanilla vs enhanced (validation split)".to_string(),
-        String::new(),
-        comparison.table.clone(),
-        comparison.verdict.clone(),
-        String::new(),
-        "## Vanilla RU-LSTM, verb / noun / action".to_string(),
-        String::new(),
-        experiments::report::top5_table(&vanilla, step_header, which),
-        "## Enhanced RU-LSTM (HM latents added to the branch input), verb / noun / action".to_string(),
-        String::new(),
-        experiments::report::top5_table(&enh, step_header, which),
-        "## Hand trajectories: Uni-Hand vs baselines (ADE / FDE, normalised canvas units, 95 % CI over windows)".to_string(),
-        String::new(),
-        own.as_ref().map(|o| o.trajectories.markdown()).unwrap_or_else(|| "Not evaluated: the HM features came from a given cache (--cache).\n".into()),
-        "## Deviations from the paper's settings".to_string(),
-        String::new(),
-    ];
-    for d in preset.deviations(task) {
-        lines.push(format!("- {d}"));
-    }
-    match scaling {
-        HmScaling::Raw => {}
-        HmScaling::Centred => lines.push("- HM features centred per channel (training-split mean removed, scale kept) before the addition (the paper adds them raw)".into()),
-        HmScaling::Standardised => lines.push("- HM features standardised per channel with training-split statistics before the addition (the paper adds them raw)".into()),
-    }
-    if a.hm_adapter {
-        lines.push("- HM features enter the enhanced branch through a learned linear adapter (x + W a + b), not added raw".into());
-    }
-    if own.as_ref().is_some_and(|o| o.hm_cfg.normalised_latents) {
-        lines.push("- Uni-Hand's EM and HM latents normalised (LayerNorm without affine after the encoders), not in the public code".into());
-    }
-    if own.as_ref().is_some_and(|o| o.hm_cfg.respaced_sampling) {
-        lines.push("- Uni-Hand sampled (both branches) with the posterior respaced over the visited timesteps, not the public code's one-step posterior".into());
-    }
-    match own.as_ref().map(|o| &o.hm_cfg) {
-        Some(c) => lines.push(format!("- Uni-Hand preset `{}` (latent {}, EMF {} layers, HMF {} EAM layers, d_state {}, HMF gap {}, {} epochs x {:?} windows, lr {}, anchored waypoints {}, x0 target detached {}, trajectory terms x {}; egomotion scale {:?}, displacement scale {:?}, forecast fraction {} at {}, HMF conditioned on {}, rollout training {}); visual input: the data root's rgb features instead of GLIP", c.preset, c.latent, c.emf_layers, c.hmf_layers, c.d_state, c.hmf_gap, c.epochs, c.max_windows_per_epoch, c.lr, c.anchored_waypoints, c.detach_latent_target, c.loss.trajectory, c.egomotion_scale, c.displacement_scale, c.forecast_fraction, if c.visit_training { "the sampler's visits" } else { "t = T - 1" }, if c.sampled_motion { "EMF's sampled forecast" } else { "EMF's x0 at its own t (public form)" }, c.rollout_training)),
-        None => lines.push(format!("- HM features from the given cache {} (its meta: {})", cache_dir.display(), serde_json::to_string(&cache.meta.unihand_config).unwrap_or_default())),
-    }
-    lines.push("- model selection and reporting on the validation split (the reference's EK55 protocol; the test split has no labels)".into());
-    std::fs::write(out.join("report.md"), lines.join("\n") + "\n")
-        .with_context(|| format!("writing {}", out.join("report.md").display()))?;
+    write("report.md", report.markdown())?;
+    let results = report.arms.all();
+    let world = std::fs::read_to_string(report.data.join("world.json")).ok();
     let json = serde_json::json!({
-        "task": format!("{:?}", a.task), "branch": branch, "control": a.control, "hm_scaling": scaling, "data": data, "seeds": a.seeds, "preset": preset,
-        "deviations": preset.deviations(task), "results": results, "comparison": comparison.rows, "unihand": own.as_ref().map(|o| &o.hm_cfg), "trajectories": own.as_ref().map(|o| &o.trajectories), "cache": cache_dir,
-        "provenance": experiments::report::provenance(serde_json::json!({"world": std::fs::read_to_string(data.join("world.json")).ok()})),
+        "task": format!("{:?}", a.protocol), "branch": a.branch.name(), "control": a.control,
+        "hm_scaling": a.scaling(), "data": report.data, "seeds": a.seeds, "preset": report.preset,
+        "deviations": report.preset.deviations(a.protocol.task()), "results": results,
+        "comparison": report.comparison.rows, "unihand": unihand.map(|u| &u.cfg),
+        "trajectories": unihand.map(|u| &u.trajectories), "cache": cache.dir,
+        "provenance": experiments::report::provenance(serde_json::json!({"world": world})),
     });
-    std::fs::write(
-        out.join("results.json"),
-        serde_json::to_string_pretty(&json)?,
-    )?;
-    std::fs::write(
-        out.join("results.csv"),
-        experiments::report::results_csv(&results),
-    )?;
-    // plots: accuracy per step with CI bands, and a few forecasts on the canvas
-    let (title, xl, png) = match task {
-        RTask::Anticipation => (
+    write("results.json", serde_json::to_string_pretty(&json)?)?;
+    write("results.csv", experiments::report::results_csv(&results))?;
+    plots(a, out, report.arms, unihand)
+}
+
+/// Accuracy per step with CI bands, and a few of Uni-Hand's forecasts on the canvas.
+fn plots(a: &RunArgs, out: &Path, arms: &ArmResults, unihand: Option<&RunUniHand>) -> Result<()> {
+    let anticipation = a.protocol.task() == Task::Anticipation;
+    let (title, x_label, png) = if anticipation {
+        (
             "Top-5 action accuracy vs anticipation time",
             "anticipation time (s)",
             "accuracy_vs_anticipation_time.png",
-        ),
-        RTask::EarlyRecognition => (
+        )
+    } else {
+        (
             "Top-5 action accuracy vs observation rate",
             "observed fraction of the action",
             "accuracy_vs_observation_rate.png",
-        ),
+        )
     };
     experiments::plots::accuracy_plot(
         &out.join(png),
-        &format!("{title} ({branch}, {} seeds, 95 % CI)", a.seeds),
-        xl,
-        &vanilla,
-        &enh,
-        task == RTask::Anticipation,
+        &format!("{title} ({}, {} seeds, 95 % CI)", a.branch.name(), a.seeds),
+        x_label,
+        &arms.vanilla,
+        &arms.enhanced,
+        anticipation,
     )?;
-    let panels = match &own {
-        Some(o) => experiments::unihand_job::trajectory_panels(
-            &root,
-            &o.trained.model,
-            &root.annotations.validation,
-            6,
-            0,
-        )
-        .map_err(anyhow::Error::msg)?,
-        None => Vec::new(),
-    };
-    if !panels.is_empty() {
-        experiments::plots::trajectory_plot(&out.join("forecast_trajectories.png"), &panels)?;
+    if let Some(u) = unihand.filter(|u| !u.panels.is_empty()) {
+        experiments::plots::trajectory_plot(&out.join("forecast_trajectories.png"), &u.panels)?;
     }
-    println!("{}\n{}", comparison.table, comparison.verdict);
-    eprintln!(
-        "wrote {}/report.md, results.json, results.csv and plots ({:.1} s)",
-        out.display(),
-        t0.elapsed().as_secs_f64()
-    );
-    Ok(RunOutcome {
-        rows: comparison.rows,
-        verdict: comparison.verdict,
-        seconds: t0.elapsed().as_secs_f64(),
-    })
+    Ok(())
 }
 
 /// A run-time estimate of `--preset paper` on this machine class, from the benchmarks measured
@@ -469,158 +507,4 @@ fn paper_estimate(
         days(rulstm),
         days(unihand + cache + rulstm)
     )
-}
-
-/// What a run's own Uni-Hand leaves for the report.
-struct OwnUniHand {
-    hm_cfg: hmf::model::UniHandConfig,
-    trained: experiments::unihand_job::Trained,
-    trajectories: experiments::unihand_job::TrajectoryTable,
-}
-
-/// Trains (or reuses) the run's Uni-Hand, evaluates its trajectories and builds (or reuses) the
-/// cache of the task's steps.
-fn own_cache(
-    a: &RunArgs,
-    root: &experiments::data_root::DataRoot,
-    task: rulstm::dataset::Task,
-) -> Result<(feature_cache::hm_cache::HmCache, OwnUniHand)> {
-    use rulstm::dataset::Task as RTask;
-    let mut hm_cfg = match a.preset {
-        RunPreset::Quick => hmf::model::UniHandConfig::quick(root.rgb.dim()),
-        RunPreset::Paper => hmf::model::UniHandConfig::paper(root.rgb.dim()),
-    };
-    hm_cfg.respaced_sampling |= a.respaced_sampling;
-    hm_cfg.normalised_latents = a.normalised_latents;
-    hm_cfg.visual_input = a.control != Control::HandsOnly;
-    let fp = experiments::cache_job::data_fingerprint(root);
-    // one trained model per (preset, data, training config); sampling settings do not retrain
-    // (respaced sampling stays in: with sampled motion and rollout training it shapes training)
-    let arch = hmf::model::UniHandConfig {
-        hmf_gap: 0,
-        emf_gap: 0,
-        ..hm_cfg.clone()
-    };
-    let cfg_hash = experiments::cache_job::fingerprint(&[serde_json::to_string(&arch)?.as_bytes()]);
-    let hm_dir =
-        PathBuf::from(".cache/unihand").join(format!("{}-{fp}-{}", hm_cfg.preset, &cfg_hash[..8]));
-    let t_hm = std::time::Instant::now();
-    let train_windows =
-        experiments::unihand_job::windows(root, &root.annotations.training, &hm_cfg)
-            .context("building Uni-Hand training windows")?;
-    let steps = hm_cfg.epochs
-        * hm_cfg
-            .max_windows_per_epoch
-            .unwrap_or(usize::MAX)
-            .min(train_windows.supervised().len())
-            .div_ceil(hm_cfg.batch_size);
-    let bar = indicatif::ProgressBar::new(steps as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "Uni-Hand [{bar:30}] {pos}/{len} steps, loss {prefix}, eta {eta}",
-        )
-        .expect("template"),
-    );
-    let trained = experiments::unihand_job::train(
-        &train_windows,
-        &hm_cfg,
-        0,
-        &hm_dir,
-        true,
-        &mut |_, _, l| {
-            bar.set_prefix(format!("{l:.3}"));
-            bar.inc(1);
-        },
-    )?;
-    bar.finish_and_clear();
-    // the hand-trajectory table: validation windows, and as many training windows (the gap)
-    let t_traj = std::time::Instant::now();
-    let val_windows =
-        experiments::unihand_job::windows(root, &root.annotations.validation, &hm_cfg)
-            .context("building Uni-Hand validation windows")?;
-    let trajectories = experiments::unihand_job::trajectory_table(
-        &trained.model,
-        &train_windows,
-        &val_windows,
-        1500,
-        0,
-    )
-    .map_err(anyhow::Error::msg)?;
-    drop((train_windows, val_windows));
-    eprintln!(
-        "Uni-Hand trajectories: ADE {:.4} (CVH {:.4}, stationary {:.4}), {:.1} s",
-        trajectories.validation.unihand.ade.mean,
-        trajectories.validation.cvh.ade.mean,
-        trajectories.validation.stationary.ade.mean,
-        t_traj.elapsed().as_secs_f64()
-    );
-    eprintln!(
-        "Uni-Hand: {} epochs, final loss {:.4}, {:.1} s ({})",
-        trained.state.epochs_done,
-        trained.state.losses.last().copied().unwrap_or(f64::NAN),
-        t_hm.elapsed().as_secs_f64(),
-        hm_dir.display()
-    );
-    // the cache holds the task's steps only (a run of the other task builds its own)
-    let steps = if task == RTask::Anticipation {
-        experiments::cache_job::StepSet::Anticipation
-    } else {
-        experiments::cache_job::StepSet::EarlyRecognition
-    };
-    let meta = experiments::cache_job::requested_meta(
-        root,
-        &trained.model,
-        &hm_dir,
-        0,
-        feature_cache::pooling::Pooling::default(),
-        steps,
-    );
-    // keyed by the Uni-Hand folder (preset, data, config) and the weights: two configs that
-    // train identical weights (a new field at its default) still get their own caches
-    let hm_name = hm_dir
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let cache_dir = PathBuf::from(".cache/hm")
-        .join(format!("{hm_name}-{}-{:?}", meta.checkpoint_hash, steps).to_lowercase());
-    let t_cache = std::time::Instant::now();
-    let all: Vec<rulstm::Segment> = root
-        .annotations
-        .training
-        .iter()
-        .chain(&root.annotations.validation)
-        .cloned()
-        .collect();
-    let bar = indicatif::ProgressBar::new(all.len() as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("HM cache [{bar:30}] {pos}/{len} clips, eta {eta}")
-            .expect("template"),
-    );
-    let built = experiments::cache_job::build(
-        root,
-        &trained.model,
-        meta.clone(),
-        &all,
-        &cache_dir,
-        &experiments::cache_job::BuildOptions::default(),
-        &mut |done, _| bar.set_position(done as u64),
-    )?
-    .computed;
-    bar.finish_and_clear();
-    let cache = feature_cache::hm_cache::HmCache::open(&cache_dir)?;
-    cache.check(&meta)?;
-    eprintln!(
-        "HM cache: {} clips ({built} computed now) in {}, {:.1} s",
-        cache.len(),
-        cache_dir.display(),
-        t_cache.elapsed().as_secs_f64()
-    );
-    Ok((
-        cache,
-        OwnUniHand {
-            hm_cfg,
-            trained,
-            trajectories,
-        },
-    ))
 }

@@ -3,6 +3,8 @@
 use crate::arms::ArmResult;
 use serde_json::json;
 
+pub mod run;
+
 /// Mean and sample standard deviation.
 pub fn mean_std(v: &[f64]) -> (f64, f64) {
     let n = v.len() as f64;

@@ -1,0 +1,241 @@
+//! The additive fusion's input: the cached HM features of a split's sequences, how they are
+//! scaled before the addition x + a, and the controls that permute them.
+
+use crate::cache_job::CacheJobError;
+use feature_cache::hm_cache::HmCache;
+use rulstm::dataset::{SequenceSet, Task};
+use tch::{Kind, Tensor};
+
+/// How the HM features enter the addition x + a.
+#[derive(Clone, Copy, PartialEq, Eq, Debug, serde::Serialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum HmScaling {
+    /// As cached (the paper's fusion).
+    Raw,
+    /// Minus the training split's per-channel mean, scale kept. The latents' mean is a constant
+    /// offset that the branch's input dropout turns into training-only noise (variance
+    /// mean^2 p / (1 - p) per channel); measured on `small`: raw features made the enhanced arm
+    /// significantly worse where the hands carry nothing, centred ones do not (docs/runs.md).
+    Centred,
+    /// Centred and divided by the training split's per-channel standard deviation.
+    Standardised,
+}
+
+/// Controls: runs where a real gain must vanish or survive (the negative control world is
+/// `--hand-signal 0`).
+#[derive(Clone, Copy, PartialEq, Eq, Debug, serde::Serialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Control {
+    /// The plain comparison.
+    None,
+    /// HM features permuted across clips (within each split): a gain must vanish.
+    ShuffledCache,
+    /// Uni-Hand sees no visual features: a gain from hands and head must survive.
+    HandsOnly,
+}
+
+impl Control {
+    /// The report's words for the control.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Control::None => "none",
+            Control::ShuffledCache => {
+                "shuffled cache (HM features permuted across clips; a real gain must vanish)"
+            }
+            Control::HandsOnly => {
+                "hands-only Uni-Hand (no visual input; a gain from hands and head must survive)"
+            }
+        }
+    }
+}
+
+/// The HM features added to each split's sequences, [N, T, d] (zeros at invalid steps), after
+/// scaling and the control.
+pub struct AddedFeatures {
+    pub train: Tensor,
+    pub val: Tensor,
+    pub scaling: HmScaling,
+}
+
+impl AddedFeatures {
+    /// Reads the cache for both splits, scales with the training split's statistics and applies
+    /// the shuffled-cache control.
+    pub fn prepare(
+        cache: &HmCache,
+        train: &SequenceSet,
+        val: &SequenceSet,
+        task: Task,
+        scaling: HmScaling,
+        control: Control,
+    ) -> Result<Self, CacheJobError> {
+        let (mut t, mut v) = (
+            added_features(cache, train, task)?,
+            added_features(cache, val, task)?,
+        );
+        match scaling {
+            HmScaling::Raw => {}
+            HmScaling::Centred => {
+                let (ct, cv, mean, _) = centred(&t, &v);
+                eprintln!(
+                    "HM features centred per channel (training split): norm of the removed mean {:.4}",
+                    mean.iter().map(|m| m * m).sum::<f32>().sqrt()
+                );
+                (t, v) = (ct, cv);
+            }
+            HmScaling::Standardised => {
+                let (st, sv, _, std) = standardised(&t, &v);
+                eprintln!(
+                    "HM features standardised per channel (training split): mean channel std before {:.4}",
+                    std.iter().sum::<f32>() / std.len().max(1) as f32
+                );
+                (t, v) = (st, sv);
+            }
+        }
+        if control == Control::ShuffledCache {
+            (t, v) = (shuffled(&t, 11), shuffled(&v, 12));
+        }
+        Ok(AddedFeatures {
+            train: t,
+            val: v,
+            scaling,
+        })
+    }
+}
+
+/// Standardises added features per channel with the **training** split's statistics (mean and
+/// standard deviation over its valid steps), so the HM features enter the additive fusion at
+/// the scale of the branch's own features whatever the latents' scale; steps without a usable
+/// hand stay zero. Returns the two sets and the (mean, std) per channel.
+pub fn standardised(train: &Tensor, val: &Tensor) -> (Tensor, Tensor, Vec<f32>, Vec<f32>) {
+    rescaled(train, val, true)
+}
+
+/// Removes the **training** split's per-channel mean (over its valid steps) from the added
+/// features and keeps their scale. Why: the latents' mean is a constant offset, and the branch's
+/// input dropout multiplies it by a Bernoulli mask, so during training it becomes noise of
+/// variance mean^2 p / (1 - p) per channel that the evaluation never sees. Steps without a usable
+/// hand stay zero. Returns the two sets and the (mean, std) per channel.
+pub fn centred(train: &Tensor, val: &Tensor) -> (Tensor, Tensor, Vec<f32>, Vec<f32>) {
+    rescaled(train, val, false)
+}
+
+fn rescaled(train: &Tensor, val: &Tensor, scale: bool) -> (Tensor, Tensor, Vec<f32>, Vec<f32>) {
+    let d = train.size()[2];
+    let flat = train.reshape([-1, d]);
+    let valid = flat.abs().sum_dim_intlist(-1, false, Kind::Float).gt(0.0);
+    let rows = flat.index_select(0, &valid.nonzero().squeeze_dim(1));
+    let (mean, std) = if rows.size()[0] > 1 {
+        (
+            rows.mean_dim(0, false, Kind::Float),
+            rows.std_dim(0, true, false).clamp_min(1e-6),
+        )
+    } else {
+        (
+            Tensor::zeros([d], (Kind::Float, tch::Device::Cpu)),
+            Tensor::ones([d], (Kind::Float, tch::Device::Cpu)),
+        )
+    };
+    let divisor = if scale {
+        std.shallow_clone()
+    } else {
+        Tensor::ones([d], (Kind::Float, tch::Device::Cpu))
+    };
+    let apply = |a: &Tensor| {
+        let keep = a
+            .abs()
+            .sum_dim_intlist(-1, true, Kind::Float)
+            .gt(0.0)
+            .to_kind(Kind::Float);
+        ((a - &mean) / &divisor) * keep
+    };
+    (
+        apply(train),
+        apply(val),
+        Vec::<f32>::try_from(&mean).expect("f32"),
+        Vec::<f32>::try_from(&std).expect("f32"),
+    )
+}
+
+/// The added features with their clips permuted (the shuffled-cache control): every clip gets
+/// another clip's HM features, so what they carry about *this* clip is gone.
+pub fn shuffled(added: &Tensor, seed: u64) -> Tensor {
+    use rand::seq::SliceRandom;
+    use rand::SeedableRng;
+    let n = added.size()[0];
+    let mut perm: Vec<i64> = (0..n).collect();
+    perm.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));
+    added.index_select(0, &Tensor::from_slice(&perm))
+}
+
+/// The cached features of a set's sequences as an added tensor [N, T, d] (zeros where a step is
+/// invalid), for the task's steps. Fails fast on a missing clip or a width mismatch.
+pub fn added_features(
+    cache: &HmCache,
+    set: &SequenceSet,
+    task: Task,
+) -> Result<Tensor, CacheJobError> {
+    let d = cache.meta.dim;
+    if d != set.dim() {
+        return Err(CacheJobError::Width(format!("{}: cache width {d} does not match the {} branch features' width {} (opt in to the learned adapter for different widths)", cache.dir.display(), set.split, set.dim())));
+    }
+    let (prefix, t) = match task {
+        Task::Anticipation => ("anticipation", 14usize),
+        Task::EarlyRecognition => ("early recognition", 8),
+    };
+    let from = cache
+        .meta
+        .steps
+        .iter()
+        .position(|n| n.starts_with(prefix))
+        .filter(|_| {
+            cache
+                .meta
+                .steps
+                .iter()
+                .filter(|n| n.starts_with(prefix))
+                .count()
+                == t
+        });
+    let Some(from) = from else {
+        return Err(CacheJobError::Steps(format!("{}: the cache holds no {prefix} steps (its steps: {}); build it with --steps all or --steps {}", cache.dir.display(), cache.meta.steps.len(), prefix.replace(' ', "-"))));
+    };
+    let mut out = vec![0f32; set.len() * t * d];
+    for (i, id) in set.ids.iter().enumerate() {
+        let c = cache.get(id)?;
+        for s in 0..t {
+            if c.valid(from + s) {
+                out[(i * t + s) * d..(i * t + s + 1) * d]
+                    .copy_from_slice(&c.features[(from + s) * d..(from + s + 1) * d]);
+            }
+        }
+    }
+    Ok(Tensor::from_slice(&out).view([set.len() as i64, t as i64, d as i64]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn centring_removes_the_training_mean_of_valid_steps_and_keeps_scale_and_gaps() {
+        // [2 clips, 2 steps, 2 channels]; the last step of clip 1 has no usable hand (zeros)
+        let train = Tensor::from_slice(&[1f32, 10., 3., 14., 5., 12., 0., 0.]).view([2, 2, 2]);
+        let val = Tensor::from_slice(&[4f32, 13., 0., 0.]).view([1, 2, 2]);
+        let (t, v, mean, _) = centred(&train, &val);
+        assert_eq!(mean, vec![3.0, 12.0]);
+        assert_eq!(
+            Vec::<f32>::try_from(t.reshape([-1])).unwrap(),
+            vec![-2., -2., 0., 2., 2., 0., 0., 0.]
+        );
+        assert_eq!(
+            Vec::<f32>::try_from(v.reshape([-1])).unwrap(),
+            vec![1., 1., 0., 0.]
+        );
+        let (ts, _, _, std) = standardised(&train, &val);
+        assert!((std[0] - 2.0).abs() < 1e-6 && (std[1] - 2.0).abs() < 1e-6);
+        assert_eq!(
+            Vec::<f32>::try_from(ts.reshape([-1])).unwrap(),
+            vec![-1., -1., 0., 1., 1., 0., 0., 0.]
+        );
+    }
+}

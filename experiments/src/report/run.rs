@@ -1,0 +1,133 @@
+//! The report of one `experiments run`: what was compared, the paired table, each arm's top-5,
+//! Uni-Hand's trajectories and every deviation from the paper's settings.
+
+use super::{top5_table, Comparison, Steps};
+use crate::arms::{ArmResults, RuLstmPreset};
+use crate::fusion::{Control, HmScaling};
+use crate::unihand_job::TrajectoryTable;
+use feature_cache::hm_cache::HmCache;
+use hmf::model::UniHandConfig;
+use rulstm::dataset::Task;
+use std::path::Path;
+
+/// Everything `report.md` shows.
+pub struct RunReport<'a> {
+    /// "Anticipation, rgb branch".
+    pub title: String,
+    pub data: &'a Path,
+    /// The built-in synthetic world (every number is synthetic).
+    pub synthetic: bool,
+    pub seeds: usize,
+    pub preset: &'a RuLstmPreset,
+    pub control: Control,
+    pub seconds: f64,
+    pub comparison: &'a Comparison,
+    pub arms: &'a ArmResults,
+    pub step_header: &'a str,
+    pub steps: Steps,
+    /// None when the HM features came from a given cache.
+    pub trajectories: Option<&'a TrajectoryTable>,
+    pub deviations: Vec<String>,
+}
+
+impl RunReport<'_> {
+    pub fn markdown(&self) -> String {
+        let synthetic = if self.synthetic {
+            " (built-in synthetic `small` world: every number here is synthetic)"
+        } else {
+            ""
+        };
+        let mut lines = vec![
+            format!("# {}", self.title),
+            String::new(),
+            format!("Data root: `{}`{synthetic}.", self.data.display()),
+            format!(
+                "Seeds: {}. Preset: {}. Control: {}. Wall time: {:.1} s.",
+                self.seeds,
+                self.preset.name,
+                self.control.describe(),
+                self.seconds
+            ),
+            String::new(),
+            "## Top-5 action accuracy, vanilla vs enhanced (validation split)".into(),
+            String::new(),
+            self.comparison.table.clone(),
+            self.comparison.verdict.clone(),
+            String::new(),
+            "## Vanilla RU-LSTM, verb / noun / action".into(),
+            String::new(),
+            top5_table(&self.arms.vanilla, self.step_header, self.steps),
+            "## Enhanced RU-LSTM (HM latents added to the branch input), verb / noun / action".into(),
+            String::new(),
+            top5_table(&self.arms.enhanced, self.step_header, self.steps),
+            "## Hand trajectories: Uni-Hand vs baselines (ADE / FDE, normalised canvas units, 95 % CI over windows)".into(),
+            String::new(),
+            self.trajectories.map(|t| t.markdown()).unwrap_or_else(|| {
+                "Not evaluated: the HM features came from a given cache (--cache).\n".into()
+            }),
+            "## Deviations from the paper's settings".into(),
+            String::new(),
+        ];
+        lines.extend(self.deviations.iter().map(|d| format!("- {d}")));
+        lines.join("\n") + "\n"
+    }
+}
+
+/// Every way a run departs from the paper's settings: the preset's, the HM scaling, the adapter,
+/// Uni-Hand's (or the given cache's) and the selection protocol.
+pub fn deviations(
+    preset: &RuLstmPreset,
+    task: Task,
+    scaling: HmScaling,
+    adapter: bool,
+    unihand: Option<&UniHandConfig>,
+    cache: &HmCache,
+) -> Vec<String> {
+    let mut out = preset.deviations(task);
+    match scaling {
+        HmScaling::Raw => {}
+        HmScaling::Centred => out.push("HM features centred per channel (training-split mean removed, scale kept) before the addition (the paper adds them raw)".into()),
+        HmScaling::Standardised => out.push("HM features standardised per channel with training-split statistics before the addition (the paper adds them raw)".into()),
+    }
+    if adapter {
+        out.push("HM features enter the enhanced branch through a learned linear adapter (x + W a + b), not added raw".into());
+    }
+    match unihand {
+        Some(c) => {
+            if c.normalised_latents {
+                out.push("Uni-Hand's EM and HM latents normalised (LayerNorm without affine after the encoders), not in the public code".into());
+            }
+            if c.respaced_sampling {
+                out.push("Uni-Hand sampled (both branches) with the posterior respaced over the visited timesteps, not the public code's one-step posterior".into());
+            }
+            out.push(unihand_settings(c));
+        }
+        None => out.push(format!(
+            "HM features from the given cache {} (its meta: {})",
+            cache.dir.display(),
+            serde_json::to_string(&cache.meta.unihand_config).unwrap_or_default()
+        )),
+    }
+    out.push("model selection and reporting on the validation split (the reference's EK55 protocol; the test split has no labels)".into());
+    out
+}
+
+fn unihand_settings(c: &UniHandConfig) -> String {
+    let conditioned = if c.visit_training {
+        "the sampler's visits"
+    } else {
+        "t = T - 1"
+    };
+    let motion = if c.sampled_motion {
+        "EMF's sampled forecast"
+    } else {
+        "EMF's x0 at its own t (public form)"
+    };
+    format!(
+        "Uni-Hand preset `{}` (latent {}, EMF {} layers, HMF {} EAM layers, d_state {}, HMF gap {}, {} epochs x {:?} windows, lr {}, anchored waypoints {}, x0 target detached {}, trajectory terms x {}; egomotion scale {:?}, displacement scale {:?}, forecast fraction {} at {}, HMF conditioned on {}, rollout training {}); visual input: the data root's rgb features instead of GLIP",
+        c.preset, c.latent, c.emf_layers, c.hmf_layers, c.d_state, c.hmf_gap, c.epochs,
+        c.max_windows_per_epoch, c.lr, c.anchored_waypoints, c.detach_latent_target,
+        c.loss.trajectory, c.egomotion_scale, c.displacement_scale, c.forecast_fraction,
+        conditioned, motion, c.rollout_training
+    )
+}
