@@ -3,7 +3,7 @@
 
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 #[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
 pub enum Which {
@@ -132,30 +132,24 @@ pub fn bench(a: BenchArgs) -> Result<()> {
     Ok(())
 }
 
-/// #4's EMF criterion: the paired EMF gain (w/o EMF minus Uni-Hand) must exclude 0 where the head
+/// The EMF criterion: the paired EMF gain (w/o EMF minus Uni-Hand) must exclude 0 where the head
 /// leads the hand and contain 0 on a control world; split by terciles of future head motion. With
 /// several `seeds`, each seed trains both models again, and the seed-to-seed difference of each
 /// model (paired over the same windows) shows how much of a gain one training run can fake.
 fn emf_controls(
-    out: &std::path::Path,
+    out: &Path,
     epochs: usize,
     seeds: &[u64],
     only: Option<&[String]>,
 ) -> Result<Vec<String>> {
     use clap::Parser;
-    use hmf::eval::{mean_ci, MeanCi, Stratum};
     // each step parsed as a user would type it, so the CLI's defaults apply
-    #[derive(Parser)]
-    struct TrainHmf {
-        #[command(flatten)]
-        args: super::hmf::TrainHmfArgs,
-    }
     #[derive(Parser)]
     struct Synth {
         #[command(flatten)]
         args: super::data::SynthArgs,
     }
-    let f = |c: &MeanCi| format!("{:+.4} [{:+.4}, {:+.4}]", c.mean, c.lo, c.hi);
+    // (label, world folder, the synthetic world's flag)
     let worlds = [
         ("head leads", "small-seed0-hs1", None),
         (
@@ -169,111 +163,41 @@ fn emf_controls(
             Some("--independent-head"),
         ),
     ];
+    let flag_name = |label: &str| label.replace(' ', "-");
+    if let Some(w) = only.and_then(|o| {
+        o.iter()
+            .find(|w| !worlds.iter().any(|(l, _, _)| flag_name(l) == **w))
+    }) {
+        anyhow::bail!(
+            "--emf-worlds: unknown world {w:?} (head-leads, no-head-lead, independent-head)"
+        );
+    }
     let mut lines = vec![
         format!("EMF gain = w/o EMF minus Uni-Hand, paired over the same validation windows (quick, {epochs} epochs each; 95 % intervals over windows)"),
         "| world | training seed | Uni-Hand ADE | w/o EMF ADE | EMF gain ADE | EMF gain FDE | gain ADE by future head motion (still / middle / moving) | criterion |".into(),
         "|---|---|---|---|---|---|---|---|".into(),
     ];
     let mut noise = Vec::new();
-    if let Some(w) = only.and_then(|o| {
-        o.iter()
-            .find(|w| !worlds.iter().any(|(l, _, _)| l.replace(' ', "-") == **w))
-    }) {
-        anyhow::bail!(
-            "--emf-worlds: unknown world {w:?} (head-leads, no-head-lead, independent-head)"
-        );
-    }
     for (label, dir, flag) in worlds
         .into_iter()
-        .filter(|(l, _, _)| only.is_none_or(|o| o.contains(&l.replace(' ', "-"))))
+        .filter(|(l, _, _)| only.is_none_or(|o| o.contains(&flag_name(l))))
     {
-        let data = std::path::Path::new(".cache/worlds").join(dir);
+        let data = Path::new(".cache/worlds").join(dir);
         let mut synth = vec!["experiments", "--out", data.to_str().context("world path")?];
         synth.extend(flag);
         super::data::synth_world(&Synth::try_parse_from(synth)?.args)?;
-        let mut first: Option<serde_json::Value> = None;
+        let mut first: Option<EmfEval> = None;
         for &seed in seeds {
             // seed 0 keeps the plain folder name (the runs written before seeds were added)
-            let run = if seed == 0 {
-                out.join(dir)
-            } else {
-                out.join(format!("{dir}-seed{seed}"))
+            let run = match seed {
+                0 => out.join(dir),
+                _ => out.join(format!("{dir}-seed{seed}")),
             };
-            let (epochs, seed_arg) = (epochs.to_string(), seed.to_string());
-            let t = TrainHmf::try_parse_from([
-                "train-hmf",
-                "--data",
-                data.to_str().context("world path")?,
-                "--out",
-                run.to_str().context("output path")?,
-                "--epochs",
-                &epochs,
-                "--seed",
-                &seed_arg,
-                "--ablation",
-                "--resume",
-            ])?;
-            super::hmf::train_hmf(t.args)?;
-            let file = run.join("trajectory_eval.json");
-            let j: serde_json::Value = serde_json::from_slice(
-                &std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?,
-            )?;
-            let r = j["reports"].clone();
-            let ci = |v: &serde_json::Value, what: &str| -> Result<MeanCi> {
-                serde_json::from_value(v.clone())
-                    .with_context(|| format!("{}: {what}", file.display()))
-            };
-            let (with, without) = (
-                ci(&r["unihand"]["unihand"]["ade"], "unihand ADE")?,
-                ci(&r["without_emf"]["unihand"]["ade"], "without_emf ADE")?,
-            );
-            let (ga, gf) = (
-                ci(&r["emf_gain"]["ade"], "emf_gain.ade")?,
-                ci(&r["emf_gain"]["fde"], "emf_gain.fde")?,
-            );
-            let strata: Vec<Stratum> =
-                serde_json::from_value(r["emf_gain"]["ade_by_future_head_motion"].clone())
-                    .with_context(|| {
-                        format!("{}: emf_gain.ade_by_future_head_motion", file.display())
-                    })?;
-            let by: Vec<String> = strata.iter().map(|s| f(&s.gain)).collect();
-            let verdict = match flag {
-                None if ga.lo > 0.0 => "met: EMF helps",
-                None => "not met: no gain",
-                Some(_) if ga.lo <= 0.0 && ga.hi >= 0.0 => "met: the gain vanishes",
-                Some(_) => "not met: the interval excludes 0",
-            };
-            lines.push(format!(
-                "| {label} (`{dir}`) | {seed} | {:.4} | {:.4} | {} | {} | {} | {verdict} |",
-                with.mean,
-                without.mean,
-                f(&ga),
-                f(&gf),
-                by.join(" / ")
-            ));
+            let eval = train_with_ablation(&data, &run, epochs, seed)?;
+            lines.push(eval.row(label, dir, flag.is_some(), seed)?);
             match &first {
-                None => first = Some(r),
-                Some(r0) => {
-                    for model in ["unihand", "without_emf"] {
-                        let ade = |r: &serde_json::Value| -> Result<Vec<f64>> {
-                            serde_json::from_value(r["per_window"][model]["ade"].clone()).with_context(|| format!("{}: per_window.{model}.ade (re-run the evaluation with this version)", file.display()))
-                        };
-                        let (a0, a1) = (ade(r0)?, ade(&r)?);
-                        if r0["per_window"]["windows"] != r["per_window"]["windows"] {
-                            anyhow::bail!(
-                                "{}: evaluated on other windows than seed {}",
-                                file.display(),
-                                seeds[0]
-                            );
-                        }
-                        let d: Vec<f64> = a0.iter().zip(&a1).map(|(x, y)| x - y).collect();
-                        noise.push(format!(
-                            "| {label} | {model} | {} - {seed} | {} |",
-                            seeds[0],
-                            f(&mean_ci(&d))
-                        ));
-                    }
-                }
+                None => first = Some(eval),
+                Some(e0) => noise.extend(e0.seed_noise(&eval, label, seeds[0], seed)?),
             }
         }
     }
@@ -285,4 +209,118 @@ fn emf_controls(
         lines.extend(noise);
     }
     Ok(lines)
+}
+
+/// One `train-hmf --ablation` evaluation, as written to `trajectory_eval.json`.
+struct EmfEval {
+    file: PathBuf,
+    reports: serde_json::Value,
+}
+
+fn ci_text(c: &hmf::eval::MeanCi) -> String {
+    format!("{:+.4} [{:+.4}, {:+.4}]", c.mean, c.lo, c.hi)
+}
+
+/// Trains Uni-Hand and its w/o-EMF ablation on `data` into `run` (resumed when there).
+fn train_with_ablation(data: &Path, run: &Path, epochs: usize, seed: u64) -> Result<EmfEval> {
+    use clap::Parser;
+    #[derive(Parser)]
+    struct TrainHmf {
+        #[command(flatten)]
+        args: super::hmf::TrainHmfArgs,
+    }
+    let (epochs, seed) = (epochs.to_string(), seed.to_string());
+    let t = TrainHmf::try_parse_from([
+        "train-hmf",
+        "--data",
+        data.to_str().context("world path")?,
+        "--out",
+        run.to_str().context("output path")?,
+        "--epochs",
+        &epochs,
+        "--seed",
+        &seed,
+        "--ablation",
+        "--resume",
+    ])?;
+    super::hmf::train_hmf(t.args)?;
+    let file = run.join("trajectory_eval.json");
+    let j: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?,
+    )
+    .with_context(|| format!("parsing {}", file.display()))?;
+    Ok(EmfEval {
+        reports: j["reports"].clone(),
+        file,
+    })
+}
+
+impl EmfEval {
+    fn field<T: serde::de::DeserializeOwned>(
+        &self,
+        value: &serde_json::Value,
+        what: &str,
+    ) -> Result<T> {
+        serde_json::from_value(value.clone())
+            .with_context(|| format!("{}: {what}", self.file.display()))
+    }
+
+    /// The table row of one world and seed, with the criterion's verdict (`control`: the gain
+    /// must vanish).
+    fn row(&self, label: &str, dir: &str, control: bool, seed: u64) -> Result<String> {
+        use hmf::eval::{MeanCi, Stratum};
+        let r = &self.reports;
+        let with: MeanCi = self.field(&r["unihand"]["unihand"]["ade"], "unihand ADE")?;
+        let without: MeanCi = self.field(&r["without_emf"]["unihand"]["ade"], "without_emf ADE")?;
+        let ga: MeanCi = self.field(&r["emf_gain"]["ade"], "emf_gain.ade")?;
+        let gf: MeanCi = self.field(&r["emf_gain"]["fde"], "emf_gain.fde")?;
+        let strata: Vec<Stratum> = self.field(
+            &r["emf_gain"]["ade_by_future_head_motion"],
+            "emf_gain.ade_by_future_head_motion",
+        )?;
+        let by: Vec<String> = strata.iter().map(|s| ci_text(&s.gain)).collect();
+        let verdict = match control {
+            false if ga.lo > 0.0 => "met: EMF helps",
+            false => "not met: no gain",
+            true if ga.lo <= 0.0 && ga.hi >= 0.0 => "met: the gain vanishes",
+            true => "not met: the interval excludes 0",
+        };
+        Ok(format!(
+            "| {label} (`{dir}`) | {seed} | {:.4} | {:.4} | {} | {} | {} | {verdict} |",
+            with.mean,
+            without.mean,
+            ci_text(&ga),
+            ci_text(&gf),
+            by.join(" / ")
+        ))
+    }
+
+    /// Each model's ADE difference between this seed's run and `other`'s, paired over windows.
+    fn seed_noise(
+        &self,
+        other: &EmfEval,
+        label: &str,
+        seed: u64,
+        other_seed: u64,
+    ) -> Result<Vec<String>> {
+        let (r0, r) = (&self.reports, &other.reports);
+        if r0["per_window"]["windows"] != r["per_window"]["windows"] {
+            anyhow::bail!(
+                "{}: evaluated on other windows than seed {seed}",
+                other.file.display()
+            );
+        }
+        let mut rows = Vec::new();
+        for model in ["unihand", "without_emf"] {
+            let what = format!("per_window.{model}.ade (re-run the evaluation with this version)");
+            let a0: Vec<f64> = self.field(&r0["per_window"][model]["ade"], &what)?;
+            let a1: Vec<f64> = other.field(&r["per_window"][model]["ade"], &what)?;
+            let d: Vec<f64> = a0.iter().zip(&a1).map(|(x, y)| x - y).collect();
+            rows.push(format!(
+                "| {label} | {model} | {seed} - {other_seed} | {} |",
+                ci_text(&hmf::eval::mean_ci(&d))
+            ));
+        }
+        Ok(rows)
+    }
 }

@@ -188,6 +188,53 @@ pub fn cache(cmd: CacheCommand) -> Result<()> {
     }
 }
 
+impl BuildArgs {
+    fn pooling(&self) -> Pooling {
+        Pooling {
+            tokens: match self.tokens {
+                Tokens::FutureMean => TokenPooling::FutureMean,
+                Tokens::LastPast => TokenPooling::LastPast,
+                Tokens::AllMean => TokenPooling::AllMean,
+            },
+            hands: match self.hands {
+                Hands::Mean => HandPooling::Mean,
+                Hands::Right => HandPooling::Right,
+                Hands::Left => HandPooling::Left,
+            },
+            samples: self.samples,
+            sequences: self.sequences,
+        }
+    }
+
+    fn steps(&self) -> experiments::cache_job::StepSet {
+        match self.steps {
+            StepSet::All => experiments::cache_job::StepSet::All,
+            StepSet::Anticipation => experiments::cache_job::StepSet::Anticipation,
+            StepSet::EarlyRecognition => experiments::cache_job::StepSet::EarlyRecognition,
+        }
+    }
+
+    /// The clips to cache: `--segments`, else the split's, at most `--max-clips`.
+    fn segments(&self, root: &experiments::data_root::DataRoot) -> Result<Vec<rulstm::Segment>> {
+        let ann = &root.annotations;
+        let mut segments: Vec<rulstm::Segment> = match (&self.segments, self.split) {
+            (Some(csv), _) => rulstm::read_split(csv)?,
+            (None, Split::Training) => ann.training.clone(),
+            (None, Split::Validation) => ann.validation.clone(),
+            (None, Split::Both) => ann
+                .training
+                .iter()
+                .chain(&ann.validation)
+                .cloned()
+                .collect(),
+        };
+        if let Some(n) = self.max_clips {
+            segments.truncate(n);
+        }
+        Ok(segments)
+    }
+}
+
 fn build_cmd(a: BuildArgs) -> Result<()> {
     if a.samples == 0 {
         bail!("--samples must be at least 1");
@@ -202,41 +249,8 @@ fn build_cmd(a: BuildArgs) -> Result<()> {
     if model.cfg.feat_dim != root.rgb.dim() {
         bail!("{}: the checkpoint's channel adapter takes {}-d visual features, but {} holds {}-d features", a.checkpoint.display(), model.cfg.feat_dim, root.rgb.path().display(), root.rgb.dim());
     }
-    let pooling = Pooling {
-        tokens: match a.tokens {
-            Tokens::FutureMean => TokenPooling::FutureMean,
-            Tokens::LastPast => TokenPooling::LastPast,
-            Tokens::AllMean => TokenPooling::AllMean,
-        },
-        hands: match a.hands {
-            Hands::Mean => HandPooling::Mean,
-            Hands::Right => HandPooling::Right,
-            Hands::Left => HandPooling::Left,
-        },
-        samples: a.samples,
-        sequences: a.sequences,
-    };
-    let steps = match a.steps {
-        StepSet::All => experiments::cache_job::StepSet::All,
-        StepSet::Anticipation => experiments::cache_job::StepSet::Anticipation,
-        StepSet::EarlyRecognition => experiments::cache_job::StepSet::EarlyRecognition,
-    };
-    let meta = requested_meta(&root, &model, &a.checkpoint, a.seed, pooling, steps);
-    let ann = &root.annotations;
-    let mut segments: Vec<rulstm::Segment> = match (&a.segments, a.split) {
-        (Some(csv), _) => rulstm::read_split(csv)?,
-        (None, Split::Training) => ann.training.clone(),
-        (None, Split::Validation) => ann.validation.clone(),
-        (None, Split::Both) => ann
-            .training
-            .iter()
-            .chain(&ann.validation)
-            .cloned()
-            .collect(),
-    };
-    if let Some(n) = a.max_clips {
-        segments.truncate(n);
-    }
+    let meta = requested_meta(&root, &model, &a.checkpoint, a.seed, a.pooling(), a.steps());
+    let segments = a.segments(&root)?;
     let bar = indicatif::ProgressBar::new(segments.len() as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template("HM cache [{bar:30}] {pos}/{len} clips, eta {eta}")
@@ -266,6 +280,11 @@ fn build_cmd(a: BuildArgs) -> Result<()> {
             a.out.display()
         )
     })?;
+    write_build_summary(&a, &s)
+}
+
+/// build.json beside the cache, and the summary line.
+fn write_build_summary(a: &BuildArgs, s: &experiments::cache_job::BuildSummary) -> Result<()> {
     let peak = common::machine::peak_rss_gb();
     let json = serde_json::json!({"summary": s, "peak_rss_gb": peak, "clips_per_s": s.computed as f64 / s.seconds.max(1e-9), "checkpoint": a.checkpoint, "data": a.data, "clips_per_shard": a.clips_per_shard, "provenance": experiments::report::provenance(serde_json::Value::Null)});
     let p = a.out.join("build.json");

@@ -113,73 +113,80 @@ fn window_frames(
     Ok(out)
 }
 
+type Plans = Vec<(String, egomotion::VideoPlan)>;
+
+/// `--all-frames`: every frame of each video, from a folder of frames or EK's one tar per video.
+fn all_frames_plans(a: &HomographiesArgs) -> Result<(Plans, PathBuf)> {
+    let mut videos: Vec<String> = std::fs::read_dir(&a.frames)
+        .with_context(|| format!("listing {}", a.frames.display()))?
+        .flatten()
+        .filter_map(|e| {
+            let name = e.file_name().to_str()?.to_string();
+            match name.strip_suffix(".tar") {
+                Some(stem) if e.path().is_file() => Some(stem.to_string()),
+                _ if e.path().is_dir() => Some(name),
+                _ => None,
+            }
+        })
+        .collect();
+    videos.sort();
+    videos.dedup();
+    if let Some(only) = &a.videos {
+        videos.retain(|v| only.contains(v));
+    }
+    let out = a.out.clone().context("--all-frames writes to --out FILE")?;
+    let plans = videos
+        .into_iter()
+        .map(|v| (v, egomotion::VideoPlan::AllFrames))
+        .collect();
+    Ok((plans, out))
+}
+
+/// The 30 fps grid frames the windows of every split read, each with its native frame.
+fn grid_plans(a: &HomographiesArgs) -> Result<(Plans, PathBuf)> {
+    let data = a
+        .data
+        .as_ref()
+        .context("--data ROOT is needed without --all-frames")?;
+    let info = a
+        .video_info
+        .as_ref()
+        .context("--video-info CSV is needed without --all-frames")?;
+    let root = open_root(data)?;
+    let rates = hmf::ek::read_video_info(info)?;
+    let max_gap = (a.max_gap_s * 30.0).round().max(1.0) as u32;
+    let mut plans = Vec::new();
+    for (video, frames) in window_frames(&root)? {
+        if a.videos.as_ref().is_some_and(|only| !only.contains(&video)) {
+            continue;
+        }
+        let fps = rates.get(&video).with_context(|| {
+            format!(
+                "{}: no row for video {video} (needed for its native frame rate)",
+                info.display()
+            )
+        })?;
+        let frames: Vec<u32> = frames.into_iter().collect();
+        let native = frames
+            .iter()
+            .map(|&f| fps.native_frame(f as u64, 30))
+            .collect();
+        let plan = egomotion::VideoPlan::Grid {
+            frames,
+            native,
+            max_gap,
+        };
+        plans.push((video, plan));
+    }
+    Ok((plans, data.join("homographies.csv")))
+}
+
 pub fn homographies(a: &HomographiesArgs) -> Result<egomotion::FolderSummary> {
     let cfg = egomotion::EstimatorConfig::default();
-    let (plans, out): (Vec<(String, egomotion::VideoPlan)>, PathBuf) = if a.all_frames {
-        // a folder of frames per video, or EK's one tar per video
-        let mut videos: Vec<String> = std::fs::read_dir(&a.frames)
-            .with_context(|| format!("listing {}", a.frames.display()))?
-            .flatten()
-            .filter_map(|e| {
-                let name = e.file_name().to_str()?.to_string();
-                match name.strip_suffix(".tar") {
-                    Some(stem) if e.path().is_file() => Some(stem.to_string()),
-                    _ if e.path().is_dir() => Some(name),
-                    _ => None,
-                }
-            })
-            .collect();
-        videos.sort();
-        videos.dedup();
-        if let Some(only) = &a.videos {
-            videos.retain(|v| only.contains(v));
-        }
-        let out = a.out.clone().context("--all-frames writes to --out FILE")?;
-        (
-            videos
-                .into_iter()
-                .map(|v| (v, egomotion::VideoPlan::AllFrames))
-                .collect(),
-            out,
-        )
+    let (plans, out) = if a.all_frames {
+        all_frames_plans(a)?
     } else {
-        let data = a
-            .data
-            .as_ref()
-            .context("--data ROOT is needed without --all-frames")?;
-        let info = a
-            .video_info
-            .as_ref()
-            .context("--video-info CSV is needed without --all-frames")?;
-        let root = open_root(data)?;
-        let rates = hmf::ek::read_video_info(info)?;
-        let max_gap = (a.max_gap_s * 30.0).round().max(1.0) as u32;
-        let mut plans = Vec::new();
-        for (video, frames) in window_frames(&root)? {
-            if a.videos.as_ref().is_some_and(|only| !only.contains(&video)) {
-                continue;
-            }
-            let fps = rates.get(&video).with_context(|| {
-                format!(
-                    "{}: no row for video {video} (needed for its native frame rate)",
-                    info.display()
-                )
-            })?;
-            let frames: Vec<u32> = frames.into_iter().collect();
-            let native = frames
-                .iter()
-                .map(|&f| fps.native_frame(f as u64, 30))
-                .collect();
-            plans.push((
-                video,
-                egomotion::VideoPlan::Grid {
-                    frames,
-                    native,
-                    max_gap,
-                },
-            ));
-        }
-        (plans, data.join("homographies.csv"))
+        grid_plans(a)?
     };
     let masks = a.detections.as_ref().map(|dir| DetectionMasks {
         dir: dir.clone(),

@@ -3,6 +3,10 @@
 use super::{open_root, RunPreset};
 use anyhow::{Context, Result};
 use clap::Args;
+use experiments::unihand_job;
+use hmf::dataset::WindowSet;
+use hmf::eval::MlpBaseline;
+use hmf::model::UniHandConfig;
 use std::path::PathBuf;
 
 #[derive(Args)]
@@ -77,47 +81,48 @@ fn variants_named(ablation: bool) -> Vec<(&'static str, bool)> {
     }
 }
 
+impl TrainHmfArgs {
+    /// The preset's config with the flags' overrides.
+    fn config(&self, feat_dim: usize) -> UniHandConfig {
+        let mut cfg = match self.preset {
+            RunPreset::Quick => UniHandConfig::quick(feat_dim),
+            RunPreset::Paper => UniHandConfig::paper(feat_dim),
+        };
+        cfg.epochs = self.epochs.unwrap_or(cfg.epochs);
+        cfg.hmf_gap = self.hmf_gap.unwrap_or(cfg.hmf_gap);
+        cfg.respaced_sampling |= self.respaced_sampling;
+        cfg.visual_input = !self.hands_only;
+        let c = &mut cfg;
+        c.detach_latent_target = self.detach_latent_target.unwrap_or(c.detach_latent_target);
+        c.loss.trajectory = self.trajectory_weight.unwrap_or(c.loss.trajectory);
+        c.anchored_waypoints = self.anchored.unwrap_or(c.anchored_waypoints);
+        c.normalised_latents = self.normalised_latents.unwrap_or(c.normalised_latents);
+        if let Some(s) = self.egomotion_scale {
+            c.egomotion_scale = (s > 0.0).then_some(s);
+        }
+        if let Some(s) = self.displacement_scale {
+            c.displacement_scale = (s > 0.0).then_some(s);
+        }
+        c.forecast_fraction = self.forecast_fraction.unwrap_or(c.forecast_fraction);
+        c.loss.mse = self.x0_mse_weight.unwrap_or(c.loss.mse);
+        cfg
+    }
+}
+
+/// At most `n` supervised windows of a set, spread over the whole split.
+fn spread(set: &WindowSet, n: usize) -> Vec<i64> {
+    let sup = set.supervised();
+    sup.iter()
+        .copied()
+        .step_by((sup.len() / n.max(1)).max(1))
+        .take(n)
+        .collect()
+}
+
 pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
-    use experiments::unihand_job;
-    use hmf::model::UniHandConfig;
     let t0 = std::time::Instant::now();
     let root = open_root(&a.data)?;
-    let mut cfg = match a.preset {
-        RunPreset::Quick => UniHandConfig::quick(root.rgb.dim()),
-        RunPreset::Paper => UniHandConfig::paper(root.rgb.dim()),
-    };
-    if let Some(e) = a.epochs {
-        cfg.epochs = e;
-    }
-    if let Some(g) = a.hmf_gap {
-        cfg.hmf_gap = g;
-    }
-    cfg.respaced_sampling |= a.respaced_sampling;
-    cfg.visual_input = !a.hands_only;
-    if let Some(v) = a.detach_latent_target {
-        cfg.detach_latent_target = v;
-    }
-    if let Some(w) = a.trajectory_weight {
-        cfg.loss.trajectory = w;
-    }
-    if let Some(v) = a.anchored {
-        cfg.anchored_waypoints = v;
-    }
-    if let Some(v) = a.normalised_latents {
-        cfg.normalised_latents = v;
-    }
-    if let Some(s) = a.egomotion_scale {
-        cfg.egomotion_scale = (s > 0.0).then_some(s);
-    }
-    if let Some(s) = a.displacement_scale {
-        cfg.displacement_scale = (s > 0.0).then_some(s);
-    }
-    if let Some(f) = a.forecast_fraction {
-        cfg.forecast_fraction = f;
-    }
-    if let Some(w) = a.x0_mse_weight {
-        cfg.loss.mse = w;
-    }
+    let cfg = a.config(root.rgb.dim());
     let train_set = unihand_job::windows(&root, &root.annotations.training, &cfg)
         .context("building training windows")?;
     let val_set = unihand_job::windows(&root, &root.annotations.validation, &cfg)
@@ -131,16 +136,9 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
         t0.elapsed().as_secs_f64()
     );
     std::fs::create_dir_all(&a.out)?;
-    // evaluation windows spread over the whole validation split
-    let sup = val_set.supervised();
-    let idx: Vec<i64> = sup
-        .iter()
-        .copied()
-        .step_by((sup.len() / a.eval_windows.max(1)).max(1))
-        .take(a.eval_windows)
-        .collect();
+    let idx = spread(&val_set, a.eval_windows);
     let train_idx = train_set.supervised();
-    let mlp = hmf::eval::MlpBaseline::train(
+    let mlp = MlpBaseline::train(
         &train_set,
         &train_idx,
         cfg.window.n_past,
@@ -149,7 +147,13 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
         10,
         a.seed as i64,
     );
-    let sampling_seed = a.sampling_seed.unwrap_or(a.seed);
+    let sets = Sets {
+        train: &train_set,
+        val: &val_set,
+        idx: &idx,
+        mlp: &mlp,
+        sampling_seed: a.sampling_seed.unwrap_or(a.seed),
+    };
     let mut reports = serde_json::Map::new();
     let mut val_preds = Vec::new();
     for (name, use_emf) in variants_named(a.ablation) {
@@ -157,121 +161,147 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
             use_emf,
             ..cfg.clone()
         };
-        let bar = indicatif::ProgressBar::new(
-            (c.epochs * train_set.supervised().len().div_ceil(c.batch_size)) as u64,
-        );
-        bar.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{msg} [{bar:30}] {pos}/{len} steps, loss {prefix}, eta {eta}",
-            )
-            .expect("template"),
-        );
-        bar.set_message(name.to_string());
-        let tr = unihand_job::train(
-            &train_set,
-            &c,
-            a.seed,
-            &a.out.join(name),
-            a.resume,
-            &mut |_, _, l| {
-                bar.set_prefix(format!("{l:.3}"));
-                bar.inc(1);
-            },
-        )?;
-        bar.finish_and_clear();
-        let rep = unihand_job::evaluate(&tr.model, &val_set, &idx, Some(&mlp), sampling_seed)
-            .map_err(anyhow::Error::msg)?;
-        // the same number of training windows, spread over the split: the train-vs-validation gap
-        let step = (train_idx.len() / idx.len().max(1)).max(1);
-        let tidx: Vec<i64> = train_idx
-            .iter()
-            .step_by(step)
-            .take(idx.len())
-            .copied()
-            .collect();
-        let trep = unihand_job::evaluate(&tr.model, &train_set, &tidx, Some(&mlp), sampling_seed)
-            .map_err(anyhow::Error::msg)?;
-        let f = |e: &hmf::eval::MeanCi| format!("{:.4} [{:.4}, {:.4}]", e.mean, e.lo, e.hi);
-        println!(
-            "{name}: epochs {}, final loss {:.4}; {} validation windows",
-            tr.state.epochs_done,
-            tr.state.losses.last().copied().unwrap_or(f64::NAN),
-            rep.windows
-        );
-        println!(
-            "  {name:12} ADE {}  FDE {}",
-            f(&rep.unihand.ade),
-            f(&rep.unihand.fde)
-        );
-        println!(
-            "  {:12} ADE {}  FDE {}",
-            "CVH",
-            f(&rep.cvh.ade),
-            f(&rep.cvh.fde)
-        );
-        println!(
-            "  {:12} ADE {}  FDE {}",
-            "stationary",
-            f(&rep.stationary.ade),
-            f(&rep.stationary.fde)
-        );
-        if let Some(m) = &rep.mlp {
-            println!("  {:12} ADE {}  FDE {}", "MLP", f(&m.ade), f(&m.fde));
-        }
-        println!(
-            "  on {} training windows (the train-vs-validation gap): {name} ADE {}, MLP ADE {}",
-            trep.windows,
-            f(&trep.unihand.ade),
-            trep.mlp.as_ref().map(|m| f(&m.ade)).unwrap_or_default()
-        );
-        reports.insert(format!("{name}_on_training"), serde_json::to_value(&trep)?);
-        reports.insert(name.into(), serde_json::to_value(&rep)?);
-        val_preds.push(hmf::forecast::forecast(&tr.model, &val_set, &idx, sampling_seed).0);
+        val_preds.push(variant(&a, name, &c, &sets, &mut reports)?);
     }
-    // per-window errors on the evaluation windows (chosen without the seed), so runs of other
-    // seeds or variants can be paired window by window
     let gt = val_set
         .batch
         .future_waypoints
         .index_select(0, &tch::Tensor::from_slice(&idx));
-    let keys: Vec<&hmf::windows::WindowKey> =
-        idx.iter().map(|&i| &val_set.keys[i as usize]).collect();
-    let mut per_window = serde_json::Map::new();
-    per_window.insert("windows".into(), serde_json::to_value(&keys)?);
-    for ((name, _), pred) in variants_named(a.ablation).iter().zip(&val_preds) {
-        let (ade, fde) = hmf::eval::per_window_errors(pred, &gt);
-        per_window.insert((*name).into(), serde_json::json!({"ade": ade, "fde": fde}));
-    }
-    reports.insert("per_window".into(), serde_json::Value::Object(per_window));
+    per_window(&a, &sets, &val_preds, &gt, &mut reports)?;
     if let [with, without] = val_preds.as_slice() {
-        // the EMF gain, paired over the same validation windows
-        let (aw, fw) = hmf::eval::per_window_errors(with, &gt);
-        let (ao, fo) = hmf::eval::per_window_errors(without, &gt);
-        let dade: Vec<f64> = ao.iter().zip(&aw).map(|(o, w)| o - w).collect();
-        let dfde: Vec<f64> = fo.iter().zip(&fw).map(|(o, w)| o - w).collect();
-        let (ga, gf) = (hmf::eval::mean_ci(&dade), hmf::eval::mean_ci(&dfde));
-        println!("EMF gain (w/o EMF minus Uni-Hand, paired over {} windows): ADE {:+.4} [{:+.4}, {:+.4}], FDE {:+.4} [{:+.4}, {:+.4}]", dade.len(), ga.mean, ga.lo, ga.hi, gf.mean, gf.lo, gf.hi);
-        // where the gain comes from: terciles of how far the head truly moves over the future
-        let head = hmf::eval::future_head_motion(&val_set, &idx, cfg.window.n_past);
-        let strata = hmf::eval::gain_by_strata(&dade, &head, 3);
-        for (name, s) in ["still", "middle", "moving"].iter().zip(&strata) {
-            println!("  future head motion {:.4}-{:.4} ({name}, {} windows): EMF gain ADE {:+.4} [{:+.4}, {:+.4}]", s.score_lo, s.score_hi, s.gain.n, s.gain.mean, s.gain.lo, s.gain.hi);
-        }
-        reports.insert(
-            "emf_gain".into(),
-            serde_json::json!({"ade": ga, "fde": gf, "ade_by_future_head_motion": strata}),
-        );
+        reports.insert("emf_gain".into(), emf_gain(&sets, with, without, &gt, &cfg));
     }
-    std::fs::write(
-        a.out.join("trajectory_eval.json"),
-        serde_json::to_string_pretty(
-            &serde_json::json!({"config": cfg, "seed": a.seed, "sampling_seed": sampling_seed, "reports": reports, "seconds": t0.elapsed().as_secs_f64()}),
-        )?,
-    )?;
+    let file = a.out.join("trajectory_eval.json");
+    let json = serde_json::json!({"config": cfg, "seed": a.seed, "sampling_seed": sets.sampling_seed, "reports": reports, "seconds": t0.elapsed().as_secs_f64()});
+    std::fs::write(&file, serde_json::to_string_pretty(&json)?)
+        .with_context(|| format!("writing {}", file.display()))?;
     eprintln!(
         "wrote {} ({:.1} s)",
-        a.out.join("trajectory_eval.json").display(),
+        file.display(),
         t0.elapsed().as_secs_f64()
     );
     Ok(())
+}
+
+/// The windows every variant is evaluated on.
+struct Sets<'a> {
+    train: &'a WindowSet,
+    val: &'a WindowSet,
+    /// The validation windows evaluated (chosen without the seed).
+    idx: &'a [i64],
+    mlp: &'a MlpBaseline,
+    sampling_seed: u64,
+}
+
+/// Trains one variant, prints and records its validation and training-window errors, and
+/// returns its validation forecast.
+fn variant(
+    a: &TrainHmfArgs,
+    name: &str,
+    c: &UniHandConfig,
+    sets: &Sets,
+    reports: &mut serde_json::Map<String, serde_json::Value>,
+) -> Result<tch::Tensor> {
+    let bar = indicatif::ProgressBar::new(unihand_job::training_steps(c, sets.train) as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{msg} [{bar:30}] {pos}/{len} steps, loss {prefix}, eta {eta}",
+        )
+        .expect("template"),
+    );
+    bar.set_message(name.to_string());
+    let progress = &mut |_, _, l: f64| {
+        bar.set_prefix(format!("{l:.3}"));
+        bar.inc(1);
+    };
+    let tr = unihand_job::train(sets.train, c, a.seed, &a.out.join(name), a.resume, progress)?;
+    bar.finish_and_clear();
+    let seed = sets.sampling_seed;
+    let rep = unihand_job::evaluate(&tr.model, sets.val, sets.idx, Some(sets.mlp), seed)
+        .map_err(anyhow::Error::msg)?;
+    // as many training windows, spread over the split: the train-vs-validation gap
+    let tidx = spread(sets.train, sets.idx.len());
+    let trep = unihand_job::evaluate(&tr.model, sets.train, &tidx, Some(sets.mlp), seed)
+        .map_err(anyhow::Error::msg)?;
+    print_errors(name, &tr, &rep, &trep);
+    reports.insert(format!("{name}_on_training"), serde_json::to_value(&trep)?);
+    reports.insert(name.into(), serde_json::to_value(&rep)?);
+    Ok(hmf::forecast::forecast(&tr.model, sets.val, sets.idx, seed).0)
+}
+
+fn print_errors(
+    name: &str,
+    tr: &unihand_job::Trained,
+    rep: &unihand_job::TrajectoryReport,
+    trep: &unihand_job::TrajectoryReport,
+) {
+    let f = |e: &hmf::eval::MeanCi| format!("{:.4} [{:.4}, {:.4}]", e.mean, e.lo, e.hi);
+    println!(
+        "{name}: epochs {}, final loss {:.4}; {} validation windows",
+        tr.state.epochs_done,
+        tr.state.losses.last().copied().unwrap_or(f64::NAN),
+        rep.windows
+    );
+    let mut rows = vec![
+        (name, &rep.unihand),
+        ("CVH", &rep.cvh),
+        ("stationary", &rep.stationary),
+    ];
+    rows.extend(rep.mlp.as_ref().map(|m| ("MLP", m)));
+    for (method, e) in rows {
+        println!("  {method:12} ADE {}  FDE {}", f(&e.ade), f(&e.fde));
+    }
+    println!(
+        "  on {} training windows (the train-vs-validation gap): {name} ADE {}, MLP ADE {}",
+        trep.windows,
+        f(&trep.unihand.ade),
+        trep.mlp.as_ref().map(|m| f(&m.ade)).unwrap_or_default()
+    );
+}
+
+/// Per-window errors on the evaluation windows, so runs of other seeds or variants can be paired
+/// window by window.
+fn per_window(
+    a: &TrainHmfArgs,
+    sets: &Sets,
+    val_preds: &[tch::Tensor],
+    gt: &tch::Tensor,
+    reports: &mut serde_json::Map<String, serde_json::Value>,
+) -> Result<()> {
+    let keys: Vec<&hmf::windows::WindowKey> = sets
+        .idx
+        .iter()
+        .map(|&i| &sets.val.keys[i as usize])
+        .collect();
+    let mut per_window = serde_json::Map::new();
+    per_window.insert("windows".into(), serde_json::to_value(&keys)?);
+    for ((name, _), pred) in variants_named(a.ablation).iter().zip(val_preds) {
+        let (ade, fde) = hmf::eval::per_window_errors(pred, gt);
+        per_window.insert((*name).into(), serde_json::json!({"ade": ade, "fde": fde}));
+    }
+    reports.insert("per_window".into(), serde_json::Value::Object(per_window));
+    Ok(())
+}
+
+/// The EMF gain (w/o EMF minus Uni-Hand), paired over the same validation windows, overall and
+/// by terciles of how far the head truly moves over the future.
+fn emf_gain(
+    sets: &Sets,
+    with: &tch::Tensor,
+    without: &tch::Tensor,
+    gt: &tch::Tensor,
+    cfg: &UniHandConfig,
+) -> serde_json::Value {
+    let (aw, fw) = hmf::eval::per_window_errors(with, gt);
+    let (ao, fo) = hmf::eval::per_window_errors(without, gt);
+    let dade: Vec<f64> = ao.iter().zip(&aw).map(|(o, w)| o - w).collect();
+    let dfde: Vec<f64> = fo.iter().zip(&fw).map(|(o, w)| o - w).collect();
+    let (ga, gf) = (hmf::eval::mean_ci(&dade), hmf::eval::mean_ci(&dfde));
+    println!("EMF gain (w/o EMF minus Uni-Hand, paired over {} windows): ADE {:+.4} [{:+.4}, {:+.4}], FDE {:+.4} [{:+.4}, {:+.4}]", dade.len(), ga.mean, ga.lo, ga.hi, gf.mean, gf.lo, gf.hi);
+    let head = hmf::eval::future_head_motion(sets.val, sets.idx, cfg.window.n_past);
+    let strata = hmf::eval::gain_by_strata(&dade, &head, 3);
+    for (name, s) in ["still", "middle", "moving"].iter().zip(&strata) {
+        println!("  future head motion {:.4}-{:.4} ({name}, {} windows): EMF gain ADE {:+.4} [{:+.4}, {:+.4}]", s.score_lo, s.score_hi, s.gain.n, s.gain.mean, s.gain.lo, s.gain.hi);
+    }
+    serde_json::json!({"ade": ga, "fde": gf, "ade_by_future_head_motion": strata})
 }
