@@ -7,7 +7,7 @@
 //! WORLD: instruction | joints | obstacle | contact
 
 use hmf::eval::{mean_ci, per_window_errors};
-use hmf::model::{Branch, Conditions, UniHand, UniHandConfig, WindowBatch};
+use hmf::model::{Conditions, DiffusionBranch, UniHand, UniHandConfig, WindowBatch};
 #[path = "../tests/support/skill_worlds.rs"]
 mod skill_worlds;
 use hmf::voxel::VoxelConfig;
@@ -100,7 +100,7 @@ fn main() {
         let t = train.select(&idx);
         let (n, nf, d) = (400, c.window.n_future as i64, c.latent as i64);
         tch::manual_seed(7);
-        let draws: Vec<Vec<Tensor>> = [Branch::Emf, Branch::Hmf]
+        let draws: Vec<Vec<Tensor>> = [DiffusionBranch::Emf, DiffusionBranch::Hmf]
             .iter()
             .map(|&br| {
                 (0..m.noise_draws(br))
@@ -108,7 +108,7 @@ fn main() {
                     .collect()
             })
             .collect();
-        let noise = |br: Branch, k: usize| draws[br as usize][k].shallow_clone();
+        let noise = |br: DiffusionBranch, k: usize| draws[br as usize][k].shallow_clone();
         let f = tch::no_grad(|| {
             m.sample_with(
                 &t.past_waypoints,
@@ -126,7 +126,7 @@ fn main() {
         c.latent as i64,
     );
     tch::manual_seed(7);
-    let draws: Vec<Vec<Tensor>> = [Branch::Emf, Branch::Hmf]
+    let draws: Vec<Vec<Tensor>> = [DiffusionBranch::Emf, DiffusionBranch::Hmf]
         .iter()
         .map(|&br| {
             (0..m.noise_draws(br))
@@ -134,7 +134,7 @@ fn main() {
                 .collect()
         })
         .collect();
-    let noise = |br: Branch, k: usize| draws[br as usize][k].shallow_clone();
+    let noise = |br: DiffusionBranch, k: usize| draws[br as usize][k].shallow_clone();
     let f = tch::no_grad(|| {
         m.sample_with(
             &valid.past_waypoints,

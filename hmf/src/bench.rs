@@ -3,7 +3,7 @@
 //! matmul peak and peak memory. Run: `cargo bench -p hmf --bench unihand` or
 //! `experiments bench unihand`.
 
-use crate::model::{Branch, UniHand, UniHandConfig, WindowBatch};
+use crate::model::{DiffusionBranch, UniHand, UniHandConfig, WindowBatch};
 use std::time::Instant;
 use tch::{nn, Device, Kind, Tensor};
 
@@ -52,7 +52,7 @@ pub fn unihand(cfg: UniHandConfig, reps: usize) -> Vec<String> {
     let tr_flops = crate::flops::training_step(&cfg, b as usize);
     say!("training step: {tr:.3} s (median of {}); {:.1} GFLOP counted -> {:.1} GFLOP/s ({:.0} % of peak)", times.len(), tr_flops / 1e9, tr_flops / tr / 1e9, 100.0 * tr_flops / tr / 1e9 / peak);
     let d = cfg.latent as i64;
-    let noise = |_: Branch, _: usize| Tensor::randn([b, nf, d], f);
+    let noise = |_: DiffusionBranch, _: usize| Tensor::randn([b, nf, d], f);
     let st = Instant::now();
     let _ = tch::no_grad(|| {
         model.sample(
@@ -63,10 +63,11 @@ pub fn unihand(cfg: UniHandConfig, reps: usize) -> Vec<String> {
         )
     });
     let full = st.elapsed().as_secs_f64();
-    let visits = model.noise_draws(Branch::Hmf) - 1 + model.noise_draws(Branch::Emf) - 1;
+    let visits =
+        model.noise_draws(DiffusionBranch::Hmf) - 1 + model.noise_draws(DiffusionBranch::Emf) - 1;
     let (ev, hv) = (
-        model.noise_draws(Branch::Emf) - 1,
-        model.noise_draws(Branch::Hmf) - 1,
+        model.noise_draws(DiffusionBranch::Emf) - 1,
+        model.noise_draws(DiffusionBranch::Hmf) - 1,
     );
     let s_flops = crate::flops::sampling_run(&cfg, b as usize, ev, hv);
     say!("full sampling run ({visits} denoiser visits: HMF gap {}, EMF gap {}): {full:.3} s = {:.4} s per visit on average; {:.1} GFLOP/s ({:.0} % of peak)", cfg.hmf_gap, cfg.emf_gap, full / visits as f64, s_flops / full / 1e9, 100.0 * s_flops / full / 1e9 / peak);

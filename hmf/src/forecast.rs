@@ -2,7 +2,7 @@
 //! window's output does not depend on batch size, order, threads or resume.
 
 use crate::dataset::WindowSet;
-use crate::model::{Branch, UniHand};
+use crate::model::{DiffusionBranch, UniHand};
 use crate::windows::WindowKey;
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
@@ -19,10 +19,16 @@ pub fn window_seed(key: &WindowKey, seed: u64) -> u64 {
 }
 
 /// Every noise draw of one window for one branch: `draws` x N_f x f floats.
-fn window_noise(key: &WindowKey, seed: u64, branch: Branch, draws: usize, per: usize) -> Vec<f32> {
+fn window_noise(
+    key: &WindowKey,
+    seed: u64,
+    branch: DiffusionBranch,
+    draws: usize,
+    per: usize,
+) -> Vec<f32> {
     let tag = match branch {
-        Branch::Emf => 0x45u64,
-        Branch::Hmf => 0x48u64,
+        DiffusionBranch::Emf => 0x45u64,
+        DiffusionBranch::Hmf => 0x48u64,
     };
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
         window_seed(key, seed) ^ tag.wrapping_mul(0xdead_beef),
@@ -80,7 +86,7 @@ fn forecast_exact(model: &UniHand, set: &WindowSet, idx: &[i64], seed: u64) -> (
             let b = set.select(&Tensor::from_slice(chunk));
             let keys: Vec<&WindowKey> = chunk.iter().map(|&i| &set.keys[i as usize]).collect();
             let mut noise = std::collections::HashMap::new();
-            for br in [Branch::Emf, Branch::Hmf] {
+            for br in [DiffusionBranch::Emf, DiffusionBranch::Hmf] {
                 let draws = model.noise_draws(br);
                 let all: Vec<Vec<f32>> = keys
                     .iter()
@@ -88,7 +94,7 @@ fn forecast_exact(model: &UniHand, set: &WindowSet, idx: &[i64], seed: u64) -> (
                     .collect();
                 noise.insert(br as u8, (draws, all));
             }
-            let noise_fn = |br: Branch, k: usize| -> Tensor {
+            let noise_fn = |br: DiffusionBranch, k: usize| -> Tensor {
                 let (_, all) = &noise[&(br as u8)];
                 let flat: Vec<f32> = all
                     .iter()

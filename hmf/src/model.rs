@@ -46,7 +46,7 @@ pub struct UniHandConfig {
     pub cross_attention: bool,
     /// Hands-only control (false): VL-fusion sees no visual features, so the HM latents carry
     /// only hand and head motion and cannot hand the recogniser's own features back to it.
-    #[serde(default = "yes")]
+    #[serde(default = "default_visual_input")]
     pub visual_input: bool,
     /// Stop the x0-MSE gradient into the encoders (the clean latents as a fixed target), so the
     /// encoders cannot make latents easy to denoise at the trajectory's expense. Not in the
@@ -109,11 +109,11 @@ pub struct UniHandConfig {
     pub rollout_training: bool,
     /// Waypoint coordinates: 2 (normalised image units on the canvas) or 3 (metres in
     /// the first past camera frame).
-    #[serde(default = "two")]
+    #[serde(default = "default_coords")]
     pub coords: usize,
     /// Width of one egomotion row: 9 (a flattened homography) or 12 (a flattened 3x4
     /// camera motion, 3D).
-    #[serde(default = "nine")]
+    #[serde(default = "default_egomotion_dim")]
     pub egomotion_dim: usize,
     /// Prediction targets e of the target indicator (one-hot over joints, tiled into
     /// VL-fusion); 0: no indicator.
@@ -125,7 +125,7 @@ pub struct UniHandConfig {
     pub text_dim: Option<usize>,
     /// Key/value tokens the task embedding is projected into for the task-aware
     /// Transformer (with one token the attention weights would be constant, 1).
-    #[serde(default = "four")]
+    #[serde(default = "default_task_tokens")]
     pub task_tokens: usize,
     /// The voxel grid and encoder (key/value of the structure-aware Transformer);
     /// `None`: no voxel context.
@@ -270,16 +270,19 @@ impl UniHandConfig {
     }
 }
 
-fn yes() -> bool {
+// defaults of fields added after the first checkpoints (older config.json files lack them)
+fn default_visual_input() -> bool {
     true
 }
-fn two() -> usize {
+/// 2D waypoints on the canvas.
+fn default_coords() -> usize {
     2
 }
-fn nine() -> usize {
+/// A flattened 3x3 homography.
+fn default_egomotion_dim() -> usize {
     9
 }
-fn four() -> usize {
+fn default_task_tokens() -> usize {
     4
 }
 
@@ -863,7 +866,7 @@ impl UniHand {
         past_waypoints: &Tensor,
         past_egomotion: &Tensor,
         past_visual: &Tensor,
-        noise: &dyn Fn(Branch, usize) -> Tensor,
+        noise: &dyn Fn(DiffusionBranch, usize) -> Tensor,
     ) -> Forecast {
         self.sample_with(
             past_waypoints,
@@ -881,7 +884,7 @@ impl UniHand {
         past_egomotion: &Tensor,
         past_visual: &Tensor,
         cond: &Conditions,
-        noise: &dyn Fn(Branch, usize) -> Tensor,
+        noise: &dyn Fn(DiffusionBranch, usize) -> Tensor,
     ) -> Forecast {
         let bs = past_waypoints.size()[0];
         let dev = past_waypoints.device();
@@ -893,7 +896,7 @@ impl UniHand {
         let zeros_f = Tensor::zeros([bs, nf, d], (Kind::Float, dev));
         // EMF: past EM latents anchored, future from noise.
         let em_past = self.encode_egomotion(past_egomotion);
-        let em = self.sample_emf(&em_past, &|k| noise(Branch::Emf, k));
+        let em = self.sample_emf(&em_past, &|k| noise(DiffusionBranch::Emf, k));
         let em_anchor = Tensor::cat(&[em_past, zeros_f.shallow_clone()], 1);
         let motion = self.motion_condition(&em_anchor, &em);
         // HMF: past HM latents anchored.
@@ -901,10 +904,10 @@ impl UniHand {
         let hm_past = self.encode_hand(past_visual, past_waypoints, &anchor, cond);
         let ctx = self.contexts(cond);
         let hm_anchor = Tensor::cat(&[hm_past.shallow_clone(), zeros_f], 1);
-        let hm = Tensor::cat(&[hm_past, noise(Branch::Hmf, 0)], 1);
+        let hm = Tensor::cat(&[hm_past, noise(DiffusionBranch::Hmf, 0)], 1);
         let visits = self.schedule.gap_indices(self.cfg.hmf_gap);
         let hm = self.hmf_visits(hm, &hm_anchor, &motion, &ctx, &visits, &|k| {
-            noise(Branch::Hmf, k + 1)
+            noise(DiffusionBranch::Hmf, k + 1)
         });
         let waypoints = self.decode(&hm.narrow(1, np, nf), &anchor);
         let contact = self.interaction_states(&hm.narrow(1, np, nf));
@@ -1105,17 +1108,17 @@ impl UniHand {
     }
 
     /// Number of noise tensors a sampling run draws per branch (initial + one per visit).
-    pub fn noise_draws(&self, branch: Branch) -> usize {
+    pub fn noise_draws(&self, branch: DiffusionBranch) -> usize {
         match branch {
-            Branch::Emf => 1 + self.schedule.gap_indices(self.cfg.emf_gap).len(),
-            Branch::Hmf => 1 + self.schedule.gap_indices(self.cfg.hmf_gap).len(),
+            DiffusionBranch::Emf => 1 + self.schedule.gap_indices(self.cfg.emf_gap).len(),
+            DiffusionBranch::Hmf => 1 + self.schedule.gap_indices(self.cfg.hmf_gap).len(),
         }
     }
 }
 
 /// The two diffusion branches.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Branch {
+pub enum DiffusionBranch {
     Emf,
     Hmf,
 }

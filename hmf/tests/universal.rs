@@ -7,7 +7,7 @@
 
 use hmf::contact::{median_timing, timing_errors, transition_step};
 use hmf::eval::{mean_ci, per_window_errors, MeanCi};
-use hmf::model::{Branch, Conditions, UniHand, UniHandConfig, WindowBatch};
+use hmf::model::{Conditions, DiffusionBranch, UniHand, UniHandConfig, WindowBatch};
 mod support;
 use hmf::voxel::VoxelConfig;
 use support::skill_worlds::{self, SkillWorldConfig};
@@ -75,7 +75,7 @@ fn forecast(
         .check_conditions(cond, n)
         .expect("conditions fit the config");
     tch::manual_seed(seed as i64 + 1000);
-    let draws: Vec<Vec<Tensor>> = [Branch::Emf, Branch::Hmf]
+    let draws: Vec<Vec<Tensor>> = [DiffusionBranch::Emf, DiffusionBranch::Hmf]
         .iter()
         .map(|&br| {
             (0..model.noise_draws(br))
@@ -83,7 +83,7 @@ fn forecast(
                 .collect()
         })
         .collect();
-    let noise = |br: Branch, k: usize| draws[br as usize][k].shallow_clone();
+    let noise = |br: DiffusionBranch, k: usize| draws[br as usize][k].shallow_clone();
     tch::no_grad(|| {
         model.sample_with(
             &b.past_waypoints,

@@ -65,65 +65,66 @@ pub struct BenchArgs {
     pub out: PathBuf,
 }
 
-pub fn bench(a: BenchArgs) -> Result<()> {
+pub fn bench(args: BenchArgs) -> Result<()> {
     let mut lines = vec![format!(
         "# experiments bench {:?} ({} threads, git {})",
-        a.which,
+        args.which,
         tch::get_num_threads(),
         experiments::report::git_commit()
     )];
-    if matches!(a.which, Which::Rulstm | Which::All) {
+    if matches!(args.which, Which::Rulstm | Which::All) {
         lines.push("## rulstm".into());
-        lines.extend(rulstm::bench::throughput(a.reps));
+        lines.extend(rulstm::bench::throughput(args.reps));
     }
-    if matches!(a.which, Which::Unihand | Which::All) {
-        let cfg = match a.preset {
+    if matches!(args.which, Which::Unihand | Which::All) {
+        let cfg = match args.preset {
             super::RunPreset::Quick => hmf::model::UniHandConfig::quick(64),
             super::RunPreset::Paper => hmf::model::UniHandConfig::paper(1024),
         };
         lines.push("## unihand".into());
-        lines.extend(hmf::bench::unihand(cfg, a.reps));
+        lines.extend(hmf::bench::unihand(cfg, args.reps));
     }
-    if matches!(a.which, Which::Cache | Which::All) {
+    if matches!(args.which, Which::Cache | Which::All) {
         let exe = std::env::current_exe().context("locating the experiments binary")?;
         lines.push("## cache".into());
         lines.extend(experiments::bench::cache(
             &exe,
             &std::env::current_dir()?,
-            a.cache_clips,
-            a.cache_paper.clone(),
+            args.cache_clips,
+            args.cache_paper.clone(),
         ));
     }
-    if matches!(a.which, Which::Import | Which::All) {
+    if matches!(args.which, Which::Import | Which::All) {
         let exe = std::env::current_exe().context("locating the experiments binary")?;
         lines.push("## import".into());
         lines.extend(experiments::ek_bench::import(
             &exe,
             &std::env::current_dir()?,
-            a.import_frames as usize,
+            args.import_frames as usize,
         ));
     }
-    if matches!(a.which, Which::Homographies | Which::All) {
+    if matches!(args.which, Which::Homographies | Which::All) {
         lines.push("## homographies".into());
         lines.extend(experiments::ek_bench::homographies(
-            &a.frames,
-            &a.frames_video,
-            a.reps,
+            &args.frames,
+            &args.frames_video,
+            args.reps,
         ));
     }
-    if a.which == Which::Emf {
+    if args.which == Which::Emf {
         lines.push("## emf".into());
         lines.extend(emf_controls(
-            &a.out.join("emf"),
-            a.emf_epochs,
-            &a.emf_seeds,
-            a.emf_worlds.as_deref(),
+            &args.out.join("emf"),
+            args.emf_epochs,
+            &args.emf_seeds,
+            args.emf_worlds.as_deref(),
         )?);
     }
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let file = a
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let file = args
         .out
-        .join(format!("bench-{:?}.txt", a.which).to_lowercase());
+        .join(format!("bench-{:?}.txt", args.which).to_lowercase());
     let tmp = file.with_extension("tmp");
     std::fs::write(&tmp, lines.join("\n") + "\n")
         .and_then(|_| std::fs::rename(&tmp, &file))

@@ -124,7 +124,7 @@ pub enum Hands {
 
 pub fn cache(cmd: CacheCommand) -> Result<()> {
     match cmd {
-        CacheCommand::Build(a) => build_cmd(a),
+        CacheCommand::Build(args) => build_cmd(args),
         CacheCommand::Inspect {
             cache,
             clip,
@@ -235,38 +235,48 @@ impl BuildArgs {
     }
 }
 
-fn build_cmd(a: BuildArgs) -> Result<()> {
-    if a.samples == 0 {
+fn build_cmd(args: BuildArgs) -> Result<()> {
+    if args.samples == 0 {
         bail!("--samples must be at least 1");
     }
-    let root = open_root(&a.data)?;
-    let respaced = a.respaced_sampling;
+    let root = open_root(&args.data)?;
+    let respaced = args.respaced_sampling;
     let (_vs, model) =
-        hmf::train::open_checkpoint(&a.checkpoint, |c| c.respaced_sampling |= respaced)
+        hmf::train::open_checkpoint(&args.checkpoint, |c| c.respaced_sampling |= respaced)
             .with_context(|| {
-                format!("opening the Uni-Hand checkpoint {}", a.checkpoint.display())
+                format!(
+                    "opening the Uni-Hand checkpoint {}",
+                    args.checkpoint.display()
+                )
             })?;
     if model.cfg.feat_dim != root.rgb.dim() {
-        bail!("{}: the checkpoint's channel adapter takes {}-d visual features, but {} holds {}-d features", a.checkpoint.display(), model.cfg.feat_dim, root.rgb.path().display(), root.rgb.dim());
+        bail!("{}: the checkpoint's channel adapter takes {}-d visual features, but {} holds {}-d features", args.checkpoint.display(), model.cfg.feat_dim, root.rgb.path().display(), root.rgb.dim());
     }
-    let meta = requested_meta(&root, &model, &a.checkpoint, a.seed, a.pooling(), a.steps());
-    let segments = a.segments(&root)?;
+    let meta = requested_meta(
+        &root,
+        &model,
+        &args.checkpoint,
+        args.seed,
+        args.pooling(),
+        args.steps(),
+    );
+    let segments = args.segments(&root)?;
     let bar = indicatif::ProgressBar::new(segments.len() as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template("HM cache [{bar:30}] {pos}/{len} clips, eta {eta}")
             .expect("template"),
     );
     let opts = BuildOptions {
-        clips_per_shard: a.clips_per_shard,
-        force: a.force,
-        fail_at_shard: a.fail_at_shard,
+        clips_per_shard: args.clips_per_shard,
+        force: args.force,
+        fail_at_shard: args.fail_at_shard,
     };
     let result = build(
         &root,
         &model,
         meta,
         &segments,
-        &a.out,
+        &args.out,
         &opts,
         &mut |done, total| {
             bar.set_length(total as u64);
@@ -277,17 +287,17 @@ fn build_cmd(a: BuildArgs) -> Result<()> {
     let s = result.with_context(|| {
         format!(
             "building the HM cache in {} (finished shards are kept; rerun to resume)",
-            a.out.display()
+            args.out.display()
         )
     })?;
-    write_build_summary(&a, &s)
+    write_build_summary(&args, &s)
 }
 
 /// build.json beside the cache, and the summary line.
-fn write_build_summary(a: &BuildArgs, s: &experiments::cache_job::BuildSummary) -> Result<()> {
+fn write_build_summary(args: &BuildArgs, s: &experiments::cache_job::BuildSummary) -> Result<()> {
     let peak = common::machine::peak_rss_gb();
-    let json = serde_json::json!({"summary": s, "peak_rss_gb": peak, "clips_per_s": s.computed as f64 / s.seconds.max(1e-9), "checkpoint": a.checkpoint, "data": a.data, "clips_per_shard": a.clips_per_shard, "provenance": experiments::report::provenance(serde_json::Value::Null)});
-    let p = a.out.join("build.json");
+    let json = serde_json::json!({"summary": s, "peak_rss_gb": peak, "clips_per_s": s.computed as f64 / s.seconds.max(1e-9), "checkpoint": args.checkpoint, "data": args.data, "clips_per_shard": args.clips_per_shard, "provenance": experiments::report::provenance(serde_json::Value::Null)});
+    let p = args.out.join("build.json");
     std::fs::write(&p, serde_json::to_string_pretty(&json)?)
         .with_context(|| format!("writing {}", p.display()))?;
     if !s.recomputed_shards.is_empty() {
@@ -298,7 +308,7 @@ fn write_build_summary(a: &BuildArgs, s: &experiments::cache_job::BuildSummary) 
     }
     println!(
         "{}: {} clips ({} computed now, {} dropped by RU-LSTM's sampler); {} windows, {} usable, {} visual fallbacks, {} windows not built (a frame before the video's first stored visual feature); {:.1} s ({:.2} clips/s), peak memory {:.2} GB",
-        a.out.display(),
+        args.out.display(),
         s.clips,
         s.computed,
         s.dropped_by_sampler,

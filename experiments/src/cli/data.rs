@@ -100,8 +100,8 @@ fn window_frames(
             tests.extend(rulstm::read_split(e.path())?);
         }
     }
-    let a = &root.annotations;
-    for s in a.training.iter().chain(&a.validation).chain(&tests) {
+    let ann = &root.annotations;
+    for s in ann.training.iter().chain(&ann.validation).chain(&tests) {
         for &m in &moments {
             if let Some((past, future)) = moment_frames(s, m, &cfg, &sc) {
                 out.entry(s.video.clone())
@@ -116,9 +116,9 @@ fn window_frames(
 type Plans = Vec<(String, egomotion::VideoPlan)>;
 
 /// `--all-frames`: every frame of each video, from a folder of frames or EK's one tar per video.
-fn all_frames_plans(a: &HomographiesArgs) -> Result<(Plans, PathBuf)> {
-    let mut videos: Vec<String> = std::fs::read_dir(&a.frames)
-        .with_context(|| format!("listing {}", a.frames.display()))?
+fn all_frames_plans(args: &HomographiesArgs) -> Result<(Plans, PathBuf)> {
+    let mut videos: Vec<String> = std::fs::read_dir(&args.frames)
+        .with_context(|| format!("listing {}", args.frames.display()))?
         .flatten()
         .filter_map(|e| {
             let name = e.file_name().to_str()?.to_string();
@@ -131,10 +131,13 @@ fn all_frames_plans(a: &HomographiesArgs) -> Result<(Plans, PathBuf)> {
         .collect();
     videos.sort();
     videos.dedup();
-    if let Some(only) = &a.videos {
+    if let Some(only) = &args.videos {
         videos.retain(|v| only.contains(v));
     }
-    let out = a.out.clone().context("--all-frames writes to --out FILE")?;
+    let out = args
+        .out
+        .clone()
+        .context("--all-frames writes to --out FILE")?;
     let plans = videos
         .into_iter()
         .map(|v| (v, egomotion::VideoPlan::AllFrames))
@@ -143,21 +146,25 @@ fn all_frames_plans(a: &HomographiesArgs) -> Result<(Plans, PathBuf)> {
 }
 
 /// The 30 fps grid frames the windows of every split read, each with its native frame.
-fn grid_plans(a: &HomographiesArgs) -> Result<(Plans, PathBuf)> {
-    let data = a
+fn grid_plans(args: &HomographiesArgs) -> Result<(Plans, PathBuf)> {
+    let data = args
         .data
         .as_ref()
         .context("--data ROOT is needed without --all-frames")?;
-    let info = a
+    let info = args
         .video_info
         .as_ref()
         .context("--video-info CSV is needed without --all-frames")?;
     let root = open_root(data)?;
     let rates = hmf::ek::read_video_info(info)?;
-    let max_gap = (a.max_gap_s * 30.0).round().max(1.0) as u32;
+    let max_gap = (args.max_gap_s * 30.0).round().max(1.0) as u32;
     let mut plans = Vec::new();
     for (video, frames) in window_frames(&root)? {
-        if a.videos.as_ref().is_some_and(|only| !only.contains(&video)) {
+        if args
+            .videos
+            .as_ref()
+            .is_some_and(|only| !only.contains(&video))
+        {
             continue;
         }
         let fps = rates.get(&video).with_context(|| {
@@ -181,26 +188,26 @@ fn grid_plans(a: &HomographiesArgs) -> Result<(Plans, PathBuf)> {
     Ok((plans, data.join("homographies.csv")))
 }
 
-pub fn homographies(a: &HomographiesArgs) -> Result<egomotion::FolderSummary> {
+pub fn homographies(args: &HomographiesArgs) -> Result<egomotion::FolderSummary> {
     let cfg = egomotion::EstimatorConfig::default();
-    let (plans, out) = if a.all_frames {
-        all_frames_plans(a)?
+    let (plans, out) = if args.all_frames {
+        all_frames_plans(args)?
     } else {
-        grid_plans(a)?
+        grid_plans(args)?
     };
-    let masks = a.detections.as_ref().map(|dir| DetectionMasks {
+    let masks = args.detections.as_ref().map(|dir| DetectionMasks {
         dir: dir.clone(),
-        hand: a.hand_threshold,
-        object: a.object_threshold,
+        hand: args.hand_threshold,
+        object: args.object_threshold,
     });
     let bar = indicatif::ProgressBar::new(plans.len() as u64);
     let s = egomotion::estimate_folder(
-        &a.frames,
+        &args.frames,
         &plans,
         &cfg,
         masks.as_ref().map(|m| m as &dyn egomotion::Masks),
         &out,
-        a.overwrite,
+        args.overwrite,
         &|v| {
             bar.inc(1);
             bar.set_message(v.video.clone());
@@ -221,7 +228,7 @@ pub fn homographies(a: &HomographiesArgs) -> Result<egomotion::FolderSummary> {
         sum(|v| v.too_few_inliers),
         sum(|v| v.degenerate),
         sum(|v| v.gaps_skipped),
-        a.max_gap_s,
+        args.max_gap_s,
         if s.masked { "on" } else { "off" },
         s.seconds,
         s.frames_per_s
@@ -268,10 +275,10 @@ fn unit_interval(s: &str) -> std::result::Result<f32, String> {
     }
 }
 
-pub fn import_hands(a: &ImportHandsArgs) -> Result<hmf::ek::FolderImport> {
+pub fn import_hands(args: &ImportHandsArgs) -> Result<hmf::ek::FolderImport> {
     let cfg = hmf::ek::ImportConfig {
-        hand_threshold: a.hand_threshold,
-        object_threshold: a.object_threshold,
+        hand_threshold: args.hand_threshold,
+        object_threshold: args.object_threshold,
         ..Default::default()
     };
     let bar = indicatif::ProgressBar::new(0);
@@ -279,33 +286,33 @@ pub fn import_hands(a: &ImportHandsArgs) -> Result<hmf::ek::FolderImport> {
         indicatif::ProgressStyle::with_template("import-hands {bar:30} {pos}/{len} videos {msg}")
             .expect("a valid template"),
     );
-    let total = std::fs::read_dir(&a.detections)
+    let total = std::fs::read_dir(&args.detections)
         .map(|d| {
             d.flatten()
                 .filter(|e| e.path().extension().is_some_and(|x| x == "pkl"))
                 .count()
         })
         .unwrap_or(0);
-    bar.set_length(a.videos.as_ref().map_or(total, |v| v.len()) as u64);
+    bar.set_length(args.videos.as_ref().map_or(total, |v| v.len()) as u64);
     let out = hmf::ek::import_folder(
-        &a.detections,
-        &a.video_info,
-        &a.data,
+        &args.detections,
+        &args.video_info,
+        &args.data,
         &cfg,
-        a.videos.as_deref(),
-        a.overwrite,
+        args.videos.as_deref(),
+        args.overwrite,
         &|s| {
             bar.inc(1);
             bar.set_message(s.video.clone());
         },
     )
-    .with_context(|| format!("importing hand detections into {}", a.data.display()))?;
+    .with_context(|| format!("importing hand detections into {}", args.data.display()))?;
     bar.finish_and_clear();
     let sum = |f: fn(&hmf::ek::VideoSummary) -> u64| out.videos.iter().map(f).sum::<u64>();
     let native = sum(|s| s.native_frames);
     eprintln!(
         "{}: {} videos ({} resumed), {} native frames -> {} grid frames at {} fps; rows kept: {} left, {} right; {} grid frames without a hand; {} rows in contact, {} with an object; {} of {} hand boxes below the threshold {}; {:.1} s ({:.0} native frames/s), peak memory {:.3} GB",
-        a.data.display(),
+        args.data.display(),
         out.videos.len(),
         out.resumed,
         native,
@@ -364,17 +371,17 @@ pub struct SynthArgs {
 /// about four actions away from the hands' current one.
 const INDEPENDENT_HEAD_DELAY_S: f64 = 20.0;
 
-pub fn synth_world(a: &SynthArgs) -> Result<synth::WorldSummary> {
-    let mut cfg = WorldConfig::preset(a.preset, a.seed, a.hand_signal);
-    cfg.max_videos = a.max_videos;
-    if a.no_head_lead {
+pub fn synth_world(args: &SynthArgs) -> Result<synth::WorldSummary> {
+    let mut cfg = WorldConfig::preset(args.preset, args.seed, args.hand_signal);
+    cfg.max_videos = args.max_videos;
+    if args.no_head_lead {
         cfg.story.head_lead_s = 0.0;
         cfg.story.head_settle_s = 0.0;
     }
-    if a.independent_head {
+    if args.independent_head {
         cfg.story.head_delay_s = INDEPENDENT_HEAD_DELAY_S;
     }
-    if let Some(r) = &a.first_start_s {
+    if let Some(r) = &args.first_start_s {
         let &[lo, hi] = r.as_slice() else {
             anyhow::bail!("--first-start-s takes two values, MIN,MAX (seconds); got {r:?}")
         };
@@ -383,9 +390,9 @@ pub fn synth_world(a: &SynthArgs) -> Result<synth::WorldSummary> {
         }
         cfg.story.first_start_s = [lo, hi];
     }
-    let world = match a.preset {
+    let world = match args.preset {
         Preset::Ek55 => {
-            let dir = a.ek55_csvs.clone().context(
+            let dir = args.ek55_csvs.clone().context(
                 "--preset ek55 needs --ek55-csvs DIR (the real EK55 split CSVs of RU-LSTM)",
             )?;
             World::ek55(cfg, &dir)
@@ -394,11 +401,11 @@ pub fn synth_world(a: &SynthArgs) -> Result<synth::WorldSummary> {
         _ => World::synthetic(cfg)?,
     };
     let bar = indicatif::ProgressBar::new_spinner();
-    let summary = synth::generate(&world, &a.out, &|m| bar.set_message(m.to_string()))?;
+    let summary = synth::generate(&world, &args.out, &|m| bar.set_message(m.to_string()))?;
     bar.finish_and_clear();
     eprintln!(
         "{}: {:?} world, seed {}, hand signal {}: {} training / {} validation segments, {} videos, {} actions, {} stored frames, {} hand rows, {} homography rows, {:.1} MB, {:.1} s",
-        a.out.display(),
+        args.out.display(),
         summary.config.preset,
         summary.config.seed,
         summary.config.hand_signal,
@@ -417,8 +424,8 @@ pub fn synth_world(a: &SynthArgs) -> Result<synth::WorldSummary> {
 
 pub fn data(cmd: DataCommand) -> Result<()> {
     match cmd {
-        DataCommand::Synth(a) => {
-            synth_world(&a)?;
+        DataCommand::Synth(args) => {
+            synth_world(&args)?;
         }
         DataCommand::Check { data } => {
             let root = open_root(&data)?;
@@ -427,11 +434,11 @@ pub fn data(cmd: DataCommand) -> Result<()> {
                 .with_context(|| format!("checking sampler frames of {}", data.display()))?;
             println!("{}: valid data root; {} frames read by the samplers are present and well-formed (width, finite values) in rgb, flow{}", data.display(), n, if root.obj.is_some() { " and obj" } else { "" });
         }
-        DataCommand::ImportHands(a) => {
-            import_hands(&a)?;
+        DataCommand::ImportHands(args) => {
+            import_hands(&args)?;
         }
-        DataCommand::Homographies(a) => {
-            homographies(&a)?;
+        DataCommand::Homographies(args) => {
+            homographies(&args)?;
         }
     }
     Ok(())
@@ -439,11 +446,11 @@ pub fn data(cmd: DataCommand) -> Result<()> {
 
 pub fn probe(data: &std::path::Path, time: f64, hm_cache: Option<&std::path::Path>) -> Result<()> {
     let root = open_root(data)?;
-    let (a, b) = (
+    let (features, tracks) = (
         run_probe(&root, time, ProbeInputs::Features, 0)?,
         run_probe(&root, time, ProbeInputs::FeaturesAndTracks, 0)?,
     );
-    print_probe_pair(time, "features+tracks", &a, &b);
+    print_probe_pair(time, "features+tracks", &features, &tracks);
     if let Some(dir) = hm_cache {
         let cache = feature_cache::hm_cache::HmCache::open(dir)
             .with_context(|| format!("opening the HM cache {}", dir.display()))?;
@@ -452,26 +459,26 @@ pub fn probe(data: &std::path::Path, time: f64, hm_cache: Option<&std::path::Pat
             ("features + HM added", ProbeInputs::FeaturesPlusHm),
         ] {
             let c = experiments::probe::run_probe_with(&root, time, inputs, Some(&cache), 0)?;
-            print_probe_pair(time, name, &a, &c);
+            print_probe_pair(time, name, &features, &c);
         }
     }
     Ok(())
 }
 
-pub fn print_probe_pair(time: f64, name: &str, a: &ProbeResult, b: &ProbeResult) -> String {
-    let d: Vec<f64> = a
+pub fn print_probe_pair(time: f64, name: &str, base: &ProbeResult, with: &ProbeResult) -> String {
+    let d: Vec<f64> = base
         .top5_hits
         .iter()
-        .zip(&b.top5_hits)
+        .zip(&with.top5_hits)
         .map(|(x, y)| *y as u8 as f64 - *x as u8 as f64)
         .collect();
     let t = paired_t(&d);
-    let (ob, oa, p) = mcnemar_exact(&a.top5_hits, &b.top5_hits);
+    let (ob, oa, p) = mcnemar_exact(&base.top5_hits, &with.top5_hits);
     let s = format!(
         "probe at {time:.2} s, {} validation clips: top-5 action accuracy features {:.2} %, {name} {:.2} %; paired gain {:+.2} points (95 % CI {:+.2} .. {:+.2}); exact McNemar {ob} vs {oa} discordant, p = {p:.3e}",
         d.len(),
-        100.0 * a.top5_accuracy,
-        100.0 * b.top5_accuracy,
+        100.0 * base.top5_accuracy,
+        100.0 * with.top5_accuracy,
         100.0 * t.mean,
         100.0 * t.ci95.0,
         100.0 * t.ci95.1

@@ -119,10 +119,10 @@ fn spread(set: &WindowSet, n: usize) -> Vec<i64> {
         .collect()
 }
 
-pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
+pub fn train_hmf(args: TrainHmfArgs) -> Result<()> {
     let t0 = std::time::Instant::now();
-    let root = open_root(&a.data)?;
-    let cfg = a.config(root.rgb.dim());
+    let root = open_root(&args.data)?;
+    let cfg = args.config(root.rgb.dim());
     let train_set = unihand_job::windows(&root, &root.annotations.training, &cfg)
         .context("building training windows")?;
     let val_set = unihand_job::windows(&root, &root.annotations.validation, &cfg)
@@ -135,8 +135,8 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
         train_set.stats,
         t0.elapsed().as_secs_f64()
     );
-    std::fs::create_dir_all(&a.out)?;
-    let idx = spread(&val_set, a.eval_windows);
+    std::fs::create_dir_all(&args.out)?;
+    let idx = spread(&val_set, args.eval_windows);
     let train_idx = train_set.supervised();
     let mlp = MlpBaseline::train(
         &train_set,
@@ -145,34 +145,34 @@ pub fn train_hmf(a: TrainHmfArgs) -> Result<()> {
         cfg.window.n_future,
         256,
         10,
-        a.seed as i64,
+        args.seed as i64,
     );
     let sets = Sets {
         train: &train_set,
         val: &val_set,
         idx: &idx,
         mlp: &mlp,
-        sampling_seed: a.sampling_seed.unwrap_or(a.seed),
+        sampling_seed: args.sampling_seed.unwrap_or(args.seed),
     };
     let mut reports = serde_json::Map::new();
     let mut val_preds = Vec::new();
-    for (name, use_emf) in variants_named(a.ablation) {
+    for (name, use_emf) in variants_named(args.ablation) {
         let c = UniHandConfig {
             use_emf,
             ..cfg.clone()
         };
-        val_preds.push(variant(&a, name, &c, &sets, &mut reports)?);
+        val_preds.push(variant(&args, name, &c, &sets, &mut reports)?);
     }
     let gt = val_set
         .batch
         .future_waypoints
         .index_select(0, &tch::Tensor::from_slice(&idx));
-    per_window(&a, &sets, &val_preds, &gt, &mut reports)?;
+    per_window(&args, &sets, &val_preds, &gt, &mut reports)?;
     if let [with, without] = val_preds.as_slice() {
         reports.insert("emf_gain".into(), emf_gain(&sets, with, without, &gt, &cfg));
     }
-    let file = a.out.join("trajectory_eval.json");
-    let json = serde_json::json!({"config": cfg, "seed": a.seed, "sampling_seed": sets.sampling_seed, "reports": reports, "seconds": t0.elapsed().as_secs_f64()});
+    let file = args.out.join("trajectory_eval.json");
+    let json = serde_json::json!({"config": cfg, "seed": args.seed, "sampling_seed": sets.sampling_seed, "reports": reports, "seconds": t0.elapsed().as_secs_f64()});
     std::fs::write(&file, serde_json::to_string_pretty(&json)?)
         .with_context(|| format!("writing {}", file.display()))?;
     eprintln!(
@@ -196,7 +196,7 @@ struct Sets<'a> {
 /// Trains one variant, prints and records its validation and training-window errors, and
 /// returns its validation forecast.
 fn variant(
-    a: &TrainHmfArgs,
+    args: &TrainHmfArgs,
     name: &str,
     c: &UniHandConfig,
     sets: &Sets,
@@ -214,7 +214,14 @@ fn variant(
         bar.set_prefix(format!("{l:.3}"));
         bar.inc(1);
     };
-    let tr = unihand_job::train(sets.train, c, a.seed, &a.out.join(name), a.resume, progress)?;
+    let tr = unihand_job::train(
+        sets.train,
+        c,
+        args.seed,
+        &args.out.join(name),
+        args.resume,
+        progress,
+    )?;
     bar.finish_and_clear();
     let seed = sets.sampling_seed;
     let rep = unihand_job::evaluate(&tr.model, sets.val, sets.idx, Some(sets.mlp), seed)
@@ -262,7 +269,7 @@ fn print_errors(
 /// Per-window errors on the evaluation windows, so runs of other seeds or variants can be paired
 /// window by window.
 fn per_window(
-    a: &TrainHmfArgs,
+    args: &TrainHmfArgs,
     sets: &Sets,
     val_preds: &[tch::Tensor],
     gt: &tch::Tensor,
@@ -275,7 +282,7 @@ fn per_window(
         .collect();
     let mut per_window = serde_json::Map::new();
     per_window.insert("windows".into(), serde_json::to_value(&keys)?);
-    for ((name, _), pred) in variants_named(a.ablation).iter().zip(val_preds) {
+    for ((name, _), pred) in variants_named(args.ablation).iter().zip(val_preds) {
         let (ade, fde) = hmf::eval::per_window_errors(pred, gt);
         per_window.insert((*name).into(), serde_json::json!({"ade": ade, "fde": fde}));
     }

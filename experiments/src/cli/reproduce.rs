@@ -22,9 +22,9 @@ pub struct ReproduceArgs {
 /// (name, what it shows, arguments)
 fn plan(out: &std::path::Path, seeds: usize) -> Vec<(&'static str, &'static str, RunArgs)> {
     let mk = |name: &str, task, branch| {
-        let mut a = RunArgs::new(task, branch, out.join(name));
-        a.seeds = seeds;
-        a
+        let mut run = RunArgs::new(task, branch, out.join(name));
+        run.seeds = seeds;
+        run
     };
     let mut v = vec![
         (
@@ -98,20 +98,20 @@ fn plan(out: &std::path::Path, seeds: usize) -> Vec<(&'static str, &'static str,
     v
 }
 
-pub fn reproduce(a: ReproduceArgs) -> Result<()> {
-    let out = a.out.clone().unwrap_or_else(|| {
+pub fn reproduce(args: ReproduceArgs) -> Result<()> {
+    let out = args.out.clone().unwrap_or_else(|| {
         let date = experiments::report::utc_date();
         PathBuf::from(format!("runs/{}-reproduce", date.trim()))
     });
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let mut index = vec!["# Reproduction of every table".to_string(), String::new(), "Each row links a run folder with its report, results.json/csv and plots. All numbers on the built-in world are synthetic.".to_string(), String::new(), "| run | what it shows | best step: difference [95 % CI] (points) | Holm p | steps with a significant gain / loss (Holm 5 %) | all intervals within | wall time |".to_string(), "|---|---|---|---|---|---|---|".to_string()];
     let mut verdicts = Vec::new();
-    for (name, what, args) in plan(&out, a.seeds) {
-        if a.only.as_deref().is_some_and(|o| !name.contains(o)) {
+    for (name, what, run_args) in plan(&out, args.seeds) {
+        if args.only.as_deref().is_some_and(|o| !name.contains(o)) {
             continue;
         }
         eprintln!("reproduce: {name}");
-        let r = run(args).with_context(|| format!("reproduce: run {name}"))?;
+        let r = run(run_args).with_context(|| format!("reproduce: run {name}"))?;
         let best = r.rows.iter().max_by(|x, y| {
             x.diff_mean
                 .partial_cmp(&y.diff_mean)

@@ -205,17 +205,17 @@ impl RunArgs {
     }
 }
 
-pub fn run(a: RunArgs) -> Result<RunOutcome> {
+pub fn run(args: RunArgs) -> Result<RunOutcome> {
     let t0 = std::time::Instant::now();
-    let task = a.protocol.task();
-    let preset = a.rulstm_preset();
-    let (data, root) = data_root(&a)?;
-    if a.preset == RunPreset::Paper {
-        eprintln!("{}", paper_estimate(&root, &preset, a.seeds));
+    let task = args.protocol.task();
+    let preset = args.rulstm_preset();
+    let (data, root) = data_root(&args)?;
+    if args.preset == RunPreset::Paper {
+        eprintln!("{}", paper_estimate(&root, &preset, args.seeds));
     }
-    let out = a.out_dir();
+    let out = args.out_dir();
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-    let branch = a.branch.name();
+    let branch = args.branch.name();
     let sequences = experiments::arms::load_branch(&root, branch, task)
         .with_context(|| format!("loading the {branch} sequences"))?;
     eprintln!(
@@ -225,10 +225,10 @@ pub fn run(a: RunArgs) -> Result<RunOutcome> {
         sequences.train.features.size()[1],
         sequences.train.dim()
     );
-    let (cache, unihand) = match &a.cache {
+    let (cache, unihand) = match &args.cache {
         Some(dir) => (given_cache(dir)?, None),
         None => {
-            let unihand = unihand_stage(&a, &root)?;
+            let unihand = unihand_stage(&args, &root)?;
             (cache_stage(&root, &unihand, task)?, Some(unihand))
         }
     };
@@ -237,39 +237,39 @@ pub fn run(a: RunArgs) -> Result<RunOutcome> {
         &sequences.train,
         &sequences.val,
         task,
-        a.scaling(),
-        a.control,
+        args.scaling(),
+        args.control,
     )?;
-    let arms = arms_stage(&a, &root, &sequences, &added, &preset, &out)?;
+    let arms = arms_stage(&args, &root, &sequences, &added, &preset, &out)?;
     let comparison = experiments::report::paired_table(
         &arms.vanilla,
         &arms.enhanced,
         step_header(task),
-        a.protocol.steps(),
+        args.protocol.steps(),
     );
     let report = RunReport {
-        title: format!("{:?}, {branch} branch", a.protocol),
+        title: format!("{:?}, {branch} branch", args.protocol),
         data: &data,
-        synthetic: a.data.is_none(),
-        seeds: a.seeds,
+        synthetic: args.data.is_none(),
+        seeds: args.seeds,
         preset: &preset,
-        control: a.control,
+        control: args.control,
         seconds: t0.elapsed().as_secs_f64(),
         comparison: &comparison,
         arms: &arms,
         step_header: step_header(task),
-        steps: a.protocol.steps(),
+        steps: args.protocol.steps(),
         trajectories: unihand.as_ref().map(|u| &u.trajectories),
         deviations: experiments::report::run::deviations(
             &preset,
             task,
             added.scaling,
-            a.hm_adapter,
+            args.hm_adapter,
             unihand.as_ref().map(|u| &u.cfg),
             &cache,
         ),
     };
-    write_outputs(&a, &out, &report, &cache, unihand.as_ref())?;
+    write_outputs(&args, &out, &report, &cache, unihand.as_ref())?;
     println!("{}\n{}", comparison.table, comparison.verdict);
     eprintln!(
         "wrote {}/report.md, results.json, results.csv and plots ({:.1} s)",
@@ -291,17 +291,17 @@ fn step_header(task: Task) -> &'static str {
 }
 
 /// The data root: `--data`, or the built-in `small` world generated once into .cache/worlds/.
-fn data_root(a: &RunArgs) -> Result<(PathBuf, DataRoot)> {
-    let data = match &a.data {
+fn data_root(args: &RunArgs) -> Result<(PathBuf, DataRoot)> {
+    let data = match &args.data {
         Some(d) => d.clone(),
         None => {
-            let d = PathBuf::from(format!(".cache/worlds/small-seed0-hs{}", a.hand_signal));
+            let d = PathBuf::from(format!(".cache/worlds/small-seed0-hs{}", args.hand_signal));
             std::fs::create_dir_all(".cache/worlds").context("creating .cache/worlds")?;
             synth_world(&SynthArgs {
                 out: d.clone(),
                 preset: Preset::Small,
                 seed: 0,
-                hand_signal: a.hand_signal,
+                hand_signal: args.hand_signal,
                 ek55_csvs: None,
                 max_videos: None,
                 no_head_lead: false,
@@ -333,8 +333,8 @@ fn given_cache(dir: &Path) -> Result<HmCache> {
 
 /// Uni-Hand trained on the training split only (reused when already trained), with its
 /// trajectory table.
-fn unihand_stage(a: &RunArgs, root: &DataRoot) -> Result<RunUniHand> {
-    let cfg = a.unihand_config(root.rgb.dim());
+fn unihand_stage(args: &RunArgs, root: &DataRoot) -> Result<RunUniHand> {
+    let cfg = args.unihand_config(root.rgb.dim());
     let dir = experiments::unihand_job::unihand_dir(root, &cfg);
     let t0 = std::time::Instant::now();
     let bar = progress_bar("Uni-Hand [{bar:30}] {pos}/{len} steps, loss {prefix}, eta {eta}");
@@ -385,7 +385,7 @@ fn cache_stage(root: &DataRoot, unihand: &RunUniHand, task: Task) -> Result<HmCa
 }
 
 fn arms_stage(
-    a: &RunArgs,
+    args: &RunArgs,
     root: &DataRoot,
     sequences: &BranchData,
     added: &AddedFeatures,
@@ -393,14 +393,14 @@ fn arms_stage(
     out: &Path,
 ) -> Result<ArmResults> {
     let bar = progress_bar("RU-LSTM arms [{bar:30}] {pos}/{len}, eta {eta}");
-    bar.set_length(2 * a.seeds as u64);
+    bar.set_length(2 * args.seeds as u64);
     let arms = experiments::arms::train_arms(
         root,
         sequences,
         added,
-        a.hm_adapter,
+        args.hm_adapter,
         preset,
-        a.seeds,
+        args.seeds,
         out,
         &mut |r| {
             bar.println(format!(
@@ -422,7 +422,7 @@ fn progress_bar(template: &str) -> indicatif::ProgressBar {
 
 /// report.md, results.json (every number with provenance), results.csv and the two plots.
 fn write_outputs(
-    a: &RunArgs,
+    args: &RunArgs,
     out: &Path,
     report: &RunReport,
     cache: &HmCache,
@@ -436,21 +436,26 @@ fn write_outputs(
     let results = report.arms.all();
     let world = std::fs::read_to_string(report.data.join("world.json")).ok();
     let json = serde_json::json!({
-        "task": format!("{:?}", a.protocol), "branch": a.branch.name(), "control": a.control,
-        "hm_scaling": a.scaling(), "data": report.data, "seeds": a.seeds, "preset": report.preset,
-        "deviations": report.preset.deviations(a.protocol.task()), "results": results,
+        "task": format!("{:?}", args.protocol), "branch": args.branch.name(), "control": args.control,
+        "hm_scaling": args.scaling(), "data": report.data, "seeds": args.seeds, "preset": report.preset,
+        "deviations": report.preset.deviations(args.protocol.task()), "results": results,
         "comparison": report.comparison.rows, "unihand": unihand.map(|u| &u.cfg),
         "trajectories": unihand.map(|u| &u.trajectories), "cache": cache.dir,
         "provenance": experiments::report::provenance(serde_json::json!({"world": world})),
     });
     write("results.json", serde_json::to_string_pretty(&json)?)?;
     write("results.csv", experiments::report::results_csv(&results))?;
-    plots(a, out, report.arms, unihand)
+    plots(args, out, report.arms, unihand)
 }
 
 /// Accuracy per step with CI bands, and a few of Uni-Hand's forecasts on the canvas.
-fn plots(a: &RunArgs, out: &Path, arms: &ArmResults, unihand: Option<&RunUniHand>) -> Result<()> {
-    let anticipation = a.protocol.task() == Task::Anticipation;
+fn plots(
+    args: &RunArgs,
+    out: &Path,
+    arms: &ArmResults,
+    unihand: Option<&RunUniHand>,
+) -> Result<()> {
+    let anticipation = args.protocol.task() == Task::Anticipation;
     let (title, x_label, png) = if anticipation {
         (
             "Top-5 action accuracy vs anticipation time",
@@ -466,7 +471,11 @@ fn plots(a: &RunArgs, out: &Path, arms: &ArmResults, unihand: Option<&RunUniHand
     };
     experiments::plots::accuracy_plot(
         &out.join(png),
-        &format!("{title} ({}, {} seeds, 95 % CI)", a.branch.name(), a.seeds),
+        &format!(
+            "{title} ({}, {} seeds, 95 % CI)",
+            args.branch.name(),
+            args.seeds
+        ),
         x_label,
         &arms.vanilla,
         &arms.enhanced,
