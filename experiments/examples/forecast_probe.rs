@@ -1,4 +1,4 @@
-//! Diagnostic: Uni-Hand's forecast learning curve (docs/unihand.md, "What session 5 changed").
+//! Diagnostic: Uni-Hand's forecast learning curve (docs/unihand.md, forecast training).
 //! Trains in memory on every supervised training window and, every EVERY batches, prints on 2,000
 //! validation windows: the sampled ADE (step rule, gap GAP, respaced unless PUBLIC_RULE=1), the
 //! same with the past egomotion replaced by "no motion" (how much the forecast uses the head),
@@ -48,19 +48,19 @@ fn main() {
     let a: Vec<String> = std::env::args().collect();
     let root = DataRoot::open(&a[1]).expect("data root");
     let mut cfg = UniHandConfig::quick(root.rgb.dim());
-    cfg.egomotion_scale = env("EGO");
-    cfg.displacement_scale = env("DISP");
-    cfg.forecast_fraction = env("FF").unwrap_or(0.0);
-    cfg.lr = env("LR").unwrap_or(cfg.lr);
-    cfg.batch_size = env("BATCH").unwrap_or(cfg.batch_size);
-    cfg.loss.mse = env("MSEW").unwrap_or(cfg.loss.mse);
-    cfg.loss.trajectory = env("TRAJW").unwrap_or(cfg.loss.trajectory);
-    cfg.visual_input = std::env::var("HANDS_ONLY").is_err();
-    cfg.normalised_latents = std::env::var("NORM").is_ok();
-    cfg.sampled_motion = std::env::var("SAMPLED").is_ok();
-    cfg.visit_training = std::env::var("VISITS").is_ok();
-    cfg.rollout_training = std::env::var("ROLLOUT").is_ok();
-    cfg.respaced_sampling = std::env::var("PUBLIC_RULE").is_err();
+    cfg.ablation.egomotion_scale = env("EGO");
+    cfg.ablation.displacement_scale = env("DISP");
+    cfg.ablation.forecast_fraction = env("FF").unwrap_or(0.0);
+    cfg.recipe.lr = env("LR").unwrap_or(cfg.recipe.lr);
+    cfg.recipe.batch_size = env("BATCH").unwrap_or(cfg.recipe.batch_size);
+    cfg.recipe.loss.mse = env("MSEW").unwrap_or(cfg.recipe.loss.mse);
+    cfg.recipe.loss.trajectory = env("TRAJW").unwrap_or(cfg.recipe.loss.trajectory);
+    cfg.ablation.visual_input = std::env::var("HANDS_ONLY").is_err();
+    cfg.ablation.normalised_latents = std::env::var("NORM").is_ok();
+    cfg.ablation.sampled_motion = std::env::var("SAMPLED").is_ok();
+    cfg.ablation.visit_training = std::env::var("VISITS").is_ok();
+    cfg.ablation.rollout_training = std::env::var("ROLLOUT").is_ok();
+    cfg.ablation.respaced_sampling = std::env::var("PUBLIC_RULE").is_err();
     cfg.hmf_gap = env("GAP").unwrap_or(999);
     let epochs: usize = env("EPOCHS").unwrap_or(1);
     let every: usize = env("EVERY").unwrap_or(200);
@@ -95,13 +95,13 @@ fn main() {
     let vs = tch::nn::VarStore::new(tch::Device::Cpu);
     tch::manual_seed(0);
     let model = UniHand::new(&vs.root(), &cfg);
-    let mut opt = common::optim::AdamW::new(cfg.lr);
+    let mut opt = common::optim::AdamW::new(cfg.recipe.lr);
     let mut sampler = hmf::diffusion::LossAwareSampler::new(cfg.diffusion_steps);
     let decay = |name: &str| {
         if UniHand::is_denoiser_param(name) {
             0.0
         } else {
-            cfg.weight_decay
+            cfg.recipe.weight_decay
         }
     };
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
@@ -157,7 +157,7 @@ fn main() {
             order.as_mut_slice(),
             &mut rand_chacha::ChaCha8Rng::seed_from_u64(epoch as u64),
         );
-        for (bi, chunk) in order.chunks(cfg.batch_size).enumerate() {
+        for (bi, chunk) in order.chunks(cfg.recipe.batch_size).enumerate() {
             run_loss += hmf::train::train_step(
                 &model,
                 &vs,

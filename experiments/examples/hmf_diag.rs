@@ -12,7 +12,7 @@ fn main() {
         if let Some(g) = gap {
             c.hmf_gap = g;
         }
-        c.respaced_sampling = resp;
+        c.ablation.respaced_sampling = resp;
     })
     .unwrap();
     let set =

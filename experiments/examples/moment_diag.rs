@@ -16,7 +16,7 @@ fn main() {
             if let Some(g) = std::env::var("GAP").ok().and_then(|v| v.parse().ok()) {
                 c.hmf_gap = g;
             }
-            c.respaced_sampling = std::env::var("RESPACED").is_ok();
+            c.ablation.respaced_sampling = std::env::var("RESPACED").is_ok();
         })
         .expect("checkpoint")
     });

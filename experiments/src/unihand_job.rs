@@ -294,10 +294,11 @@ pub struct RunUniHand {
 /// Optimiser steps a training run of `cfg` takes on `set`.
 pub fn training_steps(cfg: &UniHandConfig, set: &WindowSet) -> usize {
     let per_epoch = cfg
+        .recipe
         .max_windows_per_epoch
         .unwrap_or(usize::MAX)
         .min(set.supervised().len());
-    cfg.epochs * per_epoch.div_ceil(cfg.batch_size)
+    cfg.recipe.epochs * per_epoch.div_ceil(cfg.recipe.batch_size)
 }
 
 /// The Uni-Hand stage of a run: trains on the training split (or reuses the model in `dir`),

@@ -15,7 +15,7 @@ fn main() {
         cfg.d_state = s;
     }
     if let Some(b) = env("UNIHAND_BENCH_BATCH") {
-        cfg.batch_size = b;
+        cfg.recipe.batch_size = b;
     }
     hmf::bench::unihand(cfg, env("UNIHAND_BENCH_REPS").unwrap_or(3));
 }

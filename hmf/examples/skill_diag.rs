@@ -2,7 +2,7 @@
 //! forecast, and the spread of the HM latents (how much they vary across windows compared to the
 //! embedding noise sqrt(1 - alpha_bar_0) that training adds to them).
 //!
-//! cargo run --release -p hmf --example skill_diag -- WORLD [normalised] [nodetach] [handsonly] [absolute]
+//! cargo run --release -p hmf --example skill_diag -- WORLD [normalised] [handsonly] [absolute]
 //!     [respaced] [epochs=N] [lr=X] [mse=X] [traj=X] [gap=N] [n=N] [contactw=X]
 //! WORLD: instruction | joints | obstacle | contact
 
@@ -37,23 +37,23 @@ fn main() {
         d_state: 4,
         decoder_hidden: vec![32, 16],
         hmf_gap: 333,
-        lr: val("lr").unwrap_or(3e-3),
-        epochs: val("epochs").unwrap_or(24.0) as usize,
-        batch_size: 64,
         dropout: 0.0,
-        max_windows_per_epoch: None,
+        recipe: hmf::model::TrainingRecipe {
+            lr: val("lr").unwrap_or(3e-3),
+            epochs: val("epochs").unwrap_or(24.0) as usize,
+            batch_size: 64,
+            max_windows_per_epoch: None,
+            ..UniHandConfig::quick(w.feat_dim).recipe
+        },
         ..UniHandConfig::quick(w.feat_dim)
     };
-    c.normalised_latents = flag("normalised");
-    if flag("nodetach") {
-        c.detach_latent_target = false;
-    }
-    c.loss.mse = val("mse").unwrap_or(c.loss.mse);
-    c.loss.trajectory = val("traj").unwrap_or(c.loss.trajectory);
+    c.ablation.normalised_latents = flag("normalised");
+    c.recipe.loss.mse = val("mse").unwrap_or(c.recipe.loss.mse);
+    c.recipe.loss.trajectory = val("traj").unwrap_or(c.recipe.loss.trajectory);
     c.hmf_gap = val("gap").unwrap_or(333.0) as usize;
-    c.respaced_sampling = flag("respaced");
-    c.visual_input = !flag("handsonly");
-    c.anchored_waypoints = !flag("absolute");
+    c.ablation.respaced_sampling = flag("respaced");
+    c.ablation.visual_input = !flag("handsonly");
+    c.ablation.anchored_waypoints = !flag("absolute");
     let (train, valid): (WindowBatch, WindowBatch) = match world.as_str() {
         "instruction" => {
             c.text_dim = Some(w.text_dim);
@@ -80,7 +80,7 @@ fn main() {
         }
         "contact" => {
             c.contact = true;
-            c.loss.contact = val("contactw").unwrap_or(200.0);
+            c.recipe.loss.contact = val("contactw").unwrap_or(200.0);
             let n = val("n").unwrap_or(1536.0) as usize;
             (
                 skill_worlds::contact(&w, n, 1).batch,
@@ -184,5 +184,5 @@ fn main() {
         .double_value(&[]);
     let sigma0 = m.schedule.sqrt_one_minus_alphas_cumprod[0];
     let _ = Conditions::default();
-    println!("{world} gap={} respaced={} anchored={} normalised={} detach={} mse={} traj={} epochs={} lr={}: ADE {:.4} [{:.4}, {:.4}] (stationary {:.4}, training windows {:.4}); latent spread across windows {:.4} per channel, mean norm {:.3}, embedding noise {:.3}; final loss {:.3}; {:.0} s", c.hmf_gap, c.respaced_sampling, c.anchored_waypoints, c.normalised_latents, c.detach_latent_target, c.loss.mse, c.loss.trajectory, c.epochs, c.lr, ade.mean, ade.lo, ade.hi, stat.mean, tr_ade, spread, norm, sigma0, losses.last().unwrap_or(&f64::NAN), t0.elapsed().as_secs_f64());
+    println!("{world} gap={} respaced={} anchored={} normalised={} mse={} traj={} epochs={} lr={}: ADE {:.4} [{:.4}, {:.4}] (stationary {:.4}, training windows {:.4}); latent spread across windows {:.4} per channel, mean norm {:.3}, embedding noise {:.3}; final loss {:.3}; {:.0} s", c.hmf_gap, c.ablation.respaced_sampling, c.ablation.anchored_waypoints, c.ablation.normalised_latents, c.recipe.loss.mse, c.recipe.loss.trajectory, c.recipe.epochs, c.recipe.lr, ade.mean, ade.lo, ade.hi, stat.mean, tr_ade, spread, norm, sigma0, losses.last().unwrap_or(&f64::NAN), t0.elapsed().as_secs_f64());
 }

@@ -14,7 +14,7 @@ pub fn unihand(cfg: UniHandConfig, reps: usize) -> Vec<String> {
     macro_rules! say { ($($t:tt)*) => {{ let l = format!($($t)*); println!("{l}"); lines.push(l); }} }
     let preset = cfg.preset.clone();
     let feat = cfg.feat_dim;
-    let b = cfg.batch_size as i64;
+    let b = cfg.recipe.batch_size as i64;
     let (np, nf, l) = (
         cfg.window.n_past as i64,
         cfg.window.n_future as i64,
@@ -33,7 +33,7 @@ pub fn unihand(cfg: UniHandConfig, reps: usize) -> Vec<String> {
         future_valid: Tensor::ones([b, nf], f),
         conditions: Default::default(),
     };
-    let mut opt = common::optim::AdamW::new(cfg.lr);
+    let mut opt = common::optim::AdamW::new(cfg.recipe.lr);
     let t = Tensor::randint(1000, [b], (Kind::Int64, Device::Cpu));
     let w = Tensor::ones([b], f);
     let mut times = Vec::new();

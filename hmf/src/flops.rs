@@ -40,7 +40,18 @@ fn encoders(cfg: &UniHandConfig, b: f64, decodes: f64) -> f64 {
     dec.push(2);
     mlp(rows, &[9, d, d])
         + linear(rows, cfg.feat_dim, d)
-        + mlp(rows, &[if cfg.anchored_waypoints { 5 } else { 3 }, d, d])
+        + mlp(
+            rows,
+            &[
+                if cfg.ablation.anchored_waypoints {
+                    5
+                } else {
+                    3
+                },
+                d,
+                d,
+            ],
+        )
         + mlp(rows, &[2 * d, d, d])
         + decodes * mlp(rows, &dec)
 }

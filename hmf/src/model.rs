@@ -13,7 +13,10 @@ use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
-/// Every size of the model; none is a literal in the code.
+/// Uni-Hand's configuration, by concept: the architecture and its sampling (what the paper and
+/// the public code define; every size of the model, none is a literal in the code), the training
+/// recipe, and the ablation switches. The JSON written beside every checkpoint and cache is flat
+/// (`serde(flatten)`), as it was before the split.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct UniHandConfig {
     pub preset: String,
@@ -33,80 +36,10 @@ pub struct UniHandConfig {
     /// Sampling gaps: HMF 9 (112 visits, the public setting behind "100 steps"), EMF 999 (1 step).
     pub hmf_gap: usize,
     pub emf_gap: usize,
-    /// Without EMF (the paper's ablation) the last past egomotion latent is held as future egomotion.
-    pub use_emf: bool,
-    /// Opt-in, not the public rule: sample both branches with the posterior respaced over the
-    /// visited timesteps (each visit jumps to the next visited noise level) instead of the
-    /// one-step posterior of each visited t.
-    #[serde(default)]
-    pub respaced_sampling: bool,
     /// Build the cross-attention of the Transformer stage (voxel patches / task text as
     /// key/value). Off while there is no context, so no parameter sits unused.
     #[serde(default)]
     pub cross_attention: bool,
-    /// Hands-only control (false): VL-fusion sees no visual features, so the HM latents carry
-    /// only hand and head motion and cannot hand the recogniser's own features back to it.
-    #[serde(default = "default_visual_input")]
-    pub visual_input: bool,
-    /// Stop the x0-MSE gradient into the encoders (the clean latents as a fixed target), so the
-    /// encoders cannot make latents easy to denoise at the trajectory's expense. Not in the
-    /// public code.
-    #[serde(default)]
-    pub detach_latent_target: bool,
-    /// Anchored waypoints (not in the public code): the waypoint encoder sees each waypoint
-    /// relative to the last observed one plus that anchor itself, (x - a_x, y - a_y, valid, a_x,
-    /// a_y), and the decoder returns the anchor plus a displacement whose last layer starts at
-    /// zero. The latents still carry the absolute position (through the anchor channels);
-    /// staying put is where training starts.
-    #[serde(default)]
-    pub anchored_waypoints: bool,
-    /// Normalised latents (not in the public code): EM and HM latents leave their encoders
-    /// through a LayerNorm without affine parameters, so every token has zero mean and unit
-    /// variance over channels. Jointly trained encoders otherwise shrink the latents until the
-    /// x0 MSE is trivially small (measured: channel spread 0.013 against a mean norm of 2.0),
-    /// which leaves the diffusion nothing to denoise and the cached features nothing to add.
-    #[serde(default)]
-    pub normalised_latents: bool,
-    /// Input scaling (not in the public code): `Some(s)` feeds the egomotion encoder (E - I) s,
-    /// the egomotion row minus the identity motion, so head motion of ~0.1 normalised units
-    /// reaches the encoder at unit scale instead of beside constant 1s; `None` (public form)
-    /// feeds the flattened rows as they are.
-    #[serde(default)]
-    pub egomotion_scale: Option<f64>,
-    /// With anchored waypoints (not in the public code): `Some(s)` scales the displacements
-    /// from the anchor by s on the way into the waypoint encoder and the decoded displacement
-    /// by 1/s on the way out, so both networks work at unit scale; `None`: as they are.
-    #[serde(default)]
-    pub displacement_scale: Option<f64>,
-    /// Forecast training (not in the public code): this fraction of every batch is trained at
-    /// t = T - 1, the first sampling visit, where the future tokens are pure noise and the
-    /// denoiser must forecast from the past and the egomotion alone. Under the sqrt schedule a
-    /// uniformly drawn t almost always leaves future tokens that still show the clean future,
-    /// so without it the denoiser learns to denoise but hardly to forecast.
-    #[serde(default)]
-    pub forecast_fraction: f64,
-    /// With a forecast fraction (not in the public code): those rows are trained at timesteps
-    /// drawn uniformly from the HMF sampler's visits (with gap 999: t = 999 and t = 0) instead
-    /// of t = T - 1 alone, so every visit the sampler makes is one the denoiser trained at.
-    #[serde(default)]
-    pub visit_training: bool,
-    /// Sampled motion (not in the public code): in training, the HMF's future motion condition
-    /// is the EMF's forecast sampled with the step rule (as at inference) instead of the EMF's
-    /// x0 at the HMF's own timestep. At a small t that x0 is almost the true future egomotion,
-    /// so the HMF learns to read the hand's future from it; at inference it gets a forecast
-    /// instead (measured: the t = 0 visit on the true future latents, ADE 0.017 with the true
-    /// future egomotion, 0.075 with EMF's forecast).
-    #[serde(default)]
-    pub sampled_motion: bool,
-    /// Rollout training (not in the public code): rows trained at the sampler's last visit
-    /// (t = 0 when the HMF gap divides T - 1, as in both presets) see the sampler's own state
-    /// there, every earlier visit run without gradient from noise, instead of the noised true
-    /// latents. The last visit then learns to refine the
-    /// denoiser's forecast (a blurred conditional mean, off the manifold of true latents) rather
-    /// than to map true latents to themselves. Measured without it: a one-shot forecast of ADE
-    /// 0.092 came out of its t = 0 visit at 0.104.
-    #[serde(default)]
-    pub rollout_training: bool,
     /// Waypoint coordinates: 2 (normalised image units on the canvas) or 3 (metres in
     /// the first past camera frame).
     #[serde(default = "default_coords")]
@@ -134,6 +67,15 @@ pub struct UniHandConfig {
     /// The interaction-state decoder (sigmoid per future step) and its BCE loss.
     #[serde(default)]
     pub contact: bool,
+    #[serde(flatten)]
+    pub recipe: TrainingRecipe,
+    #[serde(flatten)]
+    pub ablation: AblationSwitches,
+}
+
+/// How Uni-Hand is trained: loss weights, AdamW and the epochs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainingRecipe {
     pub loss: LossWeights,
     pub em_loss_weight: f64,
     pub lr: f64,
@@ -143,6 +85,68 @@ pub struct UniHandConfig {
     /// Train on a fresh random subset of this many supervised windows each epoch (`None`: all).
     #[serde(default)]
     pub max_windows_per_epoch: Option<usize>,
+}
+
+/// The paper's ablation and control, and every departure from the public code, each off in the
+/// public form (`paper`); `quick` turns on the ones its forecast needs (docs/unihand.md measures
+/// each).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AblationSwitches {
+    /// Without EMF (the paper's ablation) the last past egomotion latent is held as future egomotion.
+    pub use_emf: bool,
+    /// Hands-only control (false): VL-fusion sees no visual features, so the HM latents carry
+    /// only hand and head motion and cannot hand the recogniser's own features back to it.
+    #[serde(default = "default_visual_input")]
+    pub visual_input: bool,
+    /// Opt-in, not the public rule: sample both branches with the posterior respaced over the
+    /// visited timesteps (each visit jumps to the next visited noise level) instead of the
+    /// one-step posterior of each visited t.
+    #[serde(default)]
+    pub respaced_sampling: bool,
+    /// Anchored waypoints: the waypoint encoder sees each waypoint relative to the last observed
+    /// one plus that anchor itself, (x - a_x, y - a_y, valid, a_x, a_y), and the decoder returns
+    /// the anchor plus a displacement whose last layer starts at zero. The latents still carry
+    /// the absolute position (through the anchor channels); staying put is where training starts.
+    #[serde(default)]
+    pub anchored_waypoints: bool,
+    /// Normalised latents: EM and HM latents leave their encoders through a LayerNorm without
+    /// affine parameters, so every token has zero mean and unit variance over channels. Jointly
+    /// trained encoders can otherwise shrink the latents until the x0 MSE is trivially small,
+    /// which leaves the diffusion nothing to denoise and the cached features nothing to add.
+    #[serde(default)]
+    pub normalised_latents: bool,
+    /// Input scaling: `Some(s)` feeds the egomotion encoder (E - I) s, the egomotion row minus
+    /// the identity motion, so head motion of ~0.1 normalised units reaches the encoder at unit
+    /// scale instead of beside constant 1s; `None` (public form) feeds the flattened rows.
+    #[serde(default)]
+    pub egomotion_scale: Option<f64>,
+    /// With anchored waypoints: `Some(s)` scales the displacements from the anchor by s on the
+    /// way into the waypoint encoder and the decoded displacement by 1/s on the way out, so both
+    /// networks work at unit scale; `None`: as they are.
+    #[serde(default)]
+    pub displacement_scale: Option<f64>,
+    /// Forecast training: this fraction of every batch is trained at t = T - 1, the first
+    /// sampling visit, where the future tokens are pure noise and the denoiser must forecast from
+    /// the past and the egomotion alone. Under the sqrt schedule a uniformly drawn t almost
+    /// always leaves future tokens that still show the clean future.
+    #[serde(default)]
+    pub forecast_fraction: f64,
+    /// With a forecast fraction: those rows are trained at timesteps drawn uniformly from the HMF
+    /// sampler's visits (with gap 999: t = 999 and t = 0) instead of t = T - 1 alone, so every
+    /// visit the sampler makes is one the denoiser trained at.
+    #[serde(default)]
+    pub visit_training: bool,
+    /// Sampled motion: in training, the HMF's future motion condition is the EMF's forecast
+    /// sampled with the step rule (as at inference) instead of the EMF's x0 at the HMF's own
+    /// timestep, which at a small t is almost the true future egomotion that inference never has.
+    #[serde(default)]
+    pub sampled_motion: bool,
+    /// Rollout training: rows trained at the sampler's last visit (t = 0 when the HMF gap
+    /// divides T - 1) see the sampler's own state there, every earlier visit run without
+    /// gradient from noise, instead of the noised true latents; the last visit then learns to
+    /// refine the denoiser's forecast rather than to map true latents to themselves.
+    #[serde(default)]
+    pub rollout_training: bool,
 }
 
 impl UniHandConfig {
@@ -164,19 +168,7 @@ impl UniHandConfig {
             diffusion_steps: 1000,
             hmf_gap: 9,
             emf_gap: 999,
-            use_emf: true,
-            respaced_sampling: false,
             cross_attention: false,
-            visual_input: true,
-            detach_latent_target: false,
-            anchored_waypoints: false,
-            normalised_latents: false,
-            egomotion_scale: None,
-            displacement_scale: None,
-            forecast_fraction: 0.0,
-            visit_training: false,
-            sampled_motion: false,
-            rollout_training: false,
             coords: 2,
             egomotion_dim: 9,
             targets: 0,
@@ -184,23 +176,26 @@ impl UniHandConfig {
             task_tokens: 4,
             voxel: None,
             contact: false,
-            loss: LossWeights::default(),
-            em_loss_weight: 5e-4,
-            lr: 5e-5,
-            weight_decay: 1e-2,
-            batch_size: 64,
-            epochs: 1000,
-            max_windows_per_epoch: None,
+            recipe: TrainingRecipe {
+                loss: LossWeights::default(),
+                em_loss_weight: 5e-4,
+                lr: 5e-5,
+                weight_decay: 1e-2,
+                batch_size: 64,
+                epochs: 1000,
+                max_windows_per_epoch: None,
+            },
+            ablation: AblationSwitches::public(),
         }
     }
 
     /// Small widths and two sampling visits, for the main job on the `small` world: the latent
     /// width equals the world's feature width so HM latents add directly; d_state 8; anchored
     /// waypoints with the trajectory terms weighted 30; HMF and EMF gap 999 (t = 999, then 0)
-    /// with the respaced posterior; and forecast training (docs/unihand.md, "What session 5
-    /// changed"): egomotion and displacements at unit scale, every row trained at one of the
-    /// sampler's visits, the HMF conditioned on EMF's sampled forecast, and the t = 0 visit
-    /// trained on the sampler's own state. One epoch over every training window.
+    /// with the respaced posterior; and forecast training (docs/unihand.md): egomotion and
+    /// displacements at unit scale, every row trained at one of the sampler's visits, the HMF
+    /// conditioned on EMF's sampled forecast, and the t = 0 visit trained on the sampler's own
+    /// state. One epoch over every training window.
     pub fn quick(feat_dim: usize) -> Self {
         UniHandConfig {
             preset: "quick".into(),
@@ -210,22 +205,28 @@ impl UniHandConfig {
             d_state: 8,
             decoder_hidden: vec![64, 32],
             hmf_gap: 999,
-            respaced_sampling: true,
-            anchored_waypoints: true,
-            egomotion_scale: Some(10.0),
-            displacement_scale: Some(10.0),
-            forecast_fraction: 1.0,
-            visit_training: true,
-            sampled_motion: true,
-            rollout_training: true,
-            loss: LossWeights {
-                trajectory: 30.0,
-                ..LossWeights::default()
+            recipe: TrainingRecipe {
+                loss: LossWeights {
+                    trajectory: 30.0,
+                    ..LossWeights::default()
+                },
+                lr: 1e-3,
+                batch_size: 128,
+                epochs: 1,
+                max_windows_per_epoch: None,
+                ..Self::paper(feat_dim).recipe
             },
-            lr: 1e-3,
-            batch_size: 128,
-            epochs: 1,
-            max_windows_per_epoch: None,
+            ablation: AblationSwitches {
+                respaced_sampling: true,
+                anchored_waypoints: true,
+                egomotion_scale: Some(10.0),
+                displacement_scale: Some(10.0),
+                forecast_fraction: 1.0,
+                visit_training: true,
+                sampled_motion: true,
+                rollout_training: true,
+                ..AblationSwitches::public()
+            },
             ..Self::paper(feat_dim)
         }
     }
@@ -233,13 +234,13 @@ impl UniHandConfig {
     /// Whether a checkpoint of `other` fits this model: everything but the sampling and
     /// training-schedule settings (gaps, epochs, windows per epoch) must agree.
     pub fn architecture_matches(&self, other: &UniHandConfig) -> bool {
-        let norm = |c: &UniHandConfig| UniHandConfig {
-            hmf_gap: 0,
-            emf_gap: 0,
-            epochs: 0,
-            max_windows_per_epoch: None,
-            respaced_sampling: false,
-            ..c.clone()
+        let norm = |c: &UniHandConfig| {
+            let mut c = c.clone();
+            (c.hmf_gap, c.emf_gap) = (0, 0);
+            c.recipe.epochs = 0;
+            c.recipe.max_windows_per_epoch = None;
+            c.ablation.respaced_sampling = false;
+            c
         };
         norm(self) == norm(other)
     }
@@ -254,7 +255,7 @@ impl UniHandConfig {
     /// Input width of the waypoint encoder: (coords, valid), or anchored (coords - anchor,
     /// valid, anchor).
     pub fn waypoint_input(&self) -> usize {
-        if self.anchored_waypoints {
+        if self.ablation.anchored_waypoints {
             2 * self.coords + 1
         } else {
             self.coords + 1
@@ -267,6 +268,25 @@ impl UniHandConfig {
     /// Whether the structure-aware Transformer has a cross-attention.
     pub fn structure_attention(&self) -> bool {
         self.cross_attention || self.voxel.is_some()
+    }
+}
+
+impl AblationSwitches {
+    /// Every switch in the public form: EMF on, visual input on, nothing else.
+    pub fn public() -> Self {
+        AblationSwitches {
+            use_emf: true,
+            visual_input: true,
+            respaced_sampling: false,
+            anchored_waypoints: false,
+            normalised_latents: false,
+            egomotion_scale: None,
+            displacement_scale: None,
+            forecast_fraction: 0.0,
+            visit_training: false,
+            sampled_motion: false,
+            rollout_training: false,
+        }
     }
 }
 
@@ -474,7 +494,7 @@ impl UniHand {
             },
             // anchored: the displacement head starts near zero, so an untrained model holds the
             // last position instead of starting metres away from it
-            decoder: if cfg.anchored_waypoints {
+            decoder: if cfg.ablation.anchored_waypoints {
                 mlp_zero_last(p / "trajectory_decoder", &dec)
             } else {
                 mlp(p / "trajectory_decoder", &dec)
@@ -504,7 +524,7 @@ impl UniHand {
 
     /// EM latents of egomotion rows [B, L, 9 | 12].
     pub fn encode_egomotion(&self, h: &Tensor) -> Tensor {
-        let x = match self.cfg.egomotion_scale {
+        let x = match self.cfg.ablation.egomotion_scale {
             None => h.shallow_clone(),
             Some(s) => (h - identity_motion(self.cfg.egomotion_dim, h.device())) * s,
         };
@@ -513,7 +533,7 @@ impl UniHand {
 
     /// The encoders' output rule: as is, or LayerNorm without affine (`normalised_latents`).
     fn normalise(&self, z: Tensor) -> Tensor {
-        if self.cfg.normalised_latents {
+        if self.cfg.ablation.normalised_latents {
             z.layer_norm(
                 [self.cfg.latent as i64],
                 None::<Tensor>,
@@ -604,15 +624,16 @@ impl UniHand {
         cond: &Conditions,
     ) -> Tensor {
         let (c, len) = (self.cfg.coords as i64, waypoints.size()[1]);
-        let wp = if self.cfg.anchored_waypoints {
+        let wp = if self.cfg.ablation.anchored_waypoints {
             let a = anchor.unsqueeze(1).expand([-1, len, c], false);
-            let d = (waypoints.narrow(-1, 0, c) - &a) * self.cfg.displacement_scale.unwrap_or(1.0);
+            let d = (waypoints.narrow(-1, 0, c) - &a)
+                * self.cfg.ablation.displacement_scale.unwrap_or(1.0);
             Tensor::cat(&[d, waypoints.narrow(-1, c, 1), a], -1)
         } else {
             waypoints.shallow_clone()
         };
         let w = self.waypoint_encoder.forward(&wp);
-        let v = if self.cfg.visual_input {
+        let v = if self.cfg.ablation.visual_input {
             self.visual_adapter.forward(visual)
         } else {
             w.zeros_like()
@@ -649,8 +670,8 @@ impl UniHand {
     /// Waypoints of HM latents [B, T, f] -> [B, T, 2] (plus the anchor when anchored).
     pub fn decode(&self, hm: &Tensor, anchor: &Tensor) -> Tensor {
         let out = self.decoder.forward(hm);
-        if self.cfg.anchored_waypoints {
-            out / self.cfg.displacement_scale.unwrap_or(1.0) + anchor.unsqueeze(1)
+        if self.cfg.ablation.anchored_waypoints {
+            out / self.cfg.ablation.displacement_scale.unwrap_or(1.0) + anchor.unsqueeze(1)
         } else {
             out
         }
@@ -708,7 +729,7 @@ impl UniHand {
     fn motion_condition(&self, em_past_clean: &Tensor, em_pred: &Tensor) -> Tensor {
         let np = self.cfg.window.n_past as i64;
         let nf = self.cfg.window.n_future as i64;
-        let future = if self.cfg.use_emf {
+        let future = if self.cfg.ablation.use_emf {
             em_pred.narrow(1, np, nf)
         } else {
             em_past_clean
@@ -759,13 +780,8 @@ impl UniHand {
         let hm_p = &hm0 + hm0.randn_like() * sigma0;
         // the regulariser (decoder on clean latents) always trains the encoders
         let hm_clean = hm0.shallow_clone();
-        let (hm0, hm_p) = if self.cfg.detach_latent_target {
-            (hm0.detach(), hm_p.detach())
-        } else {
-            (hm0, hm_p)
-        };
         let hm_t = s.q_sample(&hm_p, t, &hm_p.randn_like(), Some(&future_mask));
-        let motion = if self.cfg.sampled_motion {
+        let motion = if self.cfg.ablation.sampled_motion {
             // the future motion the HMF will see at inference: EMF's own sampled forecast
             let nf = self.cfg.window.n_future as i64;
             let em_sampled = self.sample_emf(&em0.narrow(1, 0, np), &|_| {
@@ -775,7 +791,7 @@ impl UniHand {
         } else {
             self.motion_condition(&em0, &em_hat)
         };
-        let hm_t = if self.cfg.rollout_training {
+        let hm_t = if self.cfg.ablation.rollout_training {
             // rows at the sampler's last visit (t = 0 when the gap divides T - 1) start from the
             // sampler's own state there: every earlier visit run (no gradient) from noise, as at
             // inference, instead of the noised true latents
@@ -849,10 +865,10 @@ impl UniHand {
             &tt,
             weights,
             contact.as_ref(),
-            &self.cfg.loss,
+            &self.cfg.recipe.loss,
         );
         (
-            terms.total + em_loss * self.cfg.em_loss_weight,
+            terms.total + em_loss * self.cfg.recipe.em_loss_weight,
             terms.per_sample.detach(),
         )
     }
@@ -939,7 +955,7 @@ impl UniHand {
             1,
         );
         let mut em = Tensor::cat(&[em_past.shallow_clone(), noise(0)], 1);
-        if self.cfg.use_emf {
+        if self.cfg.ablation.use_emf {
             let visits = s.gap_indices(self.cfg.emf_gap);
             let (rs, map) = self.posterior_schedule(&visits);
             for (k, &ti) in visits.iter().enumerate() {
@@ -1028,7 +1044,7 @@ impl UniHand {
             ],
             1,
         );
-        let em = if self.cfg.use_emf {
+        let em = if self.cfg.ablation.use_emf {
             self.emf_x0(&em_in, &ts)
         } else {
             em_in.shallow_clone()
@@ -1091,7 +1107,7 @@ impl UniHand {
     /// the full schedule (public rule) or the one respaced over the visits.
     fn posterior_schedule(&self, visits: &[i64]) -> (Schedule, Vec<i64>) {
         let s = &self.schedule;
-        if self.cfg.respaced_sampling {
+        if self.cfg.ablation.respaced_sampling {
             s.respaced(visits)
         } else {
             (s.clone(), (0..s.num_timesteps() as i64).collect())
@@ -1152,17 +1168,24 @@ mod tests {
         let old: UniHandConfig = serde_json::from_value(j).unwrap();
         assert_eq!(
             (
-                old.egomotion_scale,
-                old.displacement_scale,
-                old.forecast_fraction
+                old.ablation.egomotion_scale,
+                old.ablation.displacement_scale,
+                old.ablation.forecast_fraction
             ),
             (None, None, 0.0)
         );
-        assert!(!old.visit_training && !old.sampled_motion && !old.rollout_training);
+        assert!(
+            !old.ablation.visit_training
+                && !old.ablation.sampled_motion
+                && !old.ablation.rollout_training
+        );
         let vs = VarStore::new(tch::Device::Cpu);
         let cfg = UniHandConfig {
-            egomotion_scale: Some(10.0),
-            displacement_scale: Some(4.0),
+            ablation: crate::model::AblationSwitches {
+                egomotion_scale: Some(10.0),
+                displacement_scale: Some(4.0),
+                ..UniHandConfig::quick(8).ablation
+            },
             ..UniHandConfig::quick(8)
         };
         let m = UniHand::new(&vs.root(), &cfg);

@@ -127,8 +127,8 @@ pub fn train_step(
     let (mut t, mut w) = sampler.sample(n, rng);
     // forecast training: the first rows at the first sampling visit's timestep (or at a
     // uniformly drawn visit), weight 1
-    let forced = (n as f64 * model.cfg.forecast_fraction).round() as usize;
-    let visits = if model.cfg.visit_training {
+    let forced = (n as f64 * model.cfg.ablation.forecast_fraction).round() as usize;
+    let visits = if model.cfg.ablation.visit_training {
         model.schedule.gap_indices(model.cfg.hmf_gap)
     } else {
         vec![model.cfg.diffusion_steps as i64 - 1]
@@ -152,24 +152,24 @@ pub fn fit(model: &UniHand, vs: &VarStore, data: &WindowBatch, seed: u64) -> Vec
     let cfg = &model.cfg;
     let _rng = common::rng::torch_rng();
     tch::manual_seed(seed as i64 & 0x7fff_ffff);
-    let mut opt = AdamW::new(cfg.lr);
+    let mut opt = AdamW::new(cfg.recipe.lr);
     let mut sampler = LossAwareSampler::new(cfg.diffusion_steps);
     let decay = |name: &str| {
         if UniHand::is_denoiser_param(name) {
             0.0
         } else {
-            cfg.weight_decay
+            cfg.recipe.weight_decay
         }
     };
     let n = data.past_waypoints.size()[0];
     let mut losses = Vec::new();
-    for epoch in 0..cfg.epochs {
+    for epoch in 0..cfg.recipe.epochs {
         let mut rng =
             rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ (epoch as u64).wrapping_mul(0x9e37_79b9));
         let mut order: Vec<i64> = (0..n).collect();
         rand::seq::SliceRandom::shuffle(order.as_mut_slice(), &mut rng);
         let mut total = 0.0;
-        for chunk in order.chunks(cfg.batch_size) {
+        for chunk in order.chunks(cfg.recipe.batch_size) {
             total += train_step(
                 model,
                 vs,
@@ -180,7 +180,7 @@ pub fn fit(model: &UniHand, vs: &VarStore, data: &WindowBatch, seed: u64) -> Vec
                 &decay,
             );
         }
-        losses.push(total / order.len().div_ceil(cfg.batch_size) as f64);
+        losses.push(total / order.len().div_ceil(cfg.recipe.batch_size) as f64);
     }
     losses
 }
@@ -210,7 +210,7 @@ pub fn train(
     if idx.is_empty() {
         return Err(HmfTrainError::NoWindows);
     }
-    let mut opt = AdamW::new(cfg.lr);
+    let mut opt = AdamW::new(cfg.recipe.lr);
     let mut sampler = LossAwareSampler::new(cfg.diffusion_steps);
     let mut state = HmfState {
         config: cfg.clone(),
@@ -247,15 +247,16 @@ pub fn train(
         if UniHand::is_denoiser_param(name) {
             0.0
         } else {
-            cfg.weight_decay
+            cfg.recipe.weight_decay
         }
     };
     let batches = cfg
+        .recipe
         .max_windows_per_epoch
         .unwrap_or(idx.len())
         .min(idx.len())
-        .div_ceil(cfg.batch_size);
-    for epoch in state.epochs_done..cfg.epochs {
+        .div_ceil(cfg.recipe.batch_size);
+    for epoch in state.epochs_done..cfg.recipe.epochs {
         tch::manual_seed(
             (seed.wrapping_mul(104_729).wrapping_add(epoch as u64) & 0x7fff_ffff_ffff) as i64,
         );
@@ -263,11 +264,11 @@ pub fn train(
             rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ (epoch as u64).wrapping_mul(0x9e37_79b9));
         let mut order = idx.clone();
         rand::seq::SliceRandom::shuffle(order.as_mut_slice(), &mut rng);
-        if let Some(n) = cfg.max_windows_per_epoch {
+        if let Some(n) = cfg.recipe.max_windows_per_epoch {
             order.truncate(n);
         }
         let mut total = 0.0;
-        for (bi, chunk) in order.chunks(cfg.batch_size).enumerate() {
+        for (bi, chunk) in order.chunks(cfg.recipe.batch_size).enumerate() {
             let l = train_step(
                 model,
                 vs,

@@ -24,11 +24,14 @@ fn cfg(world: &SkillWorldConfig) -> UniHandConfig {
         d_state: 4,
         decoder_hidden: vec![32, 16],
         hmf_gap: 333,
-        lr: 3e-3,
-        epochs: 24,
-        batch_size: 64,
         dropout: 0.0,
-        max_windows_per_epoch: None,
+        recipe: hmf::model::TrainingRecipe {
+            lr: 3e-3,
+            epochs: 24,
+            batch_size: 64,
+            max_windows_per_epoch: None,
+            ..UniHandConfig::quick(world.feat_dim).recipe
+        },
         ..UniHandConfig::quick(world.feat_dim)
     }
 }
@@ -138,7 +141,10 @@ fn paper_voxel_patches_and_universal_layers() {
         text_dim: Some(512),
         targets: 3,
         contact: true,
-        batch_size: 2,
+        recipe: hmf::model::TrainingRecipe {
+            batch_size: 2,
+            ..UniHandConfig::paper(1024).recipe
+        },
         ..UniHandConfig::paper(1024)
     };
     let vs = VarStore::new(Device::Cpu);
@@ -339,7 +345,10 @@ fn target_indicators_tell_the_joint() {
     // plateau where the indicators are ignored (loss 0.70 against 0.03; ADE that of the model
     // without indicators); at 1e-3 six seeds of six learned them
     let base = UniHandConfig {
-        lr: 1e-3,
+        recipe: hmf::model::TrainingRecipe {
+            lr: 1e-3,
+            ..cfg(&w).recipe
+        },
         ..cfg(&w)
     };
     println!(

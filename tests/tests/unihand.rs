@@ -33,8 +33,11 @@ fn tiny_cfg(feat: usize) -> UniHandConfig {
         latent: 16,
         decoder_hidden: vec![16, 8],
         hmf_gap: 333,
-        epochs: 1,
-        batch_size: 32,
+        recipe: hmf::model::TrainingRecipe {
+            epochs: 1,
+            batch_size: 32,
+            ..UniHandConfig::quick(feat).recipe
+        },
         ..UniHandConfig::quick(feat)
     }
 }

@@ -241,14 +241,15 @@ fn build_cmd(args: BuildArgs) -> Result<()> {
     }
     let root = open_root(&args.data)?;
     let respaced = args.respaced_sampling;
-    let (_vs, model) =
-        hmf::train::open_checkpoint(&args.checkpoint, |c| c.respaced_sampling |= respaced)
-            .with_context(|| {
-                format!(
-                    "opening the Uni-Hand checkpoint {}",
-                    args.checkpoint.display()
-                )
-            })?;
+    let (_vs, model) = hmf::train::open_checkpoint(&args.checkpoint, |c| {
+        c.ablation.respaced_sampling |= respaced
+    })
+    .with_context(|| {
+        format!(
+            "opening the Uni-Hand checkpoint {}",
+            args.checkpoint.display()
+        )
+    })?;
     if model.cfg.feat_dim != root.rgb.dim() {
         bail!("{}: the checkpoint's channel adapter takes {}-d visual features, but {} holds {}-d features", args.checkpoint.display(), model.cfg.feat_dim, root.rgb.path().display(), root.rgb.dim());
     }

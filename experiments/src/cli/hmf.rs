@@ -48,9 +48,6 @@ pub struct TrainHmfArgs {
     /// Ablation knob: weight of the HM x0-MSE term (public code 1.0).
     #[arg(long)]
     pub x0_mse_weight: Option<f64>,
-    /// Override the preset's detached latent target (stop the x0-MSE gradient into the encoders).
-    #[arg(long)]
-    pub detach_latent_target: Option<bool>,
     /// Override the preset's weight of the trajectory terms (public code 1).
     #[arg(long)]
     pub trajectory_weight: Option<f64>,
@@ -88,23 +85,26 @@ impl TrainHmfArgs {
             RunPreset::Quick => UniHandConfig::quick(feat_dim),
             RunPreset::Paper => UniHandConfig::paper(feat_dim),
         };
-        cfg.epochs = self.epochs.unwrap_or(cfg.epochs);
+        cfg.recipe.epochs = self.epochs.unwrap_or(cfg.recipe.epochs);
         cfg.hmf_gap = self.hmf_gap.unwrap_or(cfg.hmf_gap);
-        cfg.respaced_sampling |= self.respaced_sampling;
-        cfg.visual_input = !self.hands_only;
+        cfg.ablation.respaced_sampling |= self.respaced_sampling;
+        cfg.ablation.visual_input = !self.hands_only;
         let c = &mut cfg;
-        c.detach_latent_target = self.detach_latent_target.unwrap_or(c.detach_latent_target);
-        c.loss.trajectory = self.trajectory_weight.unwrap_or(c.loss.trajectory);
-        c.anchored_waypoints = self.anchored.unwrap_or(c.anchored_waypoints);
-        c.normalised_latents = self.normalised_latents.unwrap_or(c.normalised_latents);
+        c.recipe.loss.trajectory = self.trajectory_weight.unwrap_or(c.recipe.loss.trajectory);
+        c.ablation.anchored_waypoints = self.anchored.unwrap_or(c.ablation.anchored_waypoints);
+        c.ablation.normalised_latents = self
+            .normalised_latents
+            .unwrap_or(c.ablation.normalised_latents);
         if let Some(s) = self.egomotion_scale {
-            c.egomotion_scale = (s > 0.0).then_some(s);
+            c.ablation.egomotion_scale = (s > 0.0).then_some(s);
         }
         if let Some(s) = self.displacement_scale {
-            c.displacement_scale = (s > 0.0).then_some(s);
+            c.ablation.displacement_scale = (s > 0.0).then_some(s);
         }
-        c.forecast_fraction = self.forecast_fraction.unwrap_or(c.forecast_fraction);
-        c.loss.mse = self.x0_mse_weight.unwrap_or(c.loss.mse);
+        c.ablation.forecast_fraction = self
+            .forecast_fraction
+            .unwrap_or(c.ablation.forecast_fraction);
+        c.recipe.loss.mse = self.x0_mse_weight.unwrap_or(c.recipe.loss.mse);
         cfg
     }
 }
@@ -158,7 +158,10 @@ pub fn train_hmf(args: TrainHmfArgs) -> Result<()> {
     let mut val_preds = Vec::new();
     for (name, use_emf) in variants_named(args.ablation) {
         let c = UniHandConfig {
-            use_emf,
+            ablation: hmf::model::AblationSwitches {
+                use_emf,
+                ..cfg.ablation.clone()
+            },
             ..cfg.clone()
         };
         val_preds.push(variant(&args, name, &c, &sets, &mut reports)?);

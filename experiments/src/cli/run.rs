@@ -186,9 +186,9 @@ impl RunArgs {
             RunPreset::Quick => hmf::model::UniHandConfig::quick(feat_dim),
             RunPreset::Paper => hmf::model::UniHandConfig::paper(feat_dim),
         };
-        cfg.respaced_sampling |= self.respaced_sampling;
-        cfg.normalised_latents = self.normalised_latents;
-        cfg.visual_input = self.control != Control::HandsOnly;
+        cfg.ablation.respaced_sampling |= self.respaced_sampling;
+        cfg.ablation.normalised_latents = self.normalised_latents;
+        cfg.ablation.visual_input = self.control != Control::HandsOnly;
         cfg
     }
 

@@ -94,10 +94,10 @@ pub fn deviations(
     }
     match unihand {
         Some(c) => {
-            if c.normalised_latents {
+            if c.ablation.normalised_latents {
                 out.push("Uni-Hand's EM and HM latents normalised (LayerNorm without affine after the encoders), not in the public code".into());
             }
-            if c.respaced_sampling {
+            if c.ablation.respaced_sampling {
                 out.push("Uni-Hand sampled (both branches) with the posterior respaced over the visited timesteps, not the public code's one-step posterior".into());
             }
             out.push(unihand_settings(c));
@@ -113,21 +113,21 @@ pub fn deviations(
 }
 
 fn unihand_settings(c: &UniHandConfig) -> String {
-    let conditioned = if c.visit_training {
+    let conditioned = if c.ablation.visit_training {
         "the sampler's visits"
     } else {
         "t = T - 1"
     };
-    let motion = if c.sampled_motion {
+    let motion = if c.ablation.sampled_motion {
         "EMF's sampled forecast"
     } else {
         "EMF's x0 at its own t (public form)"
     };
     format!(
-        "Uni-Hand preset `{}` (latent {}, EMF {} layers, HMF {} EAM layers, d_state {}, HMF gap {}, {} epochs x {:?} windows, lr {}, anchored waypoints {}, x0 target detached {}, trajectory terms x {}; egomotion scale {:?}, displacement scale {:?}, forecast fraction {} at {}, HMF conditioned on {}, rollout training {}); visual input: the data root's rgb features instead of GLIP",
-        c.preset, c.latent, c.emf_layers, c.hmf_layers, c.d_state, c.hmf_gap, c.epochs,
-        c.max_windows_per_epoch, c.lr, c.anchored_waypoints, c.detach_latent_target,
-        c.loss.trajectory, c.egomotion_scale, c.displacement_scale, c.forecast_fraction,
-        conditioned, motion, c.rollout_training
+        "Uni-Hand preset `{}` (latent {}, EMF {} layers, HMF {} EAM layers, d_state {}, HMF gap {}, {} epochs x {:?} windows, lr {}, anchored waypoints {}, trajectory terms x {}; egomotion scale {:?}, displacement scale {:?}, forecast fraction {} at {}, HMF conditioned on {}, rollout training {}); visual input: the data root's rgb features instead of GLIP",
+        c.preset, c.latent, c.emf_layers, c.hmf_layers, c.d_state, c.hmf_gap, c.recipe.epochs,
+        c.recipe.max_windows_per_epoch, c.recipe.lr, c.ablation.anchored_waypoints,
+        c.recipe.loss.trajectory, c.ablation.egomotion_scale, c.ablation.displacement_scale, c.ablation.forecast_fraction,
+        conditioned, motion, c.ablation.rollout_training
     )
 }

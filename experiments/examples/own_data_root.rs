@@ -1,0 +1,68 @@
+//! The main job's stages on a data root of your own, from Rust: what `experiments run
+//! anticipation --branch rgb --data DATA_ROOT` does, one typed stage per line, for a recogniser
+//! or a fusion of your own to replace a stage.
+//!
+//!     cargo run --release -p experiments --example own_data_root -- DATA_ROOT OUT_DIR [SEEDS]
+//!
+//! DATA_ROOT is laid out as docs/data_root.md says (RU-LSTM's CSVs and LMDB stores, hands.csv,
+//! optionally homographies.csv); `experiments data check --data DATA_ROOT` validates it first.
+
+use experiments::arms::{load_branch, train_arms, RuLstmPreset};
+use experiments::cache_job::{build_for_run, StepSet};
+use experiments::data_root::DataRoot;
+use experiments::fusion::{AddedFeatures, Control, HmScaling};
+use experiments::report::{paired_table, Steps};
+use experiments::unihand_job::{train_for_run, unihand_dir};
+use hmf::model::UniHandConfig;
+use rulstm::dataset::Task;
+use std::path::PathBuf;
+
+fn main() -> anyhow::Result<()> {
+    let mut args = std::env::args().skip(1);
+    let usage = "usage: own_data_root DATA_ROOT OUT_DIR [SEEDS]";
+    let data = PathBuf::from(args.next().ok_or(anyhow::anyhow!(usage))?);
+    let out = PathBuf::from(args.next().ok_or(anyhow::anyhow!(usage))?);
+    let seeds: usize = args.next().map(|s| s.parse()).transpose()?.unwrap_or(3);
+
+    // data root: every CSV row, store and track read and checked
+    let root = DataRoot::open(&data)?;
+    root.check_sampler_frames()?;
+    // Uni-Hand, trained on the training split (reused from .cache/unihand/ when trained before)
+    let cfg = UniHandConfig::quick(root.rgb.dim());
+    let unihand = train_for_run(&root, &cfg, &unihand_dir(&root, &cfg), &mut |_, _, _| {})?;
+    println!(
+        "Uni-Hand validation ADE {:.4}",
+        unihand.trajectories.validation.unihand.ade.mean
+    );
+    // the HM cache of the anticipation steps, both splits (reused when built)
+    let model = &unihand.trained.model;
+    let (cache, _) = build_for_run(
+        &root,
+        model,
+        &unihand.dir,
+        StepSet::Anticipation,
+        &mut |_, _| {},
+    )?;
+    // the features the enhanced arm adds: x + a, a centred with the training split's mean
+    let rgb = load_branch(&root, "rgb", Task::Anticipation)?;
+    let added = AddedFeatures::prepare(
+        &cache,
+        &rgb.train,
+        &rgb.val,
+        Task::Anticipation,
+        HmScaling::Centred,
+        Control::None,
+    )?;
+    // vanilla and enhanced RU-LSTM over the same seeds, then the paired table
+    let preset = RuLstmPreset::quick(Task::Anticipation);
+    let arms = train_arms(&root, &rgb, &added, false, &preset, seeds, &out, &mut |r| {
+        println!(
+            "{} seed {}: best epoch {}",
+            r.arm, r.seed, r.state.best_epoch
+        )
+    })?;
+    let header = "anticipation time (s)";
+    let comparison = paired_table(&arms.vanilla, &arms.enhanced, header, Steps::All);
+    println!("{}\n{}", comparison.table, comparison.verdict);
+    Ok(())
+}
