@@ -7,7 +7,7 @@
 //! x0 at T - 1; with SAMPLED=1 it trained on EMF's sampled forecast instead, so read them as a
 //! diagnostic only. Starts from `quick`; every knob below overrides the preset's (unset = off):
 //! EGO, DISP (input scales), FF (forecast fraction), VISITS=1, SAMPLED=1, ROLLOUT=1, LR, BATCH,
-//! EPOCHS, EVERY, MSEW (x0-MSE weight), TRAJW, HANDS_ONLY=1, NORM=1, GAP (default 999).
+//! EPOCHS, EVERY, MSEW (x0-MSE weight), TRAJW, HANDS_ONLY=1, GAP (default 999).
 //! The new `quick`: EGO=10 DISP=10 FF=1 VISITS=1 SAMPLED=1 ROLLOUT=1.
 //! cargo run --release -p experiments --example forecast_probe -- DATA
 use experiments::data_root::DataRoot;
@@ -56,7 +56,6 @@ fn main() {
     cfg.recipe.loss.mse = env("MSEW").unwrap_or(cfg.recipe.loss.mse);
     cfg.recipe.loss.trajectory = env("TRAJW").unwrap_or(cfg.recipe.loss.trajectory);
     cfg.ablation.visual_input = std::env::var("HANDS_ONLY").is_err();
-    cfg.ablation.normalised_latents = std::env::var("NORM").is_ok();
     cfg.ablation.sampled_motion = std::env::var("SAMPLED").is_ok();
     cfg.ablation.visit_training = std::env::var("VISITS").is_ok();
     cfg.ablation.rollout_training = std::env::var("ROLLOUT").is_ok();

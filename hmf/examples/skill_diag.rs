@@ -2,7 +2,7 @@
 //! forecast, and the spread of the HM latents (how much they vary across windows compared to the
 //! embedding noise sqrt(1 - alpha_bar_0) that training adds to them).
 //!
-//! cargo run --release -p hmf --example skill_diag -- WORLD [normalised] [handsonly] [absolute]
+//! cargo run --release -p hmf --example skill_diag -- WORLD [handsonly] [absolute]
 //!     [respaced] [epochs=N] [lr=X] [mse=X] [traj=X] [gap=N] [n=N] [contactw=X]
 //! WORLD: instruction | joints | obstacle | contact
 
@@ -47,7 +47,6 @@ fn main() {
         },
         ..UniHandConfig::quick(w.feat_dim)
     };
-    c.ablation.normalised_latents = flag("normalised");
     c.recipe.loss.mse = val("mse").unwrap_or(c.recipe.loss.mse);
     c.recipe.loss.trajectory = val("traj").unwrap_or(c.recipe.loss.trajectory);
     c.hmf_gap = val("gap").unwrap_or(333.0) as usize;
@@ -184,5 +183,5 @@ fn main() {
         .double_value(&[]);
     let sigma0 = m.schedule.sqrt_one_minus_alphas_cumprod[0];
     let _ = Conditions::default();
-    println!("{world} gap={} respaced={} anchored={} normalised={} mse={} traj={} epochs={} lr={}: ADE {:.4} [{:.4}, {:.4}] (stationary {:.4}, training windows {:.4}); latent spread across windows {:.4} per channel, mean norm {:.3}, embedding noise {:.3}; final loss {:.3}; {:.0} s", c.hmf_gap, c.ablation.respaced_sampling, c.ablation.anchored_waypoints, c.ablation.normalised_latents, c.recipe.loss.mse, c.recipe.loss.trajectory, c.recipe.epochs, c.recipe.lr, ade.mean, ade.lo, ade.hi, stat.mean, tr_ade, spread, norm, sigma0, losses.last().unwrap_or(&f64::NAN), t0.elapsed().as_secs_f64());
+    println!("{world} gap={} respaced={} anchored={} mse={} traj={} epochs={} lr={}: ADE {:.4} [{:.4}, {:.4}] (stationary {:.4}, training windows {:.4}); latent spread across windows {:.4} per channel, mean norm {:.3}, embedding noise {:.3}; final loss {:.3}; {:.0} s", c.hmf_gap, c.ablation.respaced_sampling, c.ablation.anchored_waypoints, c.recipe.loss.mse, c.recipe.loss.trajectory, c.recipe.epochs, c.recipe.lr, ade.mean, ade.lo, ade.hi, stat.mean, tr_ade, spread, norm, sigma0, losses.last().unwrap_or(&f64::NAN), t0.elapsed().as_secs_f64());
 }

@@ -109,12 +109,6 @@ pub struct AblationSwitches {
     /// the absolute position (through the anchor channels); staying put is where training starts.
     #[serde(default)]
     pub anchored_waypoints: bool,
-    /// Normalised latents: EM and HM latents leave their encoders through a LayerNorm without
-    /// affine parameters, so every token has zero mean and unit variance over channels. Jointly
-    /// trained encoders can otherwise shrink the latents until the x0 MSE is trivially small,
-    /// which leaves the diffusion nothing to denoise and the cached features nothing to add.
-    #[serde(default)]
-    pub normalised_latents: bool,
     /// Input scaling: `Some(s)` feeds the egomotion encoder (E - I) s, the egomotion row minus
     /// the identity motion, so head motion of ~0.1 normalised units reaches the encoder at unit
     /// scale instead of beside constant 1s; `None` (public form) feeds the flattened rows.
@@ -279,7 +273,6 @@ impl AblationSwitches {
             visual_input: true,
             respaced_sampling: false,
             anchored_waypoints: false,
-            normalised_latents: false,
             egomotion_scale: None,
             displacement_scale: None,
             forecast_fraction: 0.0,
@@ -528,22 +521,7 @@ impl UniHand {
             None => h.shallow_clone(),
             Some(s) => (h - identity_motion(self.cfg.egomotion_dim, h.device())) * s,
         };
-        self.normalise(self.egomotion_encoder.forward(&x))
-    }
-
-    /// The encoders' output rule: as is, or LayerNorm without affine (`normalised_latents`).
-    fn normalise(&self, z: Tensor) -> Tensor {
-        if self.cfg.ablation.normalised_latents {
-            z.layer_norm(
-                [self.cfg.latent as i64],
-                None::<Tensor>,
-                None::<Tensor>,
-                1e-5,
-                false,
-            )
-        } else {
-            z
-        }
+        self.egomotion_encoder.forward(&x)
     }
 
     /// The anchor of a window: its last past waypoint [B, 2] (after the backward fill: the
@@ -657,7 +635,7 @@ impl UniHand {
                 )
             }));
         }
-        self.normalise(self.fusion.forward(&Tensor::cat(&parts, -1)))
+        self.fusion.forward(&Tensor::cat(&parts, -1))
     }
 
     /// Interaction states of future HM latents [B, N_f, f] -> [B, N_f] probabilities.

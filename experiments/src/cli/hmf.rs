@@ -54,9 +54,6 @@ pub struct TrainHmfArgs {
     /// Override the preset's anchored waypoints (relative encoding, anchor + displacement decoding).
     #[arg(long)]
     pub anchored: Option<bool>,
-    /// Override the preset's normalised latents (LayerNorm without affine on the encoders' outputs).
-    #[arg(long)]
-    pub normalised_latents: Option<bool>,
     /// Override the preset's egomotion input scale ((E - I) s into the encoder; 0: the public
     /// form, the flattened rows as they are).
     #[arg(long)]
@@ -92,9 +89,6 @@ impl TrainHmfArgs {
         let c = &mut cfg;
         c.recipe.loss.trajectory = self.trajectory_weight.unwrap_or(c.recipe.loss.trajectory);
         c.ablation.anchored_waypoints = self.anchored.unwrap_or(c.ablation.anchored_waypoints);
-        c.ablation.normalised_latents = self
-            .normalised_latents
-            .unwrap_or(c.ablation.normalised_latents);
         if let Some(s) = self.egomotion_scale {
             c.ablation.egomotion_scale = (s > 0.0).then_some(s);
         }

@@ -105,10 +105,6 @@ pub struct RunArgs {
     /// them, paper adds them raw as the paper does). See `HmScaling`.
     #[arg(long, value_enum)]
     pub hm_scaling: Option<HmScaling>,
-    /// Opt-in: Uni-Hand's encoders end in a LayerNorm without affine (normalised latents; not in
-    /// the public code; a listed deviation).
-    #[arg(long)]
-    pub normalised_latents: bool,
     /// Opt-in: the enhanced branch adds the HM features through a learned linear adapter,
     /// x + W a + b (trained with the branch), instead of x + a (a listed deviation). Measured: a
     /// linear probe reads the HM features when concatenated but not once added (docs/runs.md).
@@ -148,7 +144,6 @@ impl RunArgs {
             dropout: None,
             respaced_sampling: false,
             hm_scaling: None,
-            normalised_latents: false,
             hm_adapter: false,
             cache: None,
             control: Control::None,
@@ -187,7 +182,6 @@ impl RunArgs {
             RunPreset::Paper => hmf::model::UniHandConfig::paper(feat_dim),
         };
         cfg.ablation.respaced_sampling |= self.respaced_sampling;
-        cfg.ablation.normalised_latents = self.normalised_latents;
         cfg.ablation.visual_input = self.control != Control::HandsOnly;
         cfg
     }

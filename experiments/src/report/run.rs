@@ -94,9 +94,6 @@ pub fn deviations(
     }
     match unihand {
         Some(c) => {
-            if c.ablation.normalised_latents {
-                out.push("Uni-Hand's EM and HM latents normalised (LayerNorm without affine after the encoders), not in the public code".into());
-            }
             if c.ablation.respaced_sampling {
                 out.push("Uni-Hand sampled (both branches) with the posterior respaced over the visited timesteps, not the public code's one-step posterior".into());
             }
