@@ -73,27 +73,6 @@ pub fn step_name(m: Moment) -> String {
     }
 }
 
-/// A stable hash of byte strings, hex (the synthetic world's FNV-1a).
-pub fn fingerprint(parts: &[&[u8]]) -> String {
-    format!("{:016x}", common::hash::fnv1a_parts(parts))
-}
-
-/// A data root's fingerprint: the annotation CSVs, hands.csv size and world.json if present.
-pub fn data_fingerprint(root: &DataRoot) -> String {
-    let read = |n: &str| std::fs::read(root.path.join(n)).unwrap_or_default();
-    let hands = std::fs::metadata(root.path.join("hands.csv"))
-        .map(|m| m.len())
-        .unwrap_or(0)
-        .to_le_bytes();
-    fingerprint(&[
-        &read("training.csv"),
-        &read("validation.csv"),
-        &read("actions.csv"),
-        &read("world.json"),
-        &hands,
-    ])
-}
-
 /// The meta a cache of this model, data and pooling must carry.
 pub fn requested_meta(
     root: &DataRoot,
@@ -108,8 +87,8 @@ pub fn requested_meta(
         schema_version: SCHEMA_VERSION,
         pooling,
         unihand_config: serde_json::to_value(&model.cfg).expect("config serialises"),
-        checkpoint_hash: fingerprint(&[&ck]),
-        data_fingerprint: data_fingerprint(root),
+        checkpoint_hash: crate::data_root::fingerprint(&[&ck]),
+        data_fingerprint: root.fingerprint(),
         seed,
         dim: model.cfg.latent,
         steps: steps.names(),

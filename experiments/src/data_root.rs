@@ -44,6 +44,23 @@ pub struct DataRoot {
 }
 
 impl DataRoot {
+    /// The data root's fingerprint: the annotation CSVs, hands.csv's size and world.json if
+    /// present (it keys the trained Uni-Hand and the caches built from this root).
+    pub fn fingerprint(&self) -> String {
+        let read = |n: &str| std::fs::read(self.path.join(n)).unwrap_or_default();
+        let hands = std::fs::metadata(self.path.join("hands.csv"))
+            .map(|m| m.len())
+            .unwrap_or(0)
+            .to_le_bytes();
+        fingerprint(&[
+            &read("training.csv"),
+            &read("validation.csv"),
+            &read("actions.csv"),
+            &read("world.json"),
+            &hands,
+        ])
+    }
+
     /// Opens and validates every file of the layout (see `docs/data_root.md`).
     pub fn open(path: impl AsRef<Path>) -> Result<Self, DataRootError> {
         let path = path.as_ref().to_path_buf();
@@ -130,4 +147,9 @@ impl DataRoot {
         }
         Ok(n)
     }
+}
+
+/// A stable hash of byte strings, hex (FNV-1a over the parts).
+pub fn fingerprint(parts: &[&[u8]]) -> String {
+    format!("{:016x}", common::hash::fnv1a_parts(parts))
 }

@@ -1,10 +1,19 @@
 //! The additive fusion's input: the cached HM features of a split's sequences, how they are
 //! scaled before the addition x + a, and the controls that permute them.
 
-use crate::cache_job::CacheJobError;
 use feature_cache::hm_cache::HmCache;
 use rulstm::dataset::{SequenceSet, Task};
 use tch::{Kind, Tensor};
+
+/// Errors of reading a cache's features for a split's sequences.
+#[derive(Debug, thiserror::Error)]
+pub enum FusionError {
+    #[error(transparent)]
+    Cache(#[from] feature_cache::hm_cache::CacheError),
+    /// The cache's width or steps do not fit the sequences.
+    #[error("{0}")]
+    Mismatch(String),
+}
 
 /// How the HM features enter the addition x + a.
 #[derive(Clone, Copy, PartialEq, Eq, Debug, serde::Serialize, clap::ValueEnum)]
@@ -67,7 +76,7 @@ impl AddedFeatures {
         task: Task,
         scaling: HmScaling,
         control: Control,
-    ) -> Result<Self, CacheJobError> {
+    ) -> Result<Self, FusionError> {
         let (mut t, mut v) = (
             added_features(cache, train, task)?,
             added_features(cache, val, task)?,
@@ -173,10 +182,10 @@ pub fn added_features(
     cache: &HmCache,
     set: &SequenceSet,
     task: Task,
-) -> Result<Tensor, CacheJobError> {
+) -> Result<Tensor, FusionError> {
     let d = cache.meta.dim;
     if d != set.dim() {
-        return Err(CacheJobError::Width(format!("{}: cache width {d} does not match the {} branch features' width {} (opt in to the learned adapter for different widths)", cache.dir.display(), set.split, set.dim())));
+        return Err(FusionError::Mismatch(format!("{}: cache width {d} does not match the {} branch features' width {} (opt in to the learned adapter for different widths)", cache.dir.display(), set.split, set.dim())));
     }
     let (prefix, t) = match task {
         Task::Anticipation => ("anticipation", 14usize),
@@ -197,7 +206,7 @@ pub fn added_features(
                 == t
         });
     let Some(from) = from else {
-        return Err(CacheJobError::Steps(format!("{}: the cache holds no {prefix} steps (its steps: {}); build it with --steps all or --steps {}", cache.dir.display(), cache.meta.steps.len(), prefix.replace(' ', "-"))));
+        return Err(FusionError::Mismatch(format!("{}: the cache holds no {prefix} steps (its steps: {}); build it with --steps all or --steps {}", cache.dir.display(), cache.meta.steps.len(), prefix.replace(' ', "-"))));
     };
     let mut out = vec![0f32; set.len() * t * d];
     for (i, id) in set.ids.iter().enumerate() {

@@ -277,8 +277,8 @@ pub fn unihand_dir(root: &DataRoot, cfg: &UniHandConfig) -> PathBuf {
         ..cfg.clone()
     };
     let arch = serde_json::to_string(&arch).expect("config serialises");
-    let cfg_hash = crate::cache_job::fingerprint(&[arch.as_bytes()]);
-    let fp = crate::cache_job::data_fingerprint(root);
+    let cfg_hash = crate::data_root::fingerprint(&[arch.as_bytes()]);
+    let fp = root.fingerprint();
     PathBuf::from(".cache/unihand").join(format!("{}-{fp}-{}", cfg.preset, &cfg_hash[..8]))
 }
 

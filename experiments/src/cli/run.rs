@@ -397,10 +397,13 @@ fn arms_stage(
         args.seeds,
         out,
         &mut |r| {
-            bar.println(format!(
-                "{} seed {}: best epoch {}, selection score {:.4}, {:.1} s",
-                r.arm, r.seed, r.state.best_epoch, r.state.best_score, r.seconds
-            ));
+            // suspend, not println: a hidden bar (stderr not a terminal) drops println's lines
+            bar.suspend(|| {
+                eprintln!(
+                    "{} seed {}: best epoch {}, selection score {:.4}, {:.1} s",
+                    r.arm, r.seed, r.state.best_epoch, r.state.best_score, r.seconds
+                )
+            });
             bar.inc(1);
         },
     )?;
