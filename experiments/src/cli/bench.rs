@@ -189,7 +189,7 @@ fn emf_controls(
         super::data::synth_world(&Synth::try_parse_from(synth)?.args)?;
         let mut first: Option<EmfEval> = None;
         for &seed in seeds {
-            // seed 0 keeps the plain folder name (the runs written before seeds were added)
+            // seed 0 keeps the plain folder name, so its finished runs resume under any --emf-seeds
             let run = match seed {
                 0 => out.join(dir),
                 _ => out.join(format!("{dir}-seed{seed}")),
