@@ -5,7 +5,9 @@
 //! - [`optim`]: SGD with momentum and AdamW, written out so their state is named and checkpoints.
 //! - [`machine`]: peak memory and the measured matmul peak, for benchmarks and run summaries.
 //! - [`hash`]: FNV-1a, the stable hash behind seeds, fingerprints and per-key randomness.
+//! - [`digest`]: XXH3-128 content digests of files and tensors (data roots, training sets).
 
+pub mod digest;
 pub mod hash;
 pub mod machine;
 pub mod optim;

@@ -29,7 +29,7 @@ fn main() -> anyhow::Result<()> {
     root.check_sampler_frames()?;
     // Uni-Hand, trained on the training split (reused from .cache/unihand/ when trained before)
     let cfg = UniHandConfig::quick(root.rgb.dim());
-    let unihand = train_for_run(&root, &cfg, &unihand_dir(&root, &cfg), &mut |_, _, _| {})?;
+    let unihand = train_for_run(&root, &cfg, &unihand_dir(&root, &cfg)?, &mut |_, _, _| {})?;
     println!(
         "Uni-Hand validation ADE {:.4}",
         unihand.trajectories.validation.unihand.ade.mean

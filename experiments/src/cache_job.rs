@@ -29,6 +29,15 @@ pub enum CacheJobError {
     Width(String),
     #[error("{0}")]
     Steps(String),
+    #[error(transparent)]
+    DataRoot(#[from] crate::data_root::DataRootError),
+    #[error("{dir}: the cache was built from another data root (its meta's data_fingerprint is {cache}; {root} has {root_fingerprint}); build one from this root with `experiments cache build --data {root}`")]
+    OtherDataRoot {
+        dir: std::path::PathBuf,
+        cache: String,
+        root: std::path::PathBuf,
+        root_fingerprint: String,
+    },
 }
 
 /// Which RU-LSTM steps a cache holds: all 22 (14 anticipation, then 8 early-recognition), or
@@ -81,18 +90,34 @@ pub fn requested_meta(
     seed: u64,
     pooling: Pooling,
     steps: StepSet,
-) -> CacheMeta {
+) -> Result<CacheMeta, crate::data_root::DataRootError> {
     let ck = std::fs::read(checkpoint.join("model.safetensors")).unwrap_or_default();
-    CacheMeta {
+    Ok(CacheMeta {
         schema_version: SCHEMA_VERSION,
         pooling,
         unihand_config: serde_json::to_value(&model.cfg).expect("config serialises"),
         checkpoint_hash: crate::data_root::fingerprint(&[&ck]),
-        data_fingerprint: root.fingerprint(),
+        data_fingerprint: root.fingerprint()?,
         seed,
         dim: model.cfg.latent,
         steps: steps.names(),
+    })
+}
+
+/// A cache given to a run (`run --cache`) must have been built from the run's data root: its
+/// meta's `data_fingerprint` is the root's content fingerprint. (Its Uni-Hand may be any: that is
+/// what `--cache` is for; the report names it.)
+pub fn check_built_from(cache: &HmCache, root: &DataRoot) -> Result<(), CacheJobError> {
+    let now = root.fingerprint()?;
+    if cache.meta.data_fingerprint == now {
+        return Ok(());
     }
+    Err(CacheJobError::OtherDataRoot {
+        dir: cache.dir.clone(),
+        cache: cache.meta.data_fingerprint.clone(),
+        root: root.path.clone(),
+        root_fingerprint: now,
+    })
 }
 
 /// How a build runs (none of it changes a cached value).
@@ -336,7 +361,7 @@ pub fn build_for_run(
     steps: StepSet,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<(HmCache, BuildSummary), CacheJobError> {
-    let meta = requested_meta(root, model, unihand_dir, 0, Pooling::default(), steps);
+    let meta = requested_meta(root, model, unihand_dir, 0, Pooling::default(), steps)?;
     let name = unihand_dir
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())

@@ -27,6 +27,11 @@ pub enum DataRootError {
     },
     #[error(transparent)]
     Cache(#[from] feature_cache::hm_cache::CacheError),
+    #[error("{path}: reading it for the data fingerprint: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("HM cache: clip {clip} has no step at frame {frame}")]
     HmStep { clip: String, frame: u32 },
 }
@@ -41,24 +46,20 @@ pub struct DataRoot {
     pub tracks: HandTracks,
     /// `None` when `homographies.csv` is absent: egomotion is then the identity.
     pub homographies: Option<Homographies>,
+    fingerprint: std::sync::OnceLock<String>,
 }
 
 impl DataRoot {
-    /// The data root's fingerprint: the annotation CSVs, hands.csv's size and world.json if
-    /// present (it keys the trained Uni-Hand and the caches built from this root).
-    pub fn fingerprint(&self) -> String {
-        let read = |n: &str| std::fs::read(self.path.join(n)).unwrap_or_default();
-        let hands = std::fs::metadata(self.path.join("hands.csv"))
-            .map(|m| m.len())
-            .unwrap_or(0)
-            .to_le_bytes();
-        fingerprint(&[
-            &read("training.csv"),
-            &read("validation.csv"),
-            &read("actions.csv"),
-            &read("world.json"),
-            &hands,
-        ])
+    /// The data root's fingerprint: every file the runs read, by content (the split and action
+    /// CSVs, world.json, the hand tracks, their coverage, the homographies and each LMDB store's
+    /// data file), each with its name and whether it is present. It keys the trained Uni-Hand, the
+    /// HM caches built from this root and the run folders. Computed once per opened root.
+    pub fn fingerprint(&self) -> Result<String, DataRootError> {
+        if let Some(fp) = self.fingerprint.get() {
+            return Ok(fp.clone());
+        }
+        let fp = content_fingerprint(&self.path)?;
+        Ok(self.fingerprint.get_or_init(|| fp).clone())
     }
 
     /// Opens and validates every file of the layout (see `docs/data_root.md`).
@@ -102,6 +103,7 @@ impl DataRoot {
             obj,
             tracks,
             homographies,
+            fingerprint: std::sync::OnceLock::new(),
         })
     }
 
@@ -152,4 +154,41 @@ impl DataRoot {
 /// A stable hash of byte strings, hex (FNV-1a over the parts).
 pub fn fingerprint(parts: &[&[u8]]) -> String {
     format!("{:016x}", common::hash::fnv1a_parts(parts))
+}
+
+/// The files of a data root that decide a run's result (docs/data_root.md), relative to it.
+pub const FINGERPRINTED: [&str; 12] = [
+    "training.csv",
+    "validation.csv",
+    "actions.csv",
+    "EPIC_many_shot_verbs.csv",
+    "EPIC_many_shot_nouns.csv",
+    "world.json",
+    "hands.csv",
+    "hands_coverage.csv",
+    "homographies.csv",
+    "rgb/data.mdb",
+    "flow/data.mdb",
+    "obj/data.mdb",
+];
+
+/// The fingerprint of the files of [`FINGERPRINTED`] under `root`: for each its name, then
+/// "absent" or its length and the XXH3-128 digest of its bytes (streamed: an LMDB store of EK
+/// features is tens of GB).
+pub fn content_fingerprint(root: &Path) -> Result<String, DataRootError> {
+    let mut parts: Vec<Vec<u8>> = Vec::new();
+    for name in FINGERPRINTED {
+        let path = root.join(name);
+        parts.push(name.as_bytes().to_vec());
+        match common::digest::file_digest(&path) {
+            Ok(Some((len, digest))) => {
+                parts.push(len.to_le_bytes().to_vec());
+                parts.push(digest.to_le_bytes().to_vec());
+            }
+            Ok(None) => parts.push(b"absent".to_vec()),
+            Err(source) => return Err(DataRootError::Read { path, source }),
+        }
+    }
+    let parts: Vec<&[u8]> = parts.iter().map(|p| p.as_slice()).collect();
+    Ok(fingerprint(&parts))
 }

@@ -4,7 +4,9 @@
 use statrs::distribution::{Binomial, ContinuousCDF, DiscreteCDF, StudentsT};
 
 /// Mean, 95 % t interval and two-sided p-value of paired differences (a one-sample t-test on
-/// the differences).
+/// the differences). With fewer than two pairs, or no spread between them (every seed moved by
+/// the same amount), the test has no standard error to judge the mean against: the interval is
+/// the mean alone and p is 1, so such a step is never counted as significant.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct PairedT {
     pub n: usize,
@@ -25,13 +27,12 @@ pub fn paired_t(diffs: &[f64]) -> PairedT {
     let sd = var.sqrt();
     let se = sd / (n as f64).sqrt();
     if n < 2 || se == 0.0 || !se.is_finite() {
-        let p = if mean == 0.0 { 1.0 } else { 0.0 };
         return PairedT {
             n,
             mean,
             sd,
             ci95: (mean, mean),
-            p,
+            p: 1.0,
         };
     }
     let t = StudentsT::new(0.0, 1.0, (n - 1) as f64).expect("n >= 2");
@@ -170,4 +171,18 @@ pub fn minimum_detectable_effect(sd: f64, n: usize, alpha: f64, power: f64) -> f
         }
     }
     0.5 * (lo + hi) * sd
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn no_spread_is_no_evidence() {
+        // three seeds that all moved by +2 points: no standard error, not significant
+        let t = paired_t(&[2.0, 2.0, 2.0]);
+        assert_eq!((t.mean, t.p, t.ci95), (2.0, 1.0, (2.0, 2.0)));
+        assert_eq!(paired_t(&[5.0]).p, 1.0);
+        assert!(paired_t(&[2.0, 2.1, 1.9]).p < 0.05);
+    }
 }

@@ -22,6 +22,8 @@ pub enum UniHandJobError {
     Train(#[from] hmf::train::HmfTrainError),
     #[error("evaluating Uni-Hand's trajectories: {0}")]
     Evaluation(String),
+    #[error(transparent)]
+    DataRoot(#[from] crate::data_root::DataRootError),
 }
 
 /// Every moment the cache uses: the 14 anticipation steps and the 8 early-recognition steps.
@@ -270,7 +272,10 @@ pub fn trajectory_table(
 /// The folder of a run's Uni-Hand under `.cache/unihand/`: one trained model per (preset, data,
 /// training config). Sampling settings do not retrain; respaced sampling stays in the key (with
 /// sampled motion and rollout training it shapes training).
-pub fn unihand_dir(root: &DataRoot, cfg: &UniHandConfig) -> PathBuf {
+pub fn unihand_dir(
+    root: &DataRoot,
+    cfg: &UniHandConfig,
+) -> Result<PathBuf, crate::data_root::DataRootError> {
     let arch = UniHandConfig {
         hmf_gap: 0,
         emf_gap: 0,
@@ -278,8 +283,8 @@ pub fn unihand_dir(root: &DataRoot, cfg: &UniHandConfig) -> PathBuf {
     };
     let arch = serde_json::to_string(&arch).expect("config serialises");
     let cfg_hash = crate::data_root::fingerprint(&[arch.as_bytes()]);
-    let fp = root.fingerprint();
-    PathBuf::from(".cache/unihand").join(format!("{}-{fp}-{}", cfg.preset, &cfg_hash[..8]))
+    let fp = root.fingerprint()?;
+    Ok(PathBuf::from(".cache/unihand").join(format!("{}-{fp}-{}", cfg.preset, &cfg_hash[..8])))
 }
 
 /// What a run's Uni-Hand stage leaves: the model, its trajectory table and the plot's panels.

@@ -3,7 +3,7 @@
 //! before any RU-LSTM training, naming the file, line or widths.
 
 use feature_cache::hm_cache::{CacheMeta, HmCacheWriter, ShardData, SCHEMA_VERSION};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 fn exp(cwd: &Path, args: &[&str]) -> Output {
@@ -243,51 +243,82 @@ fn bad_inputs_fail_before_training() {
     );
     assert!(!out.join("checkpoints").exists());
 
-    // a cache of another width than the rgb features (16 in the tiny world)
-    let c = dir.path().join("narrow");
-    let ann = rulstm::Annotations::read(&data).unwrap();
-    let meta = CacheMeta {
-        schema_version: SCHEMA_VERSION,
-        pooling: Default::default(),
-        unihand_config: serde_json::json!({}),
-        checkpoint_hash: "x".into(),
-        data_fingerprint: "y".into(),
-        seed: 0,
-        dim: 5,
-        steps: experiments::cache_job::StepSet::Anticipation.names(),
-    };
-    let mut w = HmCacheWriter::open(&c, meta, false).unwrap();
-    let segs: Vec<&rulstm::Segment> = ann.training.iter().chain(&ann.validation).collect();
-    let n = segs.len();
-    w.write_shard(&ShardData {
-        ids: segs.iter().map(|s| s.id.clone()).collect(),
-        videos: segs.iter().map(|s| s.video.clone()).collect(),
-        features: vec![0.5; n * 14 * 5],
-        status: vec![feature_cache::hm_cache::StepStatus::Valid; n * 14],
-        frames: vec![1; n * 14],
-        sequences: None,
-    })
-    .unwrap();
-    let out = dir.path().join("r3");
-    let o = exp(
-        dir.path(),
-        &[
-            "run",
-            "anticipation",
-            "--data",
-            data.to_str().unwrap(),
-            "--cache",
-            c.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ],
-    );
+    // a cache of another width than the rgb features (16 in the tiny world), built from this root
+    let fingerprint = experiments::data_root::content_fingerprint(&data).unwrap();
+    let c = write_constant_cache(&dir.path().join("narrow"), &data, 5, &fingerprint);
+    let (o, out) = run_with_cache(dir.path(), &data, &c, "r3");
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(
         !o.status.success() && e.contains("cache width 5") && e.contains("width 16"),
         "{e}"
     );
     assert!(!out.join("checkpoints").exists());
+
+    // a cache of the right width from another data root: refused, the field named
+    let c = write_constant_cache(
+        &dir.path().join("other-root"),
+        &data,
+        16,
+        "0123456789abcdef",
+    );
+    let (o, out) = run_with_cache(dir.path(), &data, &c, "r4");
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success()
+            && e.contains("another data root")
+            && e.contains("data_fingerprint is 0123456789abcdef")
+            && e.contains(&fingerprint),
+        "{e}"
+    );
+    assert!(!out.join("checkpoints").exists());
+}
+
+/// `run --cache` on `data` into `dir/<name>`: the output and the run folder.
+fn run_with_cache(dir: &Path, data: &Path, cache: &Path, name: &str) -> (Output, PathBuf) {
+    let out = dir.join(name);
+    let o = exp(
+        dir,
+        &[
+            "run",
+            "anticipation",
+            "--data",
+            data.to_str().unwrap(),
+            "--cache",
+            cache.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+    );
+    (o, out)
+}
+
+/// A cache of every clip of `data` whose features are all 0.5, `dim` wide, with the given data
+/// fingerprint in its meta.
+fn write_constant_cache(c: &Path, data: &Path, dim: usize, fingerprint: &str) -> PathBuf {
+    let ann = rulstm::Annotations::read(data).unwrap();
+    let meta = CacheMeta {
+        schema_version: SCHEMA_VERSION,
+        pooling: Default::default(),
+        unihand_config: serde_json::json!({}),
+        checkpoint_hash: "x".into(),
+        data_fingerprint: fingerprint.into(),
+        seed: 0,
+        dim,
+        steps: experiments::cache_job::StepSet::Anticipation.names(),
+    };
+    let mut w = HmCacheWriter::open(c, meta, false).unwrap();
+    let segs: Vec<&rulstm::Segment> = ann.training.iter().chain(&ann.validation).collect();
+    let n = segs.len();
+    w.write_shard(&ShardData {
+        ids: segs.iter().map(|s| s.id.clone()).collect(),
+        videos: segs.iter().map(|s| s.video.clone()).collect(),
+        features: vec![0.5; n * 14 * dim],
+        status: vec![feature_cache::hm_cache::StepStatus::Valid; n * 14],
+        frames: vec![1; n * 14],
+        sequences: None,
+    })
+    .unwrap();
+    c.to_path_buf()
 }
 
 /// Flags out of their range fail at once with the flag named (no panic, no empty report).

@@ -47,7 +47,7 @@ fn build_into(
         0,
         Default::default(),
         experiments::cache_job::StepSet::All,
-    );
+    )?;
     meta.data_fingerprint = "fixed".into(); // perturbed copies are compared on purpose
     build(
         root,

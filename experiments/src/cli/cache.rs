@@ -260,7 +260,7 @@ fn build_cmd(args: BuildArgs) -> Result<()> {
         args.seed,
         args.pooling(),
         args.steps(),
-    );
+    )?;
     let segments = args.segments(&root)?;
     let bar = indicatif::ProgressBar::new(segments.len() as u64);
     bar.set_style(

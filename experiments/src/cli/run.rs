@@ -74,7 +74,8 @@ pub struct RunArgs {
     /// Seeds per arm.
     #[arg(long, default_value_t = 5, value_parser = super::positive)]
     pub seeds: usize,
-    /// Output folder (default runs/<date>-<task>-<branch>/).
+    /// Output folder (default runs/<date>-<task>-<branch>-<key>/, the key a digest of the data
+    /// root's content and every setting that changes features or training).
     #[arg(long)]
     pub out: Option<PathBuf>,
     #[arg(long, value_enum, default_value_t = RunPreset::Quick)]
@@ -186,16 +187,36 @@ impl RunArgs {
         cfg
     }
 
-    fn out_dir(&self) -> PathBuf {
-        self.out.clone().unwrap_or_else(|| {
-            let date = experiments::report::utc_date();
-            PathBuf::from(format!(
-                "runs/{}-{}-{}",
-                date.trim(),
-                self.protocol.name(),
-                self.branch.name()
-            ))
-        })
+    /// The run's key: the data root's content fingerprint and every setting that changes the
+    /// features or the training (so a same-day rerun with another control, scaling, cache or
+    /// data root gets its own default folder).
+    fn run_key(&self, root: &DataRoot) -> Result<String> {
+        let settings = serde_json::json!({
+            "data": root.fingerprint()?,
+            "protocol": self.protocol.name(),
+            "branch": self.branch.name(),
+            "rulstm": self.rulstm_preset(),
+            "unihand": self.unihand_config(root.rgb.dim()),
+            "hm_scaling": self.scaling(),
+            "hm_adapter": self.hm_adapter,
+            "control": self.control,
+            "cache": self.cache,
+        });
+        let text = serde_json::to_string(&settings)?;
+        Ok(experiments::data_root::fingerprint(&[text.as_bytes()])[..8].to_string())
+    }
+
+    fn out_dir(&self, root: &DataRoot) -> Result<PathBuf> {
+        if let Some(out) = &self.out {
+            return Ok(out.clone());
+        }
+        Ok(PathBuf::from(format!(
+            "runs/{}-{}-{}-{}",
+            experiments::report::utc_date().trim(),
+            self.protocol.name(),
+            self.branch.name(),
+            self.run_key(root)?
+        )))
     }
 }
 
@@ -207,8 +228,9 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
     if args.preset == RunPreset::Paper {
         eprintln!("{}", paper_estimate(&root, &preset, args.seeds));
     }
-    let out = args.out_dir();
+    let out = args.out_dir(&root)?;
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    eprintln!("run folder: {}", out.display());
     let branch = args.branch.name();
     let sequences = experiments::arms::load_branch(&root, branch, task)
         .with_context(|| format!("loading the {branch} sequences"))?;
@@ -220,7 +242,7 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
         sequences.train.dim()
     );
     let (cache, unihand) = match &args.cache {
-        Some(dir) => (given_cache(dir)?, None),
+        Some(dir) => (given_cache(dir, &root)?, None),
         None => {
             let unihand = unihand_stage(&args, &root)?;
             (cache_stage(&root, &unihand, task)?, Some(unihand))
@@ -314,9 +336,10 @@ fn data_root(args: &RunArgs) -> Result<(PathBuf, DataRoot)> {
     Ok((data, root))
 }
 
-fn given_cache(dir: &Path) -> Result<HmCache> {
+fn given_cache(dir: &Path, root: &DataRoot) -> Result<HmCache> {
     let cache =
         HmCache::open(dir).with_context(|| format!("opening the HM cache {}", dir.display()))?;
+    experiments::cache_job::check_built_from(&cache, root)?;
     eprintln!(
         "HM cache: {} clips from {} (given with --cache; no Uni-Hand is trained)",
         cache.len(),
@@ -329,7 +352,7 @@ fn given_cache(dir: &Path) -> Result<HmCache> {
 /// trajectory table.
 fn unihand_stage(args: &RunArgs, root: &DataRoot) -> Result<RunUniHand> {
     let cfg = args.unihand_config(root.rgb.dim());
-    let dir = experiments::unihand_job::unihand_dir(root, &cfg);
+    let dir = experiments::unihand_job::unihand_dir(root, &cfg)?;
     let t0 = std::time::Instant::now();
     let bar = progress_bar("Uni-Hand [{bar:30}] {pos}/{len} steps, loss {prefix}, eta {eta}");
     let unihand = experiments::unihand_job::train_for_run(root, &cfg, &dir, &mut |s, n, l| {

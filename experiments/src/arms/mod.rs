@@ -1,6 +1,8 @@
 //! Training and evaluating RU-LSTM arms over seeds on a data root (the composition the main job
 //! runs). A seed fixes RU-LSTM's initialisation, dropout and batch order, identically for every arm.
 
+pub mod inputs;
+
 use crate::data_root::DataRoot;
 use rulstm::branch::Branch;
 use rulstm::dataset::{SequenceSet, Task};
@@ -138,7 +140,8 @@ pub fn load_branch(
 }
 
 /// Trains one arm with one seed (SCP first when the preset asks for it) and evaluates it on
-/// validation. Checkpoints go to `ckpt/` so an interrupted run resumes. With `adapted` (the
+/// validation. Checkpoints go to `ckpt/` so an interrupted run resumes; what they were trained on
+/// is recorded there first and a resume on other inputs is refused (`inputs::ArmInputs`). With `adapted` (the
 /// training and validation HM features), the branch enters them through its learned adapter:
 /// x + W a + b.
 pub fn train_arm(
@@ -149,7 +152,7 @@ pub fn train_arm(
     seed: u64,
     ckpt: &Path,
     adapted: Option<(&tch::Tensor, &tch::Tensor)>,
-) -> Result<ArmResult, rulstm::train::TrainError> {
+) -> Result<ArmResult, ArmsError> {
     let t0 = std::time::Instant::now();
     let vs = nn::VarStore::new(Device::Cpu);
     let cfg = RuLstmConfig {
@@ -158,6 +161,20 @@ pub fn train_arm(
         num_class: root.annotations.actions.num_actions(),
         dropout: preset.dropout,
     };
+    inputs::ArmInputs {
+        arm: arm.into(),
+        seed,
+        model: cfg.clone(),
+        // a resume may train for more epochs (`fit` checks the rest of its configuration)
+        preset: RuLstmPreset {
+            epochs: 0,
+            ..preset.clone()
+        },
+        training_sequences: inputs::sequences_digest(&data.train),
+        validation_sequences: inputs::sequences_digest(&data.val),
+        adapter_features: adapted.map(|(t, v)| (inputs::tensor_hex(t), inputs::tensor_hex(v))),
+    }
+    .record_or_check(ckpt)?;
     let model = {
         let _rng = common::rng::torch_rng();
         tch::manual_seed(seed as i64);
@@ -228,6 +245,8 @@ pub enum ArmsError {
     Added(#[from] rulstm::dataset::DatasetError),
     #[error(transparent)]
     Train(#[from] rulstm::train::TrainError),
+    #[error(transparent)]
+    Inputs(#[from] inputs::InputsError),
 }
 
 /// Both arms' results, seed by seed (`vanilla[i]` and `enhanced[i]` share seed i).

@@ -1,0 +1,145 @@
+//! Nothing stale is reused: the data fingerprint sees a same-size edit of any input file or LMDB
+//! value, and a rerun with another control neither shares the default run folder nor resumes the
+//! earlier run's checkpoints. (`run --cache` from another data root: `run_cli.rs`.)
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn exp(cwd: &Path, args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_experiments"))
+        .current_dir(cwd)
+        .args(args)
+        .env("RUST_BACKTRACE", "0")
+        .output()
+        .expect("the experiments binary runs")
+}
+
+fn tiny(dir: &Path) -> PathBuf {
+    let data = dir.join("tiny");
+    let o = exp(
+        dir,
+        &[
+            "data",
+            "synth",
+            "--preset",
+            "tiny",
+            "--seed",
+            "6",
+            "--out",
+            data.to_str().unwrap(),
+        ],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    data
+}
+
+/// Replaces the first occurrence of `from` in the file by `to` (same length), returning the
+/// original bytes.
+fn edit_in_place(path: &Path, from: &[u8], to: &[u8]) -> Vec<u8> {
+    assert_eq!(from.len(), to.len());
+    let original = std::fs::read(path).unwrap();
+    let at = original
+        .windows(from.len())
+        .position(|w| w == from)
+        .unwrap_or_else(|| panic!("{}: pattern not found", path.display()));
+    let mut edited = original.clone();
+    edited[at..at + to.len()].copy_from_slice(to);
+    std::fs::write(path, &edited).unwrap();
+    original
+}
+
+#[test]
+fn the_data_fingerprint_sees_a_same_size_edit_of_every_input() {
+    use experiments::data_root::content_fingerprint;
+    let dir = tempfile::tempdir().unwrap();
+    let data = tiny(dir.path());
+    let base = content_fingerprint(&data).unwrap();
+    // one digit of a CSV row: the file keeps its size
+    for name in ["homographies.csv", "hands_coverage.csv", "hands.csv"] {
+        let path = data.join(name);
+        let text = std::fs::read_to_string(&path).unwrap();
+        let row = text.lines().nth(1).unwrap().as_bytes().to_vec();
+        let mut edited_row = row.clone();
+        let last = edited_row.len() - 1;
+        edited_row[last] = if row[last] == b'1' { b'2' } else { b'1' };
+        let original = edit_in_place(&path, &row, &edited_row);
+        assert_eq!(
+            std::fs::metadata(&path).unwrap().len() as usize,
+            original.len()
+        );
+        assert_ne!(content_fingerprint(&data).unwrap(), base, "{name} edited");
+        std::fs::write(&path, original).unwrap();
+        assert_eq!(content_fingerprint(&data).unwrap(), base, "{name} restored");
+    }
+    // one float of one stored feature, edited inside the LMDB data file
+    let store = feature_cache::FeatureStore::open(data.join("rgb")).unwrap();
+    let video = &rulstm::Annotations::read(&data).unwrap().training[0].video;
+    let frame = store.frames_of(video).unwrap()[0];
+    let value = store.get(video, frame).unwrap();
+    drop(store);
+    let bytes: Vec<u8> = value.iter().flat_map(|v| v.to_le_bytes()).collect();
+    let mut edited = bytes.clone();
+    edited[..4].copy_from_slice(&(value[0] + 1.0).to_le_bytes());
+    edit_in_place(&data.join("rgb/data.mdb"), &bytes, &edited);
+    let store = feature_cache::FeatureStore::open(data.join("rgb")).unwrap();
+    assert_eq!(store.get(video, frame).unwrap()[0], value[0] + 1.0);
+    assert_ne!(
+        content_fingerprint(&data).unwrap(),
+        base,
+        "an LMDB value edited"
+    );
+}
+
+fn run(dir: &Path, data: &Path, extra: &[&str]) -> Output {
+    let mut args = vec![
+        "run",
+        "anticipation",
+        "--data",
+        data.to_str().unwrap(),
+        "--seeds",
+        "1",
+        "--epochs",
+        "1",
+    ];
+    args.extend_from_slice(extra);
+    exp(dir, &args)
+}
+
+fn run_folder(o: &Output) -> PathBuf {
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{e}");
+    let line = e
+        .lines()
+        .find_map(|l| l.strip_prefix("run folder: "))
+        .unwrap_or_else(|| panic!("no run folder line:\n{e}"));
+    PathBuf::from(line)
+}
+
+#[test]
+fn a_rerun_with_another_control_never_reuses_the_earlier_checkpoints() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = tiny(dir.path());
+    let first = run_folder(&run(dir.path(), &data, &[]));
+    let shuffled = run_folder(&run(dir.path(), &data, &["--control", "shuffled-cache"]));
+    assert_ne!(first, shuffled, "the default folder names the control");
+    assert!(dir.path().join(&first).join("report.md").exists());
+    // the first run's folder given explicitly: its enhanced checkpoints saw other features
+    let o = run(
+        dir.path(),
+        &data,
+        &[
+            "--control",
+            "shuffled-cache",
+            "--out",
+            first.to_str().unwrap(),
+        ],
+    );
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success()
+            && e.contains("enhanced-seed0")
+            && e.contains("trained on other inputs")
+            && e.contains("`training_sequences`"),
+        "{e}"
+    );
+}
