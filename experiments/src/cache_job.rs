@@ -10,6 +10,7 @@ use crate::data_root::DataRoot;
 use feature_cache::hm_cache::{
     CacheMeta, HmCache, HmCacheWriter, Sequences, ShardData, StepStatus, SCHEMA_VERSION,
 };
+use feature_cache::merge::{PartRecord, ShardSpec};
 use feature_cache::pooling::Pooling;
 use hmf::dataset::{build_windows, Moment};
 use hmf::forecast::forecast;
@@ -129,6 +130,8 @@ pub struct BuildOptions {
     pub force: bool,
     /// Test hook: fail when writing this shard.
     pub fail_at_shard: Option<usize>,
+    /// Build only this part of a sharded build, into `dir/part-K-of-N/` (see [`partition`]).
+    pub shard: Option<ShardSpec>,
 }
 
 impl Default for BuildOptions {
@@ -137,8 +140,22 @@ impl Default for BuildOptions {
             clips_per_shard: 256,
             force: false,
             fail_at_shard: None,
+            shard: None,
         }
     }
+}
+
+/// The part of a sharded build each clip belongs to: the clips' videos in sorted order, video i
+/// to part i mod N. A clip's feature depends only on its video and frames, so a part computes
+/// exactly what the unsharded build computes for its clips, whatever N is.
+pub fn partition(clips: &[&rulstm::Segment], of: usize) -> Vec<usize> {
+    let videos: std::collections::BTreeSet<&str> = clips.iter().map(|s| s.video.as_str()).collect();
+    let part: HashMap<&str, usize> = videos
+        .into_iter()
+        .enumerate()
+        .map(|(i, v)| (v, i % of.max(1)))
+        .collect();
+    clips.iter().map(|s| part[s.video.as_str()]).collect()
 }
 
 /// What a build did.
@@ -169,7 +186,8 @@ pub fn sample_seed(seed: u64, k: usize) -> u64 {
     }
 }
 
-/// Builds (or resumes) the cache of `segments` into `dir`.
+/// Builds (or resumes) the cache of `segments` into `dir`; with `opts.shard`, only that part's
+/// clips into `dir/part-K-of-N/`, recording `part.json` when the part is complete.
 pub fn build(
     root: &DataRoot,
     model: &UniHand,
@@ -180,14 +198,34 @@ pub fn build(
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<BuildSummary, CacheJobError> {
     let t0 = std::time::Instant::now();
+    let part_dir = opts.shard.map(|s| s.dir(dir));
+    let dir = part_dir.as_deref().unwrap_or(dir);
     let mut w = HmCacheWriter::open(dir, meta.clone(), opts.force)?;
     w.fail_at_shard = opts.fail_at_shard;
     let done = w.done_clips()?;
     let sc = rulstm::SamplerConfig::default();
-    let kept: Vec<&rulstm::Segment> = segments
+    let all_kept: Vec<&rulstm::Segment> = segments
         .iter()
         .filter(|s| rulstm::anticipation_frames(s.start_frame, &sc).valid)
         .collect();
+    let (kept, record) = match opts.shard {
+        None => (all_kept.clone(), None),
+        Some(spec) => {
+            let parts = partition(&all_kept, spec.of);
+            let mine: Vec<(usize, &rulstm::Segment)> = all_kept
+                .iter()
+                .enumerate()
+                .filter(|(i, _)| parts[*i] == spec.shard)
+                .map(|(i, s)| (i, *s))
+                .collect();
+            let record = PartRecord {
+                spec,
+                total: all_kept.len(),
+                positions: mine.iter().map(|(i, s)| (s.id.clone(), *i)).collect(),
+            };
+            (mine.into_iter().map(|(_, s)| s).collect(), Some(record))
+        }
+    };
     let todo: Vec<rulstm::Segment> = kept
         .iter()
         .filter(|s| !done.contains(&s.id))
@@ -211,7 +249,7 @@ pub fn build(
     let mut summary = BuildSummary {
         clips: done.len(),
         computed: 0,
-        dropped_by_sampler: segments.len() - kept.len(),
+        dropped_by_sampler: segments.len() - all_kept.len(),
         recomputed_shards: w.dropped.clone(),
         windows: 0,
         usable_windows: 0,
@@ -332,6 +370,9 @@ pub fn build(
         summary.computed += n;
         summary.clips += n;
         progress(summary.computed, todo.len());
+    }
+    if let Some(record) = record {
+        record.write(dir)?;
     }
     summary.seconds = t0.elapsed().as_secs_f64();
     Ok(summary)

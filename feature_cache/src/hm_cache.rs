@@ -118,7 +118,7 @@ fn h5(file: &Path) -> impl Fn(hdf5::Error) -> CacheError + '_ {
     }
 }
 
-fn io(file: &Path) -> impl Fn(std::io::Error) -> CacheError + '_ {
+pub(crate) fn io(file: &Path) -> impl Fn(std::io::Error) -> CacheError + '_ {
     move |e| CacheError::Io {
         file: file.to_path_buf(),
         message: e.to_string(),
@@ -145,7 +145,7 @@ fn file_hash(file: &Path) -> Result<String, CacheError> {
 }
 
 /// Writes `text` to `path` through a temporary sibling and a rename.
-fn write_atomic(path: &Path, text: &str) -> Result<(), CacheError> {
+pub(crate) fn write_atomic(path: &Path, text: &str) -> Result<(), CacheError> {
     let tmp = path.with_extension("json.tmp");
     std::fs::write(&tmp, text).map_err(io(&tmp))?;
     std::fs::rename(&tmp, path).map_err(io(path))
@@ -733,14 +733,19 @@ impl HmCache {
     }
 
     /// The cached steps of one clip.
-    pub fn get(&self, clip: &str) -> Result<ClipFeatures, CacheError> {
-        let &(k, row) = self
-            .index
+    /// The shard and row of a clip.
+    pub fn locate(&self, clip: &str) -> Result<(usize, usize), CacheError> {
+        self.index
             .get(clip)
+            .copied()
             .ok_or_else(|| CacheError::MissingClip {
                 dir: self.dir.clone(),
                 clip: clip.to_string(),
-            })?;
+            })
+    }
+
+    pub fn get(&self, clip: &str) -> Result<ClipFeatures, CacheError> {
+        let (k, row) = self.locate(clip)?;
         let file = &self.shards[k];
         let c = corrupt(file);
         let f = hdf5::File::open(file).map_err(&c)?;

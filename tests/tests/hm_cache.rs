@@ -1,11 +1,13 @@
 //! The HM-latent cache read back as an RU-LSTM branch's added features: the shape of the branch
 //! input, and a cache of another width refused by name. (Causality, shard-size invariance and
-//! resume are tested through the CLI in `experiments/tests/cache_cli.rs`.)
+//! resume are tested through the CLI in `experiments/tests/cache_cli.rs`.) A sharded build merged
+//! is the unsharded build, shard for shard, whatever the number of parts.
 
 use experiments::cache_job::{build, requested_meta, BuildOptions};
 use experiments::data_root::DataRoot;
 use experiments::synth::{generate, Preset, World, WorldConfig};
 use feature_cache::hm_cache::HmCache;
+use feature_cache::merge::{merge, MergeError, ShardSpec};
 use hmf::model::{UniHand, UniHandConfig};
 use std::path::{Path, PathBuf};
 use tch::{nn, Device};
@@ -40,6 +42,17 @@ fn build_into(
     per_shard: usize,
     fail: Option<usize>,
 ) -> Result<usize, experiments::cache_job::CacheJobError> {
+    build_part(root, m, dir, per_shard, fail, None)
+}
+
+fn build_part(
+    root: &DataRoot,
+    m: &UniHand,
+    dir: &Path,
+    per_shard: usize,
+    fail: Option<usize>,
+    shard: Option<ShardSpec>,
+) -> Result<usize, experiments::cache_job::CacheJobError> {
     let mut meta = requested_meta(
         root,
         m,
@@ -59,6 +72,7 @@ fn build_into(
             clips_per_shard: per_shard,
             force: false,
             fail_at_shard: fail,
+            shard,
         },
         &mut |_, _| {},
     )
@@ -100,4 +114,45 @@ fn cache_features_fit_the_branch_or_are_refused_by_width() {
     let added = experiments::fusion::added_features(&ca, &rgb, rulstm::dataset::Task::Anticipation)
         .unwrap();
     assert_eq!(added.size(), rgb.features.size());
+}
+
+#[test]
+fn a_sharded_build_merged_is_the_unsharded_build() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = tiny(dir.path());
+    let root = DataRoot::open(&src).unwrap();
+    let (_vs, m) = model(root.rgb.dim());
+    let whole = dir.path().join("whole");
+    let n = build_into(&root, &m, &whole, 4, None).unwrap();
+    let whole = HmCache::open(&whole).unwrap();
+    assert!(whole.shard_count() >= 3, "{} shards", whole.shard_count());
+    for of in [2, 3] {
+        let parted = dir.path().join(format!("in-{of}"));
+        // the last part first: the merge must not depend on the order the tasks ran in
+        let mut computed = 0;
+        for shard in (0..of).rev() {
+            let spec = ShardSpec { shard, of };
+            if shard == 0 {
+                // with part 0 missing, the merge names the task to rerun
+                let e = merge(&parted, 4).unwrap_err();
+                assert!(matches!(e, MergeError::Unfinished { shard: 0, .. }), "{e}");
+            }
+            computed += build_part(&root, &m, &parted, 4, None, Some(spec)).unwrap();
+        }
+        assert_eq!(computed, n, "every clip is in exactly one of {of} parts");
+        let s = merge(&parted, 4).unwrap();
+        assert_eq!((s.clips, s.written), (n, n));
+        let merged = HmCache::open(&parted).unwrap();
+        assert_eq!(merged.meta, whole.meta);
+        assert_eq!(merged.shard_count(), whole.shard_count());
+        for k in 0..whole.shard_count() {
+            assert_eq!(
+                merged.shard(k).unwrap(),
+                whole.shard(k).unwrap(),
+                "shard {k} of the merge of {of} parts"
+            );
+        }
+        // a rerun of the merge writes nothing
+        assert_eq!(merge(&parted, 4).unwrap().written, 0);
+    }
 }

@@ -13,6 +13,17 @@ pub enum CacheCommand {
     /// Compute the HM feature of every step of every clip of a split with a trained Uni-Hand
     /// (resumes an interrupted build; refuses a cache made with another model, data or pooling).
     Build(BuildArgs),
+    /// Merge the parts of a sharded build (`cache build --shard K/N`, one per cluster task) into
+    /// the cache folder itself: the unsharded build's clips, order and shards. Refuses a missing,
+    /// unfinished or overlapping part, naming the task to rerun; an interrupted merge resumes.
+    Merge {
+        /// The cache folder holding part-K-of-N/ folders (the builds' --out).
+        #[arg(long)]
+        cache: PathBuf,
+        /// Clips per merged shard (the build's default gives the unsharded build's shards).
+        #[arg(long, default_value_t = 256, value_parser = super::positive)]
+        clips_per_shard: usize,
+    },
     /// Print a cache's meta, its shards and (with --clip) one clip's steps; --verify reads everything.
     Inspect {
         #[arg(long)]
@@ -103,6 +114,11 @@ pub struct BuildArgs {
     /// Delete and rebuild a cache made with another model, data or pooling.
     #[arg(long)]
     pub force: bool,
+    /// Build only part K of N (0 <= K < N; a Slurm array task's id and the array's size) into
+    /// OUT/part-K-of-N/: the clips of every N-th video in sorted order. `cache merge --cache OUT`
+    /// joins the parts. See docs/hm_cache.md and scripts/slurm/.
+    #[arg(long, value_name = "K/N")]
+    pub shard: Option<feature_cache::merge::ShardSpec>,
     /// Test hook: fail while writing this shard, as a crash would.
     #[arg(long, hide = true)]
     pub fail_at_shard: Option<usize>,
@@ -125,6 +141,22 @@ pub enum Hands {
 pub fn cache(cmd: CacheCommand) -> Result<()> {
     match cmd {
         CacheCommand::Build(args) => build_cmd(args),
+        CacheCommand::Merge {
+            cache,
+            clips_per_shard,
+        } => {
+            let s = feature_cache::merge::merge(&cache, clips_per_shard)
+                .with_context(|| format!("merging the parts of {}", cache.display()))?;
+            println!(
+                "{}: {} clips in {} shards from {} parts ({} written now)",
+                cache.display(),
+                s.clips,
+                s.shards,
+                s.parts,
+                s.written
+            );
+            Ok(())
+        }
         CacheCommand::Inspect {
             cache,
             clip,
@@ -271,6 +303,7 @@ fn build_cmd(args: BuildArgs) -> Result<()> {
         clips_per_shard: args.clips_per_shard,
         force: args.force,
         fail_at_shard: args.fail_at_shard,
+        shard: args.shard,
     };
     let result = build(
         &root,
@@ -298,7 +331,8 @@ fn build_cmd(args: BuildArgs) -> Result<()> {
 fn write_build_summary(args: &BuildArgs, s: &experiments::cache_job::BuildSummary) -> Result<()> {
     let peak = common::machine::peak_rss_gb();
     let json = serde_json::json!({"summary": s, "peak_rss_gb": peak, "clips_per_s": s.computed as f64 / s.seconds.max(1e-9), "checkpoint": args.checkpoint, "data": args.data, "clips_per_shard": args.clips_per_shard, "provenance": experiments::report::provenance(serde_json::Value::Null)});
-    let p = args.out.join("build.json");
+    let dir = args.shard.map_or(args.out.clone(), |s| s.dir(&args.out));
+    let p = dir.join("build.json");
     std::fs::write(&p, serde_json::to_string_pretty(&json)?)
         .with_context(|| format!("writing {}", p.display()))?;
     if !s.recomputed_shards.is_empty() {
@@ -309,7 +343,7 @@ fn write_build_summary(args: &BuildArgs, s: &experiments::cache_job::BuildSummar
     }
     println!(
         "{}: {} clips ({} computed now, {} dropped by RU-LSTM's sampler); {} windows, {} usable, {} visual fallbacks, {} windows not built (a frame before the video's first stored visual feature); {:.1} s ({:.2} clips/s), peak memory {:.2} GB",
-        args.out.display(),
+        dir.display(),
         s.clips,
         s.computed,
         s.dropped_by_sampler,
