@@ -17,12 +17,22 @@ cargo fmt --all --check
 cargo clippy --locked --workspace --all-targets -- -D warnings
 # dependency direction: no module cycle, hmf uses only rulstm's annotation and sampler types
 python3 scripts/module_graph.py "$root"
+# A real single-node Slurm (munge, slurmctld, slurmd on localhost) for the sharded cache build's
+# test: as root it is installed and started for sure, elsewhere when Slurm is already installed.
+if [[ "$(id -u)" -eq 0 ]] || command -v slurmctld >/dev/null; then
+  slurm_env="$(bash scripts/slurm/local_cluster.sh start)" # fails the script if Slurm does not start
+  eval "$slurm_env"
+  export UNIHAND_REQUIRE_SLURM=1
+  trap 'bash scripts/slurm/local_cluster.sh stop' EXIT
+else
+  echo "test: no Slurm here (not root, not installed): its test says it was skipped" >&2
+fi
 echo "test: libtorch threads: ${OMP_NUM_THREADS:-all cores ($(nproc))}" >&2
 cargo test --workspace --locked --no-fail-fast "$@"
 
 fixtures="${UNIHAND_SHARED:-$root/tests/fixtures}"
 variant="$(mktemp -d)"
-trap 'rm -rf "$variant"' EXIT
+trap 'rm -rf "$variant"; [[ -z "${UNIHAND_REQUIRE_SLURM:-}" ]] || bash scripts/slurm/local_cluster.sh stop' EXIT
 python3 scripts/golden_variant.py "$fixtures" "$variant" >/dev/null
 echo "test: parity tests against the variant golden set in $variant (other sizes, gap 50)" >&2
 # --workspace keeps the feature set of the run above, so nothing is rebuilt

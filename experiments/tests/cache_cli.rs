@@ -586,3 +586,100 @@ fn full_disk_keeps_finished_shards() {
         &HmCache::open(&roomy).unwrap(),
     );
 }
+
+/// Whether a Slurm cluster answers (`sinfo` through `SLURM_CONF`). The test script starts a
+/// single-node one (scripts/slurm/local_cluster.sh) and sets UNIHAND_REQUIRE_SLURM=1, so there a
+/// missing cluster fails the test instead of skipping it.
+fn slurm_answers() -> bool {
+    let ok = Command::new("sinfo")
+        .args(["-h", "-o", "%T"])
+        .output()
+        .map(|o| o.status.success() && !o.stdout.is_empty())
+        .unwrap_or(false);
+    if !ok {
+        assert!(
+            std::env::var("UNIHAND_REQUIRE_SLURM").is_err(),
+            "UNIHAND_REQUIRE_SLURM is set but `sinfo` gets no answer (SLURM_CONF={:?})",
+            std::env::var("SLURM_CONF").ok()
+        );
+        eprintln!("Slurm test skipped: `sinfo` gets no answer (start one with `bash scripts/slurm/local_cluster.sh start` and export SLURM_CONF)");
+    }
+    ok
+}
+
+/// The cluster path end to end: scripts/slurm/submit_cache.sh submits a 3-task array of
+/// `cache build --shard K/3` and a merge job that depends on it, to a real Slurm; the merged cache
+/// equals the unsharded build shard for shard, features byte for byte.
+#[test]
+fn a_sharded_build_on_slurm_merges_into_the_unsharded_cache() {
+    if !slurm_answers() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let (data, ck) = world_and_checkpoint(dir.path());
+    let whole = dir.path().join("whole");
+    let o = build(&data, &ck, &whole, &["--clips-per-shard", "4"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let sharded = dir.path().join("sharded");
+    let script = testkit::workspace_root().join("scripts/slurm/submit_cache.sh");
+    let o = Command::new("timeout")
+        .arg("900")
+        .arg("bash")
+        .arg(&script)
+        .env("DATA", &data)
+        .env("CHECKPOINT", &ck)
+        .env("CACHE", &sharded)
+        .env("SHARDS", "3")
+        .env("EXPERIMENTS", env!("CARGO_BIN_EXE_experiments"))
+        .env("CLIPS_PER_SHARD", "4")
+        .env("CACHE_ARGS", "--split validation") // as `build` gives the unsharded one
+        .env("CPUS", "1")
+        .env("MEM", "2G")
+        .env("WAIT", "1")
+        .output()
+        .expect("bash runs the submit script");
+    let logs: Vec<String> = std::fs::read_dir(sharded.join("logs"))
+        .map(|d| {
+            d.flatten()
+                .map(|e| {
+                    let text = std::fs::read_to_string(e.path()).unwrap_or_default();
+                    format!("== {}\n{text}", e.path().display())
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    assert!(
+        o.status.success(),
+        "submit_cache.sh: {}\n{}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr),
+        logs.join("\n")
+    );
+    for k in 0..3 {
+        assert!(
+            sharded.join(format!("part-{k}-of-3/part.json")).exists(),
+            "part {k} finished"
+        );
+    }
+    let (a, b) = (
+        HmCache::open(&whole).unwrap(),
+        HmCache::open(&sharded).unwrap(),
+    );
+    assert_eq!(a.meta, b.meta);
+    assert_eq!(a.shard_count(), b.shard_count());
+    for k in 0..a.shard_count() {
+        let (x, y) = (a.shard(k).unwrap(), b.shard(k).unwrap());
+        assert_eq!(x.ids, y.ids, "shard {k}: clips in the unsharded order");
+        let bytes = |v: &[f32]| v.iter().flat_map(|f| f.to_le_bytes()).collect::<Vec<u8>>();
+        assert!(
+            bytes(&x.features) == bytes(&y.features),
+            "shard {k}: features byte for byte"
+        );
+        assert_eq!(x, y, "shard {k}: every dataset");
+    }
+    assert!(
+        logs.iter().any(|l| l.contains("verified:")),
+        "the merge job verified the cache:\n{}",
+        logs.join("\n")
+    );
+}
