@@ -12,6 +12,7 @@ use experiments::cache_job::{build_for_run, StepSet};
 use experiments::data_root::DataRoot;
 use experiments::fusion::{AddedFeatures, Control, HmScaling};
 use experiments::report::{paired_table, Steps};
+use experiments::splits::{SelectionSpec, Splits};
 use experiments::unihand_job::{train_for_run, unihand_dir};
 use hmf::model::UniHandConfig;
 use rulstm::dataset::Task;
@@ -27,14 +28,19 @@ fn main() -> anyhow::Result<()> {
     // data root: every CSV row, store and track read and checked
     let root = DataRoot::open(&data)?;
     root.check_sampler_frames()?;
-    // Uni-Hand, trained on the training split (reused from .cache/unihand/ when trained before)
+    // splits: 15 % of the training videos held out for selection, validation only reported
+    let ann = &root.annotations;
+    let splits = Splits::carve(&ann.training, &ann.validation, &SelectionSpec::default())?;
+    println!("splits: {}", splits.describe());
+    // Uni-Hand, trained on the fit part (reused from .cache/unihand/ when trained before)
     let cfg = UniHandConfig::quick(root.rgb.dim());
-    let unihand = train_for_run(&root, &cfg, &unihand_dir(&root, &cfg)?, &mut |_, _, _| {})?;
+    let dir = unihand_dir(&root, &splits, &cfg)?;
+    let unihand = train_for_run(&root, &splits, &cfg, &dir, &mut |_, _, _| {})?;
     println!(
         "Uni-Hand validation ADE {:.4}",
         unihand.trajectories.validation.unihand.ade.mean
     );
-    // the HM cache of the anticipation steps, both splits (reused when built)
+    // the HM cache of the anticipation steps, every clip (reused when built)
     let model = &unihand.trained.model;
     let (cache, _) = build_for_run(
         &root,
@@ -43,12 +49,11 @@ fn main() -> anyhow::Result<()> {
         StepSet::Anticipation,
         &mut |_, _| {},
     )?;
-    // the features the enhanced arm adds: x + a, a centred with the training split's mean
-    let rgb = load_branch(&root, "rgb", Task::Anticipation)?;
+    // the features the enhanced arm adds: x + a, a centred with the fit part's mean
+    let rgb = load_branch(&root, &splits, "rgb", Task::Anticipation)?;
     let added = AddedFeatures::prepare(
         &cache,
-        &rgb.train,
-        &rgb.val,
+        [&rgb.train, &rgb.selection, &rgb.val],
         Task::Anticipation,
         HmScaling::Centred,
         Control::None,

@@ -61,50 +61,55 @@ impl Control {
 /// The HM features added to each split's sequences, [N, T, d] (zeros at invalid steps), after
 /// scaling and the control.
 pub struct AddedFeatures {
+    /// The fit part of the training split.
     pub train: Tensor,
+    /// The selection part of the training split.
+    pub selection: Tensor,
     pub val: Tensor,
     pub scaling: HmScaling,
 }
 
 impl AddedFeatures {
-    /// Reads the cache for both splits, scales with the training split's statistics and applies
+    /// Reads the cache for the three splits, scales with the fit part's statistics and applies
     /// the shuffled-cache control.
     pub fn prepare(
         cache: &HmCache,
-        train: &SequenceSet,
-        val: &SequenceSet,
+        sets: [&SequenceSet; 3],
         task: Task,
         scaling: HmScaling,
         control: Control,
     ) -> Result<Self, FusionError> {
-        let (mut t, mut v) = (
-            added_features(cache, train, task)?,
-            added_features(cache, val, task)?,
-        );
-        match scaling {
-            HmScaling::Raw => {}
-            HmScaling::Centred => {
-                let (ct, cv, mean, _) = centred(&t, &v);
-                eprintln!(
-                    "HM features centred per channel (training split): norm of the removed mean {:.4}",
-                    mean.iter().map(|m| m * m).sum::<f32>().sqrt()
-                );
-                (t, v) = (ct, cv);
+        let [t, s, v] = sets;
+        let raw = [
+            added_features(cache, t, task)?,
+            added_features(cache, s, task)?,
+            added_features(cache, v, task)?,
+        ];
+        let [mut t, mut s, mut v] = match scaling {
+            HmScaling::Raw => raw,
+            HmScaling::Centred | HmScaling::Standardised => {
+                let standardise = scaling == HmScaling::Standardised;
+                let (rescaled, mean, std) = rescaled(&raw[0], &raw, standardise);
+                if standardise {
+                    eprintln!(
+                        "HM features standardised per channel (fit part): mean channel std before {:.4}",
+                        std.iter().sum::<f32>() / std.len().max(1) as f32
+                    );
+                } else {
+                    eprintln!(
+                        "HM features centred per channel (fit part): norm of the removed mean {:.4}",
+                        mean.iter().map(|m| m * m).sum::<f32>().sqrt()
+                    );
+                }
+                rescaled
             }
-            HmScaling::Standardised => {
-                let (st, sv, _, std) = standardised(&t, &v);
-                eprintln!(
-                    "HM features standardised per channel (training split): mean channel std before {:.4}",
-                    std.iter().sum::<f32>() / std.len().max(1) as f32
-                );
-                (t, v) = (st, sv);
-            }
-        }
+        };
         if control == Control::ShuffledCache {
-            (t, v) = (shuffled(&t, 11), shuffled(&v, 12));
+            (t, s, v) = (shuffled(&t, 11), shuffled(&s, 13), shuffled(&v, 12));
         }
         Ok(AddedFeatures {
             train: t,
+            selection: s,
             val: v,
             scaling,
         })
@@ -116,7 +121,8 @@ impl AddedFeatures {
 /// the scale of the branch's own features whatever the latents' scale; steps without a usable
 /// hand stay zero. Returns the two sets and the (mean, std) per channel.
 pub fn standardised(train: &Tensor, val: &Tensor) -> (Tensor, Tensor, Vec<f32>, Vec<f32>) {
-    rescaled(train, val, true)
+    let ([t, v], mean, std) = rescaled(train, &[train.shallow_clone(), val.shallow_clone()], true);
+    (t, v, mean, std)
 }
 
 /// Removes the **training** split's per-channel mean (over its valid steps) from the added
@@ -125,10 +131,17 @@ pub fn standardised(train: &Tensor, val: &Tensor) -> (Tensor, Tensor, Vec<f32>, 
 /// variance mean^2 p / (1 - p) per channel that the evaluation never sees. Steps without a usable
 /// hand stay zero. Returns the two sets and the (mean, std) per channel.
 pub fn centred(train: &Tensor, val: &Tensor) -> (Tensor, Tensor, Vec<f32>, Vec<f32>) {
-    rescaled(train, val, false)
+    let ([t, v], mean, std) = rescaled(train, &[train.shallow_clone(), val.shallow_clone()], false);
+    (t, v, mean, std)
 }
 
-fn rescaled(train: &Tensor, val: &Tensor, scale: bool) -> (Tensor, Tensor, Vec<f32>, Vec<f32>) {
+/// Each of `sets` with `train`'s per-channel mean over its valid steps removed (and divided by
+/// its std with `scale`); steps without a usable hand stay zero. Also returns (mean, std).
+fn rescaled<const N: usize>(
+    train: &Tensor,
+    sets: &[Tensor; N],
+    scale: bool,
+) -> ([Tensor; N], Vec<f32>, Vec<f32>) {
     let d = train.size()[2];
     let flat = train.reshape([-1, d]);
     let valid = flat.abs().sum_dim_intlist(-1, false, Kind::Float).gt(0.0);
@@ -158,8 +171,7 @@ fn rescaled(train: &Tensor, val: &Tensor, scale: bool) -> (Tensor, Tensor, Vec<f
         ((a - &mean) / &divisor) * keep
     };
     (
-        apply(train),
-        apply(val),
+        std::array::from_fn(|i| apply(&sets[i])),
         Vec::<f32>::try_from(&mean).expect("f32"),
         Vec::<f32>::try_from(&std).expect("f32"),
     )

@@ -1,4 +1,5 @@
-//! The `experiments` crate composes the suite's steps: data root -> Uni-Hand windows and training
+//! The `experiments` crate composes the suite's steps: data root -> splits (fit, selection,
+//! validation: `splits`) -> Uni-Hand windows and training
 //! (`unihand_job`) -> HM cache (`cache_job`) -> added features (`fusion`) -> RU-LSTM arms
 //! (`arms`) -> statistics (`stats`) -> report (`report`, `plots`); `run` chains them. Beside them:
 //! the synthetic world (`synth`), probes and benchmarks.
@@ -12,6 +13,7 @@ pub mod fusion;
 pub mod plots;
 pub mod probe;
 pub mod report;
+pub mod splits;
 pub mod stats;
 pub mod synth;
 pub mod unihand_job;

@@ -38,6 +38,9 @@ enum Command {
     },
     /// The main job: vanilla vs HM-enhanced RU-LSTM on a task and branch.
     Run(cli::run::RunArgs),
+    /// The documented search behind the RU-LSTM preset: the vanilla arm for each learning rate
+    /// and dropout, with early stopping, scored on the selection part only.
+    TuneBaseline(cli::tune::TuneArgs),
     /// Train Uni-Hand on the training split of a data root and evaluate ADE/FDE on validation
     /// windows against constant velocity, an MLP, and (with --ablation) Uni-Hand w/o EMF.
     TrainHmf(cli::hmf::TrainHmfArgs),
@@ -62,6 +65,7 @@ fn main() -> Result<()> {
         } => cli::data::probe(&data, time, hm_cache.as_deref()),
         Command::Run(a) => cli::run::run(a).map(|_| ()),
         Command::Reproduce(a) => cli::reproduce::reproduce(a),
+        Command::TuneBaseline(a) => cli::tune::tune(a),
         Command::TrainHmf(a) => cli::hmf::train_hmf(a),
         Command::Cache(c) => cli::cache::cache(c),
         Command::Bench(a) => cli::bench::bench(a),

@@ -4,6 +4,7 @@
 
 use crate::data_root::{DataRoot, DataRootError};
 use feature_cache::hm_cache::HmCache;
+use feature_cache::FeatureStore;
 use hmf::homography::apply;
 use hmf::Side;
 use rulstm::{anticipation_frames, SamplerConfig, Segment};
@@ -99,16 +100,17 @@ pub fn track_summary(root: &DataRoot, video: &str, f: u32, past: &[u32]) -> [f32
 /// Builds a probe's design matrix for the kept segments of a split at anticipation `step`.
 fn design(
     root: &DataRoot,
+    store: &FeatureStore,
     segs: &[Segment],
     step: usize,
     inputs: ProbeInputs,
     hm: Option<&HmCache>,
 ) -> Result<(Vec<f32>, Vec<i64>, Vec<String>, usize), DataRootError> {
     let cfg = SamplerConfig::default();
-    let d = root.rgb.dim()
+    let d = store.dim()
         + match inputs {
             ProbeInputs::FeaturesAndTracks => SUMMARY_DIM,
-            ProbeInputs::FeaturesAndHm => root.rgb.dim(),
+            ProbeInputs::FeaturesAndHm => store.dim(),
             _ => 0,
         };
     let (mut x, mut y, mut ids) = (Vec::new(), Vec::new(), Vec::new());
@@ -120,7 +122,7 @@ fn design(
         }
         let frames: Vec<u32> = past.frames.iter().map(|&f| f as u32).collect();
         let f = frames[step];
-        let mut v = root.rgb.get(&s.video, f)?;
+        let mut v = store.get(&s.video, f)?;
         let hm_row =
             |s: &Segment| -> Result<Vec<f32>, DataRootError> {
                 let cache = hm.expect("an HM probe has a cache");
@@ -209,8 +211,22 @@ pub fn run_probe_with(
     let cfg = SamplerConfig::default();
     let step = step_of(time_s, &cfg).expect("time is one of the sampler's time stamps");
     let classes = root.annotations.actions.num_actions() as i64;
-    let (xt, yt, _, d) = design(root, &root.annotations.training, step, inputs, hm)?;
-    let (xv, yv, ids, _) = design(root, &root.annotations.validation, step, inputs, hm)?;
+    let (xt, yt, _, d) = design(
+        root,
+        &root.rgb,
+        &root.annotations.training,
+        step,
+        inputs,
+        hm,
+    )?;
+    let (xv, yv, ids, _) = design(
+        root,
+        &root.rgb,
+        &root.annotations.validation,
+        step,
+        inputs,
+        hm,
+    )?;
     let to_t = |x: &[f32]| Tensor::from_slice(x).view([-1, d as i64]);
     let (xt, xv) = (to_t(&xt), to_t(&xv));
     let mean = xt.mean_dim(0, true, Kind::Float);
@@ -281,4 +297,58 @@ fn scale_summary(x: &Tensor, visual: i64, g: f64) -> Tensor {
         &[x.narrow(1, 0, visual), x.narrow(1, visual, d - visual) * g],
         1,
     )
+}
+
+/// The report's probe row at one anticipation step: a linear probe on the branch's own features
+/// at that step's frame, fitted on the fit part, its L2 weight chosen from [`PROBE_L2_GRID`] on
+/// the selection part (whole videos, as the arms' epochs), then scored on validation.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ProbeStep {
+    pub time_s: f64,
+    pub step: usize,
+    pub top5_accuracy: f64,
+    pub selection_accuracy: f64,
+    pub l2: f64,
+}
+
+pub fn branch_probe(
+    root: &DataRoot,
+    store: &FeatureStore,
+    splits: &crate::splits::Splits,
+    time_s: f64,
+    seed: i64,
+) -> Result<ProbeStep, DataRootError> {
+    let step = step_of(time_s, &SamplerConfig::default()).expect("an anticipation time stamp");
+    let classes = root.annotations.actions.num_actions() as i64;
+    let set = |segs: &[Segment]| -> Result<(Tensor, Tensor), DataRootError> {
+        let (x, y, _, d) = design(root, store, segs, step, ProbeInputs::Features, None)?;
+        Ok((
+            Tensor::from_slice(&x).view([-1, d as i64]),
+            Tensor::from_slice(&y),
+        ))
+    };
+    let ((xf, yf), (xs, ys), (xv, yv)) = (
+        set(&splits.fit)?,
+        set(&splits.selection)?,
+        set(&splits.validation)?,
+    );
+    let mean = xf.mean_dim(0, true, Kind::Float);
+    let std = xf.std_dim(0, true, true).clamp_min(1e-6);
+    let z = |x: &Tensor| (x - &mean) / &std;
+    let (xf, xs, xv) = (z(&xf), z(&xs), z(&xv));
+    let mut best = (f64::NEG_INFINITY, PROBE_L2_GRID[0]);
+    for &l2 in PROBE_L2_GRID.iter() {
+        let acc = share(&fit_and_score(&xf, &yf, &xs, &ys, classes, l2, seed));
+        if acc >= best.0 {
+            best = (acc, l2);
+        }
+    }
+    let hits = fit_and_score(&xf, &yf, &xv, &yv, classes, best.1, seed);
+    Ok(ProbeStep {
+        time_s,
+        step,
+        top5_accuracy: share(&hits),
+        selection_accuracy: best.0,
+        l2: best.1,
+    })
 }

@@ -232,7 +232,7 @@ impl TrajectoryTable {
                 b,
             );
         }
-        out.push_str(&format!("\n{} validation and {} training windows. Uni-Hand's train-minus-validation ADE gap: {:+.4}.\n", v.windows, t.windows, t.unihand.ade.mean - v.unihand.ade.mean));
+        out.push_str(&format!("\n{} validation and {} training (fit part) windows. Uni-Hand's train-minus-validation ADE gap: {:+.4}.\n", v.windows, t.windows, t.unihand.ade.mean - v.unihand.ade.mean));
         out
     }
 }
@@ -270,10 +270,11 @@ pub fn trajectory_table(
 }
 
 /// The folder of a run's Uni-Hand under `.cache/unihand/`: one trained model per (preset, data,
-/// training config). Sampling settings do not retrain; respaced sampling stays in the key (with
+/// fit part, training config). Sampling settings do not retrain; respaced sampling stays in the key (with
 /// sampled motion and rollout training it shapes training).
 pub fn unihand_dir(
     root: &DataRoot,
+    splits: &crate::splits::Splits,
     cfg: &UniHandConfig,
 ) -> Result<PathBuf, crate::data_root::DataRootError> {
     let arch = UniHandConfig {
@@ -282,7 +283,8 @@ pub fn unihand_dir(
         ..cfg.clone()
     };
     let arch = serde_json::to_string(&arch).expect("config serialises");
-    let cfg_hash = crate::data_root::fingerprint(&[arch.as_bytes()]);
+    let cfg_hash =
+        crate::data_root::fingerprint(&[arch.as_bytes(), splits.fit_digest().as_bytes()]);
     let fp = root.fingerprint()?;
     Ok(PathBuf::from(".cache/unihand").join(format!("{}-{fp}-{}", cfg.preset, &cfg_hash[..8])))
 }
@@ -306,12 +308,14 @@ pub fn training_steps(cfg: &UniHandConfig, set: &WindowSet) -> usize {
     cfg.recipe.epochs * per_epoch.div_ceil(cfg.recipe.batch_size)
 }
 
-/// The Uni-Hand stage of a run: trains on the training split (or reuses the model in `dir`),
-/// evaluates its trajectories against the baselines on both splits (1,500 windows each) and
+/// The Uni-Hand stage of a run: trains on the fit part of the training split (or reuses the
+/// model in `dir`), evaluates its trajectories against the baselines on the fit part and the
+/// validation split (1,500 windows each) and
 /// draws the plot's panels from the validation windows. `progress(step, steps, loss)` after
 /// each optimiser step this call takes (a resumed run takes fewer than `steps`).
 pub fn train_for_run(
     root: &DataRoot,
+    splits: &crate::splits::Splits,
     cfg: &UniHandConfig,
     dir: &Path,
     progress: &mut dyn FnMut(usize, usize, f64),
@@ -319,14 +323,14 @@ pub fn train_for_run(
     let built = |split: &'static str, segments| {
         windows(root, segments, cfg).map_err(|source| UniHandJobError::Windows { split, source })
     };
-    let train_windows = built("training", &root.annotations.training)?;
+    let train_windows = built("fit", &splits.fit)?;
     let steps = training_steps(cfg, &train_windows);
     let mut done = 0;
     let trained = train(&train_windows, cfg, 0, dir, true, &mut |_, _, l| {
         done += 1;
         progress(done, steps, l)
     })?;
-    let val_windows = built("validation", &root.annotations.validation)?;
+    let val_windows = built("validation", &splits.validation)?;
     let trajectories = trajectory_table(&trained.model, &train_windows, &val_windows, 1500, 0)
         .map_err(UniHandJobError::Evaluation)?;
     let panels = trajectory_panels(&trained.model, &val_windows, 6, 0)

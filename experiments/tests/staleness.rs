@@ -139,7 +139,7 @@ fn a_rerun_with_another_control_never_reuses_the_earlier_checkpoints() {
         !o.status.success()
             && e.contains("enhanced-seed0")
             && e.contains("trained on other inputs")
-            && e.contains("`training_sequences`"),
+            && e.contains("_sequences` was"),
         "{e}"
     );
 }

@@ -33,6 +33,10 @@ pub struct TrainConfig {
     pub seed: u64,
     /// `SequenceCompletion` for SCP pre-training, `Repeat` otherwise.
     pub unroll: Unroll,
+    /// Early stopping: end training once this many epochs in a row did not improve the selection
+    /// score (`None`: train all `epochs`, as the reference does). `epochs` stays the cap.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub patience: Option<usize>,
     /// Stop after this many epochs in this call (simulates an interruption; `None` = run to the end).
     #[serde(skip)]
     pub stop_after: Option<usize>,
@@ -47,6 +51,7 @@ impl Default for TrainConfig {
             momentum: 0.9,
             seed: 0,
             unroll: Unroll::Repeat,
+            patience: None,
             stop_after: None,
         }
     }
@@ -202,6 +207,13 @@ fn load_vars(vs: &VarStore, path: &Path) -> Result<(), TrainError> {
     })
 }
 
+/// Whether `state` has run `cfg.patience` epochs past its best without improving (a resumed run
+/// that stopped early stays stopped).
+pub fn stopped_early(state: &RunState, cfg: &TrainConfig) -> bool {
+    cfg.patience
+        .is_some_and(|p| state.epochs_done > 0 && state.epochs_done - 1 - state.best_epoch >= p)
+}
+
 /// Trains `model` (whose variables live in `vs`) and keeps the best epoch's weights in `vs` at
 /// the end. With `ckpt_dir`, writes `last.safetensors`, `last.momentum.safetensors`,
 /// `state.json` every epoch and `best.safetensors` when the selection score improves; with
@@ -274,7 +286,7 @@ pub fn fit(
     }
     let mut best_in_memory: Option<Vec<(String, Tensor)>> = None;
     for (ran, epoch) in (state.epochs_done..cfg.epochs).enumerate() {
-        if cfg.stop_after.is_some_and(|n| ran >= n) {
+        if cfg.stop_after.is_some_and(|n| ran >= n) || stopped_early(&state, cfg) {
             break;
         }
         tch::manual_seed(
@@ -338,7 +350,7 @@ pub fn fit(
         progress(&rec, cfg.epochs);
     }
     // Leave the best epoch's weights in the model.
-    if state.epochs_done == cfg.epochs {
+    if state.epochs_done == cfg.epochs || stopped_early(&state, cfg) {
         match ckpt_dir {
             Some(dir) if dir.join("best.safetensors").exists() => {
                 load_vars(vs, &dir.join("best.safetensors"))?

@@ -282,3 +282,56 @@ fn fusion_of_three_branches_trains_end_to_end() {
     let m = evaluate_sets(&fusion, &va, None, &ann.actions, None, 64);
     assert_eq!(m.top5.action.len(), 8);
 }
+
+/// Early stopping: with a learning rate of 0 the selection score never improves after the first
+/// epoch, so `patience` 2 ends training after 3 of 20 epochs, leaves the best (first) epoch's
+/// weights, and a resumed run stays stopped.
+#[test]
+fn training_stops_after_patience_epochs_without_improvement_and_stays_stopped() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = data(&tiny(dir.path()), Task::Anticipation);
+    let tc = TrainConfig {
+        epochs: 20,
+        batch_size: 16,
+        lr: 0.0,
+        seed: 2,
+        patience: Some(2),
+        ..Default::default()
+    };
+    let ck = dir.path().join("stopped");
+    let fit_once = || {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let cfg = RuLstmConfig {
+            feat_in: d.train.dim(),
+            hidden: 8,
+            num_class: d.ann.actions.num_actions(),
+            dropout: 0.5,
+        };
+        let model = {
+            let _rng = common::rng::torch_rng();
+            tch::manual_seed(2);
+            Branch::new(&vs.root(), &cfg, None)
+        };
+        fit(
+            &model,
+            &vs,
+            &[&d.train],
+            &[&d.val],
+            (None, None),
+            &d.ann.actions,
+            &tc,
+            Some(&ck),
+            true,
+            &mut |_, _| {},
+        )
+        .unwrap()
+    };
+    let s = fit_once();
+    assert_eq!((s.epochs_done, s.best_epoch, s.history.len()), (3, 0, 3));
+    assert!(rulstm::train::stopped_early(&s, &tc));
+    let again = fit_once();
+    assert_eq!(
+        again.epochs_done, 3,
+        "a resumed run that stopped early stays stopped"
+    );
+}

@@ -22,11 +22,12 @@ pub struct ArmInputs {
     pub model: RuLstmConfig,
     /// The RU-LSTM settings with `epochs` left at 0: a resume may train for more epochs.
     pub preset: RuLstmPreset,
-    /// The training sequences (for the enhanced arm: x + a, so the HM features are in it).
+    /// The fit part's sequences (for the enhanced arm: x + a, so the HM features are in it).
     pub training_sequences: String,
+    pub selection_sequences: String,
     pub validation_sequences: String,
-    /// The HM features the branch's adapter adds (x + W a + b), training then validation.
-    pub adapter_features: Option<(String, String)>,
+    /// The HM features the branch's adapter adds (x + W a + b): fit, selection, validation.
+    pub adapter_features: Option<[String; 3]>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -133,6 +134,7 @@ mod tests {
             },
             preset: RuLstmPreset::quick(rulstm::dataset::Task::Anticipation),
             training_sequences: train.into(),
+            selection_sequences: "s".into(),
             validation_sequences: "v".into(),
             adapter_features: None,
         }

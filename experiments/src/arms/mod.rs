@@ -25,6 +25,10 @@ pub struct RuLstmPreset {
     pub batch_size: usize,
     pub lr: f64,
     pub momentum: f64,
+    /// Early stopping on the selection part: stop after this many epochs without a better
+    /// selection score (`epochs` is then the cap). `None` trains every epoch (the reference).
+    #[serde(default)]
+    pub patience: Option<usize>,
 }
 
 impl RuLstmPreset {
@@ -43,22 +47,25 @@ impl RuLstmPreset {
             batch_size: 128,
             lr: 0.01,
             momentum: 0.9,
+            patience: None,
         }
     }
-    /// Minutes on 2 cores on the `small` world: a smaller model, fewer but more (smaller) batches
-    /// and a higher rate so that 10 epochs converge, lighter dropout for 64-d inputs, no SCP.
-    /// Chosen for convergence of the vanilla arm (validation top-5 at 1 s, one seed), before any
-    /// enhanced arm existed.
+    /// Minutes on 2 cores on the `small` world: a smaller model, more (smaller) batches, no SCP,
+    /// and early stopping on the selection part (patience 5, at most 40 epochs): with 10 fixed
+    /// epochs the vanilla arm still improved at its last epoch. Learning rate and dropout are
+    /// `experiments tune-baseline`'s choice for the vanilla arm on the selection part (lr 0.01 /
+    /// 0.03 / 0.1 x dropout 0.2 / 0.5, two seeds; docs/runs.md), used unchanged for every arm.
     pub fn quick(_task: Task) -> Self {
         RuLstmPreset {
             name: "quick".into(),
             hidden: 128,
-            dropout: 0.5,
-            epochs: 10,
+            dropout: 0.2,
+            epochs: 40,
             scp_epochs: 0,
             batch_size: 32,
             lr: 0.03,
             momentum: 0.9,
+            patience: Some(5),
         }
     }
     /// Every difference from the paper's settings, for the report.
@@ -71,11 +78,16 @@ impl RuLstmPreset {
                 self.hidden, p.hidden
             ));
         }
-        if self.epochs != p.epochs {
-            d.push(format!(
+        match self.patience {
+            Some(k) => d.push(format!(
+                "early stopping on the selection part: patience {k}, at most {} epochs (paper: {} epochs, best epoch kept)",
+                self.epochs, p.epochs
+            )),
+            None if self.epochs != p.epochs => d.push(format!(
                 "{} training epochs (paper {})",
                 self.epochs, p.epochs
-            ));
+            )),
+            None => {}
         }
         if self.scp_epochs != p.scp_epochs {
             d.push(format!(
@@ -109,14 +121,19 @@ pub struct ArmResult {
     pub seconds: f64,
 }
 
-/// Sequences of one branch for both splits.
+/// Sequences of one branch for the three splits.
 pub struct BranchData {
+    /// The fit part of the training split (trained on).
     pub train: SequenceSet,
+    /// The selection part (the best epoch and early stopping are decided on it).
+    pub selection: SequenceSet,
+    /// Reported only.
     pub val: SequenceSet,
 }
 
 pub fn load_branch(
     root: &DataRoot,
+    splits: &crate::splits::Splits,
     branch: &str,
     task: Task,
 ) -> Result<BranchData, rulstm::dataset::DatasetError> {
@@ -126,24 +143,22 @@ pub fn load_branch(
     };
     let c = root.annotations.actions.num_actions();
     let sc = SamplerConfig::default();
+    let load = |name: &str, segments: &[rulstm::Segment]| {
+        SequenceSet::load(name, segments, store, task, c, &sc)
+    };
     Ok(BranchData {
-        train: SequenceSet::load("training", &root.annotations.training, store, task, c, &sc)?,
-        val: SequenceSet::load(
-            "validation",
-            &root.annotations.validation,
-            store,
-            task,
-            c,
-            &sc,
-        )?,
+        train: load("fit", &splits.fit)?,
+        selection: load("selection", &splits.selection)?,
+        val: load("validation", &splits.validation)?,
     })
 }
 
-/// Trains one arm with one seed (SCP first when the preset asks for it) and evaluates it on
-/// validation. Checkpoints go to `ckpt/` so an interrupted run resumes; what they were trained on
+/// Trains one arm with one seed (SCP first when the preset asks for it) on the fit part, picks
+/// its epoch on the selection part (stopping early when the preset has a patience), and
+/// evaluates it on validation. Checkpoints go to `ckpt/` so an interrupted run resumes; what they were trained on
 /// is recorded there first and a resume on other inputs is refused (`inputs::ArmInputs`). With `adapted` (the
-/// training and validation HM features), the branch enters them through its learned adapter:
-/// x + W a + b.
+/// fit, selection and validation HM features), the branch enters them through its learned
+/// adapter: x + W a + b.
 pub fn train_arm(
     root: &DataRoot,
     data: &BranchData,
@@ -151,7 +166,7 @@ pub fn train_arm(
     preset: &RuLstmPreset,
     seed: u64,
     ckpt: &Path,
-    adapted: Option<(&tch::Tensor, &tch::Tensor)>,
+    adapted: Option<[&tch::Tensor; 3]>,
 ) -> Result<ArmResult, ArmsError> {
     let t0 = std::time::Instant::now();
     let vs = nn::VarStore::new(Device::Cpu);
@@ -171,16 +186,21 @@ pub fn train_arm(
             ..preset.clone()
         },
         training_sequences: inputs::sequences_digest(&data.train),
+        selection_sequences: inputs::sequences_digest(&data.selection),
         validation_sequences: inputs::sequences_digest(&data.val),
-        adapter_features: adapted.map(|(t, v)| (inputs::tensor_hex(t), inputs::tensor_hex(v))),
+        adapter_features: adapted.map(|a| a.map(inputs::tensor_hex)),
     }
     .record_or_check(ckpt)?;
     let model = {
         let _rng = common::rng::torch_rng();
         tch::manual_seed(seed as i64);
-        Branch::new(&vs.root(), &cfg, adapted.map(|(t, _)| t.size()[2] as usize))
+        Branch::new(
+            &vs.root(),
+            &cfg,
+            adapted.map(|[t, ..]| t.size()[2] as usize),
+        )
     };
-    let added = (adapted.map(|a| a.0), adapted.map(|a| a.1));
+    let added = (adapted.map(|a| a[0]), adapted.map(|a| a[1]));
     let base = TrainConfig {
         epochs: preset.epochs,
         batch_size: preset.batch_size,
@@ -188,6 +208,7 @@ pub fn train_arm(
         momentum: preset.momentum,
         seed,
         unroll: Unroll::Repeat,
+        patience: preset.patience,
         stop_after: None,
     };
     if preset.scp_epochs > 0 {
@@ -200,7 +221,7 @@ pub fn train_arm(
             &model,
             &vs,
             &[&data.train],
-            &[&data.val],
+            &[&data.selection],
             added,
             &root.annotations.actions,
             &scp,
@@ -213,7 +234,7 @@ pub fn train_arm(
         &model,
         &vs,
         &[&data.train],
-        &[&data.val],
+        &[&data.selection],
         added,
         &root.annotations.actions,
         &base,
@@ -224,7 +245,7 @@ pub fn train_arm(
     let metrics = evaluate_sets(
         &model,
         &[&data.val],
-        added.1,
+        adapted.map(|a| a[2]),
         &root.annotations.actions,
         root.annotations.many_shot.as_ref(),
         512,
@@ -279,6 +300,7 @@ pub fn train_arms(
     } else {
         Some(BranchData {
             train: data.train.with_added(&added.train)?,
+            selection: data.selection.with_added(&added.selection)?,
             val: data.val.with_added(&added.val)?,
         })
     };
@@ -292,7 +314,7 @@ pub fn train_arms(
             (
                 "enhanced",
                 enhanced.as_ref().unwrap_or(data),
-                adapter.then_some((&added.train, &added.val)),
+                adapter.then_some([&added.train, &added.selection, &added.val]),
             ),
         ];
         for (arm, arm_data, adapted) in arms {

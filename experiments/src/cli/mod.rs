@@ -6,6 +6,7 @@ pub mod data;
 pub mod hmf;
 pub mod reproduce;
 pub mod run;
+pub mod tune;
 
 use anyhow::{Context, Result};
 use clap::ValueEnum;

@@ -54,7 +54,7 @@ pub enum Modality {
 }
 
 impl Modality {
-    fn name(self) -> &'static str {
+    pub fn name(self) -> &'static str {
         match self {
             Modality::Rgb => "rgb",
             Modality::Flow => "flow",
@@ -118,6 +118,16 @@ pub struct RunArgs {
     /// A control run (see `reproduce`): shuffled-cache or hands-only.
     #[arg(long, value_enum, default_value_t = Control::None)]
     pub control: Control,
+    /// Fraction of the training videos held out as the selection part (epochs and early
+    /// stopping are decided on it; validation is only reported).
+    #[arg(long, default_value_t = 0.15)]
+    pub selection_fraction: f64,
+    /// Seed of the draw of the selection videos.
+    #[arg(long, default_value_t = 0)]
+    pub selection_seed: u64,
+    /// Name the selection videos instead of drawing them (comma-separated video ids).
+    #[arg(long, value_delimiter = ',')]
+    pub selection_videos: Option<Vec<String>>,
 }
 
 /// What a run leaves for `reproduce`.
@@ -148,6 +158,17 @@ impl RunArgs {
             hm_adapter: false,
             cache: None,
             control: Control::None,
+            selection_fraction: 0.15,
+            selection_seed: 0,
+            selection_videos: None,
+        }
+    }
+
+    pub(super) fn selection(&self) -> experiments::splits::SelectionSpec {
+        experiments::splits::SelectionSpec {
+            fraction: self.selection_fraction,
+            seed: self.selection_seed,
+            videos: self.selection_videos.clone(),
         }
     }
 
@@ -201,6 +222,7 @@ impl RunArgs {
             "hm_adapter": self.hm_adapter,
             "control": self.control,
             "cache": self.cache,
+            "selection": self.selection(),
         });
         let text = serde_json::to_string(&settings)?;
         Ok(experiments::data_root::fingerprint(&[text.as_bytes()])[..8].to_string())
@@ -225,6 +247,13 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
     let task = args.protocol.task();
     let preset = args.rulstm_preset();
     let (data, root) = data_root(&args)?;
+    let splits = experiments::splits::Splits::carve(
+        &root.annotations.training,
+        &root.annotations.validation,
+        &args.selection(),
+    )
+    .context("carving the selection part from the training split")?;
+    eprintln!("splits: {}", splits.describe());
     if args.preset == RunPreset::Paper {
         eprintln!("{}", paper_estimate(&root, &preset, args.seeds));
     }
@@ -232,11 +261,12 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     eprintln!("run folder: {}", out.display());
     let branch = args.branch.name();
-    let sequences = experiments::arms::load_branch(&root, branch, task)
+    let sequences = experiments::arms::load_branch(&root, &splits, branch, task)
         .with_context(|| format!("loading the {branch} sequences"))?;
     eprintln!(
-        "{branch}: {} training / {} validation sequences of {} x {}",
+        "{branch}: {} fit / {} selection / {} validation sequences of {} x {}",
         sequences.train.len(),
+        sequences.selection.len(),
         sequences.val.len(),
         sequences.train.features.size()[1],
         sequences.train.dim()
@@ -244,14 +274,13 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
     let (cache, unihand) = match &args.cache {
         Some(dir) => (given_cache(dir, &root)?, None),
         None => {
-            let unihand = unihand_stage(&args, &root)?;
+            let unihand = unihand_stage(&args, &root, &splits)?;
             (cache_stage(&root, &unihand, task)?, Some(unihand))
         }
     };
     let added = AddedFeatures::prepare(
         &cache,
-        &sequences.train,
-        &sequences.val,
+        [&sequences.train, &sequences.selection, &sequences.val],
         task,
         args.scaling(),
         args.control,
@@ -263,6 +292,7 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
         step_header(task),
         args.protocol.steps(),
     );
+    let probes = probe_stage(&root, &splits, args.branch, task, &comparison.rows)?;
     let report = RunReport {
         title: format!("{:?}, {branch} branch", args.protocol),
         data: &data,
@@ -284,6 +314,8 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
             unihand.as_ref().map(|u| &u.cfg),
             &cache,
         ),
+        splits: splits.describe(),
+        probes: &probes,
     };
     write_outputs(&args, &out, &report, &cache, unihand.as_ref())?;
     println!("{}\n{}", comparison.table, comparison.verdict);
@@ -306,18 +338,25 @@ fn step_header(task: Task) -> &'static str {
     }
 }
 
-/// The data root: `--data`, or the built-in `small` world generated once into .cache/worlds/.
 fn data_root(args: &RunArgs) -> Result<(PathBuf, DataRoot)> {
-    let data = match &args.data {
-        Some(d) => d.clone(),
+    given_or_builtin_root(args.data.as_deref(), args.hand_signal)
+}
+
+/// The data root: `data`, or the built-in `small` world generated once into .cache/worlds/.
+pub(super) fn given_or_builtin_root(
+    data: Option<&Path>,
+    hand_signal: f64,
+) -> Result<(PathBuf, DataRoot)> {
+    let data = match data {
+        Some(d) => d.to_path_buf(),
         None => {
-            let d = PathBuf::from(format!(".cache/worlds/small-seed0-hs{}", args.hand_signal));
+            let d = PathBuf::from(format!(".cache/worlds/small-seed0-hs{hand_signal}"));
             std::fs::create_dir_all(".cache/worlds").context("creating .cache/worlds")?;
             synth_world(&SynthArgs {
                 out: d.clone(),
                 preset: Preset::Small,
                 seed: 0,
-                hand_signal: args.hand_signal,
+                hand_signal,
                 ek55_csvs: None,
                 max_videos: None,
                 no_head_lead: false,
@@ -348,18 +387,23 @@ fn given_cache(dir: &Path, root: &DataRoot) -> Result<HmCache> {
     Ok(cache)
 }
 
-/// Uni-Hand trained on the training split only (reused when already trained), with its
-/// trajectory table.
-fn unihand_stage(args: &RunArgs, root: &DataRoot) -> Result<RunUniHand> {
+/// Uni-Hand trained on the fit part of the training split only (reused when already trained),
+/// with its trajectory table.
+fn unihand_stage(
+    args: &RunArgs,
+    root: &DataRoot,
+    splits: &experiments::splits::Splits,
+) -> Result<RunUniHand> {
     let cfg = args.unihand_config(root.rgb.dim());
-    let dir = experiments::unihand_job::unihand_dir(root, &cfg)?;
+    let dir = experiments::unihand_job::unihand_dir(root, splits, &cfg)?;
     let t0 = std::time::Instant::now();
     let bar = progress_bar("Uni-Hand [{bar:30}] {pos}/{len} steps, loss {prefix}, eta {eta}");
-    let unihand = experiments::unihand_job::train_for_run(root, &cfg, &dir, &mut |s, n, l| {
-        bar.set_length(n as u64);
-        bar.set_position(s as u64);
-        bar.set_prefix(format!("{l:.3}"));
-    })?;
+    let unihand =
+        experiments::unihand_job::train_for_run(root, splits, &cfg, &dir, &mut |s, n, l| {
+            bar.set_length(n as u64);
+            bar.set_position(s as u64);
+            bar.set_prefix(format!("{l:.3}"));
+        })?;
     bar.finish_and_clear();
     let (t, state) = (&unihand.trajectories.validation, &unihand.trained.state);
     eprintln!(
@@ -434,6 +478,37 @@ fn arms_stage(
     Ok(arms)
 }
 
+/// The linear probe on the branch's own features at each reported anticipation step (none for
+/// early recognition: the probe reads one frame at an anticipation time stamp).
+fn probe_stage(
+    root: &DataRoot,
+    splits: &experiments::splits::Splits,
+    branch: Modality,
+    task: Task,
+    rows: &[experiments::report::ComparisonRow],
+) -> Result<Vec<experiments::probe::ProbeStep>> {
+    if task != Task::Anticipation {
+        return Ok(Vec::new());
+    }
+    let t0 = std::time::Instant::now();
+    let store = match branch {
+        Modality::Rgb => &root.rgb,
+        Modality::Flow => &root.flow,
+    };
+    let probes = rows
+        .iter()
+        .map(|r| experiments::probe::branch_probe(root, store, splits, r.step, 0))
+        .collect::<Result<Vec<_>, _>>()
+        .context("the linear probe of the report's baseline row")?;
+    eprintln!(
+        "linear probe on the {} features at {} steps: {:.1} s",
+        branch.name(),
+        probes.len(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(probes)
+}
+
 fn progress_bar(template: &str) -> indicatif::ProgressBar {
     let bar = indicatif::ProgressBar::new(0);
     bar.set_style(indicatif::ProgressStyle::with_template(template).expect("template"));
@@ -460,6 +535,7 @@ fn write_outputs(
         "hm_scaling": args.scaling(), "data": report.data, "seeds": args.seeds, "preset": report.preset,
         "deviations": report.preset.deviations(args.protocol.task()), "results": results,
         "comparison": report.comparison.rows, "unihand": unihand.map(|u| &u.cfg),
+        "splits": report.splits, "probe": report.probes,
         "trajectories": unihand.map(|u| &u.trajectories), "cache": cache.dir,
         "provenance": experiments::report::provenance(serde_json::json!({"world": world})),
     });

@@ -28,6 +28,10 @@ pub struct RunReport<'a> {
     /// None when the HM features came from a given cache.
     pub trajectories: Option<&'a TrajectoryTable>,
     pub deviations: Vec<String>,
+    /// The three splits, as `Splits::describe` gives them.
+    pub splits: String,
+    /// The linear probe on the branch's features at each reported anticipation step.
+    pub probes: &'a [crate::probe::ProbeStep],
 }
 
 impl RunReport<'_> {
@@ -42,6 +46,10 @@ impl RunReport<'_> {
             String::new(),
             format!("Data root: `{}`{synthetic}.", self.data.display()),
             format!(
+                "Splits: {}. Every decision (best epoch, early stopping, probe regularisation) is made on the selection part; validation is only reported.",
+                self.splits
+            ),
+            format!(
                 "Seeds: {}. Preset: {}. Control: {}. Wall time: {:.1} s.",
                 self.seeds,
                 self.preset.name,
@@ -54,6 +62,7 @@ impl RunReport<'_> {
             self.comparison.table.clone(),
             self.comparison.verdict.clone(),
             String::new(),
+            probe_section(&self.comparison.rows, self.probes),
             "## Vanilla RU-LSTM, verb / noun / action".into(),
             String::new(),
             top5_table(&self.arms.vanilla, self.step_header, self.steps),
@@ -127,4 +136,40 @@ fn unihand_settings(c: &UniHandConfig) -> String {
         c.recipe.loss.trajectory, c.ablation.egomotion_scale, c.ablation.displacement_scale, c.ablation.forecast_fraction,
         conditioned, motion, c.ablation.rollout_training
     )
+}
+
+/// The baseline's strength: vanilla against a linear probe on the same features, step by step.
+fn probe_section(rows: &[super::ComparisonRow], probes: &[crate::probe::ProbeStep]) -> String {
+    if probes.is_empty() {
+        return String::new();
+    }
+    let mut out = String::from(
+        "## Baseline strength: vanilla vs a linear probe on the same features (validation split)\n\n\
+         The probe: multinomial logistic regression on the branch's feature at the step's frame, fitted on the fit part, L2 weight chosen on the selection part.\n\n\
+         | anticipation time (s) | probe top-5 (%) | probe L2 | vanilla top-5 (%) | vanilla - probe (points) |\n|---|---|---|---|---|\n",
+    );
+    let mut within = 0;
+    let mut compared = 0;
+    for r in rows {
+        let Some(p) = probes.iter().find(|p| (p.time_s - r.step).abs() < 1e-9) else {
+            continue;
+        };
+        let gap = r.vanilla_mean - 100.0 * p.top5_accuracy;
+        compared += 1;
+        if gap >= -1.0 {
+            within += 1;
+        }
+        out += &format!(
+            "| {:.2} | {:.2} | {} | {:.2} | {:+.2} |\n",
+            r.step,
+            100.0 * p.top5_accuracy,
+            p.l2,
+            r.vanilla_mean,
+            gap
+        );
+    }
+    out += &format!(
+        "\nVanilla is within 1 point of the probe or above at {within} of {compared} steps.\n"
+    );
+    out
 }
