@@ -4,35 +4,10 @@
 
 use feature_cache::hm_cache::{CacheMeta, HmCacheWriter, ShardData, SCHEMA_VERSION};
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
-fn exp(cwd: &Path, args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_experiments"))
-        .current_dir(cwd)
-        .args(args)
-        .env("RUST_BACKTRACE", "0")
-        .output()
-        .expect("the experiments binary runs")
-}
-
-fn tiny(dir: &Path) -> std::path::PathBuf {
-    let data = dir.join("tiny");
-    let o = exp(
-        dir,
-        &[
-            "data",
-            "synth",
-            "--preset",
-            "tiny",
-            "--seed",
-            "6",
-            "--out",
-            data.to_str().unwrap(),
-        ],
-    );
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    data
-}
+mod support;
+use support::{exp, tiny};
 
 #[test]
 fn run_writes_report_tables_and_plots() {

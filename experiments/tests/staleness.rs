@@ -3,35 +3,10 @@
 //! earlier run's checkpoints. (`run --cache` from another data root: `run_cli.rs`.)
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
-fn exp(cwd: &Path, args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_experiments"))
-        .current_dir(cwd)
-        .args(args)
-        .env("RUST_BACKTRACE", "0")
-        .output()
-        .expect("the experiments binary runs")
-}
-
-fn tiny(dir: &Path) -> PathBuf {
-    let data = dir.join("tiny");
-    let o = exp(
-        dir,
-        &[
-            "data",
-            "synth",
-            "--preset",
-            "tiny",
-            "--seed",
-            "6",
-            "--out",
-            data.to_str().unwrap(),
-        ],
-    );
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    data
-}
+mod support;
+use support::{exp, tiny};
 
 /// Replaces the first occurrence of `from` in the file by `to` (same length), returning the
 /// original bytes.

@@ -211,12 +211,8 @@ pub fn train_arm(
         patience: preset.patience,
         stop_after: None,
     };
-    if preset.scp_epochs > 0 {
-        let scp = TrainConfig {
-            epochs: preset.scp_epochs,
-            unroll: Unroll::SequenceCompletion,
-            ..base.clone()
-        };
+    // SCP pre-training (when the preset has it), then the anticipation objective, each resumable
+    let stage = |tc: &TrainConfig, dir: &str| {
         fit(
             &model,
             &vs,
@@ -224,24 +220,21 @@ pub fn train_arm(
             &[&data.selection],
             added,
             &root.annotations.actions,
-            &scp,
-            Some(&ckpt.join("scp")),
+            tc,
+            Some(&ckpt.join(dir)),
             true,
             &mut |_, _| {},
-        )?;
+        )
+    };
+    if preset.scp_epochs > 0 {
+        let scp = TrainConfig {
+            epochs: preset.scp_epochs,
+            unroll: Unroll::SequenceCompletion,
+            ..base.clone()
+        };
+        stage(&scp, "scp")?;
     }
-    let state = fit(
-        &model,
-        &vs,
-        &[&data.train],
-        &[&data.selection],
-        added,
-        &root.annotations.actions,
-        &base,
-        Some(&ckpt.join("fine")),
-        true,
-        &mut |_, _| {},
-    )?;
+    let state = stage(&base, "fine")?;
     let metrics = evaluate_sets(
         &model,
         &[&data.val],

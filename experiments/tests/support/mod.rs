@@ -1,0 +1,34 @@
+//! What the CLI tests share: the binary run in a folder, and the tiny world written by it.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// `experiments ARGS` run in `cwd` (no backtraces in the stderr the tests read).
+pub fn exp(cwd: &Path, args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_experiments"))
+        .current_dir(cwd)
+        .args(args)
+        .env("RUST_BACKTRACE", "0")
+        .output()
+        .expect("the experiments binary runs")
+}
+
+/// The tiny synthetic world (seed 6) written by `data synth` into `dir/tiny`.
+pub fn tiny(dir: &Path) -> PathBuf {
+    let data = dir.join("tiny");
+    let o = exp(
+        dir,
+        &[
+            "data",
+            "synth",
+            "--preset",
+            "tiny",
+            "--seed",
+            "6",
+            "--out",
+            data.to_str().unwrap(),
+        ],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    data
+}
