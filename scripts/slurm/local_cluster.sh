@@ -14,7 +14,7 @@ start() {
     [[ "$(id -u)" -eq 0 ]] || { echo "local_cluster: slurm and munge are not installed and this is not root" >&2; exit 1; }
     export DEBIAN_FRONTEND=noninteractive
     apt-get update -qq >&2
-    apt-get install -y -qq --no-install-recommends slurmctld slurmd slurm-client munge >&2
+    apt-get install -y -qq slurmctld slurmd slurm-client munge >&2
   fi
   mkdir -p "$dir/state" "$dir/spool" "$dir/log"
   # munge: its key comes with the package; the daemon runs as the munge user
