@@ -10,7 +10,7 @@
 use experiments::arms::{load_branch, train_arms, RuLstmPreset};
 use experiments::cache_job::{build_for_run, StepSet};
 use experiments::data_root::DataRoot;
-use experiments::fusion::{AddedFeatures, Control, HmScaling};
+use experiments::fusion::{AddedFeatures, Control, HmScaling, InjectionForm};
 use experiments::report::{paired_table, Steps};
 use experiments::splits::{SelectionSpec, Splits};
 use experiments::unihand_job::{train_for_run, unihand_dir};
@@ -60,7 +60,8 @@ fn main() -> anyhow::Result<()> {
     )?;
     // vanilla and enhanced RU-LSTM over the same seeds, then the paired table
     let preset = RuLstmPreset::quick(Task::Anticipation);
-    let arms = train_arms(&root, &rgb, &added, false, &preset, seeds, &out, &mut |r| {
+    let form = InjectionForm::Add;
+    let arms = train_arms(&root, &rgb, &added, form, &preset, seeds, &out, &mut |r| {
         println!(
             "{} seed {}: best epoch {}",
             r.arm, r.seed, r.state.best_epoch

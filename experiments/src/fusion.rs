@@ -30,6 +30,84 @@ pub enum HmScaling {
     Standardised,
 }
 
+/// How the enhanced branch adds the HM features a to its input x: every form is additive in the
+/// branch input (the paper's fusion is `add`).
+#[derive(Clone, Copy, PartialEq, Eq, Debug, Default, serde::Serialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum InjectionForm {
+    /// x + a, a scaled by `HmScaling` (the paper's fusion).
+    #[default]
+    Add,
+    /// x + s a with a learned scalar gain s (initialised to 1), trained with the branch.
+    Gain,
+    /// x + W a + b, a learned linear map (default initialisation), trained with the branch.
+    Affine,
+    /// x + W a, W initialised to diag(sd(x_c) / sd(a_c)) over the fit part, so each channel of
+    /// W a starts with the variance of the feature channel it joins; W is trained with the branch.
+    Matched,
+}
+
+impl InjectionForm {
+    pub fn describe(self) -> &'static str {
+        match self {
+            InjectionForm::Add => "x + a",
+            InjectionForm::Gain => "x + s a (learned scalar s, initialised to 1)",
+            InjectionForm::Affine => "x + W a + b (learned, default initialisation)",
+            InjectionForm::Matched => {
+                "x + W a (learned, W initialised to diag(sd(x) / sd(a)) per channel on the fit part)"
+            }
+        }
+    }
+
+    /// The branch's learned injection for this form (none for `add`: the sum is formed before
+    /// training). `features` and `added` are the fit part's [N, T, F] and [N, T, A].
+    pub fn branch_injection(
+        self,
+        features: &Tensor,
+        added: &Tensor,
+    ) -> Option<rulstm::branch::Injection> {
+        use rulstm::branch::Injection;
+        match self {
+            InjectionForm::Add => None,
+            InjectionForm::Gain => Some(Injection::Gain),
+            InjectionForm::Affine => Some(Injection::Affine {
+                from: added.size()[2] as usize,
+            }),
+            InjectionForm::Matched => Some(Injection::Matched {
+                scale: matched_scale(features, added),
+            }),
+        }
+    }
+}
+
+/// Per channel, sd(x_c) / sd(a_c): x over every step of the fit part, a over its valid steps
+/// (steps without a usable hand are zeros and stay out of the statistics).
+pub fn matched_scale(features: &Tensor, added: &Tensor) -> Vec<f32> {
+    let (_, _, sd_x) = valid_rows_stats(features, false);
+    let (_, _, sd_a) = valid_rows_stats(added, true);
+    sd_x.iter().zip(&sd_a).map(|(x, a)| x / a).collect()
+}
+
+/// (rows, mean, sd) per channel of a [N, T, d] tensor's rows (only rows not all zero with
+/// `valid_only`); sd is clamped away from 0.
+fn valid_rows_stats(t: &Tensor, valid_only: bool) -> (i64, Vec<f32>, Vec<f32>) {
+    let d = t.size()[2];
+    let flat = t.reshape([-1, d]);
+    let rows = if valid_only {
+        let valid = flat.abs().sum_dim_intlist(-1, false, Kind::Float).gt(0.0);
+        flat.index_select(0, &valid.nonzero().squeeze_dim(1))
+    } else {
+        flat
+    };
+    let n = rows.size()[0];
+    if n < 2 {
+        return (n, vec![0.0; d as usize], vec![1.0; d as usize]);
+    }
+    let mean = Vec::<f32>::try_from(rows.mean_dim(0, false, Kind::Float)).expect("f32");
+    let sd = Vec::<f32>::try_from(rows.std_dim(0, true, false).clamp_min(1e-6)).expect("f32");
+    (n, mean, sd)
+}
+
 /// Controls: runs where a real gain must vanish or survive (the negative control world is
 /// `--hand-signal 0`).
 #[derive(Clone, Copy, PartialEq, Eq, Debug, serde::Serialize, clap::ValueEnum)]
@@ -143,20 +221,8 @@ fn rescaled<const N: usize>(
     scale: bool,
 ) -> ([Tensor; N], Vec<f32>, Vec<f32>) {
     let d = train.size()[2];
-    let flat = train.reshape([-1, d]);
-    let valid = flat.abs().sum_dim_intlist(-1, false, Kind::Float).gt(0.0);
-    let rows = flat.index_select(0, &valid.nonzero().squeeze_dim(1));
-    let (mean, std) = if rows.size()[0] > 1 {
-        (
-            rows.mean_dim(0, false, Kind::Float),
-            rows.std_dim(0, true, false).clamp_min(1e-6),
-        )
-    } else {
-        (
-            Tensor::zeros([d], (Kind::Float, tch::Device::Cpu)),
-            Tensor::ones([d], (Kind::Float, tch::Device::Cpu)),
-        )
-    };
+    let (_, mean, std) = valid_rows_stats(train, true);
+    let (mean, std) = (Tensor::from_slice(&mean), Tensor::from_slice(&std));
     let divisor = if scale {
         std.shallow_clone()
     } else {

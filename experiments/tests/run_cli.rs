@@ -84,8 +84,8 @@ fn run_writes_report_tables_and_plots() {
         serde_json::from_str(&std::fs::read_to_string(again.join("results.json")).unwrap())
             .unwrap();
     assert_eq!(json["comparison"], j2["comparison"]);
-    // --hm-adapter changes only the enhanced arm (same seeds: the vanilla arm is identical) and
-    // is listed as a deviation
+    // a learned injection (x + s a) changes only the enhanced arm (same seeds: the vanilla arm is
+    // identical), is listed as a deviation, and its learned gain is saved with the run
     let adapted = dir.path().join("adapted");
     let o = exp(
         dir.path(),
@@ -98,7 +98,8 @@ fn run_writes_report_tables_and_plots() {
             "2",
             "--epochs",
             "2",
-            "--hm-adapter",
+            "--injection",
+            "gain",
             "--out",
             adapted.to_str().unwrap(),
         ],
@@ -117,9 +118,39 @@ fn run_writes_report_tables_and_plots() {
     };
     assert_eq!(col(&json, "vanilla_mean"), col(&j3, "vanilla_mean"));
     assert_ne!(col(&json, "enhanced_mean"), col(&j3, "enhanced_mean"));
+    assert_eq!(j3["injection"], "gain");
     assert!(std::fs::read_to_string(adapted.join("report.md"))
         .unwrap()
-        .contains("learned linear adapter"));
+        .contains("x + s a (learned scalar s"));
+    for seed in 0..2 {
+        let saved = adapted.join(format!(
+            "checkpoints/enhanced-seed{seed}/injection.safetensors"
+        ));
+        let named = tch::Tensor::read_safetensors(&saved).unwrap();
+        assert_eq!(named.len(), 1);
+        assert_eq!(named[0].0, "adapter.gain");
+        let gain = j3["results"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|r| r["arm"] == "enhanced" && r["seed"] == seed)
+            .unwrap()["injection_gain"]
+            .as_f64()
+            .unwrap();
+        assert!(gain.is_finite() && gain != 1.0, "seed {seed}: gain {gain}");
+        assert!((named[0].1.double_value(&[0]) - gain).abs() < 1e-6);
+    }
+    // the probes say where the hand signal goes, at every reported step
+    assert!(report.contains("Where the hand signal goes"), "{report}");
+    let probes = json["probe"].as_array().unwrap();
+    assert_eq!(probes.len(), 8);
+    for p in probes {
+        for k in ["top5_accuracy", "concatenated_top5", "added_top5"] {
+            let v = p[k].as_f64().unwrap();
+            assert!((0.0..=1.0).contains(&v), "{k} = {v}");
+        }
+        assert!(p["concatenated_gain"]["ci95"].is_array());
+    }
     // quick centres the HM features by default (a listed deviation); --hm-scaling raw adds them as
     // cached and changes only the enhanced arm
     assert_eq!(json["hm_scaling"], "centred");

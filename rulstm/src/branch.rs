@@ -1,7 +1,8 @@
-//! What the trainer trains: a single branch (optionally with the opt-in adapter for added
-//! features of another width) or the MATT fusion of branches.
+//! What the trainer trains: a single branch (optionally with a learned injection of added
+//! features) or the MATT fusion of branches.
 
 use crate::model::{RuLstm, RuLstmConfig, RuLstmFusion, Unroll};
+use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
 use tch::Tensor;
 
@@ -17,28 +18,81 @@ pub trait SequenceModel {
     ) -> Tensor;
 }
 
-/// One RU-LSTM branch. With `adapter`, added features of width A enter as x + W a (a learned
-/// linear map A -> F, parameters `adapter.weight` / `adapter.bias`); without it, added features
-/// must already be summed into the inputs (x' = x + a, the paper's additive fusion).
+/// How a branch's learned injection takes added features a [B, T, A] into its input
+/// x [B, T, F]. Without one, added features are summed into the inputs by the caller
+/// (x' = x + a, the paper's additive fusion). Every form stays additive in the branch input.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Injection {
+    /// x + s a, a learned scalar `adapter.gain` initialised to 1 (A = F).
+    Gain,
+    /// x + W a + b, a learned linear map `adapter.weight` [F, A], `adapter.bias` [F]
+    /// (PyTorch's default initialisation).
+    Affine { from: usize },
+    /// x + W a with `adapter.weight` initialised to diag(`scale`) (A = F) and no bias: the
+    /// caller's scale sets how strong a enters the sum at the start; W is then learned.
+    Matched { scale: Vec<f32> },
+}
+
+#[derive(Debug)]
+enum Injector {
+    Gain(Tensor),
+    Linear(nn::Linear),
+}
+
+/// One RU-LSTM branch, with an optional learned injection of added features.
 #[derive(Debug)]
 pub struct Branch {
     pub net: RuLstm,
-    pub adapter: Option<nn::Linear>,
+    injector: Option<Injector>,
 }
 
 impl Branch {
-    pub fn new(p: &nn::Path, cfg: &RuLstmConfig, adapter_from: Option<usize>) -> Self {
-        let adapter = adapter_from.map(|a| {
-            nn::linear(
+    /// The RU-LSTM's parameters are created first, so for a given torch seed a branch with an
+    /// injection starts from the same RU-LSTM weights as one without.
+    pub fn new(p: &nn::Path, cfg: &RuLstmConfig, injection: Option<&Injection>) -> Self {
+        let net = RuLstm::new(p, cfg);
+        let f = cfg.feat_in as i64;
+        let injector = injection.map(|inj| match inj {
+            Injection::Gain => Injector::Gain((p / "adapter").ones("gain", &[1])),
+            Injection::Affine { from } => Injector::Linear(nn::linear(
                 p / "adapter",
-                a as i64,
-                cfg.feat_in as i64,
+                *from as i64,
+                f,
                 Default::default(),
-            )
+            )),
+            Injection::Matched { scale } => {
+                let lin = nn::linear(
+                    p / "adapter",
+                    scale.len() as i64,
+                    f,
+                    nn::LinearConfig {
+                        bias: false,
+                        ..Default::default()
+                    },
+                );
+                tch::no_grad(|| {
+                    let mut ws = lin.ws.shallow_clone();
+                    ws.copy_(&Tensor::from_slice(scale).diag(0));
+                });
+                Injector::Linear(lin)
+            }
         });
-        Branch {
-            net: RuLstm::new(p, cfg),
-            adapter,
+        Branch { net, injector }
+    }
+
+    /// The learned injection's parameters (`adapter.*`), for saving beside a run's features.
+    pub fn injection_parameters(&self) -> Vec<(String, Tensor)> {
+        match &self.injector {
+            None => Vec::new(),
+            Some(Injector::Gain(g)) => vec![("adapter.gain".into(), g.detach().copy())],
+            Some(Injector::Linear(l)) => {
+                let mut v = vec![("adapter.weight".into(), l.ws.detach().copy())];
+                if let Some(b) = &l.bs {
+                    v.push(("adapter.bias".into(), b.detach().copy()));
+                }
+                v
+            }
         }
     }
 }
@@ -52,8 +106,9 @@ impl SequenceModel for Branch {
         first_step: usize,
         train: bool,
     ) -> Tensor {
-        let x = match (&self.adapter, added) {
-            (Some(ad), Some(a)) => &inputs[0] + ad.forward(a),
+        let x = match (&self.injector, added) {
+            (Some(Injector::Gain(s)), Some(a)) => &inputs[0] + s * a,
+            (Some(Injector::Linear(w)), Some(a)) => &inputs[0] + w.forward(a),
             _ => inputs[0].shallow_clone(),
         };
         self.net.forward(&x, unroll, first_step, train).logits
@@ -70,5 +125,67 @@ impl SequenceModel for RuLstmFusion {
         train: bool,
     ) -> Tensor {
         self.forward(inputs, unroll, first_step, train).logits
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::{Device, Kind};
+
+    fn branch(injection: Option<&Injection>) -> (nn::VarStore, Branch) {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let cfg = RuLstmConfig {
+            feat_in: 3,
+            hidden: 4,
+            num_class: 5,
+            dropout: 0.0,
+        };
+        tch::manual_seed(7);
+        let b = Branch::new(&vs.root(), &cfg, injection);
+        (vs, b)
+    }
+
+    #[test]
+    fn injections_start_as_documented_and_keep_the_rulstm_initialisation() {
+        let x = Tensor::randn([2, 14, 3], (Kind::Float, Device::Cpu));
+        let a = Tensor::randn([2, 14, 3], (Kind::Float, Device::Cpu));
+        let (_, plain) = branch(None);
+        let run = |b: &Branch, inputs: &Tensor, added: Option<&Tensor>| {
+            b.logits(&[inputs.shallow_clone()], added, Unroll::Repeat, 6, false)
+        };
+        let scale = vec![2.0f32, 0.5, -1.0];
+        let cases: [(Injection, Tensor); 2] = [
+            (Injection::Gain, &x + &a),
+            (
+                Injection::Matched {
+                    scale: scale.clone(),
+                },
+                &x + &a * Tensor::from_slice(&scale),
+            ),
+        ];
+        for (inj, summed) in cases {
+            let (vs, b) = branch(Some(&inj));
+            // the same RU-LSTM weights as the branch without an injection, for the same seed
+            let diff = run(&b, &summed, None) - run(&plain, &summed, None);
+            assert_eq!(diff.abs().max().double_value(&[]), 0.0, "{inj:?}");
+            // at initialisation the branch adds a as documented
+            let diff = run(&b, &x, Some(&a)) - run(&plain, &summed, None);
+            assert!(diff.abs().max().double_value(&[]) < 1e-5, "{inj:?}");
+            let names: Vec<String> = b
+                .injection_parameters()
+                .into_iter()
+                .map(|(n, _)| n)
+                .collect();
+            let vars = vs.variables();
+            assert!(names.iter().all(|n| vars.contains_key(n)), "{names:?}");
+        }
+        let (_, affine) = branch(Some(&Injection::Affine { from: 3 }));
+        let names: Vec<String> = affine
+            .injection_parameters()
+            .into_iter()
+            .map(|(n, _)| n)
+            .collect();
+        assert_eq!(names, ["adapter.weight", "adapter.bias"]);
     }
 }

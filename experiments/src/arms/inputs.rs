@@ -28,6 +28,9 @@ pub struct ArmInputs {
     pub validation_sequences: String,
     /// The HM features the branch's adapter adds (x + W a + b): fit, selection, validation.
     pub adapter_features: Option<[String; 3]>,
+    /// The branch's learned injection of them (with its initialisation).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub injection: Option<rulstm::branch::Injection>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -137,6 +140,7 @@ mod tests {
             selection_sequences: "s".into(),
             validation_sequences: "v".into(),
             adapter_features: None,
+            injection: None,
         }
     }
 

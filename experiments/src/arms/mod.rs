@@ -4,7 +4,8 @@
 pub mod inputs;
 
 use crate::data_root::DataRoot;
-use rulstm::branch::Branch;
+use crate::fusion::InjectionForm;
+use rulstm::branch::{Branch, Injection};
 use rulstm::dataset::{SequenceSet, Task};
 use rulstm::metrics::Metrics;
 use rulstm::model::{RuLstmConfig, Unroll};
@@ -119,6 +120,9 @@ pub struct ArmResult {
     pub metrics: Metrics,
     pub state: RunState,
     pub seconds: f64,
+    /// The learned scalar gain s of an `x + s a` injection.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub injection_gain: Option<f64>,
 }
 
 /// Sequences of one branch for the three splits.
@@ -157,8 +161,9 @@ pub fn load_branch(
 /// its epoch on the selection part (stopping early when the preset has a patience), and
 /// evaluates it on validation. Checkpoints go to `ckpt/` so an interrupted run resumes; what they were trained on
 /// is recorded there first and a resume on other inputs is refused (`inputs::ArmInputs`). With `adapted` (the
-/// fit, selection and validation HM features), the branch enters them through its learned
-/// adapter: x + W a + b.
+/// fit, selection and validation HM features and a learned injection), the branch adds them
+/// itself (x + s a, x + W a + b, ...); the learned parameters are written to
+/// `ckpt/injection.safetensors`.
 pub fn train_arm(
     root: &DataRoot,
     data: &BranchData,
@@ -166,7 +171,7 @@ pub fn train_arm(
     preset: &RuLstmPreset,
     seed: u64,
     ckpt: &Path,
-    adapted: Option<[&tch::Tensor; 3]>,
+    adapted: Option<([&tch::Tensor; 3], &Injection)>,
 ) -> Result<ArmResult, ArmsError> {
     let t0 = std::time::Instant::now();
     let vs = nn::VarStore::new(Device::Cpu);
@@ -188,19 +193,16 @@ pub fn train_arm(
         training_sequences: inputs::sequences_digest(&data.train),
         selection_sequences: inputs::sequences_digest(&data.selection),
         validation_sequences: inputs::sequences_digest(&data.val),
-        adapter_features: adapted.map(|a| a.map(inputs::tensor_hex)),
+        adapter_features: adapted.map(|(a, _)| a.map(inputs::tensor_hex)),
+        injection: adapted.map(|(_, i)| i.clone()),
     }
     .record_or_check(ckpt)?;
     let model = {
         let _rng = common::rng::torch_rng();
         tch::manual_seed(seed as i64);
-        Branch::new(
-            &vs.root(),
-            &cfg,
-            adapted.map(|[t, ..]| t.size()[2] as usize),
-        )
+        Branch::new(&vs.root(), &cfg, adapted.map(|(_, i)| i))
     };
-    let added = (adapted.map(|a| a[0]), adapted.map(|a| a[1]));
+    let added = (adapted.map(|(a, _)| a[0]), adapted.map(|(a, _)| a[1]));
     let base = TrainConfig {
         epochs: preset.epochs,
         batch_size: preset.batch_size,
@@ -235,10 +237,18 @@ pub fn train_arm(
         stage(&scp, "scp")?;
     }
     let state = stage(&base, "fine")?;
+    let injection = model.injection_parameters();
+    if !injection.is_empty() {
+        let path = ckpt.join("injection.safetensors");
+        tch::Tensor::write_safetensors(&injection, &path).map_err(|e| ArmsError::Save {
+            path,
+            message: e.to_string(),
+        })?;
+    }
     let metrics = evaluate_sets(
         &model,
         &[&data.val],
-        adapted.map(|a| a[2]),
+        adapted.map(|(a, _)| a[2]),
         &root.annotations.actions,
         root.annotations.many_shot.as_ref(),
         512,
@@ -249,6 +259,10 @@ pub fn train_arm(
         metrics,
         state,
         seconds: t0.elapsed().as_secs_f64(),
+        injection_gain: injection
+            .iter()
+            .find(|(n, _)| n == "adapter.gain")
+            .map(|(_, g)| g.double_value(&[0])),
     })
 }
 
@@ -261,6 +275,11 @@ pub enum ArmsError {
     Train(#[from] rulstm::train::TrainError),
     #[error(transparent)]
     Inputs(#[from] inputs::InputsError),
+    #[error("{path}: writing the learned injection: {message}")]
+    Save {
+        path: std::path::PathBuf,
+        message: String,
+    },
 }
 
 /// Both arms' results, seed by seed (`vanilla[i]` and `enhanced[i]` share seed i).
@@ -276,26 +295,27 @@ impl ArmResults {
 }
 
 /// The arms stage of a run: vanilla and enhanced RU-LSTM for seeds 0..`seeds`, checkpoints under
-/// `out/checkpoints/<arm>-seed<k>/` (an interrupted run resumes). The enhanced arm's sequences
-/// hold x + a; with `adapter` the branch adds W a + b itself. `progress` after each arm and seed.
+/// `out/checkpoints/<arm>-seed<k>/` (an interrupted run resumes). With `InjectionForm::Add` the
+/// enhanced arm's sequences hold x + a; with a learned form the branch adds the HM features
+/// itself. `progress` after each arm and seed.
 pub fn train_arms(
     root: &DataRoot,
     data: &BranchData,
     added: &crate::fusion::AddedFeatures,
-    adapter: bool,
+    form: InjectionForm,
     preset: &RuLstmPreset,
     seeds: usize,
     out: &Path,
     progress: &mut dyn FnMut(&ArmResult),
 ) -> Result<ArmResults, ArmsError> {
-    let enhanced = if adapter {
-        None
-    } else {
-        Some(BranchData {
+    let injection = form.branch_injection(&data.train.features, &added.train);
+    let enhanced = match injection {
+        Some(_) => None,
+        None => Some(BranchData {
             train: data.train.with_added(&added.train)?,
             selection: data.selection.with_added(&added.selection)?,
             val: data.val.with_added(&added.val)?,
-        })
+        }),
     };
     let mut results = ArmResults {
         vanilla: Vec::new(),
@@ -307,7 +327,9 @@ pub fn train_arms(
             (
                 "enhanced",
                 enhanced.as_ref().unwrap_or(data),
-                adapter.then_some([&added.train, &added.selection, &added.val]),
+                injection
+                    .as_ref()
+                    .map(|i| ([&added.train, &added.selection, &added.val], i)),
             ),
         ];
         for (arm, arm_data, adapted) in arms {

@@ -5,7 +5,7 @@ use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 use experiments::probe::{run_probe, ProbeInputs, ProbeResult};
 use experiments::stats::{mcnemar_exact, paired_t};
-use experiments::synth::{self, Preset, World, WorldConfig};
+use experiments::synth::{self, Family, Preset, World, WorldConfig};
 use std::path::PathBuf;
 
 #[derive(Subcommand)]
@@ -341,6 +341,10 @@ pub struct SynthArgs {
     /// Size: tiny (tests), small (the main job's default), ek55 (real EK55 CSVs, 1024-d features).
     #[arg(long, value_enum, default_value_t = Preset::Small)]
     pub preset: Preset,
+    /// The story's family: layout (the target's identity in its image position) or gaze (the
+    /// head centres the target; its identity in the egomotion and the hand's canvas path).
+    #[arg(long, value_enum, default_value_t = Family::Layout)]
+    pub family: Family,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// How much hands and head reveal the upcoming action beyond the features, in [0, 1]; 0 is the negative control.
@@ -372,7 +376,7 @@ pub struct SynthArgs {
 const INDEPENDENT_HEAD_DELAY_S: f64 = 20.0;
 
 pub fn synth_world(args: &SynthArgs) -> Result<synth::WorldSummary> {
-    let mut cfg = WorldConfig::preset(args.preset, args.seed, args.hand_signal);
+    let mut cfg = WorldConfig::family(args.preset, args.family, args.seed, args.hand_signal);
     cfg.max_videos = args.max_videos;
     if args.no_head_lead {
         cfg.story.head_lead_s = 0.0;
@@ -404,9 +408,10 @@ pub fn synth_world(args: &SynthArgs) -> Result<synth::WorldSummary> {
     let summary = synth::generate(&world, &args.out, &|m| bar.set_message(m.to_string()))?;
     bar.finish_and_clear();
     eprintln!(
-        "{}: {:?} world, seed {}, hand signal {}: {} training / {} validation segments, {} videos, {} actions, {} stored frames, {} hand rows, {} homography rows, {:.1} MB, {:.1} s",
+        "{}: {:?} world of the {} family, seed {}, hand signal {}: {} training / {} validation segments, {} videos, {} actions, {} stored frames, {} hand rows, {} homography rows, {:.1} MB, {:.1} s",
         args.out.display(),
         summary.config.preset,
+        summary.config.family.name(),
         summary.config.seed,
         summary.config.hand_signal,
         summary.training_segments,

@@ -8,10 +8,10 @@ use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use experiments::arms::{ArmResults, BranchData, RuLstmPreset};
 use experiments::data_root::DataRoot;
-use experiments::fusion::{AddedFeatures, Control, HmScaling};
+use experiments::fusion::{AddedFeatures, Control, HmScaling, InjectionForm};
 use experiments::report::run::RunReport;
 use experiments::report::Steps;
-use experiments::synth::Preset;
+use experiments::synth::{Family, Preset};
 use experiments::unihand_job::RunUniHand;
 use feature_cache::hm_cache::HmCache;
 use rulstm::dataset::Task;
@@ -83,6 +83,13 @@ pub struct RunArgs {
     /// Hand signal of the built-in world (ignored with --data).
     #[arg(long, default_value_t = 1.0)]
     pub hand_signal: f64,
+    /// Family of the built-in world (ignored with --data): layout (`small`, the default) or gaze
+    /// (the head centres the target; see docs/synthetic_world.md).
+    #[arg(long, value_enum, default_value_t = Family::Layout)]
+    pub world: Family,
+    /// Seed of the built-in world (ignored with --data).
+    #[arg(long, default_value_t = 0)]
+    pub world_seed: u64,
     /// Override the preset's RU-LSTM training epochs.
     #[arg(long, value_parser = super::positive)]
     pub epochs: Option<usize>,
@@ -106,10 +113,13 @@ pub struct RunArgs {
     /// them, paper adds them raw as the paper does). See `HmScaling`.
     #[arg(long, value_enum)]
     pub hm_scaling: Option<HmScaling>,
-    /// Opt-in: the enhanced branch adds the HM features through a learned linear adapter,
-    /// x + W a + b (trained with the branch), instead of x + a (a listed deviation). Measured: a
-    /// linear probe reads the HM features when concatenated but not once added (docs/runs.md).
-    #[arg(long)]
+    /// How the enhanced branch adds the HM features a to its input x, always additively: add
+    /// (x + a, the paper's), gain (x + s a, learned s), affine (x + W a + b, learned), matched
+    /// (x + W a, W initialised to diag(sd(x) / sd(a)) on the fit part, learned). See docs/runs.md.
+    #[arg(long, value_enum, default_value_t = InjectionForm::Add)]
+    pub injection: InjectionForm,
+    /// The same as `--injection affine` (kept for existing scripts).
+    #[arg(long, hide = true)]
     pub hm_adapter: bool,
     /// Use this HM cache (from `cache build`) instead of training Uni-Hand and building one; it is
     /// checked (clips, width, steps) before any training.
@@ -148,6 +158,8 @@ impl RunArgs {
             out: Some(out),
             preset: RunPreset::Quick,
             hand_signal: 1.0,
+            world: Family::Layout,
+            world_seed: 0,
             epochs: None,
             hidden: None,
             batch_size: None,
@@ -155,6 +167,7 @@ impl RunArgs {
             dropout: None,
             respaced_sampling: false,
             hm_scaling: None,
+            injection: InjectionForm::Add,
             hm_adapter: false,
             cache: None,
             control: Control::None,
@@ -190,6 +203,15 @@ impl RunArgs {
         p
     }
 
+    /// The injection form (`--hm-adapter` is `affine`).
+    pub fn injection(&self) -> InjectionForm {
+        if self.hm_adapter {
+            InjectionForm::Affine
+        } else {
+            self.injection
+        }
+    }
+
     /// The HM scaling: the flag's, else the preset's (quick centres, paper adds raw as the paper).
     fn scaling(&self) -> HmScaling {
         self.hm_scaling.unwrap_or(match self.preset {
@@ -219,7 +241,7 @@ impl RunArgs {
             "rulstm": self.rulstm_preset(),
             "unihand": self.unihand_config(root.rgb.dim()),
             "hm_scaling": self.scaling(),
-            "hm_adapter": self.hm_adapter,
+            "injection": self.injection(),
             "control": self.control,
             "cache": self.cache,
             "selection": self.selection(),
@@ -285,6 +307,7 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
         args.scaling(),
         args.control,
     )?;
+    let probes = probe_stage(&args, &root, &sequences, &added);
     let arms = arms_stage(&args, &root, &sequences, &added, &preset, &out)?;
     let comparison = experiments::report::paired_table(
         &arms.vanilla,
@@ -292,11 +315,17 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
         step_header(task),
         args.protocol.steps(),
     );
-    let probes = probe_stage(&root, &splits, args.branch, task, &comparison.rows)?;
     let report = RunReport {
         title: format!("{:?}, {branch} branch", args.protocol),
         data: &data,
-        synthetic: args.data.is_none(),
+        synthetic: args.data.is_none().then(|| {
+            format!(
+                "`small`, {} family, seed {}, hand signal {}",
+                args.world.name(),
+                args.world_seed,
+                args.hand_signal
+            )
+        }),
         seeds: args.seeds,
         preset: &preset,
         control: args.control,
@@ -310,12 +339,13 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
             &preset,
             task,
             added.scaling,
-            args.hm_adapter,
+            args.injection(),
             unihand.as_ref().map(|u| &u.cfg),
             &cache,
         ),
         splits: splits.describe(),
         probes: &probes,
+        injection: args.injection(),
     };
     write_outputs(&args, &out, &report, &cache, unihand.as_ref())?;
     println!("{}\n{}", comparison.table, comparison.verdict);
@@ -339,24 +369,61 @@ fn step_header(task: Task) -> &'static str {
 }
 
 fn data_root(args: &RunArgs) -> Result<(PathBuf, DataRoot)> {
-    given_or_builtin_root(args.data.as_deref(), args.hand_signal)
+    given_or_builtin_root(
+        args.data.as_deref(),
+        &BuiltinWorld {
+            family: args.world,
+            seed: args.world_seed,
+            hand_signal: args.hand_signal,
+        },
+    )
 }
 
-/// The data root: `data`, or the built-in `small` world generated once into .cache/worlds/.
+/// Which built-in `small`-sized world a run without `--data` generates.
+pub(super) struct BuiltinWorld {
+    pub family: Family,
+    pub seed: u64,
+    pub hand_signal: f64,
+}
+
+impl BuiltinWorld {
+    pub fn layout(hand_signal: f64) -> Self {
+        BuiltinWorld {
+            family: Family::Layout,
+            seed: 0,
+            hand_signal,
+        }
+    }
+
+    /// `.cache/worlds/<family->small-seed<N>-hs<S>` (`layout` has no prefix).
+    fn dir(&self) -> PathBuf {
+        let prefix = match self.family {
+            Family::Layout => String::new(),
+            f => format!("{}-", f.name()),
+        };
+        PathBuf::from(format!(
+            ".cache/worlds/{prefix}small-seed{}-hs{}",
+            self.seed, self.hand_signal
+        ))
+    }
+}
+
+/// The data root: `data`, or the built-in world generated once into .cache/worlds/.
 pub(super) fn given_or_builtin_root(
     data: Option<&Path>,
-    hand_signal: f64,
+    world: &BuiltinWorld,
 ) -> Result<(PathBuf, DataRoot)> {
     let data = match data {
         Some(d) => d.to_path_buf(),
         None => {
-            let d = PathBuf::from(format!(".cache/worlds/small-seed0-hs{hand_signal}"));
+            let d = world.dir();
             std::fs::create_dir_all(".cache/worlds").context("creating .cache/worlds")?;
             synth_world(&SynthArgs {
                 out: d.clone(),
                 preset: Preset::Small,
-                seed: 0,
-                hand_signal,
+                family: world.family,
+                seed: world.seed,
+                hand_signal: world.hand_signal,
                 ek55_csvs: None,
                 max_videos: None,
                 no_head_lead: false,
@@ -459,7 +526,7 @@ fn arms_stage(
         root,
         sequences,
         added,
-        args.hm_adapter,
+        args.injection(),
         preset,
         args.seeds,
         out,
@@ -478,35 +545,39 @@ fn arms_stage(
     Ok(arms)
 }
 
-/// The linear probe on the branch's own features at each reported anticipation step (none for
-/// early recognition: the probe reads one frame at an anticipation time stamp).
+/// The linear probes on the run's own tensors at each reported step: the features alone (the
+/// baseline row), with the HM features concatenated, and with them added as the enhanced arm.
 fn probe_stage(
+    args: &RunArgs,
     root: &DataRoot,
-    splits: &experiments::splits::Splits,
-    branch: Modality,
-    task: Task,
-    rows: &[experiments::report::ComparisonRow],
-) -> Result<Vec<experiments::probe::ProbeStep>> {
-    if task != Task::Anticipation {
-        return Ok(Vec::new());
-    }
+    sequences: &BranchData,
+    added: &AddedFeatures,
+) -> Vec<experiments::probe::ProbeStep> {
     let t0 = std::time::Instant::now();
-    let store = match branch {
-        Modality::Rgb => &root.rgb,
-        Modality::Flow => &root.flow,
-    };
-    let probes = rows
+    let labels = args
+        .protocol
+        .task()
+        .step_labels(&rulstm::SamplerConfig::default());
+    let t = sequences.train.features.size()[1] as usize;
+    let steps: Vec<(usize, f64)> = labels
         .iter()
-        .map(|r| experiments::probe::branch_probe(root, store, splits, r.step, 0))
-        .collect::<Result<Vec<_>, _>>()
-        .context("the linear probe of the report's baseline row")?;
+        .enumerate()
+        .filter(|(s, _)| args.protocol.steps().keep(*s, labels.len()))
+        .map(|(s, &l)| (t - labels.len() + s, l))
+        .collect();
+    let probes = experiments::probe::probe_steps(
+        sequences,
+        added,
+        root.annotations.actions.num_actions(),
+        &steps,
+        0,
+    );
     eprintln!(
-        "linear probe on the {} features at {} steps: {:.1} s",
-        branch.name(),
+        "linear probes (features; + HM concatenated; + HM added) at {} steps: {:.1} s",
         probes.len(),
         t0.elapsed().as_secs_f64()
     );
-    Ok(probes)
+    probes
 }
 
 fn progress_bar(template: &str) -> indicatif::ProgressBar {
@@ -532,7 +603,7 @@ fn write_outputs(
     let world = std::fs::read_to_string(report.data.join("world.json")).ok();
     let json = serde_json::json!({
         "task": format!("{:?}", args.protocol), "branch": args.branch.name(), "control": args.control,
-        "hm_scaling": args.scaling(), "data": report.data, "seeds": args.seeds, "preset": report.preset,
+        "hm_scaling": args.scaling(), "injection": args.injection(), "data": report.data, "seeds": args.seeds, "preset": report.preset,
         "deviations": report.preset.deviations(args.protocol.task()), "results": results,
         "comparison": report.comparison.rows, "unihand": unihand.map(|u| &u.cfg),
         "splits": report.splits, "probe": report.probes,

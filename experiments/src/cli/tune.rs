@@ -4,7 +4,7 @@
 //! on the selection part, at the task's selection step) wins. The validation split decides
 //! nothing: it is neither printed nor written.
 
-use super::run::{given_or_builtin_root, Modality, Protocol, RunArgs};
+use super::run::{given_or_builtin_root, BuiltinWorld, Modality, Protocol, RunArgs};
 use anyhow::{Context, Result};
 use clap::Args;
 use experiments::arms::{load_branch, train_arm, RuLstmPreset};
@@ -54,7 +54,7 @@ struct Trial {
 
 pub fn tune(args: TuneArgs) -> Result<()> {
     let t0 = std::time::Instant::now();
-    let (data, root) = given_or_builtin_root(args.data.as_deref(), 1.0)?;
+    let (data, root) = given_or_builtin_root(args.data.as_deref(), &BuiltinWorld::layout(1.0))?;
     let defaults = RunArgs::new(args.protocol, args.branch, args.out.clone());
     let splits = Splits::carve(
         &root.annotations.training,

@@ -25,7 +25,7 @@ pub enum Steps {
 }
 
 impl Steps {
-    fn keep(self, s: usize, n: usize) -> bool {
+    pub fn keep(self, s: usize, n: usize) -> bool {
         self == Steps::All || s + 1 == n
     }
 }

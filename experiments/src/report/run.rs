@@ -3,7 +3,7 @@
 
 use super::{top5_table, Comparison, Steps};
 use crate::arms::{ArmResults, RuLstmPreset};
-use crate::fusion::{Control, HmScaling};
+use crate::fusion::{Control, HmScaling, InjectionForm};
 use crate::unihand_job::TrajectoryTable;
 use feature_cache::hm_cache::HmCache;
 use hmf::model::UniHandConfig;
@@ -15,8 +15,9 @@ pub struct RunReport<'a> {
     /// "Anticipation, rgb branch".
     pub title: String,
     pub data: &'a Path,
-    /// The built-in synthetic world (every number is synthetic).
-    pub synthetic: bool,
+    /// The built-in synthetic world's description, e.g. "`small`, layout family, seed 0" (every
+    /// number is then synthetic); `None` for a given data root.
+    pub synthetic: Option<String>,
     pub seeds: usize,
     pub preset: &'a RuLstmPreset,
     pub control: Control,
@@ -30,16 +31,16 @@ pub struct RunReport<'a> {
     pub deviations: Vec<String>,
     /// The three splits, as `Splits::describe` gives them.
     pub splits: String,
-    /// The linear probe on the branch's features at each reported anticipation step.
+    /// The linear probes on the run's tensors at each reported step.
     pub probes: &'a [crate::probe::ProbeStep],
+    pub injection: InjectionForm,
 }
 
 impl RunReport<'_> {
     pub fn markdown(&self) -> String {
-        let synthetic = if self.synthetic {
-            " (built-in synthetic `small` world: every number here is synthetic)"
-        } else {
-            ""
+        let synthetic = match &self.synthetic {
+            Some(w) => format!(" (built-in synthetic world, {w}: every number here is synthetic)"),
+            None => String::new(),
         };
         let mut lines = vec![
             format!("# {}", self.title),
@@ -63,6 +64,7 @@ impl RunReport<'_> {
             self.comparison.verdict.clone(),
             String::new(),
             probe_section(&self.comparison.rows, self.probes),
+            signal_section(&self.comparison.rows, self.probes, self.injection),
             "## Vanilla RU-LSTM, verb / noun / action".into(),
             String::new(),
             top5_table(&self.arms.vanilla, self.step_header, self.steps),
@@ -82,13 +84,13 @@ impl RunReport<'_> {
     }
 }
 
-/// Every way a run departs from the paper's settings: the preset's, the HM scaling, the adapter,
+/// Every way a run departs from the paper's settings: the preset's, the HM scaling, the injection,
 /// Uni-Hand's (or the given cache's) and the selection protocol.
 pub fn deviations(
     preset: &RuLstmPreset,
     task: Task,
     scaling: HmScaling,
-    adapter: bool,
+    injection: InjectionForm,
     unihand: Option<&UniHandConfig>,
     cache: &HmCache,
 ) -> Vec<String> {
@@ -98,8 +100,11 @@ pub fn deviations(
         HmScaling::Centred => out.push("HM features centred per channel (training-split mean removed, scale kept) before the addition (the paper adds them raw)".into()),
         HmScaling::Standardised => out.push("HM features standardised per channel with training-split statistics before the addition (the paper adds them raw)".into()),
     }
-    if adapter {
-        out.push("HM features enter the enhanced branch through a learned linear adapter (x + W a + b), not added raw".into());
+    if injection != InjectionForm::Add {
+        out.push(format!(
+            "HM features enter the enhanced branch as {} (the paper's x + a)",
+            injection.describe()
+        ));
     }
     match unihand {
         Some(c) => {
@@ -114,7 +119,7 @@ pub fn deviations(
             serde_json::to_string(&cache.meta.unihand_config).unwrap_or_default()
         )),
     }
-    out.push("model selection and reporting on the validation split (the reference's EK55 protocol; the test split has no labels)".into());
+    out.push("best epoch and early stopping decided on a selection part carved from the training videos, validation only reported (the reference selects and reports on validation)".into());
     out
 }
 
@@ -146,7 +151,7 @@ fn probe_section(rows: &[super::ComparisonRow], probes: &[crate::probe::ProbeSte
     let mut out = String::from(
         "## Baseline strength: vanilla vs a linear probe on the same features (validation split)\n\n\
          The probe: multinomial logistic regression on the branch's feature at the step's frame, fitted on the fit part, L2 weight chosen on the selection part.\n\n\
-         | anticipation time (s) | probe top-5 (%) | probe L2 | vanilla top-5 (%) | vanilla - probe (points) |\n|---|---|---|---|---|\n",
+         | step | probe top-5 (%) | probe L2 | vanilla top-5 (%) | vanilla - probe (points) |\n|---|---|---|---|---|\n",
     );
     let mut within = 0;
     let mut compared = 0;
@@ -172,4 +177,47 @@ fn probe_section(rows: &[super::ComparisonRow], probes: &[crate::probe::ProbeSte
         "\nVanilla is within 1 point of the probe or above at {within} of {compared} steps.\n"
     );
     out
+}
+
+/// Where the hand signal goes, step by step: what a linear reader gets from the HM features
+/// concatenated to the branch's features, what is left once they are added (x + a), and the
+/// RU-LSTM's gain; the last column is the share of the concatenated probe's gain that reaches
+/// the recogniser (where that gain's interval lies above 0).
+fn signal_section(
+    rows: &[super::ComparisonRow],
+    probes: &[crate::probe::ProbeStep],
+    injection: InjectionForm,
+) -> String {
+    if probes.is_empty() {
+        return String::new();
+    }
+    let mut out = format!(
+        "## Where the hand signal goes: probe gains and the RU-LSTM gain (validation split)\n\n\
+         Gains over the features-only probe, paired over validation clips (95 % t interval): the HM features concatenated ([x, a], their scale chosen on the selection part) and added (x + a, the enhanced arm's input with this run's scaling). The RU-LSTM gain is enhanced minus vanilla over seeds ({}); the last column is its share of the concatenated probe's gain.\n\n\
+         | step | features probe (%) | concatenated gain | added gain | RU-LSTM gain | p (Holm) | RU-LSTM / concatenated |\n|---|---|---|---|---|---|---|\n",
+        injection.describe()
+    );
+    let ci = |m: f64, (lo, hi): (f64, f64)| format!("{m:+.2} [{lo:+.2}, {hi:+.2}]");
+    for r in rows {
+        let Some(p) = probes.iter().find(|p| (p.time_s - r.step).abs() < 1e-9) else {
+            continue;
+        };
+        let c = &p.concatenated_gain;
+        let share = if c.ci95.0 > 0.0 {
+            format!("{:.0} %", 100.0 * r.diff_mean / c.mean)
+        } else {
+            "(no gain to share)".into()
+        };
+        out += &format!(
+            "| {:.3} | {:.2} | {} | {} | {} | {:.3} | {} |\n",
+            r.step,
+            100.0 * p.top5_accuracy,
+            ci(c.mean, c.ci95),
+            ci(p.added_gain.mean, p.added_gain.ci95),
+            ci(r.diff_mean, r.diff_ci95),
+            r.p_holm,
+            share
+        );
+    }
+    out + "\n"
 }

@@ -18,12 +18,66 @@ pub enum Preset {
     Ek55,
 }
 
+/// World families: stories that put the next action's identity in different places.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Family {
+    /// The target's identity is its image position: the head turns part of the way (gain 0.6),
+    /// so the hand ends where the object appears; objects share one layout across kitchens; the
+    /// features carry a clear cue of the next action.
+    #[default]
+    Layout,
+    /// The head turns to centre the next target before the hand moves (gain 1), so every hand
+    /// ends near the image centre and the target's identity lives in the egomotion and in the
+    /// hand's path on the canvas; each noun's place is half shared, half specific to the
+    /// kitchen; the rgb cue of the next action is weak and the feature noise dominates.
+    Gaze,
+}
+
+impl Family {
+    pub fn name(self) -> &'static str {
+        match self {
+            Family::Layout => "layout",
+            Family::Gaze => "gaze",
+        }
+    }
+
+    /// The story of the family: `Layout` is the default story, `Gaze` changes the head gain,
+    /// the kitchens' share of each place, the cue and the noise (`docs/synthetic_world.md`).
+    pub fn story(self) -> StoryParams {
+        match self {
+            Family::Layout => StoryParams::default(),
+            Family::Gaze => StoryParams {
+                head_gain: 1.0,
+                kitchen_place_share: 0.5,
+                cue_scale: GAZE_CUE_SCALE,
+                feature_noise: GAZE_FEATURE_NOISE,
+                ..StoryParams::default()
+            },
+        }
+    }
+}
+
+/// The `gaze` family's cue of the next action and feature noise, fixed once by the calibration
+/// in `docs/synthetic_world.md` (features-only probe within 3 points of the class prior).
+pub const GAZE_CUE_SCALE: f64 = 0.2;
+pub const GAZE_FEATURE_NOISE: f64 = 2.0;
+
+fn is_layout(f: &Family) -> bool {
+    *f == Family::Layout
+}
+
 /// The causal story's parameters (see `docs/synthetic_world.md` for the equations).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct StoryParams {
     /// Std of a kitchen's per-noun displacement of the shared object layout (normalised image units).
     pub layout_jitter: f64,
+    /// Share of each noun's place that is specific to the kitchen: the place is
+    /// (1 - w) (shared place + jitter) + w r_{k,n}, r_{k,n} drawn per kitchen. 0 (the default)
+    /// shares the layout.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub kitchen_place_share: f64,
     /// Head offset per unit of target offset from the image centre: o* = g (c* - 0.5).
     pub head_gain: f64,
     /// The head starts turning toward the target this long before the action start (s).
@@ -85,6 +139,7 @@ impl Default for StoryParams {
     fn default() -> Self {
         StoryParams {
             layout_jitter: 0.05,
+            kitchen_place_share: 0.0,
             head_gain: 0.6,
             head_lead_s: 2.0,
             head_settle_s: 0.5,
@@ -121,6 +176,10 @@ impl Default for StoryParams {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct WorldConfig {
     pub preset: Preset,
+    /// The story's family (left out of `world.json` for `layout`, so existing worlds keep their
+    /// files and the caches keyed by them).
+    #[serde(default, skip_serializing_if = "is_layout")]
+    pub family: Family,
     pub seed: u64,
     /// In [0, 1]: how much hands and head reveal the upcoming action beyond the features.
     pub hand_signal: f64,
@@ -147,6 +206,7 @@ impl WorldConfig {
     pub fn preset(preset: Preset, seed: u64, hand_signal: f64) -> Self {
         let base = WorldConfig {
             preset,
+            family: Family::Layout,
             seed,
             hand_signal,
             kitchens: 2,
@@ -189,6 +249,15 @@ impl WorldConfig {
                 obj_dim: 352,
                 ..base
             },
+        }
+    }
+
+    /// The preset's sizes with a family's story.
+    pub fn family(preset: Preset, family: Family, seed: u64, hand_signal: f64) -> Self {
+        WorldConfig {
+            family,
+            story: family.story(),
+            ..Self::preset(preset, seed, hand_signal)
         }
     }
 

@@ -5,7 +5,7 @@
 pub mod config;
 pub mod story;
 
-pub use config::{Preset, StoryParams, WorldConfig};
+pub use config::{Family, Preset, StoryParams, WorldConfig};
 
 use feature_cache::FeatureStoreWriter;
 use rand::distributions::{Distribution, WeightedIndex};

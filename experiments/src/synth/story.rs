@@ -92,17 +92,26 @@ impl Universe {
         let canonical: Vec<[f64; 2]> = (0..nouns)
             .map(|_| [rng.gen_range(0.1..0.9), rng.gen_range(0.15..0.75)])
             .collect();
+        let w = params.kitchen_place_share;
         let layouts = (0..kitchens)
-            .map(|_| {
+            .map(|k| {
+                // the kitchen's own places come from their own generator, so the shared draws
+                // (and every world with w = 0) stay as they were
+                let mut own = rng_for(seed, &[b"kitchen-places", &(k as u64).to_le_bytes()]);
                 canonical
                     .iter()
                     .map(|c| {
                         let jx: f64 = StandardNormal.sample(&mut rng);
                         let jy: f64 = StandardNormal.sample(&mut rng);
-                        [
+                        let shared = [
                             c[0] + params.layout_jitter * jx,
                             c[1] + params.layout_jitter * jy,
-                        ]
+                        ];
+                        if w == 0.0 {
+                            return shared;
+                        }
+                        let place = [own.gen_range(0.1..0.9), own.gen_range(0.15..0.75)];
+                        lerp2(shared, place, w)
                     })
                     .collect()
             })
@@ -445,5 +454,72 @@ mod tests {
         assert!(serde_json::to_string(&delayed.config)
             .unwrap()
             .contains("head_delay_s"));
+    }
+
+    #[test]
+    fn the_gaze_family_centres_the_target_and_gives_kitchens_their_own_places() {
+        use crate::synth::Family;
+        let layout = World::synthetic(WorldConfig::preset(Preset::Tiny, 3, 1.0)).unwrap();
+        let gaze =
+            World::synthetic(WorldConfig::family(Preset::Tiny, Family::Gaze, 3, 1.0)).unwrap();
+        // the acting hand's image position h - o at each action's start: the image centre in
+        // gaze (up to head jitter and the verb's motion), spread over the image in layout
+        let offsets = |w: &World| -> Vec<f64> {
+            let mut d = Vec::new();
+            for v in &w.videos {
+                for p in &v.segments {
+                    let st = v.state(&w.universe, p.start_frame as f64 / super::FPS);
+                    let h = st.hands[p.right_hand as usize];
+                    let img = [h[0] - st.head[0], h[1] - st.head[1]];
+                    d.push(((img[0] - 0.5).powi(2) + (img[1] - 0.5).powi(2)).sqrt());
+                }
+            }
+            d
+        };
+        let (lo, go) = (offsets(&layout), offsets(&gaze));
+        let max = |v: &[f64]| v.iter().cloned().fold(0.0, f64::max);
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        assert!(
+            max(&go) < 0.06,
+            "gaze: a hand ends {} from the centre",
+            max(&go)
+        );
+        assert!(
+            mean(&lo) > 0.1,
+            "layout: hands end {} from the centre on average",
+            mean(&lo)
+        );
+        // a noun's place differs between the two kitchens by the jitter (layout) or by half
+        // the kitchens' own places (gaze)
+        let spread = |w: &World| {
+            let l = &w.universe.layouts;
+            mean(
+                &(0..l[0].len())
+                    .map(|n| {
+                        ((l[0][n][0] - l[1][n][0]).powi(2) + (l[0][n][1] - l[1][n][1]).powi(2))
+                            .sqrt()
+                    })
+                    .collect::<Vec<_>>(),
+            )
+        };
+        assert!(
+            spread(&gaze) > 2.0 * spread(&layout),
+            "{} vs {}",
+            spread(&gaze),
+            spread(&layout)
+        );
+        // layout worlds keep their world.json (no family, no kitchen share written)
+        let (lj, gj) = (
+            serde_json::to_string(&layout.config).unwrap(),
+            serde_json::to_string(&gaze.config).unwrap(),
+        );
+        assert!(
+            !lj.contains("family") && !lj.contains("kitchen_place_share"),
+            "{lj}"
+        );
+        assert!(
+            gj.contains("\"family\":\"gaze\"") && gj.contains("kitchen_place_share"),
+            "{gj}"
+        );
     }
 }

@@ -2,6 +2,9 @@
 //! visual features alone or on features plus causal hand-track / egomotion summaries. They show
 //! what the data carry before any model is trained (the foundation's check of the world).
 
+pub mod on_run;
+pub use on_run::{probe_steps, ClipGain, ProbeStep};
+
 use crate::data_root::{DataRoot, DataRootError};
 use feature_cache::hm_cache::HmCache;
 use feature_cache::FeatureStore;
@@ -153,7 +156,7 @@ fn design(
 
 /// Fits a multinomial logistic regression (full-batch Adam, L2 on the weights only: the bias
 /// must be free to learn the long-tailed class prior) and returns top-5 hits on `(xe, ye)`.
-fn fit_and_score(
+pub(crate) fn fit_and_score(
     xt: &Tensor,
     yt: &Tensor,
     xe: &Tensor,
@@ -178,7 +181,7 @@ fn fit_and_score(
     Vec::<bool>::try_from(&top.eq_tensor(&ye.unsqueeze(1)).any_dim(1, false)).expect("bool tensor")
 }
 
-fn share(hits: &[bool]) -> f64 {
+pub(crate) fn share(hits: &[bool]) -> f64 {
     hits.iter().filter(|h| **h).count() as f64 / hits.len().max(1) as f64
 }
 
@@ -297,58 +300,4 @@ fn scale_summary(x: &Tensor, visual: i64, g: f64) -> Tensor {
         &[x.narrow(1, 0, visual), x.narrow(1, visual, d - visual) * g],
         1,
     )
-}
-
-/// The report's probe row at one anticipation step: a linear probe on the branch's own features
-/// at that step's frame, fitted on the fit part, its L2 weight chosen from [`PROBE_L2_GRID`] on
-/// the selection part (whole videos, as the arms' epochs), then scored on validation.
-#[derive(Debug, Clone, serde::Serialize)]
-pub struct ProbeStep {
-    pub time_s: f64,
-    pub step: usize,
-    pub top5_accuracy: f64,
-    pub selection_accuracy: f64,
-    pub l2: f64,
-}
-
-pub fn branch_probe(
-    root: &DataRoot,
-    store: &FeatureStore,
-    splits: &crate::splits::Splits,
-    time_s: f64,
-    seed: i64,
-) -> Result<ProbeStep, DataRootError> {
-    let step = step_of(time_s, &SamplerConfig::default()).expect("an anticipation time stamp");
-    let classes = root.annotations.actions.num_actions() as i64;
-    let set = |segs: &[Segment]| -> Result<(Tensor, Tensor), DataRootError> {
-        let (x, y, _, d) = design(root, store, segs, step, ProbeInputs::Features, None)?;
-        Ok((
-            Tensor::from_slice(&x).view([-1, d as i64]),
-            Tensor::from_slice(&y),
-        ))
-    };
-    let ((xf, yf), (xs, ys), (xv, yv)) = (
-        set(&splits.fit)?,
-        set(&splits.selection)?,
-        set(&splits.validation)?,
-    );
-    let mean = xf.mean_dim(0, true, Kind::Float);
-    let std = xf.std_dim(0, true, true).clamp_min(1e-6);
-    let z = |x: &Tensor| (x - &mean) / &std;
-    let (xf, xs, xv) = (z(&xf), z(&xs), z(&xv));
-    let mut best = (f64::NEG_INFINITY, PROBE_L2_GRID[0]);
-    for &l2 in PROBE_L2_GRID.iter() {
-        let acc = share(&fit_and_score(&xf, &yf, &xs, &ys, classes, l2, seed));
-        if acc >= best.0 {
-            best = (acc, l2);
-        }
-    }
-    let hits = fit_and_score(&xf, &yf, &xv, &yv, classes, best.1, seed);
-    Ok(ProbeStep {
-        time_s,
-        step,
-        top5_accuracy: share(&hits),
-        selection_accuracy: best.0,
-        l2: best.1,
-    })
 }
