@@ -61,12 +61,22 @@ fn main() -> anyhow::Result<()> {
     // vanilla and enhanced RU-LSTM over the same seeds, then the paired table
     let preset = RuLstmPreset::quick(Task::Anticipation);
     let form = InjectionForm::Add;
-    let arms = train_arms(&root, &rgb, &added, form, &preset, seeds, &out, &mut |r| {
-        println!(
-            "{} seed {}: best epoch {}",
-            r.arm, r.seed, r.state.best_epoch
-        )
-    })?;
+    let arms = train_arms(
+        &root,
+        &rgb,
+        &added,
+        form,
+        &preset,
+        seeds,
+        &out,
+        None,
+        &mut |r| {
+            println!(
+                "{} seed {}: best epoch {}",
+                r.arm, r.seed, r.state.best_epoch
+            )
+        },
+    )?;
     let header = "anticipation time (s)";
     let comparison = paired_table(&arms.vanilla, &arms.enhanced, header, Steps::All);
     println!("{}\n{}", comparison.table, comparison.verdict);

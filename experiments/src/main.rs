@@ -41,6 +41,9 @@ enum Command {
     /// The documented search behind the RU-LSTM preset: the vanilla arm for each learning rate
     /// and dropout, with early stopping, scored on the selection part only.
     TuneBaseline(cli::tune::TuneArgs),
+    /// The documented choice of the default injection form: each form's enhanced-minus-vanilla
+    /// selection score on each built-in world family, the best mean over families wins.
+    TuneInjection(cli::tune_injection::TuneInjectionArgs),
     /// Train Uni-Hand on the training split of a data root and evaluate ADE/FDE on validation
     /// windows against constant velocity, an MLP, and (with --ablation) Uni-Hand w/o EMF.
     TrainHmf(cli::hmf::TrainHmfArgs),
@@ -66,6 +69,7 @@ fn main() -> Result<()> {
         Command::Run(a) => cli::run::run(a).map(|_| ()),
         Command::Reproduce(a) => cli::reproduce::reproduce(a),
         Command::TuneBaseline(a) => cli::tune::tune(a),
+        Command::TuneInjection(a) => cli::tune_injection::tune_injection(a),
         Command::TrainHmf(a) => cli::hmf::train_hmf(a),
         Command::Cache(c) => cli::cache::cache(c),
         Command::Bench(a) => cli::bench::bench(a),

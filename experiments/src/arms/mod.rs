@@ -295,7 +295,9 @@ impl ArmResults {
 }
 
 /// The arms stage of a run: vanilla and enhanced RU-LSTM for seeds 0..`seeds`, checkpoints under
-/// `out/checkpoints/<arm>-seed<k>/` (an interrupted run resumes). With `InjectionForm::Add` the
+/// `out/checkpoints/<arm>-seed<k>/` (an interrupted run resumes); with `shared_vanilla` the
+/// vanilla arm's go to `shared_vanilla/vanilla-seed<k>/`, so runs that differ only in the enhanced
+/// arm train it once (its recorded inputs still guard the reuse). With `InjectionForm::Add` the
 /// enhanced arm's sequences hold x + a; with a learned form the branch adds the HM features
 /// itself. `progress` after each arm and seed.
 pub fn train_arms(
@@ -306,6 +308,7 @@ pub fn train_arms(
     preset: &RuLstmPreset,
     seeds: usize,
     out: &Path,
+    shared_vanilla: Option<&Path>,
     progress: &mut dyn FnMut(&ArmResult),
 ) -> Result<ArmResults, ArmsError> {
     let injection = form.branch_injection(&data.train.features, &added.train);
@@ -333,7 +336,11 @@ pub fn train_arms(
             ),
         ];
         for (arm, arm_data, adapted) in arms {
-            let ckpt = out.join("checkpoints").join(format!("{arm}-seed{seed}"));
+            let dir = match (arm, shared_vanilla) {
+                ("vanilla", Some(shared)) => shared.to_path_buf(),
+                _ => out.join("checkpoints"),
+            };
+            let ckpt = dir.join(format!("{arm}-seed{seed}"));
             let r = train_arm(root, arm_data, arm, preset, seed, &ckpt, adapted)?;
             progress(&r);
             match arm {

@@ -7,6 +7,7 @@ pub mod hmf;
 pub mod reproduce;
 pub mod run;
 pub mod tune;
+pub mod tune_injection;
 
 use anyhow::{Context, Result};
 use clap::ValueEnum;

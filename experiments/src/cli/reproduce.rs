@@ -4,6 +4,7 @@ use super::run::{run, Modality, Protocol, RunArgs};
 use anyhow::{Context, Result};
 use clap::Args;
 use experiments::fusion::Control;
+use experiments::synth::Family;
 use std::path::PathBuf;
 
 #[derive(Args)]
@@ -94,6 +95,30 @@ fn plan(out: &std::path::Path, seeds: usize) -> Vec<(&'static str, &'static str,
         "control-hands-only",
         "Control: Uni-Hand without visual input; most of the gain must remain",
         ho,
+    ));
+    // the second family: the target's identity in the egomotion and the canvas path
+    let mut gaze = mk(
+        "gaze-anticipation-rgb",
+        Protocol::Anticipation,
+        Modality::Rgb,
+    );
+    gaze.world = Family::Gaze;
+    v.push((
+        "gaze-anticipation-rgb",
+        "Gaze family: the head centres the target, weak cue; the probes show what the HM features carry and what reaches RU-LSTM",
+        gaze,
+    ));
+    let mut gaze0 = mk(
+        "gaze-control-hand-signal-0",
+        Protocol::Anticipation,
+        Modality::Rgb,
+    );
+    gaze0.world = Family::Gaze;
+    gaze0.hand_signal = 0.0;
+    v.push((
+        "gaze-control-hand-signal-0",
+        "Gaze family, hands and head carry no signal: no step may be significant",
+        gaze0,
     ));
     v
 }

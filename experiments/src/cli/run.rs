@@ -138,13 +138,18 @@ pub struct RunArgs {
     /// Name the selection videos instead of drawing them (comma-separated video ids).
     #[arg(long, value_delimiter = ',')]
     pub selection_videos: Option<Vec<String>>,
+    /// Where the vanilla arm's checkpoints go when runs share them (`tune-injection`); its
+    /// recorded inputs refuse a reuse on other inputs.
+    #[arg(skip)]
+    pub shared_vanilla: Option<PathBuf>,
 }
 
-/// What a run leaves for `reproduce`.
+/// What a run leaves for `reproduce` and `tune-injection`.
 pub struct RunOutcome {
     pub rows: Vec<experiments::report::ComparisonRow>,
     pub verdict: String,
     pub seconds: f64,
+    pub arms: ArmResults,
 }
 
 impl RunArgs {
@@ -174,6 +179,7 @@ impl RunArgs {
             selection_fraction: 0.15,
             selection_seed: 0,
             selection_videos: None,
+            shared_vanilla: None,
         }
     }
 
@@ -358,6 +364,7 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
         rows: comparison.rows,
         verdict: comparison.verdict,
         seconds: t0.elapsed().as_secs_f64(),
+        arms,
     })
 }
 
@@ -530,6 +537,7 @@ fn arms_stage(
         preset,
         args.seeds,
         out,
+        args.shared_vanilla.as_deref(),
         &mut |r| {
             // suspend, not println: a hidden bar (stderr not a terminal) drops println's lines
             bar.suspend(|| {
