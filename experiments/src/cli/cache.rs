@@ -6,7 +6,7 @@ use clap::{Args, Subcommand, ValueEnum};
 use experiments::cache_job::{build, requested_meta, BuildOptions};
 use feature_cache::hm_cache::HmCache;
 use feature_cache::pooling::{HandPooling, Pooling, TokenPooling};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 #[derive(Subcommand)]
 pub enum CacheCommand {
@@ -50,6 +50,10 @@ pub enum CacheCommand {
         /// clips' valid steps (the quick preset subtracts it before the addition).
         #[arg(long)]
         training: Option<PathBuf>,
+        /// A run's learned injection (`checkpoints/enhanced-seed<k>/injection.safetensors`):
+        /// copied beside the export with `injection.json`, which says how to apply it.
+        #[arg(long)]
+        injection: Option<PathBuf>,
     },
 }
 
@@ -167,8 +171,17 @@ pub fn cache(cmd: CacheCommand) -> Result<()> {
             out,
             steps,
             training,
+            injection,
         } => {
             let c = HmCache::open(&cache)?;
+            // read before the export, so a bad file fails before any writing
+            let injection = injection
+                .map(|p| -> Result<_> {
+                    let named = tch::Tensor::read_safetensors(&p)
+                        .with_context(|| format!("reading the injection {}", p.display()))?;
+                    Ok((p, named))
+                })
+                .transpose()?;
             let training: Option<std::collections::BTreeSet<String>> = match &training {
                 Some(p) => Some(
                     rulstm::annotations::read_split(p)?
@@ -187,6 +200,9 @@ pub fn cache(cmd: CacheCommand) -> Result<()> {
                 })
                 .collect();
             let s = feature_cache::export::export_lmdb(&c, &out, &steps, training.as_ref())?;
+            if let Some((from, named)) = &injection {
+                write_injection(from, named, &out)?;
+            }
             let reasons: Vec<String> = s
                 .zero_frames_by_reason
                 .iter()
@@ -404,5 +420,36 @@ fn inspect(dir: &std::path::Path, clip: Option<&str>, verify: bool) -> Result<()
             );
         }
     }
+    Ok(())
+}
+
+/// Copies a run's learned injection beside an export, with `injection.json` naming its form and
+/// how the branch applies it to the exported features a (after the run's scaling).
+fn write_injection(from: &Path, named: &[(String, tch::Tensor)], out: &Path) -> Result<()> {
+    let names: Vec<&str> = named.iter().map(|(n, _)| n.as_str()).collect();
+    let form = match names.as_slice() {
+        ["adapter.gain"] => "x + s a, s = adapter.gain (a scalar)",
+        n if n.contains(&"adapter.weight") && n.contains(&"adapter.bias") => {
+            "x + W a + b, W = adapter.weight [F, A], b = adapter.bias [F]"
+        }
+        ["adapter.weight"] => "x + W a, W = adapter.weight [F, A]",
+        _ => bail!(
+            "{}: not a learned injection (tensors {names:?}; expected adapter.gain, or adapter.weight with or without adapter.bias)",
+            from.display()
+        ),
+    };
+    std::fs::copy(from, out.join("injection.safetensors"))
+        .with_context(|| format!("copying {} into {}", from.display(), out.display()))?;
+    let json = serde_json::json!({
+        "form": form,
+        "from": from,
+        "note": "a is the exported feature after the run's HM scaling (quick: minus training_mean.json's mean of the task); x the branch's own feature",
+        "tensors": named.iter().map(|(n, t)| serde_json::json!({"name": n, "shape": t.size()})).collect::<Vec<_>>(),
+    });
+    std::fs::write(
+        out.join("injection.json"),
+        serde_json::to_string_pretty(&json)?,
+    )?;
+    println!("learned injection ({form}) copied to {}", out.join("injection.safetensors").display());
     Ok(())
 }
