@@ -54,7 +54,10 @@ impl Branch {
         let net = RuLstm::new(p, cfg);
         let f = cfg.feat_in as i64;
         let injector = injection.map(|inj| match inj {
-            Injection::Gain => Injector::Gain((p / "adapter").ones("gain", &[1])),
+            // `var`, not `ones`: tch's `ones` makes an untrained buffer
+            Injection::Gain => {
+                Injector::Gain((p / "adapter").var("gain", &[1], nn::Init::Const(1.0)))
+            }
             Injection::Affine { from } => Injector::Linear(nn::linear(
                 p / "adapter",
                 *from as i64,
@@ -177,8 +180,16 @@ mod tests {
                 .into_iter()
                 .map(|(n, _)| n)
                 .collect();
-            let vars = vs.variables();
-            assert!(names.iter().all(|n| vars.contains_key(n)), "{names:?}");
+            let trained: Vec<String> = vs
+                .variables()
+                .into_iter()
+                .filter(|(_, t)| t.requires_grad())
+                .map(|(n, _)| n)
+                .collect();
+            assert!(
+                names.iter().all(|n| trained.contains(n)),
+                "{names:?} not all trained"
+            );
         }
         let (_, affine) = branch(Some(&Injection::Affine { from: 3 }));
         let names: Vec<String> = affine

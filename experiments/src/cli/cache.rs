@@ -450,6 +450,9 @@ fn write_injection(from: &Path, named: &[(String, tch::Tensor)], out: &Path) -> 
         out.join("injection.json"),
         serde_json::to_string_pretty(&json)?,
     )?;
-    println!("learned injection ({form}) copied to {}", out.join("injection.safetensors").display());
+    println!(
+        "learned injection ({form}) copied to {}",
+        out.join("injection.safetensors").display()
+    );
     Ok(())
 }
