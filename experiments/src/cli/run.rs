@@ -351,6 +351,7 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
         ),
         splits: splits.describe(),
         probes: &probes,
+        class_prior: experiments::probe::class_prior_top5(&sequences.train, &sequences.val),
         injection: args.injection(),
     };
     write_outputs(&args, &out, &report, &cache, unihand.as_ref())?;
@@ -614,7 +615,7 @@ fn write_outputs(
         "hm_scaling": args.scaling(), "injection": args.injection(), "data": report.data, "seeds": args.seeds, "preset": report.preset,
         "deviations": report.preset.deviations(args.protocol.task()), "results": results,
         "comparison": report.comparison.rows, "unihand": unihand.map(|u| &u.cfg),
-        "splits": report.splits, "probe": report.probes,
+        "splits": report.splits, "probe": report.probes, "class_prior_top5": report.class_prior,
         "trajectories": unihand.map(|u| &u.trajectories), "cache": cache.dir,
         "provenance": experiments::report::provenance(serde_json::json!({"world": world})),
     });

@@ -131,9 +131,81 @@ pub fn probe_steps(
         .collect()
 }
 
+/// The class prior's top-5 accuracy: the share of `val`'s clips whose label is one of the five
+/// most frequent labels of `fit` (ties to the smaller label).
+pub fn class_prior_top5(
+    fit: &rulstm::dataset::SequenceSet,
+    val: &rulstm::dataset::SequenceSet,
+) -> f64 {
+    let mut counts = std::collections::BTreeMap::<usize, usize>::new();
+    for &l in &fit.labels {
+        *counts.entry(l).or_default() += 1;
+    }
+    let mut ranked: Vec<(usize, usize)> = counts.into_iter().collect();
+    ranked.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
+    let top: Vec<usize> = ranked.iter().take(5).map(|(l, _)| *l).collect();
+    let hits = val.labels.iter().filter(|l| top.contains(l)).count();
+    hits as f64 / val.labels.len().max(1) as f64
+}
+
 /// The three designs standardised per column with the first's (the fit part's) mean and sd.
 fn standardised(x: &[Tensor; 3]) -> [Tensor; 3] {
     let mean = x[0].mean_dim(0, true, Kind::Float);
     let sd = x[0].std_dim(0, true, true).clamp_min(1e-6);
     std::array::from_fn(|i| (&x[i] - &mean) / &sd)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rulstm::dataset::{SequenceSet, Task};
+    use tch::Device;
+
+    /// n sequences of 2 steps: x is loud noise, a carries the label (12 classes, one-hot) at a
+    /// small scale.
+    fn part(name: &str, n: usize, seed: i64, noise: f64) -> (SequenceSet, Tensor) {
+        tch::manual_seed(seed);
+        let labels: Vec<usize> = (0..n).map(|i| i % 12).collect();
+        let code = Tensor::eye(12, (Kind::Float, Device::Cpu)) * 0.5;
+        let idx = Tensor::from_slice(&labels.iter().map(|&l| l as i64).collect::<Vec<_>>());
+        let signal = code.index_select(0, &idx).unsqueeze(1).repeat([1, 2, 1]);
+        let a = &signal + Tensor::randn([n as i64, 2, 12], (Kind::Float, Device::Cpu)) * 0.05;
+        let x = Tensor::randn([n as i64, 2, 12], (Kind::Float, Device::Cpu)) * noise;
+        let set = SequenceSet {
+            split: name.into(),
+            task: Task::Anticipation,
+            ids: (0..n).map(|i| format!("{name}{i}")).collect(),
+            videos: vec!["v".into(); n],
+            frames: vec![vec![0, 1]; n],
+            labels,
+            features: x,
+        };
+        (set, a)
+    }
+
+    #[test]
+    fn the_concatenated_probe_reads_what_the_addition_buries_in_loud_features() {
+        let (train, at) = part("fit", 600, 1, 10.0);
+        let (selection, as_) = part("sel", 240, 2, 10.0);
+        let (val, av) = part("val", 600, 3, 10.0);
+        let data = BranchData {
+            train,
+            selection,
+            val,
+        };
+        let added = AddedFeatures {
+            train: at,
+            selection: as_,
+            val: av,
+            scaling: crate::fusion::HmScaling::Raw,
+        };
+        let p = &probe_steps(&data, &added, 12, &[(1, 0.25)], 0)[0];
+        // 12 classes, top-5: the features alone (noise) sit near 5/12
+        assert!(p.top5_accuracy < 0.55, "{p:?}");
+        // the label is in a: concatenated, the probe reads it; added to noise 20 times louder,
+        // it is lost
+        assert!(p.concatenated_top5 > 0.97, "{p:?}");
+        assert!(p.concatenated_gain.ci95.0 > 5.0, "{p:?}");
+        assert!(p.added_gain.mean < p.concatenated_gain.mean / 2.0, "{p:?}");
+    }
 }

@@ -33,6 +33,8 @@ pub struct RunReport<'a> {
     pub splits: String,
     /// The linear probes on the run's tensors at each reported step.
     pub probes: &'a [crate::probe::ProbeStep],
+    /// Top-5 accuracy of the five most frequent fit-part actions on validation (fraction).
+    pub class_prior: f64,
     pub injection: InjectionForm,
 }
 
@@ -63,7 +65,7 @@ impl RunReport<'_> {
             self.comparison.table.clone(),
             self.comparison.verdict.clone(),
             String::new(),
-            probe_section(&self.comparison.rows, self.probes),
+            probe_section(&self.comparison.rows, self.probes, self.class_prior),
             signal_section(&self.comparison.rows, self.probes, self.injection),
             "## Vanilla RU-LSTM, verb / noun / action".into(),
             String::new(),
@@ -144,7 +146,11 @@ fn unihand_settings(c: &UniHandConfig) -> String {
 }
 
 /// The baseline's strength: vanilla against a linear probe on the same features, step by step.
-fn probe_section(rows: &[super::ComparisonRow], probes: &[crate::probe::ProbeStep]) -> String {
+fn probe_section(
+    rows: &[super::ComparisonRow],
+    probes: &[crate::probe::ProbeStep],
+    class_prior: f64,
+) -> String {
     if probes.is_empty() {
         return String::new();
     }
@@ -174,7 +180,8 @@ fn probe_section(rows: &[super::ComparisonRow], probes: &[crate::probe::ProbeSte
         );
     }
     out += &format!(
-        "\nVanilla is within 1 point of the probe or above at {within} of {compared} steps.\n"
+        "\nVanilla is within 1 point of the probe or above at {within} of {compared} steps. The class prior (the five most frequent fit-part actions) scores {:.2} % top-5 on validation.\n",
+        100.0 * class_prior
     );
     out
 }
