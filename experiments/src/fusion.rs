@@ -263,7 +263,12 @@ pub fn added_features(
 ) -> Result<Tensor, FusionError> {
     let d = cache.meta.dim;
     if d != set.dim() {
-        return Err(FusionError::Mismatch(format!("{}: cache width {d} does not match the {} branch features' width {} (opt in to the learned adapter for different widths)", cache.dir.display(), set.split, set.dim())));
+        return Err(FusionError::Mismatch(format!(
+            "{}: cache width {d} does not match the {} branch features' width {}",
+            cache.dir.display(),
+            set.split,
+            set.dim()
+        )));
     }
     let (prefix, t) = match task {
         Task::Anticipation => ("anticipation", 14usize),

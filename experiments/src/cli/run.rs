@@ -114,10 +114,11 @@ pub struct RunArgs {
     #[arg(long, value_enum)]
     pub hm_scaling: Option<HmScaling>,
     /// How the enhanced branch adds the HM features a to its input x, always additively: add
-    /// (x + a, the paper's), gain (x + s a, learned s), affine (x + W a + b, learned), matched
-    /// (x + W a, W initialised to diag(sd(x) / sd(a)) on the fit part, learned). See docs/runs.md.
-    #[arg(long, value_enum, default_value_t = InjectionForm::Add)]
-    pub injection: InjectionForm,
+    /// (x + a), gain (x + s a, learned s), affine (x + W a + b, learned), matched (x + W a, W
+    /// initialised to diag(sd(x) / sd(a)) on the fit part, learned). Default: the preset's (quick:
+    /// affine, `tune-injection`'s choice; paper: add, the paper's fusion). See docs/runs.md.
+    #[arg(long, value_enum)]
+    pub injection: Option<InjectionForm>,
     /// The same as `--injection affine` (kept for existing scripts).
     #[arg(long, hide = true)]
     pub hm_adapter: bool,
@@ -172,7 +173,7 @@ impl RunArgs {
             dropout: None,
             respaced_sampling: false,
             hm_scaling: None,
-            injection: InjectionForm::Add,
+            injection: None,
             hm_adapter: false,
             cache: None,
             control: Control::None,
@@ -209,12 +210,15 @@ impl RunArgs {
         p
     }
 
-    /// The injection form (`--hm-adapter` is `affine`).
+    /// The injection form: the flag's (`--hm-adapter` is `affine`), else the preset's: quick
+    /// uses `tune-injection`'s choice on the selection part of both families (docs/runs.md),
+    /// paper the paper's x + a.
     pub fn injection(&self) -> InjectionForm {
-        if self.hm_adapter {
-            InjectionForm::Affine
-        } else {
-            self.injection
+        match (self.injection, self.hm_adapter, self.preset) {
+            (Some(form), _, _) => form,
+            (None, true, _) => InjectionForm::Affine,
+            (None, false, RunPreset::Quick) => InjectionForm::Affine,
+            (None, false, RunPreset::Paper) => InjectionForm::Add,
         }
     }
 

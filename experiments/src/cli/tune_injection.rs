@@ -58,7 +58,7 @@ pub fn tune_injection(args: TuneInjectionArgs) -> Result<()> {
             );
             r.world = world;
             r.seeds = args.seeds;
-            r.injection = form;
+            r.injection = Some(form);
             r.shared_vanilla = Some(family_dir.join("vanilla"));
             eprintln!("tune-injection: {} world, {form:?}", world.name());
             let outcome =
