@@ -153,8 +153,8 @@ fn run_writes_report_tables_and_plots() {
     // quick centres the HM features by default (a listed deviation); --hm-scaling raw adds them as
     // cached and changes only the enhanced arm
     assert_eq!(json["hm_scaling"], "centred");
-    // and adds them through the learned x + W a + b (tune-injection's choice)
-    assert_eq!(json["injection"], "affine");
+    // and adds them as x + a (the learned forms are opt-in)
+    assert_eq!(json["injection"], "add");
     assert!(report.contains("centred per channel"), "{report}");
     let raw = dir.path().join("raw");
     let o = exp(

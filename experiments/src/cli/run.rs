@@ -115,8 +115,8 @@ pub struct RunArgs {
     pub hm_scaling: Option<HmScaling>,
     /// How the enhanced branch adds the HM features a to its input x, always additively: add
     /// (x + a), gain (x + s a, learned s), affine (x + W a + b, learned), matched (x + W a, W
-    /// initialised to diag(sd(x) / sd(a)) on the fit part, learned). Default: the preset's (quick:
-    /// affine, `tune-injection`'s choice; paper: add, the paper's fusion). See docs/runs.md.
+    /// initialised to diag(sd(x) / sd(a)) on the fit part, learned). Default: add, the paper's
+    /// fusion. See docs/runs.md.
     #[arg(long, value_enum)]
     pub injection: Option<InjectionForm>,
     /// The same as `--injection affine` (kept for existing scripts).
@@ -210,15 +210,14 @@ impl RunArgs {
         p
     }
 
-    /// The injection form: the flag's (`--hm-adapter` is `affine`), else the preset's: quick
-    /// uses `tune-injection`'s choice on the selection part of both families (docs/runs.md),
-    /// paper the paper's x + a.
+    /// The injection form: the flag's (`--hm-adapter` is `affine`), else x + a. `tune-injection`
+    /// chose `affine` on the selection part, but x + W a + b gains in the `layout` world whose
+    /// hands carry nothing (docs/runs.md), so it is not the default.
     pub fn injection(&self) -> InjectionForm {
-        match (self.injection, self.hm_adapter, self.preset) {
-            (Some(form), _, _) => form,
-            (None, true, _) => InjectionForm::Affine,
-            (None, false, RunPreset::Quick) => InjectionForm::Affine,
-            (None, false, RunPreset::Paper) => InjectionForm::Add,
+        match (self.injection, self.hm_adapter) {
+            (Some(form), _) => form,
+            (None, true) => InjectionForm::Affine,
+            (None, false) => InjectionForm::Add,
         }
     }
 
