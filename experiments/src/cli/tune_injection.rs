@@ -2,7 +2,8 @@
 //! built-in world family and each form, the main job's anticipation run (rgb) with the same seeds;
 //! a form's score is the enhanced arm's selection score minus the vanilla arm's (top-5 action on
 //! the selection part at the selection step), averaged over seeds, then over the families. The
-//! form with the best mean wins. Only selection scores enter the choice and its table; each run
+//! form with the best mean wins (the hand-signal-0 nulls are not part of the score and must be run
+//! before a form becomes the default). Only selection scores enter the choice and its table; each run
 //! still writes its own report (validation) in its folder. The vanilla arm is trained once per
 //! family and shared by the forms' runs.
 
@@ -130,7 +131,7 @@ pub fn tune_injection(args: TuneInjectionArgs) -> Result<()> {
         );
     }
     table += &format!(
-        "\nChosen: {} (best mean over families). Wall time {:.0} s.\n",
+        "\nChosen: {} (best mean over families). The score does not include the hand-signal-0 nulls: run them before making a form the default (docs/runs.md). Wall time {:.0} s.\n",
         chosen.describe(),
         t0.elapsed().as_secs_f64()
     );
