@@ -47,6 +47,7 @@ fn main() -> anyhow::Result<()> {
         model,
         &unihand.dir,
         StepSet::Anticipation,
+        Default::default(),
         &mut |_, _| {},
     )?;
     // the features the enhanced arm adds: x + a, a centred with the fit part's mean
@@ -65,6 +66,7 @@ fn main() -> anyhow::Result<()> {
         &root,
         &rgb,
         &added,
+        &[],
         form,
         &preset,
         seeds,

@@ -272,16 +272,21 @@ pub fn build(
         summary.visual_fallbacks += set.stats.visual_fallbacks;
         summary.no_visual_history += set.stats.no_visual_history;
         let idx: Vec<i64> = (0..set.len() as i64).collect();
-        // mean over samples of the full latent sequences [n, L, d]
-        let mut latents = Tensor::zeros(
-            [set.len() as i64, l as i64, d as i64],
-            (Kind::Float, tch::Device::Cpu),
-        );
-        for k in 0..meta.pooling.samples.max(1) {
-            let (_, lat) = forecast(model, &set, &idx, sample_seed(meta.seed, k));
-            latents += lat;
-        }
-        let latents = latents / meta.pooling.samples.max(1) as f64;
+        let latents = if meta.pooling.past_only() && !meta.pooling.sequences {
+            // the past tokens [n, N_p, d] are sampling's anchored ones: no noise, no visit
+            hmf::forecast::past_tokens(model, &set, &idx)
+        } else {
+            // mean over samples of the full latent sequences [n, L, d]
+            let mut latents = Tensor::zeros(
+                [set.len() as i64, l as i64, d as i64],
+                (Kind::Float, tch::Device::Cpu),
+            );
+            for k in 0..meta.pooling.samples.max(1) {
+                let (_, lat) = forecast(model, &set, &idx, sample_seed(meta.seed, k));
+                latents += lat;
+            }
+            latents / meta.pooling.samples.max(1) as f64
+        };
         let pooled =
             latents
                 .narrow(1, from as i64, (to - from) as i64)
@@ -392,7 +397,7 @@ pub fn sampler_frame(s: &rulstm::Segment, m: Moment, sc: &rulstm::SamplerConfig)
 }
 
 /// The cache stage of a run: the cache of `steps` for both splits, built with the run's Uni-Hand
-/// (from `unihand_dir`) into `.cache/hm/`, or reused when finished. It is keyed by the Uni-Hand
+/// (from `unihand_dir`) and `pooling` into `.cache/hm/`, or reused when finished. It is keyed by the Uni-Hand
 /// folder (preset, data, config) and the weights: two configs that train identical weights (a new
 /// field at its default) still get their own caches. `progress(done, total)` in clips.
 pub fn build_for_run(
@@ -400,15 +405,27 @@ pub fn build_for_run(
     model: &UniHand,
     unihand_dir: &Path,
     steps: StepSet,
+    pooling: Pooling,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<(HmCache, BuildSummary), CacheJobError> {
-    let meta = requested_meta(root, model, unihand_dir, 0, Pooling::default(), steps)?;
+    let meta = requested_meta(root, model, unihand_dir, 0, pooling, steps)?;
     let name = unihand_dir
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
-    let dir = Path::new(".cache/hm")
-        .join(format!("{name}-{}-{:?}", meta.checkpoint_hash, steps).to_lowercase());
+    // the default pooling keeps the folder name it always had
+    let pooled = match pooling == Pooling::default() {
+        true => String::new(),
+        false => format!(
+            "-{}",
+            &crate::data_root::fingerprint(&[serde_json::to_string(&pooling)
+                .expect("pooling serialises")
+                .as_bytes()])[..8]
+        ),
+    };
+    let dir = Path::new(".cache/hm").join(
+        format!("{name}-{}-{:?}{pooled}", meta.checkpoint_hash, steps).to_lowercase(),
+    );
     let all: Vec<rulstm::Segment> = root
         .annotations
         .training

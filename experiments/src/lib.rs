@@ -10,6 +10,7 @@ pub mod cache_job;
 pub mod data_root;
 pub mod ek_bench;
 pub mod fusion;
+pub mod observed_track;
 pub mod plots;
 pub mod probe;
 pub mod report;

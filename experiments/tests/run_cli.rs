@@ -183,6 +183,82 @@ fn run_writes_report_tables_and_plots() {
     assert!(!std::fs::read_to_string(raw.join("report.md"))
         .unwrap()
         .contains("centred per channel"));
+    // the four arms: vanilla and enhanced as before (same seeds, same features), plus Uni-Hand's
+    // past tokens and the observed track, each compared with vanilla and with the forecast
+    let four = dir.path().join("four");
+    let o = exp(
+        dir.path(),
+        &[
+            "run",
+            "anticipation",
+            "--data",
+            data.to_str().unwrap(),
+            "--seeds",
+            "2",
+            "--epochs",
+            "2",
+            "--arms",
+            "vanilla,enhanced,past-tokens,observed-track",
+            "--out",
+            four.to_str().unwrap(),
+        ],
+    );
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{e}");
+    assert!(e.contains("principal components"), "{e}");
+    let j5: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(four.join("results.json")).unwrap())
+            .unwrap();
+    assert_eq!(col(&json, "vanilla_mean"), col(&j5, "vanilla_mean"));
+    assert_eq!(col(&json, "enhanced_mean"), col(&j5, "enhanced_mean"));
+    assert_eq!(j5["results"].as_array().unwrap().len(), 8);
+    let pairs: Vec<String> = j5["arm_comparisons"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| format!("{}-{}", c["arm"].as_str().unwrap(), c["minus"].as_str().unwrap()))
+        .collect();
+    assert_eq!(
+        pairs,
+        [
+            "enhanced-vanilla",
+            "past-tokens-vanilla",
+            "observed-track-vanilla",
+            "enhanced-past-tokens",
+            "enhanced-observed-track"
+        ]
+    );
+    for c in j5["arm_comparisons"].as_array().unwrap() {
+        assert_eq!(c["rows"].as_array().unwrap().len(), 8);
+    }
+    let report = std::fs::read_to_string(four.join("report.md")).unwrap();
+    for needle in [
+        "Does the forecast add anything beyond the observed track?",
+        "enhanced − observed-track",
+        "Forecast against observed track:",
+        "RU-LSTM past tokens only",
+    ] {
+        assert!(report.contains(needle), "report.md lacks `{needle}`:\n{report}");
+    }
+    for arm in ["past-tokens", "observed-track"] {
+        assert!(four.join(format!("checkpoints/{arm}-seed1/fine")).exists());
+    }
+    // the main comparison must be asked for too
+    let o = exp(
+        dir.path(),
+        &[
+            "run",
+            "anticipation",
+            "--data",
+            data.to_str().unwrap(),
+            "--arms",
+            "enhanced,observed-track",
+            "--out",
+            dir.path().join("no-vanilla").to_str().unwrap(),
+        ],
+    );
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("vanilla and enhanced"), "{e}");
 }
 
 #[test]

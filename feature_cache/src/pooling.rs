@@ -14,6 +14,9 @@ pub enum TokenPooling {
     LastPast,
     /// Mean of all N_p + N_f tokens.
     AllMean,
+    /// Mean of the N_p past tokens: what the hand encoder knows of the observed track and
+    /// frames, without forecasting (the past-tokens arm of `experiments run --arms`).
+    PastMean,
 }
 
 /// Which hands a step's feature comes from.
@@ -84,7 +87,13 @@ impl Pooling {
             TokenPooling::FutureMean => (n_past, n_past + n_future),
             TokenPooling::LastPast => (n_past - 1, n_past),
             TokenPooling::AllMean => (0, n_past + n_future),
+            TokenPooling::PastMean => (0, n_past),
         }
+    }
+
+    /// Whether only past tokens are pooled (they need no sampling: the encoder gives them).
+    pub fn past_only(&self) -> bool {
+        matches!(self.tokens, TokenPooling::LastPast | TokenPooling::PastMean)
     }
 
     /// Whether a hand (0 = left, 1 = right) contributes.
@@ -121,6 +130,12 @@ mod tests {
             .token_range(10, 4),
             (0, 14)
         );
+        let past = Pooling {
+            tokens: TokenPooling::PastMean,
+            ..p
+        };
+        assert_eq!(past.token_range(10, 4), (0, 10));
+        assert!(past.past_only() && !p.past_only());
         assert!(
             Pooling {
                 hands: HandPooling::Right,

@@ -59,6 +59,31 @@ pub fn forecast(model: &UniHand, set: &WindowSet, idx: &[i64], seed: u64) -> (Te
     (Tensor::cat(&parts.0, 0), Tensor::cat(&parts.1, 0))
 }
 
+/// The past HM tokens of the windows `idx` [n, N_p, f]: what Uni-Hand's hand encoder makes of
+/// the observed waypoints and visual features, without any forecasting. Sampling keeps exactly
+/// these as its anchored past tokens, so this equals `forecast(..).1.narrow(1, 0, N_p)` bit for
+/// bit at a fraction of the cost (no denoiser visit); same padded chunks of [`COMPUTE_BATCH`].
+pub fn past_tokens(model: &UniHand, set: &WindowSet, idx: &[i64]) -> Tensor {
+    let np = model.cfg.window.n_past as i64;
+    let mut parts = Vec::new();
+    tch::no_grad(|| {
+        for chunk in idx.chunks(COMPUTE_BATCH) {
+            let mut padded = chunk.to_vec();
+            padded.resize(COMPUTE_BATCH, *chunk.last().expect("non-empty chunk"));
+            let b = set.select(&Tensor::from_slice(&padded));
+            let anchor = model.anchor(&b.past_waypoints);
+            let hm_past = model.encode_hand(
+                &b.visual.narrow(1, 0, np),
+                &b.past_waypoints,
+                &anchor,
+                &crate::model::Conditions::default(),
+            );
+            parts.push(hm_past.narrow(0, 0, chunk.len() as i64));
+        }
+    });
+    Tensor::cat(&parts, 0)
+}
+
 /// A clear error when a set's visual features do not fit the model's channel adapter.
 pub fn check_width(model: &UniHand, set: &WindowSet) -> Result<(), String> {
     let found = set.batch.visual.size()[2] as usize;

@@ -144,6 +144,10 @@ fn windows_train_step_sampling_and_checkpoints() {
     let (w1, l1) = forecast(&model, &val, &some, 7);
     let (w2, l2) = forecast(&model, &val, &some[5..], 7);
     assert!(w1.narrow(0, 5, 7).equal(&w2) && l1.narrow(0, 5, 7).equal(&l2));
+    // the past tokens alone are sampling's anchored past tokens, bit for bit
+    let np = cfg.window.n_past as i64;
+    let past = hmf::forecast::past_tokens(&model, &val, &some[5..]);
+    assert!(past.equal(&l2.narrow(1, 0, np)));
     let (w3, _) = forecast(&model, &val, &some, 8);
     assert!(!w1.equal(&w3), "another seed gives the same forecast");
     assert_eq!(l1.size(), vec![12, 14, 16]);

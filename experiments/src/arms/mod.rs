@@ -282,28 +282,93 @@ pub enum ArmsError {
     },
 }
 
-/// Both arms' results, seed by seed (`vanilla[i]` and `enhanced[i]` share seed i).
+/// An arm of the comparison: what its branch adds to its input. All arms share the seeds, the
+/// RU-LSTM settings and the injection form.
+#[derive(
+    Clone, Copy, PartialEq, Eq, Debug, Hash, PartialOrd, Ord, Serialize, Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum Arm {
+    /// Nothing: RU-LSTM as the reference trains it.
+    Vanilla,
+    /// Uni-Hand's denoised future HM tokens (the paper's enhanced branch).
+    Enhanced,
+    /// Uni-Hand's past HM tokens only: what its encoders know without forecasting.
+    PastTokens,
+    /// The observed track (past waypoints and egomotion of the same windows), no Uni-Hand.
+    ObservedTrack,
+}
+
+impl Arm {
+    /// The arm's name in results, folders and tables.
+    pub fn name(self) -> &'static str {
+        match self {
+            Arm::Vanilla => "vanilla",
+            Arm::Enhanced => "enhanced",
+            Arm::PastTokens => "past-tokens",
+            Arm::ObservedTrack => "observed-track",
+        }
+    }
+
+    pub fn describe(self) -> &'static str {
+        match self {
+            Arm::Vanilla => "vanilla RU-LSTM",
+            Arm::Enhanced => "+ Uni-Hand future tokens (the denoised forecast)",
+            Arm::PastTokens => "+ Uni-Hand past tokens only (its encoders, no forecasting)",
+            Arm::ObservedTrack => "+ observed-track features (no Uni-Hand)",
+        }
+    }
+
+    /// The arms beyond the main comparison that `--arms` may add.
+    pub const EXTRA: [Arm; 2] = [Arm::PastTokens, Arm::ObservedTrack];
+}
+
+/// Every arm's results, seed by seed (`vanilla[i]`, `enhanced[i]` and each other arm's `[i]`
+/// share seed i).
 pub struct ArmResults {
     pub vanilla: Vec<ArmResult>,
     pub enhanced: Vec<ArmResult>,
+    /// The arms beyond vanilla and enhanced (`--arms`), in the order asked.
+    pub others: Vec<(Arm, Vec<ArmResult>)>,
 }
 
 impl ArmResults {
     pub fn all(&self) -> Vec<ArmResult> {
-        self.vanilla.iter().chain(&self.enhanced).cloned().collect()
+        self.vanilla
+            .iter()
+            .chain(&self.enhanced)
+            .chain(self.others.iter().flat_map(|(_, r)| r))
+            .cloned()
+            .collect()
+    }
+
+    /// One arm's results over the seeds.
+    pub fn of(&self, arm: Arm) -> Option<&[ArmResult]> {
+        match arm {
+            Arm::Vanilla => Some(&self.vanilla),
+            Arm::Enhanced => Some(&self.enhanced),
+            a => self
+                .others
+                .iter()
+                .find(|(o, _)| *o == a)
+                .map(|(_, r)| r.as_slice()),
+        }
     }
 }
 
-/// The arms stage of a run: vanilla and enhanced RU-LSTM for seeds 0..`seeds`, checkpoints under
-/// `out/checkpoints/<arm>-seed<k>/` (an interrupted run resumes); with `shared_vanilla` the
-/// vanilla arm's go to `shared_vanilla/vanilla-seed<k>/`, so runs that differ only in the enhanced
-/// arm train it once (its recorded inputs still guard the reuse). With `InjectionForm::Add` the
-/// enhanced arm's sequences hold x + a; with a learned form the branch adds the HM features
-/// itself. `progress` after each arm and seed.
+/// The arms stage of a run: vanilla, enhanced and the `extra` arms (each with its added
+/// features) for seeds 0..`seeds`, checkpoints under `out/checkpoints/<arm>-seed<k>/` (an
+/// interrupted run resumes); with `shared_vanilla` the vanilla arm's go to
+/// `shared_vanilla/vanilla-seed<k>/`, so runs that differ only in the other arms train it once
+/// (its recorded inputs still guard the reuse). With `InjectionForm::Add` an arm's sequences hold
+/// x + a; with a learned form the branch adds its features itself. `progress` after each arm and
+/// seed.
+#[allow(clippy::too_many_arguments)]
 pub fn train_arms(
     root: &DataRoot,
     data: &BranchData,
     added: &crate::fusion::AddedFeatures,
+    extra: &[(Arm, &crate::fusion::AddedFeatures)],
     form: InjectionForm,
     preset: &RuLstmPreset,
     seeds: usize,
@@ -311,41 +376,64 @@ pub fn train_arms(
     shared_vanilla: Option<&Path>,
     progress: &mut dyn FnMut(&ArmResult),
 ) -> Result<ArmResults, ArmsError> {
-    let injection = form.branch_injection(&data.train.features, &added.train);
-    let enhanced = match injection {
-        Some(_) => None,
-        None => Some(BranchData {
-            train: data.train.with_added(&added.train)?,
-            selection: data.selection.with_added(&added.selection)?,
-            val: data.val.with_added(&added.val)?,
-        }),
-    };
+    /// What one adding arm trains on: x + a sequences, or x with the branch's injection of a.
+    struct Adding<'a> {
+        arm: Arm,
+        added: &'a crate::fusion::AddedFeatures,
+        injection: Option<Injection>,
+        summed: Option<BranchData>,
+    }
+    let mut adding = Vec::new();
+    for (arm, a) in std::iter::once((Arm::Enhanced, added)).chain(extra.iter().copied()) {
+        let injection = form.branch_injection(&data.train.features, &a.train);
+        let summed = match injection {
+            Some(_) => None,
+            None => Some(BranchData {
+                train: data.train.with_added(&a.train)?,
+                selection: data.selection.with_added(&a.selection)?,
+                val: data.val.with_added(&a.val)?,
+            }),
+        };
+        adding.push(Adding {
+            arm,
+            added: a,
+            injection,
+            summed,
+        });
+    }
     let mut results = ArmResults {
         vanilla: Vec::new(),
         enhanced: Vec::new(),
+        others: extra.iter().map(|(a, _)| (*a, Vec::new())).collect(),
     };
     for seed in 0..seeds as u64 {
-        let arms = [
-            ("vanilla", data, None),
-            (
-                "enhanced",
-                enhanced.as_ref().unwrap_or(data),
-                injection
-                    .as_ref()
-                    .map(|i| ([&added.train, &added.selection, &added.val], i)),
-            ),
-        ];
-        for (arm, arm_data, adapted) in arms {
+        let ckpt = |arm: Arm| {
             let dir = match (arm, shared_vanilla) {
-                ("vanilla", Some(shared)) => shared.to_path_buf(),
+                (Arm::Vanilla, Some(shared)) => shared.to_path_buf(),
                 _ => out.join("checkpoints"),
             };
-            let ckpt = dir.join(format!("{arm}-seed{seed}"));
-            let r = train_arm(root, arm_data, arm, preset, seed, &ckpt, adapted)?;
+            dir.join(format!("{}-seed{seed}", arm.name()))
+        };
+        let r = train_arm(root, data, "vanilla", preset, seed, &ckpt(Arm::Vanilla), None)?;
+        progress(&r);
+        results.vanilla.push(r);
+        for a in &adding {
+            let adapted = a
+                .injection
+                .as_ref()
+                .map(|i| ([&a.added.train, &a.added.selection, &a.added.val], i));
+            let arm_data = a.summed.as_ref().unwrap_or(data);
+            let r = train_arm(root, arm_data, a.arm.name(), preset, seed, &ckpt(a.arm), adapted)?;
             progress(&r);
-            match arm {
-                "vanilla" => results.vanilla.push(r),
-                _ => results.enhanced.push(r),
+            match a.arm {
+                Arm::Enhanced => results.enhanced.push(r),
+                arm => results
+                    .others
+                    .iter_mut()
+                    .find(|(o, _)| *o == arm)
+                    .expect("an asked arm")
+                    .1
+                    .push(r),
             }
         }
     }

@@ -133,6 +133,7 @@ pub enum Tokens {
     FutureMean,
     LastPast,
     AllMean,
+    PastMean,
 }
 
 #[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
@@ -243,6 +244,7 @@ impl BuildArgs {
                 Tokens::FutureMean => TokenPooling::FutureMean,
                 Tokens::LastPast => TokenPooling::LastPast,
                 Tokens::AllMean => TokenPooling::AllMean,
+                Tokens::PastMean => TokenPooling::PastMean,
             },
             hands: match self.hands {
                 Hands::Mean => HandPooling::Mean,

@@ -3,6 +3,7 @@
 use super::run::{run, Modality, Protocol, RunArgs};
 use anyhow::{Context, Result};
 use clap::Args;
+use experiments::arms::Arm;
 use experiments::fusion::Control;
 use experiments::synth::Family;
 use std::path::PathBuf;
@@ -27,11 +28,21 @@ fn plan(out: &std::path::Path, seeds: usize) -> Vec<(&'static str, &'static str,
         run.seeds = seeds;
         run
     };
+    // the four arms that isolate the forecast, where the forecast is the question
+    let four = |mut run: RunArgs| {
+        run.arms = vec![
+            Arm::Vanilla,
+            Arm::Enhanced,
+            Arm::PastTokens,
+            Arm::ObservedTrack,
+        ];
+        run
+    };
     let mut v = vec![
         (
             "anticipation-rgb",
-            "Table: top-5 verb/noun/action per anticipation time, RGB",
-            mk("anticipation-rgb", Protocol::Anticipation, Modality::Rgb),
+            "Table: top-5 verb/noun/action per anticipation time, RGB; four arms (vanilla, future tokens, past tokens, observed track)",
+            four(mk("anticipation-rgb", Protocol::Anticipation, Modality::Rgb)),
         ),
         (
             "anticipation-flow",
@@ -105,8 +116,8 @@ fn plan(out: &std::path::Path, seeds: usize) -> Vec<(&'static str, &'static str,
     gaze.world = Family::Gaze;
     v.push((
         "gaze-anticipation-rgb",
-        "Gaze family: the head centres the target, weak cue; the probes show what the HM features carry and what reaches RU-LSTM",
-        gaze,
+        "Gaze family: the head centres the target, weak cue; the probes show what the HM features carry and what reaches RU-LSTM; four arms",
+        four(gaze),
     ));
     let mut gaze0 = mk(
         "gaze-control-hand-signal-0",
@@ -173,7 +184,14 @@ pub fn reproduce(args: ReproduceArgs) -> Result<()> {
             .map(|x| x.diff_ci95.1)
             .fold(f64::NEG_INFINITY, f64::max);
         index.push(format!("| [{name}]({name}/report.md) | {what} | {cell} | {holm} | {gains} / {losses} of {} | [{lo:+.2}, {hi:+.2}] | {:.0} s |", r.rows.len(), r.seconds));
-        verdicts.push(format!("- **{name}**: {}", r.verdict));
+        verdicts.push(format!(
+            "- **{name}**: {}{}",
+            r.verdict,
+            r.forecast_vs_track
+                .as_deref()
+                .map(|t| format!(" {t}"))
+                .unwrap_or_default()
+        ));
         std::fs::write(
             out.join("README.md"),
             index.join("\n") + "\n\n## Verdicts\n\n" + &verdicts.join("\n") + "\n",

@@ -6,7 +6,7 @@ use super::data::{synth_world, SynthArgs};
 use super::{open_root, RunPreset};
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
-use experiments::arms::{ArmResults, BranchData, RuLstmPreset};
+use experiments::arms::{Arm, ArmResults, BranchData, RuLstmPreset};
 use experiments::data_root::DataRoot;
 use experiments::fusion::{AddedFeatures, Control, HmScaling, InjectionForm};
 use experiments::report::run::RunReport;
@@ -139,6 +139,11 @@ pub struct RunArgs {
     /// Name the selection videos instead of drawing them (comma-separated video ids).
     #[arg(long, value_delimiter = ',')]
     pub selection_videos: Option<Vec<String>>,
+    /// The arms, paired over the same seeds: vanilla and enhanced (the main comparison, always
+    /// run), past-tokens (Uni-Hand's past HM tokens only) and observed-track (the windows' past
+    /// waypoints and egomotion, no Uni-Hand). See docs/runs.md.
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Arm::Vanilla, Arm::Enhanced])]
+    pub arms: Vec<Arm>,
     /// Where the vanilla arm's checkpoints go when runs share them (`tune-injection`); its
     /// recorded inputs refuse a reuse on other inputs.
     #[arg(skip)]
@@ -151,6 +156,8 @@ pub struct RunOutcome {
     pub verdict: String,
     pub seconds: f64,
     pub arms: ArmResults,
+    /// The forecast against the observed track, when that arm ran.
+    pub forecast_vs_track: Option<String>,
 }
 
 impl RunArgs {
@@ -180,6 +187,7 @@ impl RunArgs {
             selection_fraction: 0.15,
             selection_seed: 0,
             selection_videos: None,
+            arms: vec![Arm::Vanilla, Arm::Enhanced],
             shared_vanilla: None,
         }
     }
@@ -243,7 +251,7 @@ impl RunArgs {
     /// features or the training (so a same-day rerun with another control, scaling, cache or
     /// data root gets its own default folder).
     fn run_key(&self, root: &DataRoot) -> Result<String> {
-        let settings = serde_json::json!({
+        let mut settings = serde_json::json!({
             "data": root.fingerprint()?,
             "protocol": self.protocol.name(),
             "branch": self.branch.name(),
@@ -255,8 +263,33 @@ impl RunArgs {
             "cache": self.cache,
             "selection": self.selection(),
         });
+        // more arms give another folder; the main comparison alone keeps its old key
+        if self.extra_arms() != [] {
+            settings["arms"] = serde_json::to_value(self.extra_arms())?;
+        }
         let text = serde_json::to_string(&settings)?;
         Ok(experiments::data_root::fingerprint(&[text.as_bytes()])[..8].to_string())
+    }
+
+    /// Every arm of the run, in training order.
+    fn arms_list(&self) -> Vec<Arm> {
+        [Arm::Vanilla, Arm::Enhanced]
+            .into_iter()
+            .chain(self.extra_arms())
+            .collect()
+    }
+
+    /// The arms beyond vanilla and enhanced, in `Arm` order, each once.
+    pub fn extra_arms(&self) -> Vec<Arm> {
+        let mut v: Vec<Arm> = self
+            .arms
+            .iter()
+            .copied()
+            .filter(|a| Arm::EXTRA.contains(a))
+            .collect();
+        v.sort();
+        v.dedup();
+        v
     }
 
     fn out_dir(&self, root: &DataRoot) -> Result<PathBuf> {
@@ -277,6 +310,12 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
     let t0 = std::time::Instant::now();
     let task = args.protocol.task();
     let preset = args.rulstm_preset();
+    if !(args.arms.contains(&Arm::Vanilla) && args.arms.contains(&Arm::Enhanced)) {
+        anyhow::bail!("--arms: vanilla and enhanced are the main comparison and always run; name them too (e.g. --arms vanilla,enhanced,observed-track)");
+    }
+    if args.cache.is_some() && args.extra_arms().contains(&Arm::PastTokens) {
+        anyhow::bail!("--arms past-tokens needs the run's own Uni-Hand (its past tokens are cached from it); it cannot be used with --cache");
+    }
     let (data, root) = data_root(&args)?;
     let splits = experiments::splits::Splits::carve(
         &root.annotations.training,
@@ -306,7 +345,8 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
         Some(dir) => (given_cache(dir, &root)?, None),
         None => {
             let unihand = unihand_stage(&args, &root, &splits)?;
-            (cache_stage(&root, &unihand, task)?, Some(unihand))
+            let cache = cache_stage(&root, &unihand, task, Default::default())?;
+            (cache, Some(unihand))
         }
     };
     let added = AddedFeatures::prepare(
@@ -317,13 +357,23 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
         args.control,
     )?;
     let probes = probe_stage(&args, &root, &sequences, &added);
-    let arms = arms_stage(&args, &root, &sequences, &added, &preset, &out)?;
+    let (extra, observed_track) =
+        extra_arms_stage(&args, &root, &splits, &sequences, &cache, unihand.as_ref(), &added)?;
+    let extra_refs: Vec<(Arm, &AddedFeatures)> = extra.iter().map(|(a, f)| (*a, f)).collect();
+    let arms = arms_stage(&args, &root, &sequences, &added, &extra_refs, &preset, &out)?;
     let comparison = experiments::report::paired_table(
         &arms.vanilla,
         &arms.enhanced,
         step_header(task),
         args.protocol.steps(),
     );
+    let arm_comparisons = experiments::report::arms::arm_comparisons(
+        &arms,
+        step_header(task),
+        args.protocol.steps(),
+    );
+    let (arms_section, forecast_vs_track) =
+        experiments::report::arms::arms_section(&arms, &arm_comparisons, step_header(task));
     let report = RunReport {
         title: format!("{:?}, {branch} branch", args.protocol),
         data: &data,
@@ -356,8 +406,17 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
         probes: &probes,
         class_prior: experiments::probe::class_prior_top5(&sequences.train, &sequences.val),
         injection: args.injection(),
+        arms_section,
+        observed_track,
     };
-    write_outputs(&args, &out, &report, &cache, unihand.as_ref())?;
+    write_outputs(
+        &args,
+        &out,
+        &report,
+        &arm_comparisons,
+        &cache,
+        unihand.as_ref(),
+    )?;
     println!("{}\n{}", comparison.table, comparison.verdict);
     eprintln!(
         "wrote {}/report.md, results.json, results.csv and plots ({:.1} s)",
@@ -369,6 +428,7 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
         verdict: comparison.verdict,
         seconds: t0.elapsed().as_secs_f64(),
         arms,
+        forecast_vs_track,
     })
 }
 
@@ -498,7 +558,12 @@ fn unihand_stage(
 }
 
 /// The cache of the task's steps (a run of the other task builds its own), reused when built.
-fn cache_stage(root: &DataRoot, unihand: &RunUniHand, task: Task) -> Result<HmCache> {
+fn cache_stage(
+    root: &DataRoot,
+    unihand: &RunUniHand,
+    task: Task,
+    pooling: feature_cache::pooling::Pooling,
+) -> Result<HmCache> {
     use experiments::cache_job::StepSet;
     let steps = match task {
         Task::Anticipation => StepSet::Anticipation,
@@ -508,10 +573,17 @@ fn cache_stage(root: &DataRoot, unihand: &RunUniHand, task: Task) -> Result<HmCa
     let bar = progress_bar("HM cache [{bar:30}] {pos}/{len} clips, eta {eta}");
     let model = &unihand.trained.model;
     let (cache, summary) =
-        experiments::cache_job::build_for_run(root, model, &unihand.dir, steps, &mut |d, n| {
-            bar.set_length(n as u64);
-            bar.set_position(d as u64);
-        })?;
+        experiments::cache_job::build_for_run(
+            root,
+            model,
+            &unihand.dir,
+            steps,
+            pooling,
+            &mut |d, n| {
+                bar.set_length(n as u64);
+                bar.set_position(d as u64);
+            },
+        )?;
     bar.finish_and_clear();
     eprintln!(
         "HM cache: {} clips ({} computed now) in {}, {:.1} s",
@@ -523,20 +595,79 @@ fn cache_stage(root: &DataRoot, unihand: &RunUniHand, task: Task) -> Result<HmCa
     Ok(cache)
 }
 
+/// The extra arms' added features (`--arms`): Uni-Hand's past tokens (a cache of the same
+/// Uni-Hand pooled over its past tokens) and the observed track (no Uni-Hand), each prepared
+/// like the HM features; with the observed track's description.
+fn extra_arms_stage(
+    args: &RunArgs,
+    root: &DataRoot,
+    splits: &experiments::splits::Splits,
+    sequences: &BranchData,
+    cache: &HmCache,
+    unihand: Option<&RunUniHand>,
+    hm: &AddedFeatures,
+) -> Result<(Vec<(Arm, AddedFeatures)>, Option<String>)> {
+    let task = args.protocol.task();
+    let sets = [&sequences.train, &sequences.selection, &sequences.val];
+    let mut out = Vec::new();
+    let mut described = None;
+    for arm in args.extra_arms() {
+        match arm {
+            Arm::PastTokens => {
+                let unihand = unihand.context("the past-tokens arm needs the run's Uni-Hand")?;
+                let pooling = feature_cache::pooling::Pooling {
+                    tokens: feature_cache::pooling::TokenPooling::PastMean,
+                    ..Default::default()
+                };
+                let past = cache_stage(root, unihand, task, pooling)?;
+                let f = AddedFeatures::prepare(&past, sets, task, args.scaling(), args.control)?;
+                out.push((arm, f));
+            }
+            Arm::ObservedTrack => {
+                let t0 = std::time::Instant::now();
+                let cfg: hmf::model::UniHandConfig =
+                    serde_json::from_value(cache.meta.unihand_config.clone()).with_context(
+                        || format!("{}: reading the cache's Uni-Hand window", cache.dir.display()),
+                    )?;
+                let track = experiments::observed_track::observed_track_features(
+                    root,
+                    [&splits.fit, &splits.selection, &splits.validation],
+                    sets,
+                    task,
+                    &cfg.window,
+                    hm,
+                    args.control,
+                )?;
+                eprintln!(
+                    "observed track: {} ({:.1} s)",
+                    track.describe(),
+                    t0.elapsed().as_secs_f64()
+                );
+                described = Some(track.describe());
+                out.push((arm, track.features));
+            }
+            Arm::Vanilla | Arm::Enhanced => {}
+        }
+    }
+    Ok((out, described))
+}
+
 fn arms_stage(
     args: &RunArgs,
     root: &DataRoot,
     sequences: &BranchData,
     added: &AddedFeatures,
+    extra: &[(Arm, &AddedFeatures)],
     preset: &RuLstmPreset,
     out: &Path,
 ) -> Result<ArmResults> {
     let bar = progress_bar("RU-LSTM arms [{bar:30}] {pos}/{len}, eta {eta}");
-    bar.set_length(2 * args.seeds as u64);
+    bar.set_length((2 + extra.len()) as u64 * args.seeds as u64);
     let arms = experiments::arms::train_arms(
         root,
         sequences,
         added,
+        extra,
         args.injection(),
         preset,
         args.seeds,
@@ -603,6 +734,7 @@ fn write_outputs(
     args: &RunArgs,
     out: &Path,
     report: &RunReport,
+    arm_comparisons: &[experiments::report::arms::ArmComparison],
     cache: &HmCache,
     unihand: Option<&RunUniHand>,
 ) -> Result<()> {
@@ -617,7 +749,8 @@ fn write_outputs(
         "task": format!("{:?}", args.protocol), "branch": args.branch.name(), "control": args.control,
         "hm_scaling": args.scaling(), "injection": args.injection(), "data": report.data, "seeds": args.seeds, "preset": report.preset,
         "deviations": report.preset.deviations(args.protocol.task()), "results": results,
-        "comparison": report.comparison.rows, "unihand": unihand.map(|u| &u.cfg),
+        "comparison": report.comparison.rows, "arms": args.arms_list(), "arm_comparisons": arm_comparisons,
+        "unihand": unihand.map(|u| &u.cfg),
         "splits": report.splits, "probe": report.probes, "class_prior_top5": report.class_prior,
         "trajectories": unihand.map(|u| &u.trajectories), "cache": cache.dir,
         "provenance": experiments::report::provenance(serde_json::json!({"world": world})),

@@ -3,6 +3,7 @@
 use crate::arms::ArmResult;
 use serde_json::json;
 
+pub mod arms;
 pub mod run;
 
 /// Mean and sample standard deviation.

@@ -36,6 +36,10 @@ pub struct RunReport<'a> {
     /// Top-5 accuracy of the five most frequent fit-part actions on validation (fraction).
     pub class_prior: f64,
     pub injection: InjectionForm,
+    /// The arms section (`super::arms::arms_section`; empty without extra arms).
+    pub arms_section: String,
+    /// How the observed-track arm's features were made, when it ran.
+    pub observed_track: Option<String>,
 }
 
 impl RunReport<'_> {
@@ -67,12 +71,26 @@ impl RunReport<'_> {
             String::new(),
             probe_section(&self.comparison.rows, self.probes, self.class_prior),
             signal_section(&self.comparison.rows, self.probes, self.injection),
+            self.arms_section.clone(),
             "## Vanilla RU-LSTM, verb / noun / action".into(),
             String::new(),
             top5_table(&self.arms.vanilla, self.step_header, self.steps),
             "## Enhanced RU-LSTM (HM latents added to the branch input), verb / noun / action".into(),
             String::new(),
             top5_table(&self.arms.enhanced, self.step_header, self.steps),
+        ];
+        for (arm, results) in &self.arms.others {
+            lines.push(format!(
+                "## RU-LSTM {}, verb / noun / action",
+                arm.describe().trim_start_matches("+ ")
+            ));
+            lines.push(String::new());
+            lines.push(top5_table(results, self.step_header, self.steps));
+        }
+        if let Some(t) = &self.observed_track {
+            lines.push(format!("Observed-track features: {t}.\n"));
+        }
+        lines.extend([
             "## Hand trajectories: Uni-Hand vs baselines (ADE / FDE, normalised canvas units, 95 % CI over windows)".into(),
             String::new(),
             self.trajectories.map(|t| t.markdown()).unwrap_or_else(|| {
@@ -80,7 +98,7 @@ impl RunReport<'_> {
             }),
             "## Deviations from the paper's settings".into(),
             String::new(),
-        ];
+        ]);
         lines.extend(self.deviations.iter().map(|d| format!("- {d}")));
         lines.join("\n") + "\n"
     }
