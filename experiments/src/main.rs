@@ -23,7 +23,8 @@ enum Command {
     /// Data roots: write the synthetic world, validate a data root, import EPIC-KITCHENS hand detections.
     #[command(subcommand)]
     Data(cli::data::DataCommand),
-    /// Linear probes at one anticipation time: features alone vs features plus hand tracks and egomotion.
+    /// Linear probes at one anticipation time (or observed fraction): features alone vs features
+    /// plus hand tracks and egomotion.
     Probe {
         /// Data root (RU-LSTM layout plus hands.csv).
         #[arg(long)]
@@ -31,6 +32,10 @@ enum Command {
         /// Anticipation time in seconds (one of 2.0, 1.75, ..., 0.25).
         #[arg(long, default_value_t = 1.0, value_parser = cli::anticipation_time)]
         time: f64,
+        /// Probe at this observed fraction of the action instead (early recognition: 0.125,
+        /// 0.25, ..., 1); the HM cache must then hold early-recognition steps.
+        #[arg(long, value_parser = cli::observed_fraction, conflicts_with = "time")]
+        observed: Option<usize>,
         /// Also probe with this HM cache's features of the same step: concatenated (what they
         /// carry beyond the features) and added (as the enhanced arm sees them).
         #[arg(long)]
@@ -64,8 +69,18 @@ fn main() -> Result<()> {
         Command::Probe {
             data,
             time,
+            observed,
             hm_cache,
-        } => cli::data::probe(&data, time, hm_cache.as_deref()),
+        } => {
+            let at = match observed {
+                Some(j) => experiments::probe::ProbeAt::Observed(j),
+                None => experiments::probe::ProbeAt::Anticipation(
+                    experiments::probe::step_of(time, &rulstm::SamplerConfig::default())
+                        .expect("checked by the parser"),
+                ),
+            };
+            cli::data::probe(&data, at, hm_cache.as_deref())
+        }
         Command::Run(a) => cli::run::run(a).map(|_| ()),
         Command::Reproduce(a) => cli::reproduce::reproduce(a),
         Command::TuneBaseline(a) => cli::tune::tune(a),

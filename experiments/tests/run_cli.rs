@@ -236,7 +236,7 @@ fn run_writes_report_tables_and_plots() {
         "Does the forecast add anything beyond the observed track?",
         "enhanced − observed-track",
         "Forecast against observed track:",
-        "RU-LSTM past tokens only",
+        "RU-LSTM, `past-tokens` arm",
     ] {
         assert!(report.contains(needle), "report.md lacks `{needle}`:\n{report}");
     }

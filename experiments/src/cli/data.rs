@@ -3,7 +3,7 @@
 use super::open_root;
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
-use experiments::probe::{run_probe, ProbeInputs, ProbeResult};
+use experiments::probe::{ProbeInputs, ProbeResult};
 use experiments::stats::{mcnemar_exact, paired_t};
 use experiments::synth::{self, Family, Preset, World, WorldConfig};
 use std::path::PathBuf;
@@ -449,13 +449,19 @@ pub fn data(cmd: DataCommand) -> Result<()> {
     Ok(())
 }
 
-pub fn probe(data: &std::path::Path, time: f64, hm_cache: Option<&std::path::Path>) -> Result<()> {
+pub fn probe(
+    data: &std::path::Path,
+    at: experiments::probe::ProbeAt,
+    hm_cache: Option<&std::path::Path>,
+) -> Result<()> {
+    use experiments::probe::run_probe_at;
     let root = open_root(data)?;
     let (features, tracks) = (
-        run_probe(&root, time, ProbeInputs::Features, 0)?,
-        run_probe(&root, time, ProbeInputs::FeaturesAndTracks, 0)?,
+        run_probe_at(&root, at, ProbeInputs::Features, None, 0)?,
+        run_probe_at(&root, at, ProbeInputs::FeaturesAndTracks, None, 0)?,
     );
-    print_probe_pair(time, "features+tracks", &features, &tracks);
+    let where_ = at.describe();
+    print_probe_pair(&where_, "features+tracks", &features, &tracks);
     if let Some(dir) = hm_cache {
         let cache = feature_cache::hm_cache::HmCache::open(dir)
             .with_context(|| format!("opening the HM cache {}", dir.display()))?;
@@ -463,14 +469,15 @@ pub fn probe(data: &std::path::Path, time: f64, hm_cache: Option<&std::path::Pat
             ("features (+) HM concatenated", ProbeInputs::FeaturesAndHm),
             ("features + HM added", ProbeInputs::FeaturesPlusHm),
         ] {
-            let c = experiments::probe::run_probe_with(&root, time, inputs, Some(&cache), 0)?;
-            print_probe_pair(time, name, &features, &c);
+            let c = run_probe_at(&root, at, inputs, Some(&cache), 0)?;
+            print_probe_pair(&where_, name, &features, &c);
         }
     }
     Ok(())
 }
 
-pub fn print_probe_pair(time: f64, name: &str, base: &ProbeResult, with: &ProbeResult) -> String {
+/// One probe pair's line; `at` is where it probed ("1.00 s", "50.0 % observed").
+pub fn print_probe_pair(at: &str, name: &str, base: &ProbeResult, with: &ProbeResult) -> String {
     let d: Vec<f64> = base
         .top5_hits
         .iter()
@@ -480,7 +487,7 @@ pub fn print_probe_pair(time: f64, name: &str, base: &ProbeResult, with: &ProbeR
     let t = paired_t(&d);
     let (ob, oa, p) = mcnemar_exact(&base.top5_hits, &with.top5_hits);
     let s = format!(
-        "probe at {time:.2} s, {} validation clips: top-5 action accuracy features {:.2} %, {name} {:.2} %; paired gain {:+.2} points (95 % CI {:+.2} .. {:+.2}); exact McNemar {ob} vs {oa} discordant, p = {p:.3e}",
+        "probe at {at}, {} validation clips: top-5 action accuracy features {:.2} %, {name} {:.2} %; paired gain {:+.2} points (95 % CI {:+.2} .. {:+.2}); exact McNemar {ob} vs {oa} discordant, p = {p:.3e}",
         d.len(),
         100.0 * base.top5_accuracy,
         100.0 * with.top5_accuracy,

@@ -40,6 +40,14 @@ pub fn anticipation_time(s: &str) -> Result<f64, String> {
     }
 }
 
+/// An observed fraction of early recognition (0.125, 0.25, ..., 1) as its index 0..8.
+pub fn observed_fraction(s: &str) -> Result<usize, String> {
+    let f: f64 = s.parse().map_err(|e| format!("not a number: {e}"))?;
+    experiments::probe::observed_index(f).ok_or_else(|| {
+        format!("{f} is not an observed fraction of early recognition (one of 0.125, 0.25, ..., 1)")
+    })
+}
+
 #[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
 pub enum RunPreset {
     Quick,

@@ -101,11 +101,37 @@ pub fn track_summary(root: &DataRoot, video: &str, f: u32, past: &[u32]) -> [f32
 }
 
 /// Builds a probe's design matrix for the kept segments of a split at anticipation `step`.
+/// Which frame of a segment a data-root probe reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ProbeAt {
+    /// The anticipation step (index into the sampler's 14 time stamps).
+    Anticipation(usize),
+    /// The early-recognition frame at (j + 1) / 8 of the action observed (j = 0..8).
+    Observed(usize),
+}
+
+impl ProbeAt {
+    /// "1.00 s" or "50.0 % observed".
+    pub fn describe(self) -> String {
+        match self {
+            ProbeAt::Anticipation(step) => {
+                format!("{:.2} s", SamplerConfig::default().time_stamps()[step])
+            }
+            ProbeAt::Observed(j) => format!("{:.1} % observed", 12.5 * (j + 1) as f64),
+        }
+    }
+}
+
+/// The observed fraction `f` as an early-recognition index (one of 0.125, 0.25, ..., 1).
+pub fn observed_index(f: f64) -> Option<usize> {
+    (0..8).find(|j| (f - 0.125 * (j + 1) as f64).abs() < 1e-9)
+}
+
 fn design(
     root: &DataRoot,
     store: &FeatureStore,
     segs: &[Segment],
-    step: usize,
+    at: ProbeAt,
     inputs: ProbeInputs,
     hm: Option<&HmCache>,
 ) -> Result<(Vec<f32>, Vec<i64>, Vec<String>, usize), DataRootError> {
@@ -123,7 +149,13 @@ fn design(
         if !past.valid {
             continue;
         }
-        let frames: Vec<u32> = past.frames.iter().map(|&f| f as u32).collect();
+        let (frames, step): (Vec<u32>, usize) = match at {
+            ProbeAt::Anticipation(step) => (past.frames.iter().map(|&f| f as u32).collect(), step),
+            ProbeAt::Observed(j) => (
+                rulstm::early_recognition_frames(s.start_frame, s.end_frame, 8),
+                j,
+            ),
+        };
         let f = frames[step];
         let mut v = store.get(&s.video, f)?;
         let hm_row =
@@ -211,14 +243,25 @@ pub fn run_probe_with(
     hm: Option<&HmCache>,
     seed: i64,
 ) -> Result<ProbeResult, DataRootError> {
-    let cfg = SamplerConfig::default();
-    let step = step_of(time_s, &cfg).expect("time is one of the sampler's time stamps");
+    let step = step_of(time_s, &SamplerConfig::default())
+        .expect("time is one of the sampler's time stamps");
+    run_probe_at(root, ProbeAt::Anticipation(step), inputs, hm, seed)
+}
+
+/// [`run_probe_with`] at any probe frame: an anticipation step or an observed fraction.
+pub fn run_probe_at(
+    root: &DataRoot,
+    at: ProbeAt,
+    inputs: ProbeInputs,
+    hm: Option<&HmCache>,
+    seed: i64,
+) -> Result<ProbeResult, DataRootError> {
     let classes = root.annotations.actions.num_actions() as i64;
     let (xt, yt, _, d) = design(
         root,
         &root.rgb,
         &root.annotations.training,
-        step,
+        at,
         inputs,
         hm,
     )?;
@@ -226,7 +269,7 @@ pub fn run_probe_with(
         root,
         &root.rgb,
         &root.annotations.validation,
-        step,
+        at,
         inputs,
         hm,
     )?;

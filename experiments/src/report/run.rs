@@ -81,8 +81,9 @@ impl RunReport<'_> {
         ];
         for (arm, results) in &self.arms.others {
             lines.push(format!(
-                "## RU-LSTM {}, verb / noun / action",
-                arm.describe().trim_start_matches("+ ")
+                "## RU-LSTM, `{}` arm, verb / noun / action: {}",
+                arm.name(),
+                arm.describe()
             ));
             lines.push(String::new());
             lines.push(top5_table(results, self.step_header, self.steps));

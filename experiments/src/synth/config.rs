@@ -32,6 +32,10 @@ pub enum Family {
     /// hand's path on the canvas; each noun's place is half shared, half specific to the
     /// kitchen; the rgb cue of the next action is weak and the feature noise dominates.
     Gaze,
+    /// `layout`, but the running action's visual evidence builds up during the action (its
+    /// weight grows linearly from 0 at the start to `BUILDUP_CURRENT_SCALE` at the end), so early
+    /// recognition is hard at 12.5 % observed and recognition stays off the ceiling.
+    Buildup,
 }
 
 impl Family {
@@ -39,6 +43,7 @@ impl Family {
         match self {
             Family::Layout => "layout",
             Family::Gaze => "gaze",
+            Family::Buildup => "buildup",
         }
     }
 
@@ -54,6 +59,11 @@ impl Family {
                 feature_noise: GAZE_FEATURE_NOISE,
                 ..StoryParams::default()
             },
+            Family::Buildup => StoryParams {
+                current_build_up: true,
+                current_scale: BUILDUP_CURRENT_SCALE,
+                ..StoryParams::default()
+            },
         }
     }
 }
@@ -62,6 +72,10 @@ impl Family {
 /// in `docs/synthetic_world.md` (features-only probe within 3 points of the class prior).
 pub const GAZE_CUE_SCALE: f64 = 0.2;
 pub const GAZE_FEATURE_NOISE: f64 = 2.0;
+
+/// The `buildup` family's weight of the running action at its end, fixed once by the
+/// calibration in `docs/synthetic_world.md` (features-only probes at the observed fractions).
+pub const BUILDUP_CURRENT_SCALE: f64 = 0.5;
 
 fn is_layout(f: &Family) -> bool {
     *f == Family::Layout
@@ -111,6 +125,10 @@ pub struct StoryParams {
     /// Feature mixture weights: scene context, ongoing action, cue of the next action.
     pub scene_scale: f64,
     pub current_scale: f64,
+    /// The running action's weight grows linearly over the action, from 0 at its start to
+    /// `current_scale` at its end (false, the default: `current_scale` throughout).
+    #[serde(skip_serializing_if = "is_false")]
+    pub current_build_up: bool,
     pub cue_scale: f64,
     /// The cue grows as exp(-tau / cue_tau_s) with tau the time to the next start.
     pub cue_tau_s: f64,
@@ -133,6 +151,10 @@ pub struct StoryParams {
 // (and the caches keyed by them) unchanged.
 fn is_zero(v: &f64) -> bool {
     *v == 0.0
+}
+
+fn is_false(v: &bool) -> bool {
+    !*v
 }
 
 impl Default for StoryParams {
@@ -158,6 +180,7 @@ impl Default for StoryParams {
             homography_noise: 0.006,
             scene_scale: 1.0,
             current_scale: 1.0,
+            current_build_up: false,
             cue_scale: 0.5,
             cue_tau_s: 1.0,
             feature_noise: 1.0,

@@ -320,7 +320,8 @@ impl VideoStory {
     }
 
     /// The feature vector of a modality at a frame:
-    /// x = a_s z_k + a_c sum_{i ongoing} E[a_i] + a_n exp(-tau/tau0) E[a_next] + sigma eps.
+    /// x = a_s z_k + a_c sum_{i ongoing} b_i(t) E[a_i] + a_n exp(-tau/tau0) E[a_next] + sigma eps,
+    /// b_i = 1, or the elapsed fraction of action i with `current_build_up`.
     pub fn feature(&self, u: &Universe, m: Modality, frame: u32) -> Vec<f32> {
         let e = &u.embed[m as usize];
         let prm = &u.params;
@@ -350,7 +351,12 @@ impl VideoStory {
         if let Some(i) = cur {
             // every segment still running at t (real annotations overlap)
             for p in self.segments[..=i].iter().filter(|p| p.end() >= t) {
-                add(&mut x, p, prm.current_scale as f32);
+                let built = if prm.current_build_up {
+                    ((t - p.start()) / (p.end() - p.start()).max(1e-9)).clamp(0.0, 1.0)
+                } else {
+                    1.0
+                };
+                add(&mut x, p, (prm.current_scale * built) as f32);
             }
         }
         if let Some(j) = next {
