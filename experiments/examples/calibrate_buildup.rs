@@ -19,7 +19,8 @@ fn main() -> anyhow::Result<()> {
             .unwrap_or_else(|| "runs/calibrate-buildup".into()),
     );
     let mut table = vec![
-        "| end weight | 12.5 % | 25 % | 37.5 % | 50 % | 62.5 % | 75 % | 87.5 % | 100 % |".to_string(),
+        "| end weight | 12.5 % | 25 % | 37.5 % | 50 % | 62.5 % | 75 % | 87.5 % | 100 % |"
+            .to_string(),
         "|---|---|---|---|---|---|---|---|---|".to_string(),
     ];
     let mut chosen = None;

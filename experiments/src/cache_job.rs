@@ -423,9 +423,8 @@ pub fn build_for_run(
                 .as_bytes()])[..8]
         ),
     };
-    let dir = Path::new(".cache/hm").join(
-        format!("{name}-{}-{:?}{pooled}", meta.checkpoint_hash, steps).to_lowercase(),
-    );
+    let dir = Path::new(".cache/hm")
+        .join(format!("{name}-{}-{:?}{pooled}", meta.checkpoint_hash, steps).to_lowercase());
     let all: Vec<rulstm::Segment> = root
         .annotations
         .training

@@ -128,13 +128,17 @@ impl TrackEncoder {
         let (values, vectors) = cov.linalg_eigh("L");
         let k = (width as i64).min(r);
         // eigh sorts ascending: the last k, largest first
-        let order = Tensor::arange_start_step(r - 1, r - 1 - k, -1, (Kind::Int64, tch::Device::Cpu));
+        let order =
+            Tensor::arange_start_step(r - 1, r - 1 - k, -1, (Kind::Int64, tch::Device::Cpu));
         let mut components = vectors.index_select(1, &order);
         // a deterministic sign: each component's largest loading is positive
         let idx = components.abs().argmax(0, true);
         let sign = components.gather(0, &idx, false).sign();
-        components = components * sign;
-        let kept = values.index_select(0, &order).sum(Kind::Double).double_value(&[]);
+        components *= sign;
+        let kept = values
+            .index_select(0, &order)
+            .sum(Kind::Double)
+            .double_value(&[]);
         let total = values.sum(Kind::Double).double_value(&[]).max(1e-12);
         TrackEncoder {
             mean,
@@ -164,7 +168,10 @@ impl TrackEncoder {
         let z = (raw.to_kind(Kind::Double) - &self.mean) / &self.sd;
         let scores = z.matmul(&self.components) * self.scale;
         let k = scores.size()[2];
-        let pad = Tensor::zeros([n, t, self.width as i64 - k], (Kind::Double, tch::Device::Cpu));
+        let pad = Tensor::zeros(
+            [n, t, self.width as i64 - k],
+            (Kind::Double, tch::Device::Cpu),
+        );
         Tensor::cat(&[scores, pad], 2).to_kind(Kind::Float) * keep
     }
 
@@ -290,7 +297,7 @@ mod tests {
         let base = Tensor::randn([40, 3, 1], (Kind::Float, tch::Device::Cpu));
         let quiet = Tensor::randn([40, 3, 3], (Kind::Float, tch::Device::Cpu)) * 0.01;
         let mut raw = Tensor::cat(&[base.shallow_clone(), base * 2.0 + 5.0, quiet], 2);
-        raw = raw * Tensor::from_slice(&[1f32, 1., 0.]).view([1, 3, 1]);
+        raw *= Tensor::from_slice(&[1f32, 1., 0.]).view([1, 3, 1]);
         let enc = TrackEncoder::fit(&raw, 8).scaled_to(4.0);
         assert_eq!(enc.components(), 5);
         let e = enc.encode(&raw);
@@ -300,11 +307,18 @@ mod tests {
         assert_eq!(e.narrow(2, 5, 3).abs().max().double_value(&[]), 0.0);
         // the asked total variance on the fit part, and the first component holds the shared
         // direction of channels 0 and 1 (2 of the 5 standardised variance units)
-        assert!((total_variance(&e) - 4.0).abs() < 1e-3, "{}", total_variance(&e));
+        assert!(
+            (total_variance(&e) - 4.0).abs() < 1e-3,
+            "{}",
+            total_variance(&e)
+        );
         let first = e.narrow(2, 0, 1);
         let share = total_variance(&first) / total_variance(&e);
         assert!(share > 0.38 && share < 0.46, "{share}");
         // deterministic: fitting again gives the same features
-        assert!(TrackEncoder::fit(&raw, 8).scaled_to(4.0).encode(&raw).equal(&e));
+        assert!(TrackEncoder::fit(&raw, 8)
+            .scaled_to(4.0)
+            .encode(&raw)
+            .equal(&e));
     }
 }

@@ -26,7 +26,9 @@ pub fn paired_t(diffs: &[f64]) -> PairedT {
     };
     let sd = var.sqrt();
     let se = sd / (n as f64).sqrt();
-    if n < 2 || se == 0.0 || !se.is_finite() {
+    // differences of accuracies are multiples of 100 / clips, so equal ones can still differ in
+    // their last bits: a spread at rounding level is no spread
+    if n < 2 || se <= 1e-9 * (1.0 + mean.abs()) || !se.is_finite() {
         return PairedT {
             n,
             mean,
@@ -184,5 +186,12 @@ mod tests {
         assert_eq!((t.mean, t.p, t.ci95), (2.0, 1.0, (2.0, 2.0)));
         assert_eq!(paired_t(&[5.0]).p, 1.0);
         assert!(paired_t(&[2.0, 2.1, 1.9]).p < 0.05);
+        // the same difference of two accuracies computed from other counts: equal up to rounding
+        let d = [
+            100.0 * (20.0 / 48.0) - 100.0 * (18.0 / 48.0),
+            100.0 * (30.0 / 48.0) - 100.0 * (28.0 / 48.0),
+        ];
+        assert_ne!(d[0], d[1]);
+        assert_eq!(paired_t(&d).p, 1.0);
     }
 }

@@ -207,8 +207,7 @@ fn run_writes_report_tables_and_plots() {
     assert!(o.status.success(), "{e}");
     assert!(e.contains("principal components"), "{e}");
     let j5: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(four.join("results.json")).unwrap())
-            .unwrap();
+        serde_json::from_str(&std::fs::read_to_string(four.join("results.json")).unwrap()).unwrap();
     assert_eq!(col(&json, "vanilla_mean"), col(&j5, "vanilla_mean"));
     assert_eq!(col(&json, "enhanced_mean"), col(&j5, "enhanced_mean"));
     assert_eq!(j5["results"].as_array().unwrap().len(), 8);
@@ -216,7 +215,13 @@ fn run_writes_report_tables_and_plots() {
         .as_array()
         .unwrap()
         .iter()
-        .map(|c| format!("{}-{}", c["arm"].as_str().unwrap(), c["minus"].as_str().unwrap()))
+        .map(|c| {
+            format!(
+                "{}-{}",
+                c["arm"].as_str().unwrap(),
+                c["minus"].as_str().unwrap()
+            )
+        })
         .collect();
     assert_eq!(
         pairs,
@@ -238,7 +243,10 @@ fn run_writes_report_tables_and_plots() {
         "Forecast against observed track:",
         "RU-LSTM, `past-tokens` arm",
     ] {
-        assert!(report.contains(needle), "report.md lacks `{needle}`:\n{report}");
+        assert!(
+            report.contains(needle),
+            "report.md lacks `{needle}`:\n{report}"
+        );
     }
     for arm in ["past-tokens", "observed-track"] {
         assert!(four.join(format!("checkpoints/{arm}-seed1/fine")).exists());
@@ -258,7 +266,10 @@ fn run_writes_report_tables_and_plots() {
         ],
     );
     let e = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && e.contains("vanilla and enhanced"), "{e}");
+    assert!(
+        !o.status.success() && e.contains("vanilla and enhanced"),
+        "{e}"
+    );
 }
 
 #[test]

@@ -285,7 +285,17 @@ pub enum ArmsError {
 /// An arm of the comparison: what its branch adds to its input. All arms share the seeds, the
 /// RU-LSTM settings and the injection form.
 #[derive(
-    Clone, Copy, PartialEq, Eq, Debug, Hash, PartialOrd, Ord, Serialize, Deserialize, clap::ValueEnum,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Debug,
+    Hash,
+    PartialOrd,
+    Ord,
+    Serialize,
+    Deserialize,
+    clap::ValueEnum,
 )]
 #[serde(rename_all = "kebab-case")]
 pub enum Arm {
@@ -414,7 +424,15 @@ pub fn train_arms(
             };
             dir.join(format!("{}-seed{seed}", arm.name()))
         };
-        let r = train_arm(root, data, "vanilla", preset, seed, &ckpt(Arm::Vanilla), None)?;
+        let r = train_arm(
+            root,
+            data,
+            "vanilla",
+            preset,
+            seed,
+            &ckpt(Arm::Vanilla),
+            None,
+        )?;
         progress(&r);
         results.vanilla.push(r);
         for a in &adding {
@@ -423,7 +441,15 @@ pub fn train_arms(
                 .as_ref()
                 .map(|i| ([&a.added.train, &a.added.selection, &a.added.val], i));
             let arm_data = a.summed.as_ref().unwrap_or(data);
-            let r = train_arm(root, arm_data, a.arm.name(), preset, seed, &ckpt(a.arm), adapted)?;
+            let r = train_arm(
+                root,
+                arm_data,
+                a.arm.name(),
+                preset,
+                seed,
+                &ckpt(a.arm),
+                adapted,
+            )?;
             progress(&r);
             match a.arm {
                 Arm::Enhanced => results.enhanced.push(r),

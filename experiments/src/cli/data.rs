@@ -341,8 +341,9 @@ pub struct SynthArgs {
     /// Size: tiny (tests), small (the main job's default), ek55 (real EK55 CSVs, 1024-d features).
     #[arg(long, value_enum, default_value_t = Preset::Small)]
     pub preset: Preset,
-    /// The story's family: layout (the target's identity in its image position) or gaze (the
-    /// head centres the target; its identity in the egomotion and the hand's canvas path).
+    /// The story's family: layout (the target's identity in its image position), gaze (the
+    /// head centres the target; its identity in the egomotion and the hand's canvas path) or
+    /// buildup (layout, with the running action's evidence growing over the action).
     #[arg(long, value_enum, default_value_t = Family::Layout)]
     pub family: Family,
     #[arg(long, default_value_t = 0)]

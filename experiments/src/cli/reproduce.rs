@@ -19,6 +19,10 @@ pub struct ReproduceArgs {
     /// Only the runs whose name contains this (e.g. `control`, `flow`).
     #[arg(long)]
     pub only: Option<String>,
+    /// Built-in worlds per run (world seeds 0..N): every comparison is reported across worlds,
+    /// the world as the unit, plus each world's own table.
+    #[arg(long, default_value_t = 3, value_parser = super::positive)]
+    pub worlds: usize,
 }
 
 /// (name, what it shows, arguments)
@@ -38,6 +42,12 @@ fn plan(out: &std::path::Path, seeds: usize) -> Vec<(&'static str, &'static str,
         ];
         run
     };
+    // early recognition and recognition on the `buildup` family: the running action's evidence
+    // grows over the action, so vanilla sits below the ceiling (docs/synthetic_world.md)
+    let buildup = |mut run: RunArgs| {
+        run.world = Family::Buildup;
+        run
+    };
     let mut v = vec![
         (
             "anticipation-rgb",
@@ -51,31 +61,31 @@ fn plan(out: &std::path::Path, seeds: usize) -> Vec<(&'static str, &'static str,
         ),
         (
             "early-recognition-rgb",
-            "Table: top-5 action per observation rate, RGB",
-            mk(
+            "Table: top-5 action per observation rate, RGB (buildup family)",
+            buildup(mk(
                 "early-recognition-rgb",
                 Protocol::EarlyRecognition,
                 Modality::Rgb,
-            ),
+            )),
         ),
         (
             "early-recognition-flow",
-            "Table: top-5 action per observation rate, flow",
-            mk(
+            "Table: top-5 action per observation rate, flow (buildup family)",
+            buildup(mk(
                 "early-recognition-flow",
                 Protocol::EarlyRecognition,
                 Modality::Flow,
-            ),
+            )),
         ),
         (
             "recognition-rgb",
-            "Table: top-5 action at 100 % observed, RGB",
-            mk("recognition-rgb", Protocol::Recognition, Modality::Rgb),
+            "Table: top-5 action at 100 % observed, RGB (buildup family)",
+            buildup(mk("recognition-rgb", Protocol::Recognition, Modality::Rgb)),
         ),
         (
             "recognition-flow",
-            "Table: top-5 action at 100 % observed, flow",
-            mk("recognition-flow", Protocol::Recognition, Modality::Flow),
+            "Table: top-5 action at 100 % observed, flow (buildup family)",
+            buildup(mk("recognition-flow", Protocol::Recognition, Modality::Flow)),
         ),
     ];
     let mut hs0 = mk(
@@ -135,68 +145,120 @@ fn plan(out: &std::path::Path, seeds: usize) -> Vec<(&'static str, &'static str,
 }
 
 pub fn reproduce(args: ReproduceArgs) -> Result<()> {
+    use experiments::report::worlds::{across_worlds, markdown, significant, ESTIMATOR};
+    let t0 = std::time::Instant::now();
     let out = args.out.clone().unwrap_or_else(|| {
         let date = experiments::report::utc_date();
         PathBuf::from(format!("runs/{}-reproduce", date.trim()))
     });
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-    let mut index = vec!["# Reproduction of every table".to_string(), String::new(), "Each row links a run folder with its report, results.json/csv and plots. All numbers on the built-in world are synthetic.".to_string(), String::new(), "| run | what it shows | best step: difference [95 % CI] (points) | Holm p | steps with a significant gain / loss (Holm 5 %) | all intervals within | wall time |".to_string(), "|---|---|---|---|---|---|---|".to_string()];
+    let mut index = vec![
+        "# Reproduction of every table".to_string(),
+        String::new(),
+        format!("Each run is repeated on {} built-in world{} (world seeds 0..{}, each with {} training seeds); each row links the run's comparison across worlds and each world's own report. All numbers on the built-in worlds are synthetic.", args.worlds, if args.worlds == 1 { "" } else { "s" }, args.worlds, args.seeds),
+        String::new(),
+        ESTIMATOR.to_string(),
+        String::new(),
+        "| run | what it shows | best step across worlds: mean difference [95 % CI] (points) | Holm p | steps with a significant gain / loss across worlds (Holm 5 %) | worlds' own verdicts: steps with a gain | wall time |".to_string(),
+        "|---|---|---|---|---|---|---|".to_string(),
+    ];
     let mut verdicts = Vec::new();
     for (name, what, run_args) in plan(&out, args.seeds) {
         if args.only.as_deref().is_some_and(|o| !name.contains(o)) {
             continue;
         }
-        eprintln!("reproduce: {name}");
-        let r = run(run_args).with_context(|| format!("reproduce: run {name}"))?;
-        let best = r.rows.iter().max_by(|x, y| {
-            x.diff_mean
-                .partial_cmp(&y.diff_mean)
+        let header = match run_args.protocol {
+            Protocol::Anticipation => "anticipation time (s)",
+            _ => "observed fraction",
+        };
+        let (mut rows, mut track, mut per_world_gains, mut seconds) =
+            (Vec::new(), Vec::new(), Vec::new(), 0.0);
+        let mut worlds_md = format!("# {name} across worlds\n\n{what}\n\n{ESTIMATOR}\n\n");
+        for w in 0..args.worlds as u64 {
+            let mut a = run_args.clone();
+            a.out = Some(out.join(name).join(format!("world-{w}")));
+            a.world_seed = w;
+            eprintln!("reproduce: {name}, world {w}");
+            let r = run(a).with_context(|| format!("reproduce: run {name}, world {w}"))?;
+            per_world_gains.push(
+                r.rows
+                    .iter()
+                    .filter(|x| x.p_holm < 0.05 && x.diff_mean > 0.0)
+                    .count(),
+            );
+            worlds_md.push_str(&format!(
+                "- [world {w}](world-{w}/report.md): {}{}\n",
+                r.verdict,
+                r.forecast_vs_track
+                    .as_deref()
+                    .map(|t| format!(" {t}"))
+                    .unwrap_or_default()
+            ));
+            seconds += r.seconds;
+            if let Some(c) = r
+                .arm_comparisons
+                .iter()
+                .find(|c| c.arm == Arm::Enhanced && c.minus == Arm::ObservedTrack)
+            {
+                track.push(c.rows.clone());
+            }
+            rows.push(r.rows);
+        }
+        let across = across_worlds(&rows);
+        worlds_md.push('\n');
+        worlds_md.push_str(&markdown("enhanced − vanilla", header, &across));
+        if track.len() == rows.len() {
+            worlds_md.push_str(&markdown(
+                "enhanced − observed-track (does the forecast beat the observed track?)",
+                header,
+                &across_worlds(&track),
+            ));
+        }
+        std::fs::write(out.join(name).join("worlds.md"), &worlds_md)?;
+        let best = across.iter().max_by(|x, y| {
+            x.mean
+                .partial_cmp(&y.mean)
                 .unwrap_or(std::cmp::Ordering::Equal)
         });
         let cell = best
             .map(|b| {
                 format!(
                     "{}: {:+.2} [{:+.2}, {:+.2}]",
-                    b.step, b.diff_mean, b.diff_ci95.0, b.diff_ci95.1
+                    b.step, b.mean, b.ci95.0, b.ci95.1
                 )
             })
             .unwrap_or_default();
         let holm = best.map(|b| format!("{:.3}", b.p_holm)).unwrap_or_default();
-        // what the controls are judged on: every step's interval, not only the best one
-        let gains = r
-            .rows
-            .iter()
-            .filter(|x| x.p_holm < 0.05 && x.diff_mean > 0.0)
-            .count();
-        let losses = r
-            .rows
-            .iter()
-            .filter(|x| x.p_holm < 0.05 && x.diff_mean < 0.0)
-            .count();
-        let lo = r
-            .rows
-            .iter()
-            .map(|x| x.diff_ci95.0)
-            .fold(f64::INFINITY, f64::min);
-        let hi = r
-            .rows
-            .iter()
-            .map(|x| x.diff_ci95.1)
-            .fold(f64::NEG_INFINITY, f64::max);
-        index.push(format!("| [{name}]({name}/report.md) | {what} | {cell} | {holm} | {gains} / {losses} of {} | [{lo:+.2}, {hi:+.2}] | {:.0} s |", r.rows.len(), r.seconds));
+        let (gains, losses) = significant(&across);
+        let own: Vec<String> = per_world_gains.iter().map(|g| g.to_string()).collect();
+        index.push(format!(
+            "| [{name}]({name}/worlds.md) | {what} | {cell} | {holm} | {} / {} of {} | {} of {} | {seconds:.0} s |",
+            gains.len(),
+            losses.len(),
+            across.len(),
+            own.join(", "),
+            across.len()
+        ));
         verdicts.push(format!(
-            "- **{name}**: {}{}",
-            r.verdict,
-            r.forecast_vs_track
-                .as_deref()
-                .map(|t| format!(" {t}"))
-                .unwrap_or_default()
+            "- **{name}**: across {} world(s), a significant gain at {} of {} steps and a significant loss at {} (see {name}/worlds.md).",
+            args.worlds,
+            gains.len(),
+            across.len(),
+            losses.len()
         ));
         std::fs::write(
             out.join("README.md"),
             index.join("\n") + "\n\n## Verdicts\n\n" + &verdicts.join("\n") + "\n",
         )?;
     }
+    let total = format!(
+        "\nWall time of this invocation: {:.0} s (runs already finished are resumed, not retrained).\n",
+        t0.elapsed().as_secs_f64()
+    );
+    std::fs::write(
+        out.join("README.md"),
+        index.join("\n") + "\n\n## Verdicts\n\n" + &verdicts.join("\n") + "\n" + &total,
+    )?;
     eprintln!("wrote {}", out.join("README.md").display());
     Ok(())
 }

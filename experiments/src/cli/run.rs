@@ -62,7 +62,7 @@ impl Modality {
     }
 }
 
-#[derive(Args)]
+#[derive(Args, Clone)]
 pub struct RunArgs {
     #[arg(value_enum, value_name = "TASK")]
     pub protocol: Protocol,
@@ -83,8 +83,9 @@ pub struct RunArgs {
     /// Hand signal of the built-in world (ignored with --data).
     #[arg(long, default_value_t = 1.0)]
     pub hand_signal: f64,
-    /// Family of the built-in world (ignored with --data): layout (`small`, the default) or gaze
-    /// (the head centres the target; see docs/synthetic_world.md).
+    /// Family of the built-in world (ignored with --data): layout (`small`, the default), gaze
+    /// (the head centres the target) or buildup (the running action's evidence grows over the
+    /// action: early recognition off the ceiling); see docs/synthetic_world.md.
     #[arg(long, value_enum, default_value_t = Family::Layout)]
     pub world: Family,
     /// Seed of the built-in world (ignored with --data).
@@ -158,6 +159,8 @@ pub struct RunOutcome {
     pub arms: ArmResults,
     /// The forecast against the observed track, when that arm ran.
     pub forecast_vs_track: Option<String>,
+    /// Every arm comparison (`report::arms::arm_comparisons`).
+    pub arm_comparisons: Vec<experiments::report::arms::ArmComparison>,
 }
 
 impl RunArgs {
@@ -264,7 +267,7 @@ impl RunArgs {
             "selection": self.selection(),
         });
         // more arms give another folder; the main comparison alone keeps its old key
-        if self.extra_arms() != [] {
+        if !self.extra_arms().is_empty() {
             settings["arms"] = serde_json::to_value(self.extra_arms())?;
         }
         let text = serde_json::to_string(&settings)?;
@@ -357,8 +360,15 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
         args.control,
     )?;
     let probes = probe_stage(&args, &root, &sequences, &added);
-    let (extra, observed_track) =
-        extra_arms_stage(&args, &root, &splits, &sequences, &cache, unihand.as_ref(), &added)?;
+    let (extra, observed_track) = extra_arms_stage(
+        &args,
+        &root,
+        &splits,
+        &sequences,
+        &cache,
+        unihand.as_ref(),
+        &added,
+    )?;
     let extra_refs: Vec<(Arm, &AddedFeatures)> = extra.iter().map(|(a, f)| (*a, f)).collect();
     let arms = arms_stage(&args, &root, &sequences, &added, &extra_refs, &preset, &out)?;
     let comparison = experiments::report::paired_table(
@@ -367,11 +377,8 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
         step_header(task),
         args.protocol.steps(),
     );
-    let arm_comparisons = experiments::report::arms::arm_comparisons(
-        &arms,
-        step_header(task),
-        args.protocol.steps(),
-    );
+    let arm_comparisons =
+        experiments::report::arms::arm_comparisons(&arms, step_header(task), args.protocol.steps());
     let (arms_section, forecast_vs_track) =
         experiments::report::arms::arms_section(&arms, &arm_comparisons, step_header(task));
     let report = RunReport {
@@ -429,6 +436,7 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
         seconds: t0.elapsed().as_secs_f64(),
         arms,
         forecast_vs_track,
+        arm_comparisons,
     })
 }
 
@@ -572,18 +580,17 @@ fn cache_stage(
     let t0 = std::time::Instant::now();
     let bar = progress_bar("HM cache [{bar:30}] {pos}/{len} clips, eta {eta}");
     let model = &unihand.trained.model;
-    let (cache, summary) =
-        experiments::cache_job::build_for_run(
-            root,
-            model,
-            &unihand.dir,
-            steps,
-            pooling,
-            &mut |d, n| {
-                bar.set_length(n as u64);
-                bar.set_position(d as u64);
-            },
-        )?;
+    let (cache, summary) = experiments::cache_job::build_for_run(
+        root,
+        model,
+        &unihand.dir,
+        steps,
+        pooling,
+        &mut |d, n| {
+            bar.set_length(n as u64);
+            bar.set_position(d as u64);
+        },
+    )?;
     bar.finish_and_clear();
     eprintln!(
         "HM cache: {} clips ({} computed now) in {}, {:.1} s",
@@ -625,10 +632,15 @@ fn extra_arms_stage(
             }
             Arm::ObservedTrack => {
                 let t0 = std::time::Instant::now();
-                let cfg: hmf::model::UniHandConfig =
-                    serde_json::from_value(cache.meta.unihand_config.clone()).with_context(
-                        || format!("{}: reading the cache's Uni-Hand window", cache.dir.display()),
-                    )?;
+                let cfg: hmf::model::UniHandConfig = serde_json::from_value(
+                    cache.meta.unihand_config.clone(),
+                )
+                .with_context(|| {
+                    format!(
+                        "{}: reading the cache's Uni-Hand window",
+                        cache.dir.display()
+                    )
+                })?;
                 let track = experiments::observed_track::observed_track_features(
                     root,
                     [&splits.fit, &splits.selection, &splits.validation],

@@ -257,14 +257,7 @@ pub fn run_probe_at(
     seed: i64,
 ) -> Result<ProbeResult, DataRootError> {
     let classes = root.annotations.actions.num_actions() as i64;
-    let (xt, yt, _, d) = design(
-        root,
-        &root.rgb,
-        &root.annotations.training,
-        at,
-        inputs,
-        hm,
-    )?;
+    let (xt, yt, _, d) = design(root, &root.rgb, &root.annotations.training, at, inputs, hm)?;
     let (xv, yv, ids, _) = design(
         root,
         &root.rgb,

@@ -5,6 +5,7 @@ use serde_json::json;
 
 pub mod arms;
 pub mod run;
+pub mod worlds;
 
 /// Mean and sample standard deviation.
 pub fn mean_std(v: &[f64]) -> (f64, f64) {

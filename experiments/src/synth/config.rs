@@ -75,7 +75,7 @@ pub const GAZE_FEATURE_NOISE: f64 = 2.0;
 
 /// The `buildup` family's weight of the running action at its end, fixed once by the
 /// calibration in `docs/synthetic_world.md` (features-only probes at the observed fractions).
-pub const BUILDUP_CURRENT_SCALE: f64 = 0.5;
+pub const BUILDUP_CURRENT_SCALE: f64 = 0.375;
 
 fn is_layout(f: &Family) -> bool {
     *f == Family::Layout

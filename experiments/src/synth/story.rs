@@ -528,4 +528,49 @@ mod tests {
             "{gj}"
         );
     }
+
+    #[test]
+    fn the_buildup_family_lets_the_running_actions_evidence_grow() {
+        use crate::synth::Family;
+        // mean over segments of the rgb feature's projection on the running action's embedding
+        // at 12.5 % and at 100 % of the action
+        let evidence = |w: &World, u: f64| -> f64 {
+            let e = &w.universe.embed[super::Modality::Rgb as usize];
+            let (wv, wn) = e.weights;
+            let mut sum = (0.0, 0usize);
+            for v in &w.videos {
+                for p in &v.segments {
+                    let t = p.start() + u * (p.end() - p.start()) - 0.5 / super::FPS;
+                    let x = v.feature(&w.universe, super::Modality::Rgb, (t * super::FPS) as u32);
+                    sum.0 += x
+                        .iter()
+                        .enumerate()
+                        .map(|(k, xk)| {
+                            (xk * (wv * e.verbs[p.verb][k] + wn * e.nouns[p.noun][k])) as f64
+                        })
+                        .sum::<f64>();
+                    sum.1 += 1;
+                }
+            }
+            sum.0 / sum.1 as f64
+        };
+        let layout = World::synthetic(WorldConfig::preset(Preset::Tiny, 3, 1.0)).unwrap();
+        let buildup =
+            World::synthetic(WorldConfig::family(Preset::Tiny, Family::Buildup, 3, 1.0)).unwrap();
+        let (le, ll) = (evidence(&layout, 0.125), evidence(&layout, 1.0));
+        let (be, bl) = (evidence(&buildup, 0.125), evidence(&buildup, 1.0));
+        assert!(
+            ll < 1.5 * le && le < 1.5 * ll,
+            "layout: {le} at 12.5 %, {ll} at 100 %"
+        );
+        assert!(bl > 3.0 * be, "buildup: {be} at 12.5 %, {bl} at 100 %");
+        assert!(
+            bl < ll,
+            "buildup ends below layout's constant weight: {bl} vs {ll}"
+        );
+        // layout worlds do not write the new field
+        assert!(!serde_json::to_string(&layout.config)
+            .unwrap()
+            .contains("current_build_up"));
+    }
 }
