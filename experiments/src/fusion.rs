@@ -45,6 +45,9 @@ pub enum InjectionForm {
     /// x + W a, W initialised to diag(sd(x_c) / sd(a_c)) over the fit part, so each channel of
     /// W a starts with the variance of the feature channel it joins; W is trained with the branch.
     Matched,
+    /// x + W (s ⊙ a), s = sd(x_c) / sd(a_c) over the fit part (fixed), W initialised to 0: the
+    /// branch starts as vanilla and learns W, whose gradient sees a at the features' scale.
+    Gated,
 }
 
 impl InjectionForm {
@@ -55,6 +58,9 @@ impl InjectionForm {
             InjectionForm::Affine => "x + W a + b (learned, default initialisation)",
             InjectionForm::Matched => {
                 "x + W a (learned, W initialised to diag(sd(x) / sd(a)) per channel on the fit part)"
+            }
+            InjectionForm::Gated => {
+                "x + W (s a) (s = sd(x) / sd(a) per channel on the fit part, fixed; W learned from 0)"
             }
         }
     }
@@ -74,6 +80,9 @@ impl InjectionForm {
                 from: added.size()[2] as usize,
             }),
             InjectionForm::Matched => Some(Injection::Matched {
+                scale: matched_scale(features, added),
+            }),
+            InjectionForm::Gated => Some(Injection::Gated {
                 scale: matched_scale(features, added),
             }),
         }

@@ -32,12 +32,18 @@ pub enum Injection {
     /// x + W a with `adapter.weight` initialised to diag(`scale`) (A = F) and no bias: the
     /// caller's scale sets how strong a enters the sum at the start; W is then learned.
     Matched { scale: Vec<f32> },
+    /// x + W (s ⊙ a): a rescaled per channel by the fixed `scale` s (`adapter.scale`), then a
+    /// learned map `adapter.weight` [F, A] initialised to 0 and no bias, so the branch starts as
+    /// the branch without an injection and W grows only where the gradient says a helps.
+    Gated { scale: Vec<f32> },
 }
 
 #[derive(Debug)]
 enum Injector {
     Gain(Tensor),
     Linear(nn::Linear),
+    /// The learned map and the fixed per-channel scale applied before it.
+    Gated(nn::Linear, Tensor),
 }
 
 /// One RU-LSTM branch, with an optional learned injection of added features.
@@ -80,6 +86,19 @@ impl Branch {
                 });
                 Injector::Linear(lin)
             }
+            Injection::Gated { scale } => {
+                let lin = nn::linear(
+                    p / "adapter",
+                    scale.len() as i64,
+                    f,
+                    nn::LinearConfig {
+                        ws_init: nn::Init::Const(0.0),
+                        bias: false,
+                        ..Default::default()
+                    },
+                );
+                Injector::Gated(lin, Tensor::from_slice(scale))
+            }
         });
         Branch { net, injector }
     }
@@ -96,6 +115,10 @@ impl Branch {
                 }
                 v
             }
+            Some(Injector::Gated(l, scale)) => vec![
+                ("adapter.weight".into(), l.ws.detach().copy()),
+                ("adapter.scale".into(), scale.copy()),
+            ],
         }
     }
 }
@@ -112,6 +135,7 @@ impl SequenceModel for Branch {
         let x = match (&self.injector, added) {
             (Some(Injector::Gain(s)), Some(a)) => &inputs[0] + s * a,
             (Some(Injector::Linear(w)), Some(a)) => &inputs[0] + w.forward(a),
+            (Some(Injector::Gated(w, scale)), Some(a)) => &inputs[0] + w.forward(&(a * scale)),
             _ => inputs[0].shallow_clone(),
         };
         self.net.forward(&x, unroll, first_step, train).logits
@@ -191,6 +215,22 @@ mod tests {
                 "{names:?} not all trained"
             );
         }
+        // the gated form starts as the plain branch, and its map is trained
+        let (vs, gated) = branch(Some(&Injection::Gated {
+            scale: vec![2.0, 0.5, 1.0],
+        }));
+        let diff = run(&gated, &x, Some(&a)) - run(&plain, &x, None);
+        assert_eq!(diff.abs().max().double_value(&[]), 0.0);
+        let names: Vec<String> = gated
+            .injection_parameters()
+            .into_iter()
+            .map(|(n, _)| n)
+            .collect();
+        assert_eq!(names, ["adapter.weight", "adapter.scale"]);
+        assert!(vs
+            .variables()
+            .iter()
+            .any(|(n, t)| n == "adapter.weight" && t.requires_grad()));
         let (_, affine) = branch(Some(&Injection::Affine { from: 3 }));
         let names: Vec<String> = affine
             .injection_parameters()

@@ -116,8 +116,8 @@ pub struct RunArgs {
     pub hm_scaling: Option<HmScaling>,
     /// How the enhanced branch adds the HM features a to its input x, always additively: add
     /// (x + a), gain (x + s a, learned s), affine (x + W a + b, learned), matched (x + W a, W
-    /// initialised to diag(sd(x) / sd(a)) on the fit part, learned). Default: add, the paper's
-    /// fusion. See docs/runs.md.
+    /// initialised to diag(sd(x) / sd(a)) on the fit part, learned), gated (x + W (s a), s =
+    /// sd(x) / sd(a) fixed, W learned from 0). Default: add, the paper's fusion. See docs/runs.md.
     #[arg(long, value_enum)]
     pub injection: Option<InjectionForm>,
     /// The same as `--injection affine` (kept for existing scripts).
