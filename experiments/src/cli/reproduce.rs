@@ -145,7 +145,7 @@ fn plan(out: &std::path::Path, seeds: usize) -> Vec<(&'static str, &'static str,
 }
 
 pub fn reproduce(args: ReproduceArgs) -> Result<()> {
-    use experiments::report::worlds::{across_worlds, markdown, significant, ESTIMATOR};
+    use experiments::report::worlds::ESTIMATOR;
     let t0 = std::time::Instant::now();
     let out = args.out.clone().unwrap_or_else(|| {
         let date = experiments::report::utc_date();
@@ -163,102 +163,107 @@ pub fn reproduce(args: ReproduceArgs) -> Result<()> {
         "|---|---|---|---|---|---|---|".to_string(),
     ];
     let mut verdicts = Vec::new();
+    let write = |index: &[String], verdicts: &[String], tail: &str| {
+        std::fs::write(
+            out.join("README.md"),
+            index.join("\n") + "\n\n## Verdicts\n\n" + &verdicts.join("\n") + "\n" + tail,
+        )
+    };
     for (name, what, run_args) in plan(&out, args.seeds) {
         if args.only.as_deref().is_some_and(|o| !name.contains(o)) {
             continue;
         }
-        let header = match run_args.protocol {
-            Protocol::Anticipation => "anticipation time (s)",
-            _ => "observed fraction",
-        };
-        let (mut rows, mut track, mut per_world_gains, mut seconds) =
-            (Vec::new(), Vec::new(), Vec::new(), 0.0);
-        let mut worlds_md = format!("# {name} across worlds\n\n{what}\n\n{ESTIMATOR}\n\n");
-        for w in 0..args.worlds as u64 {
-            let mut a = run_args.clone();
-            a.out = Some(out.join(name).join(format!("world-{w}")));
-            a.world_seed = w;
-            eprintln!("reproduce: {name}, world {w}");
-            let r = run(a).with_context(|| format!("reproduce: run {name}, world {w}"))?;
-            per_world_gains.push(
-                r.rows
-                    .iter()
-                    .filter(|x| x.p_holm < 0.05 && x.diff_mean > 0.0)
-                    .count(),
-            );
-            worlds_md.push_str(&format!(
-                "- [world {w}](world-{w}/report.md): {}{}\n",
-                r.verdict,
-                r.forecast_vs_track
-                    .as_deref()
-                    .map(|t| format!(" {t}"))
-                    .unwrap_or_default()
-            ));
-            seconds += r.seconds;
-            if let Some(c) = r
-                .arm_comparisons
-                .iter()
-                .find(|c| c.arm == Arm::Enhanced && c.minus == Arm::ObservedTrack)
-            {
-                track.push(c.rows.clone());
-            }
-            rows.push(r.rows);
-        }
-        let across = across_worlds(&rows);
-        worlds_md.push('\n');
-        worlds_md.push_str(&markdown("enhanced − vanilla", header, &across));
-        if track.len() == rows.len() {
-            worlds_md.push_str(&markdown(
-                "enhanced − observed-track (does the forecast beat the observed track?)",
-                header,
-                &across_worlds(&track),
-            ));
-        }
-        std::fs::write(out.join(name).join("worlds.md"), &worlds_md)?;
-        let best = across.iter().max_by(|x, y| {
-            x.mean
-                .partial_cmp(&y.mean)
-                .unwrap_or(std::cmp::Ordering::Equal)
-        });
-        let cell = best
-            .map(|b| {
-                format!(
-                    "{}: {:+.2} [{:+.2}, {:+.2}]",
-                    b.step, b.mean, b.ci95.0, b.ci95.1
-                )
-            })
-            .unwrap_or_default();
-        let holm = best.map(|b| format!("{:.3}", b.p_holm)).unwrap_or_default();
-        let (gains, losses) = significant(&across);
-        let own: Vec<String> = per_world_gains.iter().map(|g| g.to_string()).collect();
-        index.push(format!(
-            "| [{name}]({name}/worlds.md) | {what} | {cell} | {holm} | {} / {} of {} | {} of {} | {seconds:.0} s |",
-            gains.len(),
-            losses.len(),
-            across.len(),
-            own.join(", "),
-            across.len()
-        ));
-        verdicts.push(format!(
-            "- **{name}**: across {} world(s), a significant gain at {} of {} steps and a significant loss at {} (see {name}/worlds.md).",
-            args.worlds,
-            gains.len(),
-            across.len(),
-            losses.len()
-        ));
-        std::fs::write(
-            out.join("README.md"),
-            index.join("\n") + "\n\n## Verdicts\n\n" + &verdicts.join("\n") + "\n",
-        )?;
+        let (row, verdict) = across_worlds_entry(name, what, &run_args, args.worlds, &out)?;
+        index.push(row);
+        verdicts.push(verdict);
+        write(&index, &verdicts, "")?;
     }
     let total = format!(
         "\nWall time of this invocation: {:.0} s (runs already finished are resumed, not retrained).\n",
         t0.elapsed().as_secs_f64()
     );
-    std::fs::write(
-        out.join("README.md"),
-        index.join("\n") + "\n\n## Verdicts\n\n" + &verdicts.join("\n") + "\n" + &total,
-    )?;
+    write(&index, &verdicts, &total)?;
     eprintln!("wrote {}", out.join("README.md").display());
     Ok(())
+}
+
+/// One table's run on world seeds 0..`worlds` into `out/<name>/world-<w>/`, its comparison across
+/// worlds written to `out/<name>/worlds.md`; returns its index row and verdict line.
+fn across_worlds_entry(
+    name: &str,
+    what: &str,
+    run_args: &RunArgs,
+    worlds: usize,
+    out: &std::path::Path,
+) -> Result<(String, String)> {
+    use experiments::report::worlds::{across_worlds, markdown, significant, ESTIMATOR};
+    let header = match run_args.protocol {
+        Protocol::Anticipation => "anticipation time (s)",
+        _ => "observed fraction",
+    };
+    let (mut rows, mut track, mut own, mut seconds) = (Vec::new(), Vec::new(), Vec::new(), 0.0);
+    let mut md = format!("# {name} across worlds\n\n{what}\n\n{ESTIMATOR}\n\n");
+    for w in 0..worlds as u64 {
+        let mut a = run_args.clone();
+        a.out = Some(out.join(name).join(format!("world-{w}")));
+        a.world_seed = w;
+        eprintln!("reproduce: {name}, world {w}");
+        let r = run(a).with_context(|| format!("reproduce: run {name}, world {w}"))?;
+        let gains = r
+            .rows
+            .iter()
+            .filter(|x| x.p_holm < 0.05 && x.diff_mean > 0.0);
+        own.push(gains.count().to_string());
+        let t = r.forecast_vs_track.as_deref().map(|t| format!(" {t}"));
+        md.push_str(&format!(
+            "- [world {w}](world-{w}/report.md): {}{}\n",
+            r.verdict,
+            t.unwrap_or_default()
+        ));
+        seconds += r.seconds;
+        let forecast_vs_track = r
+            .arm_comparisons
+            .iter()
+            .find(|c| c.arm == Arm::Enhanced && c.minus == Arm::ObservedTrack);
+        if let Some(c) = forecast_vs_track {
+            track.push(c.rows.clone());
+        }
+        rows.push(r.rows);
+    }
+    let across = across_worlds(&rows);
+    md.push('\n');
+    md.push_str(&markdown("enhanced − vanilla", header, &across));
+    if !track.is_empty() && track.len() == rows.len() {
+        let title = "enhanced − observed-track (does the forecast beat the observed track?)";
+        md.push_str(&markdown(title, header, &across_worlds(&track)));
+    }
+    std::fs::write(out.join(name).join("worlds.md"), &md)?;
+    let best = across.iter().max_by(|x, y| {
+        x.mean
+            .partial_cmp(&y.mean)
+            .unwrap_or(std::cmp::Ordering::Equal)
+    });
+    let cell = best
+        .map(|b| {
+            format!(
+                "{}: {:+.2} [{:+.2}, {:+.2}]",
+                b.step, b.mean, b.ci95.0, b.ci95.1
+            )
+        })
+        .unwrap_or_default();
+    let holm = best.map(|b| format!("{:.3}", b.p_holm)).unwrap_or_default();
+    let (gains, losses) = significant(&across);
+    let n = across.len();
+    let row = format!(
+        "| [{name}]({name}/worlds.md) | {what} | {cell} | {holm} | {} / {} of {n} | {} of {n} | {seconds:.0} s |",
+        gains.len(),
+        losses.len(),
+        own.join(", "),
+    );
+    let verdict = format!(
+        "- **{name}**: across {worlds} world(s), a significant gain at {} of {n} steps and a significant loss at {} (see {name}/worlds.md).",
+        gains.len(),
+        losses.len()
+    );
+    Ok((row, verdict))
 }

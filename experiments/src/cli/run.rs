@@ -274,6 +274,17 @@ impl RunArgs {
         Ok(experiments::data_root::fingerprint(&[text.as_bytes()])[..8].to_string())
     }
 
+    /// The main comparison must be asked for, and the past-tokens arm needs the run's Uni-Hand.
+    fn check_arms(&self) -> Result<()> {
+        if !(self.arms.contains(&Arm::Vanilla) && self.arms.contains(&Arm::Enhanced)) {
+            anyhow::bail!("--arms: vanilla and enhanced are the main comparison and always run; name them too (e.g. --arms vanilla,enhanced,observed-track)");
+        }
+        if self.cache.is_some() && self.extra_arms().contains(&Arm::PastTokens) {
+            anyhow::bail!("--arms past-tokens needs the run's own Uni-Hand (its past tokens are cached from it); it cannot be used with --cache");
+        }
+        Ok(())
+    }
+
     /// Every arm of the run, in training order.
     fn arms_list(&self) -> Vec<Arm> {
         [Arm::Vanilla, Arm::Enhanced]
@@ -313,37 +324,10 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
     let t0 = std::time::Instant::now();
     let task = args.protocol.task();
     let preset = args.rulstm_preset();
-    if !(args.arms.contains(&Arm::Vanilla) && args.arms.contains(&Arm::Enhanced)) {
-        anyhow::bail!("--arms: vanilla and enhanced are the main comparison and always run; name them too (e.g. --arms vanilla,enhanced,observed-track)");
-    }
-    if args.cache.is_some() && args.extra_arms().contains(&Arm::PastTokens) {
-        anyhow::bail!("--arms past-tokens needs the run's own Uni-Hand (its past tokens are cached from it); it cannot be used with --cache");
-    }
+    args.check_arms()?;
     let (data, root) = data_root(&args)?;
-    let splits = experiments::splits::Splits::carve(
-        &root.annotations.training,
-        &root.annotations.validation,
-        &args.selection(),
-    )
-    .context("carving the selection part from the training split")?;
-    eprintln!("splits: {}", splits.describe());
-    if args.preset == RunPreset::Paper {
-        eprintln!("{}", paper_estimate(&root, &preset, args.seeds));
-    }
-    let out = args.out_dir(&root)?;
-    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-    eprintln!("run folder: {}", out.display());
+    let (splits, out, sequences) = sequences_stage(&args, &root, &preset)?;
     let branch = args.branch.name();
-    let sequences = experiments::arms::load_branch(&root, &splits, branch, task)
-        .with_context(|| format!("loading the {branch} sequences"))?;
-    eprintln!(
-        "{branch}: {} fit / {} selection / {} validation sequences of {} x {}",
-        sequences.train.len(),
-        sequences.selection.len(),
-        sequences.val.len(),
-        sequences.train.features.size()[1],
-        sequences.train.dim()
-    );
     let (cache, unihand) = match &args.cache {
         Some(dir) => (given_cache(dir, &root)?, None),
         None => {
@@ -438,6 +422,39 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
         forecast_vs_track,
         arm_comparisons,
     })
+}
+
+/// The splits, the run folder and the branch's sequences of the three parts.
+fn sequences_stage(
+    args: &RunArgs,
+    root: &DataRoot,
+    preset: &RuLstmPreset,
+) -> Result<(experiments::splits::Splits, PathBuf, BranchData)> {
+    let splits = experiments::splits::Splits::carve(
+        &root.annotations.training,
+        &root.annotations.validation,
+        &args.selection(),
+    )
+    .context("carving the selection part from the training split")?;
+    eprintln!("splits: {}", splits.describe());
+    if args.preset == RunPreset::Paper {
+        eprintln!("{}", paper_estimate(root, preset, args.seeds));
+    }
+    let out = args.out_dir(root)?;
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    eprintln!("run folder: {}", out.display());
+    let branch = args.branch.name();
+    let sequences = experiments::arms::load_branch(root, &splits, branch, args.protocol.task())
+        .with_context(|| format!("loading the {branch} sequences"))?;
+    eprintln!(
+        "{branch}: {} fit / {} selection / {} validation sequences of {} x {}",
+        sequences.train.len(),
+        sequences.selection.len(),
+        sequences.val.len(),
+        sequences.train.features.size()[1],
+        sequences.train.dim()
+    );
+    Ok((splits, out, sequences))
 }
 
 fn step_header(task: Task) -> &'static str {
