@@ -408,6 +408,27 @@ pub fn build_for_run(
     pooling: Pooling,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<(HmCache, BuildSummary), CacheJobError> {
+    let all: Vec<rulstm::Segment> = root
+        .annotations
+        .training
+        .iter()
+        .chain(&root.annotations.validation)
+        .cloned()
+        .collect();
+    build_for_clips(root, model, unihand_dir, steps, pooling, &all, progress)
+}
+
+/// [`build_for_run`] for some clips only (a cross-fitting fold's held-out clips): same folder
+/// (a feature depends only on the model and the clip), so a later build of more clips resumes it.
+pub fn build_for_clips(
+    root: &DataRoot,
+    model: &UniHand,
+    unihand_dir: &Path,
+    steps: StepSet,
+    pooling: Pooling,
+    clips: &[rulstm::Segment],
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<(HmCache, BuildSummary), CacheJobError> {
     let meta = requested_meta(root, model, unihand_dir, 0, pooling, steps)?;
     let name = unihand_dir
         .file_name()
@@ -425,18 +446,11 @@ pub fn build_for_run(
     };
     let dir = Path::new(".cache/hm")
         .join(format!("{name}-{}-{:?}{pooled}", meta.checkpoint_hash, steps).to_lowercase());
-    let all: Vec<rulstm::Segment> = root
-        .annotations
-        .training
-        .iter()
-        .chain(&root.annotations.validation)
-        .cloned()
-        .collect();
     let summary = build(
         root,
         model,
         meta.clone(),
-        &all,
+        clips,
         &dir,
         &BuildOptions::default(),
         progress,

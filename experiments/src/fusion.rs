@@ -172,6 +172,41 @@ impl AddedFeatures {
             added_features(cache, s, task)?,
             added_features(cache, v, task)?,
         ];
+        Ok(Self::from_raw(raw, scaling, control))
+    }
+
+    /// [`AddedFeatures::prepare`] with the fit part cross-fitted (`crate::cross_fit`): its clips'
+    /// features come from their fold's cache (`folds[f]` for fold f), selection and validation
+    /// from `full`. Scaled with the cross-fitted fit part's statistics.
+    pub fn prepare_cross_fitted(
+        full: &HmCache,
+        folds: (&crate::cross_fit::Folds, &[HmCache]),
+        sets: [&SequenceSet; 3],
+        task: Task,
+        scaling: HmScaling,
+        control: Control,
+    ) -> Result<Self, FusionError> {
+        let [t, s, v] = sets;
+        let (assignment, caches) = folds;
+        let fit = added_features_by(full, t, task, &|video: &str| {
+            assignment
+                .fold_of(video)
+                .and_then(|f| caches.get(f))
+                .ok_or_else(|| {
+                    FusionError::Mismatch(format!(
+                        "cross-fitting: video `{video}` of the fit part is in no fold"
+                    ))
+                })
+        })?;
+        let raw = [
+            fit,
+            added_features(full, s, task)?,
+            added_features(full, v, task)?,
+        ];
+        Ok(Self::from_raw(raw, scaling, control))
+    }
+
+    fn from_raw(raw: [Tensor; 3], scaling: HmScaling, control: Control) -> Self {
         let [mut t, mut s, mut v] = match scaling {
             HmScaling::Raw => raw,
             HmScaling::Centred | HmScaling::Standardised => {
@@ -194,12 +229,12 @@ impl AddedFeatures {
         if control == Control::ShuffledCache {
             (t, s, v) = (shuffled(&t, 11), shuffled(&s, 13), shuffled(&v, 12));
         }
-        Ok(AddedFeatures {
+        AddedFeatures {
             train: t,
             selection: s,
             val: v,
             scaling,
-        })
+        }
     }
 }
 
@@ -270,6 +305,17 @@ pub fn added_features(
     set: &SequenceSet,
     task: Task,
 ) -> Result<Tensor, FusionError> {
+    added_features_by(cache, set, task, &|_| Ok(cache))
+}
+
+/// [`added_features`] reading each clip from the cache `pick` gives for its video; `cache`'s
+/// meta (width, steps) must hold for all of them.
+fn added_features_by<'c>(
+    cache: &HmCache,
+    set: &SequenceSet,
+    task: Task,
+    pick: &dyn Fn(&str) -> Result<&'c HmCache, FusionError>,
+) -> Result<Tensor, FusionError> {
     let d = cache.meta.dim;
     if d != set.dim() {
         return Err(FusionError::Mismatch(format!(
@@ -301,8 +347,16 @@ pub fn added_features(
         return Err(FusionError::Mismatch(format!("{}: the cache holds no {prefix} steps (its steps: {}); build it with --steps all or --steps {}", cache.dir.display(), cache.meta.steps.len(), prefix.replace(' ', "-"))));
     };
     let mut out = vec![0f32; set.len() * t * d];
-    for (i, id) in set.ids.iter().enumerate() {
-        let c = cache.get(id)?;
+    for (i, (id, video)) in set.ids.iter().zip(&set.videos).enumerate() {
+        let source = pick(video)?;
+        if source.meta.dim != d || source.meta.steps != cache.meta.steps {
+            return Err(FusionError::Mismatch(format!(
+                "{}: its width or steps differ from {}'s",
+                source.dir.display(),
+                cache.dir.display()
+            )));
+        }
+        let c = source.get(id)?;
         for s in 0..t {
             if c.valid(from + s) {
                 out[(i * t + s) * d..(i * t + s + 1) * d]

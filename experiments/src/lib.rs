@@ -7,6 +7,7 @@
 pub mod arms;
 pub mod bench;
 pub mod cache_job;
+pub mod cross_fit;
 pub mod data_root;
 pub mod ek_bench;
 pub mod fusion;

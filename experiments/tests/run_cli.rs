@@ -251,6 +251,79 @@ fn run_writes_report_tables_and_plots() {
     for arm in ["past-tokens", "observed-track"] {
         assert!(four.join(format!("checkpoints/{arm}-seed1/fine")).exists());
     }
+    // cross-fitting: the fit clips' HM features from 2 fold Uni-Hands; the in-sample arm is the
+    // enhanced arm of the plain run, bit for bit (same seeds, same features), vanilla unchanged
+    let cross = dir.path().join("cross-fit");
+    let o = exp(
+        dir.path(),
+        &[
+            "run",
+            "anticipation",
+            "--data",
+            data.to_str().unwrap(),
+            "--seeds",
+            "2",
+            "--epochs",
+            "2",
+            "--cross-fit",
+            "2",
+            "--arms",
+            "vanilla,enhanced,in-sample",
+            "--out",
+            cross.to_str().unwrap(),
+        ],
+    );
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{e}");
+    let j6: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(cross.join("results.json")).unwrap())
+            .unwrap();
+    assert_eq!(col(&json, "vanilla_mean"), col(&j6, "vanilla_mean"));
+    assert_ne!(col(&json, "enhanced_mean"), col(&j6, "enhanced_mean"));
+    let action = |j: &serde_json::Value, arm: &str| -> Vec<serde_json::Value> {
+        j["results"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|r| r["arm"] == arm)
+            .map(|r| r["metrics"]["top5"]["action"].clone())
+            .collect()
+    };
+    assert_eq!(action(&json, "enhanced"), action(&j6, "in-sample"));
+    assert_eq!(action(&j6, "in-sample").len(), 2);
+    let folds = j6["cross_fit"]["folds"]["videos"].as_array().unwrap();
+    assert_eq!(folds.len(), 2);
+    let (a, b) = (folds[0].as_array().unwrap(), folds[1].as_array().unwrap());
+    assert!(!a.is_empty() && !b.is_empty() && a.iter().all(|v| !b.contains(v)));
+    let report = std::fs::read_to_string(cross.join("report.md")).unwrap();
+    for needle in [
+        "## Cross-fitting",
+        "their fold's Uni-Hand (cross-fitted)",
+        "enhanced − in-sample",
+    ] {
+        assert!(
+            report.contains(needle),
+            "report.md lacks `{needle}`:\n{report}"
+        );
+    }
+    let o = exp(
+        dir.path(),
+        &[
+            "run",
+            "anticipation",
+            "--data",
+            data.to_str().unwrap(),
+            "--arms",
+            "vanilla,enhanced,in-sample",
+            "--out",
+            dir.path().join("no-cross-fit").to_str().unwrap(),
+        ],
+    );
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && e.contains("needs --cross-fit"),
+        "{e}"
+    );
     // the main comparison must be asked for too
     let o = exp(
         dir.path(),

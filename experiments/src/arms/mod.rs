@@ -307,6 +307,9 @@ pub enum Arm {
     PastTokens,
     /// The observed track (past waypoints and egomotion of the same windows), no Uni-Hand.
     ObservedTrack,
+    /// With `--cross-fit`: the enhanced arm without it (the fit clips' HM features from the
+    /// Uni-Hand trained on those very clips).
+    InSample,
 }
 
 impl Arm {
@@ -317,6 +320,7 @@ impl Arm {
             Arm::Enhanced => "enhanced",
             Arm::PastTokens => "past-tokens",
             Arm::ObservedTrack => "observed-track",
+            Arm::InSample => "in-sample",
         }
     }
 
@@ -326,11 +330,14 @@ impl Arm {
             Arm::Enhanced => "+ Uni-Hand future tokens (the denoised forecast)",
             Arm::PastTokens => "+ Uni-Hand past tokens only (its encoders, no forecasting)",
             Arm::ObservedTrack => "+ observed-track features (no Uni-Hand)",
+            Arm::InSample => {
+                "+ Uni-Hand future tokens, the fit clips' from the Uni-Hand trained on them (no cross-fitting)"
+            }
         }
     }
 
     /// The arms beyond the main comparison that `--arms` may add.
-    pub const EXTRA: [Arm; 2] = [Arm::PastTokens, Arm::ObservedTrack];
+    pub const EXTRA: [Arm; 3] = [Arm::PastTokens, Arm::ObservedTrack, Arm::InSample];
 }
 
 /// Every arm's results, seed by seed (`vanilla[i]`, `enhanced[i]` and each other arm's `[i]`

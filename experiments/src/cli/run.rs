@@ -145,6 +145,12 @@ pub struct RunArgs {
     /// waypoints and egomotion, no Uni-Hand). See docs/runs.md.
     #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Arm::Vanilla, Arm::Enhanced])]
     pub arms: Vec<Arm>,
+    /// Cross-fitting: the fit part's clips get HM features from K Uni-Hands, each trained
+    /// without those clips' videos (selection and validation clips from the Uni-Hand trained on
+    /// the whole fit part). Off by default; `--arms ...,in-sample` adds the enhanced arm without
+    /// it. See docs/runs.md.
+    #[arg(long, value_parser = super::positive)]
+    pub cross_fit: Option<usize>,
     /// Where the vanilla arm's checkpoints go when runs share them (`tune-injection`); its
     /// recorded inputs refuse a reuse on other inputs.
     #[arg(skip)]
@@ -191,6 +197,7 @@ impl RunArgs {
             selection_seed: 0,
             selection_videos: None,
             arms: vec![Arm::Vanilla, Arm::Enhanced],
+            cross_fit: None,
             shared_vanilla: None,
         }
     }
@@ -270,6 +277,9 @@ impl RunArgs {
         if !self.extra_arms().is_empty() {
             settings["arms"] = serde_json::to_value(self.extra_arms())?;
         }
+        if let Some(k) = self.cross_fit {
+            settings["cross_fit"] = k.into();
+        }
         let text = serde_json::to_string(&settings)?;
         Ok(experiments::data_root::fingerprint(&[text.as_bytes()])[..8].to_string())
     }
@@ -281,6 +291,14 @@ impl RunArgs {
         }
         if self.cache.is_some() && self.extra_arms().contains(&Arm::PastTokens) {
             anyhow::bail!("--arms past-tokens needs the run's own Uni-Hand (its past tokens are cached from it); it cannot be used with --cache");
+        }
+        if self.cache.is_some() && self.cross_fit.is_some() {
+            anyhow::bail!(
+                "--cross-fit trains the run's own Uni-Hands; it cannot be used with --cache"
+            );
+        }
+        if self.cross_fit.is_none() && self.extra_arms().contains(&Arm::InSample) {
+            anyhow::bail!("--arms in-sample is the enhanced arm without cross-fitting: it needs --cross-fit K");
         }
         Ok(())
     }
@@ -332,16 +350,27 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
         Some(dir) => (given_cache(dir, &root)?, None),
         None => {
             let unihand = unihand_stage(&args, &root, &splits)?;
-            let cache = cache_stage(&root, &unihand, task, Default::default())?;
+            let cache = cache_stage(
+                &root,
+                &unihand.trained.model,
+                &unihand.dir,
+                task,
+                Default::default(),
+            )?;
             (cache, Some(unihand))
         }
     };
-    let added = AddedFeatures::prepare(
+    let cross = match (args.cross_fit, &unihand) {
+        (Some(k), Some(u)) => Some(cross_fit_stage(&root, &splits, u, k, task)?),
+        _ => None,
+    };
+    let added = hm_features(
+        &args,
+        &root,
         &cache,
-        [&sequences.train, &sequences.selection, &sequences.val],
-        task,
-        args.scaling(),
-        args.control,
+        cross.as_ref(),
+        &sequences,
+        Default::default(),
     )?;
     let probes = probe_stage(&args, &root, &sequences, &added);
     let (extra, observed_track) = extra_arms_stage(
@@ -351,6 +380,7 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
         &sequences,
         &cache,
         unihand.as_ref(),
+        cross.as_ref(),
         &added,
     )?;
     let extra_refs: Vec<(Arm, &AddedFeatures)> = extra.iter().map(|(a, f)| (*a, f)).collect();
@@ -399,6 +429,7 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
         injection: args.injection(),
         arms_section,
         observed_track,
+        cross_fit: cross.as_ref().map(|c| &c.record),
     };
     write_outputs(
         &args,
@@ -585,9 +616,22 @@ fn unihand_stage(
 /// The cache of the task's steps (a run of the other task builds its own), reused when built.
 fn cache_stage(
     root: &DataRoot,
-    unihand: &RunUniHand,
+    model: &hmf::model::UniHand,
+    unihand_dir: &Path,
     task: Task,
     pooling: feature_cache::pooling::Pooling,
+) -> Result<HmCache> {
+    cache_of_clips(root, model, unihand_dir, task, pooling, None)
+}
+
+/// [`cache_stage`] for some clips only (`None`: every clip of both splits).
+fn cache_of_clips(
+    root: &DataRoot,
+    model: &hmf::model::UniHand,
+    unihand_dir: &Path,
+    task: Task,
+    pooling: feature_cache::pooling::Pooling,
+    clips: Option<&[rulstm::Segment]>,
 ) -> Result<HmCache> {
     use experiments::cache_job::StepSet;
     let steps = match task {
@@ -596,18 +640,29 @@ fn cache_stage(
     };
     let t0 = std::time::Instant::now();
     let bar = progress_bar("HM cache [{bar:30}] {pos}/{len} clips, eta {eta}");
-    let model = &unihand.trained.model;
-    let (cache, summary) = experiments::cache_job::build_for_run(
-        root,
-        model,
-        &unihand.dir,
-        steps,
-        pooling,
-        &mut |d, n| {
-            bar.set_length(n as u64);
-            bar.set_position(d as u64);
-        },
-    )?;
+    let mut shown = |d: usize, n: usize| {
+        bar.set_length(n as u64);
+        bar.set_position(d as u64);
+    };
+    let (cache, summary) = match clips {
+        None => experiments::cache_job::build_for_run(
+            root,
+            model,
+            unihand_dir,
+            steps,
+            pooling,
+            &mut shown,
+        )?,
+        Some(clips) => experiments::cache_job::build_for_clips(
+            root,
+            model,
+            unihand_dir,
+            steps,
+            pooling,
+            clips,
+            &mut shown,
+        )?,
+    };
     bar.finish_and_clear();
     eprintln!(
         "HM cache: {} clips ({} computed now) in {}, {:.1} s",
@@ -619,9 +674,122 @@ fn cache_stage(
     Ok(cache)
 }
 
+/// The fold Uni-Hands of a cross-fitted run, their caches of the default pooling, and what the
+/// report records.
+struct CrossFit {
+    folds: experiments::cross_fit::Folds,
+    models: Vec<experiments::cross_fit::FoldModel>,
+    caches: Vec<HmCache>,
+    record: experiments::cross_fit::CrossFitRecord,
+}
+
+/// `--cross-fit K`: each fold's Uni-Hand (trained on the fit part without the fold's videos, or
+/// reused), the cache of its held-out clips, and the in-sample vs cross-fitted trajectories.
+fn cross_fit_stage(
+    root: &DataRoot,
+    splits: &experiments::splits::Splits,
+    unihand: &RunUniHand,
+    k: usize,
+    task: Task,
+) -> Result<CrossFit> {
+    use experiments::cross_fit;
+    let t0 = std::time::Instant::now();
+    let folds = cross_fit::Folds::by_video(&splits.fit, k)?;
+    let bar = progress_bar("Uni-Hand fold {prefix} [{bar:30}] {pos}/{len} steps, eta {eta}");
+    let models = cross_fit::train_folds(root, splits, &unihand.cfg, &folds, &mut |f, s, n, _| {
+        bar.set_prefix(format!("{}/{k}", f + 1));
+        bar.set_length(n as u64);
+        bar.set_position(s as u64);
+    })?;
+    bar.finish_and_clear();
+    let mut caches = Vec::new();
+    for m in &models {
+        caches.push(cache_of_clips(
+            root,
+            &m.trained.model,
+            &m.dir,
+            task,
+            Default::default(),
+            Some(&m.held_out),
+        )?);
+    }
+    let trajectories = cross_fit::trajectories(root, &unihand.trained.model, &models, 1500)?;
+    let record = cross_fit::CrossFitRecord::new(
+        folds.clone(),
+        &models,
+        trajectories,
+        unihand.trajectories.validation.unihand.ade.mean,
+    );
+    eprintln!(
+        "cross-fitting: {k} fold Uni-Hands; fit-window ADE in sample {:.4}, cross-fitted {:.4} (validation {:.4}); {:.1} s",
+        record.trajectories.in_sample_ade.mean,
+        record.trajectories.cross_fitted_ade.mean,
+        record.validation_ade,
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(CrossFit {
+        folds,
+        models,
+        caches,
+        record,
+    })
+}
+
+/// A cache's features for the three parts, scaled and controlled as the run asks; with
+/// cross-fitting the fit part's from each clip's fold (caches of `pooling` built on demand).
+fn hm_features(
+    args: &RunArgs,
+    root: &DataRoot,
+    cache: &HmCache,
+    cross: Option<&CrossFit>,
+    sequences: &BranchData,
+    pooling: feature_cache::pooling::Pooling,
+) -> Result<AddedFeatures> {
+    let task = args.protocol.task();
+    let sets = [&sequences.train, &sequences.selection, &sequences.val];
+    let Some(cross) = cross else {
+        return Ok(AddedFeatures::prepare(
+            cache,
+            sets,
+            task,
+            args.scaling(),
+            args.control,
+        )?);
+    };
+    let caches = match pooling == Default::default() {
+        true => None,
+        false => Some(
+            cross
+                .models
+                .iter()
+                .map(|m| {
+                    cache_of_clips(
+                        root,
+                        &m.trained.model,
+                        &m.dir,
+                        task,
+                        pooling,
+                        Some(&m.held_out),
+                    )
+                })
+                .collect::<Result<Vec<_>>>()?,
+        ),
+    };
+    let caches = caches.as_deref().unwrap_or(&cross.caches);
+    Ok(AddedFeatures::prepare_cross_fitted(
+        cache,
+        (&cross.folds, caches),
+        sets,
+        task,
+        args.scaling(),
+        args.control,
+    )?)
+}
+
 /// The extra arms' added features (`--arms`): Uni-Hand's past tokens (a cache of the same
 /// Uni-Hand pooled over its past tokens) and the observed track (no Uni-Hand), each prepared
 /// like the HM features; with the observed track's description.
+#[allow(clippy::too_many_arguments)]
 fn extra_arms_stage(
     args: &RunArgs,
     root: &DataRoot,
@@ -629,6 +797,7 @@ fn extra_arms_stage(
     sequences: &BranchData,
     cache: &HmCache,
     unihand: Option<&RunUniHand>,
+    cross: Option<&CrossFit>,
     hm: &AddedFeatures,
 ) -> Result<(Vec<(Arm, AddedFeatures)>, Option<String>)> {
     let task = args.protocol.task();
@@ -643,8 +812,14 @@ fn extra_arms_stage(
                     tokens: feature_cache::pooling::TokenPooling::PastMean,
                     ..Default::default()
                 };
-                let past = cache_stage(root, unihand, task, pooling)?;
-                let f = AddedFeatures::prepare(&past, sets, task, args.scaling(), args.control)?;
+                let past = cache_stage(root, &unihand.trained.model, &unihand.dir, task, pooling)?;
+                out.push((
+                    arm,
+                    hm_features(args, root, &past, cross, sequences, pooling)?,
+                ));
+            }
+            Arm::InSample => {
+                let f = AddedFeatures::prepare(cache, sets, task, args.scaling(), args.control)?;
                 out.push((arm, f));
             }
             Arm::ObservedTrack => {
@@ -781,7 +956,7 @@ fn write_outputs(
         "comparison": report.comparison.rows, "arms": args.arms_list(), "arm_comparisons": arm_comparisons,
         "unihand": unihand.map(|u| &u.cfg),
         "splits": report.splits, "probe": report.probes, "class_prior_top5": report.class_prior,
-        "trajectories": unihand.map(|u| &u.trajectories), "cache": cache.dir,
+        "trajectories": unihand.map(|u| &u.trajectories), "cache": cache.dir, "cross_fit": report.cross_fit,
         "provenance": experiments::report::provenance(serde_json::json!({"world": world})),
     });
     write("results.json", serde_json::to_string_pretty(&json)?)?;

@@ -40,6 +40,8 @@ pub struct RunReport<'a> {
     pub arms_section: String,
     /// How the observed-track arm's features were made, when it ran.
     pub observed_track: Option<String>,
+    /// The folds and the in-sample vs cross-fitted trajectories (`run --cross-fit K`).
+    pub cross_fit: Option<&'a crate::cross_fit::CrossFitRecord>,
 }
 
 impl RunReport<'_> {
@@ -97,6 +99,11 @@ impl RunReport<'_> {
             self.trajectories.map(|t| t.markdown()).unwrap_or_else(|| {
                 "Not evaluated: the HM features came from a given cache (--cache).\n".into()
             }),
+        ]);
+        if let Some(c) = self.cross_fit {
+            lines.extend(["## Cross-fitting".into(), String::new(), c.markdown()]);
+        }
+        lines.extend([
             "## Deviations from the paper's settings".into(),
             String::new(),
         ]);

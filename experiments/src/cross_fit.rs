@@ -1,0 +1,308 @@
+//! Cross-fitting (`run --cross-fit K`): the fit part's clips get their HM features from K
+//! Uni-Hands, each trained on the fit part without those clips' videos, so the enhanced arm
+//! trains on forecasts made for clips the forecaster never saw, as it is evaluated. Selection and
+//! validation clips keep the Uni-Hand trained on the whole fit part (unseen by it already).
+
+use crate::data_root::DataRoot;
+use crate::splits::Splits;
+use crate::unihand_job::{self, Trained};
+use hmf::eval::{constant_velocity, mean_ci, per_window_errors, MeanCi};
+use hmf::forecast::forecast;
+use hmf::model::{UniHand, UniHandConfig};
+use rulstm::Segment;
+use serde::Serialize;
+use std::collections::BTreeSet;
+use std::path::PathBuf;
+use tch::Tensor;
+
+#[derive(Debug, thiserror::Error)]
+pub enum CrossFitError {
+    #[error("--cross-fit {k}: needs at least 2 folds and at most one per fit video (the fit part has {videos} videos)")]
+    Folds { k: usize, videos: usize },
+    #[error("building fold {fold}'s windows: {source}")]
+    Windows {
+        fold: usize,
+        source: hmf::windows::WindowError,
+    },
+    #[error("training fold {fold}'s Uni-Hand: {source}")]
+    Train {
+        fold: usize,
+        source: hmf::train::HmfTrainError,
+    },
+    #[error("fold {fold}: {message}")]
+    Evaluation { fold: usize, message: String },
+    #[error(transparent)]
+    DataRoot(#[from] crate::data_root::DataRootError),
+}
+
+/// The fit part's videos in K folds: the sorted video ids, video i in fold i mod K (the rule of
+/// a sharded cache build, so whole videos stay together).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Folds {
+    pub k: usize,
+    /// Each fold's videos, sorted.
+    pub videos: Vec<Vec<String>>,
+}
+
+impl Folds {
+    pub fn by_video(fit: &[Segment], k: usize) -> Result<Self, CrossFitError> {
+        let sorted: BTreeSet<&str> = fit.iter().map(|s| s.video.as_str()).collect();
+        if k < 2 || k > sorted.len() {
+            return Err(CrossFitError::Folds {
+                k,
+                videos: sorted.len(),
+            });
+        }
+        let mut videos = vec![Vec::new(); k];
+        for (i, v) in sorted.into_iter().enumerate() {
+            videos[i % k].push(v.to_string());
+        }
+        Ok(Folds { k, videos })
+    }
+
+    /// The fold holding `video` (None for a video outside the fit part).
+    pub fn fold_of(&self, video: &str) -> Option<usize> {
+        self.videos
+            .iter()
+            .position(|vs| vs.binary_search_by(|v| v.as_str().cmp(video)).is_ok())
+    }
+
+    /// Fold `f`'s Uni-Hand training clips (the fit part without fold f's videos) and its
+    /// held-out clips (fold f's), each in the fit part's order.
+    pub fn split(&self, fit: &[Segment], f: usize) -> (Vec<Segment>, Vec<Segment>) {
+        let (held_out, training): (Vec<Segment>, Vec<Segment>) = fit
+            .iter()
+            .cloned()
+            .partition(|s| self.fold_of(&s.video) == Some(f));
+        (training, held_out)
+    }
+}
+
+/// One fold's Uni-Hand.
+pub struct FoldModel {
+    pub fold: usize,
+    pub dir: PathBuf,
+    pub trained: Trained,
+    /// The clips whose HM features it gives (its fold's).
+    pub held_out: Vec<Segment>,
+    pub training_clips: usize,
+    pub seconds: f64,
+}
+
+/// Trains (or reuses from `.cache/unihand/`, keyed by its training clips) each fold's Uni-Hand.
+/// `progress(fold, step, steps, loss)`.
+pub fn train_folds(
+    root: &DataRoot,
+    splits: &Splits,
+    cfg: &UniHandConfig,
+    folds: &Folds,
+    progress: &mut dyn FnMut(usize, usize, usize, f64),
+) -> Result<Vec<FoldModel>, CrossFitError> {
+    let mut out = Vec::new();
+    for f in 0..folds.k {
+        let t0 = std::time::Instant::now();
+        let (training, held_out) = folds.split(&splits.fit, f);
+        let fold_splits = Splits {
+            fit: training,
+            ..splits.clone()
+        };
+        let dir = unihand_job::unihand_dir(root, &fold_splits, cfg)?;
+        let set = unihand_job::windows(root, &fold_splits.fit, cfg)
+            .map_err(|source| CrossFitError::Windows { fold: f, source })?;
+        let steps = unihand_job::training_steps(cfg, &set);
+        let mut done = 0;
+        let trained = unihand_job::train(&set, cfg, 0, &dir, true, &mut |_, _, l| {
+            done += 1;
+            progress(f, done, steps, l)
+        })
+        .map_err(|source| CrossFitError::Train { fold: f, source })?;
+        out.push(FoldModel {
+            fold: f,
+            dir,
+            trained,
+            held_out,
+            training_clips: fold_splits.fit.len(),
+            seconds: t0.elapsed().as_secs_f64(),
+        });
+    }
+    Ok(out)
+}
+
+/// Uni-Hand's errors on the same fit-part windows, forecast by the Uni-Hand trained on them (in
+/// sample) and by their fold's (cross-fitted), with constant velocity as the yardstick.
+#[derive(Debug, Clone, Serialize)]
+pub struct CrossFitTrajectories {
+    pub windows: usize,
+    pub in_sample_ade: MeanCi,
+    pub in_sample_fde: MeanCi,
+    pub cross_fitted_ade: MeanCi,
+    pub cross_fitted_fde: MeanCi,
+    pub cvh_ade: MeanCi,
+}
+
+/// Evaluates both forecasters on about `n` supervised windows of the fit part, spread evenly
+/// over each fold's windows.
+pub fn trajectories(
+    root: &DataRoot,
+    full: &UniHand,
+    models: &[FoldModel],
+    n: usize,
+) -> Result<CrossFitTrajectories, CrossFitError> {
+    let per_fold = n.div_ceil(models.len().max(1));
+    let (mut ins, mut cross, mut cvh) = (Vec::new(), Vec::new(), Vec::new());
+    for m in models {
+        let set = unihand_job::windows(root, &m.held_out, &full.cfg).map_err(|source| {
+            CrossFitError::Windows {
+                fold: m.fold,
+                source,
+            }
+        })?;
+        let eval = |message: String| CrossFitError::Evaluation {
+            fold: m.fold,
+            message,
+        };
+        hmf::forecast::check_width(full, &set).map_err(eval)?;
+        let sup = set.supervised();
+        let step = (sup.len() / per_fold.max(1)).max(1);
+        let idx: Vec<i64> = sup.into_iter().step_by(step).take(per_fold).collect();
+        if idx.is_empty() {
+            continue;
+        }
+        let gt = set
+            .batch
+            .future_waypoints
+            .index_select(0, &Tensor::from_slice(&idx));
+        let errs = |pred: &Tensor| per_window_errors(pred, &gt);
+        ins.push(errs(&forecast(full, &set, &idx, 0).0));
+        cross.push(errs(&forecast(&m.trained.model, &set, &idx, 0).0));
+        cvh.push(errs(&constant_velocity(
+            &set,
+            &idx,
+            full.cfg.window.n_future,
+        )));
+    }
+    let cat = |v: &[(Vec<f64>, Vec<f64>)], fde: bool| -> MeanCi {
+        let all: Vec<f64> = v
+            .iter()
+            .flat_map(|(a, f)| if fde { f.clone() } else { a.clone() })
+            .collect();
+        mean_ci(&all)
+    };
+    Ok(CrossFitTrajectories {
+        windows: ins.iter().map(|(a, _)| a.len()).sum(),
+        in_sample_ade: cat(&ins, false),
+        in_sample_fde: cat(&ins, true),
+        cross_fitted_ade: cat(&cross, false),
+        cross_fitted_fde: cat(&cross, true),
+        cvh_ade: cat(&cvh, false),
+    })
+}
+
+/// What a cross-fitted run records (results.json `cross_fit`, the report's section).
+#[derive(Debug, Clone, Serialize)]
+pub struct CrossFitRecord {
+    pub folds: Folds,
+    /// Per fold: its Uni-Hand's folder, training and held-out clip counts, seconds.
+    pub models: Vec<serde_json::Value>,
+    pub trajectories: CrossFitTrajectories,
+    /// The validation windows' Uni-Hand ADE (the run's trajectory table), for the gaps.
+    pub validation_ade: f64,
+}
+
+impl CrossFitRecord {
+    pub fn new(
+        folds: Folds,
+        models: &[FoldModel],
+        trajectories: CrossFitTrajectories,
+        validation_ade: f64,
+    ) -> Self {
+        CrossFitRecord {
+            folds,
+            models: models
+                .iter()
+                .map(|m| {
+                    serde_json::json!({
+                        "fold": m.fold, "unihand": m.dir, "training_clips": m.training_clips,
+                        "held_out_clips": m.held_out.len(), "seconds": m.seconds,
+                    })
+                })
+                .collect(),
+            trajectories,
+            validation_ade,
+        }
+    }
+
+    pub fn markdown(&self) -> String {
+        let t = &self.trajectories;
+        let f = |e: &MeanCi| format!("{:.4} [{:.4}, {:.4}]", e.mean, e.lo, e.hi);
+        let mut out = format!(
+            "The fit part's clips get their HM features from {} Uni-Hands, each trained without those clips' videos (folds by video: sorted ids, video i in fold i mod {}); selection and validation clips from the Uni-Hand trained on the whole fit part.\n\n| fold | videos | Uni-Hand training clips | held-out clips |\n|---|---|---|---|\n",
+            self.folds.k, self.folds.k
+        );
+        for (m, v) in self.models.iter().zip(&self.folds.videos) {
+            out.push_str(&format!(
+                "| {} | {} | {} | {} |\n",
+                m["fold"],
+                v.len(),
+                m["training_clips"],
+                m["held_out_clips"]
+            ));
+        }
+        out.push_str(&format!(
+            "\nOn the same {} fit-part windows (ADE / FDE, 95 % CI over windows):\n\n| forecaster | ADE | FDE |\n|---|---|---|\n| Uni-Hand trained on these clips (in sample) | {} | {} |\n| their fold's Uni-Hand (cross-fitted) | {} | {} |\n| constant velocity | {} | |\n\nTraining-minus-validation ADE gap (validation {:.4}): in sample {:+.4}, cross-fitted {:+.4}.\n",
+            t.windows,
+            f(&t.in_sample_ade),
+            f(&t.in_sample_fde),
+            f(&t.cross_fitted_ade),
+            f(&t.cross_fitted_fde),
+            f(&t.cvh_ade),
+            self.validation_ade,
+            t.in_sample_ade.mean - self.validation_ade,
+            t.cross_fitted_ade.mean - self.validation_ade,
+        ));
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn seg(id: usize, video: &str) -> Segment {
+        Segment {
+            id: id.to_string(),
+            video: video.into(),
+            start_frame: 100,
+            end_frame: 200,
+            labels: None,
+        }
+    }
+
+    #[test]
+    fn folds_hold_whole_videos_and_each_fold_model_trains_without_its_own() {
+        let fit: Vec<Segment> = (0..40)
+            .map(|i| seg(i, &format!("P{:02}_0{}", 1 + i % 4, 1 + i % 5)))
+            .collect();
+        let folds = Folds::by_video(&fit, 3).unwrap();
+        let all: BTreeSet<&str> = fit.iter().map(|s| s.video.as_str()).collect();
+        assert_eq!(folds.videos.iter().map(Vec::len).sum::<usize>(), all.len());
+        let sizes: Vec<usize> = folds.videos.iter().map(Vec::len).collect();
+        assert!(sizes.iter().max().unwrap() - sizes.iter().min().unwrap() <= 1);
+        for f in 0..3 {
+            let (training, held_out) = folds.split(&fit, f);
+            assert_eq!(training.len() + held_out.len(), fit.len());
+            let seen: BTreeSet<&str> = training.iter().map(|s| s.video.as_str()).collect();
+            assert!(held_out
+                .iter()
+                .all(|s| !seen.contains(s.video.as_str()) && folds.fold_of(&s.video) == Some(f)));
+        }
+        assert_eq!(folds, Folds::by_video(&fit, 3).unwrap());
+        assert_eq!(folds.fold_of("P99_01"), None);
+        for k in [0, 1, all.len() + 1] {
+            assert!(matches!(
+                Folds::by_video(&fit, k),
+                Err(CrossFitError::Folds { .. })
+            ));
+        }
+    }
+}
