@@ -11,7 +11,7 @@ use hmf::forecast::forecast;
 use hmf::model::{UniHand, UniHandConfig};
 use rulstm::Segment;
 use serde::Serialize;
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 use tch::Tensor;
 
@@ -60,6 +60,17 @@ impl Folds {
         Ok(Folds { k, videos })
     }
 
+    /// Videos outside the fit part (the selection or validation split's) dealt to the folds by
+    /// the same rule: sorted ids, video i to fold i mod K.
+    pub fn deal(&self, segments: &[Segment]) -> BTreeMap<String, usize> {
+        let sorted: BTreeSet<&str> = segments.iter().map(|s| s.video.as_str()).collect();
+        sorted
+            .into_iter()
+            .enumerate()
+            .map(|(i, v)| (v.to_string(), i % self.k))
+            .collect()
+    }
+
     /// The fold holding `video` (None for a video outside the fit part).
     pub fn fold_of(&self, video: &str) -> Option<usize> {
         self.videos
@@ -76,6 +87,20 @@ impl Folds {
             .partition(|s| self.fold_of(&s.video) == Some(f));
         (training, held_out)
     }
+}
+
+/// Where the selection and validation clips' HM features come from under cross-fitting.
+#[derive(Clone, Copy, PartialEq, Eq, Debug, Default, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum EvalSource {
+    /// A fold's Uni-Hand (videos dealt to the folds as the fit part's are): every clip's
+    /// features come from one of the same K models the branch trained on. The default: each
+    /// Uni-Hand has latent coordinates of its own, and a branch trained on the fold models'
+    /// features loses where it reads the full model's (docs/runs.md, "Cross-fitting").
+    #[default]
+    Fold,
+    /// The Uni-Hand trained on the whole fit part.
+    Full,
 }
 
 /// One fold's Uni-Hand.
@@ -198,26 +223,83 @@ pub fn trajectories(
     })
 }
 
+/// How far a fold's Uni-Hand's HM features lie from the full one's on the same clips: each
+/// Uni-Hand learns its own latent coordinates, so cross-fitting trains the branch on features of
+/// other models than the ones it is evaluated on.
+#[derive(Debug, Clone, Serialize)]
+pub struct Agreement {
+    pub fold: usize,
+    /// Valid (clip, step) rows compared.
+    pub rows: usize,
+    /// Mean over channels of the Pearson correlation of the two models' features.
+    pub correlation: f64,
+    /// ||fold - full||^2 / ||full - mean(full)||^2 over the rows (0: the same features).
+    pub unexplained: f64,
+}
+
+/// [`Agreement`] of `fold`'s features with `full`'s, both [N, T, d] for the same clips (rows
+/// valid in both only: an invalid step is all zeros).
+pub fn agreement(fold_index: usize, full: &Tensor, fold: &Tensor) -> Agreement {
+    use tch::Kind;
+    let d = full.size()[2];
+    let (a, b) = (full.reshape([-1, d]), fold.reshape([-1, d]));
+    let valid = |t: &Tensor| t.abs().sum_dim_intlist(-1, false, Kind::Float).gt(0.0);
+    let keep = valid(&a).logical_and(&valid(&b)).nonzero().squeeze_dim(1);
+    let (a, b) = (
+        a.index_select(0, &keep).to_kind(Kind::Double),
+        b.index_select(0, &keep).to_kind(Kind::Double),
+    );
+    let rows = keep.size()[0] as usize;
+    if rows < 2 {
+        return Agreement {
+            fold: fold_index,
+            rows,
+            correlation: f64::NAN,
+            unexplained: f64::NAN,
+        };
+    }
+    let (ca, cb) = (
+        &a - a.mean_dim(0, true, Kind::Double),
+        &b - b.mean_dim(0, true, Kind::Double),
+    );
+    let cov = (&ca * &cb).sum_dim_intlist(0, false, Kind::Double);
+    let norm = |c: &Tensor| c.square().sum_dim_intlist(0, false, Kind::Double).sqrt();
+    let corr = cov / (norm(&ca) * norm(&cb)).clamp_min(1e-12);
+    Agreement {
+        fold: fold_index,
+        rows,
+        correlation: corr.mean(Kind::Double).double_value(&[]),
+        unexplained: ((&b - &a).square().sum(Kind::Double) / ca.square().sum(Kind::Double))
+            .double_value(&[]),
+    }
+}
+
 /// What a cross-fitted run records (results.json `cross_fit`, the report's section).
 #[derive(Debug, Clone, Serialize)]
 pub struct CrossFitRecord {
     pub folds: Folds,
+    pub eval: EvalSource,
     /// Per fold: its Uni-Hand's folder, training and held-out clip counts, seconds.
     pub models: Vec<serde_json::Value>,
     pub trajectories: CrossFitTrajectories,
     /// The validation windows' Uni-Hand ADE (the run's trajectory table), for the gaps.
     pub validation_ade: f64,
+    /// Each fold Uni-Hand's features against the full one's on the selection part.
+    pub agreement: Vec<Agreement>,
 }
 
 impl CrossFitRecord {
     pub fn new(
         folds: Folds,
+        eval: EvalSource,
         models: &[FoldModel],
         trajectories: CrossFitTrajectories,
         validation_ade: f64,
+        agreement: Vec<Agreement>,
     ) -> Self {
         CrossFitRecord {
             folds,
+            eval,
             models: models
                 .iter()
                 .map(|m| {
@@ -229,6 +311,7 @@ impl CrossFitRecord {
                 .collect(),
             trajectories,
             validation_ade,
+            agreement,
         }
     }
 
@@ -236,8 +319,13 @@ impl CrossFitRecord {
         let t = &self.trajectories;
         let f = |e: &MeanCi| format!("{:.4} [{:.4}, {:.4}]", e.mean, e.lo, e.hi);
         let mut out = format!(
-            "The fit part's clips get their HM features from {} Uni-Hands, each trained without those clips' videos (folds by video: sorted ids, video i in fold i mod {}); selection and validation clips from the Uni-Hand trained on the whole fit part.\n\n| fold | videos | Uni-Hand training clips | held-out clips |\n|---|---|---|---|\n",
-            self.folds.k, self.folds.k
+            "The fit part's clips get their HM features from {} Uni-Hands, each trained without those clips' videos (folds by video: sorted ids, video i in fold i mod {}); selection and validation clips {}.\n\n| fold | videos | Uni-Hand training clips | held-out clips |\n|---|---|---|---|\n",
+            self.folds.k,
+            self.folds.k,
+            match self.eval {
+                EvalSource::Full => "from the Uni-Hand trained on the whole fit part (`--cross-fit-eval full`)",
+                EvalSource::Fold => "from one fold's Uni-Hand each, their videos dealt to the folds by the same rule (`--cross-fit-eval fold`)",
+            }
         );
         for (m, v) in self.models.iter().zip(&self.folds.videos) {
             out.push_str(&format!(
@@ -260,6 +348,15 @@ impl CrossFitRecord {
             t.in_sample_ade.mean - self.validation_ade,
             t.cross_fitted_ade.mean - self.validation_ade,
         ));
+        if !self.agreement.is_empty() {
+            out.push_str("\nEach Uni-Hand learns its own latent coordinates, so the branch trains on other models' features than it is evaluated on. Agreement of each fold Uni-Hand's HM features with the full one's on the selection part's clips (unseen by all of them):\n\n| fold | rows | mean channel correlation | unexplained (\\|fold - full\\|² / \\|full - mean\\|²) |\n|---|---|---|---|\n");
+            for a in &self.agreement {
+                out.push_str(&format!(
+                    "| {} | {} | {:.3} | {:.3} |\n",
+                    a.fold, a.rows, a.correlation, a.unexplained
+                ));
+            }
+        }
         out
     }
 }
@@ -276,6 +373,22 @@ mod tests {
             end_frame: 200,
             labels: None,
         }
+    }
+
+    #[test]
+    fn agreement_is_perfect_for_the_same_features_and_ignores_invalid_rows() {
+        let full = Tensor::from_slice(&[1f32, 2., 3., 5., 0., 0., 4., 1.]).view([2, 2, 2]);
+        let same = agreement(0, &full, &full);
+        assert_eq!(same.rows, 3);
+        assert!((same.correlation - 1.0).abs() < 1e-12 && same.unexplained.abs() < 1e-12);
+        // a sign flip: correlation -1, and the distance is 4 x the centred energy plus the mean's
+        let flipped = agreement(1, &full, &(-&full));
+        assert!((flipped.correlation + 1.0).abs() < 1e-12);
+        assert!(flipped.unexplained > 4.0);
+        // a row invalid in the fold's features is left out
+        let holed = full.copy();
+        let _ = holed.get(0).get(0).fill_(0.0);
+        assert_eq!(agreement(2, &full, &holed).rows, 2);
     }
 
     #[test]

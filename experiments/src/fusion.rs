@@ -175,33 +175,35 @@ impl AddedFeatures {
         Ok(Self::from_raw(raw, scaling, control))
     }
 
-    /// [`AddedFeatures::prepare`] with the fit part cross-fitted (`crate::cross_fit`): its clips'
-    /// features come from their fold's cache (`folds[f]` for fold f), selection and validation
-    /// from `full`. Scaled with the cross-fitted fit part's statistics.
+    /// [`AddedFeatures::prepare`] with the fit part cross-fitted (`crate::cross_fit`): a fit
+    /// clip's features come from its fold's cache (`caches[f]` for fold f); selection and
+    /// validation clips' from `full`, or with `eval_from_folds` from their fold's as well.
+    /// `fold_of` gives every video's fold. Scaled with the cross-fitted fit part's statistics.
+    #[allow(clippy::too_many_arguments)]
     pub fn prepare_cross_fitted(
         full: &HmCache,
-        folds: (&crate::cross_fit::Folds, &[HmCache]),
+        caches: &[HmCache],
+        fold_of: &dyn Fn(&str) -> Option<usize>,
+        eval_from_folds: bool,
         sets: [&SequenceSet; 3],
         task: Task,
         scaling: HmScaling,
         control: Control,
     ) -> Result<Self, FusionError> {
+        let by_fold = |video: &str| {
+            fold_of(video).and_then(|f| caches.get(f)).ok_or_else(|| {
+                FusionError::Mismatch(format!("cross-fitting: video `{video}` is in no fold"))
+            })
+        };
+        let eval = |set: &SequenceSet| match eval_from_folds {
+            true => added_features_by(full, set, task, &by_fold),
+            false => added_features(full, set, task),
+        };
         let [t, s, v] = sets;
-        let (assignment, caches) = folds;
-        let fit = added_features_by(full, t, task, &|video: &str| {
-            assignment
-                .fold_of(video)
-                .and_then(|f| caches.get(f))
-                .ok_or_else(|| {
-                    FusionError::Mismatch(format!(
-                        "cross-fitting: video `{video}` of the fit part is in no fold"
-                    ))
-                })
-        })?;
         let raw = [
-            fit,
-            added_features(full, s, task)?,
-            added_features(full, v, task)?,
+            added_features_by(full, t, task, &by_fold)?,
+            eval(s)?,
+            eval(v)?,
         ];
         Ok(Self::from_raw(raw, scaling, control))
     }

@@ -267,6 +267,8 @@ fn run_writes_report_tables_and_plots() {
             "2",
             "--cross-fit",
             "2",
+            "--cross-fit-eval",
+            "full",
             "--arms",
             "vanilla,enhanced,in-sample",
             "--out",
@@ -306,6 +308,43 @@ fn run_writes_report_tables_and_plots() {
             "report.md lacks `{needle}`:\n{report}"
         );
     }
+    let agreement = j6["cross_fit"]["agreement"].as_array().unwrap();
+    assert_eq!(agreement.len(), 2);
+    for a in agreement {
+        let r = a["correlation"].as_f64().unwrap();
+        assert!(
+            (-1.0..=1.0).contains(&r) && a["rows"].as_u64().unwrap() > 0,
+            "{a}"
+        );
+    }
+    assert_eq!(j6["cross_fit"]["eval"], "full");
+    // --cross-fit-eval fold (the default): selection and validation clips from the fold
+    // Uni-Hands too
+    let fold_eval = dir.path().join("cross-fit-fold");
+    let o = exp(
+        dir.path(),
+        &[
+            "run",
+            "anticipation",
+            "--data",
+            data.to_str().unwrap(),
+            "--seeds",
+            "2",
+            "--epochs",
+            "2",
+            "--cross-fit",
+            "2",
+            "--out",
+            fold_eval.to_str().unwrap(),
+        ],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let j7: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(fold_eval.join("results.json")).unwrap())
+            .unwrap();
+    assert_eq!(col(&json, "vanilla_mean"), col(&j7, "vanilla_mean"));
+    assert_eq!(j7["cross_fit"]["eval"], "fold");
+    assert_ne!(col(&j6, "enhanced_mean"), col(&j7, "enhanced_mean"));
     let o = exp(
         dir.path(),
         &[

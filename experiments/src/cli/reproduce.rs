@@ -7,6 +7,7 @@ use experiments::arms::Arm;
 use experiments::fusion::Control;
 use experiments::synth::Family;
 use std::path::PathBuf;
+use Protocol::{Anticipation, EarlyRecognition, Recognition};
 
 #[derive(Args)]
 pub struct ReproduceArgs {
@@ -25,123 +26,69 @@ pub struct ReproduceArgs {
     pub worlds: usize,
 }
 
+/// One table of the plan: its run's name, what it shows, and how it differs from a default run.
+struct Planned {
+    name: &'static str,
+    what: &'static str,
+    protocol: Protocol,
+    branch: Modality,
+    world: Family,
+    hand_signal: f64,
+    control: Control,
+    /// The four arms that isolate the forecast, where the forecast is the question.
+    four_arms: bool,
+}
+
+const fn planned(name: &'static str, what: &'static str, protocol: Protocol) -> Planned {
+    Planned {
+        name,
+        what,
+        protocol,
+        branch: Modality::Rgb,
+        world: Family::Layout,
+        hand_signal: 1.0,
+        control: Control::None,
+        four_arms: false,
+    }
+}
+
+/// Every table `reproduce` runs. Early recognition and recognition run on the `buildup` family
+/// (the running action's evidence grows over the action, so vanilla sits below the ceiling;
+/// docs/synthetic_world.md); `gaze` is the family whose target identity is in the egomotion.
+const PLAN: [Planned; 11] = [
+    Planned { four_arms: true, ..planned("anticipation-rgb", "Table: top-5 verb/noun/action per anticipation time, RGB; four arms (vanilla, future tokens, past tokens, observed track)", Anticipation) },
+    Planned { branch: Modality::Flow, ..planned("anticipation-flow", "Table: top-5 verb/noun/action per anticipation time, flow", Anticipation) },
+    Planned { world: Family::Buildup, ..planned("early-recognition-rgb", "Table: top-5 action per observation rate, RGB (buildup family)", EarlyRecognition) },
+    Planned { world: Family::Buildup, branch: Modality::Flow, ..planned("early-recognition-flow", "Table: top-5 action per observation rate, flow (buildup family)", EarlyRecognition) },
+    Planned { world: Family::Buildup, ..planned("recognition-rgb", "Table: top-5 action at 100 % observed, RGB (buildup family)", Recognition) },
+    Planned { world: Family::Buildup, branch: Modality::Flow, ..planned("recognition-flow", "Table: top-5 action at 100 % observed, flow (buildup family)", Recognition) },
+    Planned { hand_signal: 0.0, ..planned("control-hand-signal-0", "Control: hands and head carry no signal; the gain's CI must contain 0", Anticipation) },
+    Planned { control: Control::ShuffledCache, ..planned("control-shuffled-cache", "Control: HM features permuted across clips; the gain's CI must contain 0", Anticipation) },
+    Planned { control: Control::HandsOnly, ..planned("control-hands-only", "Control: Uni-Hand without visual input; most of the gain must remain", Anticipation) },
+    Planned { world: Family::Gaze, four_arms: true, ..planned("gaze-anticipation-rgb", "Gaze family: the head centres the target, weak cue; the probes show what the HM features carry and what reaches RU-LSTM; four arms", Anticipation) },
+    Planned { world: Family::Gaze, hand_signal: 0.0, ..planned("gaze-control-hand-signal-0", "Gaze family, hands and head carry no signal: no step may be significant", Anticipation) },
+];
+
 /// (name, what it shows, arguments)
 fn plan(out: &std::path::Path, seeds: usize) -> Vec<(&'static str, &'static str, RunArgs)> {
-    let mk = |name: &str, task, branch| {
-        let mut run = RunArgs::new(task, branch, out.join(name));
-        run.seeds = seeds;
-        run
-    };
-    // the four arms that isolate the forecast, where the forecast is the question
-    let four = |mut run: RunArgs| {
-        run.arms = vec![
-            Arm::Vanilla,
-            Arm::Enhanced,
-            Arm::PastTokens,
-            Arm::ObservedTrack,
-        ];
-        run
-    };
-    // early recognition and recognition on the `buildup` family: the running action's evidence
-    // grows over the action, so vanilla sits below the ceiling (docs/synthetic_world.md)
-    let buildup = |mut run: RunArgs| {
-        run.world = Family::Buildup;
-        run
-    };
-    let mut v = vec![
-        (
-            "anticipation-rgb",
-            "Table: top-5 verb/noun/action per anticipation time, RGB; four arms (vanilla, future tokens, past tokens, observed track)",
-            four(mk("anticipation-rgb", Protocol::Anticipation, Modality::Rgb)),
-        ),
-        (
-            "anticipation-flow",
-            "Table: top-5 verb/noun/action per anticipation time, flow",
-            mk("anticipation-flow", Protocol::Anticipation, Modality::Flow),
-        ),
-        (
-            "early-recognition-rgb",
-            "Table: top-5 action per observation rate, RGB (buildup family)",
-            buildup(mk(
-                "early-recognition-rgb",
-                Protocol::EarlyRecognition,
-                Modality::Rgb,
-            )),
-        ),
-        (
-            "early-recognition-flow",
-            "Table: top-5 action per observation rate, flow (buildup family)",
-            buildup(mk(
-                "early-recognition-flow",
-                Protocol::EarlyRecognition,
-                Modality::Flow,
-            )),
-        ),
-        (
-            "recognition-rgb",
-            "Table: top-5 action at 100 % observed, RGB (buildup family)",
-            buildup(mk("recognition-rgb", Protocol::Recognition, Modality::Rgb)),
-        ),
-        (
-            "recognition-flow",
-            "Table: top-5 action at 100 % observed, flow (buildup family)",
-            buildup(mk("recognition-flow", Protocol::Recognition, Modality::Flow)),
-        ),
-    ];
-    let mut hs0 = mk(
-        "control-hand-signal-0",
-        Protocol::Anticipation,
-        Modality::Rgb,
-    );
-    hs0.hand_signal = 0.0;
-    v.push((
-        "control-hand-signal-0",
-        "Control: hands and head carry no signal; the gain's CI must contain 0",
-        hs0,
-    ));
-    let mut sh = mk(
-        "control-shuffled-cache",
-        Protocol::Anticipation,
-        Modality::Rgb,
-    );
-    sh.control = Control::ShuffledCache;
-    v.push((
-        "control-shuffled-cache",
-        "Control: HM features permuted across clips; the gain's CI must contain 0",
-        sh,
-    ));
-    let mut ho = mk("control-hands-only", Protocol::Anticipation, Modality::Rgb);
-    ho.control = Control::HandsOnly;
-    v.push((
-        "control-hands-only",
-        "Control: Uni-Hand without visual input; most of the gain must remain",
-        ho,
-    ));
-    // the second family: the target's identity in the egomotion and the canvas path
-    let mut gaze = mk(
-        "gaze-anticipation-rgb",
-        Protocol::Anticipation,
-        Modality::Rgb,
-    );
-    gaze.world = Family::Gaze;
-    v.push((
-        "gaze-anticipation-rgb",
-        "Gaze family: the head centres the target, weak cue; the probes show what the HM features carry and what reaches RU-LSTM; four arms",
-        four(gaze),
-    ));
-    let mut gaze0 = mk(
-        "gaze-control-hand-signal-0",
-        Protocol::Anticipation,
-        Modality::Rgb,
-    );
-    gaze0.world = Family::Gaze;
-    gaze0.hand_signal = 0.0;
-    v.push((
-        "gaze-control-hand-signal-0",
-        "Gaze family, hands and head carry no signal: no step may be significant",
-        gaze0,
-    ));
-    v
+    PLAN.iter()
+        .map(|p| {
+            let mut run = RunArgs::new(p.protocol, p.branch, out.join(p.name));
+            run.seeds = seeds;
+            run.world = p.world;
+            run.hand_signal = p.hand_signal;
+            run.control = p.control;
+            if p.four_arms {
+                run.arms = vec![
+                    Arm::Vanilla,
+                    Arm::Enhanced,
+                    Arm::PastTokens,
+                    Arm::ObservedTrack,
+                ];
+            }
+            (p.name, p.what, run)
+        })
+        .collect()
 }
 
 pub fn reproduce(args: ReproduceArgs) -> Result<()> {

@@ -151,6 +151,11 @@ pub struct RunArgs {
     /// it. See docs/runs.md.
     #[arg(long, value_parser = super::positive)]
     pub cross_fit: Option<usize>,
+    /// With --cross-fit: where the selection and validation clips' HM features come from, one
+    /// fold's Uni-Hand each (fold, their videos dealt to the folds like the fit part's) or the
+    /// Uni-Hand trained on the whole fit part (full).
+    #[arg(long, value_enum, default_value_t = experiments::cross_fit::EvalSource::Fold)]
+    pub cross_fit_eval: experiments::cross_fit::EvalSource,
     /// Where the vanilla arm's checkpoints go when runs share them (`tune-injection`); its
     /// recorded inputs refuse a reuse on other inputs.
     #[arg(skip)]
@@ -198,6 +203,7 @@ impl RunArgs {
             selection_videos: None,
             arms: vec![Arm::Vanilla, Arm::Enhanced],
             cross_fit: None,
+            cross_fit_eval: Default::default(),
             shared_vanilla: None,
         }
     }
@@ -279,6 +285,9 @@ impl RunArgs {
         }
         if let Some(k) = self.cross_fit {
             settings["cross_fit"] = k.into();
+            if self.cross_fit_eval != Default::default() {
+                settings["cross_fit_eval"] = serde_json::to_value(self.cross_fit_eval)?;
+            }
         }
         let text = serde_json::to_string(&settings)?;
         Ok(experiments::data_root::fingerprint(&[text.as_bytes()])[..8].to_string())
@@ -361,7 +370,14 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
         }
     };
     let cross = match (args.cross_fit, &unihand) {
-        (Some(k), Some(u)) => Some(cross_fit_stage(&root, &splits, u, k, task)?),
+        (Some(k), Some(u)) => Some(cross_fit_stage(
+            &root,
+            &splits,
+            u,
+            (k, args.cross_fit_eval),
+            task,
+            (&cache, &sequences.selection),
+        )?),
         _ => None,
     };
     let added = hm_features(
@@ -677,7 +693,11 @@ fn cache_of_clips(
 /// The fold Uni-Hands of a cross-fitted run, their caches of the default pooling, and what the
 /// report records.
 struct CrossFit {
-    folds: experiments::cross_fit::Folds,
+    /// Every video's fold: the fit part's, and the selection and validation videos dealt.
+    fold_of: std::collections::BTreeMap<String, usize>,
+    eval: experiments::cross_fit::EvalSource,
+    /// Each fold's cached clips (its held-out ones, the selection part, dealt validation clips).
+    clips: Vec<Vec<rulstm::Segment>>,
     models: Vec<experiments::cross_fit::FoldModel>,
     caches: Vec<HmCache>,
     record: experiments::cross_fit::CrossFitRecord,
@@ -685,16 +705,22 @@ struct CrossFit {
 
 /// `--cross-fit K`: each fold's Uni-Hand (trained on the fit part without the fold's videos, or
 /// reused), the cache of its held-out clips, and the in-sample vs cross-fitted trajectories.
+use experiments::cross_fit;
+
 fn cross_fit_stage(
     root: &DataRoot,
     splits: &experiments::splits::Splits,
     unihand: &RunUniHand,
-    k: usize,
+    (k, eval): (usize, cross_fit::EvalSource),
     task: Task,
+    (full, selection): (&HmCache, &rulstm::dataset::SequenceSet),
 ) -> Result<CrossFit> {
-    use experiments::cross_fit;
     let t0 = std::time::Instant::now();
     let folds = cross_fit::Folds::by_video(&splits.fit, k)?;
+    let mut fold_of = folds.deal(&splits.fit);
+    let dealt_validation = folds.deal(&splits.validation);
+    fold_of.extend(folds.deal(&splits.selection));
+    fold_of.extend(dealt_validation.clone());
     let bar = progress_bar("Uni-Hand fold {prefix} [{bar:30}] {pos}/{len} steps, eta {eta}");
     let models = cross_fit::train_folds(root, splits, &unihand.cfg, &folds, &mut |f, s, n, _| {
         bar.set_prefix(format!("{}/{k}", f + 1));
@@ -702,33 +728,60 @@ fn cross_fit_stage(
         bar.set_position(s as u64);
     })?;
     bar.finish_and_clear();
-    let mut caches = Vec::new();
+    // each fold's held-out clips, the selection part's (to compare the models on) and with
+    // `--cross-fit-eval fold` the validation clips dealt to it
+    let (mut caches, mut agreement, mut cached) = (Vec::new(), Vec::new(), Vec::new());
+    let reference = experiments::fusion::added_features(full, selection, task)?;
     for m in &models {
-        caches.push(cache_of_clips(
+        let dealt = splits.validation.iter().filter(|s| {
+            eval == cross_fit::EvalSource::Fold && dealt_validation.get(&s.video) == Some(&m.fold)
+        });
+        let clips: Vec<rulstm::Segment> = m
+            .held_out
+            .iter()
+            .chain(&splits.selection)
+            .chain(dealt)
+            .cloned()
+            .collect();
+        let cache = cache_of_clips(
             root,
             &m.trained.model,
             &m.dir,
             task,
             Default::default(),
-            Some(&m.held_out),
-        )?);
+            Some(&clips),
+        )?;
+        let own = experiments::fusion::added_features(&cache, selection, task)?;
+        agreement.push(cross_fit::agreement(m.fold, &reference, &own));
+        caches.push(cache);
+        cached.push(clips);
     }
     let trajectories = cross_fit::trajectories(root, &unihand.trained.model, &models, 1500)?;
     let record = cross_fit::CrossFitRecord::new(
-        folds.clone(),
+        folds,
+        eval,
         &models,
         trajectories,
         unihand.trajectories.validation.unihand.ade.mean,
+        agreement,
     );
     eprintln!(
-        "cross-fitting: {k} fold Uni-Hands; fit-window ADE in sample {:.4}, cross-fitted {:.4} (validation {:.4}); {:.1} s",
+        "cross-fitting: {k} fold Uni-Hands; fit-window ADE in sample {:.4}, cross-fitted {:.4} (validation {:.4}); fold vs full features on the selection part: correlation {}; {:.1} s",
         record.trajectories.in_sample_ade.mean,
         record.trajectories.cross_fitted_ade.mean,
         record.validation_ade,
+        record
+            .agreement
+            .iter()
+            .map(|a| format!("{:.3}", a.correlation))
+            .collect::<Vec<_>>()
+            .join(", "),
         t0.elapsed().as_secs_f64()
     );
     Ok(CrossFit {
-        folds,
+        fold_of,
+        eval,
+        clips: cached,
         models,
         caches,
         record,
@@ -762,15 +815,9 @@ fn hm_features(
             cross
                 .models
                 .iter()
-                .map(|m| {
-                    cache_of_clips(
-                        root,
-                        &m.trained.model,
-                        &m.dir,
-                        task,
-                        pooling,
-                        Some(&m.held_out),
-                    )
+                .zip(&cross.clips)
+                .map(|(m, clips)| {
+                    cache_of_clips(root, &m.trained.model, &m.dir, task, pooling, Some(clips))
                 })
                 .collect::<Result<Vec<_>>>()?,
         ),
@@ -778,7 +825,9 @@ fn hm_features(
     let caches = caches.as_deref().unwrap_or(&cross.caches);
     Ok(AddedFeatures::prepare_cross_fitted(
         cache,
-        (&cross.folds, caches),
+        caches,
+        &|v| cross.fold_of.get(v).copied(),
+        cross.eval == experiments::cross_fit::EvalSource::Fold,
         sets,
         task,
         args.scaling(),
