@@ -173,68 +173,76 @@ pub fn cache(cmd: CacheCommand) -> Result<()> {
             steps,
             training,
             injection,
-        } => {
-            let c = HmCache::open(&cache)?;
-            // read before the export, so a bad file fails before any writing
-            let injection = injection
-                .map(|p| -> Result<_> {
-                    let named = tch::Tensor::read_safetensors(&p)
-                        .with_context(|| format!("reading the injection {}", p.display()))?;
-                    Ok((p, named))
-                })
-                .transpose()?;
-            let training: Option<std::collections::BTreeSet<String>> = match &training {
-                Some(p) => Some(
-                    rulstm::annotations::read_split(p)?
-                        .into_iter()
-                        .map(|s| s.id)
-                        .collect(),
-                ),
-                None => None,
-            };
-            let s_count = c.meta.steps.len();
-            let steps: Vec<usize> = (0..s_count)
-                .filter(|&k| match steps {
-                    StepSet::All => true,
-                    StepSet::Anticipation => c.meta.steps[k].starts_with("anticipation"),
-                    StepSet::EarlyRecognition => c.meta.steps[k].starts_with("early recognition"),
-                })
-                .collect();
-            let s = feature_cache::export::export_lmdb(&c, &out, &steps, training.as_ref())?;
-            if let Some((from, named)) = &injection {
-                write_injection(from, named, &out)?;
-            }
-            let reasons: Vec<String> = s
-                .zero_frames_by_reason
-                .iter()
-                .map(|(r, n)| format!("{n} {r}"))
-                .collect();
-            println!(
-                "{}: {} frames of width {} ({} written as zeros: {}); {} frames shared by several steps, {} of them with differing values (max |diff| {:.3e}; the first clip in id order wins); per-key validity in validity.csv",
-                s.store.display(),
-                s.frames,
-                c.meta.dim,
-                s.zero_frames,
-                if reasons.is_empty() { "none".to_string() } else { reasons.join(", ") },
-                s.shared_frames,
-                s.differing_frames,
-                s.max_difference
-            );
-            match &s.training_mean {
-                Some(m) => println!(
-                    "training mean per task in training_mean.json: {}",
-                    m.iter()
-                        .map(|(t, m)| format!("{t} over {} valid steps", m.rows))
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                ),
-                None => println!(
-                    "no training mean written (pass --training training.csv to include it)"
-                ),
-            }
-            Ok(())
-        }
+        } => export_cmd(&cache, &out, steps, training.as_deref(), injection),
     }
+}
+
+/// `cache export`: the cache's steps as an LMDB store in RU-LSTM's layout, with the training mean
+/// and a run's learned injection beside it when given.
+fn export_cmd(
+    cache: &Path,
+    out: &Path,
+    steps: StepSet,
+    training: Option<&Path>,
+    injection: Option<PathBuf>,
+) -> Result<()> {
+    let c = HmCache::open(cache)?;
+    // read before the export, so a bad file fails before any writing
+    let injection = injection
+        .map(|p| -> Result<_> {
+            let named = tch::Tensor::read_safetensors(&p)
+                .with_context(|| format!("reading the injection {}", p.display()))?;
+            Ok((p, named))
+        })
+        .transpose()?;
+    let training: Option<std::collections::BTreeSet<String>> = match training {
+        Some(p) => Some(
+            rulstm::annotations::read_split(p)?
+                .into_iter()
+                .map(|s| s.id)
+                .collect(),
+        ),
+        None => None,
+    };
+    let s_count = c.meta.steps.len();
+    let steps: Vec<usize> = (0..s_count)
+        .filter(|&k| match steps {
+            StepSet::All => true,
+            StepSet::Anticipation => c.meta.steps[k].starts_with("anticipation"),
+            StepSet::EarlyRecognition => c.meta.steps[k].starts_with("early recognition"),
+        })
+        .collect();
+    let s = feature_cache::export::export_lmdb(&c, out, &steps, training.as_ref())?;
+    if let Some((from, named)) = &injection {
+        write_injection(from, named, out)?;
+    }
+    let reasons: Vec<String> = s
+        .zero_frames_by_reason
+        .iter()
+        .map(|(r, n)| format!("{n} {r}"))
+        .collect();
+    println!(
+        "{}: {} frames of width {} ({} written as zeros: {}); {} frames shared by several steps, {} of them with differing values (max |diff| {:.3e}; the first clip in id order wins); per-key validity in validity.csv",
+        s.store.display(),
+        s.frames,
+        c.meta.dim,
+        s.zero_frames,
+        if reasons.is_empty() { "none".to_string() } else { reasons.join(", ") },
+        s.shared_frames,
+        s.differing_frames,
+        s.max_difference
+    );
+    match &s.training_mean {
+        Some(m) => println!(
+            "training mean per task in training_mean.json: {}",
+            m.iter()
+                .map(|(t, m)| format!("{t} over {} valid steps", m.rows))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+        None => println!("no training mean written (pass --training training.csv to include it)"),
+    }
+    Ok(())
 }
 
 impl BuildArgs {

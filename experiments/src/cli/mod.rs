@@ -6,6 +6,7 @@ pub mod data;
 pub mod hmf;
 pub mod reproduce;
 pub mod run;
+mod run_cross_fit;
 pub mod tune;
 pub mod tune_injection;
 

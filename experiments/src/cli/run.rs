@@ -7,6 +7,7 @@ use super::{open_root, RunPreset};
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use experiments::arms::{Arm, ArmResults, BranchData, RuLstmPreset};
+use experiments::cross_fit::EvalSource;
 use experiments::data_root::DataRoot;
 use experiments::fusion::{AddedFeatures, Control, HmScaling, InjectionForm};
 use experiments::report::run::RunReport;
@@ -154,8 +155,8 @@ pub struct RunArgs {
     /// With --cross-fit: where the selection and validation clips' HM features come from, one
     /// fold's Uni-Hand each (fold, their videos dealt to the folds like the fit part's) or the
     /// Uni-Hand trained on the whole fit part (full).
-    #[arg(long, value_enum, default_value_t = experiments::cross_fit::EvalSource::Fold)]
-    pub cross_fit_eval: experiments::cross_fit::EvalSource,
+    #[arg(long, value_enum, default_value_t = EvalSource::Fold)]
+    pub cross_fit_eval: EvalSource,
     /// Where the vanilla arm's checkpoints go when runs share them (`tune-injection`); its
     /// recorded inputs refuse a reuse on other inputs.
     #[arg(skip)]
@@ -370,7 +371,7 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
         }
     };
     let cross = match (args.cross_fit, &unihand) {
-        (Some(k), Some(u)) => Some(cross_fit_stage(
+        (Some(k), Some(u)) => Some(super::run_cross_fit::cross_fit_stage(
             &root,
             &splits,
             u,
@@ -641,7 +642,7 @@ fn cache_stage(
 }
 
 /// [`cache_stage`] for some clips only (`None`: every clip of both splits).
-fn cache_of_clips(
+pub(super) fn cache_of_clips(
     root: &DataRoot,
     model: &hmf::model::UniHand,
     unihand_dir: &Path,
@@ -690,111 +691,13 @@ fn cache_of_clips(
     Ok(cache)
 }
 
-/// The fold Uni-Hands of a cross-fitted run, their caches of the default pooling, and what the
-/// report records.
-struct CrossFit {
-    /// Every video's fold: the fit part's, and the selection and validation videos dealt.
-    fold_of: std::collections::BTreeMap<String, usize>,
-    eval: experiments::cross_fit::EvalSource,
-    /// Each fold's cached clips (its held-out ones, the selection part, dealt validation clips).
-    clips: Vec<Vec<rulstm::Segment>>,
-    models: Vec<experiments::cross_fit::FoldModel>,
-    caches: Vec<HmCache>,
-    record: experiments::cross_fit::CrossFitRecord,
-}
-
-/// `--cross-fit K`: each fold's Uni-Hand (trained on the fit part without the fold's videos, or
-/// reused), the cache of its held-out clips, and the in-sample vs cross-fitted trajectories.
-use experiments::cross_fit;
-
-fn cross_fit_stage(
-    root: &DataRoot,
-    splits: &experiments::splits::Splits,
-    unihand: &RunUniHand,
-    (k, eval): (usize, cross_fit::EvalSource),
-    task: Task,
-    (full, selection): (&HmCache, &rulstm::dataset::SequenceSet),
-) -> Result<CrossFit> {
-    let t0 = std::time::Instant::now();
-    let folds = cross_fit::Folds::by_video(&splits.fit, k)?;
-    let mut fold_of = folds.deal(&splits.fit);
-    let dealt_validation = folds.deal(&splits.validation);
-    fold_of.extend(folds.deal(&splits.selection));
-    fold_of.extend(dealt_validation.clone());
-    let bar = progress_bar("Uni-Hand fold {prefix} [{bar:30}] {pos}/{len} steps, eta {eta}");
-    let models = cross_fit::train_folds(root, splits, &unihand.cfg, &folds, &mut |f, s, n, _| {
-        bar.set_prefix(format!("{}/{k}", f + 1));
-        bar.set_length(n as u64);
-        bar.set_position(s as u64);
-    })?;
-    bar.finish_and_clear();
-    // each fold's held-out clips, the selection part's (to compare the models on) and with
-    // `--cross-fit-eval fold` the validation clips dealt to it
-    let (mut caches, mut agreement, mut cached) = (Vec::new(), Vec::new(), Vec::new());
-    let reference = experiments::fusion::added_features(full, selection, task)?;
-    for m in &models {
-        let dealt = splits.validation.iter().filter(|s| {
-            eval == cross_fit::EvalSource::Fold && dealt_validation.get(&s.video) == Some(&m.fold)
-        });
-        let clips: Vec<rulstm::Segment> = m
-            .held_out
-            .iter()
-            .chain(&splits.selection)
-            .chain(dealt)
-            .cloned()
-            .collect();
-        let cache = cache_of_clips(
-            root,
-            &m.trained.model,
-            &m.dir,
-            task,
-            Default::default(),
-            Some(&clips),
-        )?;
-        let own = experiments::fusion::added_features(&cache, selection, task)?;
-        agreement.push(cross_fit::agreement(m.fold, &reference, &own));
-        caches.push(cache);
-        cached.push(clips);
-    }
-    let trajectories = cross_fit::trajectories(root, &unihand.trained.model, &models, 1500)?;
-    let record = cross_fit::CrossFitRecord::new(
-        folds,
-        eval,
-        &models,
-        trajectories,
-        unihand.trajectories.validation.unihand.ade.mean,
-        agreement,
-    );
-    eprintln!(
-        "cross-fitting: {k} fold Uni-Hands; fit-window ADE in sample {:.4}, cross-fitted {:.4} (validation {:.4}); fold vs full features on the selection part: correlation {}; {:.1} s",
-        record.trajectories.in_sample_ade.mean,
-        record.trajectories.cross_fitted_ade.mean,
-        record.validation_ade,
-        record
-            .agreement
-            .iter()
-            .map(|a| format!("{:.3}", a.correlation))
-            .collect::<Vec<_>>()
-            .join(", "),
-        t0.elapsed().as_secs_f64()
-    );
-    Ok(CrossFit {
-        fold_of,
-        eval,
-        clips: cached,
-        models,
-        caches,
-        record,
-    })
-}
-
 /// A cache's features for the three parts, scaled and controlled as the run asks; with
 /// cross-fitting the fit part's from each clip's fold (caches of `pooling` built on demand).
 fn hm_features(
     args: &RunArgs,
     root: &DataRoot,
     cache: &HmCache,
-    cross: Option<&CrossFit>,
+    cross: Option<&super::run_cross_fit::CrossFit>,
     sequences: &BranchData,
     pooling: feature_cache::pooling::Pooling,
 ) -> Result<AddedFeatures> {
@@ -827,7 +730,7 @@ fn hm_features(
         cache,
         caches,
         &|v| cross.fold_of.get(v).copied(),
-        cross.eval == experiments::cross_fit::EvalSource::Fold,
+        cross.eval == EvalSource::Fold,
         sets,
         task,
         args.scaling(),
@@ -846,7 +749,7 @@ fn extra_arms_stage(
     sequences: &BranchData,
     cache: &HmCache,
     unihand: Option<&RunUniHand>,
-    cross: Option<&CrossFit>,
+    cross: Option<&super::run_cross_fit::CrossFit>,
     hm: &AddedFeatures,
 ) -> Result<(Vec<(Arm, AddedFeatures)>, Option<String>)> {
     let task = args.protocol.task();
@@ -976,7 +879,7 @@ fn probe_stage(
     probes
 }
 
-fn progress_bar(template: &str) -> indicatif::ProgressBar {
+pub(super) fn progress_bar(template: &str) -> indicatif::ProgressBar {
     let bar = indicatif::ProgressBar::new(0);
     bar.set_style(indicatif::ProgressStyle::with_template(template).expect("template"));
     bar

@@ -67,42 +67,7 @@ pub fn tune(args: TuneArgs) -> Result<()> {
     let mut trials = Vec::new();
     for &lr in &args.lr {
         for &dropout in &args.dropout {
-            let preset = RuLstmPreset {
-                name: "tune".into(),
-                lr,
-                dropout,
-                epochs: args.epochs,
-                patience: Some(args.patience),
-                ..RuLstmPreset::quick(task)
-            };
-            let mut trial = Trial {
-                lr,
-                dropout,
-                selection_scores: Vec::new(),
-                mean_selection_score: 0.0,
-                epochs_run: Vec::new(),
-                best_epochs: Vec::new(),
-                seconds: 0.0,
-            };
-            for seed in 0..args.seeds as u64 {
-                let ckpt = args
-                    .out
-                    .join(format!("lr{lr}-dropout{dropout}"))
-                    .join(format!("vanilla-seed{seed}"));
-                let r = train_arm(&root, &sequences, "vanilla", &preset, seed, &ckpt, None)
-                    .with_context(|| format!("lr {lr}, dropout {dropout}, seed {seed}"))?;
-                trial.selection_scores.push(r.state.best_score);
-                trial.epochs_run.push(r.state.epochs_done);
-                trial.best_epochs.push(r.state.best_epoch);
-                trial.seconds += r.seconds;
-            }
-            trial.mean_selection_score =
-                trial.selection_scores.iter().sum::<f64>() / args.seeds as f64;
-            eprintln!(
-                "lr {lr}, dropout {dropout}: selection score {:.4} (epochs run {:?}, best {:?}), {:.0} s",
-                trial.mean_selection_score, trial.epochs_run, trial.best_epochs, trial.seconds
-            );
-            trials.push(trial);
+            trials.push(trial(&args, &root, &sequences, lr, dropout)?);
         }
     }
     let best = trials
@@ -143,4 +108,49 @@ pub fn tune(args: TuneArgs) -> Result<()> {
     )?;
     println!("{table}");
     Ok(())
+}
+
+/// The vanilla arm at one learning rate and dropout over the seeds, scored on the selection part.
+fn trial(
+    args: &TuneArgs,
+    root: &experiments::data_root::DataRoot,
+    sequences: &experiments::arms::BranchData,
+    lr: f64,
+    dropout: f64,
+) -> Result<Trial> {
+    let preset = RuLstmPreset {
+        name: "tune".into(),
+        lr,
+        dropout,
+        epochs: args.epochs,
+        patience: Some(args.patience),
+        ..RuLstmPreset::quick(args.protocol.task())
+    };
+    let mut trial = Trial {
+        lr,
+        dropout,
+        selection_scores: Vec::new(),
+        mean_selection_score: 0.0,
+        epochs_run: Vec::new(),
+        best_epochs: Vec::new(),
+        seconds: 0.0,
+    };
+    for seed in 0..args.seeds as u64 {
+        let ckpt = args
+            .out
+            .join(format!("lr{lr}-dropout{dropout}"))
+            .join(format!("vanilla-seed{seed}"));
+        let r = train_arm(root, sequences, "vanilla", &preset, seed, &ckpt, None)
+            .with_context(|| format!("lr {lr}, dropout {dropout}, seed {seed}"))?;
+        trial.selection_scores.push(r.state.best_score);
+        trial.epochs_run.push(r.state.epochs_done);
+        trial.best_epochs.push(r.state.best_epoch);
+        trial.seconds += r.seconds;
+    }
+    trial.mean_selection_score = trial.selection_scores.iter().sum::<f64>() / args.seeds as f64;
+    eprintln!(
+        "lr {lr}, dropout {dropout}: selection score {:.4} (epochs run {:?}, best {:?}), {:.0} s",
+        trial.mean_selection_score, trial.epochs_run, trial.best_epochs, trial.seconds
+    );
+    Ok(trial)
 }

@@ -50,44 +50,8 @@ pub fn tune_injection(args: TuneInjectionArgs) -> Result<()> {
     let t0 = std::time::Instant::now();
     let mut trials = Vec::new();
     for &world in &args.worlds {
-        let family_dir = args.out.join(world.name());
         for &form in &args.forms {
-            let mut r = RunArgs::new(
-                Protocol::Anticipation,
-                Modality::Rgb,
-                family_dir.join(serde_json::to_value(form)?.as_str().unwrap_or("form")),
-            );
-            r.world = world;
-            r.seeds = args.seeds;
-            r.injection = Some(form);
-            r.shared_vanilla = Some(family_dir.join("vanilla"));
-            eprintln!("tune-injection: {} world, {form:?}", world.name());
-            let outcome =
-                run(r).with_context(|| format!("tune-injection: {} / {form:?}", world.name()))?;
-            let gains: Vec<f64> = outcome
-                .arms
-                .vanilla
-                .iter()
-                .zip(&outcome.arms.enhanced)
-                .map(|(v, e)| 100.0 * (e.state.best_score - v.state.best_score))
-                .collect();
-            let mean = gains.iter().sum::<f64>() / gains.len().max(1) as f64;
-            eprintln!(
-                "tune-injection: {} / {form:?}: selection gain {mean:+.2} points {gains:.2?}",
-                world.name()
-            );
-            trials.push(Trial {
-                world,
-                form,
-                selection_gains: gains,
-                mean_selection_gain: mean,
-                learned_gains: outcome
-                    .arms
-                    .enhanced
-                    .iter()
-                    .filter_map(|e| e.injection_gain)
-                    .collect(),
-            });
+            trials.push(trial(&args, world, form)?);
         }
     }
     let score = |form: InjectionForm| {
@@ -104,6 +68,68 @@ pub fn tune_injection(args: TuneInjectionArgs) -> Result<()> {
         .copied()
         .max_by(|a, b| score(*a).total_cmp(&score(*b)))
         .context("no form to compare")?;
+    let table = table(&args, &trials, chosen, &score, t0.elapsed().as_secs_f64());
+    std::fs::create_dir_all(&args.out)?;
+    std::fs::write(args.out.join("tune.md"), &table)?;
+    let json = serde_json::json!({"trials": trials, "chosen": chosen, "seeds": args.seeds,
+        "provenance": experiments::report::provenance(serde_json::Value::Null)});
+    std::fs::write(
+        args.out.join("tune.json"),
+        serde_json::to_string_pretty(&json)?,
+    )?;
+    println!("{table}");
+    Ok(())
+}
+
+/// One form on one family: the run (the vanilla arm shared by the family's forms) and its
+/// selection gains.
+fn trial(args: &TuneInjectionArgs, world: Family, form: InjectionForm) -> Result<Trial> {
+    let family_dir = args.out.join(world.name());
+    let mut r = RunArgs::new(
+        Protocol::Anticipation,
+        Modality::Rgb,
+        family_dir.join(serde_json::to_value(form)?.as_str().unwrap_or("form")),
+    );
+    r.world = world;
+    r.seeds = args.seeds;
+    r.injection = Some(form);
+    r.shared_vanilla = Some(family_dir.join("vanilla"));
+    eprintln!("tune-injection: {} world, {form:?}", world.name());
+    let outcome = run(r).with_context(|| format!("tune-injection: {} / {form:?}", world.name()))?;
+    let gains: Vec<f64> = outcome
+        .arms
+        .vanilla
+        .iter()
+        .zip(&outcome.arms.enhanced)
+        .map(|(v, e)| 100.0 * (e.state.best_score - v.state.best_score))
+        .collect();
+    let mean = gains.iter().sum::<f64>() / gains.len().max(1) as f64;
+    eprintln!(
+        "tune-injection: {} / {form:?}: selection gain {mean:+.2} points {gains:.2?}",
+        world.name()
+    );
+    Ok(Trial {
+        world,
+        form,
+        selection_gains: gains,
+        mean_selection_gain: mean,
+        learned_gains: outcome
+            .arms
+            .enhanced
+            .iter()
+            .filter_map(|e| e.injection_gain)
+            .collect(),
+    })
+}
+
+/// tune.md: each form's selection gain per family and the choice.
+fn table(
+    args: &TuneInjectionArgs,
+    trials: &[Trial],
+    chosen: InjectionForm,
+    score: &dyn Fn(InjectionForm) -> f64,
+    seconds: f64,
+) -> String {
     let worlds: Vec<&str> = args.worlds.iter().map(|w| w.name()).collect();
     let mut table = format!(
         "Selection gain = enhanced minus vanilla selection score (top-5 action on the selection part at 1 s, the arms' early-stopping score), points, mean over {} seeds; anticipation, rgb, quick preset, built-in worlds (seed 0, hand signal 1; synthetic).\n\n| form | {} | mean over families |\n|---|{}---|\n",
@@ -133,16 +159,7 @@ pub fn tune_injection(args: TuneInjectionArgs) -> Result<()> {
     table += &format!(
         "\nChosen: {} (best mean over families). The score does not include the hand-signal-0 nulls: run them before making a form the default (docs/runs.md). Wall time {:.0} s.\n",
         chosen.describe(),
-        t0.elapsed().as_secs_f64()
+        seconds
     );
-    std::fs::create_dir_all(&args.out)?;
-    std::fs::write(args.out.join("tune.md"), &table)?;
-    let json = serde_json::json!({"trials": trials, "chosen": chosen, "seeds": args.seeds,
-        "provenance": experiments::report::provenance(serde_json::Value::Null)});
-    std::fs::write(
-        args.out.join("tune.json"),
-        serde_json::to_string_pretty(&json)?,
-    )?;
-    println!("{table}");
-    Ok(())
+    table
 }
