@@ -24,6 +24,9 @@ pub struct ReproduceArgs {
     /// the world as the unit, plus each world's own table.
     #[arg(long, default_value_t = 3, value_parser = super::positive)]
     pub worlds: usize,
+    /// Cross-fit every run's HM features over K folds (`run --cross-fit K`, fold evaluation).
+    #[arg(long, value_parser = super::positive)]
+    pub cross_fit: Option<usize>,
 }
 
 /// One table of the plan: its run's name, what it shows, and how it differs from a default run.
@@ -70,11 +73,16 @@ const PLAN: [Planned; 11] = [
 ];
 
 /// (name, what it shows, arguments)
-fn plan(out: &std::path::Path, seeds: usize) -> Vec<(&'static str, &'static str, RunArgs)> {
+fn plan(
+    out: &std::path::Path,
+    seeds: usize,
+    cross_fit: Option<usize>,
+) -> Vec<(&'static str, &'static str, RunArgs)> {
     PLAN.iter()
         .map(|p| {
             let mut run = RunArgs::new(p.protocol, p.branch, out.join(p.name));
             run.seeds = seeds;
+            run.cross_fit = cross_fit;
             run.world = p.world;
             run.hand_signal = p.hand_signal;
             run.control = p.control;
@@ -103,6 +111,10 @@ pub fn reproduce(args: ReproduceArgs) -> Result<()> {
         "# Reproduction of every table".to_string(),
         String::new(),
         format!("Each run is repeated on {} built-in world{} (world seeds 0..{}, each with {} training seeds); each row links the run's comparison across worlds and each world's own report. All numbers on the built-in worlds are synthetic.", args.worlds, if args.worlds == 1 { "" } else { "s" }, args.worlds, args.seeds),
+        match args.cross_fit {
+            Some(k) => format!("HM features cross-fitted over {k} folds by video (`run --cross-fit {k}`, fold evaluation; docs/runs.md)."),
+            None => "HM features in sample (no cross-fitting; `--cross-fit K` turns it on).".into(),
+        },
         String::new(),
         ESTIMATOR.to_string(),
         String::new(),
@@ -116,7 +128,7 @@ pub fn reproduce(args: ReproduceArgs) -> Result<()> {
             index.join("\n") + "\n\n## Verdicts\n\n" + &verdicts.join("\n") + "\n" + tail,
         )
     };
-    for (name, what, run_args) in plan(&out, args.seeds) {
+    for (name, what, run_args) in plan(&out, args.seeds, args.cross_fit) {
         if args.only.as_deref().is_some_and(|o| !name.contains(o)) {
             continue;
         }
