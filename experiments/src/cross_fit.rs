@@ -101,6 +101,64 @@ pub enum EvalSource {
     Fold,
     /// The Uni-Hand trained on the whole fit part.
     Full,
+    /// The full Uni-Hand's, and the fit clips' fold features mapped into its coordinates by a
+    /// linear map per fold (least squares on the selection part's clips, no labels).
+    Aligned,
+}
+
+/// The linear map a W + b taking fold features into the full Uni-Hand's coordinates, fitted by
+/// ridge-regularised least squares on the rows valid in both ([N, T, d] each, the same clips).
+pub struct Alignment {
+    /// [d, d]
+    pub weight: Tensor,
+    /// [d]
+    pub bias: Tensor,
+}
+
+impl Alignment {
+    pub fn fit(full: &Tensor, fold: &Tensor) -> Alignment {
+        use tch::Kind;
+        let d = full.size()[2];
+        let (a, b) = (full.reshape([-1, d]), fold.reshape([-1, d]));
+        let valid = |t: &Tensor| t.abs().sum_dim_intlist(-1, false, Kind::Float).gt(0.0);
+        let keep = valid(&a).logical_and(&valid(&b)).nonzero().squeeze_dim(1);
+        let (y, x) = (
+            a.index_select(0, &keep).to_kind(Kind::Double),
+            b.index_select(0, &keep).to_kind(Kind::Double),
+        );
+        let (mx, my) = (
+            x.mean_dim(0, true, Kind::Double),
+            y.mean_dim(0, true, Kind::Double),
+        );
+        let (xc, yc) = (&x - &mx, &y - &my);
+        // ridge 1e-3 of the mean variance keeps a rank-deficient fold channel finite
+        let gram = xc.transpose(0, 1).matmul(&xc);
+        let ridge = 1e-3
+            * gram
+                .diagonal(0, 0, 1)
+                .mean(Kind::Double)
+                .double_value(&[])
+                .max(1e-12);
+        let eye = Tensor::eye(d, (Kind::Double, tch::Device::Cpu));
+        let weight =
+            Tensor::linalg_solve(&(gram + eye * ridge), &xc.transpose(0, 1).matmul(&yc), true);
+        let bias = (my - mx.matmul(&weight)).squeeze_dim(0);
+        Alignment {
+            weight: weight.to_kind(Kind::Float),
+            bias: bias.to_kind(Kind::Float),
+        }
+    }
+
+    /// The fold features [.., d] in the full Uni-Hand's coordinates; all-zero (invalid) rows
+    /// stay zero.
+    pub fn apply(&self, fold: &Tensor) -> Tensor {
+        let valid = fold
+            .abs()
+            .sum_dim_intlist(-1, true, tch::Kind::Float)
+            .gt(0.0)
+            .to_kind(tch::Kind::Float);
+        (fold.matmul(&self.weight) + &self.bias) * valid
+    }
 }
 
 /// One fold's Uni-Hand.
@@ -235,6 +293,9 @@ pub struct Agreement {
     pub correlation: f64,
     /// ||fold - full||^2 / ||full - mean(full)||^2 over the rows (0: the same features).
     pub unexplained: f64,
+    /// The same after the fold's linear alignment (fitted on these rows).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub aligned_unexplained: Option<f64>,
 }
 
 /// [`Agreement`] of `fold`'s features with `full`'s, both [N, T, d] for the same clips (rows
@@ -256,6 +317,7 @@ pub fn agreement(fold_index: usize, full: &Tensor, fold: &Tensor) -> Agreement {
             rows,
             correlation: f64::NAN,
             unexplained: f64::NAN,
+            aligned_unexplained: None,
         };
     }
     let (ca, cb) = (
@@ -271,6 +333,7 @@ pub fn agreement(fold_index: usize, full: &Tensor, fold: &Tensor) -> Agreement {
         correlation: corr.mean(Kind::Double).double_value(&[]),
         unexplained: ((&b - &a).square().sum(Kind::Double) / ca.square().sum(Kind::Double))
             .double_value(&[]),
+        aligned_unexplained: None,
     }
 }
 
@@ -325,6 +388,7 @@ impl CrossFitRecord {
             match self.eval {
                 EvalSource::Full => "from the Uni-Hand trained on the whole fit part (`--cross-fit-eval full`)",
                 EvalSource::Fold => "from one fold's Uni-Hand each, their videos dealt to the folds by the same rule (`--cross-fit-eval fold`)",
+                EvalSource::Aligned => "from the Uni-Hand trained on the whole fit part, and the fit clips' fold features mapped into its coordinates by a linear map per fold fitted on the selection part (`--cross-fit-eval aligned`)",
             }
         );
         for (m, v) in self.models.iter().zip(&self.folds.videos) {
@@ -349,11 +413,17 @@ impl CrossFitRecord {
             t.cross_fitted_ade.mean - self.validation_ade,
         ));
         if !self.agreement.is_empty() {
-            out.push_str("\nEach Uni-Hand learns its own latent coordinates, so the branch trains on other models' features than it is evaluated on. Agreement of each fold Uni-Hand's HM features with the full one's on the selection part's clips (unseen by all of them):\n\n| fold | rows | mean channel correlation | unexplained (\\|fold - full\\|² / \\|full - mean\\|²) |\n|---|---|---|---|\n");
+            out.push_str("\nEach Uni-Hand learns its own latent coordinates, so the branch trains on other models' features than it is evaluated on. Agreement of each fold Uni-Hand's HM features with the full one's on the selection part's clips (unseen by all of them):\n\n| fold | rows | mean channel correlation | unexplained (\\|fold - full\\|² / \\|full - mean\\|²) | unexplained after the linear alignment (fitted on these rows) |\n|---|---|---|---|---|\n");
             for a in &self.agreement {
                 out.push_str(&format!(
-                    "| {} | {} | {:.3} | {:.3} |\n",
-                    a.fold, a.rows, a.correlation, a.unexplained
+                    "| {} | {} | {:.3} | {:.3} | {} |\n",
+                    a.fold,
+                    a.rows,
+                    a.correlation,
+                    a.unexplained,
+                    a.aligned_unexplained
+                        .map(|u| format!("{u:.3}"))
+                        .unwrap_or_else(|| "not fitted".into())
                 ));
             }
         }
@@ -389,6 +459,31 @@ mod tests {
         let holed = full.copy();
         let _ = holed.get(0).get(0).fill_(0.0);
         assert_eq!(agreement(2, &full, &holed).rows, 2);
+    }
+
+    #[test]
+    fn the_alignment_recovers_a_linear_map_and_keeps_invalid_rows_zero() {
+        tch::manual_seed(3);
+        let full = Tensor::randn([40, 3, 4], (tch::Kind::Float, tch::Device::Cpu));
+        let w = Tensor::from_slice(&[
+            0f32, 2., 0., 0., 1., 0., 0., 0., 0., 0., -1., 0., 0., 0., 0., 3.,
+        ])
+        .view([4, 4]);
+        let b = Tensor::from_slice(&[1f32, -2., 0.5, 0.]);
+        // fold = (full - b) w^-1, so fold w + b = full
+        let fold = (&full - &b).matmul(&w.inverse());
+        let al = Alignment::fit(&full, &fold);
+        let mapped = al.apply(&fold);
+        let err = (&mapped - &full).abs().max().double_value(&[]);
+        assert!(err < 1e-2, "max error {err}");
+        let zeros = Tensor::zeros([2, 4], (tch::Kind::Float, tch::Device::Cpu));
+        assert_eq!(
+            al.apply(&zeros)
+                .abs()
+                .sum(tch::Kind::Float)
+                .double_value(&[]),
+            0.0
+        );
     }
 
     #[test]

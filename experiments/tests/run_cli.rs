@@ -345,6 +345,41 @@ fn run_writes_report_tables_and_plots() {
     assert_eq!(col(&json, "vanilla_mean"), col(&j7, "vanilla_mean"));
     assert_eq!(j7["cross_fit"]["eval"], "fold");
     assert_ne!(col(&j6, "enhanced_mean"), col(&j7, "enhanced_mean"));
+    // --cross-fit-eval aligned: the fold features mapped into the full Uni-Hand's coordinates
+    let aligned = dir.path().join("cross-fit-aligned");
+    let o = exp(
+        dir.path(),
+        &[
+            "run",
+            "anticipation",
+            "--data",
+            data.to_str().unwrap(),
+            "--seeds",
+            "2",
+            "--epochs",
+            "2",
+            "--cross-fit",
+            "2",
+            "--cross-fit-eval",
+            "aligned",
+            "--out",
+            aligned.to_str().unwrap(),
+        ],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let j8: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(aligned.join("results.json")).unwrap())
+            .unwrap();
+    assert_eq!(j8["cross_fit"]["eval"], "aligned");
+    assert_eq!(col(&json, "vanilla_mean"), col(&j8, "vanilla_mean"));
+    for a in j8["cross_fit"]["agreement"].as_array().unwrap() {
+        let (before, after) = (
+            a["unexplained"].as_f64().unwrap(),
+            a["aligned_unexplained"].as_f64().unwrap(),
+        );
+        // least squares on these rows can only fit them better than the identity map
+        assert!(after <= before + 1e-9, "{a}");
+    }
     let o = exp(
         dir.path(),
         &[

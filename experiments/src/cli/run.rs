@@ -153,8 +153,9 @@ pub struct RunArgs {
     #[arg(long, value_parser = super::positive)]
     pub cross_fit: Option<usize>,
     /// With --cross-fit: where the selection and validation clips' HM features come from, one
-    /// fold's Uni-Hand each (fold, their videos dealt to the folds like the fit part's) or the
-    /// Uni-Hand trained on the whole fit part (full).
+    /// fold's Uni-Hand each (fold, their videos dealt to the folds like the fit part's), the
+    /// Uni-Hand trained on the whole fit part (full), or that one with the fit clips' fold
+    /// features mapped into its coordinates by a linear map per fold (aligned).
     #[arg(long, value_enum, default_value_t = EvalSource::Fold)]
     pub cross_fit_eval: EvalSource,
     /// Where the vanilla arm's checkpoints go when runs share them (`tune-injection`); its
@@ -726,11 +727,25 @@ fn hm_features(
         ),
     };
     let caches = caches.as_deref().unwrap_or(&cross.caches);
+    // `aligned`: each fold's map into the full Uni-Hand's coordinates, fitted on the selection
+    // part for this pooling
+    let alignments = match cross.eval {
+        EvalSource::Aligned => {
+            let reference = experiments::fusion::added_features(cache, &sequences.selection, task)?;
+            let mut maps = Vec::new();
+            for c in caches {
+                let own = experiments::fusion::added_features(c, &sequences.selection, task)?;
+                maps.push(experiments::cross_fit::Alignment::fit(&reference, &own));
+            }
+            Some(maps)
+        }
+        EvalSource::Fold | EvalSource::Full => None,
+    };
     Ok(AddedFeatures::prepare_cross_fitted(
         cache,
         caches,
         &|v| cross.fold_of.get(v).copied(),
-        cross.eval == EvalSource::Fold,
+        (cross.eval == EvalSource::Fold, alignments.as_deref()),
         sets,
         task,
         args.scaling(),

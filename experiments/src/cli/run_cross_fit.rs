@@ -123,7 +123,13 @@ fn fold_caches(
             Some(&clips),
         )?;
         let own = added_features(&cache, selection, task)?;
-        agreement.push(cross_fit::agreement(m.fold, &reference, &own));
+        let aligned = cross_fit::Alignment::fit(&reference, &own).apply(&own);
+        agreement.push(cross_fit::Agreement {
+            aligned_unexplained: Some(
+                cross_fit::agreement(m.fold, &reference, &aligned).unexplained,
+            ),
+            ..cross_fit::agreement(m.fold, &reference, &own)
+        });
         caches.push(cache);
         cached.push(clips);
     }
