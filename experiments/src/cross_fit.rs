@@ -93,17 +93,19 @@ impl Folds {
 #[derive(Clone, Copy, PartialEq, Eq, Debug, Default, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum EvalSource {
-    /// A fold's Uni-Hand (videos dealt to the folds as the fit part's are): every clip's
-    /// features come from one of the same K models the branch trained on. The default: each
-    /// Uni-Hand has latent coordinates of its own, and a branch trained on the fold models'
-    /// features loses where it reads the full model's (docs/runs.md, "Cross-fitting").
-    #[default]
-    Fold,
-    /// The Uni-Hand trained on the whole fit part.
-    Full,
     /// The full Uni-Hand's, and the fit clips' fold features mapped into its coordinates by a
-    /// linear map per fold (least squares on the selection part's clips, no labels).
+    /// linear map per fold (least squares on the selection part's clips, no labels). The
+    /// default: each Uni-Hand has latent coordinates of its own, which a linear map aligns to
+    /// within 12-18 % of the features' energy, and only this source kept the in-sample gain on
+    /// both world families (docs/runs.md, "Cross-fitting").
+    #[default]
     Aligned,
+    /// A fold's Uni-Hand (videos dealt to the folds as the fit part's are): every clip's
+    /// features come from one of the same K models the branch trained on.
+    Fold,
+    /// The Uni-Hand trained on the whole fit part, unaligned: the branch is evaluated on
+    /// features of a model it never trained on.
+    Full,
 }
 
 /// The linear map a W + b taking fold features into the full Uni-Hand's coordinates, fitted by

@@ -318,8 +318,7 @@ fn run_writes_report_tables_and_plots() {
         );
     }
     assert_eq!(j6["cross_fit"]["eval"], "full");
-    // --cross-fit-eval fold (the default): selection and validation clips from the fold
-    // Uni-Hands too
+    // --cross-fit-eval fold: selection and validation clips from the fold Uni-Hands too
     let fold_eval = dir.path().join("cross-fit-fold");
     let o = exp(
         dir.path(),
@@ -334,6 +333,8 @@ fn run_writes_report_tables_and_plots() {
             "2",
             "--cross-fit",
             "2",
+            "--cross-fit-eval",
+            "fold",
             "--out",
             fold_eval.to_str().unwrap(),
         ],
@@ -345,7 +346,8 @@ fn run_writes_report_tables_and_plots() {
     assert_eq!(col(&json, "vanilla_mean"), col(&j7, "vanilla_mean"));
     assert_eq!(j7["cross_fit"]["eval"], "fold");
     assert_ne!(col(&j6, "enhanced_mean"), col(&j7, "enhanced_mean"));
-    // --cross-fit-eval aligned: the fold features mapped into the full Uni-Hand's coordinates
+    // --cross-fit-eval aligned (the default): the fold features mapped into the full
+    // Uni-Hand's coordinates
     let aligned = dir.path().join("cross-fit-aligned");
     let o = exp(
         dir.path(),
@@ -360,8 +362,6 @@ fn run_writes_report_tables_and_plots() {
             "2",
             "--cross-fit",
             "2",
-            "--cross-fit-eval",
-            "aligned",
             "--out",
             aligned.to_str().unwrap(),
         ],

@@ -24,7 +24,7 @@ pub struct ReproduceArgs {
     /// the world as the unit, plus each world's own table.
     #[arg(long, default_value_t = 3, value_parser = super::positive)]
     pub worlds: usize,
-    /// Cross-fit every run's HM features over K folds (`run --cross-fit K`, fold evaluation).
+    /// Cross-fit every run's HM features over K folds (`run --cross-fit K`, aligned).
     #[arg(long, value_parser = super::positive)]
     pub cross_fit: Option<usize>,
 }
@@ -112,7 +112,7 @@ pub fn reproduce(args: ReproduceArgs) -> Result<()> {
         String::new(),
         format!("Each run is repeated on {} built-in world{} (world seeds 0..{}, each with {} training seeds); each row links the run's comparison across worlds and each world's own report. All numbers on the built-in worlds are synthetic.", args.worlds, if args.worlds == 1 { "" } else { "s" }, args.worlds, args.seeds),
         match args.cross_fit {
-            Some(k) => format!("HM features cross-fitted over {k} folds by video (`run --cross-fit {k}`, fold evaluation; docs/runs.md)."),
+            Some(k) => format!("HM features cross-fitted over {k} folds by video (`run --cross-fit {k}`, aligned to the full Uni-Hand; docs/runs.md)."),
             None => "HM features in sample (no cross-fitting; `--cross-fit K` turns it on).".into(),
         },
         String::new(),

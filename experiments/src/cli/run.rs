@@ -152,11 +152,11 @@ pub struct RunArgs {
     /// it. See docs/runs.md.
     #[arg(long, value_parser = super::positive)]
     pub cross_fit: Option<usize>,
-    /// With --cross-fit: where the selection and validation clips' HM features come from, one
-    /// fold's Uni-Hand each (fold, their videos dealt to the folds like the fit part's), the
-    /// Uni-Hand trained on the whole fit part (full), or that one with the fit clips' fold
-    /// features mapped into its coordinates by a linear map per fold (aligned).
-    #[arg(long, value_enum, default_value_t = EvalSource::Fold)]
+    /// With --cross-fit: where the selection and validation clips' HM features come from: the
+    /// Uni-Hand trained on the whole fit part with the fit clips' fold features mapped into its
+    /// coordinates by a linear map per fold (aligned), one fold's Uni-Hand each (fold, videos
+    /// dealt like the fit part's), or the whole-fit-part Uni-Hand unaligned (full).
+    #[arg(long, value_enum, default_value_t = EvalSource::Aligned)]
     pub cross_fit_eval: EvalSource,
     /// Where the vanilla arm's checkpoints go when runs share them (`tune-injection`); its
     /// recorded inputs refuse a reuse on other inputs.
