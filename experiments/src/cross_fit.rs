@@ -476,8 +476,12 @@ mod tests {
         let fold = (&full - &b).matmul(&w.inverse());
         let al = Alignment::fit(&full, &fold);
         let mapped = al.apply(&fold);
+        // the ridge (1e-3 of the mean channel variance) shrinks the fold's low-variance channel
+        // (variance 1/9) by about 1.4 %
         let err = (&mapped - &full).abs().max().double_value(&[]);
-        assert!(err < 1e-2, "max error {err}");
+        assert!(err < 0.05, "max error {err}");
+        let identity = Alignment::fit(&full, &full).apply(&full);
+        assert!((&identity - &full).abs().max().double_value(&[]) < 1e-2);
         let zeros = Tensor::zeros([2, 4], (tch::Kind::Float, tch::Device::Cpu));
         assert_eq!(
             al.apply(&zeros)
