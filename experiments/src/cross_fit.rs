@@ -436,16 +436,7 @@ impl CrossFitRecord {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn seg(id: usize, video: &str) -> Segment {
-        Segment {
-            id: id.to_string(),
-            video: video.into(),
-            start_frame: 100,
-            end_frame: 200,
-            labels: None,
-        }
-    }
+    use crate::splits::tests::seg;
 
     #[test]
     fn agreement_is_perfect_for_the_same_features_and_ignores_invalid_rows() {

@@ -175,9 +175,9 @@ impl AddedFeatures {
         Ok(Self::from_raw(raw, scaling, control))
     }
 
-    /// [`AddedFeatures::prepare`] with the fit part cross-fitted (`crate::cross_fit`): a fit
-    /// clip's features come from its fold's cache (`caches[f]` for fold f), mapped by
-    /// `alignments[f]` when given; selection and validation clips' from `full`, or with
+    /// [`AddedFeatures::prepare`] with the fit part cross-fitted (the `cross_fit` module): a
+    /// fit clip's features come from its fold's cache (`caches[f]` for fold f), mapped by
+    /// `align(f, rows)` when given; selection and validation clips' from `full`, or with
     /// `eval_from_folds` from their fold's as well. `fold_of` gives every video's fold. Scaled
     /// with the cross-fitted fit part's statistics.
     #[allow(clippy::too_many_arguments)]
@@ -185,7 +185,7 @@ impl AddedFeatures {
         full: &HmCache,
         caches: &[HmCache],
         fold_of: &dyn Fn(&str) -> Option<usize>,
-        (eval_from_folds, alignments): (bool, Option<&[crate::cross_fit::Alignment]>),
+        (eval_from_folds, align): (bool, Option<&dyn Fn(usize, &Tensor) -> Tensor>),
         sets: [&SequenceSet; 3],
         task: Task,
         scaling: HmScaling,
@@ -202,13 +202,15 @@ impl AddedFeatures {
         };
         let [t, s, v] = sets;
         let mut fit = added_features_by(full, t, task, &by_fold)?;
-        for (f, map) in alignments.unwrap_or_default().iter().enumerate() {
-            let rows: Vec<i64> = (0..t.len() as i64)
-                .filter(|&i| fold_of(&t.videos[i as usize]) == Some(f))
-                .collect();
-            if !rows.is_empty() {
-                let rows = Tensor::from_slice(&rows);
-                fit = fit.index_copy(0, &rows, &map.apply(&fit.index_select(0, &rows)));
+        if let Some(align) = align {
+            for f in 0..caches.len() {
+                let rows: Vec<i64> = (0..t.len() as i64)
+                    .filter(|&i| fold_of(&t.videos[i as usize]) == Some(f))
+                    .collect();
+                if !rows.is_empty() {
+                    let rows = Tensor::from_slice(&rows);
+                    fit = fit.index_copy(0, &rows, &align(f, &fit.index_select(0, &rows)));
+                }
             }
         }
         let raw = [fit, eval(s)?, eval(v)?];

@@ -130,10 +130,10 @@ impl Splits {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    fn seg(id: usize, video: &str) -> Segment {
+    pub(crate) fn seg(id: usize, video: &str) -> Segment {
         Segment {
             id: id.to_string(),
             video: video.into(),

@@ -254,32 +254,17 @@ fn run_writes_report_tables_and_plots() {
     // cross-fitting: the fit clips' HM features from 2 fold Uni-Hands; the in-sample arm is the
     // enhanced arm of the plain run, bit for bit (same seeds, same features), vanilla unchanged
     let cross = dir.path().join("cross-fit");
-    let o = exp(
+    let j6 = cross_fit_run(
         dir.path(),
+        &data,
+        "cross-fit",
         &[
-            "run",
-            "anticipation",
-            "--data",
-            data.to_str().unwrap(),
-            "--seeds",
-            "2",
-            "--epochs",
-            "2",
-            "--cross-fit",
-            "2",
             "--cross-fit-eval",
             "full",
             "--arms",
             "vanilla,enhanced,in-sample",
-            "--out",
-            cross.to_str().unwrap(),
         ],
     );
-    let e = String::from_utf8_lossy(&o.stderr);
-    assert!(o.status.success(), "{e}");
-    let j6: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(cross.join("results.json")).unwrap())
-            .unwrap();
     assert_eq!(col(&json, "vanilla_mean"), col(&j6, "vanilla_mean"));
     assert_ne!(col(&json, "enhanced_mean"), col(&j6, "enhanced_mean"));
     let action = |j: &serde_json::Value, arm: &str| -> Vec<serde_json::Value> {
@@ -319,57 +304,18 @@ fn run_writes_report_tables_and_plots() {
     }
     assert_eq!(j6["cross_fit"]["eval"], "full");
     // --cross-fit-eval fold: selection and validation clips from the fold Uni-Hands too
-    let fold_eval = dir.path().join("cross-fit-fold");
-    let o = exp(
+    let j7 = cross_fit_run(
         dir.path(),
-        &[
-            "run",
-            "anticipation",
-            "--data",
-            data.to_str().unwrap(),
-            "--seeds",
-            "2",
-            "--epochs",
-            "2",
-            "--cross-fit",
-            "2",
-            "--cross-fit-eval",
-            "fold",
-            "--out",
-            fold_eval.to_str().unwrap(),
-        ],
+        &data,
+        "cross-fit-fold",
+        &["--cross-fit-eval", "fold"],
     );
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let j7: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(fold_eval.join("results.json")).unwrap())
-            .unwrap();
     assert_eq!(col(&json, "vanilla_mean"), col(&j7, "vanilla_mean"));
     assert_eq!(j7["cross_fit"]["eval"], "fold");
     assert_ne!(col(&j6, "enhanced_mean"), col(&j7, "enhanced_mean"));
     // --cross-fit-eval aligned (the default): the fold features mapped into the full
     // Uni-Hand's coordinates
-    let aligned = dir.path().join("cross-fit-aligned");
-    let o = exp(
-        dir.path(),
-        &[
-            "run",
-            "anticipation",
-            "--data",
-            data.to_str().unwrap(),
-            "--seeds",
-            "2",
-            "--epochs",
-            "2",
-            "--cross-fit",
-            "2",
-            "--out",
-            aligned.to_str().unwrap(),
-        ],
-    );
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let j8: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(aligned.join("results.json")).unwrap())
-            .unwrap();
+    let j8 = cross_fit_run(dir.path(), &data, "cross-fit-aligned", &[]);
     assert_eq!(j8["cross_fit"]["eval"], "aligned");
     assert_eq!(col(&json, "vanilla_mean"), col(&j8, "vanilla_mean"));
     for a in j8["cross_fit"]["agreement"].as_array().unwrap() {
@@ -515,6 +461,30 @@ fn bad_inputs_fail_before_training() {
 }
 
 /// `run --cache` on `data` into `dir/<name>`: the output and the run folder.
+/// `run anticipation --cross-fit 2` on the tiny world (2 seeds, 2 epochs) into `dir/name`, with
+/// `extra` flags; its results.json.
+fn cross_fit_run(dir: &Path, data: &Path, name: &str, extra: &[&str]) -> serde_json::Value {
+    let out = dir.join(name);
+    let mut args = vec![
+        "run",
+        "anticipation",
+        "--data",
+        data.to_str().unwrap(),
+        "--seeds",
+        "2",
+        "--epochs",
+        "2",
+        "--cross-fit",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    let o = exp(dir, &args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap()
+}
+
 fn run_with_cache(dir: &Path, data: &Path, cache: &Path, name: &str) -> (Output, PathBuf) {
     let out = dir.join(name);
     let o = exp(

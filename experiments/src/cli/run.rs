@@ -741,11 +741,15 @@ fn hm_features(
         }
         EvalSource::Fold | EvalSource::Full => None,
     };
+    let align = alignments.map(|maps| move |f: usize, rows: &tch::Tensor| maps[f].apply(rows));
     Ok(AddedFeatures::prepare_cross_fitted(
         cache,
         caches,
         &|v| cross.fold_of.get(v).copied(),
-        (cross.eval == EvalSource::Fold, alignments.as_deref()),
+        (
+            cross.eval == EvalSource::Fold,
+            align.as_ref().map(|a| a as _),
+        ),
         sets,
         task,
         args.scaling(),
