@@ -121,13 +121,7 @@ impl Alignment {
     pub fn fit(full: &Tensor, fold: &Tensor) -> Alignment {
         use tch::Kind;
         let d = full.size()[2];
-        let (a, b) = (full.reshape([-1, d]), fold.reshape([-1, d]));
-        let valid = |t: &Tensor| t.abs().sum_dim_intlist(-1, false, Kind::Float).gt(0.0);
-        let keep = valid(&a).logical_and(&valid(&b)).nonzero().squeeze_dim(1);
-        let (y, x) = (
-            a.index_select(0, &keep).to_kind(Kind::Double),
-            b.index_select(0, &keep).to_kind(Kind::Double),
-        );
+        let (y, x) = rows_valid_in_both(full, fold);
         let (mx, my) = (
             x.mean_dim(0, true, Kind::Double),
             y.mean_dim(0, true, Kind::Double),
@@ -300,19 +294,26 @@ pub struct Agreement {
     pub aligned_unexplained: Option<f64>,
 }
 
+/// The [rows, d] rows of two [N, T, d] feature tensors of the same clips that are valid (not all
+/// zero) in both, in double precision.
+fn rows_valid_in_both(a: &Tensor, b: &Tensor) -> (Tensor, Tensor) {
+    use tch::Kind;
+    let d = a.size()[2];
+    let (a, b) = (a.reshape([-1, d]), b.reshape([-1, d]));
+    let valid = |t: &Tensor| t.abs().sum_dim_intlist(-1, false, Kind::Float).gt(0.0);
+    let keep = valid(&a).logical_and(&valid(&b)).nonzero().squeeze_dim(1);
+    (
+        a.index_select(0, &keep).to_kind(Kind::Double),
+        b.index_select(0, &keep).to_kind(Kind::Double),
+    )
+}
+
 /// [`Agreement`] of `fold`'s features with `full`'s, both [N, T, d] for the same clips (rows
 /// valid in both only: an invalid step is all zeros).
 pub fn agreement(fold_index: usize, full: &Tensor, fold: &Tensor) -> Agreement {
     use tch::Kind;
-    let d = full.size()[2];
-    let (a, b) = (full.reshape([-1, d]), fold.reshape([-1, d]));
-    let valid = |t: &Tensor| t.abs().sum_dim_intlist(-1, false, Kind::Float).gt(0.0);
-    let keep = valid(&a).logical_and(&valid(&b)).nonzero().squeeze_dim(1);
-    let (a, b) = (
-        a.index_select(0, &keep).to_kind(Kind::Double),
-        b.index_select(0, &keep).to_kind(Kind::Double),
-    );
-    let rows = keep.size()[0] as usize;
+    let (a, b) = rows_valid_in_both(full, fold);
+    let rows = a.size()[0] as usize;
     if rows < 2 {
         return Agreement {
             fold: fold_index,
