@@ -6,7 +6,9 @@
 //! - [`machine`]: peak memory and the measured matmul peak, for benchmarks and run summaries.
 //! - [`hash`]: FNV-1a, the stable hash behind seeds, fingerprints and per-key randomness.
 //! - [`digest`]: XXH3-128 content digests of files and tensors (data roots, training sets).
+//! - [`device`]: `--device cpu|cuda[:N]`, checked when parsed, and where tensors live.
 
+pub mod device;
 pub mod digest;
 pub mod hash;
 pub mod machine;

@@ -12,18 +12,20 @@ pub fn peak_rss_gb() -> f64 {
         / 1e6
 }
 
-/// The measured f32 matmul rate of this machine (1024^3 products, 10 repetitions), GFLOP/s.
-pub fn matmul_peak_gflops() -> f64 {
+/// The measured f32 matmul rate of `device` (1024^3 products, 10 repetitions), GFLOP/s.
+pub fn matmul_peak_gflops(device: tch::Device) -> f64 {
     use std::time::Instant;
-    use tch::{Device, Kind, Tensor};
+    use tch::{Kind, Tensor};
     let (x, y) = (
-        Tensor::randn([1024, 1024], (Kind::Float, Device::Cpu)),
-        Tensor::randn([1024, 1024], (Kind::Float, Device::Cpu)),
+        Tensor::randn([1024, 1024], (Kind::Float, device)),
+        Tensor::randn([1024, 1024], (Kind::Float, device)),
     );
     let _ = x.matmul(&y);
+    crate::device::synchronize(device);
     let st = Instant::now();
     for _ in 0..10 {
         let _ = x.matmul(&y);
     }
+    crate::device::synchronize(device);
     10.0 * 2.0 * 1024f64.powi(3) / st.elapsed().as_secs_f64() / 1e9
 }

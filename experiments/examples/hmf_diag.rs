@@ -8,13 +8,14 @@ fn main() {
     let root = DataRoot::open(&a[1]).unwrap();
     let gap: Option<usize> = a.get(3).and_then(|v| v.parse().ok());
     let resp = a.get(4).is_some();
-    let (_vs, model) = hmf::train::open_checkpoint(std::path::Path::new(&a[2]), |c| {
-        if let Some(g) = gap {
-            c.hmf_gap = g;
-        }
-        c.ablation.respaced_sampling = resp;
-    })
-    .unwrap();
+    let (_vs, model) =
+        hmf::train::open_checkpoint(std::path::Path::new(&a[2]), tch::Device::Cpu, |c| {
+            if let Some(g) = gap {
+                c.hmf_gap = g;
+            }
+            c.ablation.respaced_sampling = resp;
+        })
+        .unwrap();
     let set =
         experiments::unihand_job::windows(&root, &root.annotations.validation, &model.cfg).unwrap();
     let mut idx = set.supervised();

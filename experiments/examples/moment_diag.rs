@@ -12,7 +12,7 @@ fn main() {
     let a: Vec<String> = std::env::args().collect();
     let root = DataRoot::open(&a[1]).expect("data root");
     let ckpt = a.get(2).map(|p| {
-        hmf::train::open_checkpoint(std::path::Path::new(p), |c| {
+        hmf::train::open_checkpoint(std::path::Path::new(p), tch::Device::Cpu, |c| {
             if let Some(g) = std::env::var("GAP").ok().and_then(|v| v.parse().ok()) {
                 c.hmf_gap = g;
             }

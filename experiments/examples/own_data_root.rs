@@ -34,8 +34,9 @@ fn main() -> anyhow::Result<()> {
     println!("splits: {}", splits.describe());
     // Uni-Hand, trained on the fit part (reused from .cache/unihand/ when trained before)
     let cfg = UniHandConfig::quick(root.rgb.dim());
-    let dir = unihand_dir(&root, &splits, &cfg)?;
-    let unihand = train_for_run(&root, &splits, &cfg, &dir, &mut |_, _, _| {})?;
+    let device = tch::Device::Cpu; // or tch::Device::Cuda(0) with a CUDA libtorch
+    let dir = unihand_dir(&root, &splits, &cfg, device)?;
+    let unihand = train_for_run(&root, &splits, &cfg, &dir, device, &mut |_, _, _| {})?;
     println!(
         "Uni-Hand validation ADE {:.4}",
         unihand.trajectories.validation.unihand.ade.mean
@@ -72,6 +73,7 @@ fn main() -> anyhow::Result<()> {
         seeds,
         &out,
         None,
+        device,
         &mut |r| {
             println!(
                 "{} seed {}: best epoch {}",

@@ -175,6 +175,7 @@ pub fn train_folds(
     splits: &Splits,
     cfg: &UniHandConfig,
     folds: &Folds,
+    device: tch::Device,
     progress: &mut dyn FnMut(usize, usize, usize, f64),
 ) -> Result<Vec<FoldModel>, CrossFitError> {
     let mut out = Vec::new();
@@ -185,12 +186,12 @@ pub fn train_folds(
             fit: training,
             ..splits.clone()
         };
-        let dir = unihand_job::unihand_dir(root, &fold_splits, cfg)?;
+        let dir = unihand_job::unihand_dir(root, &fold_splits, cfg, device)?;
         let set = unihand_job::windows(root, &fold_splits.fit, cfg)
             .map_err(|source| CrossFitError::Windows { fold: f, source })?;
         let steps = unihand_job::training_steps(cfg, &set);
         let mut done = 0;
-        let trained = unihand_job::train(&set, cfg, 0, &dir, true, &mut |_, _, l| {
+        let trained = unihand_job::train(&set, cfg, 0, &dir, true, device, &mut |_, _, l| {
             done += 1;
             progress(f, done, steps, l)
         })

@@ -56,15 +56,17 @@ pub struct Trained {
     pub state: hmf::train::HmfState,
 }
 
+/// Trains (or resumes) a Uni-Hand with its parameters on `device`.
 pub fn train(
     train_set: &WindowSet,
     cfg: &UniHandConfig,
     seed: u64,
     dir: &Path,
     resume: bool,
+    device: Device,
     progress: &mut dyn FnMut(usize, usize, f64),
 ) -> Result<Trained, hmf::train::HmfTrainError> {
-    let vs = nn::VarStore::new(Device::Cpu);
+    let vs = nn::VarStore::new(device);
     let model = {
         let _rng = common::rng::torch_rng();
         tch::manual_seed(seed as i64);
@@ -271,11 +273,13 @@ pub fn trajectory_table(
 
 /// The folder of a run's Uni-Hand under `.cache/unihand/`: one trained model per (preset, data,
 /// fit part, training config). Sampling settings do not retrain; respaced sampling stays in the key (with
-/// sampled motion and rollout training it shapes training).
+/// sampled motion and rollout training it shapes training). A model trained on a GPU (other
+/// kernels, another generator) gets a folder of its own.
 pub fn unihand_dir(
     root: &DataRoot,
     splits: &crate::splits::Splits,
     cfg: &UniHandConfig,
+    device: Device,
 ) -> Result<PathBuf, crate::data_root::DataRootError> {
     let arch = UniHandConfig {
         hmf_gap: 0,
@@ -286,7 +290,11 @@ pub fn unihand_dir(
     let cfg_hash =
         crate::data_root::fingerprint(&[arch.as_bytes(), splits.fit_digest().as_bytes()]);
     let fp = root.fingerprint()?;
-    Ok(PathBuf::from(".cache/unihand").join(format!("{}-{fp}-{}", cfg.preset, &cfg_hash[..8])))
+    let on = match device {
+        Device::Cuda(_) => "-cuda",
+        _ => "",
+    };
+    Ok(PathBuf::from(".cache/unihand").join(format!("{}-{fp}-{}{on}", cfg.preset, &cfg_hash[..8])))
 }
 
 /// What a run's Uni-Hand stage leaves: the model, its trajectory table and the plot's panels.
@@ -318,6 +326,7 @@ pub fn train_for_run(
     splits: &crate::splits::Splits,
     cfg: &UniHandConfig,
     dir: &Path,
+    device: Device,
     progress: &mut dyn FnMut(usize, usize, f64),
 ) -> Result<RunUniHand, UniHandJobError> {
     let built = |split: &'static str, segments| {
@@ -326,7 +335,7 @@ pub fn train_for_run(
     let train_windows = built("fit", &splits.fit)?;
     let steps = training_steps(cfg, &train_windows);
     let mut done = 0;
-    let trained = train(&train_windows, cfg, 0, dir, true, &mut |_, _, l| {
+    let trained = train(&train_windows, cfg, 0, dir, true, device, &mut |_, _, l| {
         done += 1;
         progress(done, steps, l)
     })?;

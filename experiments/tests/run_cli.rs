@@ -567,11 +567,56 @@ fn out_of_range_flags_are_named() {
             "--time",
             "not an anticipation time",
         ),
+        (
+            vec!["run", "anticipation", "--device", "gpu"],
+            "--device",
+            "expected cpu, cuda or cuda:N",
+        ),
     ] {
         let o = exp(dir.path(), &args);
         let e = String::from_utf8_lossy(&o.stderr);
         assert!(
             !o.status.success() && e.contains(flag) && e.contains(why) && !e.contains("panicked"),
+            "{args:?}: {e}"
+        );
+    }
+}
+
+/// `--device cuda` on a libtorch without CUDA: refused before anything runs, with the reason
+/// and the way out (where a GPU is visible, the run is not attempted here: the suite's
+/// `device` test covers it).
+#[test]
+fn cuda_without_a_gpu_is_refused_with_the_reason() {
+    if tch::Cuda::device_count() > 0 {
+        eprintln!("SKIPPED: a CUDA device is visible, so --device cuda is accepted here");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    for args in [
+        vec!["run", "anticipation", "--device", "cuda"],
+        vec![
+            "cache",
+            "build",
+            "--data",
+            "x",
+            "--checkpoint",
+            "y",
+            "--out",
+            "z",
+            "--device",
+            "cuda:1",
+        ],
+        vec!["reproduce", "--device", "cuda"],
+        vec!["bench", "unihand", "--device", "cuda"],
+    ] {
+        let o = exp(dir.path(), &args);
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success()
+                && e.contains("--device")
+                && e.contains("no CUDA device is visible")
+                && e.contains("LIBTORCH")
+                && !e.contains("panicked"),
             "{args:?}: {e}"
         );
     }

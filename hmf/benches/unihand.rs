@@ -1,5 +1,6 @@
 //! Uni-Hand speed; the code is `hmf::bench`. Run: `cargo bench -p hmf --bench unihand`
-//! (UNIHAND_BENCH_PRESET=quick|paper, UNIHAND_BENCH_REPS, UNIHAND_BENCH_DSTATE, UNIHAND_BENCH_BATCH).
+//! (UNIHAND_BENCH_PRESET=quick|paper, UNIHAND_BENCH_REPS, UNIHAND_BENCH_DSTATE, UNIHAND_BENCH_BATCH,
+//! BENCH_DEVICE=cpu|cuda|cuda:N).
 
 use hmf::model::UniHandConfig;
 
@@ -17,5 +18,12 @@ fn main() {
     if let Some(b) = env("UNIHAND_BENCH_BATCH") {
         cfg.recipe.batch_size = b;
     }
-    hmf::bench::unihand(cfg, env("UNIHAND_BENCH_REPS").unwrap_or(3));
+    let device = match common::device::bench_device() {
+        Ok(d) => d.tch(),
+        Err(e) => {
+            eprintln!("BENCH_DEVICE: {e}");
+            std::process::exit(2)
+        }
+    };
+    hmf::bench::unihand(cfg, env("UNIHAND_BENCH_REPS").unwrap_or(3), device);
 }

@@ -8,8 +8,9 @@ use std::time::Instant;
 use tch::{nn, Device, Kind, Tensor};
 
 /// Runs the benchmark for a preset (`paper`: features 1024, `quick`: 64) with `reps` timed
-/// training steps after one warm-up; prints each result line and returns them.
-pub fn unihand(cfg: UniHandConfig, reps: usize) -> Vec<String> {
+/// training steps after one warm-up, on `device`; prints each result line and returns them.
+pub fn unihand(cfg: UniHandConfig, reps: usize, device: Device) -> Vec<String> {
+    use common::device::synchronize;
     let mut lines = Vec::new();
     macro_rules! say { ($($t:tt)*) => {{ let l = format!($($t)*); println!("{l}"); lines.push(l); }} }
     let preset = cfg.preset.clone();
@@ -20,11 +21,11 @@ pub fn unihand(cfg: UniHandConfig, reps: usize) -> Vec<String> {
         cfg.window.n_future as i64,
         cfg.seq_len() as i64,
     );
-    say!("preset {preset}: latent {}, EMF {} layers, HMF {} EAM layers (width {}), batch {b}, L {l}, threads {}", cfg.latent, cfg.emf_layers, cfg.hmf_layers, cfg.eam_width(), tch::get_num_threads());
+    say!("preset {preset}: latent {}, EMF {} layers, HMF {} EAM layers (width {}), batch {b}, L {l}, threads {}, device {device:?}", cfg.latent, cfg.emf_layers, cfg.hmf_layers, cfg.eam_width(), tch::get_num_threads());
     tch::manual_seed(0);
-    let vs = nn::VarStore::new(Device::Cpu);
+    let vs = nn::VarStore::new(device);
     let model = UniHand::new(&vs.root(), &cfg);
-    let f = (Kind::Float, Device::Cpu);
+    let f = (Kind::Float, device);
     let batch = WindowBatch {
         past_waypoints: Tensor::rand([b, np, 3], f),
         egomotion: Tensor::randn([b, l, 9], f) * 0.01,
@@ -34,19 +35,20 @@ pub fn unihand(cfg: UniHandConfig, reps: usize) -> Vec<String> {
         conditions: Default::default(),
     };
     let mut opt = common::optim::AdamW::new(cfg.recipe.lr);
-    let t = Tensor::randint(1000, [b], (Kind::Int64, Device::Cpu));
+    let t = Tensor::randint(1000, [b], (Kind::Int64, device));
     let w = Tensor::ones([b], f);
     let mut times = Vec::new();
     for r in 0..reps + 1 {
         let st = Instant::now();
         let (loss, _) = model.training_loss(&batch, &t, &w, true);
         opt.step(&vs, &loss, &|_| 0.0);
+        synchronize(device);
         if r > 0 {
             times.push(st.elapsed().as_secs_f64());
         }
     }
     times.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    let peak = common::machine::matmul_peak_gflops();
+    let peak = common::machine::matmul_peak_gflops(device);
     say!("measured matmul peak (1024^3 f32): {peak:.1} GFLOP/s");
     let tr = times[times.len() / 2];
     let tr_flops = crate::flops::training_step(&cfg, b as usize);
@@ -62,6 +64,7 @@ pub fn unihand(cfg: UniHandConfig, reps: usize) -> Vec<String> {
             &noise,
         )
     });
+    synchronize(device);
     let full = st.elapsed().as_secs_f64();
     let visits =
         model.noise_draws(DiffusionBranch::Hmf) - 1 + model.noise_draws(DiffusionBranch::Emf) - 1;

@@ -6,7 +6,7 @@ use crate::model::{DiffusionBranch, UniHand};
 use crate::windows::WindowKey;
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
-use tch::{Kind, Tensor};
+use tch::{Device, Kind, Tensor};
 
 /// The stable seed of a window's noise.
 pub fn window_seed(key: &WindowKey, seed: u64) -> u64 {
@@ -44,7 +44,7 @@ fn window_noise(
 pub const COMPUTE_BATCH: usize = 32;
 
 /// Forecasts of the windows `idx` of a set: waypoints [n, N_f, 2] and HM latents [n, L, f],
-/// computed in padded chunks of [`COMPUTE_BATCH`].
+/// computed in padded chunks of [`COMPUTE_BATCH`] on the model's device, returned on the CPU.
 ///
 /// Panics are avoided upstream: [`check_width`] tells a set whose visual width does not fit.
 pub fn forecast(model: &UniHand, set: &WindowSet, idx: &[i64], seed: u64) -> (Tensor, Tensor) {
@@ -70,7 +70,9 @@ pub fn past_tokens(model: &UniHand, set: &WindowSet, idx: &[i64]) -> Tensor {
         for chunk in idx.chunks(COMPUTE_BATCH) {
             let mut padded = chunk.to_vec();
             padded.resize(COMPUTE_BATCH, *chunk.last().expect("non-empty chunk"));
-            let b = set.select(&Tensor::from_slice(&padded));
+            let b = set
+                .select(&Tensor::from_slice(&padded))
+                .to_device(model.device());
             let anchor = model.anchor(&b.past_waypoints);
             let hm_past = model.encode_hand(
                 &b.visual.narrow(1, 0, np),
@@ -81,7 +83,7 @@ pub fn past_tokens(model: &UniHand, set: &WindowSet, idx: &[i64]) -> Tensor {
             parts.push(hm_past.narrow(0, 0, chunk.len() as i64));
         }
     });
-    Tensor::cat(&parts, 0)
+    Tensor::cat(&parts, 0).to_device(Device::Cpu)
 }
 
 /// A clear error when a set's visual features do not fit the model's channel adapter.
@@ -108,7 +110,9 @@ fn forecast_exact(model: &UniHand, set: &WindowSet, idx: &[i64], seed: u64) -> (
     let (mut wps, mut lats) = (Vec::new(), Vec::new());
     tch::no_grad(|| {
         for chunk in idx.chunks(batch) {
-            let b = set.select(&Tensor::from_slice(chunk));
+            let b = set
+                .select(&Tensor::from_slice(chunk))
+                .to_device(model.device());
             let keys: Vec<&WindowKey> = chunk.iter().map(|&i| &set.keys[i as usize]).collect();
             let mut noise = std::collections::HashMap::new();
             for br in [DiffusionBranch::Emf, DiffusionBranch::Hmf] {
@@ -125,7 +129,10 @@ fn forecast_exact(model: &UniHand, set: &WindowSet, idx: &[i64], seed: u64) -> (
                     .iter()
                     .flat_map(|w| w[k * per..(k + 1) * per].iter().copied())
                     .collect();
-                Tensor::from_slice(&flat).view([chunk.len() as i64, nf, d])
+                // drawn on the CPU: a window's noise is the same on every device
+                Tensor::from_slice(&flat)
+                    .view([chunk.len() as i64, nf, d])
+                    .to_device(model.device())
             };
             let out = model.sample(
                 &b.past_waypoints,
@@ -138,7 +145,9 @@ fn forecast_exact(model: &UniHand, set: &WindowSet, idx: &[i64], seed: u64) -> (
         }
     });
     (
-        Tensor::cat(&wps, 0).to_kind(Kind::Float),
-        Tensor::cat(&lats, 0),
+        Tensor::cat(&wps, 0)
+            .to_kind(Kind::Float)
+            .to_device(Device::Cpu),
+        Tensor::cat(&lats, 0).to_device(Device::Cpu),
     )
 }

@@ -11,7 +11,7 @@ use crate::voxel::{VoxelConfig, VoxelEncoder};
 use crate::windows::WindowConfig;
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
-use tch::{Kind, Tensor};
+use tch::{Device, Kind, Tensor};
 
 /// Uni-Hand's configuration, by concept: the architecture and its sampling (what the paper and
 /// the public code define; every size of the model, none is a literal in the code), the training
@@ -356,7 +356,21 @@ impl Conditions {
         }
     }
     pub fn shallow_clone(&self) -> Conditions {
-        let f = |t: &Option<Tensor>| t.as_ref().map(|t| t.shallow_clone());
+        self.to_device_of(None)
+    }
+
+    /// Every present tensor on `device`.
+    pub fn to_device(&self, device: Device) -> Conditions {
+        self.to_device_of(Some(device))
+    }
+
+    fn to_device_of(&self, device: Option<Device>) -> Conditions {
+        let f = |t: &Option<Tensor>| {
+            t.as_ref().map(|t| match device {
+                Some(d) => t.to_device(d),
+                None => t.shallow_clone(),
+            })
+        };
         Conditions {
             target: f(&self.target),
             text: f(&self.text),
@@ -387,6 +401,7 @@ pub struct UniHand {
     voxel_encoder: Option<VoxelEncoder>,
     task_projection: Option<nn::Linear>,
     contact_decoder: Option<nn::Sequential>,
+    device: Device,
 }
 
 /// A batch of windows as tensors.
@@ -415,6 +430,18 @@ impl WindowBatch {
             future_waypoints: self.future_waypoints.index_select(0, idx),
             future_valid: self.future_valid.index_select(0, idx),
             conditions: self.conditions.select(idx),
+        }
+    }
+
+    /// Every tensor on `device` (a batch goes to the model's device where it meets the model).
+    pub fn to_device(&self, device: Device) -> WindowBatch {
+        WindowBatch {
+            past_waypoints: self.past_waypoints.to_device(device),
+            egomotion: self.egomotion.to_device(device),
+            visual: self.visual.to_device(device),
+            future_waypoints: self.future_waypoints.to_device(device),
+            future_valid: self.future_valid.to_device(device),
+            conditions: self.conditions.to_device(device),
         }
     }
 }
@@ -507,7 +534,13 @@ impl UniHand {
             contact_decoder: cfg
                 .contact
                 .then(|| mlp(p / "interaction_decoder", &contact)),
+            device: p.device(),
         }
+    }
+
+    /// Where the parameters live; batches are moved here where they meet the model.
+    pub fn device(&self) -> Device {
+        self.device
     }
 
     /// Whether a variable belongs to a denoiser (no weight decay, as the public code).

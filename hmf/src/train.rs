@@ -98,15 +98,17 @@ pub fn save_checkpoint(
 
 /// Opens a trained model from a checkpoint folder (its `config.json` and `model.safetensors`).
 /// `adjust` may change sampling settings (gaps, respaced sampling) but not the architecture.
+/// The parameters are loaded onto `device`.
 pub fn open_checkpoint(
     dir: &Path,
+    device: tch::Device,
     adjust: impl FnOnce(&mut UniHandConfig),
 ) -> Result<(VarStore, UniHand), HmfTrainError> {
     let cp = dir.join("config.json");
     let text = std::fs::read_to_string(&cp).map_err(|e| ck(&cp, e))?;
     let mut cfg: UniHandConfig = serde_json::from_str(&text).map_err(|e| ck(&cp, e))?;
     adjust(&mut cfg);
-    let vs = VarStore::new(tch::Device::Cpu);
+    let vs = VarStore::new(device);
     let model = UniHand::new(&vs.root(), &cfg);
     load_checkpoint(&vs, dir, &cfg)?;
     Ok((vs, model))
@@ -136,8 +138,13 @@ pub fn train_step(
     for k in 0..forced.min(n) {
         (t[k], w[k]) = (visits[rand::Rng::gen_range(rng, 0..visits.len())], 1.0);
     }
-    let (loss, per) =
-        model.training_loss(b, &Tensor::from_slice(&t), &Tensor::from_slice(&w), true);
+    let dev = model.device();
+    let (loss, per) = model.training_loss(
+        &b.to_device(dev),
+        &Tensor::from_slice(&t).to_device(dev),
+        &Tensor::from_slice(&w).to_device(dev),
+        true,
+    );
     opt.step(vs, &loss, decay);
     sampler.update(
         &t,
@@ -228,6 +235,7 @@ pub fn train(
         load_checkpoint(vs, dir, cfg)?;
         let ap = dir.join("adam.safetensors");
         for (name, t) in Tensor::read_safetensors(&ap).map_err(|e| ck(&ap, e))? {
+            let t = t.to_device(vs.device());
             if let Some(n) = name.strip_prefix("m/") {
                 opt.m.insert(n.to_string(), t);
             } else if let Some(n) = name.strip_prefix("v/") {

@@ -1,10 +1,18 @@
 //! RU-LSTM throughput at the reference configuration; the code is `rulstm::bench`.
-//! Run: `cargo bench -p rulstm --bench throughput` (env RULSTM_BENCH_REPS, default 3).
+//! Run: `cargo bench -p rulstm --bench throughput` (env RULSTM_BENCH_REPS, default 3;
+//! BENCH_DEVICE=cpu|cuda|cuda:N).
 
 fn main() {
     let reps: usize = std::env::var("RULSTM_BENCH_REPS")
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(3);
-    rulstm::bench::throughput(reps);
+    let device = match common::device::bench_device() {
+        Ok(d) => d.tch(),
+        Err(e) => {
+            eprintln!("BENCH_DEVICE: {e}");
+            std::process::exit(2)
+        }
+    };
+    rulstm::bench::throughput(reps, device);
 }

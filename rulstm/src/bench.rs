@@ -38,20 +38,21 @@ fn forward_flops(b: f64, f: f64, h: f64, c: f64, shared_input: bool) -> f64 {
 
 /// Runs the benchmark with `reps` timed repetitions (after one warm-up); prints each result
 /// line and returns them.
-pub fn throughput(reps: usize) -> Vec<String> {
+pub fn throughput(reps: usize, device: Device) -> Vec<String> {
+    use common::device::synchronize;
     let mut lines = Vec::new();
     macro_rules! say { ($($t:tt)*) => {{ let l = format!($($t)*); println!("{l}"); lines.push(l); }} }
     let (b, t, f, h, c) = (128i64, 14i64, 1024usize, 1024usize, 2513usize);
     say!(
-        "threads: {} (tch::get_num_threads), MKL: {}",
+        "threads: {} (tch::get_num_threads), device {device:?}, MKL: {}",
         tch::get_num_threads(),
         tch::utils::has_mkl()
     );
-    let peak = common::machine::matmul_peak_gflops();
+    let peak = common::machine::matmul_peak_gflops(device);
     say!("measured matmul peak (1024^3 f32): {peak:.1} GFLOP/s");
 
     tch::manual_seed(0);
-    let vs = nn::VarStore::new(Device::Cpu);
+    let vs = nn::VarStore::new(device);
     let cfg = RuLstmConfig {
         feat_in: f,
         hidden: h,
@@ -60,14 +61,15 @@ pub fn throughput(reps: usize) -> Vec<String> {
     };
     let m = RuLstm::new(&vs.root(), &cfg);
     let mut opt = Sgd::new(&vs, 0.01, 0.9);
-    let xb = Tensor::randn([b, t, f as i64], (Kind::Float, Device::Cpu));
-    let yb = Tensor::randint(c as i64, [b], (Kind::Int64, Device::Cpu));
+    let xb = Tensor::randn([b, t, f as i64], (Kind::Float, device));
+    let yb = Tensor::randint(c as i64, [b], (Kind::Int64, device));
     let mut train_s = Vec::new();
     for r in 0..reps + 1 {
         let st = Instant::now();
         let out = m.forward(&xb, Unroll::Repeat, 6, true);
         let loss = anticipation_loss(&out.logits, &yb);
         opt.step(&vs, &loss);
+        synchronize(device);
         let el = st.elapsed().as_secs_f64();
         if r > 0 {
             train_s.push(el);
@@ -77,6 +79,7 @@ pub fn throughput(reps: usize) -> Vec<String> {
     for r in 0..reps + 1 {
         let st = Instant::now();
         let _ = tch::no_grad(|| m.forward(&xb, Unroll::Repeat, 6, false).logits);
+        synchronize(device);
         let el = st.elapsed().as_secs_f64();
         if r > 0 {
             eval_s.push(el);

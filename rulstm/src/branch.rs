@@ -4,7 +4,7 @@
 use crate::model::{RuLstm, RuLstmConfig, RuLstmFusion, Unroll};
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
-use tch::Tensor;
+use tch::{Device, Tensor};
 
 /// A model that maps per-modality inputs [B, T, F_m] to logits of the steps `first_step..T`.
 pub trait SequenceModel {
@@ -16,6 +16,9 @@ pub trait SequenceModel {
         first_step: usize,
         train: bool,
     ) -> Tensor;
+
+    /// Where the parameters live; the trainer moves each batch here.
+    fn device(&self) -> Device;
 }
 
 /// How a branch's learned injection takes added features a [B, T, A] into its input
@@ -82,7 +85,7 @@ impl Branch {
                 );
                 tch::no_grad(|| {
                     let mut ws = lin.ws.shallow_clone();
-                    ws.copy_(&Tensor::from_slice(scale).diag(0));
+                    ws.copy_(&Tensor::from_slice(scale).diag(0).to_device(p.device()));
                 });
                 Injector::Linear(lin)
             }
@@ -97,7 +100,7 @@ impl Branch {
                         ..Default::default()
                     },
                 );
-                Injector::Gated(lin, Tensor::from_slice(scale))
+                Injector::Gated(lin, Tensor::from_slice(scale).to_device(p.device()))
             }
         });
         Branch { net, injector }
@@ -140,6 +143,10 @@ impl SequenceModel for Branch {
         };
         self.net.forward(&x, unroll, first_step, train).logits
     }
+
+    fn device(&self) -> Device {
+        self.net.classifier.ws.device()
+    }
 }
 
 impl SequenceModel for RuLstmFusion {
@@ -152,6 +159,10 @@ impl SequenceModel for RuLstmFusion {
         train: bool,
     ) -> Tensor {
         self.forward(inputs, unroll, first_step, train).logits
+    }
+
+    fn device(&self) -> Device {
+        self.matt[0].ws.device()
     }
 }
 

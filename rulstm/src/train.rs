@@ -103,6 +103,22 @@ fn scored_first_step(sets: &[&SequenceSet], cfg: &SamplerConfig) -> usize {
     t - sets[0].task.scored_steps(cfg)
 }
 
+/// Rows `idx` of every branch's features (and of the added features), on `device`: sequences
+/// stay on the CPU, each batch goes where the model is.
+fn batch_on(
+    device: tch::Device,
+    sets: &[&SequenceSet],
+    added: Option<&Tensor>,
+    idx: &[i64],
+) -> (Vec<Tensor>, Option<Tensor>) {
+    let it = Tensor::from_slice(idx);
+    let rows = |t: &Tensor| t.index_select(0, &it).to_device(device);
+    (
+        sets.iter().map(|s| rows(&s.features)).collect(),
+        added.map(rows),
+    )
+}
+
 /// Logits of the scored steps for every sequence, in order, in eval mode.
 pub fn predict(
     model: &dyn SequenceModel,
@@ -117,12 +133,7 @@ pub fn predict(
     let mut dims = (0, 0);
     tch::no_grad(|| {
         for idx in sets[0].batches(batch, None) {
-            let it = Tensor::from_slice(&idx);
-            let inputs: Vec<Tensor> = sets
-                .iter()
-                .map(|s| s.features.index_select(0, &it))
-                .collect();
-            let a = added.map(|a| a.index_select(0, &it));
+            let (inputs, a) = batch_on(model.device(), sets, added, &idx);
             let l = model.logits(&inputs, a.as_ref(), Unroll::Repeat, first, false);
             let (_, s, c) = l.size3().expect("logits [B, S, C]");
             dims = (s as usize, c as usize);
@@ -276,7 +287,10 @@ pub fn fit(
                     path: mom.clone(),
                     message: e.to_string(),
                 })?;
-                opt.buffers = named.into_iter().collect();
+                opt.buffers = named
+                    .into_iter()
+                    .map(|(k, t)| (k, t.to_device(vs.device())))
+                    .collect();
             }
             state = RunState {
                 config: cfg.clone(),
@@ -294,14 +308,10 @@ pub fn fit(
         );
         let (mut total, mut count) = (0.0, 0usize);
         for idx in train[0].batches(cfg.batch_size, Some((cfg.seed, epoch))) {
-            let it = Tensor::from_slice(&idx);
-            let inputs: Vec<Tensor> = train
-                .iter()
-                .map(|s| s.features.index_select(0, &it))
-                .collect();
-            let a = added.0.map(|a| a.index_select(0, &it));
+            let (inputs, a) = batch_on(model.device(), train, added.0, &idx);
             let logits = model.logits(&inputs, a.as_ref(), cfg.unroll, first, true);
-            let loss = anticipation_loss(&logits, &train[0].labels_tensor(&idx));
+            let labels = train[0].labels_tensor(&idx).to_device(model.device());
+            let loss = anticipation_loss(&logits, &labels);
             opt.step(vs, &loss);
             total += loss.double_value(&[]) * idx.len() as f64;
             count += idx.len();

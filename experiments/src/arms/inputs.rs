@@ -31,6 +31,9 @@ pub struct ArmInputs {
     /// The branch's learned injection of them (with its initialisation).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub injection: Option<rulstm::branch::Injection>,
+    /// `cuda:N` for a GPU run (other kernels and generator); absent on the CPU.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub device: Option<String>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -141,6 +144,7 @@ mod tests {
             validation_sequences: "v".into(),
             adapter_features: None,
             injection: None,
+            device: None,
         }
     }
 

@@ -172,9 +172,10 @@ pub fn train_arm(
     seed: u64,
     ckpt: &Path,
     adapted: Option<([&tch::Tensor; 3], &Injection)>,
+    device: Device,
 ) -> Result<ArmResult, ArmsError> {
     let t0 = std::time::Instant::now();
-    let vs = nn::VarStore::new(Device::Cpu);
+    let vs = nn::VarStore::new(device);
     let cfg = RuLstmConfig {
         feat_in: data.train.dim(),
         hidden: preset.hidden,
@@ -195,6 +196,10 @@ pub fn train_arm(
         validation_sequences: inputs::sequences_digest(&data.val),
         adapter_features: adapted.map(|(a, _)| a.map(inputs::tensor_hex)),
         injection: adapted.map(|(_, i)| i.clone()),
+        device: match device {
+            Device::Cuda(n) => Some(format!("cuda:{n}")),
+            _ => None,
+        },
     }
     .record_or_check(ckpt)?;
     let model = {
@@ -391,6 +396,7 @@ pub fn train_arms(
     seeds: usize,
     out: &Path,
     shared_vanilla: Option<&Path>,
+    device: Device,
     progress: &mut dyn FnMut(&ArmResult),
 ) -> Result<ArmResults, ArmsError> {
     /// What one adding arm trains on: x + a sequences, or x with the branch's injection of a.
@@ -439,6 +445,7 @@ pub fn train_arms(
             seed,
             &ckpt(Arm::Vanilla),
             None,
+            device,
         )?;
         progress(&r);
         results.vanilla.push(r);
@@ -456,6 +463,7 @@ pub fn train_arms(
                 seed,
                 &ckpt(a.arm),
                 adapted,
+                device,
             )?;
             progress(&r);
             match a.arm {

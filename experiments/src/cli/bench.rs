@@ -60,6 +60,9 @@ pub struct BenchArgs {
     /// The video folder of --frames to use.
     #[arg(long, default_value = "P01_01")]
     pub frames_video: String,
+    /// Where `rulstm` and `unihand` run: cpu, cuda or cuda:N.
+    #[arg(long, default_value = "cpu")]
+    pub device: common::device::ComputeDevice,
     /// Where the result lines go (`bench-<which>.txt`).
     #[arg(long, default_value = "runs/bench")]
     pub out: PathBuf,
@@ -74,7 +77,7 @@ pub fn bench(args: BenchArgs) -> Result<()> {
     )];
     if matches!(args.which, Which::Rulstm | Which::All) {
         lines.push("## rulstm".into());
-        lines.extend(rulstm::bench::throughput(args.reps));
+        lines.extend(rulstm::bench::throughput(args.reps, args.device.tch()));
     }
     if matches!(args.which, Which::Unihand | Which::All) {
         let cfg = match args.preset {
@@ -82,7 +85,7 @@ pub fn bench(args: BenchArgs) -> Result<()> {
             super::RunPreset::Paper => hmf::model::UniHandConfig::paper(1024),
         };
         lines.push("## unihand".into());
-        lines.extend(hmf::bench::unihand(cfg, args.reps));
+        lines.extend(hmf::bench::unihand(cfg, args.reps, args.device.tch()));
     }
     if matches!(args.which, Which::Cache | Which::All) {
         let exe = std::env::current_exe().context("locating the experiments binary")?;

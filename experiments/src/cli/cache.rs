@@ -76,6 +76,10 @@ pub struct BuildArgs {
     /// Data root (RU-LSTM layout plus hands.csv, hands_coverage.csv, homographies.csv).
     #[arg(long)]
     pub data: PathBuf,
+    /// Where the models run: cpu, cuda or cuda:N (a CUDA libtorch is needed; README).
+    #[arg(long, default_value = "cpu")]
+    pub device: common::device::ComputeDevice,
+
     /// A Uni-Hand checkpoint folder (config.json + model.safetensors), e.g. from `train-hmf`.
     #[arg(long)]
     pub checkpoint: PathBuf,
@@ -299,7 +303,7 @@ fn build_cmd(args: BuildArgs) -> Result<()> {
     }
     let root = open_root(&args.data)?;
     let respaced = args.respaced_sampling;
-    let (_vs, model) = hmf::train::open_checkpoint(&args.checkpoint, |c| {
+    let (_vs, model) = hmf::train::open_checkpoint(&args.checkpoint, args.device.tch(), |c| {
         c.ablation.respaced_sampling |= respaced
     })
     .with_context(|| {

@@ -13,6 +13,10 @@ use std::path::PathBuf;
 pub struct TrainHmfArgs {
     #[arg(long)]
     pub data: PathBuf,
+    /// Where the models run: cpu, cuda or cuda:N (a CUDA libtorch is needed; README).
+    #[arg(long, default_value = "cpu")]
+    pub device: common::device::ComputeDevice,
+
     /// Output folder for checkpoints and the evaluation.
     #[arg(long)]
     pub out: PathBuf,
@@ -217,6 +221,7 @@ fn variant(
         args.seed,
         &args.out.join(name),
         args.resume,
+        args.device.tch(),
         progress,
     )?;
     bar.finish_and_clear();

@@ -27,6 +27,9 @@ pub struct ReproduceArgs {
     /// Cross-fit every run's HM features over K folds (`run --cross-fit K`, aligned).
     #[arg(long, value_parser = super::positive)]
     pub cross_fit: Option<usize>,
+    /// Where the models run: cpu, cuda or cuda:N (a CUDA libtorch is needed; README).
+    #[arg(long, default_value = "cpu")]
+    pub device: common::device::ComputeDevice,
 }
 
 /// One table of the plan: its run's name, what it shows, and how it differs from a default run.
@@ -77,12 +80,14 @@ fn plan(
     out: &std::path::Path,
     seeds: usize,
     cross_fit: Option<usize>,
+    device: common::device::ComputeDevice,
 ) -> Vec<(&'static str, &'static str, RunArgs)> {
     PLAN.iter()
         .map(|p| {
             let mut run = RunArgs::new(p.protocol, p.branch, out.join(p.name));
             run.seeds = seeds;
             run.cross_fit = cross_fit;
+            run.device = device;
             run.world = p.world;
             run.hand_signal = p.hand_signal;
             run.control = p.control;
@@ -128,7 +133,7 @@ pub fn reproduce(args: ReproduceArgs) -> Result<()> {
             index.join("\n") + "\n\n## Verdicts\n\n" + &verdicts.join("\n") + "\n" + tail,
         )
     };
-    for (name, what, run_args) in plan(&out, args.seeds, args.cross_fit) {
+    for (name, what, run_args) in plan(&out, args.seeds, args.cross_fit, args.device) {
         if args.only.as_deref().is_some_and(|o| !name.contains(o)) {
             continue;
         }

@@ -6,6 +6,7 @@ use super::data::{synth_world, SynthArgs};
 use super::{open_root, RunPreset};
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
+use common::device::ComputeDevice;
 use experiments::arms::{Arm, ArmResults, BranchData, RuLstmPreset};
 use experiments::cross_fit::EvalSource;
 use experiments::data_root::DataRoot;
@@ -162,6 +163,10 @@ pub struct RunArgs {
     /// recorded inputs refuse a reuse on other inputs.
     #[arg(skip)]
     pub shared_vanilla: Option<PathBuf>,
+    /// Where Uni-Hand, the cache build, the RU-LSTM arms and the probes run: cpu, cuda or
+    /// cuda:N (a CUDA libtorch is needed; README). Data is batched on the CPU either way.
+    #[arg(long, default_value = "cpu")]
+    pub device: ComputeDevice,
 }
 
 /// What a run leaves for `reproduce` and `tune-injection`.
@@ -207,6 +212,7 @@ impl RunArgs {
             cross_fit: None,
             cross_fit_eval: Default::default(),
             shared_vanilla: None,
+            device: ComputeDevice::CPU,
         }
     }
 
@@ -290,6 +296,10 @@ impl RunArgs {
             if self.cross_fit_eval != Default::default() {
                 settings["cross_fit_eval"] = serde_json::to_value(self.cross_fit_eval)?;
             }
+        }
+        // a GPU run (other kernels and generator) gets its own folder; CPU keeps the old key
+        if self.device.is_cuda() {
+            settings["device"] = "cuda".into();
         }
         let text = serde_json::to_string(&settings)?;
         Ok(experiments::data_root::fingerprint(&[text.as_bytes()])[..8].to_string())
@@ -427,6 +437,7 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
         seeds: args.seeds,
         preset: &preset,
         control: args.control,
+        device: args.device.to_string(),
         seconds: t0.elapsed().as_secs_f64(),
         comparison: &comparison,
         arms: &arms,
@@ -607,15 +618,22 @@ fn unihand_stage(
     splits: &experiments::splits::Splits,
 ) -> Result<RunUniHand> {
     let cfg = args.unihand_config(root.rgb.dim());
-    let dir = experiments::unihand_job::unihand_dir(root, splits, &cfg)?;
+    let device = args.device.tch();
+    let dir = experiments::unihand_job::unihand_dir(root, splits, &cfg, device)?;
     let t0 = std::time::Instant::now();
     let bar = progress_bar("Uni-Hand [{bar:30}] {pos}/{len} steps, loss {prefix}, eta {eta}");
-    let unihand =
-        experiments::unihand_job::train_for_run(root, splits, &cfg, &dir, &mut |s, n, l| {
+    let unihand = experiments::unihand_job::train_for_run(
+        root,
+        splits,
+        &cfg,
+        &dir,
+        device,
+        &mut |s, n, l| {
             bar.set_length(n as u64);
             bar.set_position(s as u64);
             bar.set_prefix(format!("{l:.3}"));
-        })?;
+        },
+    )?;
     bar.finish_and_clear();
     let (t, state) = (&unihand.trajectories.validation, &unihand.trained.state);
     eprintln!(
@@ -848,6 +866,7 @@ fn arms_stage(
         args.seeds,
         out,
         args.shared_vanilla.as_deref(),
+        args.device.tch(),
         &mut |r| {
             // suspend, not println: a hidden bar (stderr not a terminal) drops println's lines
             bar.suspend(|| {
@@ -889,6 +908,7 @@ fn probe_stage(
         root.annotations.actions.num_actions(),
         &steps,
         0,
+        args.device.tch(),
     );
     eprintln!(
         "linear probes (features; + HM concatenated; + HM added) at {} steps: {:.1} s",
@@ -928,6 +948,7 @@ fn write_outputs(
         "unihand": unihand.map(|u| &u.cfg),
         "splits": report.splits, "probe": report.probes, "class_prior_top5": report.class_prior,
         "trajectories": unihand.map(|u| &u.trajectories), "cache": cache.dir, "cross_fit": report.cross_fit,
+        "device": report.device,
         "provenance": experiments::report::provenance(serde_json::json!({"world": world})),
     });
     write("results.json", serde_json::to_string_pretty(&json)?)?;

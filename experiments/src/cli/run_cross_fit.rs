@@ -43,11 +43,20 @@ pub(super) fn cross_fit_stage(
     fold_of.extend(folds.deal(&splits.selection));
     fold_of.extend(dealt_validation.clone());
     let bar = progress_bar("Uni-Hand fold {prefix} [{bar:30}] {pos}/{len} steps, eta {eta}");
-    let models = cross_fit::train_folds(root, splits, &unihand.cfg, &folds, &mut |f, s, n, _| {
-        bar.set_prefix(format!("{}/{k}", f + 1));
-        bar.set_length(n as u64);
-        bar.set_position(s as u64);
-    })?;
+    // the fold Uni-Hands train where the full one did
+    let device = unihand.trained.model.device();
+    let models = cross_fit::train_folds(
+        root,
+        splits,
+        &unihand.cfg,
+        &folds,
+        device,
+        &mut |f, s, n, _| {
+            bar.set_prefix(format!("{}/{k}", f + 1));
+            bar.set_length(n as u64);
+            bar.set_position(s as u64);
+        },
+    )?;
     bar.finish_and_clear();
     let (caches, agreement, cached) = fold_caches(
         root,

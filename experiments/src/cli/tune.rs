@@ -38,6 +38,9 @@ pub struct TuneArgs {
     /// Output folder (checkpoints per combination; a rerun resumes).
     #[arg(long, default_value = "runs/tune-baseline")]
     pub out: PathBuf,
+    /// Where the models run: cpu, cuda or cuda:N (a CUDA libtorch is needed; README).
+    #[arg(long, default_value = "cpu")]
+    pub device: common::device::ComputeDevice,
 }
 
 /// One combination's result on the selection part.
@@ -140,8 +143,11 @@ fn trial(
             .out
             .join(format!("lr{lr}-dropout{dropout}"))
             .join(format!("vanilla-seed{seed}"));
-        let r = train_arm(root, sequences, "vanilla", &preset, seed, &ckpt, None)
-            .with_context(|| format!("lr {lr}, dropout {dropout}, seed {seed}"))?;
+        let device = args.device.tch();
+        let r = train_arm(
+            root, sequences, "vanilla", &preset, seed, &ckpt, None, device,
+        )
+        .with_context(|| format!("lr {lr}, dropout {dropout}, seed {seed}"))?;
         trial.selection_scores.push(r.state.best_score);
         trial.epochs_run.push(r.state.epochs_done);
         trial.best_epochs.push(r.state.best_epoch);

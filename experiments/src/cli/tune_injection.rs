@@ -33,6 +33,9 @@ pub struct TuneInjectionArgs {
     /// Output folder: `<family>/<form>/` run folders and `<family>/vanilla/`; a rerun resumes.
     #[arg(long, default_value = "runs/tune-injection")]
     pub out: PathBuf,
+    /// Where the models run: cpu, cuda or cuda:N (a CUDA libtorch is needed; README).
+    #[arg(long, default_value = "cpu")]
+    pub device: common::device::ComputeDevice,
 }
 
 /// One form on one family: the per-seed selection gains (points).
@@ -94,6 +97,7 @@ fn trial(args: &TuneInjectionArgs, world: Family, form: InjectionForm) -> Result
     r.seeds = args.seeds;
     r.injection = Some(form);
     r.shared_vanilla = Some(family_dir.join("vanilla"));
+    r.device = args.device;
     eprintln!("tune-injection: {} world, {form:?}", world.name());
     let outcome = run(r).with_context(|| format!("tune-injection: {} / {form:?}", world.name()))?;
     let gains: Vec<f64> = outcome

@@ -11,7 +11,7 @@ use feature_cache::FeatureStore;
 use hmf::homography::apply;
 use hmf::Side;
 use rulstm::{anticipation_frames, SamplerConfig, Segment};
-use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
+use tch::{nn, nn::OptimizerConfig, Kind, Tensor};
 
 /// Which inputs a probe sees.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -188,6 +188,7 @@ fn design(
 
 /// Fits a multinomial logistic regression (full-batch Adam, L2 on the weights only: the bias
 /// must be free to learn the long-tailed class prior) and returns top-5 hits on `(xe, ye)`.
+/// Runs on the device of `xt` (every input must be on it).
 pub(crate) fn fit_and_score(
     xt: &Tensor,
     yt: &Tensor,
@@ -200,7 +201,7 @@ pub(crate) fn fit_and_score(
     let _rng = common::rng::torch_rng();
     tch::manual_seed(seed);
     let d = xt.size()[1];
-    let vs = nn::VarStore::new(Device::Cpu);
+    let vs = nn::VarStore::new(xt.device());
     let lin = nn::linear(vs.root(), d, classes, Default::default());
     let mut opt = nn::Adam::default().build(&vs, 0.02).expect("adam");
     for _ in 0..300 {

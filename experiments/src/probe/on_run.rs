@@ -8,7 +8,7 @@ use super::{fit_and_score, share, PROBE_L2_GRID, SUMMARY_SCALE_GRID};
 use crate::arms::BranchData;
 use crate::fusion::AddedFeatures;
 use crate::stats::paired_t;
-use tch::{Kind, Tensor};
+use tch::{Device, Kind, Tensor};
 
 /// A paired gain over validation clips, in points: mean and 95 % t interval of the per-clip
 /// differences of top-5 hits.
@@ -59,17 +59,20 @@ pub struct ProbeStep {
 
 /// The probes at the sequences' steps `steps` (index into T, with its label): each fitted on the
 /// fit part with its L2 weight (and, concatenated, the HM columns' scale) chosen on the selection
-/// part, then scored on validation. Every design is standardised with the fit part's statistics.
+/// part, then scored on validation. Every design is standardised with the fit part's statistics;
+/// the probes are fitted on `device`.
 pub fn probe_steps(
     data: &BranchData,
     added: &AddedFeatures,
     classes: usize,
     steps: &[(usize, f64)],
     seed: i64,
+    device: Device,
 ) -> Vec<ProbeStep> {
     let classes = classes as i64;
     let labels = |s: &rulstm::dataset::SequenceSet| {
         Tensor::from_slice(&s.labels.iter().map(|&l| l as i64).collect::<Vec<_>>())
+            .to_device(device)
     };
     let (yf, ys, yv) = (
         labels(&data.train),
@@ -79,7 +82,7 @@ pub fn probe_steps(
     steps
         .iter()
         .map(|&(step, label)| {
-            let at = |t: &Tensor| t.select(1, step as i64);
+            let at = |t: &Tensor| t.select(1, step as i64).to_device(device);
             let x = [
                 at(&data.train.features),
                 at(&data.selection.features),
@@ -159,7 +162,6 @@ fn standardised(x: &[Tensor; 3]) -> [Tensor; 3] {
 mod tests {
     use super::*;
     use rulstm::dataset::{SequenceSet, Task};
-    use tch::Device;
 
     /// n sequences of 2 steps: x is loud noise, a carries the label (12 classes, one-hot) at a
     /// small scale.
@@ -199,7 +201,7 @@ mod tests {
             val: av,
             scaling: crate::fusion::HmScaling::Raw,
         };
-        let p = &probe_steps(&data, &added, 12, &[(1, 0.25)], 0)[0];
+        let p = &probe_steps(&data, &added, 12, &[(1, 0.25)], 0, Device::Cpu)[0];
         // 12 classes, top-5: the features alone (noise) sit near 5/12
         assert!(p.top5_accuracy < 0.55, "{p:?}");
         // the label is in a: concatenated, the probe reads it; added to noise 20 times louder,

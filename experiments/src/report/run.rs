@@ -21,6 +21,8 @@ pub struct RunReport<'a> {
     pub seeds: usize,
     pub preset: &'a RuLstmPreset,
     pub control: Control,
+    /// Where the models ran (`--device`).
+    pub device: String,
     pub seconds: f64,
     pub comparison: &'a Comparison,
     pub arms: &'a ArmResults,
@@ -59,10 +61,11 @@ impl RunReport<'_> {
                 self.splits
             ),
             format!(
-                "Seeds: {}. Preset: {}. Control: {}. Wall time: {:.1} s.",
+                "Seeds: {}. Preset: {}. Control: {}. Device: {}. Wall time: {:.1} s.",
                 self.seeds,
                 self.preset.name,
                 self.control.describe(),
+                self.device,
                 self.seconds
             ),
             String::new(),
