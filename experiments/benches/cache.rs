@@ -1,7 +1,7 @@
 //! HM-cache build speed and memory; the code is `experiments::bench::cache`.
 //! Run: `cargo bench -p experiments --bench cache`; CACHE_BENCH_CLIPS sets 1x (default 64),
 //! CACHE_BENCH_PAPER=1 (or a list of clip counts, e.g. 1,2) adds the `paper` preset (about 2
-//! minutes a clip on 2 cores).
+//! minutes a clip on 2 cores); BENCH_DEVICE=cpu|cuda|cuda:N.
 
 fn main() {
     let ws = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -15,10 +15,18 @@ fn main() {
     let paper = std::env::var("CACHE_BENCH_PAPER")
         .ok()
         .map(|v| v.split(',').filter_map(|x| x.parse().ok()).collect());
+    let device = match common::device::bench_device() {
+        Ok(d) => d,
+        Err(e) => {
+            eprintln!("BENCH_DEVICE: {e}");
+            std::process::exit(2)
+        }
+    };
     experiments::bench::cache(
         std::path::Path::new(env!("CARGO_BIN_EXE_experiments")),
         &ws,
         base,
         paper,
+        device,
     );
 }

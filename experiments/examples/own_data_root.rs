@@ -73,7 +73,7 @@ fn main() -> anyhow::Result<()> {
         seeds,
         &out,
         None,
-        device,
+        experiments::arms::ArmWork { device, task: None },
         &mut |r| {
             println!(
                 "{} seed {}: best epoch {}",

@@ -5,6 +5,7 @@
 //! `cargo bench -p experiments --bench cache` or `experiments bench cache`.
 
 use crate::synth::{generate, Preset, World, WorldConfig};
+use common::device::ComputeDevice;
 use hmf::model::{UniHand, UniHandConfig};
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -23,6 +24,7 @@ fn run(
     out: &Path,
     clips: usize,
     per_shard: usize,
+    device: ComputeDevice,
 ) -> (f64, f64, f64) {
     let _ = std::fs::remove_dir_all(out);
     let st = Command::new(exe)
@@ -39,6 +41,8 @@ fn run(
             &clips.to_string(),
             "--clips-per-shard",
             &per_shard.to_string(),
+            "--device",
+            &device.to_string(),
         ])
         .status()
         .expect("experiments runs");
@@ -54,8 +58,14 @@ fn run(
 
 /// Builds caches of `base`, 2 `base` and 4 `base` clips with the quick preset (and, with
 /// `paper`, of the listed clip counts at the paper preset), each in a fresh `exe cache build`
-/// process under `ws`; prints each result line and returns them.
-pub fn cache(exe: &Path, ws: &Path, base: usize, paper: Option<Vec<usize>>) -> Vec<String> {
+/// process under `ws`, each building on `device`; prints each result line and returns them.
+pub fn cache(
+    exe: &Path,
+    ws: &Path,
+    base: usize,
+    paper: Option<Vec<usize>>,
+    device: ComputeDevice,
+) -> Vec<String> {
     let mut lines = Vec::new();
     macro_rules! say { ($($t:tt)*) => {{ let l = format!($($t)*); println!("{l}"); lines.push(l); }} }
     let data = ws.join(".cache/worlds/small-seed0-hs1");
@@ -82,7 +92,7 @@ pub fn cache(exe: &Path, ws: &Path, base: usize, paper: Option<Vec<usize>>) -> V
         ));
     }
     say!(
-        "world: small ({}), {} threads",
+        "world: small ({}), {} threads, device {device}",
         data.display(),
         tch::get_num_threads()
     );
@@ -97,6 +107,7 @@ pub fn cache(exe: &Path, ws: &Path, base: usize, paper: Option<Vec<usize>>) -> V
                 &tmp.path().join(format!("{name}-{n}")),
                 n,
                 per_shard,
+                device,
             );
             say!("{name}: {n} clips ({per_shard} per shard, 44 windows each): {secs:.1} s, {cps:.2} clips/s, peak memory {peak:.3} GB");
         }

@@ -81,7 +81,7 @@ fn main() -> Result<()> {
             };
             cli::data::probe(&data, at, hm_cache.as_deref())
         }
-        Command::Run(a) => cli::run::run(a).map(|_| ()),
+        Command::Run(a) => cli::run::run_command(a),
         Command::Reproduce(a) => cli::reproduce::reproduce(a),
         Command::TuneBaseline(a) => cli::tune::tune(a),
         Command::TuneInjection(a) => cli::tune_injection::tune_injection(a),

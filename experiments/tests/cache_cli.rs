@@ -8,6 +8,9 @@ use feature_cache::{FeatureStore, FeatureStoreWriter};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+#[path = "support/slurm.rs"]
+mod slurm;
+
 fn exp(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_experiments"))
         .args(args)
@@ -587,32 +590,12 @@ fn full_disk_keeps_finished_shards() {
     );
 }
 
-/// Whether a Slurm cluster answers (`sinfo` through `SLURM_CONF`). The test script starts a
-/// single-node one (scripts/slurm/local_cluster.sh) and sets UNIHAND_REQUIRE_SLURM=1, so there a
-/// missing cluster fails the test instead of skipping it.
-fn slurm_answers() -> bool {
-    let ok = Command::new("sinfo")
-        .args(["-h", "-o", "%T"])
-        .output()
-        .map(|o| o.status.success() && !o.stdout.is_empty())
-        .unwrap_or(false);
-    if !ok {
-        assert!(
-            std::env::var("UNIHAND_REQUIRE_SLURM").is_err(),
-            "UNIHAND_REQUIRE_SLURM is set but `sinfo` gets no answer (SLURM_CONF={:?})",
-            std::env::var("SLURM_CONF").ok()
-        );
-        eprintln!("Slurm test skipped: `sinfo` gets no answer (start one with `bash scripts/slurm/local_cluster.sh start` and export SLURM_CONF)");
-    }
-    ok
-}
-
 /// The cluster path end to end: scripts/slurm/submit_cache.sh submits a 3-task array of
 /// `cache build --shard K/3` and a merge job that depends on it, to a real Slurm; the merged cache
 /// equals the unsharded build shard for shard, features byte for byte.
 #[test]
 fn a_sharded_build_on_slurm_merges_into_the_unsharded_cache() {
-    if !slurm_answers() {
+    if !slurm::slurm_answers() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();

@@ -7,7 +7,8 @@
 # Environment: DATA (data root), CHECKPOINT (Uni-Hand checkpoint folder), CACHE (cache folder, on a
 # filesystem every node sees), SHARDS (number of parts); optional EXPERIMENTS (the binary, default
 # `experiments` on PATH), CLIPS_PER_SHARD (default 256), CACHE_ARGS (more `cache build` flags, the
-# same for every task: pooling, seed, steps, split).
+# same for every task: pooling, seed, steps, split; on GPU nodes `--device cuda` with
+# `sbatch --gres=gpu:1`, and then every task of the cache on a GPU: kernels round differently).
 #SBATCH --job-name=hm-cache
 #SBATCH --cpus-per-task=2
 #SBATCH --mem=8G

@@ -112,6 +112,16 @@ impl RuLstmPreset {
     }
 }
 
+/// Where the arms train, and which of their (seed, arm) trainings this process runs.
+#[derive(Debug, Clone, Copy)]
+pub struct ArmWork {
+    pub device: Device,
+    /// Task K of N: the trainings k with k mod N = K (in the order seed 0's vanilla, its adding
+    /// arms, seed 1's vanilla, ...); `None`: all. A partial share's results are for its
+    /// checkpoints only: a run over all of them evaluates every arm and writes the report.
+    pub task: Option<feature_cache::merge::ShardSpec>,
+}
+
 /// One arm's result for one seed.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ArmResult {
@@ -396,9 +406,17 @@ pub fn train_arms(
     seeds: usize,
     out: &Path,
     shared_vanilla: Option<&Path>,
-    device: Device,
+    work: ArmWork,
     progress: &mut dyn FnMut(&ArmResult),
 ) -> Result<ArmResults, ArmsError> {
+    let device = work.device;
+    // the (seed, arm) trainings in order: seed 0's vanilla, its adding arms, seed 1's vanilla, ...
+    let mut job = 0usize;
+    let mut mine = || {
+        let k = job;
+        job += 1;
+        work.task.is_none_or(|t| k % t.of == t.shard)
+    };
     /// What one adding arm trains on: x + a sequences, or x with the branch's injection of a.
     struct Adding<'a> {
         arm: Arm,
@@ -437,19 +455,24 @@ pub fn train_arms(
             };
             dir.join(format!("{}-seed{seed}", arm.name()))
         };
-        let r = train_arm(
-            root,
-            data,
-            "vanilla",
-            preset,
-            seed,
-            &ckpt(Arm::Vanilla),
-            None,
-            device,
-        )?;
-        progress(&r);
-        results.vanilla.push(r);
+        if mine() {
+            let r = train_arm(
+                root,
+                data,
+                "vanilla",
+                preset,
+                seed,
+                &ckpt(Arm::Vanilla),
+                None,
+                device,
+            )?;
+            progress(&r);
+            results.vanilla.push(r);
+        }
         for a in &adding {
+            if !mine() {
+                continue;
+            }
             let adapted = a
                 .injection
                 .as_ref()

@@ -60,7 +60,7 @@ pub struct BenchArgs {
     /// The video folder of --frames to use.
     #[arg(long, default_value = "P01_01")]
     pub frames_video: String,
-    /// Where `rulstm` and `unihand` run: cpu, cuda or cuda:N.
+    /// Where `rulstm`, `unihand` and `cache` run: cpu, cuda or cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: common::device::ComputeDevice,
     /// Where the result lines go (`bench-<which>.txt`).
@@ -95,6 +95,7 @@ pub fn bench(args: BenchArgs) -> Result<()> {
             &std::env::current_dir()?,
             args.cache_clips,
             args.cache_paper.clone(),
+            args.device,
         ));
     }
     if matches!(args.which, Which::Import | Which::All) {

@@ -76,9 +76,6 @@ pub struct BuildArgs {
     /// Data root (RU-LSTM layout plus hands.csv, hands_coverage.csv, homographies.csv).
     #[arg(long)]
     pub data: PathBuf,
-    /// Where the models run: cpu, cuda or cuda:N (a CUDA libtorch is needed; README).
-    #[arg(long, default_value = "cpu")]
-    pub device: common::device::ComputeDevice,
 
     /// A Uni-Hand checkpoint folder (config.json + model.safetensors), e.g. from `train-hmf`.
     #[arg(long)]
@@ -130,6 +127,9 @@ pub struct BuildArgs {
     /// Test hook: fail while writing this shard, as a crash would.
     #[arg(long, hide = true)]
     pub fail_at_shard: Option<usize>,
+    /// Where the models run: cpu, cuda or cuda:N (a CUDA libtorch is needed; README).
+    #[arg(long, default_value = "cpu")]
+    pub device: common::device::ComputeDevice,
 }
 
 #[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]

@@ -7,6 +7,7 @@ pub mod hmf;
 pub mod reproduce;
 pub mod run;
 mod run_cross_fit;
+mod run_workers;
 pub mod tune;
 pub mod tune_injection;
 

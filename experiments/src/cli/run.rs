@@ -16,6 +16,7 @@ use experiments::report::Steps;
 use experiments::synth::{Family, Preset};
 use experiments::unihand_job::RunUniHand;
 use feature_cache::hm_cache::HmCache;
+use feature_cache::merge::ShardSpec;
 use rulstm::dataset::Task;
 use std::path::{Path, PathBuf};
 
@@ -163,6 +164,20 @@ pub struct RunArgs {
     /// recorded inputs refuse a reuse on other inputs.
     #[arg(skip)]
     pub shared_vanilla: Option<PathBuf>,
+    /// Train only task K of N's share of the (seed, arm) trainings (k mod N = K, in the order
+    /// seed 0's vanilla, its other arms, seed 1's ...) and stop without a report; a run without
+    /// it then evaluates every arm from its checkpoints and writes the report. For job arrays
+    /// (scripts/slurm/run_arms.sbatch).
+    #[arg(long, value_name = "K/N", conflicts_with = "workers")]
+    pub arm_task: Option<ShardSpec>,
+    /// Stop after the stages before the arms (Uni-Hand trained, caches built): the first job of
+    /// a job array, so that its tasks reuse them instead of training them side by side.
+    #[arg(long, conflicts_with_all = ["arm_task", "workers"])]
+    pub prepare_only: bool,
+    /// Train the arms in N child processes of one libtorch thread each (`--arm-task k/N`), after
+    /// this process has trained Uni-Hand and built the caches; then evaluate and report.
+    #[arg(long, value_name = "N", value_parser = super::positive)]
+    pub workers: Option<usize>,
     /// Where Uni-Hand, the cache build, the RU-LSTM arms and the probes run: cpu, cuda or
     /// cuda:N (a CUDA libtorch is needed; README). Data is batched on the CPU either way.
     #[arg(long, default_value = "cpu")]
@@ -212,6 +227,9 @@ impl RunArgs {
             cross_fit: None,
             cross_fit_eval: Default::default(),
             shared_vanilla: None,
+            arm_task: None,
+            prepare_only: false,
+            workers: None,
             device: ComputeDevice::CPU,
         }
     }
@@ -359,18 +377,35 @@ impl RunArgs {
     }
 }
 
-pub fn run(args: RunArgs) -> Result<RunOutcome> {
-    let t0 = std::time::Instant::now();
+/// Everything a run computes before its RU-LSTM arms.
+struct Prepared {
+    data: PathBuf,
+    root: DataRoot,
+    splits: experiments::splits::Splits,
+    out: PathBuf,
+    preset: RuLstmPreset,
+    sequences: BranchData,
+    cache: HmCache,
+    unihand: Option<RunUniHand>,
+    cross: Option<super::run_cross_fit::CrossFit>,
+    /// The enhanced arm's features, and each extra arm's.
+    added: AddedFeatures,
+    extra: Vec<(Arm, AddedFeatures)>,
+    observed_track: Option<String>,
+}
+
+/// The stages before the arms: data root, splits, sequences, Uni-Hand and its cache (trained and
+/// built, or reused), cross-fitting, and the features every adding arm adds.
+fn prepare(args: &RunArgs) -> Result<Prepared> {
     let task = args.protocol.task();
     let preset = args.rulstm_preset();
     args.check_arms()?;
-    let (data, root) = data_root(&args)?;
-    let (splits, out, sequences) = sequences_stage(&args, &root, &preset)?;
-    let branch = args.branch.name();
+    let (data, root) = data_root(args)?;
+    let (splits, out, sequences) = sequences_stage(args, &root, &preset)?;
     let (cache, unihand) = match &args.cache {
         Some(dir) => (given_cache(dir, &root)?, None),
         None => {
-            let unihand = unihand_stage(&args, &root, &splits)?;
+            let unihand = unihand_stage(args, &root, &splits)?;
             let cache = cache_stage(
                 &root,
                 &unihand.trained.model,
@@ -393,16 +428,15 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
         _ => None,
     };
     let added = hm_features(
-        &args,
+        args,
         &root,
         &cache,
         cross.as_ref(),
         &sequences,
         Default::default(),
     )?;
-    let probes = probe_stage(&args, &root, &sequences, &added);
     let (extra, observed_track) = extra_arms_stage(
-        &args,
+        args,
         &root,
         &splits,
         &sequences,
@@ -411,8 +445,93 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
         cross.as_ref(),
         &added,
     )?;
-    let extra_refs: Vec<(Arm, &AddedFeatures)> = extra.iter().map(|(a, f)| (*a, f)).collect();
-    let arms = arms_stage(&args, &root, &sequences, &added, &extra_refs, &preset, &out)?;
+    Ok(Prepared {
+        data,
+        root,
+        splits,
+        out,
+        preset,
+        sequences,
+        cache,
+        unihand,
+        cross,
+        added,
+        extra,
+        observed_track,
+    })
+}
+
+/// `run --arm-task K/N`: the stages before the arms (Uni-Hand and its caches reused when built),
+/// then only task K's share of the (seed, arm) trainings into the run folder's checkpoints, and
+/// no report. A run without `--arm-task` afterwards evaluates every arm from its checkpoints and
+/// writes the report (`run --workers N`, scripts/slurm/run_arms.sbatch).
+pub fn run_arm_task(args: RunArgs, task: ShardSpec) -> Result<()> {
+    let t0 = std::time::Instant::now();
+    let p = prepare(&args)?;
+    let extra_refs: Vec<(Arm, &AddedFeatures)> = p.extra.iter().map(|(a, f)| (*a, f)).collect();
+    let arms = arms_stage(&args, &p, &extra_refs, Some(task))?;
+    eprintln!(
+        "arm task {}/{}: {} (seed, arm) trainings done in {} ({:.1} s); run without --arm-task to evaluate every arm and write the report",
+        task.shard,
+        task.of,
+        arms.all().len(),
+        p.out.join("checkpoints").display(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+pub fn run(args: RunArgs) -> Result<RunOutcome> {
+    let t0 = std::time::Instant::now();
+    let p = prepare(&args)?;
+    finish(args, p, t0)
+}
+
+/// `experiments run`: [`run`], or with `--arm-task` a share of the arms ([`run_arm_task`]), or
+/// with `--workers N` the arms trained by N child processes first ([`super::run_workers`]).
+pub fn run_command(args: RunArgs) -> Result<()> {
+    if let Some(task) = args.arm_task {
+        return run_arm_task(args, task);
+    }
+    if args.prepare_only {
+        let p = prepare(&args)?;
+        eprintln!(
+            "prepared {} (Uni-Hand and caches in .cache/); the arms are next",
+            p.out.display()
+        );
+        return Ok(());
+    }
+    match args.workers {
+        Some(n) if n > 1 => {
+            let t0 = std::time::Instant::now();
+            let p = prepare(&args)?;
+            super::run_workers::train_in_children(n, &p.out)?;
+            finish(args, p, t0).map(|_| ())
+        }
+        _ => run(args).map(|_| ()),
+    }
+}
+
+/// Probes, the arms (resumed where trained), the comparisons and the report.
+fn finish(args: RunArgs, p: Prepared, t0: std::time::Instant) -> Result<RunOutcome> {
+    let task = args.protocol.task();
+    let branch = args.branch.name();
+    let probes = probe_stage(&args, &p.root, &p.sequences, &p.added);
+    let extra_refs: Vec<(Arm, &AddedFeatures)> = p.extra.iter().map(|(a, f)| (*a, f)).collect();
+    let arms = arms_stage(&args, &p, &extra_refs, None)?;
+    let Prepared {
+        data,
+        splits,
+        out,
+        preset,
+        sequences,
+        cache,
+        unihand,
+        cross,
+        added,
+        observed_track,
+        ..
+    } = &p;
     let comparison = experiments::report::paired_table(
         &arms.vanilla,
         &arms.enhanced,
@@ -425,7 +544,7 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
         experiments::report::arms::arms_section(&arms, &arm_comparisons, step_header(task));
     let report = RunReport {
         title: format!("{:?}, {branch} branch", args.protocol),
-        data: &data,
+        data,
         synthetic: args.data.is_none().then(|| {
             format!(
                 "`small`, {} family, seed {}, hand signal {}",
@@ -435,7 +554,7 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
             )
         }),
         seeds: args.seeds,
-        preset: &preset,
+        preset,
         control: args.control,
         device: args.device.to_string(),
         seconds: t0.elapsed().as_secs_f64(),
@@ -445,27 +564,27 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
         steps: args.protocol.steps(),
         trajectories: unihand.as_ref().map(|u| &u.trajectories),
         deviations: experiments::report::run::deviations(
-            &preset,
+            preset,
             task,
             added.scaling,
             args.injection(),
             unihand.as_ref().map(|u| &u.cfg),
-            &cache,
+            cache,
         ),
         splits: splits.describe(),
         probes: &probes,
         class_prior: experiments::probe::class_prior_top5(&sequences.train, &sequences.val),
         injection: args.injection(),
         arms_section,
-        observed_track,
+        observed_track: observed_track.clone(),
         cross_fit: cross.as_ref().map(|c| &c.record),
     };
     write_outputs(
         &args,
-        &out,
+        out,
         &report,
         &arm_comparisons,
-        &cache,
+        cache,
         unihand.as_ref(),
     )?;
     println!("{}\n{}", comparison.table, comparison.verdict);
@@ -845,28 +964,31 @@ fn extra_arms_stage(
     Ok((out, described))
 }
 
+/// The RU-LSTM arms over the seeds (with `task`, only its share of the (seed, arm) trainings).
 fn arms_stage(
     args: &RunArgs,
-    root: &DataRoot,
-    sequences: &BranchData,
-    added: &AddedFeatures,
+    p: &Prepared,
     extra: &[(Arm, &AddedFeatures)],
-    preset: &RuLstmPreset,
-    out: &Path,
+    task: Option<ShardSpec>,
 ) -> Result<ArmResults> {
     let bar = progress_bar("RU-LSTM arms [{bar:30}] {pos}/{len}, eta {eta}");
-    bar.set_length((2 + extra.len()) as u64 * args.seeds as u64);
+    let jobs = (2 + extra.len()) * args.seeds;
+    let share = task.map_or(jobs, |t| (t.shard..jobs).step_by(t.of).count());
+    bar.set_length(share as u64);
     let arms = experiments::arms::train_arms(
-        root,
-        sequences,
-        added,
+        &p.root,
+        &p.sequences,
+        &p.added,
         extra,
         args.injection(),
-        preset,
+        &p.preset,
         args.seeds,
-        out,
+        &p.out,
         args.shared_vanilla.as_deref(),
-        args.device.tch(),
+        experiments::arms::ArmWork {
+            device: args.device.tch(),
+            task,
+        },
         &mut |r| {
             // suspend, not println: a hidden bar (stderr not a terminal) drops println's lines
             bar.suspend(|| {

@@ -1,0 +1,149 @@
+//! The RU-LSTM arms of a run split over processes: `run --arm-task K/N` shares, `run --workers N`,
+//! and a Slurm job array (scripts/slurm/submit_run.sh) all give the report of one plain run.
+//! Every process here uses one libtorch thread, so the numbers must agree exactly.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+#[path = "support/slurm.rs"]
+mod slurm;
+mod support;
+use support::tiny;
+
+/// `experiments run anticipation` on the tiny world with 2 seeds of 2 epochs, one thread.
+fn run(cwd: &Path, data: &Path, out: &Path, extra: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_experiments"))
+        .current_dir(cwd)
+        .args(["run", "anticipation", "--data"])
+        .arg(data)
+        .args(["--seeds", "2", "--epochs", "2", "--out"])
+        .arg(out)
+        .args(extra)
+        .env("RUST_BACKTRACE", "0")
+        .env("OMP_NUM_THREADS", "1")
+        .env("MKL_NUM_THREADS", "1")
+        .output()
+        .expect("the experiments binary runs")
+}
+
+fn ok(o: &Output) {
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+/// The paired comparison and every arm's per-seed metrics of a finished run.
+fn results(out: &Path) -> (serde_json::Value, serde_json::Value) {
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+    let metrics = j["results"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| (r["arm"].clone(), r["seed"].clone(), r["metrics"].clone()))
+        .collect::<Vec<_>>();
+    (
+        j["comparison"].clone(),
+        serde_json::to_value(metrics).unwrap(),
+    )
+}
+
+fn trained(out: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(out.join("checkpoints"))
+        .map(|d| {
+            d.flatten()
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort();
+    v
+}
+
+#[test]
+fn arm_tasks_and_workers_give_the_report_of_one_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = tiny(dir.path());
+    let whole = dir.path().join("whole");
+    ok(&run(dir.path(), &data, &whole, &[]));
+
+    // three shares of the four (seed, arm) trainings: seed 0 vanilla, enhanced, seed 1 ...
+    let shared = dir.path().join("shared");
+    ok(&run(dir.path(), &data, &shared, &["--arm-task", "0/3"]));
+    assert_eq!(trained(&shared), ["enhanced-seed1", "vanilla-seed0"]);
+    assert!(
+        !shared.join("report.md").exists(),
+        "a share writes no report"
+    );
+    ok(&run(dir.path(), &data, &shared, &["--arm-task", "1/3"]));
+    ok(&run(dir.path(), &data, &shared, &["--arm-task", "2/3"]));
+    assert_eq!(trained(&shared).len(), 4);
+    ok(&run(dir.path(), &data, &shared, &[]));
+    assert_eq!(results(&shared), results(&whole));
+
+    let workers = dir.path().join("workers");
+    ok(&run(dir.path(), &data, &workers, &["--workers", "2"]));
+    assert!(workers.join("workers/task-1-of-2.log").exists());
+    assert_eq!(results(&workers), results(&whole));
+
+    let bad = run(dir.path(), &data, &workers, &["--arm-task", "2/2"]);
+    let e = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        !bad.status.success() && e.contains("--arm-task") && e.contains("0 <= K < N"),
+        "{e}"
+    );
+}
+
+/// The cluster path: scripts/slurm/submit_run.sh submits the prepare job, a 2-task array of
+/// `run --arm-task K/2` and the report job to a real Slurm; the report equals one plain run's.
+#[test]
+fn arms_as_a_slurm_array_give_the_report_of_one_run() {
+    if !slurm::slurm_answers() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let data = tiny(dir.path());
+    let out = dir.path().join("array");
+    let script = testkit::workspace_root().join("scripts/slurm/submit_run.sh");
+    let o = Command::new("timeout")
+        .arg("900")
+        .arg("bash")
+        .arg(&script)
+        .current_dir(dir.path())
+        .env(
+            "RUN_ARGS",
+            format!(
+                "anticipation --data {} --seeds 2 --epochs 2",
+                data.display()
+            ),
+        )
+        .env("OUT", &out)
+        .env("TASKS", "2")
+        .env("EXPERIMENTS", env!("CARGO_BIN_EXE_experiments"))
+        .env("CPUS", "1")
+        .env("PREP_CPUS", "1")
+        .env("MEM", "2G")
+        .env("WAIT", "1")
+        .output()
+        .expect("bash runs the submit script");
+    let logs: Vec<String> = std::fs::read_dir(out.join("logs"))
+        .map(|d| {
+            d.flatten()
+                .map(|e| {
+                    let text = std::fs::read_to_string(e.path()).unwrap_or_default();
+                    format!("== {}\n{text}", e.path().display())
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    assert!(
+        o.status.success() && out.join("report.md").exists(),
+        "submit_run.sh: {}\n{}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr),
+        logs.join("\n")
+    );
+    assert_eq!(trained(&out).len(), 4);
+    // the same Uni-Hand and cache (.cache/ of the submit folder), the arms on one thread
+    let whole = dir.path().join("whole");
+    ok(&run(dir.path(), &data, &whole, &[]));
+    assert_eq!(results(&out), results(&whole));
+}
