@@ -1,6 +1,7 @@
 //! `run --workers N`: the RU-LSTM arms trained by N child processes (`run --arm-task k/N`), one
 //! libtorch thread each. Most of the quick preset's RU-LSTM ops are below the size libtorch
-//! spreads over threads, so processes, not threads, use the cores (measured in docs/runs.md);
+//! spreads over threads, so processes use the cores better than threads (two one-thread workers
+//! train the main job's arms 1.35 times faster than one two-thread process, docs/runs.md);
 //! processes also keep each arm's random draws its own (libtorch's generator is per process).
 
 use anyhow::{bail, Context, Result};
