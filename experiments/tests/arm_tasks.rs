@@ -124,16 +124,7 @@ fn arms_as_a_slurm_array_give_the_report_of_one_run() {
         .env("WAIT", "1")
         .output()
         .expect("bash runs the submit script");
-    let logs: Vec<String> = std::fs::read_dir(out.join("logs"))
-        .map(|d| {
-            d.flatten()
-                .map(|e| {
-                    let text = std::fs::read_to_string(e.path()).unwrap_or_default();
-                    format!("== {}\n{text}", e.path().display())
-                })
-                .collect()
-        })
-        .unwrap_or_default();
+    let logs = slurm::logs(&out.join("logs"));
     assert!(
         o.status.success() && out.join("report.md").exists(),
         "submit_run.sh: {}\n{}\n{}",

@@ -621,16 +621,7 @@ fn a_sharded_build_on_slurm_merges_into_the_unsharded_cache() {
         .env("WAIT", "1")
         .output()
         .expect("bash runs the submit script");
-    let logs: Vec<String> = std::fs::read_dir(sharded.join("logs"))
-        .map(|d| {
-            d.flatten()
-                .map(|e| {
-                    let text = std::fs::read_to_string(e.path()).unwrap_or_default();
-                    format!("== {}\n{text}", e.path().display())
-                })
-                .collect()
-        })
-        .unwrap_or_default();
+    let logs = slurm::logs(&sharded.join("logs"));
     assert!(
         o.status.success(),
         "submit_cache.sh: {}\n{}\n{}",

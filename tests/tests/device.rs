@@ -8,24 +8,10 @@ use experiments::data_root::DataRoot;
 use experiments::splits::{SelectionSpec, Splits};
 use experiments::synth::{generate, Preset, World, WorldConfig};
 use hmf::forecast::forecast;
-use hmf::model::UniHandConfig;
 use rulstm::dataset::Task;
 use tch::Device;
 
-fn tiny_cfg(feat: usize) -> UniHandConfig {
-    UniHandConfig {
-        latent: 16,
-        decoder_hidden: vec![16, 8],
-        hmf_gap: 333,
-        recipe: hmf::model::TrainingRecipe {
-            epochs: 1,
-            batch_size: 32,
-            max_windows_per_epoch: Some(256),
-            ..UniHandConfig::quick(feat).recipe
-        },
-        ..UniHandConfig::quick(feat)
-    }
-}
+mod support;
 
 #[test]
 fn the_pipeline_runs_on_cuda_where_one_is_visible() {
@@ -49,7 +35,8 @@ fn the_pipeline_runs_on_cuda_where_one_is_visible() {
 
     // Uni-Hand trains on the GPU; the same weights loaded on the CPU forecast the same windows
     // (the noise is drawn on the CPU, so only the kernels differ)
-    let cfg = tiny_cfg(root.rgb.dim());
+    let mut cfg = support::tiny_cfg(root.rgb.dim());
+    cfg.recipe.max_windows_per_epoch = Some(256);
     let set = experiments::unihand_job::windows(&root, &splits.fit, &cfg).unwrap();
     let ck = dir.path().join("unihand");
     let trained =

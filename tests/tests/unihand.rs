@@ -10,6 +10,9 @@ use hmf::{HandTracks, Homographies};
 use std::path::Path;
 use tch::{nn, Device, Kind, Tensor};
 
+mod support;
+use support::tiny_cfg;
+
 fn tiny(dir: &Path) -> std::path::PathBuf {
     let out = dir.join("tiny");
     generate(
@@ -26,20 +29,6 @@ fn moments() -> Vec<Moment> {
         .map(Moment::Anticipation)
         .chain((0..8).map(Moment::EarlyRecognition))
         .collect()
-}
-
-fn tiny_cfg(feat: usize) -> UniHandConfig {
-    UniHandConfig {
-        latent: 16,
-        decoder_hidden: vec![16, 8],
-        hmf_gap: 333,
-        recipe: hmf::model::TrainingRecipe {
-            epochs: 1,
-            batch_size: 32,
-            ..UniHandConfig::quick(feat).recipe
-        },
-        ..UniHandConfig::quick(feat)
-    }
 }
 
 #[test]

@@ -519,19 +519,6 @@ fn finish(args: RunArgs, p: Prepared, t0: std::time::Instant) -> Result<RunOutco
     let probes = probe_stage(&args, &p.root, &p.sequences, &p.added);
     let extra_refs: Vec<(Arm, &AddedFeatures)> = p.extra.iter().map(|(a, f)| (*a, f)).collect();
     let arms = arms_stage(&args, &p, &extra_refs, None)?;
-    let Prepared {
-        data,
-        splits,
-        out,
-        preset,
-        sequences,
-        cache,
-        unihand,
-        cross,
-        added,
-        observed_track,
-        ..
-    } = &p;
     let comparison = experiments::report::paired_table(
         &arms.vanilla,
         &arms.enhanced,
@@ -544,7 +531,7 @@ fn finish(args: RunArgs, p: Prepared, t0: std::time::Instant) -> Result<RunOutco
         experiments::report::arms::arms_section(&arms, &arm_comparisons, step_header(task));
     let report = RunReport {
         title: format!("{:?}, {branch} branch", args.protocol),
-        data,
+        data: &p.data,
         synthetic: args.data.is_none().then(|| {
             format!(
                 "`small`, {} family, seed {}, hand signal {}",
@@ -554,7 +541,7 @@ fn finish(args: RunArgs, p: Prepared, t0: std::time::Instant) -> Result<RunOutco
             )
         }),
         seeds: args.seeds,
-        preset,
+        preset: &p.preset,
         control: args.control,
         device: args.device.to_string(),
         seconds: t0.elapsed().as_secs_f64(),
@@ -562,35 +549,35 @@ fn finish(args: RunArgs, p: Prepared, t0: std::time::Instant) -> Result<RunOutco
         arms: &arms,
         step_header: step_header(task),
         steps: args.protocol.steps(),
-        trajectories: unihand.as_ref().map(|u| &u.trajectories),
+        trajectories: p.unihand.as_ref().map(|u| &u.trajectories),
         deviations: experiments::report::run::deviations(
-            preset,
+            &p.preset,
             task,
-            added.scaling,
+            p.added.scaling,
             args.injection(),
-            unihand.as_ref().map(|u| &u.cfg),
-            cache,
+            p.unihand.as_ref().map(|u| &u.cfg),
+            &p.cache,
         ),
-        splits: splits.describe(),
+        splits: p.splits.describe(),
         probes: &probes,
-        class_prior: experiments::probe::class_prior_top5(&sequences.train, &sequences.val),
+        class_prior: experiments::probe::class_prior_top5(&p.sequences.train, &p.sequences.val),
         injection: args.injection(),
         arms_section,
-        observed_track: observed_track.clone(),
-        cross_fit: cross.as_ref().map(|c| &c.record),
+        observed_track: p.observed_track.clone(),
+        cross_fit: p.cross.as_ref().map(|c| &c.record),
     };
     write_outputs(
         &args,
-        out,
+        &p.out,
         &report,
         &arm_comparisons,
-        cache,
-        unihand.as_ref(),
+        &p.cache,
+        p.unihand.as_ref(),
     )?;
     println!("{}\n{}", comparison.table, comparison.verdict);
     eprintln!(
         "wrote {}/report.md, results.json, results.csv and plots ({:.1} s)",
-        out.display(),
+        p.out.display(),
         t0.elapsed().as_secs_f64()
     );
     Ok(RunOutcome {

@@ -21,3 +21,17 @@ pub fn slurm_answers() -> bool {
     }
     ok
 }
+
+/// Every file of a jobs' log folder, each headed by its path (for a failing test's message).
+pub fn logs(dir: &std::path::Path) -> Vec<String> {
+    std::fs::read_dir(dir)
+        .map(|d| {
+            d.flatten()
+                .map(|e| {
+                    let text = std::fs::read_to_string(e.path()).unwrap_or_default();
+                    format!("== {}\n{text}", e.path().display())
+                })
+                .collect()
+        })
+        .unwrap_or_default()
+}
