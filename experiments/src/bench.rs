@@ -25,7 +25,7 @@ fn run(
     clips: usize,
     per_shard: usize,
     device: ComputeDevice,
-) -> (f64, f64, f64) {
+) -> Built {
     let _ = std::fs::remove_dir_all(out);
     let st = Command::new(exe)
         .args(["cache", "build", "--data"])
@@ -49,11 +49,27 @@ fn run(
     assert!(st.success());
     let j: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("build.json")).unwrap()).unwrap();
-    (
-        j["clips_per_s"].as_f64().unwrap(),
-        j["peak_rss_gb"].as_f64().unwrap(),
-        j["summary"]["seconds"].as_f64().unwrap(),
-    )
+    Built {
+        clips_per_s: j["clips_per_s"].as_f64().unwrap(),
+        peak_gb: j["peak_rss_gb"].as_f64().unwrap(),
+        seconds: j["summary"]["seconds"].as_f64().unwrap(),
+        usable_windows: j["summary"]["usable_windows"].as_f64().unwrap(),
+    }
+}
+
+/// What one cache build measured.
+struct Built {
+    clips_per_s: f64,
+    peak_gb: f64,
+    seconds: f64,
+    usable_windows: f64,
+}
+
+/// Matmul FLOPs of one window's sampling run at `cfg` (padding and unusable windows excluded).
+fn window_flops(cfg: &UniHandConfig) -> f64 {
+    let s = hmf::diffusion::Schedule::sqrt_spaced(cfg.diffusion_steps);
+    let visits = |gap| s.gap_indices(gap).len();
+    hmf::flops::sampling_run(cfg, 1, visits(cfg.emf_gap), visits(cfg.hmf_gap))
 }
 
 /// Builds caches of `base`, 2 `base` and 4 `base` clips with the quick preset (and, with
@@ -88,19 +104,21 @@ pub fn cache(
             "paper",
             UniHandConfig::paper(feat),
             if sizes.is_empty() { vec![1] } else { sizes },
-            1,
+            32,
         ));
     }
+    let peak = common::machine::matmul_peak_gflops(device.tch());
     say!(
-        "world: small ({}), {} threads, device {device}",
+        "world: small ({}), {} threads, device {device}, matmul peak {peak:.1} GFLOP/s",
         data.display(),
         tch::get_num_threads()
     );
     for (name, cfg, sizes, per_shard) in presets {
         let ck: PathBuf = tmp.path().join(name);
         checkpoint(&cfg, &ck);
+        let per_window = window_flops(&cfg);
         for n in sizes {
-            let (cps, peak, secs) = run(
+            let b = run(
                 exe,
                 &data,
                 &ck,
@@ -109,7 +127,9 @@ pub fn cache(
                 per_shard,
                 device,
             );
-            say!("{name}: {n} clips ({per_shard} per shard, 44 windows each): {secs:.1} s, {cps:.2} clips/s, peak memory {peak:.3} GB");
+            let flops = per_window * b.usable_windows;
+            say!("{name}: {n} clips ({per_shard} per shard, 44 windows each, {} usable): {:.1} s, {:.4} clips/s = {:.2} s a clip, peak memory {:.3} GB; {:.1} GFLOP counted ({:.1} GFLOP/s, {:.0} % of peak; at the peak {:.2} s a clip)",
+                b.usable_windows, b.seconds, b.clips_per_s, 1.0 / b.clips_per_s, b.peak_gb, flops / 1e9, flops / b.seconds / 1e9, 100.0 * flops / b.seconds / 1e9 / peak, flops / 1e9 / peak / n as f64);
         }
     }
     lines

@@ -271,22 +271,31 @@ pub fn build(
         summary.usable_windows += set.usable.iter().filter(|&&u| u).count();
         summary.visual_fallbacks += set.stats.visual_fallbacks;
         summary.no_visual_history += set.stats.no_visual_history;
-        let idx: Vec<i64> = (0..set.len() as i64).collect();
-        let latents = if meta.pooling.past_only() && !meta.pooling.sequences {
-            // the past tokens [n, N_p, d] are sampling's anchored ones: no noise, no visit
-            hmf::forecast::past_tokens(model, &set, &idx)
-        } else {
-            // mean over samples of the full latent sequences [n, L, d]
-            let mut latents = Tensor::zeros(
-                [set.len() as i64, l as i64, d as i64],
-                (Kind::Float, tch::Device::Cpu),
-            );
-            for k in 0..meta.pooling.samples.max(1) {
-                let (_, lat) = forecast(model, &set, &idx, sample_seed(meta.seed, k));
-                latents += lat;
-            }
-            latents / meta.pooling.samples.max(1) as f64
-        };
+        // only usable windows are forecast (the others are never read); a window's output does
+        // not depend on the others in its compute batch, so this changes no value
+        let idx: Vec<i64> = (0..set.len() as i64)
+            .filter(|&i| set.usable[i as usize])
+            .collect();
+        let rows = Tensor::from_slice(&idx);
+        let mut latents = Tensor::zeros(
+            [set.len() as i64, l as i64, d as i64],
+            (Kind::Float, tch::Device::Cpu),
+        );
+        if !idx.is_empty() {
+            let computed = if meta.pooling.past_only() && !meta.pooling.sequences {
+                // the past tokens [n, N_p, d] are sampling's anchored ones: no noise, no visit
+                hmf::forecast::past_tokens(model, &set, &idx)
+            } else {
+                // mean over samples of the full latent sequences [n, L, d]
+                let mut sum = forecast(model, &set, &idx, sample_seed(meta.seed, 0)).1;
+                for k in 1..meta.pooling.samples.max(1) {
+                    sum += forecast(model, &set, &idx, sample_seed(meta.seed, k)).1;
+                }
+                sum / meta.pooling.samples.max(1) as f64
+            };
+            let width = computed.size()[1];
+            latents = latents.narrow(1, 0, width).index_copy(0, &rows, &computed);
+        }
         let pooled =
             latents
                 .narrow(1, from as i64, (to - from) as i64)

@@ -1,6 +1,6 @@
 //! Uni-Hand speed; the code is `hmf::bench`. Run: `cargo bench -p hmf --bench unihand`
 //! (UNIHAND_BENCH_PRESET=quick|paper, UNIHAND_BENCH_REPS, UNIHAND_BENCH_DSTATE, UNIHAND_BENCH_BATCH,
-//! BENCH_DEVICE=cpu|cuda|cuda:N).
+//! UNIHAND_BENCH_GAP (the HMF gap of the full sampling run), BENCH_DEVICE=cpu|cuda|cuda:N).
 
 use hmf::model::UniHandConfig;
 
@@ -14,6 +14,9 @@ fn main() {
     };
     if let Some(s) = env("UNIHAND_BENCH_DSTATE") {
         cfg.d_state = s;
+    }
+    if let Some(g) = env("UNIHAND_BENCH_GAP") {
+        cfg.hmf_gap = g;
     }
     if let Some(b) = env("UNIHAND_BENCH_BATCH") {
         cfg.recipe.batch_size = b;

@@ -160,11 +160,26 @@ impl TransformerStage {
         }
     }
     pub fn forward(&self, h: &Tensor, context: Option<&Tensor>, train: bool) -> Tensor {
+        self.forward_queries(h, 0, context, train)
+    }
+
+    /// The stage's output for tokens `from..` only [B, L - from, D]: every token is a key and
+    /// value of the self-attention, only those are queries (LayerNorms, MLP and residuals act
+    /// per token), so this is the same as `forward(..).narrow(1, from, ..)` at less cost.
+    pub fn forward_queries(
+        &self,
+        h: &Tensor,
+        from: i64,
+        context: Option<&Tensor>,
+        train: bool,
+    ) -> Tensor {
+        let len = h.size()[1] - from;
         let x = self.ln1.forward(h);
-        let mut h = h + self
-            .self_attn
-            .forward(&x, &x, train, self.dropout)
-            .dropout(self.dropout, train);
+        let mut h = h.narrow(1, from, len)
+            + self
+                .self_attn
+                .forward(&x.narrow(1, from, len), &x, train, self.dropout)
+                .dropout(self.dropout, train);
         if let (Some((ln2, cross)), Some(ctx)) = (&self.cross, context) {
             h = &h
                 + cross

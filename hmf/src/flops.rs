@@ -11,20 +11,20 @@ fn linear(rows: f64, i: usize, o: usize) -> f64 {
 
 /// One Mamba layer over `rows` = B x L tokens.
 pub fn mamba_layer(cfg: &MambaConfig, rows: f64) -> f64 {
-    let (d, ei, r, n, k) = (
-        cfg.d_model,
-        cfg.d_inner(),
-        cfg.dt_rank(),
-        cfg.d_state,
-        cfg.d_conv,
-    );
-    linear(rows, d, 2 * ei) // in_proj
+    eam_layer(cfg, rows, cfg.d_model, cfg.d_model)
+}
+
+/// One Mamba layer whose in_proj reads `input` of its `d_model` channels (the rest given as
+/// precomputed motion terms) and whose out_proj makes only the `kept` channels.
+fn eam_layer(cfg: &MambaConfig, rows: f64, input: usize, kept: usize) -> f64 {
+    let (ei, r, n, k) = (cfg.d_inner(), cfg.dt_rank(), cfg.d_state, cfg.d_conv);
+    linear(rows, input, 2 * ei) // in_proj
         + 2.0 * rows * (ei * k) as f64 // depthwise conv
         + linear(rows, ei, r + 2 * n) // x_proj
         + linear(rows, r, ei) // dt_proj
         + 2.0 * rows * (ei * n) as f64 // delta x B (the scan's input)
         + 2.0 * rows * (ei * n) as f64 // h . C read-out
-        + linear(rows, ei, d) // out_proj
+        + linear(rows, ei, kept) // out_proj
 }
 
 fn mlp(rows: f64, sizes: &[usize]) -> f64 {
@@ -72,20 +72,41 @@ pub fn emf_call(cfg: &UniHandConfig, b: f64) -> f64 {
         + linear(rows, cfg.latent, cfg.latent)
 }
 
-/// One HMF denoiser call (egomotion-aware Mamba at width 2f, then the Transformer stage).
-pub fn hmf_call(cfg: &UniHandConfig, b: f64) -> f64 {
-    let (d, l) = (cfg.latent, cfg.seq_len() as f64);
-    let rows = b * l;
-    let mc = MambaConfig {
+fn eam_config(cfg: &UniHandConfig) -> MambaConfig {
+    MambaConfig {
         d_state: cfg.d_state,
         ..MambaConfig::new(cfg.eam_width(), cfg.hmf_layers)
-    };
-    let attention = 4.0 * linear(rows, d, d) + 2.0 * 2.0 * b * l * l * d as f64;
-    let transformer = attention + mlp(rows, &[d, cfg.mlp_ratio * d, d]);
+    }
+}
+
+/// One HMF denoiser call as training makes it: the egomotion-aware Mamba at width 2f (only
+/// the f kept channels of each out_proj), then the Transformer stage, for every token.
+pub fn hmf_call(cfg: &UniHandConfig, b: f64) -> f64 {
+    hmf_queries(cfg, b, cfg.seq_len(), cfg.eam_width())
+}
+
+/// One HMF visit of sampling: the motion half of each in_proj is given (see
+/// [`motion_terms`]), and only the N_f future tokens are Transformer queries and outputs.
+pub fn hmf_visit(cfg: &UniHandConfig, b: f64) -> f64 {
+    hmf_queries(cfg, b, cfg.window.n_future, cfg.latent)
+}
+
+/// The motion terms of a sampling run's HMF, computed once: W_m (m w_m) in every EAM layer.
+pub fn motion_terms(cfg: &UniHandConfig, b: f64) -> f64 {
+    let mc = eam_config(cfg);
+    let rows = b * cfg.seq_len() as f64;
+    cfg.hmf_layers as f64 * linear(rows, cfg.latent, 2 * mc.d_inner())
+}
+
+fn hmf_queries(cfg: &UniHandConfig, b: f64, queries: usize, in_proj_input: usize) -> f64 {
+    let (d, l) = (cfg.latent, cfg.seq_len() as f64);
+    let (rows, q) = (b * l, b * queries as f64);
+    let attention = 2.0 * linear(rows, d, d) + 2.0 * linear(q, d, d) + 2.0 * 2.0 * q * l * d as f64;
+    let transformer = attention + mlp(q, &[d, cfg.mlp_ratio * d, d]);
     token_input(cfg, b)
-        + cfg.hmf_layers as f64 * mamba_layer(&mc, rows)
+        + cfg.hmf_layers as f64 * eam_layer(&eam_config(cfg), rows, in_proj_input, d)
         + transformer
-        + linear(rows, d, d)
+        + linear(q, d, d)
 }
 
 /// A training step: encoders, one EMF and one HMF call, the decoder twice; backward counted as
@@ -100,7 +121,8 @@ pub fn sampling_run(cfg: &UniHandConfig, b: usize, emf_visits: usize, hmf_visits
     let b = b as f64;
     encoders(cfg, b, 1.0)
         + emf_visits as f64 * emf_call(cfg, b)
-        + hmf_visits as f64 * hmf_call(cfg, b)
+        + motion_terms(cfg, b)
+        + hmf_visits as f64 * hmf_visit(cfg, b)
 }
 
 #[cfg(test)]
@@ -115,5 +137,9 @@ mod tests {
         let rows = 64.0 * 14.0;
         assert!(hmf_call(&cfg, 64.0) > 2.0 * rows * 2048.0 * 8192.0);
         assert!(training_step(&cfg, 64) > 3.0 * hmf_call(&cfg, 64.0));
+        // a sampling visit leaves out the motion half of in_proj and the past tokens' queries
+        let saved = hmf_call(&cfg, 64.0) - hmf_visit(&cfg, 64.0);
+        assert!(saved > cfg.hmf_layers as f64 * 2.0 * rows * 1024.0 * 8192.0);
+        assert_eq!(motion_terms(&cfg, 64.0), 2.0 * 2.0 * rows * 1024.0 * 8192.0);
     }
 }

@@ -21,6 +21,7 @@ pub mod forecast;
 pub mod losses;
 pub mod mamba;
 pub mod model;
+pub mod scan;
 pub mod text;
 pub mod train;
 pub mod voxel;

@@ -168,6 +168,10 @@ impl MambaBlock {
         let parts = dbc.split_with_sizes([r, n, n], -1);
         let delta = self.dt_proj.forward(&parts[0]).softplus(); // [B, L, ED]
         let (b, c) = (&parts[1], &parts[2]); // [B, L, N]
+        let skip = &self.d * x;
+        if let Some(y) = crate::scan::selective_scan(&delta, x, &a, b, c, &skip) {
+            return y; // sampling: the fused form, no [B, L, ED, N] tensor
+        }
         let delta_a = (delta.unsqueeze(-1) * &a).exp(); // [B, L, ED, N]
         let bx = (&delta * x).unsqueeze(-1) * b.unsqueeze(2); // [B, L, ED, N]
                                                               // unbind (one stack in the backward) rather than select per step (a full-size zero
@@ -179,14 +183,19 @@ impl MambaBlock {
             h = a_t * &h + b_t;
             ys.push(h.matmul(c_t).squeeze_dim(-1)); // [B, ED]
         }
-        Tensor::stack(&ys, 1) + &self.d * x
+        Tensor::stack(&ys, 1) + skip
     }
 
     /// in_proj -> (x, z); x: causal depthwise conv (crop to L), SiLU, scan; out_proj(y * SiLU(z)).
     pub fn forward(&self, x: &Tensor) -> Tensor {
-        let l = x.size()[1];
+        self.mix(&self.in_proj.forward(x), self.out_proj.ws.size()[0])
+    }
+
+    /// Everything after in_proj, for its output `xz` [B, L, 2 ED], with only the first
+    /// `out_rows` output channels of out_proj computed.
+    fn mix(&self, xz: &Tensor, out_rows: i64) -> Tensor {
+        let l = xz.size()[1];
         let ei = self.cfg.d_inner() as i64;
-        let xz = self.in_proj.forward(x);
         let parts = xz.split(ei, -1);
         let xs = parts[0]
             .transpose(1, 2)
@@ -201,8 +210,12 @@ impl MambaBlock {
             .narrow(2, 0, l)
             .transpose(1, 2)
             .silu();
-        let y = self.ssm(&xs);
-        self.out_proj.forward(&(y * parts[1].silu()))
+        let y = self.ssm(&xs) * parts[1].silu();
+        if out_rows == self.out_proj.ws.size()[0] {
+            self.out_proj.forward(&y)
+        } else {
+            y.linear(&self.out_proj.ws.narrow(0, 0, out_rows), None::<Tensor>)
+        }
     }
 }
 
@@ -247,6 +260,44 @@ impl Mamba {
             .fold(x.shallow_clone(), |h, l| l.forward(&h))
     }
 
+    /// The motion channels' share of every layer of [`forward_kept`](Self::forward_kept):
+    /// fixed for a sampling run, so computed once for all its visits.
+    pub fn motion_terms(&self, motion: &Tensor, keep: i64) -> MotionTerms {
+        let m = motion.size()[2];
+        let layers = self
+            .layers
+            .iter()
+            .map(|l| {
+                let w_in = l.mixer.in_proj.ws.narrow(1, keep, m);
+                (
+                    (motion * l.norm.weight.narrow(0, keep, m)).linear(&w_in, None::<Tensor>),
+                    motion.square().sum_dim_intlist(-1, true, Kind::Float),
+                )
+            })
+            .collect();
+        MotionTerms { layers, keep }
+    }
+
+    /// The kept channels [B, L, keep] of [`forward_with_motion`](Self::forward_with_motion),
+    /// without the work it throws away: per token, in_proj(RMSNorm([h; m])) =
+    /// s (W_h (h w_h) + W_m (m w_m)) with s = (mean([h; m]^2) + eps)^-1/2, whose motion terms
+    /// are given, and only the kept rows of out_proj.
+    pub fn forward_kept(&self, x: &Tensor, terms: &MotionTerms) -> Tensor {
+        let keep = terms.keep;
+        self.layers.iter().zip(&terms.layers).fold(
+            x.narrow(-1, 0, keep),
+            |h, (l, (w_m_m, m_sq))| {
+                let width = l.norm.weight.size()[0] as f64;
+                let w_in = l.mixer.in_proj.ws.narrow(1, 0, keep);
+                let pre =
+                    (&h * l.norm.weight.narrow(0, 0, keep)).linear(&w_in, None::<Tensor>) + w_m_m;
+                let mean_sq = (h.square().sum_dim_intlist(-1, true, Kind::Float) + m_sq) / width;
+                let xz = pre * (mean_sq + l.norm.eps).rsqrt();
+                l.mixer.mix(&xz, keep) + h
+            },
+        )
+    }
+
     /// The egomotion-aware form of the public twin-diffusion code (MMTwin's "motion-driven
     /// selective scan"): before every layer the first `keep` channels of the running sequence are
     /// concatenated with the motion latents, so delta, B and C see [x; m]; the layers are
@@ -260,4 +311,12 @@ impl Mamba {
             ))
         })
     }
+}
+
+/// Per layer of an egomotion-aware Mamba, the motion channels' in_proj term W_m (m w_m)
+/// [B, L, 2 ED] and their sum of squares [B, L, 1], for the kept width `keep`.
+#[derive(Debug)]
+pub struct MotionTerms {
+    layers: Vec<(Tensor, Tensor)>,
+    keep: i64,
 }

@@ -6,7 +6,7 @@
 use crate::blocks::{mlp, mlp_zero_last, TokenInput, TransformerStage};
 use crate::diffusion::Schedule;
 use crate::losses::{total_loss, LossWeights};
-use crate::mamba::{Mamba, MambaConfig};
+use crate::mamba::{Mamba, MambaConfig, MotionTerms};
 use crate::voxel::{VoxelConfig, VoxelEncoder};
 use crate::windows::WindowConfig;
 use serde::{Deserialize, Serialize};
@@ -695,30 +695,35 @@ impl UniHand {
             .forward(&self.emf.mamba.forward(&self.emf.input.forward(x, ts)))
     }
 
-    /// The HMF denoiser's x0 prediction of HM tokens `x` at scaled timesteps `ts`, conditioned on
-    /// EM latents `motion` (past clean + future predicted) in every egomotion-aware layer.
+    /// The HMF denoiser's x0 prediction of HM tokens `x` at scaled timesteps `ts`, for tokens
+    /// `from..` [B, L - from, f] (every token still conditions them), with the EM latents
+    /// (past clean + future predicted) in every egomotion-aware layer given as their
+    /// [`motion_terms`](Self::motion_terms).
     fn hmf_x0(
         &self,
         x: &Tensor,
         ts: &Tensor,
-        motion: &Tensor,
+        motion: &MotionTerms,
         ctx: &Contexts,
         train: bool,
+        from: i64,
     ) -> Tensor {
         let h = self.hmf.input.forward(x, ts);
-        let h = self
-            .hmf
-            .eam
-            .forward_with_motion(&h, motion, self.hmf.latent)
-            .narrow(-1, 0, self.hmf.latent);
-        let mut h =
-            self.hmf
-                .stage
-                .forward(&self.hmf.ln.forward(&h), ctx.voxel_patches.as_ref(), train);
-        if let (Some(tat), Some(task)) = (&self.hmf.task_stage, &ctx.task) {
-            h = tat.forward(&h, Some(task), train);
-        }
+        let h = self.hmf.ln.forward(&self.hmf.eam.forward_kept(&h, motion));
+        let voxels = ctx.voxel_patches.as_ref();
+        let h = match (&self.hmf.task_stage, &ctx.task) {
+            (Some(tat), Some(task)) => {
+                let h = self.hmf.stage.forward(&h, voxels, train);
+                tat.forward_queries(&h, from, Some(task), train)
+            }
+            _ => self.hmf.stage.forward_queries(&h, from, voxels, train),
+        };
         self.hmf.out.forward(&h)
+    }
+
+    /// The EM latents' share of the HMF's egomotion-aware layers, once per batch.
+    fn motion_terms(&self, motion: &Tensor) -> MotionTerms {
+        self.hmf.eam.motion_terms(motion, self.hmf.latent)
     }
 
     fn masks(&self, b: i64, device: tch::Device) -> (Tensor, Tensor) {
@@ -837,7 +842,7 @@ impl UniHand {
         } else {
             hm_t
         };
-        let hm_hat = self.hmf_x0(&hm_t, &ts, &motion, &ctx, train);
+        let hm_hat = self.hmf_x0(&hm_t, &ts, &self.motion_terms(&motion), &ctx, train, 0);
         let mask_valid = Tensor::cat(
             &[
                 b.past_waypoints.select(-1, self.cfg.coords as i64),
@@ -1005,9 +1010,12 @@ impl UniHand {
         let s = &self.schedule;
         let (observed, _) = self.masks(bs, dev);
         let (rs, map) = self.posterior_schedule(&s.gap_indices(self.cfg.hmf_gap));
+        let terms = self.motion_terms(motion);
         for (k, &ti) in visits.iter().enumerate() {
             let t = Tensor::full([bs], ti, (Kind::Int64, dev));
-            let x0 = self.hmf_x0(&hm, &s.scale_timesteps(&t), motion, ctx, false);
+            // the past tokens' x0 is never read: the posterior step re-anchors them
+            let future = self.hmf_x0(&hm, &s.scale_timesteps(&t), &terms, ctx, false, np);
+            let x0 = Tensor::cat(&[hm.narrow(1, 0, np), future], 1);
             let eps = Tensor::cat(
                 &[Tensor::zeros([bs, np, d], (Kind::Float, dev)), noise(k)],
                 1,
@@ -1086,10 +1094,7 @@ impl UniHand {
         t: i64,
     ) -> (Tensor, Tensor) {
         let (bs, dev) = (past_waypoints.size()[0], past_waypoints.device());
-        let (np, nf) = (
-            self.cfg.window.n_past as i64,
-            self.cfg.window.n_future as i64,
-        );
+        let np = self.cfg.window.n_past as i64;
         let ts = self
             .schedule
             .scale_timesteps(&Tensor::full([bs], t, (Kind::Int64, dev)));
@@ -1102,15 +1107,14 @@ impl UniHand {
         );
         let anchor = self.anchor(past_waypoints);
         let hm_past = self.encode_hand(past_visual, past_waypoints, &anchor, cond);
-        let x0 = self
-            .hmf_x0(
-                &Tensor::cat(&[hm_past, hm_future.shallow_clone()], 1),
-                &ts,
-                &motion,
-                &self.contexts(cond),
-                false,
-            )
-            .narrow(1, np, nf);
+        let x0 = self.hmf_x0(
+            &Tensor::cat(&[hm_past, hm_future.shallow_clone()], 1),
+            &ts,
+            &self.motion_terms(&motion),
+            &self.contexts(cond),
+            false,
+            np,
+        );
         (self.decode(&x0, &anchor), x0)
     }
 
@@ -1210,5 +1214,66 @@ mod tests {
         let anchor = Tensor::from_slice(&[0.2f32, 0.4, 0.6, 0.8]).view([2, 2]);
         let want = m.decoder.forward(&hm) / 4.0 + anchor.unsqueeze(1);
         assert!(f64::try_from((m.decode(&hm, &anchor) - want).abs().max()).unwrap() < 1e-6);
+    }
+
+    /// The HMF's x0 in the reference form: every channel of the egomotion-aware Mamba and
+    /// every token through the Transformer stages, narrowed at the end.
+    fn reference_hmf_x0(
+        m: &UniHand,
+        x: &Tensor,
+        ts: &Tensor,
+        motion: &Tensor,
+        ctx: &Contexts,
+    ) -> Tensor {
+        let h = m.hmf.input.forward(x, ts);
+        let h = m
+            .hmf
+            .eam
+            .forward_with_motion(&h, motion, m.hmf.latent)
+            .narrow(-1, 0, m.hmf.latent);
+        let mut h = m
+            .hmf
+            .stage
+            .forward(&m.hmf.ln.forward(&h), ctx.voxel_patches.as_ref(), false);
+        if let (Some(tat), Some(task)) = (&m.hmf.task_stage, &ctx.task) {
+            h = tat.forward(&h, Some(task), false);
+        }
+        m.hmf.out.forward(&h)
+    }
+
+    #[test]
+    fn the_sampling_form_of_the_hmf_equals_the_reference_form() {
+        tch::manual_seed(3);
+        let dev = tch::Device::Cpu;
+        for text in [None, Some(6)] {
+            let vs = VarStore::new(dev);
+            let cfg = UniHandConfig {
+                text_dim: text,
+                ..UniHandConfig::quick(16)
+            };
+            let m = UniHand::new(&vs.root(), &cfg);
+            let (b, l, np) = (5, cfg.seq_len() as i64, cfg.window.n_past as i64);
+            let x = Tensor::randn([b, l, 16], (Kind::Float, dev));
+            let motion = Tensor::randn([b, l, 16], (Kind::Float, dev));
+            let ts = Tensor::from_slice(&[0i64, 3, 500, 999, 7]).to_kind(Kind::Float);
+            let cond = Conditions {
+                text: text.map(|t| Tensor::randn([b, t as i64], (Kind::Float, dev))),
+                ..Default::default()
+            };
+            let ctx = m.contexts(&cond);
+            let want = tch::no_grad(|| reference_hmf_x0(&m, &x, &ts, &motion, &ctx));
+            let terms = m.motion_terms(&motion);
+            for from in [0, np] {
+                let got = tch::no_grad(|| m.hmf_x0(&x, &ts, &terms, &ctx, false, from));
+                let want = want.narrow(1, from, l - from);
+                let d = f64::try_from((got - &want).abs().max()).unwrap();
+                let scale = f64::try_from(want.abs().max()).unwrap();
+                // float32 sums in another order: relative differences of a few 1e-6
+                assert!(
+                    d <= 1e-5 * scale.max(1.0),
+                    "text {text:?}, tokens {from}..: differs by {d} (largest value {scale})"
+                );
+            }
+        }
     }
 }

@@ -215,6 +215,13 @@ fn mamba_block_residual_stack_gradients_and_motion_variant_match() {
     assert!(d < 1e-5, "motion-concatenated output differs by {d}");
     let d = max_diff(&out.narrow(-1, 0, keep), &g["mmtwin_out_kept"]);
     assert!(d < 1e-5, "kept channels differ by {d}");
+    // the sampling form: motion terms once, only the kept channels computed
+    let kept = tch::no_grad(|| {
+        let terms = mm.motion_terms(&g["mmtwin_emb_motion"], keep);
+        mm.forward_kept(&g["mmtwin_x"], &terms)
+    });
+    let d = max_diff(&kept, &g["mmtwin_out_kept"]);
+    assert!(d < 1e-5, "kept channels of the sampling form differ by {d}");
 }
 
 #[test]

@@ -35,6 +35,10 @@ pub struct BenchArgs {
     /// Uni-Hand preset for `unihand`.
     #[arg(long, value_enum, default_value_t = super::RunPreset::Paper)]
     pub preset: super::RunPreset,
+    /// HMF gap of `unihand`'s full sampling run (default: the preset's; 9 at `paper`, 112
+    /// visits). A larger gap times fewer visits; the per-visit time is what scales.
+    #[arg(long)]
+    pub hmf_gap: Option<usize>,
     /// Clips of the smallest cache build (1x).
     #[arg(long, default_value_t = 64)]
     pub cache_clips: usize,
@@ -80,10 +84,13 @@ pub fn bench(args: BenchArgs) -> Result<()> {
         lines.extend(rulstm::bench::throughput(args.reps, args.device.tch()));
     }
     if matches!(args.which, Which::Unihand | Which::All) {
-        let cfg = match args.preset {
+        let mut cfg = match args.preset {
             super::RunPreset::Quick => hmf::model::UniHandConfig::quick(64),
             super::RunPreset::Paper => hmf::model::UniHandConfig::paper(1024),
         };
+        if let Some(gap) = args.hmf_gap {
+            cfg.hmf_gap = gap;
+        }
         lines.push("## unihand".into());
         lines.extend(hmf::bench::unihand(cfg, args.reps, args.device.tch()));
     }

@@ -1,0 +1,315 @@
+//! The selective scan of sampling, fused into one pass: h_t = exp(delta_t A) h_{t-1} +
+//! delta_t B_t x_t, y_t = h_t . C_t + D x_t, per (batch row, channel) in registers.
+//!
+//! The tensor form ([`MambaBlock::ssm`](crate::mamba::MambaBlock::ssm)) materialises
+//! [B, L, ED, N] tensors (235 MB each at the paper's sizes, batch 64) and walks them several
+//! times; at a sampling visit that memory traffic, not the matmuls, was the larger half of the
+//! time. Here each channel's N states live in registers and only the [B, L, ED] inputs and
+//! output are read and written. It has no backward, so it runs only where no input needs a
+//! gradient (sampling, the rollout of training), on the CPU, in float32.
+//!
+//! Each (row, channel) is computed alone and in the same order whatever the thread count,
+//! batch split or instruction set (the vector path does lane for lane what the scalar one
+//! does, without fused multiply-adds), so a window's output does not depend on them.
+
+use tch::{Device, Kind, Tensor};
+
+/// Channels per vector block (AVX2: 8 f32 lanes).
+const LANES: usize = 8;
+/// The largest state size N the fused scan takes (the paper's is 16); larger ones use the
+/// tensor form.
+pub const MAX_STATE: usize = 64;
+/// Below this many (row, step, channel, state) updates one thread is faster than several.
+const PARALLEL_WORK: usize = 1 << 22;
+
+/// exp(x) in float32 (Cephes' `expf`: round-to-nearest range reduction by ln 2 split in two,
+/// a degree-6 polynomial on [-ln2 / 2, ln2 / 2]; within 2 ulp of the exact value on
+/// [-87.3, 88.3], where the input is clamped: below, the result is 1e-38 instead of 0).
+/// Written with adds, multiplies and bit moves only, so a block of lanes vectorises.
+#[inline(always)]
+fn exp_f32(x: f32) -> f32 {
+    const MAGIC: f32 = 12_582_912.0; // 1.5 * 2^23: adding it rounds to an integer
+    let x = x.clamp(-87.3, 88.3);
+    let shifted = x * std::f32::consts::LOG2_E + MAGIC;
+    let k = shifted - MAGIC;
+    let ki = shifted.to_bits() as i32 - MAGIC.to_bits() as i32;
+    let r = x - k * 0.693_359_4 - k * -2.121_944_4e-4;
+    let p = 1.987_569_1e-4_f32;
+    let p = p * r + 1.398_199_9e-3;
+    let p = p * r + 8.333_452e-3;
+    let p = p * r + 4.166_579_6e-2;
+    let p = p * r + 1.666_666_5e-1;
+    let p = p * r + 0.5;
+    let e = p * (r * r) + r + 1.0;
+    e * f32::from_bits(((ki + 127) << 23) as u32)
+}
+
+/// The inputs of one scan, as flat float32 rows.
+struct Parts<'a> {
+    /// [B, L, ED] after softplus, and the conv's output x.
+    delta: &'a [f32],
+    x: &'a [f32],
+    /// A transposed to [N, ED], so a block of channels reads one state's values contiguously.
+    a_t: &'a [f32],
+    /// [B, L, N] each.
+    b: &'a [f32],
+    c: &'a [f32],
+    /// D x [B, L, ED], the skip term.
+    dx: &'a [f32],
+    l: usize,
+    ed: usize,
+    n: usize,
+}
+
+/// Channels `e0..e0 + W` of batch row `row` over every step; `y` is that row's [L, ED] output.
+#[inline(always)]
+fn block<const W: usize>(p: &Parts, row: usize, e0: usize, y: &mut [f32]) {
+    let (l, ed, n) = (p.l, p.ed, p.n);
+    let mut h = [[0f32; W]; MAX_STATE];
+    for t in 0..l {
+        let at = (row * l + t) * ed + e0;
+        let mut dt = [0f32; W];
+        let mut dx = [0f32; W];
+        for j in 0..W {
+            dt[j] = p.delta[at + j];
+            dx[j] = dt[j] * p.x[at + j];
+        }
+        let bc = (row * l + t) * n;
+        let mut acc = [0f32; W];
+        for (k, hk) in h.iter_mut().enumerate().take(n) {
+            let (bk, ck) = (p.b[bc + k], p.c[bc + k]);
+            let a = &p.a_t[k * ed + e0..k * ed + e0 + W];
+            for j in 0..W {
+                hk[j] = exp_f32(dt[j] * a[j]) * hk[j] + dx[j] * bk;
+                acc[j] += hk[j] * ck;
+            }
+        }
+        for j in 0..W {
+            y[t * ed + e0 + j] = acc[j] + p.dx[at + j];
+        }
+    }
+}
+
+/// Every channel of the batch rows whose outputs are `ys` (one [L, ED] slice each), from row
+/// `first`.
+#[inline(always)]
+fn rows(p: &Parts, first: usize, ys: &mut [f32]) {
+    let full = p.ed / LANES * LANES;
+    for (i, y) in ys.chunks_mut(p.l * p.ed).enumerate() {
+        for e0 in (0..full).step_by(LANES) {
+            block::<LANES>(p, first + i, e0, y);
+        }
+        for e0 in full..p.ed {
+            block::<1>(p, first + i, e0, y);
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn rows_avx2(p: &Parts, first: usize, ys: &mut [f32]) {
+    rows(p, first, ys)
+}
+
+fn rows_best(p: &Parts, first: usize, ys: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU was just found to have AVX2, the only feature the function enables.
+        return unsafe { rows_avx2(p, first, ys) };
+    }
+    rows(p, first, ys)
+}
+
+/// The scan over flat inputs on `threads` threads (batch rows split between them).
+fn scan_flat(p: &Parts, batch: usize, threads: usize) -> Vec<f32> {
+    let per_row = p.l * p.ed;
+    let mut y = vec![0f32; batch * per_row];
+    let work = batch * per_row * p.n;
+    let threads = if work < PARALLEL_WORK {
+        1
+    } else {
+        threads.clamp(1, batch.max(1))
+    };
+    if threads == 1 {
+        rows_best(p, 0, &mut y);
+        return y;
+    }
+    let rows_each = batch.div_ceil(threads);
+    std::thread::scope(|s| {
+        for (i, part) in y.chunks_mut(rows_each * per_row).enumerate() {
+            s.spawn(move || rows_best(p, i * rows_each, part));
+        }
+    });
+    y
+}
+
+fn floats(t: &Tensor) -> Vec<f32> {
+    Vec::<f32>::try_from(t.contiguous().view(-1)).expect("a float32 tensor")
+}
+
+/// The fused scan for delta, x [B, L, ED], A [ED, N], B, C [B, L, N] and the skip term D x
+/// [B, L, ED] (passed made, so that it needs a gradient exactly when D does outside
+/// `no_grad`), or `None` where it does not apply (an input needs a gradient, is not float32
+/// or not on the CPU, or N > [`MAX_STATE`]); the caller then uses the tensor form.
+pub fn selective_scan(
+    delta: &Tensor,
+    x: &Tensor,
+    a: &Tensor,
+    b: &Tensor,
+    c: &Tensor,
+    skip: &Tensor,
+) -> Option<Tensor> {
+    let inputs = [delta, x, a, b, c, skip];
+    let applies = inputs
+        .iter()
+        .all(|t| !t.requires_grad() && t.device() == Device::Cpu && t.kind() == Kind::Float);
+    let (batch, l, ed) = delta.size3().ok()?;
+    let n = a.size()[1] as usize;
+    if !applies || n > MAX_STATE {
+        return None;
+    }
+    let (delta_v, x_v, a_t, b_v, c_v, dx_v) = (
+        floats(delta),
+        floats(x),
+        floats(&a.transpose(0, 1)),
+        floats(b),
+        floats(c),
+        floats(skip),
+    );
+    let p = Parts {
+        delta: &delta_v,
+        x: &x_v,
+        a_t: &a_t,
+        b: &b_v,
+        c: &c_v,
+        dx: &dx_v,
+        l: l as usize,
+        ed: ed as usize,
+        n,
+    };
+    let threads = tch::get_num_threads().max(1) as usize;
+    let y = scan_flat(&p, batch as usize, threads);
+    Some(Tensor::from_slice(&y).view([batch, l, ed]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_polynomial_exp_is_within_two_ulp() {
+        let mut worst = 0f64;
+        for i in 0..=200_000 {
+            let x = -87.0 + 175.0 * i as f32 / 200_000.0;
+            let (got, want) = (exp_f32(x) as f64, (x as f64).exp());
+            let ulp = (want as f32).next_up() as f64 - want as f32 as f64;
+            worst = worst.max((got - want).abs() / ulp);
+        }
+        assert!(worst <= 2.0, "{worst} ulp");
+        assert_eq!(exp_f32(0.0), 1.0);
+        assert!(exp_f32(-1e4) < 1.3e-38 && exp_f32(-1e4) > 0.0);
+    }
+
+    fn case(batch: i64, l: i64, ed: i64, n: i64) -> [Tensor; 6] {
+        let f = (Kind::Float, Device::Cpu);
+        [
+            Tensor::rand([batch, l, ed], f) * 0.5 + 1e-3,
+            Tensor::randn([batch, l, ed], f),
+            -Tensor::arange_start(1, n + 1, f)
+                .log()
+                .repeat([ed, 1])
+                .exp()
+                * (Tensor::rand([ed, n], f) + 0.5),
+            Tensor::randn([batch, l, n], f),
+            Tensor::randn([batch, l, n], f),
+            Tensor::randn([ed], f),
+        ]
+    }
+
+    /// The tensor form of the scan, as `MambaBlock::ssm` computes it.
+    fn tensor_scan([delta, x, a, b, c, d]: &[Tensor; 6]) -> Tensor {
+        let da = (delta.unsqueeze(-1) * a).exp();
+        let bx = (delta * x).unsqueeze(-1) * b.unsqueeze(2);
+        let mut h = Tensor::zeros(
+            [x.size()[0], x.size()[2], a.size()[1]],
+            (Kind::Float, Device::Cpu),
+        );
+        let mut ys = Vec::new();
+        for t in 0..x.size()[1] {
+            h = da.select(1, t) * &h + bx.select(1, t);
+            ys.push(h.matmul(&c.select(1, t).unsqueeze(-1)).squeeze_dim(-1));
+        }
+        Tensor::stack(&ys, 1) + d * x
+    }
+
+    #[test]
+    fn the_fused_scan_equals_the_tensor_form() {
+        tch::manual_seed(7);
+        // channels a multiple of the lanes and not, the paper's N and the quick preset's
+        for (batch, l, ed, n) in [(3, 14, 64, 16), (2, 5, 13, 8), (1, 1, 8, 1)] {
+            let inputs = case(batch, l, ed, n);
+            let [delta, x, a, b, c, d] = &inputs;
+            let got = selective_scan(delta, x, a, b, c, &(d * x)).expect("applies");
+            let want = tensor_scan(&inputs);
+            let diff = f64::try_from((&got - &want).abs().max()).unwrap();
+            let scale = f64::try_from(want.abs().max()).unwrap();
+            assert!(
+                diff <= 1e-5 * scale.max(1.0),
+                "[{batch}, {l}, {ed}], N {n}: {diff}"
+            );
+        }
+    }
+
+    #[test]
+    fn threads_and_batch_splits_change_no_bit() {
+        tch::manual_seed(8);
+        let inputs = case(5, 6, 40, 16);
+        let v = |t: &Tensor| floats(t);
+        let a_t = v(&inputs[2].transpose(0, 1));
+        let (delta, x, b, c, dx) = (
+            v(&inputs[0]),
+            v(&inputs[1]),
+            v(&inputs[3]),
+            v(&inputs[4]),
+            v(&(&inputs[5] * &inputs[1])),
+        );
+        let p = Parts {
+            delta: &delta,
+            x: &x,
+            a_t: &a_t,
+            b: &b,
+            c: &c,
+            dx: &dx,
+            l: 6,
+            ed: 40,
+            n: 16,
+        };
+        let one = scan_flat(&p, 5, 1);
+        // past the threshold, several threads split the rows
+        let mut split = vec![0f32; one.len()];
+        let per_row = 6 * 40;
+        std::thread::scope(|s| {
+            for (i, part) in split.chunks_mut(2 * per_row).enumerate() {
+                let p = &p;
+                s.spawn(move || rows(p, 2 * i, part));
+            }
+        });
+        assert_eq!(one, split);
+        // the scalar path does lane for lane what the vector path does
+        let mut scalar = vec![0f32; one.len()];
+        rows(&p, 0, &mut scalar);
+        assert_eq!(one, scalar);
+    }
+
+    #[test]
+    fn inputs_that_need_a_gradient_take_the_tensor_form() {
+        let inputs = case(1, 3, 8, 4);
+        let [delta, x, a, b, c, d] = &inputs;
+        let needs = delta.copy().set_requires_grad(true);
+        assert!(selective_scan(&needs, x, a, b, c, &(d * x)).is_none());
+        // a parameter D outside no_grad makes the skip term need one
+        let d = d.copy().set_requires_grad(true);
+        assert!(selective_scan(delta, x, a, b, c, &(&d * x)).is_none());
+        assert!(tch::no_grad(|| selective_scan(delta, x, a, b, c, &(&d * x))).is_some());
+    }
+}
