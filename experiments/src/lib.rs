@@ -19,3 +19,4 @@ pub mod splits;
 pub mod stats;
 pub mod synth;
 pub mod unihand_job;
+pub mod visits_bench;

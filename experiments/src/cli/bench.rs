@@ -19,6 +19,9 @@ pub enum Which {
     Homographies,
     /// All five above.
     All,
+    /// ADE / FDE and extraction cost against the number of HMF visits (2 to 112) for the
+    /// Uni-Hand in --checkpoint on --data's validation windows. Not part of `all`.
+    Visits,
     /// The EMF ablation on the world where the head leads and on its two control worlds
     /// (`train-hmf --ablation`, resumable under --out; about 20 min per world at 6 epochs here).
     /// Not part of `all`.
@@ -64,6 +67,15 @@ pub struct BenchArgs {
     /// The video folder of --frames to use.
     #[arg(long, default_value = "P01_01")]
     pub frames_video: String,
+    /// Data root of `visits` (its validation split).
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Trained Uni-Hand checkpoint folder of `visits` (e.g. a run's `.cache/unihand/quick-*`).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Validation windows `visits` evaluates.
+    #[arg(long, default_value_t = 1500)]
+    pub visit_windows: usize,
     /// Where `rulstm`, `unihand` and `cache` run: cpu, cuda or cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: common::device::ComputeDevice,
@@ -121,6 +133,10 @@ pub fn bench(args: BenchArgs) -> Result<()> {
             &args.frames_video,
             args.reps,
         ));
+    }
+    if args.which == Which::Visits {
+        lines.push("## visits".into());
+        lines.extend(visits(&args)?);
     }
     if args.which == Which::Emf {
         lines.push("## emf".into());
@@ -335,4 +351,27 @@ impl EmfEval {
         }
         Ok(rows)
     }
+}
+
+fn visits(args: &BenchArgs) -> Result<Vec<String>> {
+    let (Some(data), Some(ck)) = (&args.data, &args.checkpoint) else {
+        anyhow::bail!("`bench visits` needs --data (a data root) and --checkpoint (a trained Uni-Hand folder)");
+    };
+    let root = experiments::data_root::DataRoot::open(data)
+        .with_context(|| format!("opening the data root {}", data.display()))?;
+    let rows = experiments::visits_bench::visits(&root, ck, args.visit_windows)
+        .map_err(anyhow::Error::msg)
+        .with_context(|| format!("the visits table of {}", ck.display()))?;
+    let peak = common::machine::matmul_peak_gflops(tch::Device::Cpu);
+    let width = hmf::train::open_checkpoint(ck, tch::Device::Cpu, |_| {})?
+        .1
+        .cfg
+        .latent;
+    let table = experiments::visits_bench::markdown(&rows, width, peak);
+    print!("{table}");
+    std::fs::create_dir_all(&args.out)?;
+    let json = args.out.join("bench-visits.json");
+    std::fs::write(&json, serde_json::to_string_pretty(&serde_json::json!({"data": data, "checkpoint": ck, "windows": args.visit_windows, "rows": rows}))?)
+        .with_context(|| format!("writing {}", json.display()))?;
+    Ok(table.lines().map(String::from).collect())
 }
