@@ -275,7 +275,7 @@ impl Mamba {
                 )
             })
             .collect();
-        MotionTerms { layers, keep }
+        MotionTerms::Precomputed { layers, keep }
     }
 
     /// The kept channels [B, L, keep] of [`forward_with_motion`](Self::forward_with_motion),
@@ -283,19 +283,30 @@ impl Mamba {
     /// s (W_h (h w_h) + W_m (m w_m)) with s = (mean([h; m]^2) + eps)^-1/2, whose motion terms
     /// are given, and only the kept rows of out_proj.
     pub fn forward_kept(&self, x: &Tensor, terms: &MotionTerms) -> Tensor {
-        let keep = terms.keep;
-        self.layers.iter().zip(&terms.layers).fold(
-            x.narrow(-1, 0, keep),
-            |h, (l, (w_m_m, m_sq))| {
-                let width = l.norm.weight.size()[0] as f64;
-                let w_in = l.mixer.in_proj.ws.narrow(1, 0, keep);
-                let pre =
-                    (&h * l.norm.weight.narrow(0, 0, keep)).linear(&w_in, None::<Tensor>) + w_m_m;
-                let mean_sq = (h.square().sum_dim_intlist(-1, true, Kind::Float) + m_sq) / width;
-                let xz = pre * (mean_sq + l.norm.eps).rsqrt();
+        let keep = terms.keep();
+        self.layers
+            .iter()
+            .enumerate()
+            .fold(x.narrow(-1, 0, keep), |h, (i, l)| {
+                let xz = match terms {
+                    MotionTerms::Concatenated { motion, .. } => l
+                        .mixer
+                        .in_proj
+                        .forward(&l.norm.forward(&Tensor::cat(&[&h, motion], -1))),
+                    MotionTerms::Precomputed { layers, .. } => {
+                        let (w_m_m, m_sq) = &layers[i];
+                        let width = l.norm.weight.size()[0] as f64;
+                        let w_in = l.mixer.in_proj.ws.narrow(1, 0, keep);
+                        let pre = (&h * l.norm.weight.narrow(0, 0, keep))
+                            .linear(&w_in, None::<Tensor>)
+                            + w_m_m;
+                        let mean_sq =
+                            (h.square().sum_dim_intlist(-1, true, Kind::Float) + m_sq) / width;
+                        pre * (mean_sq + l.norm.eps).rsqrt()
+                    }
+                };
                 l.mixer.mix(&xz, keep) + h
-            },
-        )
+            })
     }
 
     /// The egomotion-aware form of the public twin-diffusion code (MMTwin's "motion-driven
@@ -313,10 +324,24 @@ impl Mamba {
     }
 }
 
-/// Per layer of an egomotion-aware Mamba, the motion channels' in_proj term W_m (m w_m)
-/// [B, L, 2 ED] and their sum of squares [B, L, 1], for the kept width `keep`.
+/// How the motion channels enter [`Mamba::forward_kept`], for the kept width `keep`.
 #[derive(Debug)]
-pub struct MotionTerms {
-    layers: Vec<(Tensor, Tensor)>,
-    keep: i64,
+pub enum MotionTerms {
+    /// Concatenated to the running sequence before every layer, as the reference does (one
+    /// pass, as in training).
+    Concatenated { motion: Tensor, keep: i64 },
+    /// Per layer, the motion channels' in_proj term W_m (m w_m) [B, L, 2 ED] and their sum of
+    /// squares [B, L, 1], computed once for every visit of a sampling run.
+    Precomputed {
+        layers: Vec<(Tensor, Tensor)>,
+        keep: i64,
+    },
+}
+
+impl MotionTerms {
+    pub fn keep(&self) -> i64 {
+        match self {
+            MotionTerms::Concatenated { keep, .. } | MotionTerms::Precomputed { keep, .. } => *keep,
+        }
+    }
 }

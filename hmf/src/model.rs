@@ -842,7 +842,11 @@ impl UniHand {
         } else {
             hm_t
         };
-        let hm_hat = self.hmf_x0(&hm_t, &ts, &self.motion_terms(&motion), &ctx, train, 0);
+        let once = MotionTerms::Concatenated {
+            motion: motion.shallow_clone(),
+            keep: self.hmf.latent,
+        };
+        let hm_hat = self.hmf_x0(&hm_t, &ts, &once, &ctx, train, 0);
         let mask_valid = Tensor::cat(
             &[
                 b.past_waypoints.select(-1, self.cfg.coords as i64),
@@ -1262,9 +1266,18 @@ mod tests {
             };
             let ctx = m.contexts(&cond);
             let want = tch::no_grad(|| reference_hmf_x0(&m, &x, &ts, &motion, &ctx));
-            let terms = m.motion_terms(&motion);
-            for from in [0, np] {
-                let got = tch::no_grad(|| m.hmf_x0(&x, &ts, &terms, &ctx, false, from));
+            let terms = [
+                m.motion_terms(&motion),
+                MotionTerms::Concatenated {
+                    motion: motion.shallow_clone(),
+                    keep: 16,
+                },
+            ];
+            for (from, terms) in [0, np]
+                .into_iter()
+                .flat_map(|f| terms.iter().map(move |t| (f, t)))
+            {
+                let got = tch::no_grad(|| m.hmf_x0(&x, &ts, terms, &ctx, false, from));
                 let want = want.narrow(1, from, l - from);
                 let d = f64::try_from((got - &want).abs().max()).unwrap();
                 let scale = f64::try_from(want.abs().max()).unwrap();
