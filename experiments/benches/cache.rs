@@ -1,7 +1,7 @@
 //! HM-cache build speed and memory; the code is `experiments::bench::cache`.
 //! Run: `cargo bench -p experiments --bench cache`; CACHE_BENCH_CLIPS sets 1x (default 64),
-//! CACHE_BENCH_PAPER=1 (or a list of clip counts, e.g. 1,2) adds the `paper` preset (about 2
-//! minutes a clip on 2 cores); BENCH_DEVICE=cpu|cuda|cuda:N.
+//! CACHE_BENCH_PAPER=1 (or a list of clip counts, e.g. 1,2) adds the `paper` preset (about a
+//! minute a clip on 2 cores, 32 clips a shard); BENCH_DEVICE=cpu|cuda|cuda:N.
 
 fn main() {
     let ws = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))

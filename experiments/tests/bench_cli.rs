@@ -53,3 +53,31 @@ fn bench_emf_names_an_unknown_world_before_building_anything() {
         "a world was written before the check"
     );
 }
+
+#[test]
+fn bench_visits_names_what_it_needs() {
+    let out = tempfile::tempdir().unwrap();
+    let run = |extra: &[&str]| {
+        let st = Command::new(env!("CARGO_BIN_EXE_experiments"))
+            .args(["bench", "visits", "--out"])
+            .arg(out.path())
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(!st.status.success());
+        String::from_utf8_lossy(&st.stderr).into_owned()
+    };
+    let err = run(&[]);
+    assert!(
+        err.contains("needs --data") && err.contains("--checkpoint"),
+        "{err}"
+    );
+    let missing = out.path().join("no-such-data");
+    let err = run(&[
+        "--data",
+        missing.to_str().unwrap(),
+        "--checkpoint",
+        "no-such-checkpoint",
+    ]);
+    assert!(err.contains("no-such-data"), "{err}");
+}

@@ -1,7 +1,7 @@
 //! The selective scan of sampling, fused into one pass: h_t = exp(delta_t A) h_{t-1} +
 //! delta_t B_t x_t, y_t = h_t . C_t + D x_t, per (batch row, channel) in registers.
 //!
-//! The tensor form ([`MambaBlock::ssm`](crate::mamba::MambaBlock::ssm)) materialises
+//! The tensor form (`MambaBlock::ssm`) materialises
 //! [B, L, ED, N] tensors (235 MB each at the paper's sizes, batch 64) and walks them several
 //! times; at a sampling visit that memory traffic, not the matmuls, was the larger half of the
 //! time. Here each channel's N states live in registers and only the [B, L, ED] inputs and

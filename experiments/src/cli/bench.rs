@@ -45,7 +45,7 @@ pub struct BenchArgs {
     /// Clips of the smallest cache build (1x).
     #[arg(long, default_value_t = 64)]
     pub cache_clips: usize,
-    /// Also build paper-preset caches of these clip counts (about 2 minutes a clip).
+    /// Also build paper-preset caches of these clip counts (about 1 minute a clip on 2 cores; 32 clips a shard).
     #[arg(long, value_delimiter = ',')]
     pub cache_paper: Option<Vec<usize>>,
     /// Epochs of both models in `emf`.
