@@ -144,9 +144,18 @@ fn file_hash(file: &Path) -> Result<String, CacheError> {
     Ok(format!("{:016x}", std::hash::Hasher::finish(&h)))
 }
 
-/// Writes `text` to `path` through a temporary sibling and a rename.
+/// Writes `text` to `path` through a temporary sibling of this process's own and a rename, and
+/// not at all where the file already holds it: processes that only open a finished cache (the
+/// workers of `run --workers`, which open it at once) then never write, and two writers never
+/// share a temporary file.
 pub(crate) fn write_atomic(path: &Path, text: &str) -> Result<(), CacheError> {
-    let tmp = path.with_extension("json.tmp");
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    static WRITES: AtomicUsize = AtomicUsize::new(0);
+    if std::fs::read_to_string(path).is_ok_and(|old| old == text) {
+        return Ok(());
+    }
+    let n = WRITES.fetch_add(1, Ordering::Relaxed);
+    let tmp = path.with_extension(format!("json.{}-{n}.tmp", std::process::id()));
     std::fs::write(&tmp, text).map_err(io(&tmp))?;
     std::fs::rename(&tmp, path).map_err(io(path))
 }
@@ -902,6 +911,37 @@ mod tests {
             frames: (0..n * 2).map(|i| 5 + i as u32).collect(),
             sequences: None,
         }
+    }
+
+    #[test]
+    fn processes_opening_a_finished_cache_at_once_do_not_race() {
+        // `run --workers` children open the parent's finished cache together: opening writes
+        // nothing then, and a write never shares its temporary file with another writer
+        let d = tempfile::tempdir().unwrap();
+        let mut w = HmCacheWriter::open(d.path(), meta(3), false).unwrap();
+        w.write_shard(&shard(&["c1", "c2"], 0, 3)).unwrap();
+        let before = std::fs::read_to_string(d.path().join("cache.json")).unwrap();
+        std::thread::scope(|s| {
+            for _ in 0..8 {
+                s.spawn(|| {
+                    for _ in 0..20 {
+                        let w = HmCacheWriter::open(d.path(), meta(3), false).unwrap();
+                        assert_eq!(w.done_clips().unwrap().len(), 2);
+                    }
+                });
+            }
+        });
+        assert_eq!(
+            std::fs::read_to_string(d.path().join("cache.json")).unwrap(),
+            before
+        );
+        let leftovers: Vec<String> = std::fs::read_dir(d.path())
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| n.ends_with(".tmp"))
+            .collect();
+        assert!(leftovers.is_empty(), "{leftovers:?}");
     }
 
     #[test]

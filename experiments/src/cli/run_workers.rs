@@ -72,8 +72,12 @@ pub(super) fn train_in_children(n: usize, out: &Path) -> Result<()> {
         }
     }
     if let Some((k, status, log)) = failed {
+        // the log's end names the cause; the whole log stays on disk
+        let text = std::fs::read_to_string(&log).unwrap_or_default();
+        let lines: Vec<&str> = text.lines().collect();
+        let tail = lines[lines.len().saturating_sub(12)..].join("\n");
         bail!(
-            "arm task {k}/{n} failed ({status}); its log: {} (a rerun resumes the finished arms)",
+            "arm task {k}/{n} failed ({status}); its log: {} (a rerun resumes the finished arms); its last lines:\n{tail}",
             log.display()
         );
     }
