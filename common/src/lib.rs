@@ -7,9 +7,11 @@
 //! - [`hash`]: FNV-1a, the stable hash behind seeds, fingerprints and per-key randomness.
 //! - [`digest`]: XXH3-128 content digests of files and tensors (data roots, training sets).
 //! - [`device`]: `--device cpu|cuda[:N]`, checked when parsed, and where tensors live.
+//! - [`fs`]: atomic writes that concurrent processes may make.
 
 pub mod device;
 pub mod digest;
+pub mod fs;
 pub mod hash;
 pub mod machine;
 pub mod optim;

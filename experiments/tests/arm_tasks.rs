@@ -1,5 +1,6 @@
 //! The RU-LSTM arms of a run split over processes: `run --arm-task K/N` shares, `run --workers N`,
-//! and a Slurm job array (scripts/slurm/submit_run.sh) all give the report of one plain run.
+//! `run` without `--workers` (one worker per core) and a Slurm job array
+//! (scripts/slurm/submit_run.sh) all give the report of one run that trains in-process.
 //! Every process here uses one libtorch thread, so the numbers must agree exactly.
 
 use std::path::Path;
@@ -63,7 +64,14 @@ fn arm_tasks_and_workers_give_the_report_of_one_run() {
     let dir = tempfile::tempdir().unwrap();
     let data = tiny(dir.path());
     let whole = dir.path().join("whole");
+    ok(&run(dir.path(), &data, &whole, &["--workers", "1"]));
+    assert!(
+        !whole.join("workers").exists(),
+        "--workers 1 trains in-process"
+    );
+    // every arm trained: a run without --workers (a job array's report job) starts no worker
     ok(&run(dir.path(), &data, &whole, &[]));
+    assert!(!whole.join("workers").exists());
 
     // three shares of the four (seed, arm) trainings: seed 0 vanilla, enhanced, seed 1 ...
     let shared = dir.path().join("shared");
@@ -83,6 +91,19 @@ fn arm_tasks_and_workers_give_the_report_of_one_run() {
     ok(&run(dir.path(), &data, &workers, &["--workers", "2"]));
     assert!(workers.join("workers/task-1-of-2.log").exists());
     assert_eq!(results(&workers), results(&whole));
+
+    // without --workers: one worker per core, at most one per training (4 here)
+    let auto = dir.path().join("auto");
+    ok(&run(dir.path(), &data, &auto, &[]));
+    let n = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .min(4);
+    assert_eq!(
+        auto.join(format!("workers/task-0-of-{n}.log")).exists(),
+        n > 1,
+        "{n} workers expected"
+    );
+    assert_eq!(results(&auto), results(&whole));
 
     let bad = run(dir.path(), &data, &workers, &["--arm-task", "2/2"]);
     let e = String::from_utf8_lossy(&bad.stderr);
@@ -135,6 +156,6 @@ fn arms_as_a_slurm_array_give_the_report_of_one_run() {
     assert_eq!(trained(&out).len(), 4);
     // the same Uni-Hand and cache (.cache/ of the submit folder), the arms on one thread
     let whole = dir.path().join("whole");
-    ok(&run(dir.path(), &data, &whole, &[]));
+    ok(&run(dir.path(), &data, &whole, &["--workers", "1"]));
     assert_eq!(results(&out), results(&whole));
 }

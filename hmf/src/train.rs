@@ -89,11 +89,15 @@ pub fn save_checkpoint(
 ) -> Result<(), HmfTrainError> {
     std::fs::create_dir_all(dir).map_err(|e| ck(dir, e))?;
     save(&dir.join("model.safetensors"), &sorted(vs.variables()))?;
-    std::fs::write(
-        dir.join("config.json"),
-        serde_json::to_string_pretty(cfg).expect("config serialises"),
+    let cp = dir.join("config.json");
+    // atomic and skipped when unchanged: the workers of `run` open a trained model at once
+    common::fs::write_atomic(
+        &cp,
+        serde_json::to_string_pretty(cfg)
+            .expect("config serialises")
+            .as_bytes(),
     )
-    .map_err(|e| ck(dir, e))
+    .map_err(|e| ck(&cp, e))
 }
 
 /// Opens a trained model from a checkpoint folder (its `config.json` and `model.safetensors`).
@@ -246,11 +250,15 @@ pub fn train(
         sampler.restore(prev.sampler.clone());
         state = prev;
     }
-    std::fs::write(
-        dir.join("config.json"),
-        serde_json::to_string_pretty(cfg).expect("config serialises"),
+    let cp = dir.join("config.json");
+    // atomic and skipped when unchanged: the workers of `run` open a trained model at once
+    common::fs::write_atomic(
+        &cp,
+        serde_json::to_string_pretty(cfg)
+            .expect("config serialises")
+            .as_bytes(),
     )
-    .map_err(|e| ck(dir, e))?;
+    .map_err(|e| ck(&cp, e))?;
     let decay = |name: &str| {
         if UniHand::is_denoiser_param(name) {
             0.0

@@ -1,8 +1,8 @@
 //! RU-LSTM throughput at the reference configuration (features 1024, hidden 1024, 2513 classes,
-//! batch 128, 14 steps, dropout 0.8): training step (forward, backward, SGD) and evaluation
-//! batch, samples per second, ratio to the reference's figures on this machine class
-//! (`../shared/TECH.md`: 4.4 s per training batch, ~1.2 s per evaluation batch), peak memory,
-//! and achieved GFLOP/s against the measured matmul peak.
+//! batch 128, 14 steps, dropout 0.8) and at the main job's `quick` sizes: training step
+//! (forward, backward, SGD) and evaluation batch, samples per second, ratio to the reference's
+//! figures on this machine class (`../shared/TECH.md`: 4.4 s per training batch, ~1.2 s per
+//! evaluation batch), peak memory, and achieved GFLOP/s against the measured matmul peak.
 //!
 //! Run: `cargo bench -p rulstm --bench throughput` (env RULSTM_BENCH_REPS, default 3) or
 //! `experiments bench rulstm`.
@@ -36,13 +36,60 @@ fn forward_flops(b: f64, f: f64, h: f64, c: f64, shared_input: bool) -> f64 {
     rolling + unroll_in + unroll_h + 8.0 * 2.0 * b * h * c
 }
 
-/// Runs the benchmark with `reps` timed repetitions (after one warm-up); prints each result
-/// line and returns them.
+/// One benchmarked configuration.
+struct Sizes {
+    name: &'static str,
+    batch: i64,
+    feat: usize,
+    hidden: usize,
+    classes: usize,
+    dropout: f64,
+    /// The reference's times for this configuration, where it has them.
+    reference: Option<(f64, f64)>,
+}
+
+/// The reference configuration, then the main job's `quick` arms (features 64, hidden 128, 100
+/// classes, batch 32, dropout 0.2): the second is what `run`'s wall time is made of.
+const SIZES: [Sizes; 2] = [
+    Sizes {
+        name: "reference",
+        batch: 128,
+        feat: 1024,
+        hidden: 1024,
+        classes: 2513,
+        dropout: 0.8,
+        reference: Some((REF_TRAIN_S, REF_EVAL_S)),
+    },
+    Sizes {
+        name: "quick (main job)",
+        batch: 32,
+        feat: 64,
+        hidden: 128,
+        classes: 100,
+        dropout: 0.2,
+        reference: None,
+    },
+];
+
+/// Median seconds of `reps` timed calls of `f` after one warm-up.
+fn timed(reps: usize, device: Device, mut f: impl FnMut()) -> f64 {
+    let mut s = Vec::with_capacity(reps);
+    for r in 0..reps + 1 {
+        let st = Instant::now();
+        f();
+        common::device::synchronize(device);
+        if r > 0 {
+            s.push(st.elapsed().as_secs_f64());
+        }
+    }
+    median(s)
+}
+
+/// Runs the benchmark with `reps` timed repetitions (after one warm-up; the quick sizes take 20
+/// times as many, their steps being short); prints each result line and returns them.
 pub fn throughput(reps: usize, device: Device) -> Vec<String> {
-    use common::device::synchronize;
     let mut lines = Vec::new();
     macro_rules! say { ($($t:tt)*) => {{ let l = format!($($t)*); println!("{l}"); lines.push(l); }} }
-    let (b, t, f, h, c) = (128i64, 14i64, 1024usize, 1024usize, 2513usize);
     say!(
         "threads: {} (tch::get_num_threads), device {device:?}, MKL: {}",
         tch::get_num_threads(),
@@ -50,47 +97,48 @@ pub fn throughput(reps: usize, device: Device) -> Vec<String> {
     );
     let peak = common::machine::matmul_peak_gflops(device);
     say!("measured matmul peak (1024^3 f32): {peak:.1} GFLOP/s");
-
-    tch::manual_seed(0);
-    let vs = nn::VarStore::new(device);
-    let cfg = RuLstmConfig {
-        feat_in: f,
-        hidden: h,
-        num_class: c,
-        dropout: 0.8,
-    };
-    let m = RuLstm::new(&vs.root(), &cfg);
-    let mut opt = Sgd::new(&vs, 0.01, 0.9);
-    let xb = Tensor::randn([b, t, f as i64], (Kind::Float, device));
-    let yb = Tensor::randint(c as i64, [b], (Kind::Int64, device));
-    let mut train_s = Vec::new();
-    for r in 0..reps + 1 {
-        let st = Instant::now();
-        let out = m.forward(&xb, Unroll::Repeat, 6, true);
-        let loss = anticipation_loss(&out.logits, &yb);
-        opt.step(&vs, &loss);
-        synchronize(device);
-        let el = st.elapsed().as_secs_f64();
-        if r > 0 {
-            train_s.push(el);
-        }
+    for sz in &SIZES {
+        let reps = if sz.reference.is_some() {
+            reps
+        } else {
+            20 * reps
+        };
+        let (b, t) = (sz.batch, 14i64);
+        tch::manual_seed(0);
+        let vs = nn::VarStore::new(device);
+        let cfg = RuLstmConfig {
+            feat_in: sz.feat,
+            hidden: sz.hidden,
+            num_class: sz.classes,
+            dropout: sz.dropout,
+        };
+        let m = RuLstm::new(&vs.root(), &cfg);
+        let mut opt = Sgd::new(&vs, 0.01, 0.9);
+        let xb = Tensor::randn([b, t, sz.feat as i64], (Kind::Float, device));
+        let yb = Tensor::randint(sz.classes as i64, [b], (Kind::Int64, device));
+        let tr = timed(reps, device, || {
+            let out = m.forward(&xb, Unroll::Repeat, 6, true);
+            let loss = anticipation_loss(&out.logits, &yb);
+            opt.step(&vs, &loss);
+        });
+        let ev = timed(reps, device, || {
+            let _ = tch::no_grad(|| m.forward(&xb, Unroll::Repeat, 6, false).logits);
+        });
+        let (bf, ff, hf, cf) = (
+            b as f64,
+            sz.feat as f64,
+            sz.hidden as f64,
+            sz.classes as f64,
+        );
+        let train_flops = 3.0 * forward_flops(bf, ff, hf, cf, sz.dropout == 0.0);
+        let eval_flops = forward_flops(bf, ff, hf, cf, true);
+        let ratio = |ours: f64, theirs: Option<f64>| match theirs {
+            Some(r) => format!("; reference {r} s -> {:.2}x", r / ours),
+            None => String::new(),
+        };
+        say!("{}: training step (batch {b}, features {}, hidden {}, 14 steps, dropout {}, 8 scored outputs): {tr:.4} s = {:.1} samples/s{}; {:.1} GFLOP/s ({:.0} % of peak)", sz.name, sz.feat, sz.hidden, sz.dropout, bf / tr, ratio(tr, sz.reference.map(|r| r.0)), train_flops / tr / 1e9, 100.0 * train_flops / tr / 1e9 / peak);
+        say!("{}: evaluation batch (batch {b}): {ev:.4} s = {:.1} samples/s{}; {:.1} GFLOP/s ({:.0} % of peak)", sz.name, bf / ev, ratio(ev, sz.reference.map(|r| r.1)), eval_flops / ev / 1e9, 100.0 * eval_flops / ev / 1e9 / peak);
     }
-    let mut eval_s = Vec::new();
-    for r in 0..reps + 1 {
-        let st = Instant::now();
-        let _ = tch::no_grad(|| m.forward(&xb, Unroll::Repeat, 6, false).logits);
-        synchronize(device);
-        let el = st.elapsed().as_secs_f64();
-        if r > 0 {
-            eval_s.push(el);
-        }
-    }
-    let (tr, ev) = (median(train_s), median(eval_s));
-    let (bf, ff, hf, cf) = (b as f64, f as f64, h as f64, c as f64);
-    let train_flops = 3.0 * forward_flops(bf, ff, hf, cf, false);
-    let eval_flops = forward_flops(bf, ff, hf, cf, true);
-    say!("training step (batch {b}, 14 steps, dropout 0.8, 8 scored outputs): {tr:.3} s = {:.1} samples/s; reference {REF_TRAIN_S} s -> {:.2}x; {:.1} GFLOP/s ({:.0} % of peak)", bf / tr, REF_TRAIN_S / tr, train_flops / tr / 1e9, 100.0 * train_flops / tr / 1e9 / peak);
-    say!("evaluation batch (batch {b}): {ev:.3} s = {:.1} samples/s; reference {REF_EVAL_S} s -> {:.2}x; {:.1} GFLOP/s ({:.0} % of peak)", bf / ev, REF_EVAL_S / ev, eval_flops / ev / 1e9, 100.0 * eval_flops / ev / 1e9 / peak);
     say!(
         "peak memory (VmHWM): {:.2} GB",
         common::machine::peak_rss_gb()

@@ -281,6 +281,32 @@ pub fn train_arm(
     })
 }
 
+/// Whether the training in `ckpt` (a `<arm>-seed<k>` folder of [`train_arms`]) has finished:
+/// its final stage's `state.json` ran all its epochs or stopped early. Missing or unreadable
+/// state counts as unfinished (training it resumes or starts it).
+pub fn training_finished(ckpt: &Path) -> bool {
+    let state = std::fs::read_to_string(ckpt.join("fine").join("state.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<RunState>(&t).ok());
+    state.is_some_and(|s| {
+        s.epochs_done >= s.config.epochs || rulstm::train::stopped_early(&s, &s.config)
+    })
+}
+
+/// How many of the (seed, arm) trainings of `arms` x seeds 0..`seeds` under `out/checkpoints/`
+/// are not finished ([`training_finished`]).
+pub fn trainings_left(out: &Path, arms: &[Arm], seeds: usize) -> usize {
+    (0..seeds)
+        .flat_map(|seed| arms.iter().map(move |a| (seed, *a)))
+        .filter(|(seed, a)| {
+            !training_finished(
+                &out.join("checkpoints")
+                    .join(format!("{}-seed{seed}", a.name())),
+            )
+        })
+        .count()
+}
+
 /// Errors of the arms stage.
 #[derive(Debug, thiserror::Error)]
 pub enum ArmsError {
@@ -502,4 +528,49 @@ pub fn train_arms(
         }
     }
     Ok(results)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write_state(out: &Path, name: &str, epochs_done: usize, best_epoch: usize) {
+        let dir = out.join("checkpoints").join(name).join("fine");
+        std::fs::create_dir_all(&dir).unwrap();
+        let state = RunState {
+            config: TrainConfig {
+                epochs: 40,
+                patience: Some(5),
+                ..TrainConfig::default()
+            },
+            epochs_done,
+            best_epoch,
+            best_score: 0.5,
+            history: Vec::new(),
+        };
+        std::fs::write(
+            dir.join("state.json"),
+            serde_json::to_string(&state).unwrap(),
+        )
+        .unwrap();
+    }
+
+    #[test]
+    fn a_training_is_finished_when_it_ran_its_epochs_or_stopped_early() {
+        let out = tempfile::tempdir().unwrap();
+        let out = out.path();
+        write_state(out, "vanilla-seed0", 40, 39); // every epoch
+        write_state(out, "enhanced-seed0", 12, 6); // 5 epochs past its best: stopped
+        write_state(out, "vanilla-seed1", 10, 6); // interrupted
+        std::fs::create_dir_all(out.join("checkpoints/enhanced-seed1/fine")).unwrap();
+        std::fs::write(out.join("checkpoints/enhanced-seed1/fine/state.json"), "{").unwrap();
+        let arms = [Arm::Vanilla, Arm::Enhanced];
+        assert!(training_finished(&out.join("checkpoints/vanilla-seed0")));
+        assert!(training_finished(&out.join("checkpoints/enhanced-seed0")));
+        assert!(!training_finished(&out.join("checkpoints/vanilla-seed1")));
+        // unreadable or missing state: to be trained
+        assert_eq!(trainings_left(out, &arms, 2), 2);
+        assert_eq!(trainings_left(out, &arms, 3), 4);
+        assert_eq!(trainings_left(out, &[Arm::ObservedTrack], 1), 1);
+    }
 }

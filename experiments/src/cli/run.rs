@@ -175,7 +175,9 @@ pub struct RunArgs {
     #[arg(long, conflicts_with_all = ["arm_task", "workers"])]
     pub prepare_only: bool,
     /// Train the arms in N child processes of one libtorch thread each (`--arm-task k/N`), after
-    /// this process has trained Uni-Hand and built the caches; then evaluate and report.
+    /// this process has trained Uni-Hand and built the caches; then evaluate and report. Without
+    /// it: one per CPU core, at most one per (seed, arm) training still to train, on the CPU only
+    /// (each holds the run's sequences in memory; `--workers 1` trains in this process).
     #[arg(long, value_name = "N", value_parser = super::positive)]
     pub workers: Option<usize>,
     /// Where Uni-Hand, the cache build, the RU-LSTM arms and the probes run: cpu, cuda or
@@ -487,8 +489,9 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
     finish(args, p, t0)
 }
 
-/// `experiments run`: [`run`], or with `--arm-task` a share of the arms ([`run_arm_task`]), or
-/// with `--workers N` the arms trained by N child processes first ([`super::run_workers`]).
+/// `experiments run`: [`run`], or with `--arm-task` a share of the arms ([`run_arm_task`]);
+/// unless `--workers 1` (or one core, a GPU, one training left), the arms are trained by child
+/// processes first ([`super::run_workers`], [`auto_workers`]).
 pub fn run_command(args: RunArgs) -> Result<()> {
     if let Some(task) = args.arm_task {
         return run_arm_task(args, task);
@@ -501,14 +504,36 @@ pub fn run_command(args: RunArgs) -> Result<()> {
         );
         return Ok(());
     }
-    match args.workers {
-        Some(n) if n > 1 => {
-            let t0 = std::time::Instant::now();
-            let p = prepare(&args)?;
-            super::run_workers::train_in_children(n, &p.out)?;
-            finish(args, p, t0).map(|_| ())
-        }
-        _ => run(args).map(|_| ()),
+    let t0 = std::time::Instant::now();
+    let p = prepare(&args)?;
+    let n = args.workers.unwrap_or_else(|| auto_workers(&args, &p));
+    if n > 1 {
+        super::run_workers::train_in_children(n, &p.out)?;
+    }
+    finish(args, p, t0).map(|_| ())
+}
+
+/// `run` without `--workers`: one worker per core, at most one per unfinished (seed, arm)
+/// training; none (this process trains) on a GPU, on one core, or with one training left. One
+/// process of two threads trains the quick arms 1.35 times slower than two of one (docs/runs.md).
+fn auto_workers(args: &RunArgs, p: &Prepared) -> usize {
+    let arms: Vec<Arm> = [Arm::Vanilla, Arm::Enhanced]
+        .into_iter()
+        .chain(p.extra.iter().map(|(a, _)| *a))
+        .collect();
+    worker_count(
+        matches!(args.device.tch(), tch::Device::Cpu),
+        std::thread::available_parallelism().map_or(1, |n| n.get()),
+        experiments::arms::trainings_left(&p.out, &arms, args.seeds),
+    )
+}
+
+/// [`auto_workers`]' rule (1: no children).
+fn worker_count(on_cpu: bool, cores: usize, trainings_left: usize) -> usize {
+    if on_cpu {
+        cores.min(trainings_left).max(1)
+    } else {
+        1
     }
 }
 
@@ -1133,4 +1158,20 @@ fn paper_estimate(
         days(rulstm),
         days(unihand + cache + rulstm)
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::worker_count;
+
+    #[test]
+    fn a_run_uses_a_worker_per_core_up_to_the_trainings_left_on_the_cpu_only() {
+        assert_eq!(worker_count(true, 2, 10), 2);
+        assert_eq!(worker_count(true, 16, 10), 10);
+        // the report job of a job array: every arm trained, nothing to spread
+        assert_eq!(worker_count(true, 2, 0), 1);
+        assert_eq!(worker_count(true, 2, 1), 1);
+        assert_eq!(worker_count(true, 1, 10), 1);
+        assert_eq!(worker_count(false, 16, 10), 1);
+    }
 }
