@@ -1,7 +1,8 @@
-//! `run --workers N`: the RU-LSTM arms trained by N child processes (`run --arm-task k/N`), one
-//! libtorch thread each. Most of the quick preset's RU-LSTM ops are below the size libtorch
-//! spreads over threads, so processes use the cores better than threads (two one-thread workers
-//! train the main job's arms 1.35 times faster than one two-thread process, docs/runs.md);
+//! `run --workers N` (and `run`'s default, one per core): the RU-LSTM arms trained by N child
+//! processes (`run --arm-task k/N`), one libtorch thread each. The quick preset's matmuls are
+//! small ([448, 64] x [64, 512] at most), so libtorch's threads split them poorly and processes
+//! use the cores better (two one-thread workers train the main job's arms 1.35 times faster than
+//! one two-thread process, docs/runs.md);
 //! processes also keep each arm's random draws its own (libtorch's generator is per process).
 
 use anyhow::{bail, Context, Result};
