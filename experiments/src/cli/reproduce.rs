@@ -160,7 +160,9 @@ fn across_worlds_entry(
     worlds: usize,
     out: &std::path::Path,
 ) -> Result<(String, String)> {
-    use experiments::report::worlds::{across_worlds, markdown, significant, ESTIMATOR};
+    use experiments::report::worlds::{
+        across_worlds, base_levels, markdown, significant, CEILING, ESTIMATOR,
+    };
     let header = match run_args.protocol {
         Protocol::Anticipation => "anticipation time (s)",
         _ => "observed fraction",
@@ -196,6 +198,8 @@ fn across_worlds_entry(
     }
     let across = across_worlds(&rows);
     md.push('\n');
+    let (levels, off_ceiling) = base_levels("vanilla", header, &rows);
+    md.push_str(&levels);
     md.push_str(&markdown("enhanced − vanilla", header, &across));
     if !track.is_empty() && track.len() == rows.len() {
         let title = "enhanced − observed-track (does the forecast beat the observed track?)";
@@ -225,9 +229,14 @@ fn across_worlds_entry(
         own.join(", "),
     );
     let verdict = format!(
-        "- **{name}**: across {worlds} world(s), a significant gain at {} of {n} steps and a significant loss at {} (see {name}/worlds.md).",
+        "- **{name}**: across {worlds} world(s), a significant gain at {} of {n} steps and a significant loss at {}; vanilla {} (see {name}/worlds.md).",
         gains.len(),
-        losses.len()
+        losses.len(),
+        if off_ceiling {
+            format!("below {CEILING} % top-5 at every step in every world")
+        } else {
+            format!("at or above {CEILING} % top-5 at some step: the table cannot show a difference there")
+        }
     );
     Ok((row, verdict))
 }

@@ -99,6 +99,46 @@ pub fn markdown(title: &str, step_header: &str, rows: &[WorldRow]) -> String {
     out
 }
 
+/// Top-5 accuracy (%) from which a step counts as at the ceiling: there, no arm can gain more
+/// than 5 points, so a table cannot show a difference or its absence.
+pub const CEILING: f64 = 95.0;
+
+/// The base arm's own level across worlds: each world's mean over seeds at every step, the
+/// highest, and whether every step of every world sits below [`CEILING`] (the early-recognition
+/// table's precondition). Returns the markdown and that verdict.
+pub fn base_levels(
+    base: &str,
+    step_header: &str,
+    per_world: &[Vec<ComparisonRow>],
+) -> (String, bool) {
+    let n = per_world.len();
+    let steps = per_world.first().map_or(0, Vec::len);
+    let worlds: Vec<String> = (0..n).map(|w| format!("world {w}")).collect();
+    let mut out = format!(
+        "### {base}: top-5 action (%), each world's mean over its seeds\n\n| {step_header} | {} | highest |\n|---|{}---|\n",
+        worlds.join(" | "),
+        "---|".repeat(n)
+    );
+    let mut off = true;
+    for i in 0..steps {
+        let levels: Vec<f64> = per_world.iter().map(|w| w[i].vanilla_mean).collect();
+        let top = levels.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        off &= top < CEILING;
+        let cells: Vec<String> = levels.iter().map(|v| format!("{v:.2}")).collect();
+        out.push_str(&format!(
+            "| {} | {} | {top:.2} |\n",
+            per_world[0][i].step,
+            cells.join(" | ")
+        ));
+    }
+    out.push_str(&format!(
+        "\n{base} is {} the ceiling (top-5 below {CEILING} % at every step in every world: {}).\n\n",
+        if off { "off" } else { "at" },
+        if off { "yes" } else { "no" }
+    ));
+    (out, off)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -137,6 +177,18 @@ mod tests {
         assert!(rows[1].p > 0.5);
         assert_eq!(significant(&rows), (vec![1.0], vec![]));
         let md = markdown("enhanced − vanilla", "anticipation time (s)", &rows);
+        let (levels, off) = base_levels("vanilla", "observed fraction", &worlds);
+        assert!(
+            off && levels.contains("| 1 | 0.00 | 0.00 | 0.00 | 0.00 |"),
+            "{levels}"
+        );
+        let mut high = worlds.clone();
+        high[2][1].vanilla_mean = 96.0;
+        let (levels, off) = base_levels("vanilla", "observed fraction", &high);
+        assert!(
+            !off && levels.contains("vanilla is at the ceiling"),
+            "{levels}"
+        );
         assert!(md.contains("| world 0 | world 1 | world 2 |"), "{md}");
         assert!(
             md.contains("a significant gain at 1 of 2 steps (1)"),
