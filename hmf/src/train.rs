@@ -89,15 +89,15 @@ pub fn save_checkpoint(
 ) -> Result<(), HmfTrainError> {
     std::fs::create_dir_all(dir).map_err(|e| ck(dir, e))?;
     save(&dir.join("model.safetensors"), &sorted(vs.variables()))?;
+    write_config(dir, cfg)
+}
+
+/// `dir/config.json`, atomically and not at all when unchanged: the workers of `run` open a
+/// trained model at once, and none may read a half-written file.
+fn write_config(dir: &Path, cfg: &UniHandConfig) -> Result<(), HmfTrainError> {
     let cp = dir.join("config.json");
-    // atomic and skipped when unchanged: the workers of `run` open a trained model at once
-    common::fs::write_atomic(
-        &cp,
-        serde_json::to_string_pretty(cfg)
-            .expect("config serialises")
-            .as_bytes(),
-    )
-    .map_err(|e| ck(&cp, e))
+    let text = serde_json::to_string_pretty(cfg).expect("config serialises");
+    common::fs::write_atomic(&cp, text.as_bytes()).map_err(|e| ck(&cp, e))
 }
 
 /// Opens a trained model from a checkpoint folder (its `config.json` and `model.safetensors`).
@@ -250,15 +250,7 @@ pub fn train(
         sampler.restore(prev.sampler.clone());
         state = prev;
     }
-    let cp = dir.join("config.json");
-    // atomic and skipped when unchanged: the workers of `run` open a trained model at once
-    common::fs::write_atomic(
-        &cp,
-        serde_json::to_string_pretty(cfg)
-            .expect("config serialises")
-            .as_bytes(),
-    )
-    .map_err(|e| ck(&cp, e))?;
+    write_config(dir, cfg)?;
     let decay = |name: &str| {
         if UniHand::is_denoiser_param(name) {
             0.0
