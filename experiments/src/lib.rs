@@ -2,7 +2,7 @@
 //! validation: `splits`) -> Uni-Hand windows and training
 //! (`unihand_job`) -> HM cache (`cache_job`) -> added features (`fusion`) -> RU-LSTM arms
 //! (`arms`) -> statistics (`stats`) -> report (`report`, `plots`); `run` chains them. Beside them:
-//! the synthetic world (`synth`), probes and benchmarks.
+//! the synthetic world (`synth`), probes, the early-stopping study (`stopping`) and benchmarks.
 
 pub mod arms;
 pub mod bench;
@@ -17,6 +17,7 @@ pub mod probe;
 pub mod report;
 pub mod splits;
 pub mod stats;
+pub mod stopping;
 pub mod synth;
 pub mod unihand_job;
 pub mod visits_bench;

@@ -49,6 +49,9 @@ enum Command {
     /// The documented choice of the default injection form: each form's enhanced-minus-vanilla
     /// selection score on each built-in world family, the best mean over families wins.
     TuneInjection(cli::tune_injection::TuneInjectionArgs),
+    /// The documented choice of the arms' early-stopping rule: candidate rules replayed on arms
+    /// that trained every epoch, stopping on one fold of the selection videos, judged on the other.
+    TuneStopping(cli::tune_stopping::TuneStoppingArgs),
     /// Train Uni-Hand on the training split of a data root and evaluate ADE/FDE on validation
     /// windows against constant velocity, an MLP, and (with --ablation) Uni-Hand w/o EMF.
     TrainHmf(cli::hmf::TrainHmfArgs),
@@ -85,6 +88,7 @@ fn main() -> Result<()> {
         Command::Reproduce(a) => cli::reproduce::reproduce(a),
         Command::TuneBaseline(a) => cli::tune::tune(a),
         Command::TuneInjection(a) => cli::tune_injection::tune_injection(a),
+        Command::TuneStopping(a) => cli::tune_stopping::tune_stopping(a),
         Command::TrainHmf(a) => cli::hmf::train_hmf(a),
         Command::Cache(c) => cli::cache::cache(c),
         Command::Bench(a) => cli::bench::bench(a),

@@ -37,6 +37,14 @@ pub struct TrainConfig {
     /// score (`None`: train all `epochs`, as the reference does). `epochs` stays the cap.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub patience: Option<usize>,
+    /// The score early stopping and the kept epoch read (the reference's by default).
+    #[serde(default, skip_serializing_if = "SelectionScore::is_reference")]
+    pub selection: SelectionScore,
+    /// Also record the selection part's top-5 action accuracy per step on this many folds of
+    /// its videos (video i of the sorted distinct videos in fold i mod K), for studying
+    /// stopping rules on one fold and judging them on another (`experiments tune-stopping`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub selection_folds: Option<usize>,
     /// Stop after this many epochs in this call (simulates an interruption; `None` = run to the end).
     #[serde(skip)]
     pub stop_after: Option<usize>,
@@ -52,8 +60,29 @@ impl Default for TrainConfig {
             seed: 0,
             unroll: Unroll::Repeat,
             patience: None,
+            selection: SelectionScore::Reference,
+            selection_folds: None,
             stop_after: None,
         }
+    }
+}
+
+/// What an epoch is selected on, from the selection part's metrics.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SelectionScore {
+    /// The reference's: top-5 action accuracy at 1 s (anticipation), top-1 action accuracy at
+    /// the last observed fraction (early recognition).
+    #[default]
+    Reference,
+    /// The mean over the scored steps of the accuracy the reference reads at one step: on 450
+    /// clips one step's accuracy moves by a few points between epochs by chance alone.
+    MeanOverSteps,
+}
+
+impl SelectionScore {
+    pub fn is_reference(&self) -> bool {
+        *self == SelectionScore::Reference
     }
 }
 
@@ -71,6 +100,12 @@ pub struct EpochRecord {
     pub epoch: usize,
     pub train_loss: f64,
     pub selection_score: f64,
+    /// Top-5 action accuracy on the selection part at each scored step.
+    #[serde(default)]
+    pub selection_top5: Vec<f64>,
+    /// The same on each fold of the selection part's videos (`TrainConfig::selection_folds`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub selection_folds_top5: Vec<Vec<f64>>,
 }
 
 /// The state written next to the weights after every epoch.
@@ -83,8 +118,20 @@ pub struct RunState {
     pub history: Vec<EpochRecord>,
 }
 
-/// The score a task selects models on, from validation metrics.
+/// The reference's score a task selects models on, from validation metrics.
 pub fn selection_score(task: Task, m: &Metrics) -> f64 {
+    score_of(SelectionScore::Reference, task, m)
+}
+
+/// The score `which` reads from metrics of a task's scored steps.
+pub fn score_of(which: SelectionScore, task: Task, m: &Metrics) -> f64 {
+    let per_step = match task {
+        Task::Anticipation => &m.top5.action,
+        Task::EarlyRecognition => &m.top1.action,
+    };
+    if which == SelectionScore::MeanOverSteps {
+        return per_step.iter().sum::<f64>() / per_step.len().max(1) as f64;
+    }
     match task {
         // top-5 action accuracy at 1 s: the 5th of the 8 anticipation outputs (2.0 .. 0.25 s)
         Task::Anticipation => {
@@ -154,12 +201,50 @@ pub fn evaluate_sets(
     many_shot: Option<&ManyShot>,
     batch: usize,
 ) -> Metrics {
-    let cfg = SamplerConfig::default();
-    let scores = predict(model, sets, added, batch);
-    let task = sets[0].task;
-    let steps = task.step_labels(&cfg);
-    let tta = (task == Task::Anticipation).then_some(steps.as_slice());
-    evaluate(&scores, &sets[0].labels, table, many_shot, &steps, tta)
+    metrics_of(
+        &predict(model, sets, added, batch),
+        sets[0],
+        table,
+        many_shot,
+    )
+}
+
+fn metrics_of(
+    scores: &StepScores,
+    set: &SequenceSet,
+    table: &ActionTable,
+    many_shot: Option<&ManyShot>,
+) -> Metrics {
+    let steps = set.task.step_labels(&SamplerConfig::default());
+    let tta = (set.task == Task::Anticipation).then_some(steps.as_slice());
+    evaluate(scores, &set.labels, table, many_shot, &steps, tta)
+}
+
+/// Top-5 action accuracy per scored step on each of `k` folds of `set`'s videos: video i of
+/// the sorted distinct videos is in fold i mod k (an empty fold scores 0).
+pub fn fold_top5(scores: &StepScores, set: &SequenceSet, k: usize) -> Vec<Vec<f64>> {
+    let mut videos: Vec<&String> = set.videos.iter().collect();
+    videos.sort();
+    videos.dedup();
+    let fold_of = |v: &String| videos.binary_search(&v).unwrap_or(0) % k.max(1);
+    let hits = scores.topk_hits(&set.labels, 5);
+    let mut sums = vec![vec![0usize; scores.steps]; k.max(1)];
+    let mut counts = vec![0usize; k.max(1)];
+    for (clip, v) in hits.iter().zip(&set.videos) {
+        let f = fold_of(v);
+        counts[f] += 1;
+        for (s, &h) in clip.iter().enumerate() {
+            sums[f][s] += h as usize;
+        }
+    }
+    sums.into_iter()
+        .zip(counts)
+        .map(|(row, n)| {
+            row.into_iter()
+                .map(|h| h as f64 / n.max(1) as f64)
+                .collect()
+        })
+        .collect()
 }
 
 fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
@@ -316,11 +401,17 @@ pub fn fit(
             total += loss.double_value(&[]) * idx.len() as f64;
             count += idx.len();
         }
-        let m = evaluate_sets(model, val, added.1, table, None, 512);
+        let scores = predict(model, val, added.1, 512);
+        let m = metrics_of(&scores, val[0], table, None);
         let rec = EpochRecord {
             epoch,
             train_loss: total / count as f64,
-            selection_score: selection_score(task, &m),
+            selection_score: score_of(cfg.selection, task, &m),
+            selection_top5: m.top5.action.clone(),
+            selection_folds_top5: cfg
+                .selection_folds
+                .map(|k| fold_top5(&scores, val[0], k))
+                .unwrap_or_default(),
         };
         let improved = rec.selection_score > state.best_score;
         if improved {
@@ -378,4 +469,49 @@ pub fn fit(
         }
     }
     Ok(state)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const CLASSES: usize = 7;
+
+    /// Two steps, seven classes, four clips of videos b, a, b, c: at each step the label ranks
+    /// first where `hit` says so and last otherwise.
+    fn scored(hit: [[bool; 2]; 4]) -> (StepScores, SequenceSet) {
+        let labels = vec![0usize, 1, 2, 0];
+        let mut data = Vec::new();
+        for (clip, h) in hit.iter().enumerate() {
+            for &step_hit in h {
+                for class in 0..CLASSES {
+                    data.push(match (class == labels[clip], step_hit) {
+                        (true, true) => 1.0,
+                        (true, false) => -1.0,
+                        _ => 0.0,
+                    });
+                }
+            }
+        }
+        let set = SequenceSet {
+            split: "selection".into(),
+            task: Task::Anticipation,
+            ids: (0..4).map(|i| i.to_string()).collect(),
+            videos: ["b", "a", "b", "c"].map(String::from).to_vec(),
+            frames: vec![Vec::new(); 4],
+            labels,
+            features: Tensor::zeros([4, 1, 1], (Kind::Float, tch::Device::Cpu)),
+        };
+        (StepScores::new(4, 2, CLASSES, data), set)
+    }
+
+    #[test]
+    fn fold_accuracies_split_the_selection_part_by_video() {
+        let (scores, set) = scored([[true, false], [true, true], [false, false], [true, false]]);
+        // sorted videos a, b, c: a -> fold 0, b -> fold 1, c -> fold 0
+        // fold 0 = clips 1 (a) and 3 (c); fold 1 = clips 0 and 2 (b)
+        let folds = fold_top5(&scores, &set, 2);
+        assert_eq!(folds, vec![vec![1.0, 0.5], vec![0.5, 0.0]]);
+        assert_eq!(fold_top5(&scores, &set, 1), vec![vec![0.75, 0.25]]);
+    }
 }

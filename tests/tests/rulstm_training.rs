@@ -335,3 +335,80 @@ fn training_stops_after_patience_epochs_without_improvement_and_stays_stopped() 
         "a resumed run that stopped early stays stopped"
     );
 }
+
+/// `SelectionScore::MeanOverSteps`: each epoch's selection score is the mean of its per-step
+/// top-5 accuracies, the kept epoch is the first with the largest one, and with
+/// `selection_folds` each fold's per-step accuracies are recorded and average (by clip count)
+/// to the whole selection part's.
+#[test]
+fn the_mean_over_steps_score_selects_and_folds_partition_the_selection_part() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = data(&tiny(dir.path()), Task::Anticipation);
+    let tc = TrainConfig {
+        epochs: 4,
+        batch_size: 16,
+        seed: 3,
+        selection: rulstm::train::SelectionScore::MeanOverSteps,
+        selection_folds: Some(2),
+        ..Default::default()
+    };
+    let vs = nn::VarStore::new(Device::Cpu);
+    let cfg = RuLstmConfig {
+        feat_in: d.train.dim(),
+        hidden: 8,
+        num_class: d.ann.actions.num_actions(),
+        dropout: 0.5,
+    };
+    let model = {
+        let _rng = common::rng::torch_rng();
+        tch::manual_seed(3);
+        Branch::new(&vs.root(), &cfg, None)
+    };
+    let s = fit(
+        &model,
+        &vs,
+        &[&d.train],
+        &[&d.val],
+        (None, None),
+        &d.ann.actions,
+        &tc,
+        None,
+        false,
+        &mut |_, _| {},
+    )
+    .unwrap();
+    let mut videos: Vec<&String> = d.val.videos.iter().collect();
+    videos.sort();
+    videos.dedup();
+    let in_fold0 = d
+        .val
+        .videos
+        .iter()
+        .filter(|v| videos.binary_search(v).unwrap() % 2 == 0)
+        .count() as f64;
+    let n = d.val.len() as f64;
+    for rec in &s.history {
+        let steps = rec.selection_top5.len();
+        assert_eq!(steps, 8);
+        let mean = rec.selection_top5.iter().sum::<f64>() / steps as f64;
+        assert!((rec.selection_score - mean).abs() < 1e-12);
+        assert_eq!(rec.selection_folds_top5.len(), 2);
+        for st in 0..steps {
+            let joined = (rec.selection_folds_top5[0][st] * in_fold0
+                + rec.selection_folds_top5[1][st] * (n - in_fold0))
+                / n;
+            assert!((joined - rec.selection_top5[st]).abs() < 1e-9);
+        }
+    }
+    let best = s
+        .history
+        .iter()
+        .map(|r| r.selection_score)
+        .fold(f64::NEG_INFINITY, f64::max);
+    let first_best = s
+        .history
+        .iter()
+        .position(|r| r.selection_score == best)
+        .unwrap();
+    assert_eq!((s.best_epoch, s.best_score), (first_best, best));
+}

@@ -9,7 +9,7 @@ use rulstm::branch::{Branch, Injection};
 use rulstm::dataset::{SequenceSet, Task};
 use rulstm::metrics::Metrics;
 use rulstm::model::{RuLstmConfig, Unroll};
-use rulstm::train::{evaluate_sets, fit, RunState, TrainConfig};
+use rulstm::train::{evaluate_sets, fit, RunState, SelectionScore, TrainConfig};
 use rulstm::SamplerConfig;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -30,6 +30,13 @@ pub struct RuLstmPreset {
     /// selection score (`epochs` is then the cap). `None` trains every epoch (the reference).
     #[serde(default)]
     pub patience: Option<usize>,
+    /// The selection score early stopping and the kept epoch read.
+    #[serde(default, skip_serializing_if = "SelectionScore::is_reference")]
+    pub selection: SelectionScore,
+    /// Record the selection part's per-step accuracy on this many folds of its videos too
+    /// (for `experiments tune-stopping`; changes no result).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub selection_folds: Option<usize>,
 }
 
 impl RuLstmPreset {
@@ -49,6 +56,8 @@ impl RuLstmPreset {
             lr: 0.01,
             momentum: 0.9,
             patience: None,
+            selection: SelectionScore::Reference,
+            selection_folds: None,
         }
     }
     /// Minutes on 2 cores on the `small` world: a smaller model, more (smaller) batches, no SCP,
@@ -56,7 +65,10 @@ impl RuLstmPreset {
     /// epochs the vanilla arm still improved at its last epoch. Learning rate and dropout are
     /// `experiments tune-baseline`'s choice for the vanilla arm on the selection part (lr 0.01 /
     /// 0.03 / 0.1 x dropout 0.2 / 0.5, two seeds; docs/runs.md), used unchanged for every arm.
-    pub fn quick(_task: Task) -> Self {
+    /// Anticipation arms select on the mean top-5 over the 8 steps: `experiments tune-stopping`'s
+    /// choice on the selection part (docs/runs.md, "When an arm stops"); early recognition keeps
+    /// the reference's score (not studied).
+    pub fn quick(task: Task) -> Self {
         RuLstmPreset {
             name: "quick".into(),
             hidden: 128,
@@ -67,6 +79,11 @@ impl RuLstmPreset {
             lr: 0.03,
             momentum: 0.9,
             patience: Some(5),
+            selection: match task {
+                Task::Anticipation => SelectionScore::MeanOverSteps,
+                Task::EarlyRecognition => SelectionScore::Reference,
+            },
+            selection_folds: None,
         }
     }
     /// Every difference from the paper's settings, for the report.
@@ -89,6 +106,12 @@ impl RuLstmPreset {
                 self.epochs, p.epochs
             )),
             None => {}
+        }
+        if self.selection == SelectionScore::MeanOverSteps {
+            d.push(match task {
+                Task::Anticipation => "epochs selected on the mean of top-5 action accuracy over the 8 anticipation steps (paper: top-5 action at 1 s)".to_string(),
+                Task::EarlyRecognition => "epochs selected on the mean of top-1 action accuracy over the 8 observed fractions (paper: top-1 action at 100 %)".to_string(),
+            });
         }
         if self.scp_epochs != p.scp_epochs {
             d.push(format!(
@@ -226,6 +249,8 @@ pub fn train_arm(
         seed,
         unroll: Unroll::Repeat,
         patience: preset.patience,
+        selection: preset.selection,
+        selection_folds: preset.selection_folds,
         stop_after: None,
     };
     // SCP pre-training (when the preset has it), then the anticipation objective, each resumable

@@ -10,6 +10,7 @@ mod run_cross_fit;
 mod run_workers;
 pub mod tune;
 pub mod tune_injection;
+pub mod tune_stopping;
 
 use anyhow::{Context, Result};
 use clap::ValueEnum;

@@ -109,6 +109,18 @@ pub struct RunArgs {
     /// Override the preset's dropout.
     #[arg(long)]
     pub dropout: Option<f64>,
+    /// Override the preset's early-stopping patience (epochs without a better selection
+    /// score); 0 trains every epoch up to the cap and keeps the best.
+    #[arg(long)]
+    pub patience: Option<usize>,
+    /// Override what epochs are selected on (`reference`: top-5 action at 1 s; `mean-over-steps`:
+    /// its mean over the 8 anticipation steps).
+    #[arg(long, value_enum)]
+    pub selection_score: Option<SelectionScoreArg>,
+    /// Also record each epoch's per-step selection accuracy on K folds of the selection videos
+    /// (for `experiments tune-stopping`; changes no result).
+    #[arg(long, value_name = "K", value_parser = super::positive)]
+    pub selection_folds: Option<usize>,
     /// Opt-in: sample Uni-Hand's HMF with the posterior respaced over the visited timesteps
     /// (not the public code's rule; listed as a deviation).
     #[arg(long)]
@@ -198,6 +210,22 @@ pub struct RunOutcome {
     pub arm_comparisons: Vec<experiments::report::arms::ArmComparison>,
 }
 
+/// `--selection-score`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum SelectionScoreArg {
+    Reference,
+    MeanOverSteps,
+}
+
+impl From<SelectionScoreArg> for rulstm::train::SelectionScore {
+    fn from(a: SelectionScoreArg) -> Self {
+        match a {
+            SelectionScoreArg::Reference => rulstm::train::SelectionScore::Reference,
+            SelectionScoreArg::MeanOverSteps => rulstm::train::SelectionScore::MeanOverSteps,
+        }
+    }
+}
+
 impl RunArgs {
     /// The default arguments of a task and branch (what the CLI gives with no other flag).
     pub fn new(protocol: Protocol, branch: Modality, out: PathBuf) -> Self {
@@ -216,6 +244,9 @@ impl RunArgs {
             batch_size: None,
             lr: None,
             dropout: None,
+            patience: None,
+            selection_score: None,
+            selection_folds: None,
             respaced_sampling: false,
             hm_scaling: None,
             injection: None,
@@ -259,6 +290,13 @@ impl RunArgs {
         p.batch_size = self.batch_size.unwrap_or(p.batch_size);
         p.lr = self.lr.unwrap_or(p.lr);
         p.dropout = self.dropout.unwrap_or(p.dropout);
+        if let Some(k) = self.patience {
+            p.patience = (k > 0).then_some(k);
+        }
+        if let Some(score) = self.selection_score {
+            p.selection = score.into();
+        }
+        p.selection_folds = self.selection_folds.or(p.selection_folds);
         p
     }
 
