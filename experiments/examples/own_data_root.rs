@@ -69,6 +69,7 @@ fn main() -> anyhow::Result<()> {
         &added,
         &[],
         form,
+        experiments::fusion::RIDGE_DECAY,
         &preset,
         seeds,
         &out,

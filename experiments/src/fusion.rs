@@ -48,7 +48,16 @@ pub enum InjectionForm {
     /// x + W (s ⊙ a), s = sd(x_c) / sd(a_c) over the fit part (fixed), W initialised to 0: the
     /// branch starts as vanilla and learns W, whose gradient sees a at the features' scale.
     Gated,
+    /// `gated` with a ridge prior on W: (λ / 2) ||W||² joins the training loss (weight decay λ
+    /// on W alone, `--ridge-decay`), so latents that carry nothing leave W near 0.
+    Ridge,
+    /// x + g (s ⊙ a), s = sd(x) / sd(a) over the fit part (fixed), one learned scalar g from 0:
+    /// a single parameter, whose gradient averages over every channel.
+    Gate,
 }
+
+/// The ridge form's weight λ on ||W||² / 2 unless `--ridge-decay` says otherwise.
+pub const RIDGE_DECAY: f64 = 1e-2;
 
 impl InjectionForm {
     pub fn describe(self) -> &'static str {
@@ -62,15 +71,23 @@ impl InjectionForm {
             InjectionForm::Gated => {
                 "x + W (s a) (s = sd(x) / sd(a) per channel on the fit part, fixed; W learned from 0)"
             }
+            InjectionForm::Ridge => {
+                "x + W (s a) (as gated, with a ridge penalty (λ / 2) ||W||² in the training loss)"
+            }
+            InjectionForm::Gate => {
+                "x + g (s a) (s = sd(x) / sd(a) per channel on the fit part, fixed; a scalar g learned from 0)"
+            }
         }
     }
 
     /// The branch's learned injection for this form (none for `add`: the sum is formed before
-    /// training). `features` and `added` are the fit part's [N, T, F] and [N, T, A].
+    /// training). `features` and `added` are the fit part's [N, T, F] and [N, T, A];
+    /// `ridge_decay` is the ridge form's λ.
     pub fn branch_injection(
         self,
         features: &Tensor,
         added: &Tensor,
+        ridge_decay: f64,
     ) -> Option<rulstm::branch::Injection> {
         use rulstm::branch::Injection;
         match self {
@@ -84,6 +101,13 @@ impl InjectionForm {
             }),
             InjectionForm::Gated => Some(Injection::Gated {
                 scale: matched_scale(features, added),
+            }),
+            InjectionForm::Gate => Some(Injection::Gate {
+                scale: matched_scale(features, added),
+            }),
+            InjectionForm::Ridge => Some(Injection::Ridge {
+                scale: matched_scale(features, added),
+                decay: ridge_decay,
             }),
         }
     }

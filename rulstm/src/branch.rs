@@ -19,6 +19,12 @@ pub trait SequenceModel {
 
     /// Where the parameters live; the trainer moves each batch here.
     fn device(&self) -> Device;
+
+    /// A term added to the training loss (a prior on the model's own parameters); none by
+    /// default.
+    fn penalty(&self) -> Option<Tensor> {
+        None
+    }
 }
 
 /// How a branch's learned injection takes added features a [B, T, A] into its input
@@ -39,14 +45,27 @@ pub enum Injection {
     /// learned map `adapter.weight` [F, A] initialised to 0 and no bias, so the branch starts as
     /// the branch without an injection and W grows only where the gradient says a helps.
     Gated { scale: Vec<f32> },
+    /// The gated form with a ridge prior on its map: x + W (s ⊙ a), W from 0, and
+    /// (`decay` / 2) ||W||² added to the training loss (SGD's weight decay `decay` on W alone),
+    /// so W grows only where the gradient keeps pulling it against the shrinkage: latents that
+    /// carry nothing leave the branch close to the plain one.
+    Ridge { scale: Vec<f32>, decay: f64 },
+    /// x + g (s ⊙ a): one learned scalar `adapter.gate` g, initialised to 0, on a rescaled per
+    /// channel by the fixed `scale` s (`adapter.scale`). The branch starts as the plain one; g's
+    /// gradient sums over every channel, so batch noise averages out where a W of A x F entries
+    /// would drift.
+    Gate { scale: Vec<f32> },
 }
 
 #[derive(Debug)]
 enum Injector {
     Gain(Tensor),
     Linear(nn::Linear),
-    /// The learned map and the fixed per-channel scale applied before it.
-    Gated(nn::Linear, Tensor),
+    /// The learned map, the fixed per-channel scale applied before it and the ridge penalty's
+    /// weight on the map (0: none).
+    Gated(nn::Linear, Tensor, f64),
+    /// The learned scalar gate and the fixed per-channel scale.
+    Gate(Tensor, Tensor),
 }
 
 /// One RU-LSTM branch, with an optional learned injection of added features.
@@ -89,7 +108,15 @@ impl Branch {
                 });
                 Injector::Linear(lin)
             }
-            Injection::Gated { scale } => {
+            Injection::Gate { scale } => Injector::Gate(
+                (p / "adapter").var("gate", &[1], nn::Init::Const(0.0)),
+                Tensor::from_slice(scale).to_device(p.device()),
+            ),
+            Injection::Gated { scale } | Injection::Ridge { scale, .. } => {
+                let decay = match inj {
+                    Injection::Ridge { decay, .. } => *decay,
+                    _ => 0.0,
+                };
                 let lin = nn::linear(
                     p / "adapter",
                     scale.len() as i64,
@@ -100,7 +127,7 @@ impl Branch {
                         ..Default::default()
                     },
                 );
-                Injector::Gated(lin, Tensor::from_slice(scale).to_device(p.device()))
+                Injector::Gated(lin, Tensor::from_slice(scale).to_device(p.device()), decay)
             }
         });
         Branch { net, injector }
@@ -118,7 +145,11 @@ impl Branch {
                 }
                 v
             }
-            Some(Injector::Gated(l, scale)) => vec![
+            Some(Injector::Gate(g, scale)) => vec![
+                ("adapter.gate".into(), g.detach().copy()),
+                ("adapter.scale".into(), scale.copy()),
+            ],
+            Some(Injector::Gated(l, scale, _)) => vec![
                 ("adapter.weight".into(), l.ws.detach().copy()),
                 ("adapter.scale".into(), scale.copy()),
             ],
@@ -138,7 +169,8 @@ impl SequenceModel for Branch {
         let x = match (&self.injector, added) {
             (Some(Injector::Gain(s)), Some(a)) => &inputs[0] + s * a,
             (Some(Injector::Linear(w)), Some(a)) => &inputs[0] + w.forward(a),
-            (Some(Injector::Gated(w, scale)), Some(a)) => &inputs[0] + w.forward(&(a * scale)),
+            (Some(Injector::Gated(w, scale, _)), Some(a)) => &inputs[0] + w.forward(&(a * scale)),
+            (Some(Injector::Gate(g, scale)), Some(a)) => &inputs[0] + g * (a * scale),
             _ => inputs[0].shallow_clone(),
         };
         self.net.forward(&x, unroll, first_step, train).logits
@@ -146,6 +178,16 @@ impl SequenceModel for Branch {
 
     fn device(&self) -> Device {
         self.net.classifier.ws.device()
+    }
+
+    /// (λ / 2) ||W||² of a ridge injection.
+    fn penalty(&self) -> Option<Tensor> {
+        match &self.injector {
+            Some(Injector::Gated(w, _, decay)) if *decay > 0.0 => {
+                Some(w.ws.square().sum(tch::Kind::Float) * (0.5 * decay))
+            }
+            _ => None,
+        }
     }
 }
 
@@ -242,6 +284,48 @@ mod tests {
             .variables()
             .iter()
             .any(|(n, t)| n == "adapter.weight" && t.requires_grad()));
+        assert!(gated.penalty().is_none());
+        // the ridge form starts as the plain branch too, and its penalty is (λ / 2) ||W||²,
+        // whose gradient is SGD's weight decay λ W
+        let (vs, ridge) = branch(Some(&Injection::Ridge {
+            scale: vec![2.0, 0.5, 1.0],
+            decay: 0.1,
+        }));
+        let diff = run(&ridge, &x, Some(&a)) - run(&plain, &x, None);
+        assert_eq!(diff.abs().max().double_value(&[]), 0.0);
+        let w = vs
+            .variables()
+            .into_iter()
+            .find(|(n, _)| n == "adapter.weight")
+            .map(|(_, t)| t)
+            .expect("adapter.weight");
+        tch::no_grad(|| {
+            let _ = w
+                .shallow_clone()
+                .copy_(&Tensor::randn([3, 3], (Kind::Float, Device::Cpu)));
+        });
+        let penalty = ridge.penalty().expect("a ridge penalty");
+        let expected = w.square().sum(Kind::Float).double_value(&[]) * 0.05;
+        assert!((penalty.double_value(&[]) - expected).abs() < 1e-5);
+        penalty.backward();
+        let decay = w.grad() - &w * 0.1;
+        assert!(decay.abs().max().double_value(&[]) < 1e-6);
+        // the scalar gate starts as the plain branch, and its gate is trained
+        let (vs, gate) = branch(Some(&Injection::Gate {
+            scale: vec![2.0, 0.5, 1.0],
+        }));
+        let diff = run(&gate, &x, Some(&a)) - run(&plain, &x, None);
+        assert_eq!(diff.abs().max().double_value(&[]), 0.0);
+        let names: Vec<String> = gate
+            .injection_parameters()
+            .into_iter()
+            .map(|(n, _)| n)
+            .collect();
+        assert_eq!(names, ["adapter.gate", "adapter.scale"]);
+        assert!(vs
+            .variables()
+            .iter()
+            .any(|(n, t)| n == "adapter.gate" && t.requires_grad()));
         let (_, affine) = branch(Some(&Injection::Affine { from: 3 }));
         let names: Vec<String> = affine
             .injection_parameters()

@@ -397,7 +397,12 @@ pub fn fit(
             let logits = model.logits(&inputs, a.as_ref(), cfg.unroll, first, true);
             let labels = train[0].labels_tensor(&idx).to_device(model.device());
             let loss = anticipation_loss(&logits, &labels);
-            opt.step(vs, &loss);
+            // the recorded loss stays the data term, comparable with or without a prior
+            let objective = match model.penalty() {
+                Some(p) => &loss + p,
+                None => loss.shallow_clone(),
+            };
+            opt.step(vs, &objective);
             total += loss.double_value(&[]) * idx.len() as f64;
             count += idx.len();
         }

@@ -86,6 +86,24 @@ impl RuLstmPreset {
             selection_folds: None,
         }
     }
+    /// What the selection score is, in words.
+    pub fn selection_description(&self, task: Task) -> &'static str {
+        match (self.selection, task) {
+            (SelectionScore::Reference, Task::Anticipation) => {
+                "top-5 action accuracy on the selection part at 1 s"
+            }
+            (SelectionScore::Reference, Task::EarlyRecognition) => {
+                "top-1 action accuracy on the selection part at 100 % observed"
+            }
+            (SelectionScore::MeanOverSteps, Task::Anticipation) => {
+                "top-5 action accuracy on the selection part, mean over the 8 anticipation steps"
+            }
+            (SelectionScore::MeanOverSteps, Task::EarlyRecognition) => {
+                "top-1 action accuracy on the selection part, mean over the 8 observed fractions"
+            }
+        }
+    }
+
     /// Every difference from the paper's settings, for the report.
     pub fn deviations(&self, task: Task) -> Vec<String> {
         let p = Self::paper(task);
@@ -153,9 +171,13 @@ pub struct ArmResult {
     pub metrics: Metrics,
     pub state: RunState,
     pub seconds: f64,
-    /// The learned scalar gain s of an `x + s a` injection.
+    /// The learned scalar of an `x + s a` (gain) or `x + g (s a)` (gate) injection.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub injection_gain: Option<f64>,
+    /// ||W||_F of a learned map W (`adapter.weight`): how much of the added features the branch
+    /// took in (a ridge prior keeps it small where they carry nothing).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub injection_weight_norm: Option<f64>,
 }
 
 /// Sequences of one branch for the three splits.
@@ -301,8 +323,12 @@ pub fn train_arm(
         seconds: t0.elapsed().as_secs_f64(),
         injection_gain: injection
             .iter()
-            .find(|(n, _)| n == "adapter.gain")
+            .find(|(n, _)| n == "adapter.gain" || n == "adapter.gate")
             .map(|(_, g)| g.double_value(&[0])),
+        injection_weight_norm: injection
+            .iter()
+            .find(|(n, _)| n == "adapter.weight")
+            .map(|(_, w)| w.norm().double_value(&[])),
     })
 }
 
@@ -453,6 +479,7 @@ pub fn train_arms(
     added: &crate::fusion::AddedFeatures,
     extra: &[(Arm, &crate::fusion::AddedFeatures)],
     form: InjectionForm,
+    ridge_decay: f64,
     preset: &RuLstmPreset,
     seeds: usize,
     out: &Path,
@@ -477,7 +504,7 @@ pub fn train_arms(
     }
     let mut adding = Vec::new();
     for (arm, a) in std::iter::once((Arm::Enhanced, added)).chain(extra.iter().copied()) {
-        let injection = form.branch_injection(&data.train.features, &a.train);
+        let injection = form.branch_injection(&data.train.features, &a.train, ridge_decay);
         let summed = match injection {
             Some(_) => None,
             None => Some(BranchData {

@@ -443,12 +443,18 @@ fn write_injection(from: &Path, named: &[(String, tch::Tensor)], out: &Path) -> 
     let names: Vec<&str> = named.iter().map(|(n, _)| n.as_str()).collect();
     let form = match names.as_slice() {
         ["adapter.gain"] => "x + s a, s = adapter.gain (a scalar)",
+        n if n.contains(&"adapter.gate") && n.contains(&"adapter.scale") => {
+            "x + g (s ⊙ a), g = adapter.gate (a scalar), s = adapter.scale [A]"
+        }
         n if n.contains(&"adapter.weight") && n.contains(&"adapter.bias") => {
             "x + W a + b, W = adapter.weight [F, A], b = adapter.bias [F]"
         }
+        n if n.contains(&"adapter.weight") && n.contains(&"adapter.scale") => {
+            "x + W (s ⊙ a), W = adapter.weight [F, A], s = adapter.scale [A] (gated and ridge)"
+        }
         ["adapter.weight"] => "x + W a, W = adapter.weight [F, A]",
         _ => bail!(
-            "{}: not a learned injection (tensors {names:?}; expected adapter.gain, or adapter.weight with or without adapter.bias)",
+            "{}: not a learned injection (tensors {names:?}; expected adapter.gain, or adapter.weight with adapter.bias, adapter.scale or alone)",
             from.display()
         ),
     };
@@ -469,4 +475,46 @@ fn write_injection(from: &Path, named: &[(String, tch::Tensor)], out: &Path) -> 
         out.join("injection.safetensors").display()
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::write_injection;
+    use tch::{Kind, Tensor};
+
+    #[test]
+    fn every_learned_injection_is_exported_with_how_to_apply_it() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let w = Tensor::zeros([4, 3], (Kind::Float, tch::Device::Cpu));
+        let v = Tensor::ones([3], (Kind::Float, tch::Device::Cpu));
+        let cases: [(&[&str], &str); 5] = [
+            (&["adapter.gain"], "x + s a"),
+            (&["adapter.weight", "adapter.bias"], "x + W a + b"),
+            (&["adapter.weight", "adapter.scale"], "x + W (s ⊙ a)"),
+            (&["adapter.weight"], "x + W a,"),
+            (&["adapter.gate", "adapter.scale"], "x + g (s ⊙ a)"),
+        ];
+        for (k, (names, form)) in cases.into_iter().enumerate() {
+            let named: Vec<(String, Tensor)> = names
+                .iter()
+                .map(|n| {
+                    let t = if *n == "adapter.weight" { &w } else { &v };
+                    (n.to_string(), t.copy())
+                })
+                .collect();
+            let from = dir.path().join(format!("injection{k}.safetensors"));
+            Tensor::write_safetensors(&named, &from).expect("write");
+            let out = dir.path().join(format!("export{k}"));
+            std::fs::create_dir_all(&out).expect("mkdir");
+            write_injection(&from, &named, &out).expect("a learned injection");
+            let json = std::fs::read_to_string(out.join("injection.json")).expect("json");
+            assert!(json.contains(form), "{names:?}: {json}");
+            assert!(out.join("injection.safetensors").exists());
+        }
+        let named = vec![("weight".to_string(), w)];
+        let from = dir.path().join("other.safetensors");
+        Tensor::write_safetensors(&named, &from).expect("write");
+        let err = write_injection(&from, &named, dir.path()).expect_err("not an injection");
+        assert!(err.to_string().contains("other.safetensors"), "{err}");
+    }
 }

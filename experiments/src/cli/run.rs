@@ -132,9 +132,14 @@ pub struct RunArgs {
     /// How the enhanced branch adds the HM features a to its input x, always additively: add
     /// (x + a), gain (x + s a, learned s), affine (x + W a + b, learned), matched (x + W a, W
     /// initialised to diag(sd(x) / sd(a)) on the fit part, learned), gated (x + W (s a), s =
-    /// sd(x) / sd(a) fixed, W learned from 0). Default: add, the paper's fusion. See docs/runs.md.
+    /// sd(x) / sd(a) fixed, W learned from 0), ridge (gated with (λ / 2) ||W||² in the loss,
+    /// `--ridge-decay`), gate (x + g (s a), one scalar g learned from 0). Default: add, the
+    /// paper's fusion. See docs/runs.md.
     #[arg(long, value_enum)]
     pub injection: Option<InjectionForm>,
+    /// The ridge form's weight λ: (λ / 2) ||W||² joins the training loss.
+    #[arg(long, default_value_t = experiments::fusion::RIDGE_DECAY)]
+    pub ridge_decay: f64,
     /// The same as `--injection affine` (kept for existing scripts).
     #[arg(long, hide = true)]
     pub hm_adapter: bool,
@@ -250,6 +255,7 @@ impl RunArgs {
             respaced_sampling: false,
             hm_scaling: None,
             injection: None,
+            ridge_decay: experiments::fusion::RIDGE_DECAY,
             hm_adapter: false,
             cache: None,
             control: Control::None,
@@ -354,6 +360,9 @@ impl RunArgs {
             if self.cross_fit_eval != Default::default() {
                 settings["cross_fit_eval"] = serde_json::to_value(self.cross_fit_eval)?;
             }
+        }
+        if self.injection() == InjectionForm::Ridge {
+            settings["ridge_decay"] = self.ridge_decay.into();
         }
         // a GPU run (other kernels and generator) gets its own folder; CPU keeps the old key
         if self.device.is_cuda() {
@@ -618,6 +627,7 @@ fn finish(args: RunArgs, p: Prepared, t0: std::time::Instant) -> Result<RunOutco
             task,
             p.added.scaling,
             args.injection(),
+            args.ridge_decay,
             p.unihand.as_ref().map(|u| &u.cfg),
             &p.cache,
         ),
@@ -1031,6 +1041,7 @@ fn arms_stage(
         &p.added,
         extra,
         args.injection(),
+        args.ridge_decay,
         &p.preset,
         args.seeds,
         &p.out,
@@ -1114,7 +1125,8 @@ fn write_outputs(
     let world = std::fs::read_to_string(report.data.join("world.json")).ok();
     let json = serde_json::json!({
         "task": format!("{:?}", args.protocol), "branch": args.branch.name(), "control": args.control,
-        "hm_scaling": args.scaling(), "injection": args.injection(), "data": report.data, "seeds": args.seeds, "preset": report.preset,
+        "hm_scaling": args.scaling(), "injection": args.injection(),
+        "ridge_decay": (args.injection() == InjectionForm::Ridge).then_some(args.ridge_decay), "data": report.data, "seeds": args.seeds, "preset": report.preset,
         "deviations": report.preset.deviations(args.protocol.task()), "results": results,
         "comparison": report.comparison.rows, "arms": args.arms_list(), "arm_comparisons": arm_comparisons,
         "unihand": unihand.map(|u| &u.cfg),

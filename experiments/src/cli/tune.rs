@@ -78,14 +78,15 @@ pub fn tune(args: TuneArgs) -> Result<()> {
         .max_by(|a, b| a.mean_selection_score.total_cmp(&b.mean_selection_score))
         .context("no combination to try")?;
     let mut table = format!(
-        "Vanilla {} branch, {:?}, data {}; {}; epochs cap {}, patience {}, {} seed(s); selection score = top-5 action on the selection part at the selection step\n\n| lr | dropout | selection score | epochs run | best epoch | seconds |\n|---|---|---|---|---|---|\n",
+        "Vanilla {} branch, {:?}, data {}; {}; epochs cap {}, patience {}, {} seed(s); selection score = {}\n\n| lr | dropout | selection score | epochs run | best epoch | seconds |\n|---|---|---|---|---|---|\n",
         args.branch.name(),
         args.protocol,
         data.display(),
         splits.describe(),
         args.epochs,
         args.patience,
-        args.seeds
+        args.seeds,
+        RuLstmPreset::quick(args.protocol.task()).selection_description(args.protocol.task())
     );
     for t in &trials {
         table += &format!(

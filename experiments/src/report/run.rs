@@ -122,6 +122,7 @@ pub fn deviations(
     task: Task,
     scaling: HmScaling,
     injection: InjectionForm,
+    ridge_decay: f64,
     unihand: Option<&UniHandConfig>,
     cache: &HmCache,
 ) -> Vec<String> {
@@ -133,8 +134,13 @@ pub fn deviations(
     }
     if injection != InjectionForm::Add {
         out.push(format!(
-            "HM features enter the enhanced branch as {} (the paper's x + a)",
-            injection.describe()
+            "HM features enter the enhanced branch as {}{} (the paper's x + a)",
+            injection.describe(),
+            if injection == InjectionForm::Ridge {
+                format!(", λ = {ridge_decay}")
+            } else {
+                String::new()
+            }
         ));
     }
     match unihand {
