@@ -300,8 +300,7 @@ mod tests {
             .map(|(_, t)| t)
             .expect("adapter.weight");
         tch::no_grad(|| {
-            let _ = w
-                .shallow_clone()
+            w.shallow_clone()
                 .copy_(&Tensor::randn([3, 3], (Kind::Float, Device::Cpu)));
         });
         let penalty = ridge.penalty().expect("a ridge penalty");
