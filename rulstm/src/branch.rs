@@ -268,31 +268,39 @@ mod tests {
                 "{names:?} not all trained"
             );
         }
-        // the gated form starts as the plain branch, and its map is trained
-        let (vs, gated) = branch(Some(&Injection::Gated {
-            scale: vec![2.0, 0.5, 1.0],
-        }));
-        let diff = run(&gated, &x, Some(&a)) - run(&plain, &x, None);
-        assert_eq!(diff.abs().max().double_value(&[]), 0.0);
-        let names: Vec<String> = gated
-            .injection_parameters()
-            .into_iter()
-            .map(|(n, _)| n)
-            .collect();
-        assert_eq!(names, ["adapter.weight", "adapter.scale"]);
-        assert!(vs
-            .variables()
-            .iter()
-            .any(|(n, t)| n == "adapter.weight" && t.requires_grad()));
+        // gated, ridge and gate start as the plain branch, name their parameters as saved, and
+        // train the learned one
+        let starts_plain = |inj: Injection, saved: [&str; 2]| {
+            let (vs, b) = branch(Some(&inj));
+            let diff = run(&b, &x, Some(&a)) - run(&plain, &x, None);
+            assert_eq!(diff.abs().max().double_value(&[]), 0.0, "{inj:?}");
+            let names: Vec<String> = b
+                .injection_parameters()
+                .into_iter()
+                .map(|(n, _)| n)
+                .collect();
+            assert_eq!(names, saved);
+            assert!(vs
+                .variables()
+                .iter()
+                .any(|(n, t)| n == saved[0] && t.requires_grad()));
+            (vs, b)
+        };
+        let scale = vec![2.0, 0.5, 1.0];
+        let gated = Injection::Gated {
+            scale: scale.clone(),
+        };
+        let (_, gated) = starts_plain(gated, ["adapter.weight", "adapter.scale"]);
         assert!(gated.penalty().is_none());
-        // the ridge form starts as the plain branch too, and its penalty is (λ / 2) ||W||²,
-        // whose gradient is SGD's weight decay λ W
-        let (vs, ridge) = branch(Some(&Injection::Ridge {
-            scale: vec![2.0, 0.5, 1.0],
-            decay: 0.1,
-        }));
-        let diff = run(&ridge, &x, Some(&a)) - run(&plain, &x, None);
-        assert_eq!(diff.abs().max().double_value(&[]), 0.0);
+        starts_plain(
+            Injection::Gate {
+                scale: scale.clone(),
+            },
+            ["adapter.gate", "adapter.scale"],
+        );
+        // ridge's penalty is (λ / 2) ||W||², whose gradient is SGD's weight decay λ W
+        let ridge = Injection::Ridge { scale, decay: 0.1 };
+        let (vs, ridge) = starts_plain(ridge, ["adapter.weight", "adapter.scale"]);
         let w = vs
             .variables()
             .into_iter()
@@ -309,22 +317,6 @@ mod tests {
         penalty.backward();
         let decay = w.grad() - &w * 0.1;
         assert!(decay.abs().max().double_value(&[]) < 1e-6);
-        // the scalar gate starts as the plain branch, and its gate is trained
-        let (vs, gate) = branch(Some(&Injection::Gate {
-            scale: vec![2.0, 0.5, 1.0],
-        }));
-        let diff = run(&gate, &x, Some(&a)) - run(&plain, &x, None);
-        assert_eq!(diff.abs().max().double_value(&[]), 0.0);
-        let names: Vec<String> = gate
-            .injection_parameters()
-            .into_iter()
-            .map(|(n, _)| n)
-            .collect();
-        assert_eq!(names, ["adapter.gate", "adapter.scale"]);
-        assert!(vs
-            .variables()
-            .iter()
-            .any(|(n, t)| n == "adapter.gate" && t.requires_grad()));
         let (_, affine) = branch(Some(&Injection::Affine { from: 3 }));
         let names: Vec<String> = affine
             .injection_parameters()

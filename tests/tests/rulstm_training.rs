@@ -38,6 +38,23 @@ fn data(root: &Path, task: Task) -> Data {
     Data { ann, train, val }
 }
 
+/// A plain branch for `d`'s features, initialised from torch seed `seed`.
+fn plain_branch(d: &Data, hidden: usize, dropout: f64, seed: i64) -> (nn::VarStore, Branch) {
+    let vs = nn::VarStore::new(Device::Cpu);
+    let cfg = RuLstmConfig {
+        feat_in: d.train.dim(),
+        hidden,
+        num_class: d.ann.actions.num_actions(),
+        dropout,
+    };
+    let model = {
+        let _rng = common::rng::torch_rng();
+        tch::manual_seed(seed);
+        Branch::new(&vs.root(), &cfg, None)
+    };
+    (vs, model)
+}
+
 fn run(
     d: &Data,
     epochs: usize,
@@ -50,18 +67,7 @@ fn run(
     rulstm::metrics::Metrics,
     rulstm::train::RunState,
 ) {
-    let vs = nn::VarStore::new(Device::Cpu);
-    let cfg = RuLstmConfig {
-        feat_in: d.train.dim(),
-        hidden: 24,
-        num_class: d.ann.actions.num_actions(),
-        dropout: 0.8,
-    };
-    let model = {
-        let _rng = common::rng::torch_rng();
-        tch::manual_seed(11);
-        Branch::new(&vs.root(), &cfg, None)
-    };
+    let (vs, model) = plain_branch(d, 24, 0.8, 11);
     let tc = TrainConfig {
         epochs,
         batch_size: 16,
@@ -300,18 +306,7 @@ fn training_stops_after_patience_epochs_without_improvement_and_stays_stopped() 
     };
     let ck = dir.path().join("stopped");
     let fit_once = || {
-        let vs = nn::VarStore::new(Device::Cpu);
-        let cfg = RuLstmConfig {
-            feat_in: d.train.dim(),
-            hidden: 8,
-            num_class: d.ann.actions.num_actions(),
-            dropout: 0.5,
-        };
-        let model = {
-            let _rng = common::rng::torch_rng();
-            tch::manual_seed(2);
-            Branch::new(&vs.root(), &cfg, None)
-        };
+        let (vs, model) = plain_branch(&d, 8, 0.5, 2);
         fit(
             &model,
             &vs,
@@ -352,18 +347,7 @@ fn the_mean_over_steps_score_selects_and_folds_partition_the_selection_part() {
         selection_folds: Some(2),
         ..Default::default()
     };
-    let vs = nn::VarStore::new(Device::Cpu);
-    let cfg = RuLstmConfig {
-        feat_in: d.train.dim(),
-        hidden: 8,
-        num_class: d.ann.actions.num_actions(),
-        dropout: 0.5,
-    };
-    let model = {
-        let _rng = common::rng::torch_rng();
-        tch::manual_seed(3);
-        Branch::new(&vs.root(), &cfg, None)
-    };
+    let (vs, model) = plain_branch(&d, 8, 0.5, 3);
     let s = fit(
         &model,
         &vs,
