@@ -54,6 +54,13 @@ pub enum InjectionForm {
     /// x + g (s ⊙ a), s = sd(x) / sd(a) over the fit part (fixed), one learned scalar g from 0:
     /// a single parameter, whose gradient averages over every channel.
     Gate,
+    /// `gate` with one g per sequence step (T scalars, each from 0).
+    GateSteps,
+    /// `gate` with one g per feature channel (F scalars, each from 0): a diagonal map.
+    GateChannels,
+    /// `gate` plus one deviation per channel, x + (g + d) ⊙ (s a), all from 0: the shared part
+    /// learns as fast as `gate`'s scalar, the deviations let channels differ.
+    GateShared,
 }
 
 /// The ridge form's weight λ on ||W||² / 2 unless `--ridge-decay` says otherwise.
@@ -76,6 +83,15 @@ impl InjectionForm {
             }
             InjectionForm::Gate => {
                 "x + g (s a) (s = sd(x) / sd(a) per channel on the fit part, fixed; a scalar g learned from 0)"
+            }
+            InjectionForm::GateSteps => {
+                "x + g_t (s a) (s fixed as in gate; one g per sequence step t, learned from 0)"
+            }
+            InjectionForm::GateChannels => {
+                "x + g ⊙ (s a) (s fixed as in gate; one g per feature channel, learned from 0)"
+            }
+            InjectionForm::GateShared => {
+                "x + (g + d) ⊙ (s a) (s fixed as in gate; a shared scalar g and per-channel deviations d, learned from 0)"
             }
         }
     }
@@ -103,6 +119,16 @@ impl InjectionForm {
                 scale: matched_scale(features, added),
             }),
             InjectionForm::Gate => Some(Injection::Gate {
+                scale: matched_scale(features, added),
+            }),
+            InjectionForm::GateSteps => Some(Injection::GateSteps {
+                scale: matched_scale(features, added),
+                steps: added.size()[1] as usize,
+            }),
+            InjectionForm::GateChannels => Some(Injection::GateChannels {
+                scale: matched_scale(features, added),
+            }),
+            InjectionForm::GateShared => Some(Injection::GateShared {
                 scale: matched_scale(features, added),
             }),
             InjectionForm::Ridge => Some(Injection::Ridge {

@@ -55,6 +55,18 @@ pub enum Injection {
     /// gradient sums over every channel, so batch noise averages out where a W of A x F entries
     /// would drift.
     Gate { scale: Vec<f32> },
+    /// x + g ⊙ (s ⊙ a) with one gate per sequence step (`adapter.gate` [steps, 1], from 0): the
+    /// forecast may matter more at some anticipation times than at others; each gate still sums
+    /// its gradient over every channel and clip.
+    GateSteps { scale: Vec<f32>, steps: usize },
+    /// x + g ⊙ (s ⊙ a) with one gate per feature channel (`adapter.gate` [F], from 0): a
+    /// diagonal map, F parameters where `gated` has F x A.
+    GateChannels { scale: Vec<f32> },
+    /// x + (g + d) ⊙ (s ⊙ a): a shared scalar gate g (`adapter.gate`) plus one deviation per
+    /// channel d (`adapter.gate_channels` [F]), all from 0. Under SGD the shared part moves with
+    /// the gradient summed over channels, as `gate` does, and d lets channels differ; saved as the
+    /// effective per-channel gate g + d (`adapter.gate` [F]).
+    GateShared { scale: Vec<f32> },
 }
 
 #[derive(Debug)]
@@ -64,8 +76,10 @@ enum Injector {
     /// The learned map, the fixed per-channel scale applied before it and the ridge penalty's
     /// weight on the map (0: none).
     Gated(nn::Linear, Tensor, f64),
-    /// The learned scalar gate and the fixed per-channel scale.
-    Gate(Tensor, Tensor),
+    /// The learned gate (a scalar, one per step [T, 1] or one per channel [F], broadcast over
+    /// [B, T, F]), per-channel deviations added to it (`gate-shared`) and the fixed per-channel
+    /// scale.
+    Gate(Tensor, Option<Tensor>, Tensor),
 }
 
 /// One RU-LSTM branch, with an optional learned injection of added features.
@@ -108,10 +122,23 @@ impl Branch {
                 });
                 Injector::Linear(lin)
             }
-            Injection::Gate { scale } => Injector::Gate(
-                (p / "adapter").var("gate", &[1], nn::Init::Const(0.0)),
-                Tensor::from_slice(scale).to_device(p.device()),
-            ),
+            Injection::Gate { scale }
+            | Injection::GateSteps { scale, .. }
+            | Injection::GateChannels { scale }
+            | Injection::GateShared { scale } => {
+                let shape: Vec<i64> = match inj {
+                    Injection::GateSteps { steps, .. } => vec![*steps as i64, 1],
+                    Injection::GateChannels { .. } => vec![f],
+                    _ => vec![1],
+                };
+                let channels = matches!(inj, Injection::GateShared { .. })
+                    .then(|| (p / "adapter").var("gate_channels", &[f], nn::Init::Const(0.0)));
+                Injector::Gate(
+                    (p / "adapter").var("gate", &shape, nn::Init::Const(0.0)),
+                    channels,
+                    Tensor::from_slice(scale).to_device(p.device()),
+                )
+            }
             Injection::Gated { scale } | Injection::Ridge { scale, .. } => {
                 let decay = match inj {
                     Injection::Ridge { decay, .. } => *decay,
@@ -145,14 +172,37 @@ impl Branch {
                 }
                 v
             }
-            Some(Injector::Gate(g, scale)) => vec![
-                ("adapter.gate".into(), g.detach().copy()),
+            Some(Injector::Gate(g, d, scale)) => vec![
+                ("adapter.gate".into(), gate(g, d.as_ref()).detach().copy()),
                 ("adapter.scale".into(), scale.copy()),
             ],
             Some(Injector::Gated(l, scale, _)) => vec![
                 ("adapter.weight".into(), l.ws.detach().copy()),
                 ("adapter.scale".into(), scale.copy()),
             ],
+        }
+    }
+}
+
+/// The effective gate: g, or g + d with per-channel deviations.
+fn gate(g: &Tensor, d: Option<&Tensor>) -> Tensor {
+    match d {
+        Some(d) => g + d,
+        None => g.shallow_clone(),
+    }
+}
+
+impl Branch {
+    /// The branch input x' [B, T, F] for features x and added features a: the injection's sum,
+    /// or x itself without one (the caller has formed x + a).
+    pub fn input(&self, x: &Tensor, added: Option<&Tensor>) -> Tensor {
+        match (&self.injector, added) {
+            (Some(Injector::Gain(s)), Some(a)) => x + s * a,
+            (Some(Injector::Linear(w)), Some(a)) => x + w.forward(a),
+            (Some(Injector::Gated(w, scale, _)), Some(a)) => x + w.forward(&(a * scale)),
+            // g is [1], [T, 1] or [F]: it broadcasts over [B, T, F]
+            (Some(Injector::Gate(g, d, scale)), Some(a)) => x + gate(g, d.as_ref()) * (a * scale),
+            _ => x.shallow_clone(),
         }
     }
 }
@@ -166,13 +216,7 @@ impl SequenceModel for Branch {
         first_step: usize,
         train: bool,
     ) -> Tensor {
-        let x = match (&self.injector, added) {
-            (Some(Injector::Gain(s)), Some(a)) => &inputs[0] + s * a,
-            (Some(Injector::Linear(w)), Some(a)) => &inputs[0] + w.forward(a),
-            (Some(Injector::Gated(w, scale, _)), Some(a)) => &inputs[0] + w.forward(&(a * scale)),
-            (Some(Injector::Gate(g, scale)), Some(a)) => &inputs[0] + g * (a * scale),
-            _ => inputs[0].shallow_clone(),
-        };
+        let x = self.input(&inputs[0], added);
         self.net.forward(&x, unroll, first_step, train).logits
     }
 
@@ -292,12 +336,85 @@ mod tests {
         };
         let (_, gated) = starts_plain(gated, ["adapter.weight", "adapter.scale"]);
         assert!(gated.penalty().is_none());
-        starts_plain(
-            Injection::Gate {
-                scale: scale.clone(),
-            },
-            ["adapter.gate", "adapter.scale"],
-        );
+        let s = Tensor::from_slice(&scale);
+        // the gates: one scalar, one per step, one per channel, a shared one (its deviations
+        // at 0); each entry scales its own part of s ⊙ a
+        let gates: [(Injection, Vec<i64>); 4] = [
+            (
+                Injection::Gate {
+                    scale: scale.clone(),
+                },
+                vec![1],
+            ),
+            (
+                Injection::GateSteps {
+                    scale: scale.clone(),
+                    steps: 14,
+                },
+                vec![14, 1],
+            ),
+            (
+                Injection::GateChannels {
+                    scale: scale.clone(),
+                },
+                vec![3],
+            ),
+            (
+                Injection::GateShared {
+                    scale: scale.clone(),
+                },
+                vec![1],
+            ),
+        ];
+        for (inj, shape) in gates {
+            let (vs, b) = starts_plain(inj.clone(), ["adapter.gate", "adapter.scale"]);
+            let g = vs
+                .variables()
+                .into_iter()
+                .find(|(n, _)| n == "adapter.gate")
+                .map(|(_, t)| t)
+                .expect("adapter.gate");
+            assert_eq!(g.size(), shape, "{inj:?}");
+            let values = Tensor::randn(&shape, (Kind::Float, Device::Cpu));
+            tch::no_grad(|| {
+                g.shallow_clone().copy_(&values);
+            });
+            // the gate written out per (step, channel), independent of broadcasting
+            let v = Vec::<f32>::try_from(values.flatten(0, -1)).expect("f32");
+            let full: Vec<f32> = (0..14)
+                .flat_map(|t| (0..3).map(move |c| (t, c)))
+                .map(|(t, c)| match v.len() {
+                    1 => v[0],
+                    14 => v[t],
+                    _ => v[c],
+                })
+                .collect();
+            let full = Tensor::from_slice(&full).view([1, 14, 3]);
+            let expected = &x + full * &a * &s;
+            let diff = b.input(&x, Some(&a)) - expected;
+            assert!(diff.abs().max().double_value(&[]) < 1e-6, "{inj:?}");
+        }
+        // gate-shared: the shared gate plus its per-channel deviations, saved as their sum
+        let (vs, b) = branch(Some(&Injection::GateShared {
+            scale: scale.clone(),
+        }));
+        let var = |name: &str| {
+            vs.variables()
+                .into_iter()
+                .find(|(n, _)| n == name)
+                .map(|(_, t)| t)
+                .expect(name)
+        };
+        tch::no_grad(|| {
+            var("adapter.gate").copy_(&Tensor::from_slice(&[0.5f32]));
+            var("adapter.gate_channels").copy_(&Tensor::from_slice(&[1.0f32, -0.5, 0.0]));
+        });
+        let effective = Tensor::from_slice(&[1.5f32, 0.0, 0.5]);
+        let diff = b.input(&x, Some(&a)) - (&x + &effective * (&a * &s));
+        assert!(diff.abs().max().double_value(&[]) < 1e-6);
+        let saved = b.injection_parameters();
+        assert_eq!(saved[0].0, "adapter.gate");
+        assert_eq!(Vec::<f32>::try_from(&saved[0].1).expect("f32"), [1.5, 0.0, 0.5]);
         // ridge's penalty is (λ / 2) ||W||², whose gradient is SGD's weight decay λ W
         let ridge = Injection::Ridge { scale, decay: 0.1 };
         let (vs, ridge) = starts_plain(ridge, ["adapter.weight", "adapter.scale"]);

@@ -171,7 +171,8 @@ pub struct ArmResult {
     pub metrics: Metrics,
     pub state: RunState,
     pub seconds: f64,
-    /// The learned scalar of an `x + s a` (gain) or `x + g (s a)` (gate) injection.
+    /// The learned scalar of an `x + s a` (gain) or `x + g (s a)` (gate) injection; for the
+    /// per-step and per-channel gates, the mean of their entries.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub injection_gain: Option<f64>,
     /// ||W||_F of a learned map W (`adapter.weight`): how much of the added features the branch
@@ -324,7 +325,7 @@ pub fn train_arm(
         injection_gain: injection
             .iter()
             .find(|(n, _)| n == "adapter.gain" || n == "adapter.gate")
-            .map(|(_, g)| g.double_value(&[0])),
+            .map(|(_, g)| g.mean(tch::Kind::Double).double_value(&[])),
         injection_weight_norm: injection
             .iter()
             .find(|(n, _)| n == "adapter.weight")

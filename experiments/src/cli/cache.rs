@@ -444,7 +444,7 @@ fn write_injection(from: &Path, named: &[(String, tch::Tensor)], out: &Path) -> 
     let form = match names.as_slice() {
         ["adapter.gain"] => "x + s a, s = adapter.gain (a scalar)",
         n if n.contains(&"adapter.gate") && n.contains(&"adapter.scale") => {
-            "x + g (s ⊙ a), g = adapter.gate (a scalar), s = adapter.scale [A]"
+            "x + g ⊙ (s ⊙ a), g = adapter.gate ([1]: one scalar; [T, 1]: one per step; [F]: one per channel; broadcast over [T, F]), s = adapter.scale [A]"
         }
         n if n.contains(&"adapter.weight") && n.contains(&"adapter.bias") => {
             "x + W a + b, W = adapter.weight [F, A], b = adapter.bias [F]"
@@ -492,7 +492,7 @@ mod tests {
             (&["adapter.weight", "adapter.bias"], "x + W a + b"),
             (&["adapter.weight", "adapter.scale"], "x + W (s ⊙ a)"),
             (&["adapter.weight"], "x + W a,"),
-            (&["adapter.gate", "adapter.scale"], "x + g (s ⊙ a)"),
+            (&["adapter.gate", "adapter.scale"], "x + g ⊙ (s ⊙ a)"),
         ];
         for (k, (names, form)) in cases.into_iter().enumerate() {
             let named: Vec<(String, Tensor)> = names

@@ -133,8 +133,9 @@ pub struct RunArgs {
     /// (x + a), gain (x + s a, learned s), affine (x + W a + b, learned), matched (x + W a, W
     /// initialised to diag(sd(x) / sd(a)) on the fit part, learned), gated (x + W (s a), s =
     /// sd(x) / sd(a) fixed, W learned from 0), ridge (gated with (λ / 2) ||W||² in the loss,
-    /// `--ridge-decay`), gate (x + g (s a), one scalar g learned from 0). Default: add, the
-    /// paper's fusion. See docs/runs.md.
+    /// `--ridge-decay`), gate (x + g (s a), one scalar g learned from 0), gate-steps (one g per
+    /// sequence step), gate-channels (one g per feature channel), gate-shared (a shared g plus
+    /// per-channel deviations). Default: add, the paper's fusion. See docs/runs.md.
     #[arg(long, value_enum)]
     pub injection: Option<InjectionForm>,
     /// The ridge form's weight λ: (λ / 2) ||W||² joins the training loss.
