@@ -414,7 +414,10 @@ mod tests {
         assert!(diff.abs().max().double_value(&[]) < 1e-6);
         let saved = b.injection_parameters();
         assert_eq!(saved[0].0, "adapter.gate");
-        assert_eq!(Vec::<f32>::try_from(&saved[0].1).expect("f32"), [1.5, 0.0, 0.5]);
+        assert_eq!(
+            Vec::<f32>::try_from(&saved[0].1).expect("f32"),
+            [1.5, 0.0, 0.5]
+        );
         // ridge's penalty is (λ / 2) ||W||², whose gradient is SGD's weight decay λ W
         let ridge = Injection::Ridge { scale, decay: 0.1 };
         let (vs, ridge) = starts_plain(ridge, ["adapter.weight", "adapter.scale"]);

@@ -101,7 +101,8 @@ struct Trial {
     candidate: Candidate,
     selection_gains: Vec<f64>,
     mean_selection_gain: f64,
-    /// The learned scalars of `gain` (s) and `gate` (g), per seed.
+    /// The learned scalars of `gain` (s) and the gates (g; the mean of a per-step or per-channel
+    /// gate's entries), per seed.
     learned_gains: Vec<f64>,
     /// ||W||_F of the learned map, per seed (forms with one).
     weight_norms: Vec<f64>,
@@ -226,7 +227,10 @@ fn table(
                         let mut cell =
                             format!("{:+.2} {:.2?}", t.mean_selection_gain, t.selection_gains);
                         if !t.learned_gains.is_empty() {
-                            cell += &format!(", learned scalar {:.2?}", t.learned_gains);
+                            cell += &format!(
+                                ", learned gain or gate (mean of its entries) {:.2?}",
+                                t.learned_gains
+                            );
                         }
                         if !t.weight_norms.is_empty() {
                             cell += &format!(", ‖W‖ {:.2?}", t.weight_norms);
