@@ -270,6 +270,15 @@ mod tests {
         (vs, b)
     }
 
+    /// The variable `name` of a store (a handle that shares its storage).
+    fn variable(vs: &nn::VarStore, name: &str) -> Tensor {
+        vs.variables()
+            .into_iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, t)| t)
+            .expect(name)
+    }
+
     #[test]
     fn injections_start_as_documented_and_keep_the_rulstm_initialisation() {
         let x = Tensor::randn([2, 14, 3], (Kind::Float, Device::Cpu));
@@ -368,12 +377,7 @@ mod tests {
         ];
         for (inj, shape) in gates {
             let (vs, b) = starts_plain(inj.clone(), ["adapter.gate", "adapter.scale"]);
-            let g = vs
-                .variables()
-                .into_iter()
-                .find(|(n, _)| n == "adapter.gate")
-                .map(|(_, t)| t)
-                .expect("adapter.gate");
+            let g = variable(&vs, "adapter.gate");
             assert_eq!(g.size(), shape, "{inj:?}");
             let values = Tensor::randn(&shape, (Kind::Float, Device::Cpu));
             tch::no_grad(|| {
@@ -398,16 +402,9 @@ mod tests {
         let (vs, b) = branch(Some(&Injection::GateShared {
             scale: scale.clone(),
         }));
-        let var = |name: &str| {
-            vs.variables()
-                .into_iter()
-                .find(|(n, _)| n == name)
-                .map(|(_, t)| t)
-                .expect(name)
-        };
         tch::no_grad(|| {
-            var("adapter.gate").copy_(&Tensor::from_slice(&[0.5f32]));
-            var("adapter.gate_channels").copy_(&Tensor::from_slice(&[1.0f32, -0.5, 0.0]));
+            variable(&vs, "adapter.gate").copy_(&Tensor::from_slice(&[0.5f32]));
+            variable(&vs, "adapter.gate_channels").copy_(&Tensor::from_slice(&[1.0f32, -0.5, 0.0]));
         });
         let effective = Tensor::from_slice(&[1.5f32, 0.0, 0.5]);
         let diff = b.input(&x, Some(&a)) - (&x + &effective * (&a * &s));
@@ -421,12 +418,7 @@ mod tests {
         // ridge's penalty is (λ / 2) ||W||², whose gradient is SGD's weight decay λ W
         let ridge = Injection::Ridge { scale, decay: 0.1 };
         let (vs, ridge) = starts_plain(ridge, ["adapter.weight", "adapter.scale"]);
-        let w = vs
-            .variables()
-            .into_iter()
-            .find(|(n, _)| n == "adapter.weight")
-            .map(|(_, t)| t)
-            .expect("adapter.weight");
+        let w = variable(&vs, "adapter.weight");
         tch::no_grad(|| {
             w.shallow_clone()
                 .copy_(&Tensor::randn([3, 3], (Kind::Float, Device::Cpu)));
