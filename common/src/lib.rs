@@ -8,6 +8,7 @@
 //! - [`digest`]: XXH3-128 content digests of files and tensors (data roots, training sets).
 //! - [`device`]: `--device cpu|cuda[:N]`, checked when parsed, and where tensors live.
 //! - [`fs`]: atomic writes that concurrent processes may make.
+//! - [`precision`]: `--precision f32|bf16`, the precision of matrix products.
 
 pub mod device;
 pub mod digest;
@@ -15,4 +16,5 @@ pub mod fs;
 pub mod hash;
 pub mod machine;
 pub mod optim;
+pub mod precision;
 pub mod rng;

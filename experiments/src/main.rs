@@ -67,6 +67,7 @@ enum Command {
 }
 
 fn main() -> Result<()> {
+    common::machine::keep_freed_memory();
     match Cli::parse().command {
         Command::Data(c) => cli::data::data(c),
         Command::Probe {

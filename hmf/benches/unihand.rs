@@ -1,10 +1,12 @@
 //! Uni-Hand speed; the code is `hmf::bench`. Run: `cargo bench -p hmf --bench unihand`
 //! (UNIHAND_BENCH_PRESET=quick|paper, UNIHAND_BENCH_REPS, UNIHAND_BENCH_DSTATE, UNIHAND_BENCH_BATCH,
-//! UNIHAND_BENCH_GAP (the HMF gap of the full sampling run), BENCH_DEVICE=cpu|cuda|cuda:N).
+//! UNIHAND_BENCH_GAP (the HMF gap of the full sampling run), UNIHAND_BENCH_PRECISION=f32|bf16,
+//! BENCH_DEVICE=cpu|cuda|cuda:N).
 
 use hmf::model::UniHandConfig;
 
 fn main() {
+    common::machine::keep_freed_memory();
     let env = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<usize>().ok());
     let preset = std::env::var("UNIHAND_BENCH_PRESET").unwrap_or_else(|_| "paper".into());
     let mut cfg = if preset == "quick" {
@@ -28,5 +30,20 @@ fn main() {
             std::process::exit(2)
         }
     };
-    hmf::bench::unihand(cfg, env("UNIHAND_BENCH_REPS").unwrap_or(3), device);
+    let precision = match std::env::var("UNIHAND_BENCH_PRECISION") {
+        Ok(p) => match p.parse() {
+            Ok(p) => p,
+            Err(e) => {
+                eprintln!("UNIHAND_BENCH_PRECISION: {e}");
+                std::process::exit(2)
+            }
+        },
+        Err(_) => common::precision::Precision::F32,
+    };
+    hmf::bench::unihand(
+        cfg,
+        env("UNIHAND_BENCH_REPS").unwrap_or(3),
+        device,
+        precision,
+    );
 }

@@ -8,8 +8,23 @@ use std::time::Instant;
 use tch::{nn, Device, Kind, Tensor};
 
 /// Runs the benchmark for a preset (`paper`: features 1024, `quick`: 64) with `reps` timed
-/// training steps after one warm-up, on `device`; prints each result line and returns them.
-pub fn unihand(cfg: UniHandConfig, reps: usize, device: Device) -> Vec<String> {
+/// training steps after one warm-up, on `device`, with matrix products at `precision` (the peak
+/// quoted is that precision's); prints each result line and returns them.
+pub fn unihand(
+    cfg: UniHandConfig,
+    reps: usize,
+    device: Device,
+    precision: common::precision::Precision,
+) -> Vec<String> {
+    common::precision::with_precision(precision, || unihand_at(cfg, reps, device, precision))
+}
+
+fn unihand_at(
+    cfg: UniHandConfig,
+    reps: usize,
+    device: Device,
+    precision: common::precision::Precision,
+) -> Vec<String> {
     use common::device::synchronize;
     let mut lines = Vec::new();
     macro_rules! say { ($($t:tt)*) => {{ let l = format!($($t)*); println!("{l}"); lines.push(l); }} }
@@ -21,7 +36,7 @@ pub fn unihand(cfg: UniHandConfig, reps: usize, device: Device) -> Vec<String> {
         cfg.window.n_future as i64,
         cfg.seq_len() as i64,
     );
-    say!("preset {preset}: latent {}, EMF {} layers, HMF {} EAM layers (width {}), batch {b}, L {l}, threads {}, device {device:?}", cfg.latent, cfg.emf_layers, cfg.hmf_layers, cfg.eam_width(), tch::get_num_threads());
+    say!("preset {preset}: latent {}, EMF {} layers, HMF {} EAM layers (width {}), batch {b}, L {l}, threads {}, device {device:?}, precision {precision}", cfg.latent, cfg.emf_layers, cfg.hmf_layers, cfg.eam_width(), tch::get_num_threads());
     tch::manual_seed(0);
     let vs = nn::VarStore::new(device);
     let model = UniHand::new(&vs.root(), &cfg);
@@ -48,8 +63,8 @@ pub fn unihand(cfg: UniHandConfig, reps: usize, device: Device) -> Vec<String> {
         }
     }
     times.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    let peak = common::machine::matmul_peak_gflops(device);
-    say!("measured matmul peak (1024^3 f32): {peak:.1} GFLOP/s");
+    let peak = common::machine::matmul_rate_gflops(device, precision.operand_kind(), 1024);
+    say!("measured matmul peak (1024^3 {precision}): {peak:.1} GFLOP/s");
     let tr = times[times.len() / 2];
     let tr_flops = crate::flops::training_step(&cfg, b as usize);
     say!("training step: {tr:.3} s (median of {}); {:.1} GFLOP counted -> {:.1} GFLOP/s ({:.0} % of peak)", times.len(), tr_flops / 1e9, tr_flops / tr / 1e9, 100.0 * tr_flops / tr / 1e9 / peak);

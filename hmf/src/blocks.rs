@@ -3,6 +3,7 @@
 //! (self-attention, optional cross-attention to a context, MLP).
 
 use crate::diffusion::timestep_embedding;
+use common::precision;
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
@@ -32,7 +33,7 @@ fn mlp_with(p: nn::Path, sizes: &[usize], zero_last: bool) -> nn::Sequential {
         } else {
             Default::default()
         };
-        s = s.add(nn::linear(&p / k, w[0] as i64, w[1] as i64, c));
+        s = s.add(precision::linear_layer(&p / k, w[0] as i64, w[1] as i64, c));
         if k + 2 < sizes.len() {
             s = s.add_fn(|x| x.relu());
         }
@@ -53,14 +54,14 @@ pub struct TokenInput {
 impl TokenInput {
     pub fn new(p: nn::Path, d: usize, len: usize) -> Self {
         let time = nn::seq()
-            .add(nn::linear(
+            .add(precision::linear_layer(
                 &p / "time" / 0,
                 d as i64,
                 2 * d as i64,
                 Default::default(),
             ))
             .add_fn(|x| x.silu())
-            .add(nn::linear(
+            .add(precision::linear_layer(
                 &p / "time" / 2,
                 2 * d as i64,
                 d as i64,
@@ -92,16 +93,16 @@ impl TokenInput {
 /// Multi-head attention (query from x, key/value from `ctx`).
 #[derive(Debug)]
 pub struct Attention {
-    q: nn::Linear,
-    k: nn::Linear,
-    v: nn::Linear,
-    o: nn::Linear,
+    q: precision::Linear,
+    k: precision::Linear,
+    v: precision::Linear,
+    o: precision::Linear,
     heads: i64,
 }
 
 impl Attention {
     pub fn new(p: nn::Path, d: usize, heads: usize) -> Self {
-        let l = |n: &str| nn::linear(&p / n, d as i64, d as i64, Default::default());
+        let l = |n: &str| precision::linear_layer(&p / n, d as i64, d as i64, Default::default());
         Attention {
             q: l("q"),
             k: l("k"),
@@ -120,11 +121,14 @@ impl Attention {
             split(self.k.forward(ctx), lk),
             split(self.v.forward(ctx), lk),
         );
-        let att = (q.matmul(&k.transpose(-2, -1)) / (dh as f64).sqrt())
+        let att = (precision::matmul(&q, &k.transpose(-2, -1)) / (dh as f64).sqrt())
             .softmax(-1, Kind::Float)
             .dropout(dropout, train);
-        self.o
-            .forward(&att.matmul(&v).transpose(1, 2).reshape([b, lq, d]))
+        self.o.forward(
+            &precision::matmul(&att, &v)
+                .transpose(1, 2)
+                .reshape([b, lq, d]),
+        )
     }
 }
 

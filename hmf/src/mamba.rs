@@ -2,6 +2,7 @@
 //! selective scan: exact, autograd-friendly, and cheap at L <= 14. Parameter names follow the
 //! reference state dict (`layers.N.mixer.in_proj.weight`, ..., `layers.N.norm.weight`).
 
+use common::precision;
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
@@ -67,14 +68,14 @@ impl Module for RmsNorm {
 /// One `MambaBlock` (the mixer).
 #[derive(Debug)]
 pub struct MambaBlock {
-    pub in_proj: nn::Linear,
+    pub in_proj: precision::Linear,
     pub conv_weight: Tensor,
     pub conv_bias: Tensor,
-    pub x_proj: nn::Linear,
-    pub dt_proj: nn::Linear,
+    pub x_proj: precision::Linear,
+    pub dt_proj: precision::Linear,
     pub a_log: Tensor,
     pub d: Tensor,
-    pub out_proj: nn::Linear,
+    pub out_proj: precision::Linear,
     pub cfg: MambaConfig,
 }
 
@@ -115,7 +116,7 @@ impl MambaBlock {
             },
         );
         let dt_std = (r as f64).powf(-0.5);
-        let dt_proj = nn::linear(
+        let dt_proj = precision::linear_layer(
             &p / "dt_proj",
             r,
             ei,
@@ -147,14 +148,14 @@ impl MambaBlock {
                 .repeat([ei, 1]),
         );
         MambaBlock {
-            in_proj: nn::linear(&p / "in_proj", d, 2 * ei, no_bias()),
+            in_proj: precision::linear_layer(&p / "in_proj", d, 2 * ei, no_bias()),
             conv_weight,
             conv_bias,
-            x_proj: nn::linear(&p / "x_proj", ei, r + 2 * n, no_bias()),
+            x_proj: precision::linear_layer(&p / "x_proj", ei, r + 2 * n, no_bias()),
             dt_proj,
             a_log,
             d: p.var("D", &[ei], nn::Init::Const(1.0)),
-            out_proj: nn::linear(&p / "out_proj", ei, d, no_bias()),
+            out_proj: precision::linear_layer(&p / "out_proj", ei, d, no_bias()),
             cfg: cfg.clone(),
         }
     }
@@ -214,7 +215,7 @@ impl MambaBlock {
         if out_rows == self.out_proj.ws.size()[0] {
             self.out_proj.forward(&y)
         } else {
-            y.linear(&self.out_proj.ws.narrow(0, 0, out_rows), None::<Tensor>)
+            precision::linear(&y, &self.out_proj.ws.narrow(0, 0, out_rows), None)
         }
     }
 }
@@ -270,7 +271,7 @@ impl Mamba {
             .map(|l| {
                 let w_in = l.mixer.in_proj.ws.narrow(1, keep, m);
                 (
-                    (motion * l.norm.weight.narrow(0, keep, m)).linear(&w_in, None::<Tensor>),
+                    precision::linear(&(motion * l.norm.weight.narrow(0, keep, m)), &w_in, None),
                     motion.square().sum_dim_intlist(-1, true, Kind::Float),
                 )
             })
@@ -297,9 +298,11 @@ impl Mamba {
                         let (w_m_m, m_sq) = &layers[i];
                         let width = l.norm.weight.size()[0] as f64;
                         let w_in = l.mixer.in_proj.ws.narrow(1, 0, keep);
-                        let pre = (&h * l.norm.weight.narrow(0, 0, keep))
-                            .linear(&w_in, None::<Tensor>)
-                            + w_m_m;
+                        let pre = precision::linear(
+                            &(&h * l.norm.weight.narrow(0, 0, keep)),
+                            &w_in,
+                            None,
+                        ) + w_m_m;
                         let mean_sq =
                             (h.square().sum_dim_intlist(-1, true, Kind::Float) + m_sq) / width;
                         pre * (mean_sq + l.norm.eps).rsqrt()

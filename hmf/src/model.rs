@@ -9,6 +9,7 @@ use crate::losses::{total_loss, LossWeights};
 use crate::mamba::{Mamba, MambaConfig, MotionTerms};
 use crate::voxel::{VoxelConfig, VoxelEncoder};
 use crate::windows::WindowConfig;
+use common::precision;
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
@@ -304,7 +305,7 @@ fn default_task_tokens() -> usize {
 pub struct EmfDenoiser {
     input: TokenInput,
     mamba: Mamba,
-    out: nn::Linear,
+    out: precision::Linear,
 }
 
 /// The egomotion row of no motion: the flattened 3x3 identity (9) or [I | 0] (12).
@@ -327,7 +328,7 @@ pub struct HmfDenoiser {
     ln: nn::LayerNorm,
     stage: TransformerStage,
     task_stage: Option<TransformerStage>,
-    out: nn::Linear,
+    out: precision::Linear,
     latent: i64,
 }
 
@@ -392,14 +393,14 @@ pub struct UniHand {
     pub cfg: UniHandConfig,
     pub schedule: Schedule,
     egomotion_encoder: nn::Sequential,
-    visual_adapter: nn::Linear,
+    visual_adapter: precision::Linear,
     waypoint_encoder: nn::Sequential,
     fusion: nn::Sequential,
     emf: EmfDenoiser,
     hmf: HmfDenoiser,
     decoder: nn::Sequential,
     voxel_encoder: Option<VoxelEncoder>,
-    task_projection: Option<nn::Linear>,
+    task_projection: Option<precision::Linear>,
     contact_decoder: Option<nn::Sequential>,
     device: Device,
 }
@@ -474,7 +475,7 @@ impl UniHand {
             cfg: cfg.clone(),
             schedule: Schedule::sqrt_spaced(cfg.diffusion_steps),
             egomotion_encoder: mlp(p / "egomotion_encoder", &[cfg.egomotion_dim, d, d]),
-            visual_adapter: nn::linear(
+            visual_adapter: precision::linear_layer(
                 p / "visual_adapter",
                 cfg.feat_dim as i64,
                 d as i64,
@@ -485,7 +486,12 @@ impl UniHand {
             emf: EmfDenoiser {
                 input: TokenInput::new(p / "emf" / "input", d, l),
                 mamba: Mamba::new(&(p / "emf" / "mamba"), &mc(d, cfg.emf_layers)),
-                out: nn::linear(p / "emf" / "out", d as i64, d as i64, Default::default()),
+                out: precision::linear_layer(
+                    p / "emf" / "out",
+                    d as i64,
+                    d as i64,
+                    Default::default(),
+                ),
             },
             hmf: HmfDenoiser {
                 input: TokenInput::new(p / "hmf" / "input", d, l),
@@ -509,7 +515,12 @@ impl UniHand {
                         true,
                     )
                 }),
-                out: nn::linear(p / "hmf" / "out", d as i64, d as i64, Default::default()),
+                out: precision::linear_layer(
+                    p / "hmf" / "out",
+                    d as i64,
+                    d as i64,
+                    Default::default(),
+                ),
                 latent: d as i64,
             },
             // anchored: the displacement head starts near zero, so an untrained model holds the
@@ -524,7 +535,7 @@ impl UniHand {
                 .as_ref()
                 .map(|v| VoxelEncoder::new(p / "voxel_encoder", v, d)),
             task_projection: cfg.text_dim.map(|t| {
-                nn::linear(
+                precision::linear_layer(
                     p / "task_projection",
                     t as i64,
                     (cfg.task_tokens * d) as i64,

@@ -3,6 +3,7 @@
 //! BENCH_DEVICE=cpu|cuda|cuda:N).
 
 fn main() {
+    common::machine::keep_freed_memory();
     let reps: usize = std::env::var("RULSTM_BENCH_REPS")
         .ok()
         .and_then(|v| v.parse().ok())

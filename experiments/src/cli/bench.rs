@@ -42,6 +42,10 @@ pub struct BenchArgs {
     /// visits). A larger gap times fewer visits; the per-visit time is what scales.
     #[arg(long)]
     pub hmf_gap: Option<usize>,
+    /// Precisions of matrix products for `unihand` and `cache`, each benchmarked in turn
+    /// (`f32,bf16` for both; bf16 pays only where the CPU has bf16 matrix instructions).
+    #[arg(long, value_delimiter = ',', default_value = "f32")]
+    pub precision: Vec<common::precision::Precision>,
     /// Clips of the smallest cache build (1x).
     #[arg(long, default_value_t = 64)]
     pub cache_clips: usize,
@@ -103,8 +107,15 @@ pub fn bench(args: BenchArgs) -> Result<()> {
         if let Some(gap) = args.hmf_gap {
             cfg.hmf_gap = gap;
         }
-        lines.push("## unihand".into());
-        lines.extend(hmf::bench::unihand(cfg, args.reps, args.device.tch()));
+        for &p in &args.precision {
+            lines.push(format!("## unihand ({p})"));
+            lines.extend(hmf::bench::unihand(
+                cfg.clone(),
+                args.reps,
+                args.device.tch(),
+                p,
+            ));
+        }
     }
     if matches!(args.which, Which::Cache | Which::All) {
         let exe = std::env::current_exe().context("locating the experiments binary")?;
