@@ -12,7 +12,8 @@
 //! that run side by side in one process do not see each other's setting; a model's forward runs on
 //! the thread that calls it.
 
-use std::cell::Cell;
+use std::cell::{Cell, RefCell};
+use std::collections::HashMap;
 use std::fmt;
 use std::str::FromStr;
 use tch::nn::{self, Module};
@@ -71,6 +72,56 @@ impl FromStr for Precision {
 
 thread_local! {
     static CURRENT: Cell<Precision> = const { Cell::new(Precision::F32) };
+    /// bf16 copies of weight operands while [`with_frozen_weights`] runs, keyed by the float32
+    /// operand's address, sizes and strides; each entry keeps that operand alive, so its address
+    /// cannot be reused by another tensor while the entry exists.
+    static FROZEN: RefCell<Option<HashMap<WeightKey, (Tensor, Tensor)>>> = const { RefCell::new(None) };
+}
+
+type WeightKey = (usize, Vec<i64>, Vec<i64>);
+
+/// Runs `f` with the bf16 copy of every weight operand made once and reused: for sampling, where
+/// the same parameters meet every denoiser visit and nothing updates them. Without it each
+/// product casts its weight again (and makes a strided slice contiguous), which at the paper's
+/// widths cost more than the bf16 product saved. `f` runs without gradients (the copies are
+/// detached) and must not change any parameter in place; nested calls share the outer scope's
+/// copies; at f32 nothing is copied.
+pub fn with_frozen_weights<T>(f: impl FnOnce() -> T) -> T {
+    let outer = FROZEN.with(|c| c.borrow().is_some());
+    if outer {
+        return tch::no_grad(f);
+    }
+    struct Clear;
+    impl Drop for Clear {
+        fn drop(&mut self) {
+            FROZEN.with(|c| *c.borrow_mut() = None);
+        }
+    }
+    FROZEN.with(|c| *c.borrow_mut() = Some(HashMap::new()));
+    let _clear = Clear;
+    tch::no_grad(f)
+}
+
+/// The bf16 operand of a weight: from the frozen copies when a scope is open, else a fresh cast.
+fn weight_operand(w: &Tensor) -> Tensor {
+    if w.kind() == Kind::BFloat16 {
+        return w.shallow_clone();
+    }
+    FROZEN.with(|c| match c.borrow_mut().as_mut() {
+        None => w.to_kind(Kind::BFloat16),
+        Some(map) => {
+            let key = (w.data_ptr() as usize, w.size(), w.stride());
+            map.entry(key)
+                .or_insert_with(|| {
+                    (
+                        w.shallow_clone(),
+                        w.detach().to_kind(Kind::BFloat16).contiguous(),
+                    )
+                })
+                .1
+                .shallow_clone()
+        }
+    })
 }
 
 /// The precision of this thread's matrix products.
@@ -105,7 +156,7 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Tensor {
         Precision::F32 => x.linear(w, b),
         Precision::Bf16 => {
             let y = operand(x)
-                .linear(&operand(w), None::<Tensor>)
+                .linear(&weight_operand(w), None::<Tensor>)
                 .to_kind(x.kind());
             match b {
                 Some(b) => y + b,
@@ -209,6 +260,28 @@ mod tests {
         let rel =
             f64::try_from((&g - &exact).norm()).unwrap() / f64::try_from(exact.norm()).unwrap();
         assert!(rel < 2e-2, "bf16 gradient relative error {rel}");
+    }
+
+    #[test]
+    fn frozen_weights_give_the_same_bf16_products_and_are_dropped_after() {
+        let (x, w, b) = inputs();
+        let fresh = with_precision(Precision::Bf16, || linear(&x, &w, Some(&b)));
+        let slice = w.narrow(1, 8, 16);
+        let xs = x.narrow(2, 0, 16);
+        let fresh_slice = with_precision(Precision::Bf16, || linear(&xs, &slice, None));
+        let (frozen, frozen_slice, cached) = with_precision(Precision::Bf16, || {
+            with_frozen_weights(|| {
+                let a = linear(&x, &w, Some(&b));
+                let a2 = linear(&x, &w, Some(&b));
+                assert!(a.equal(&a2));
+                let s = linear(&xs, &slice, None);
+                (a, s, FROZEN.with(|c| c.borrow().as_ref().map(|m| m.len())))
+            })
+        });
+        assert!(frozen.equal(&fresh));
+        assert!(frozen_slice.equal(&fresh_slice));
+        assert_eq!(cached, Some(2), "one copy per distinct weight operand");
+        assert!(FROZEN.with(|c| c.borrow().is_none()));
     }
 
     #[test]

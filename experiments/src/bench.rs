@@ -6,6 +6,7 @@
 
 use crate::synth::{generate, Preset, World, WorldConfig};
 use common::device::ComputeDevice;
+use common::precision::Precision;
 use hmf::model::{UniHand, UniHandConfig};
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -25,6 +26,7 @@ fn run(
     clips: usize,
     per_shard: usize,
     device: ComputeDevice,
+    precision: Precision,
 ) -> Built {
     let _ = std::fs::remove_dir_all(out);
     let st = Command::new(exe)
@@ -43,6 +45,8 @@ fn run(
             &per_shard.to_string(),
             "--device",
             &device.to_string(),
+            "--precision",
+            precision.name(),
         ])
         .status()
         .expect("experiments runs");
@@ -74,13 +78,15 @@ fn window_flops(cfg: &UniHandConfig) -> f64 {
 
 /// Builds caches of `base`, 2 `base` and 4 `base` clips with the quick preset (and, with
 /// `paper`, of the listed clip counts at the paper preset), each in a fresh `exe cache build`
-/// process under `ws`, each building on `device`; prints each result line and returns them.
+/// process under `ws`, each building on `device` at each of `precisions`; prints each result
+/// line and returns them.
 pub fn cache(
     exe: &Path,
     ws: &Path,
     base: usize,
     paper: Option<Vec<usize>>,
     device: ComputeDevice,
+    precisions: &[Precision],
 ) -> Vec<String> {
     let mut lines = Vec::new();
     macro_rules! say { ($($t:tt)*) => {{ let l = format!($($t)*); println!("{l}"); lines.push(l); }} }
@@ -107,29 +113,36 @@ pub fn cache(
             32,
         ));
     }
-    let peak = common::machine::matmul_peak_gflops(device.tch());
     say!(
-        "world: small ({}), {} threads, device {device}, matmul peak {peak:.1} GFLOP/s",
+        "world: small ({}), {} threads, device {device}",
         data.display(),
         tch::get_num_threads()
     );
-    for (name, cfg, sizes, per_shard) in presets {
-        let ck: PathBuf = tmp.path().join(name);
-        checkpoint(&cfg, &ck);
-        let per_window = window_flops(&cfg);
-        for n in sizes {
-            let b = run(
-                exe,
-                &data,
-                &ck,
-                &tmp.path().join(format!("{name}-{n}")),
-                n,
-                per_shard,
-                device,
-            );
-            let flops = per_window * b.usable_windows;
-            say!("{name}: {n} clips ({per_shard} per shard, 44 windows each, {} usable): {:.1} s, {:.4} clips/s = {:.2} s a clip, peak memory {:.3} GB; {:.1} GFLOP counted ({:.1} GFLOP/s, {:.0} % of peak; at the peak {:.2} s a clip)",
+    for &precision in precisions {
+        let peak =
+            common::machine::matmul_rate_gflops(device.tch(), precision.operand_kind(), 1024);
+        say!("precision {precision}: matmul peak (1024^3) {peak:.1} GFLOP/s");
+        for (name, cfg, sizes, per_shard) in &presets {
+            let ck: PathBuf = tmp.path().join(name);
+            if !ck.join("model.safetensors").exists() {
+                checkpoint(cfg, &ck);
+            }
+            let per_window = window_flops(cfg);
+            for &n in sizes {
+                let b = run(
+                    exe,
+                    &data,
+                    &ck,
+                    &tmp.path().join(format!("{name}-{n}")),
+                    n,
+                    *per_shard,
+                    device,
+                    precision,
+                );
+                let flops = per_window * b.usable_windows;
+                say!("{name} ({precision}): {n} clips ({per_shard} per shard, 44 windows each, {} usable): {:.1} s, {:.4} clips/s = {:.2} s a clip, peak memory {:.3} GB; {:.1} GFLOP counted ({:.1} GFLOP/s, {:.0} % of peak; at the peak {:.2} s a clip)",
                 b.usable_windows, b.seconds, b.clips_per_s, 1.0 / b.clips_per_s, b.peak_gb, flops / 1e9, flops / b.seconds / 1e9, 100.0 * flops / b.seconds / 1e9 / peak, flops / 1e9 / peak / n as f64);
+            }
         }
     }
     lines

@@ -7,6 +7,7 @@
 //! threads or resume.
 
 use crate::data_root::DataRoot;
+use common::precision::{with_precision, Precision};
 use feature_cache::hm_cache::{
     CacheMeta, HmCache, HmCacheWriter, Sequences, ShardData, StepStatus, SCHEMA_VERSION,
 };
@@ -30,6 +31,11 @@ pub enum CacheJobError {
     Width(String),
     #[error("{0}")]
     Steps(String),
+    #[error("{dir}: cache meta field `precision`: {source}")]
+    Precision {
+        dir: std::path::PathBuf,
+        source: common::precision::PrecisionError,
+    },
     #[error(transparent)]
     DataRoot(#[from] crate::data_root::DataRootError),
     #[error("{dir}: the cache was built from another data root (its meta's data_fingerprint is {cache}; {root} has {root_fingerprint}); build one from this root with `experiments cache build --data {root}`")]
@@ -91,6 +97,7 @@ pub fn requested_meta(
     seed: u64,
     pooling: Pooling,
     steps: StepSet,
+    precision: Precision,
 ) -> Result<CacheMeta, crate::data_root::DataRootError> {
     let ck = std::fs::read(checkpoint.join("model.safetensors")).unwrap_or_default();
     Ok(CacheMeta {
@@ -102,6 +109,7 @@ pub fn requested_meta(
         seed,
         dim: model.cfg.latent,
         steps: steps.names(),
+        precision: precision.name().into(),
     })
 }
 
@@ -198,6 +206,13 @@ pub fn build(
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<BuildSummary, CacheJobError> {
     let t0 = std::time::Instant::now();
+    let precision: Precision =
+        meta.precision
+            .parse()
+            .map_err(|source| CacheJobError::Precision {
+                dir: dir.to_path_buf(),
+                source,
+            })?;
     let part_dir = opts.shard.map(|s| s.dir(dir));
     let dir = part_dir.as_deref().unwrap_or(dir);
     let mut w = HmCacheWriter::open(dir, meta.clone(), opts.force)?;
@@ -282,17 +297,19 @@ pub fn build(
             (Kind::Float, tch::Device::Cpu),
         );
         if !idx.is_empty() {
-            let computed = if meta.pooling.past_only() && !meta.pooling.sequences {
-                // the past tokens [n, N_p, d] are sampling's anchored ones: no noise, no visit
-                hmf::forecast::past_tokens(model, &set, &idx)
-            } else {
-                // mean over samples of the full latent sequences [n, L, d]
-                let mut sum = forecast(model, &set, &idx, sample_seed(meta.seed, 0)).1;
-                for k in 1..meta.pooling.samples.max(1) {
-                    sum += forecast(model, &set, &idx, sample_seed(meta.seed, k)).1;
+            let computed = with_precision(precision, || {
+                if meta.pooling.past_only() && !meta.pooling.sequences {
+                    // the past tokens [n, N_p, d] are sampling's anchored ones: no noise, no visit
+                    hmf::forecast::past_tokens(model, &set, &idx)
+                } else {
+                    // mean over samples of the full latent sequences [n, L, d]
+                    let mut sum = forecast(model, &set, &idx, sample_seed(meta.seed, 0)).1;
+                    for k in 1..meta.pooling.samples.max(1) {
+                        sum += forecast(model, &set, &idx, sample_seed(meta.seed, k)).1;
+                    }
+                    sum / meta.pooling.samples.max(1) as f64
                 }
-                sum / meta.pooling.samples.max(1) as f64
-            };
+            });
             let width = computed.size()[1];
             latents = latents.narrow(1, 0, width).index_copy(0, &rows, &computed);
         }
@@ -438,7 +455,7 @@ pub fn build_for_clips(
     clips: &[rulstm::Segment],
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<(HmCache, BuildSummary), CacheJobError> {
-    let meta = requested_meta(root, model, unihand_dir, 0, pooling, steps)?;
+    let meta = requested_meta(root, model, unihand_dir, 0, pooling, steps, Precision::F32)?;
     let name = unihand_dir
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())

@@ -13,6 +13,7 @@ pub mod ek_bench;
 pub mod fusion;
 pub mod observed_track;
 pub mod plots;
+pub mod precision_bench;
 pub mod probe;
 pub mod report;
 pub mod splits;

@@ -516,6 +516,7 @@ fn write_constant_cache(c: &Path, data: &Path, dim: usize, fingerprint: &str) ->
         seed: 0,
         dim,
         steps: experiments::cache_job::StepSet::Anticipation.names(),
+        precision: "f32".into(),
     };
     let mut w = HmCacheWriter::open(c, meta, false).unwrap();
     let segs: Vec<&rulstm::Segment> = ann.training.iter().chain(&ann.validation).collect();

@@ -24,6 +24,19 @@ fn edit_in_place(path: &Path, from: &[u8], to: &[u8]) -> Vec<u8> {
 }
 
 #[test]
+fn the_same_world_generated_twice_has_one_fingerprint() {
+    use experiments::data_root::content_fingerprint;
+    // (world.json once held the generation's wall time, so every regeneration looked like new
+    // data and retrained Uni-Hand and rebuilt the cache)
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let (da, db) = (tiny(a.path()), tiny(b.path()));
+    assert_eq!(
+        content_fingerprint(&da).unwrap(),
+        content_fingerprint(&db).unwrap()
+    );
+}
+
+#[test]
 fn the_data_fingerprint_sees_a_same_size_edit_of_every_input() {
     use experiments::data_root::content_fingerprint;
     let dir = tempfile::tempdir().unwrap();

@@ -253,6 +253,7 @@ mod tests {
             seed: 0,
             dim: 2,
             steps: vec!["anticipation 2.00 s".into(), "anticipation 1.75 s".into()],
+            precision: "f32".into(),
         };
         let mut w = HmCacheWriter::open(d.path().join("c"), meta, false).unwrap();
         // clip b (written first) and clip a share frame 20 with different values; a's step 0 has no

@@ -78,6 +78,14 @@ pub struct CacheMeta {
     pub dim: usize,
     /// Names of the S steps, e.g. "anticipation 2.00 s", "early recognition 12.5 %".
     pub steps: Vec<String>,
+    /// The precision of Uni-Hand's matrix products when the features were computed: `f32`, or
+    /// `bf16` (bfloat16 operands, float32 everything else); `f32` in caches that predate it.
+    #[serde(default = "f32_name")]
+    pub precision: String,
+}
+
+fn f32_name() -> String {
+    "f32".into()
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -187,6 +195,7 @@ fn first_difference(a: &CacheMeta, b: &CacheMeta) -> Option<(String, String, Str
         ("seed", a.seed.to_string(), b.seed.to_string()),
         ("width", a.dim.to_string(), b.dim.to_string()),
         ("steps", a.steps.join("|"), b.steps.join("|")),
+        ("precision", a.precision.clone(), b.precision.clone()),
     ];
     fields
         .into_iter()
@@ -890,6 +899,7 @@ mod tests {
             seed: 0,
             dim,
             steps: vec!["a".into(), "b".into()],
+            precision: "f32".into(),
         }
     }
 
@@ -1006,6 +1016,32 @@ mod tests {
         assert!(c.check(&meta(4)).is_err() && c.check(&meta(3)).is_ok());
         HmCacheWriter::open(d.path(), meta(4), true).unwrap();
         assert_eq!(HmCache::open(d.path()).unwrap().len(), 0);
+    }
+
+    #[test]
+    fn precision_is_part_of_the_meta_and_defaults_to_f32() {
+        let d = tempfile::tempdir().unwrap();
+        HmCacheWriter::open(d.path(), meta(2), false)
+            .unwrap()
+            .write_shard(&shard(&["a"], 0, 2))
+            .unwrap();
+        let bf16 = CacheMeta {
+            precision: "bf16".into(),
+            ..meta(2)
+        };
+        let e = HmCacheWriter::open(d.path(), bf16.clone(), false)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("another precision") && e.contains("bf16"), "{e}");
+        assert!(HmCache::open(d.path()).unwrap().check(&bf16).is_err());
+        // a meta written before the field existed reads as f32
+        let p = d.path().join("cache.json");
+        let mut v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+        v.as_object_mut().unwrap().remove("precision");
+        std::fs::write(&p, v.to_string()).unwrap();
+        assert_eq!(HmCache::open(d.path()).unwrap().meta.precision, "f32");
     }
 
     #[test]

@@ -53,7 +53,8 @@ fn unihand_at(
     let t = Tensor::randint(1000, [b], (Kind::Int64, device));
     let w = Tensor::ones([b], f);
     let mut times = Vec::new();
-    for r in 0..reps + 1 {
+    // one warm-up, then at least one timed step
+    for r in 0..reps.max(1) + 1 {
         let st = Instant::now();
         let (loss, _) = model.training_loss(&batch, &t, &w, true);
         opt.step(&vs, &loss, &|_| 0.0);

@@ -933,6 +933,20 @@ impl UniHand {
         cond: &Conditions,
         noise: &dyn Fn(DiffusionBranch, usize) -> Tensor,
     ) -> Forecast {
+        // every visit meets the same parameters: at bf16, cast each weight once
+        common::precision::with_frozen_weights(|| {
+            self.sample_frozen(past_waypoints, past_egomotion, past_visual, cond, noise)
+        })
+    }
+
+    fn sample_frozen(
+        &self,
+        past_waypoints: &Tensor,
+        past_egomotion: &Tensor,
+        past_visual: &Tensor,
+        cond: &Conditions,
+        noise: &dyn Fn(DiffusionBranch, usize) -> Tensor,
+    ) -> Forecast {
         let bs = past_waypoints.size()[0];
         let dev = past_waypoints.device();
         let (np, nf) = (

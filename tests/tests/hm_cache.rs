@@ -60,6 +60,7 @@ fn build_part(
         0,
         Default::default(),
         experiments::cache_job::StepSet::All,
+        common::precision::Precision::F32,
     )?;
     meta.data_fingerprint = "fixed".into(); // perturbed copies are compared on purpose
     build(

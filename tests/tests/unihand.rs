@@ -140,6 +140,21 @@ fn windows_train_step_sampling_and_checkpoints() {
     let (w3, _) = forecast(&model, &val, &some, 8);
     assert!(!w1.equal(&w3), "another seed gives the same forecast");
     assert_eq!(l1.size(), vec![12, 14, 16]);
+    // bf16 products: float32 outputs near the f32 ones, not equal to them; the f32 run after is
+    // unchanged (the setting and the frozen weights are scoped)
+    use common::precision::{with_precision, Precision};
+    let (w16, l16) = with_precision(Precision::Bf16, || forecast(&model, &val, &some, 7));
+    assert_eq!((w16.kind(), l16.kind()), (Kind::Float, Kind::Float));
+    let rel = |a: &Tensor, b: &Tensor| {
+        f64::try_from((a - b).norm()).unwrap() / f64::try_from(b.norm()).unwrap()
+    };
+    let (dw, dl) = (rel(&w16, &w1), rel(&l16, &l1));
+    assert!(
+        dl > 0.0 && dl < 0.05 && dw < 0.05,
+        "bf16 against f32: waypoints {dw}, latents {dl}"
+    );
+    let (w1b, _) = forecast(&model, &val, &some, 7);
+    assert!(w1b.equal(&w1));
 
     // bad input: features of another width, a joint no row provides
     let wide = UniHandConfig {

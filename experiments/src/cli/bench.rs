@@ -22,6 +22,10 @@ pub enum Which {
     /// ADE / FDE and extraction cost against the number of HMF visits (2 to 112) for the
     /// Uni-Hand in --checkpoint on --data's validation windows. Not part of `all`.
     Visits,
+    /// The Uni-Hand in --checkpoint sampled at f32 and at bf16 on --data's validation windows
+    /// with the same noise (ADE / FDE paired, HM latents' difference, cost a clip at its width
+    /// and at the paper's) over --precision-seeds sampling seeds. Not part of `all`.
+    Precision,
     /// The EMF ablation on the world where the head leads and on its two control worlds
     /// (`train-hmf --ablation`, resumable under --out; about 20 min per world at 6 epochs here).
     /// Not part of `all`.
@@ -71,15 +75,19 @@ pub struct BenchArgs {
     /// The video folder of --frames to use.
     #[arg(long, default_value = "P01_01")]
     pub frames_video: String,
-    /// Data root of `visits` (its validation split).
+    /// Data root of `visits` and `precision` (its validation split).
     #[arg(long)]
     pub data: Option<PathBuf>,
-    /// Trained Uni-Hand checkpoint folder of `visits` (e.g. a run's `.cache/unihand/quick-*`).
+    /// Trained Uni-Hand checkpoint folder of `visits` and `precision` (e.g. a run's
+    /// `.cache/unihand/quick-*`).
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
-    /// Validation windows `visits` evaluates.
+    /// Validation windows `visits` and `precision` evaluate.
     #[arg(long, default_value_t = 1500)]
     pub visit_windows: usize,
+    /// Sampling seeds of `precision` (0, 1, ...).
+    #[arg(long, default_value_t = 3)]
+    pub precision_seeds: u64,
     /// Where `rulstm`, `unihand` and `cache` run: cpu, cuda or cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: common::device::ComputeDevice,
@@ -126,6 +134,7 @@ pub fn bench(args: BenchArgs) -> Result<()> {
             args.cache_clips,
             args.cache_paper.clone(),
             args.device,
+            &args.precision,
         ));
     }
     if matches!(args.which, Which::Import | Which::All) {
@@ -148,6 +157,10 @@ pub fn bench(args: BenchArgs) -> Result<()> {
     if args.which == Which::Visits {
         lines.push("## visits".into());
         lines.extend(visits(&args)?);
+    }
+    if args.which == Which::Precision {
+        lines.push("## precision".into());
+        lines.extend(precision(&args)?);
     }
     if args.which == Which::Emf {
         lines.push("## emf".into());
@@ -362,6 +375,35 @@ impl EmfEval {
         }
         Ok(rows)
     }
+}
+
+fn precision(args: &BenchArgs) -> Result<Vec<String>> {
+    let (Some(data), Some(ck)) = (&args.data, &args.checkpoint) else {
+        anyhow::bail!("`bench precision` needs --data (a data root) and --checkpoint (a trained Uni-Hand folder)");
+    };
+    let root = experiments::data_root::DataRoot::open(data)
+        .with_context(|| format!("opening the data root {}", data.display()))?;
+    let c = experiments::precision_bench::compare(
+        &root,
+        ck,
+        args.visit_windows,
+        args.precision_seeds,
+        true,
+    )
+    .map_err(anyhow::Error::msg)
+    .with_context(|| format!("the precision comparison of {}", ck.display()))?;
+    let table = experiments::precision_bench::markdown(&c);
+    print!("{table}");
+    std::fs::create_dir_all(&args.out)?;
+    let json = args.out.join("bench-precision.json");
+    std::fs::write(
+        &json,
+        serde_json::to_string_pretty(
+            &serde_json::json!({"data": data, "checkpoint": ck, "comparison": c}),
+        )?,
+    )
+    .with_context(|| format!("writing {}", json.display()))?;
+    Ok(table.lines().map(String::from).collect())
 }
 
 fn visits(args: &BenchArgs) -> Result<Vec<String>> {

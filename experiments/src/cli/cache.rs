@@ -130,6 +130,10 @@ pub struct BuildArgs {
     /// Where the models run: cpu, cuda or cuda:N (a CUDA libtorch is needed; README).
     #[arg(long, default_value = "cpu")]
     pub device: common::device::ComputeDevice,
+    /// Uni-Hand's matrix products: f32, or bf16 operands with float32 everywhere else (recorded
+    /// in the cache's meta; pays where the CPU has bf16 matrix instructions; docs/hm_cache.md).
+    #[arg(long, default_value = "f32")]
+    pub precision: common::precision::Precision,
 }
 
 #[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
@@ -322,6 +326,7 @@ fn build_cmd(args: BuildArgs) -> Result<()> {
         args.seed,
         args.pooling(),
         args.steps(),
+        args.precision,
     )?;
     let segments = args.segments(&root)?;
     let bar = indicatif::ProgressBar::new(segments.len() as u64);

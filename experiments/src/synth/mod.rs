@@ -76,6 +76,9 @@ pub struct WorldSummary {
     pub hand_rows: usize,
     pub homography_rows: usize,
     pub bytes_on_disk: u64,
+    /// How long this generation took; not written to `world.json`, which is part of the data
+    /// fingerprint: the same world generated twice must get the same fingerprint.
+    #[serde(skip)]
     pub seconds: f64,
 }
 
