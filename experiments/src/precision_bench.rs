@@ -66,25 +66,16 @@ pub fn compare(
     seeds: u64,
     paper_cost: bool,
 ) -> Result<PrecisionComparison, String> {
-    let (_vs, model) = hmf::train::open_checkpoint(checkpoint, tch::Device::Cpu, |_| {})
-        .map_err(|e| e.to_string())?;
-    let set = crate::unihand_job::windows(root, &root.annotations.validation, &model.cfg)
-        .map_err(|e| e.to_string())?;
-    hmf::forecast::check_width(&model, &set)?;
-    let sup = set.supervised();
-    let idx: Vec<i64> = sup
-        .iter()
-        .copied()
-        .step_by((sup.len() / windows.max(1)).max(1))
-        .take(windows)
-        .collect();
-    if idx.is_empty() || seeds == 0 {
-        return Err("no supervised validation window, or no sampling seed".into());
+    if seeds == 0 {
+        return Err("no sampling seed".into());
     }
-    let gt = set
-        .batch
-        .future_waypoints
-        .index_select(0, &Tensor::from_slice(&idx));
+    let crate::visits_bench::EvaluatedWindows {
+        model,
+        set,
+        idx,
+        truth: gt,
+        ..
+    } = crate::visits_bench::evaluated_windows(root, checkpoint, windows)?;
     let mut rows = Vec::new();
     let (mut all_ade, mut all_fde) = (Vec::new(), Vec::new());
     let (mut f32_ade, mut f32_fde) = (Vec::new(), Vec::new());

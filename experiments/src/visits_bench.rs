@@ -48,14 +48,24 @@ fn paired(after: &[f64], before: &[f64]) -> MeanCi {
     mean_ci(&d)
 }
 
-/// The table's rows for the checkpoint in `checkpoint` on at most `windows` supervised
-/// validation windows of `root` (spread over the split), all on the CPU.
-pub fn visits(
+/// A checkpoint on the CPU with at most `windows` supervised validation windows of `root`
+/// (spread over the split) and their true future waypoints: what the benchmarks that compare
+/// forecasts evaluate.
+pub struct EvaluatedWindows {
+    pub vs: tch::nn::VarStore,
+    pub model: UniHand,
+    pub set: hmf::dataset::WindowSet,
+    pub idx: Vec<i64>,
+    pub truth: Tensor,
+}
+
+/// Opens the checkpoint in `checkpoint` and picks [`EvaluatedWindows`].
+pub fn evaluated_windows(
     root: &DataRoot,
     checkpoint: &Path,
     windows: usize,
-) -> Result<Vec<VisitsRow>, String> {
-    let (_vs, model) = hmf::train::open_checkpoint(checkpoint, tch::Device::Cpu, |_| {})
+) -> Result<EvaluatedWindows, String> {
+    let (vs, model) = hmf::train::open_checkpoint(checkpoint, tch::Device::Cpu, |_| {})
         .map_err(|e| e.to_string())?;
     let set = crate::unihand_job::windows(root, &root.annotations.validation, &model.cfg)
         .map_err(|e| e.to_string())?;
@@ -70,10 +80,33 @@ pub fn visits(
     if idx.is_empty() {
         return Err("no supervised validation window".into());
     }
-    let gt = set
+    let truth = set
         .batch
         .future_waypoints
         .index_select(0, &Tensor::from_slice(&idx));
+    Ok(EvaluatedWindows {
+        vs,
+        model,
+        set,
+        idx,
+        truth,
+    })
+}
+
+/// The table's rows for the checkpoint in `checkpoint` on at most `windows` supervised
+/// validation windows of `root` (spread over the split), all on the CPU.
+pub fn visits(
+    root: &DataRoot,
+    checkpoint: &Path,
+    windows: usize,
+) -> Result<Vec<VisitsRow>, String> {
+    let EvaluatedWindows {
+        model,
+        set,
+        idx,
+        truth: gt,
+        ..
+    } = evaluated_windows(root, checkpoint, windows)?;
     let paper_cfg = UniHandConfig::paper(model.cfg.feat_dim);
     tch::manual_seed(0);
     let paper_vs = tch::nn::VarStore::new(tch::Device::Cpu);
