@@ -173,6 +173,9 @@ impl MambaBlock {
         if let Some(y) = crate::scan::selective_scan(&delta, x, &a, b, c, &skip) {
             return y; // sampling: the fused form, no [B, L, ED, N] tensor
         }
+        if let Some(y) = crate::scan::autograd::selective_scan(&delta, x, &a, b, c) {
+            return y + skip; // training: the fused form with its own backward
+        }
         let delta_a = (delta.unsqueeze(-1) * &a).exp(); // [B, L, ED, N]
         let bx = (&delta * x).unsqueeze(-1) * b.unsqueeze(2); // [B, L, ED, N]
                                                               // unbind (one stack in the backward) rather than select per step (a full-size zero

@@ -1,16 +1,22 @@
-//! The selective scan of sampling, fused into one pass: h_t = exp(delta_t A) h_{t-1} +
-//! delta_t B_t x_t, y_t = h_t . C_t + D x_t, per (batch row, channel) in registers.
+//! The selective scan fused into one pass: h_t = exp(delta_t A) h_{t-1} + delta_t B_t x_t,
+//! y_t = h_t . C_t + D x_t, per (batch row, channel) in registers.
 //!
 //! The tensor form (`MambaBlock::ssm`) materialises
 //! [B, L, ED, N] tensors (235 MB each at the paper's sizes, batch 64) and walks them several
-//! times; at a sampling visit that memory traffic, not the matmuls, was the larger half of the
-//! time. Here each channel's N states live in registers and only the [B, L, ED] inputs and
-//! output are read and written. It has no backward, so it runs only where no input needs a
-//! gradient (sampling, the rollout of training), on the CPU, in float32.
+//! times, forward and backward; at a sampling visit that memory traffic, not the matmuls, was
+//! the larger half of the time, and in a quick training step the scan's forward and backward
+//! were three quarters of a Mamba block. Here each channel's N states live in registers and
+//! only the [B, L, ED] inputs and outputs are read and written: [`selective_scan`] where no
+//! input needs a gradient (sampling, the rollout of training), [`autograd::selective_scan`]
+//! with its own backward ([`backward`]) where one does (training). CPU, float32.
 //!
 //! Each (row, channel) is computed alone and in the same order whatever the thread count,
 //! batch split or instruction set (the vector path does lane for lane what the scalar one
-//! does, without fused multiply-adds), so a window's output does not depend on them.
+//! does, without fused multiply-adds), so a window's output does not depend on them; the
+//! gradients' sums over channels and rows run in a fixed order too.
+
+pub mod autograd;
+mod backward;
 
 use tch::{Device, Kind, Tensor};
 
@@ -20,14 +26,14 @@ const LANES: usize = 8;
 /// tensor form.
 pub const MAX_STATE: usize = 64;
 /// Below this many (row, step, channel, state) updates one thread is faster than several.
-const PARALLEL_WORK: usize = 1 << 22;
+pub(crate) const PARALLEL_WORK: usize = 1 << 22;
 
 /// exp(x) in float32 (Cephes' `expf`: round-to-nearest range reduction by ln 2 split in two,
 /// a degree-6 polynomial on [-ln2 / 2, ln2 / 2]; within 2 ulp of the exact value on
 /// [-87.3, 88.3], where the input is clamped: below, the result is 1e-38 instead of 0).
 /// Written with adds, multiplies and bit moves only, so a block of lanes vectorises.
 #[inline(always)]
-fn exp_f32(x: f32) -> f32 {
+pub(crate) fn exp_f32(x: f32) -> f32 {
     const MAGIC: f32 = 12_582_912.0; // 1.5 * 2^23: adding it rounds to an integer
     let x = x.clamp(-87.3, 88.3);
     let shifted = x * std::f32::consts::LOG2_E + MAGIC;
@@ -45,7 +51,7 @@ fn exp_f32(x: f32) -> f32 {
 }
 
 /// The inputs of one scan, as flat float32 rows.
-struct Parts<'a> {
+pub(crate) struct Parts<'a> {
     /// [B, L, ED] after softplus, and the conv's output x.
     delta: &'a [f32],
     x: &'a [f32],
@@ -54,8 +60,8 @@ struct Parts<'a> {
     /// [B, L, N] each.
     b: &'a [f32],
     c: &'a [f32],
-    /// D x [B, L, ED], the skip term.
-    dx: &'a [f32],
+    /// D x [B, L, ED], the skip term, or none (added outside, with its own gradient).
+    dx: Option<&'a [f32]>,
     l: usize,
     ed: usize,
     n: usize,
@@ -84,8 +90,13 @@ fn block<const W: usize>(p: &Parts, row: usize, e0: usize, y: &mut [f32]) {
                 acc[j] += hk[j] * ck;
             }
         }
-        for j in 0..W {
-            y[t * ed + e0 + j] = acc[j] + p.dx[at + j];
+        match p.dx {
+            Some(dx) => {
+                for j in 0..W {
+                    y[t * ed + e0 + j] = acc[j] + dx[at + j];
+                }
+            }
+            None => y[t * ed + e0..t * ed + e0 + W].copy_from_slice(&acc),
         }
     }
 }
@@ -120,19 +131,23 @@ fn rows_best(p: &Parts, first: usize, ys: &mut [f32]) {
     rows(p, first, ys)
 }
 
-/// The scan over flat inputs on `threads` threads (batch rows split between them).
-fn scan_flat(p: &Parts, batch: usize, threads: usize) -> Vec<f32> {
-    let per_row = p.l * p.ed;
-    let mut y = vec![0f32; batch * per_row];
-    let work = batch * per_row * p.n;
-    let threads = if work < PARALLEL_WORK {
+/// How many threads share `batch` rows of `work` updates: one below [`PARALLEL_WORK`].
+pub(crate) fn threads_for(work: usize, batch: usize, threads: usize) -> usize {
+    if work < PARALLEL_WORK {
         1
     } else {
         threads.clamp(1, batch.max(1))
-    };
+    }
+}
+
+/// The scan over flat inputs into `y` [B, L, ED] on `threads` threads (batch rows split
+/// between them).
+fn scan_into(p: &Parts, batch: usize, threads: usize, y: &mut [f32]) {
+    let per_row = p.l * p.ed;
+    let threads = threads_for(batch * per_row * p.n, batch, threads);
     if threads == 1 {
-        rows_best(p, 0, &mut y);
-        return y;
+        rows_best(p, 0, y);
+        return;
     }
     let rows_each = batch.div_ceil(threads);
     std::thread::scope(|s| {
@@ -140,6 +155,11 @@ fn scan_flat(p: &Parts, batch: usize, threads: usize) -> Vec<f32> {
             s.spawn(move || rows_best(p, i * rows_each, part));
         }
     });
+}
+
+fn scan_flat(p: &Parts, batch: usize, threads: usize) -> Vec<f32> {
+    let mut y = vec![0f32; batch * p.l * p.ed];
+    scan_into(p, batch, threads, &mut y);
     y
 }
 
@@ -182,7 +202,7 @@ pub fn selective_scan(
         a_t: &a_t,
         b: &b_v,
         c: &c_v,
-        dx: &dx_v,
+        dx: Some(&dx_v),
         l: l as usize,
         ed: ed as usize,
         n,
@@ -279,7 +299,7 @@ mod tests {
             a_t: &a_t,
             b: &b,
             c: &c,
-            dx: &dx,
+            dx: Some(&dx),
             l: 6,
             ed: 40,
             n: 16,
@@ -302,7 +322,7 @@ mod tests {
     }
 
     #[test]
-    fn inputs_that_need_a_gradient_take_the_tensor_form() {
+    fn the_sampling_scan_refuses_inputs_that_need_a_gradient() {
         let inputs = case(1, 3, 8, 4);
         let [delta, x, a, b, c, d] = &inputs;
         let needs = delta.copy().set_requires_grad(true);
@@ -311,5 +331,102 @@ mod tests {
         let d = d.copy().set_requires_grad(true);
         assert!(selective_scan(delta, x, a, b, c, &(&d * x)).is_none());
         assert!(tch::no_grad(|| selective_scan(delta, x, a, b, c, &(&d * x))).is_some());
+    }
+
+    /// max |got - want| / max(max |want|, 1) over the two tensors.
+    fn rel_diff(got: &Tensor, want: &Tensor) -> f64 {
+        let diff = f64::try_from((got - want).abs().max()).unwrap();
+        diff / f64::try_from(want.abs().max()).unwrap().max(1.0)
+    }
+
+    #[test]
+    fn the_trainable_scan_has_the_tensor_forms_output_and_gradients() {
+        tch::manual_seed(9);
+        for (batch, l, ed, n) in [(3, 14, 64, 16), (2, 5, 13, 8), (1, 1, 8, 1), (4, 7, 20, 3)] {
+            let inputs = case(batch, l, ed, n);
+            let weight = Tensor::randn([batch, l, ed], (Kind::Float, Device::Cpu));
+            // output and gradients of delta, x, A, B, C (D's term is outside the node)
+            let run = |fused: bool| {
+                let leaves: Vec<Tensor> = inputs[..5]
+                    .iter()
+                    .map(|t| t.copy().set_requires_grad(true))
+                    .collect();
+                let [delta, x, a, b, c] = [0, 1, 2, 3, 4].map(|i| &leaves[i]);
+                let y = if fused {
+                    autograd::selective_scan(delta, x, a, b, c).expect("applies")
+                } else {
+                    let zero = Tensor::zeros([ed], (Kind::Float, Device::Cpu));
+                    tensor_scan(&[delta, x, a, b, c, &zero].map(|t| t.shallow_clone()))
+                };
+                (&y * &weight).sum(Kind::Float).backward();
+                let mut out = vec![y.detach()];
+                out.extend(leaves.iter().map(|t| t.grad()));
+                out
+            };
+            let (got, want) = (run(true), run(false));
+            for (i, name) in ["y", "delta", "x", "A", "B", "C"].iter().enumerate() {
+                let d = rel_diff(&got[i], &want[i]);
+                assert!(
+                    d <= 2e-5,
+                    "[{batch}, {l}, {ed}], N {n}: {name} differs by {d}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn the_trainable_scan_agrees_with_the_sampling_scan_to_the_bit() {
+        tch::manual_seed(10);
+        let inputs = case(3, 9, 24, 8);
+        let [delta, x, a, b, c, d] = &inputs;
+        let skip = d * x;
+        let sampled = selective_scan(delta, x, a, b, c, &skip).expect("applies");
+        let leaf = delta.copy().set_requires_grad(true);
+        let trained = autograd::selective_scan(&leaf, x, a, b, c).expect("applies") + &skip;
+        assert!(trained.requires_grad());
+        assert_eq!(
+            Vec::<f32>::try_from(trained.detach().view(-1)).unwrap(),
+            floats(&sampled)
+        );
+    }
+
+    #[test]
+    fn the_scans_gradients_do_not_depend_on_the_thread_count() {
+        tch::manual_seed(11);
+        // past the parallel threshold: 16 rows x 14 steps x 300 channels x 64 states
+        let (batch, l, ed, n) = (16, 14, 300, 64);
+        let inputs = case(batch, l, ed, n);
+        let v = |t: &Tensor| floats(t);
+        let (delta, x, a_t, b, c) = (
+            v(&inputs[0]),
+            v(&inputs[1]),
+            v(&inputs[2].transpose(0, 1)),
+            v(&inputs[3]),
+            v(&inputs[4]),
+        );
+        let dy = v(&Tensor::randn([batch, l, ed], (Kind::Float, Device::Cpu)));
+        let p = Parts {
+            delta: &delta,
+            x: &x,
+            a_t: &a_t,
+            b: &b,
+            c: &c,
+            dx: None,
+            l: l as usize,
+            ed: ed as usize,
+            n: n as usize,
+        };
+        assert!(threads_for(16 * 14 * 300 * 64, 16, 3) == 3);
+        let grads = |threads: usize| {
+            let (big, small) = (delta.len(), b.len());
+            let mut g = [big, big, a_t.len(), small, small].map(|len| vec![0f32; len]);
+            let [g0, g1, g2, g3, g4] = &mut g;
+            backward::scan_backward(&p, &dy, batch as usize, threads, [g0, g1, g2, g3, g4]);
+            g
+        };
+        let one = grads(1);
+        assert!(one.iter().all(|g| g.iter().any(|v| *v != 0.0)));
+        assert_eq!(one, grads(3));
+        assert_eq!(one, grads(16));
     }
 }

@@ -1,0 +1,220 @@
+//! The fused scan's backward. Per (row, channel, state), with a_t = exp(delta_t A) and
+//! u_t = delta_t x_t B_t:
+//!
+//! forward   h_t = a_t h_{t-1} + u_t,            y_t = sum_k C_{t,k} h_{t,k}
+//! backward  g_t = dy_t C_{t,k} + a_{t+1} g_{t+1}  (the adjoint, a scan in reverse)
+//!           dC_{t,k} = sum_e dy_t h_t            dB_{t,k} = sum_e g_t delta_t x_t
+//!           dx_t = sum_k g_t delta_t B_{t,k}     dA = sum_{rows, t} g_t h_{t-1} a_t delta_t
+//!           d delta_t = sum_k g_t (x_t B_{t,k} + h_{t-1} a_t A)
+//!
+//! Each block of channels first runs the forward again, keeping every step's h_t and a_t
+//! (L N lanes each, in cache), then the adjoint backwards through them. The sums over channels
+//! (dB, dC) run lane-wise over the blocks in channel order and once across lanes per row; the
+//! sum over rows (dA) runs after every thread has finished, in row order: no result depends on
+//! the thread count.
+
+use super::{exp_f32, threads_for, Parts, LANES, MAX_STATE};
+
+/// One thread's share of the gradients, for rows `first..` (each slice holds whole rows).
+struct RowGrads<'a> {
+    /// [rows, L, ED] each.
+    delta: &'a mut [f32],
+    x: &'a mut [f32],
+    /// [rows, N, ED]: each row's share of dA (transposed), summed over rows afterwards.
+    a_t: &'a mut [f32],
+    /// [rows, L, N] each.
+    b: &'a mut [f32],
+    c: &'a mut [f32],
+}
+
+/// A block's history and a row's lane-wise sums, reused from block to block.
+struct Scratch<const W: usize> {
+    /// h_t and a_t of every (step, state) of the current block: [L N].
+    h: Vec<[f32; W]>,
+    decay: Vec<[f32; W]>,
+    /// The current row's dB and dC, still split over lanes: [L N].
+    b: Vec<[f32; W]>,
+    c: Vec<[f32; W]>,
+}
+
+impl<const W: usize> Scratch<W> {
+    fn new(l: usize, n: usize) -> Self {
+        let v = || vec![[0f32; W]; l * n];
+        Scratch {
+            h: v(),
+            decay: v(),
+            b: v(),
+            c: v(),
+        }
+    }
+    fn start_row(&mut self) {
+        self.b.fill([0.0; W]);
+        self.c.fill([0.0; W]);
+    }
+}
+
+/// Channels `e0..e0 + W` of batch row `row`; `local` is the row's index in `g`.
+#[inline(always)]
+fn block<const W: usize>(
+    p: &Parts,
+    dy: &[f32],
+    (row, local, e0): (usize, usize, usize),
+    g: &mut RowGrads,
+    s: &mut Scratch<W>,
+) {
+    let (l, ed, n) = (p.l, p.ed, p.n);
+    // the forward again, as `super::block` computes it
+    let mut h = [[0f32; W]; MAX_STATE];
+    for t in 0..l {
+        let at = (row * l + t) * ed + e0;
+        let mut dt = [0f32; W];
+        let mut dx = [0f32; W];
+        for j in 0..W {
+            dt[j] = p.delta[at + j];
+            dx[j] = dt[j] * p.x[at + j];
+        }
+        let bc = (row * l + t) * n;
+        for (k, hk) in h.iter_mut().enumerate().take(n) {
+            let bk = p.b[bc + k];
+            let a = &p.a_t[k * ed + e0..k * ed + e0 + W];
+            let mut decay = [0f32; W];
+            for j in 0..W {
+                decay[j] = exp_f32(dt[j] * a[j]);
+                hk[j] = decay[j] * hk[j] + dx[j] * bk;
+            }
+            s.h[t * n + k] = *hk;
+            s.decay[t * n + k] = decay;
+        }
+    }
+    // the adjoint, from the last step back
+    let mut carry = [[0f32; W]; MAX_STATE]; // a_{t+1} g_{t+1}
+    let mut da = [[0f32; W]; MAX_STATE];
+    for t in (0..l).rev() {
+        let at = (row * l + t) * ed + e0;
+        let out = (local * l + t) * ed + e0;
+        let mut dt = [0f32; W];
+        let mut xv = [0f32; W];
+        let mut dyv = [0f32; W];
+        dt.copy_from_slice(&p.delta[at..at + W]);
+        xv.copy_from_slice(&p.x[at..at + W]);
+        dyv.copy_from_slice(&dy[at..at + W]);
+        let bc = (row * l + t) * n;
+        let mut d_dt = [0f32; W];
+        let mut d_x = [0f32; W];
+        for k in 0..n {
+            let (bk, ck) = (p.b[bc + k], p.c[bc + k]);
+            let a = &p.a_t[k * ed + e0..k * ed + e0 + W];
+            let (ht, decay) = (s.h[t * n + k], s.decay[t * n + k]);
+            let prev = if t > 0 {
+                s.h[(t - 1) * n + k]
+            } else {
+                [0.0; W]
+            };
+            let (sb, sc) = (&mut s.b[t * n + k], &mut s.c[t * n + k]);
+            for j in 0..W {
+                let gt = dyv[j] * ck + carry[k][j];
+                sc[j] += dyv[j] * ht[j];
+                sb[j] += gt * (dt[j] * xv[j]);
+                d_x[j] += gt * (dt[j] * bk);
+                // the gradient reaching delta_t A through a_t
+                let d_arg = gt * prev[j] * decay[j];
+                d_dt[j] += gt * (xv[j] * bk) + d_arg * a[j];
+                da[k][j] += d_arg * dt[j];
+                carry[k][j] = decay[j] * gt;
+            }
+        }
+        g.delta[out..out + W].copy_from_slice(&d_dt);
+        g.x[out..out + W].copy_from_slice(&d_x);
+    }
+    for (k, dak) in da.iter().enumerate().take(n) {
+        let o = (local * n + k) * ed + e0;
+        g.a_t[o..o + W].copy_from_slice(dak);
+    }
+}
+
+/// Every channel of `rows` batch rows from `first`.
+#[inline(always)]
+fn rows(p: &Parts, dy: &[f32], first: usize, rows: usize, g: &mut RowGrads) {
+    let (l, n) = (p.l, p.n);
+    let full = p.ed / LANES * LANES;
+    let mut wide = Scratch::<LANES>::new(l, n);
+    let mut tail = Scratch::<1>::new(l, n);
+    for local in 0..rows {
+        wide.start_row();
+        tail.start_row();
+        for e0 in (0..full).step_by(LANES) {
+            block::<LANES>(p, dy, (first + local, local, e0), g, &mut wide);
+        }
+        for e0 in full..p.ed {
+            block::<1>(p, dy, (first + local, local, e0), g, &mut tail);
+        }
+        for i in 0..l * n {
+            let o = local * l * n + i;
+            g.b[o] = wide.b[i].iter().sum::<f32>() + tail.b[i][0];
+            g.c[o] = wide.c[i].iter().sum::<f32>() + tail.c[i][0];
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn rows_avx2(p: &Parts, dy: &[f32], first: usize, n: usize, g: &mut RowGrads) {
+    rows(p, dy, first, n, g)
+}
+
+fn rows_best(p: &Parts, dy: &[f32], first: usize, n: usize, g: &mut RowGrads) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU was just found to have AVX2, the only feature the function enables.
+        return unsafe { rows_avx2(p, dy, first, n, g) };
+    }
+    rows(p, dy, first, n, g)
+}
+
+/// The gradients of the scan (no skip term) for `dy` [B, L, ED]: into d_delta, d_x [B, L, ED],
+/// d_a_t [N, ED], d_b, d_c [B, L, N], on up to `threads` threads.
+pub(super) fn scan_backward(
+    p: &Parts,
+    dy: &[f32],
+    batch: usize,
+    threads: usize,
+    [d_delta, d_x, d_a_t, d_b, d_c]: [&mut [f32]; 5],
+) {
+    let (l, ed, n) = (p.l, p.ed, p.n);
+    let mut per_row_a = vec![0f32; batch * n * ed];
+    let threads = threads_for(batch * l * ed * n, batch, threads);
+    let rows_each = batch.div_ceil(threads).max(1);
+    let shares = d_delta
+        .chunks_mut(rows_each * l * ed)
+        .zip(d_x.chunks_mut(rows_each * l * ed))
+        .zip(per_row_a.chunks_mut(rows_each * n * ed))
+        .zip(d_b.chunks_mut(rows_each * l * n))
+        .zip(d_c.chunks_mut(rows_each * l * n))
+        .map(|((((delta, x), a_t), b), c)| RowGrads {
+            delta,
+            x,
+            a_t,
+            b,
+            c,
+        });
+    if threads == 1 {
+        for mut g in shares {
+            rows_best(p, dy, 0, batch, &mut g);
+        }
+    } else {
+        std::thread::scope(|s| {
+            for (i, mut g) in shares.enumerate() {
+                let first = i * rows_each;
+                let count = rows_each.min(batch - first);
+                s.spawn(move || rows_best(p, dy, first, count, &mut g));
+            }
+        });
+    }
+    // dA: the rows' shares summed in row order
+    d_a_t.fill(0.0);
+    for share in per_row_a.chunks(n * ed) {
+        for (acc, v) in d_a_t.iter_mut().zip(share) {
+            *acc += v;
+        }
+    }
+}
