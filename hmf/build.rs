@@ -26,6 +26,8 @@ fn main() {
         .flag("-std=c++17")
         .flag(format!("-D_GLIBCXX_USE_CXX11_ABI={abi}"))
         .flag("-DGLOG_USE_GLOG_EXPORT")
+        // at::parallel_for is an OpenMP region in the headers: without it, one thread
+        .flag("-fopenmp")
         // libtorch's headers warn under C++17 (bit-field initialisers); they are not ours
         .flag("-w")
         .opt_level(2)

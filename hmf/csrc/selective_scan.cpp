@@ -2,7 +2,9 @@
 // backward, so this file defines one with libtorch's `torch::autograd::Function` and leaves the
 // arithmetic to the Rust kernels in hmf/src/scan (passed in as function pointers, so nothing
 // here links against Rust symbols). Inputs are float32 CPU tensors; shapes are checked here.
+// It also lends the kernels libtorch's own thread pool (hmf_parallel_rows).
 #include <ATen/ATen.h>
+#include <ATen/Parallel.h>
 #include <torch/csrc/autograd/custom_function.h>
 
 #include <cstring>
@@ -73,6 +75,19 @@ void write_error(const char* what, char* err, size_t err_len) {
 }
 
 }  // namespace
+
+// body(ctx, begin, end) over [0, rows) split by at::parallel_for: on libtorch's OpenMP
+// threads, which would otherwise spin beside threads of our own and take their cores.
+extern "C" int hmf_parallel_rows(int64_t rows, int64_t grain, void (*body)(void*, int64_t, int64_t),
+                                 void* ctx, char* err, size_t err_len) {
+  try {
+    at::parallel_for(0, rows, grain, [&](int64_t begin, int64_t end) { body(ctx, begin, end); });
+    return 0;
+  } catch (const std::exception& e) {
+    write_error(e.what(), err, err_len);
+    return 1;
+  }
+}
 
 // y = scan(delta, x, A, B, C) with a backward; 0 and *out set, or 1 and the message in err.
 extern "C" int hmf_selective_scan(const at::Tensor* delta, const at::Tensor* x, const at::Tensor* a,

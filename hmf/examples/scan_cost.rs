@@ -38,6 +38,12 @@ fn main() {
         }
         return;
     }
+    if std::env::var("SSM_ONLY").is_ok() {
+        for _ in 0..200 {
+            block.ssm(&xs).sum(Kind::Float).backward();
+        }
+        return;
+    }
     let whole = time(&|| {
         for mut v in vs.trainable_variables() {
             v.zero_grad();

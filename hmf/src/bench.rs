@@ -19,6 +19,17 @@ pub fn unihand(
     common::precision::with_precision(precision, || unihand_at(cfg, reps, device, precision))
 }
 
+/// [`unihand`] with every selective scan in `form` (`tensor`: the pre-fusion baseline).
+pub fn unihand_with_scan(
+    cfg: UniHandConfig,
+    reps: usize,
+    device: Device,
+    precision: common::precision::Precision,
+    form: crate::scan::ScanForm,
+) -> Vec<String> {
+    crate::scan::with_scan_form(form, || unihand(cfg, reps, device, precision))
+}
+
 fn unihand_at(
     cfg: UniHandConfig,
     reps: usize,
@@ -36,7 +47,7 @@ fn unihand_at(
         cfg.window.n_future as i64,
         cfg.seq_len() as i64,
     );
-    say!("preset {preset}: latent {}, EMF {} layers, HMF {} EAM layers (width {}), batch {b}, L {l}, threads {}, device {device:?}, precision {precision}", cfg.latent, cfg.emf_layers, cfg.hmf_layers, cfg.eam_width(), tch::get_num_threads());
+    say!("preset {preset}: latent {}, EMF {} layers, HMF {} EAM layers (width {}), batch {b}, L {l}, threads {}, device {device:?}, precision {precision}, scan {}", cfg.latent, cfg.emf_layers, cfg.hmf_layers, cfg.eam_width(), tch::get_num_threads(), crate::scan::scan_form());
     tch::manual_seed(0);
     let vs = nn::VarStore::new(device);
     let model = UniHand::new(&vs.root(), &cfg);

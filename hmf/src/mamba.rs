@@ -170,11 +170,13 @@ impl MambaBlock {
         let delta = self.dt_proj.forward(&parts[0]).softplus(); // [B, L, ED]
         let (b, c) = (&parts[1], &parts[2]); // [B, L, N]
         let skip = &self.d * x;
-        if let Some(y) = crate::scan::selective_scan(&delta, x, &a, b, c, &skip) {
-            return y; // sampling: the fused form, no [B, L, ED, N] tensor
-        }
-        if let Some(y) = crate::scan::autograd::selective_scan(&delta, x, &a, b, c) {
-            return y + skip; // training: the fused form with its own backward
+        if crate::scan::scan_form() == crate::scan::ScanForm::Fused {
+            if let Some(y) = crate::scan::selective_scan(&delta, x, &a, b, c, &skip) {
+                return y; // sampling: the fused form, no [B, L, ED, N] tensor
+            }
+            if let Some(y) = crate::scan::autograd::selective_scan(&delta, x, &a, b, c) {
+                return y + skip; // training: the fused form with its own backward
+            }
         }
         let delta_a = (delta.unsqueeze(-1) * &a).exp(); // [B, L, ED, N]
         let bx = (&delta * x).unsqueeze(-1) * b.unsqueeze(2); // [B, L, ED, N]

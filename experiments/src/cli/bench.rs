@@ -50,6 +50,11 @@ pub struct BenchArgs {
     /// (`f32,bf16` for both; bf16 pays only where the CPU has bf16 matrix instructions).
     #[arg(long, value_delimiter = ',', default_value = "f32")]
     pub precision: Vec<common::precision::Precision>,
+    /// Selective-scan forms for `unihand`, each benchmarked in turn: `fused` (the kernels with
+    /// their own backward, the default everywhere) and `tensor` (the [B, L, ED, N] tensor form,
+    /// for the side-by-side ratio).
+    #[arg(long, value_delimiter = ',', default_value = "fused")]
+    pub scan: Vec<hmf::scan::ScanForm>,
     /// Clips of the smallest cache build (1x).
     #[arg(long, default_value_t = 64)]
     pub cache_clips: usize,
@@ -115,14 +120,17 @@ pub fn bench(args: BenchArgs) -> Result<()> {
         if let Some(gap) = args.hmf_gap {
             cfg.hmf_gap = gap;
         }
-        for &p in &args.precision {
-            lines.push(format!("## unihand ({p})"));
-            lines.extend(hmf::bench::unihand(
-                cfg.clone(),
-                args.reps,
-                args.device.tch(),
-                p,
-            ));
+        for &form in &args.scan {
+            for &p in &args.precision {
+                lines.push(format!("## unihand ({p}, {form} scan)"));
+                lines.extend(hmf::bench::unihand_with_scan(
+                    cfg.clone(),
+                    args.reps,
+                    args.device.tch(),
+                    p,
+                    form,
+                ));
+            }
         }
     }
     if matches!(args.which, Which::Cache | Which::All) {

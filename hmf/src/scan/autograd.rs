@@ -52,10 +52,6 @@ fn sizes(batch: i64, l: i64, ed: i64, n: i64) -> Option<(usize, usize, usize, us
     Some((s(batch)?, s(l)?, s(ed)?, n))
 }
 
-fn threads() -> usize {
-    tch::get_num_threads().max(1) as usize
-}
-
 /// The forward kernel as the glue calls it: 0, or 1 on sizes it cannot take or a panic.
 extern "C" fn forward_kernel(
     delta: *const f32,
@@ -76,7 +72,7 @@ extern "C" fn forward_kernel(
         // SAFETY: the glue passes contiguous float32 tensors of the checked shapes.
         let p = unsafe { parts([delta, x, a_t, b, c], dims) };
         let y = unsafe { std::slice::from_raw_parts_mut(y, dims.0 * dims.1 * dims.2) };
-        scan_into(&p, dims.0, threads(), y);
+        scan_into(&p, dims.0, y);
     });
     c_int::from(run.is_err())
 }
@@ -120,7 +116,7 @@ extern "C" fn backward_kernel(
                 ],
             )
         };
-        scan_backward(&p, dy, batch, threads(), grads);
+        scan_backward(&p, dy, batch, grads);
     });
     c_int::from(run.is_err())
 }

@@ -11,9 +11,10 @@
 //! (L N lanes each, in cache), then the adjoint backwards through them. The sums over channels
 //! (dB, dC) run lane-wise over the blocks in channel order and once across lanes per row; the
 //! sum over rows (dA) runs after every thread has finished, in row order: no result depends on
-//! the thread count.
+//! the thread count or on how the rows are split.
 
-use super::{exp_f32, threads_for, Parts, LANES, MAX_STATE};
+use super::rows::{parallel_rows, Rows};
+use super::{exp_f32, Parts, LANES, MAX_STATE};
 
 /// One thread's share of the gradients, for rows `first..` (each slice holds whole rows).
 struct RowGrads<'a> {
@@ -172,49 +173,125 @@ fn rows_best(p: &Parts, dy: &[f32], first: usize, n: usize, g: &mut RowGrads) {
 }
 
 /// The gradients of the scan (no skip term) for `dy` [B, L, ED]: into d_delta, d_x [B, L, ED],
-/// d_a_t [N, ED], d_b, d_c [B, L, N], on up to `threads` threads.
+/// d_a_t [N, ED], d_b, d_c [B, L, N], batch rows split over libtorch's threads.
 pub(super) fn scan_backward(
     p: &Parts,
     dy: &[f32],
     batch: usize,
-    threads: usize,
     [d_delta, d_x, d_a_t, d_b, d_c]: [&mut [f32]; 5],
 ) {
     let (l, ed, n) = (p.l, p.ed, p.n);
     let mut per_row_a = vec![0f32; batch * n * ed];
-    let threads = threads_for(batch * l * ed * n, batch, threads);
-    let rows_each = batch.div_ceil(threads).max(1);
-    let shares = d_delta
-        .chunks_mut(rows_each * l * ed)
-        .zip(d_x.chunks_mut(rows_each * l * ed))
-        .zip(per_row_a.chunks_mut(rows_each * n * ed))
-        .zip(d_b.chunks_mut(rows_each * l * n))
-        .zip(d_c.chunks_mut(rows_each * l * n))
-        .map(|((((delta, x), a_t), b), c)| RowGrads {
+    let outs = [
+        Rows::new(d_delta, l * ed),
+        Rows::new(d_x, l * ed),
+        Rows::new(&mut per_row_a, n * ed),
+        Rows::new(d_b, l * n),
+        Rows::new(d_c, l * n),
+    ];
+    parallel_rows(batch, batch * l * ed * n, |begin, end| {
+        // SAFETY: each range's rows are its own.
+        let [delta, x, a_t, b, c] = [0, 1, 2, 3, 4].map(|i| unsafe { outs[i].rows(begin, end) });
+        let mut g = RowGrads {
             delta,
             x,
             a_t,
             b,
             c,
-        });
-    if threads == 1 {
-        for mut g in shares {
-            rows_best(p, dy, 0, batch, &mut g);
-        }
-    } else {
-        std::thread::scope(|s| {
-            for (i, mut g) in shares.enumerate() {
-                let first = i * rows_each;
-                let count = rows_each.min(batch - first);
-                s.spawn(move || rows_best(p, dy, first, count, &mut g));
-            }
-        });
-    }
-    // dA: the rows' shares summed in row order
-    d_a_t.fill(0.0);
-    for share in per_row_a.chunks(n * ed) {
-        for (acc, v) in d_a_t.iter_mut().zip(share) {
+        };
+        rows_best(p, dy, begin, end - begin, &mut g);
+    });
+    sum_rows(&per_row_a, d_a_t);
+}
+
+/// dA: the rows' shares summed in row order.
+fn sum_rows(per_row: &[f32], total: &mut [f32]) {
+    total.fill(0.0);
+    for share in per_row.chunks(total.len()) {
+        for (acc, v) in total.iter_mut().zip(share) {
             *acc += v;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scan::tests::case;
+    use tch::{Device, Kind, Tensor};
+
+    fn floats(t: &Tensor) -> Vec<f32> {
+        Vec::<f32>::try_from(t.contiguous().view(-1)).unwrap()
+    }
+
+    #[test]
+    fn the_gradients_do_not_depend_on_how_the_rows_are_split() {
+        tch::manual_seed(11);
+        // channels a multiple of the lanes and a tail, past the parallel threshold
+        let (batch, l, ed, n) = (12usize, 14, 300, 64);
+        let inputs = case(batch as i64, l as i64, ed as i64, n as i64);
+        let (delta, x, a_t, b, c) = (
+            floats(&inputs[0]),
+            floats(&inputs[1]),
+            floats(&inputs[2].transpose(0, 1)),
+            floats(&inputs[3]),
+            floats(&inputs[4]),
+        );
+        let dy = floats(&Tensor::randn(
+            [batch as i64, l as i64, ed as i64],
+            (Kind::Float, Device::Cpu),
+        ));
+        let p = Parts {
+            delta: &delta,
+            x: &x,
+            a_t: &a_t,
+            b: &b,
+            c: &c,
+            dx: None,
+            l,
+            ed,
+            n,
+        };
+        assert!(batch * l * ed * n >= crate::scan::PARALLEL_WORK);
+        let sizes = [
+            batch * l * ed,
+            batch * l * ed,
+            n * ed,
+            batch * l * n,
+            batch * l * n,
+        ];
+        let whole = {
+            let mut g = sizes.map(|len| vec![0f32; len]);
+            let [g0, g1, g2, g3, g4] = &mut g;
+            scan_backward(&p, &dy, batch, [g0, g1, g2, g3, g4]);
+            g
+        };
+        assert!(whole.iter().all(|g| g.iter().any(|v| *v != 0.0)));
+        // rows in pieces of 1, 5 and 12, on the scalar path and on the best one
+        for piece in [1, 5, 12] {
+            for scalar in [true, false] {
+                let mut g = sizes.map(|len| vec![0f32; len]);
+                let mut per_row_a = vec![0f32; batch * n * ed];
+                for first in (0..batch).step_by(piece) {
+                    let count = piece.min(batch - first);
+                    let span = |per: usize| first * per..(first + count) * per;
+                    let [g0, g1, _, g3, g4] = &mut g;
+                    let mut rg = RowGrads {
+                        delta: &mut g0[span(l * ed)],
+                        x: &mut g1[span(l * ed)],
+                        a_t: &mut per_row_a[span(n * ed)],
+                        b: &mut g3[span(l * n)],
+                        c: &mut g4[span(l * n)],
+                    };
+                    if scalar {
+                        rows(&p, &dy, first, count, &mut rg);
+                    } else {
+                        rows_best(&p, &dy, first, count, &mut rg);
+                    }
+                }
+                sum_rows(&per_row_a, &mut g[2]);
+                assert!(g == whole, "pieces of {piece}, scalar {scalar}");
+            }
         }
     }
 }

@@ -17,8 +17,68 @@
 
 pub mod autograd;
 mod backward;
+mod rows;
 
+use std::cell::Cell;
+use std::fmt;
+use std::str::FromStr;
 use tch::{Device, Kind, Tensor};
+
+/// How `MambaBlock::ssm` computes the scan: fused (these kernels, where they apply; the
+/// default) or in the tensor form everywhere (for side-by-side benchmarks and checks).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ScanForm {
+    Fused,
+    Tensor,
+}
+
+impl fmt::Display for ScanForm {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            ScanForm::Fused => "fused",
+            ScanForm::Tensor => "tensor",
+        })
+    }
+}
+
+/// A scan form name that is neither `fused` nor `tensor`.
+#[derive(Debug, thiserror::Error)]
+#[error("unknown scan form `{given}` (fused or tensor)")]
+pub struct ScanFormError {
+    pub given: String,
+}
+
+impl FromStr for ScanForm {
+    type Err = ScanFormError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "fused" => Ok(ScanForm::Fused),
+            "tensor" => Ok(ScanForm::Tensor),
+            _ => Err(ScanFormError { given: s.into() }),
+        }
+    }
+}
+
+thread_local! {
+    static FORM: Cell<ScanForm> = const { Cell::new(ScanForm::Fused) };
+}
+
+/// The scan form on this thread ([`with_scan_form`]).
+pub fn scan_form() -> ScanForm {
+    FORM.with(|f| f.get())
+}
+
+/// Runs `f` with every scan on this thread in `form`, then restores the previous form.
+pub fn with_scan_form<T>(form: ScanForm, f: impl FnOnce() -> T) -> T {
+    struct Restore(ScanForm);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            FORM.with(|c| c.set(self.0));
+        }
+    }
+    let _restore = Restore(FORM.with(|c| c.replace(form)));
+    f()
+}
 
 /// Channels per vector block (AVX2: 8 f32 lanes).
 const LANES: usize = 8;
@@ -26,7 +86,7 @@ const LANES: usize = 8;
 /// tensor form.
 pub const MAX_STATE: usize = 64;
 /// Below this many (row, step, channel, state) updates one thread is faster than several.
-pub(crate) const PARALLEL_WORK: usize = 1 << 22;
+pub(crate) const PARALLEL_WORK: usize = 1 << 16;
 
 /// exp(x) in float32 (Cephes' `expf`: round-to-nearest range reduction by ln 2 split in two,
 /// a degree-6 polynomial on [-ln2 / 2, ln2 / 2]; within 2 ulp of the exact value on
@@ -131,35 +191,19 @@ fn rows_best(p: &Parts, first: usize, ys: &mut [f32]) {
     rows(p, first, ys)
 }
 
-/// How many threads share `batch` rows of `work` updates: one below [`PARALLEL_WORK`].
-pub(crate) fn threads_for(work: usize, batch: usize, threads: usize) -> usize {
-    if work < PARALLEL_WORK {
-        1
-    } else {
-        threads.clamp(1, batch.max(1))
-    }
-}
-
-/// The scan over flat inputs into `y` [B, L, ED] on `threads` threads (batch rows split
-/// between them).
-fn scan_into(p: &Parts, batch: usize, threads: usize, y: &mut [f32]) {
+/// The scan over flat inputs into `y` [B, L, ED], batch rows split over libtorch's threads.
+fn scan_into(p: &Parts, batch: usize, y: &mut [f32]) {
     let per_row = p.l * p.ed;
-    let threads = threads_for(batch * per_row * p.n, batch, threads);
-    if threads == 1 {
-        rows_best(p, 0, y);
-        return;
-    }
-    let rows_each = batch.div_ceil(threads);
-    std::thread::scope(|s| {
-        for (i, part) in y.chunks_mut(rows_each * per_row).enumerate() {
-            s.spawn(move || rows_best(p, i * rows_each, part));
-        }
+    let out = rows::Rows::new(y, per_row);
+    rows::parallel_rows(batch, batch * per_row * p.n, |begin, end| {
+        // SAFETY: each range's rows are its own.
+        rows_best(p, begin, unsafe { out.rows(begin, end) })
     });
 }
 
-fn scan_flat(p: &Parts, batch: usize, threads: usize) -> Vec<f32> {
+fn scan_flat(p: &Parts, batch: usize) -> Vec<f32> {
     let mut y = vec![0f32; batch * p.l * p.ed];
-    scan_into(p, batch, threads, &mut y);
+    scan_into(p, batch, &mut y);
     y
 }
 
@@ -207,8 +251,7 @@ pub fn selective_scan(
         ed: ed as usize,
         n,
     };
-    let threads = tch::get_num_threads().max(1) as usize;
-    let y = scan_flat(&p, batch as usize, threads);
+    let y = scan_flat(&p, batch as usize);
     Some(Tensor::from_slice(&y).view([batch, l, ed]))
 }
 
@@ -230,7 +273,7 @@ mod tests {
         assert!(exp_f32(-1e4) < 1.3e-38 && exp_f32(-1e4) > 0.0);
     }
 
-    fn case(batch: i64, l: i64, ed: i64, n: i64) -> [Tensor; 6] {
+    pub(super) fn case(batch: i64, l: i64, ed: i64, n: i64) -> [Tensor; 6] {
         let f = (Kind::Float, Device::Cpu);
         [
             Tensor::rand([batch, l, ed], f) * 0.5 + 1e-3,
@@ -304,7 +347,7 @@ mod tests {
             ed: 40,
             n: 16,
         };
-        let one = scan_flat(&p, 5, 1);
+        let one = scan_flat(&p, 5);
         // past the threshold, several threads split the rows
         let mut split = vec![0f32; one.len()];
         let per_row = 6 * 40;
@@ -388,45 +431,5 @@ mod tests {
             Vec::<f32>::try_from(trained.detach().view(-1)).unwrap(),
             floats(&sampled)
         );
-    }
-
-    #[test]
-    fn the_scans_gradients_do_not_depend_on_the_thread_count() {
-        tch::manual_seed(11);
-        // past the parallel threshold: 16 rows x 14 steps x 300 channels x 64 states
-        let (batch, l, ed, n) = (16, 14, 300, 64);
-        let inputs = case(batch, l, ed, n);
-        let v = |t: &Tensor| floats(t);
-        let (delta, x, a_t, b, c) = (
-            v(&inputs[0]),
-            v(&inputs[1]),
-            v(&inputs[2].transpose(0, 1)),
-            v(&inputs[3]),
-            v(&inputs[4]),
-        );
-        let dy = v(&Tensor::randn([batch, l, ed], (Kind::Float, Device::Cpu)));
-        let p = Parts {
-            delta: &delta,
-            x: &x,
-            a_t: &a_t,
-            b: &b,
-            c: &c,
-            dx: None,
-            l: l as usize,
-            ed: ed as usize,
-            n: n as usize,
-        };
-        assert!(threads_for(16 * 14 * 300 * 64, 16, 3) == 3);
-        let grads = |threads: usize| {
-            let (big, small) = (delta.len(), b.len());
-            let mut g = [big, big, a_t.len(), small, small].map(|len| vec![0f32; len]);
-            let [g0, g1, g2, g3, g4] = &mut g;
-            backward::scan_backward(&p, &dy, batch as usize, threads, [g0, g1, g2, g3, g4]);
-            g
-        };
-        let one = grads(1);
-        assert!(one.iter().all(|g| g.iter().any(|v| *v != 0.0)));
-        assert_eq!(one, grads(3));
-        assert_eq!(one, grads(16));
     }
 }
