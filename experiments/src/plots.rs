@@ -142,6 +142,7 @@ pub fn accuracy_plot(
 }
 
 /// One window's trajectories on the canvas: past, ground-truth future, and each method's forecast.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct TrajectoryPanel {
     pub title: String,
     pub past: Vec<(f64, f64)>,

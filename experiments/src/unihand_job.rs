@@ -22,6 +22,11 @@ pub enum UniHandJobError {
     Train(#[from] hmf::train::HmfTrainError),
     #[error("evaluating Uni-Hand's trajectories: {0}")]
     Evaluation(String),
+    #[error("{path}: {source}")]
+    Saved {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error(transparent)]
     DataRoot(#[from] crate::data_root::DataRootError),
 }
@@ -297,6 +302,61 @@ pub fn unihand_dir(
     Ok(PathBuf::from(".cache/unihand").join(format!("{}-{fp}-{}{on}", cfg.preset, &cfg_hash[..8])))
 }
 
+/// A run's trajectory table and plot panels, saved beside the checkpoint they evaluate
+/// (`trajectories.json`) and keyed by the digest of its `model.safetensors`: the arm workers
+/// and later runs that reuse the model read them instead of evaluating again (and training the
+/// MLP baseline again); a retrained model has another digest, so its table is recomputed.
+#[derive(Serialize, Deserialize)]
+struct SavedEvaluation {
+    model_digest: String,
+    table: TrajectoryTable,
+    panels: Vec<crate::plots::TrajectoryPanel>,
+}
+
+impl SavedEvaluation {
+    const FILE: &'static str = "trajectories.json";
+
+    fn model_digest(dir: &Path) -> Result<String, UniHandJobError> {
+        let model = dir.join("model.safetensors");
+        let io = |source| UniHandJobError::Saved {
+            path: model.clone(),
+            source,
+        };
+        let (_, digest) = common::digest::file_digest(&model)
+            .map_err(io)?
+            .ok_or_else(|| io(std::io::ErrorKind::NotFound.into()))?;
+        Ok(common::digest::hex(digest))
+    }
+
+    /// The saved evaluation of the model now in `dir`, if there is one (a file that does not
+    /// parse or belongs to another model is ignored and rewritten).
+    fn read(dir: &Path) -> Result<Option<Self>, UniHandJobError> {
+        let Ok(text) = std::fs::read_to_string(dir.join(Self::FILE)) else {
+            return Ok(None);
+        };
+        let digest = Self::model_digest(dir)?;
+        Ok(serde_json::from_str::<Self>(&text)
+            .ok()
+            .filter(|saved| saved.model_digest == digest))
+    }
+
+    fn write(
+        dir: &Path,
+        table: &TrajectoryTable,
+        panels: &[crate::plots::TrajectoryPanel],
+    ) -> Result<(), UniHandJobError> {
+        let saved = SavedEvaluation {
+            model_digest: Self::model_digest(dir)?,
+            table: table.clone(),
+            panels: panels.to_vec(),
+        };
+        let path = dir.join(Self::FILE);
+        let text = serde_json::to_string_pretty(&saved).expect("the evaluation serialises");
+        common::fs::write_atomic(&path, text.as_bytes())
+            .map_err(|source| UniHandJobError::Saved { path, source })
+    }
+}
+
 /// What a run's Uni-Hand stage leaves: the model, its trajectory table and the plot's panels.
 pub struct RunUniHand {
     pub cfg: UniHandConfig,
@@ -340,10 +400,17 @@ pub fn train_for_run(
         progress(done, steps, l)
     })?;
     let val_windows = built("validation", &splits.validation)?;
-    let trajectories = trajectory_table(&trained.model, &train_windows, &val_windows, 1500, 0)
-        .map_err(UniHandJobError::Evaluation)?;
-    let panels = trajectory_panels(&trained.model, &val_windows, 6, 0)
-        .map_err(UniHandJobError::Evaluation)?;
+    let (trajectories, panels) = match SavedEvaluation::read(dir)? {
+        Some(saved) => (saved.table, saved.panels),
+        None => {
+            let table = trajectory_table(&trained.model, &train_windows, &val_windows, 1500, 0)
+                .map_err(UniHandJobError::Evaluation)?;
+            let panels = trajectory_panels(&trained.model, &val_windows, 6, 0)
+                .map_err(UniHandJobError::Evaluation)?;
+            SavedEvaluation::write(dir, &table, &panels)?;
+            (table, panels)
+        }
+    };
     Ok(RunUniHand {
         cfg: cfg.clone(),
         dir: dir.to_path_buf(),
@@ -351,4 +418,39 @@ pub fn train_for_run(
         trajectories,
         panels,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn table() -> TrajectoryTable {
+        let e = serde_json::json!({
+            "ade": {"mean": 0.1, "lo": 0.09, "hi": 0.11, "n": 3},
+            "fde": {"mean": 0.2, "lo": 0.19, "hi": 0.21, "n": 3},
+        });
+        let r =
+            serde_json::json!({"windows": 3, "unihand": e, "cvh": e, "stationary": e, "mlp": null});
+        serde_json::from_value(serde_json::json!({
+            "validation": r, "training": r, "mlp_training_windows": 0,
+        }))
+        .unwrap()
+    }
+
+    #[test]
+    fn a_saved_evaluation_is_read_back_only_for_the_model_it_evaluated() {
+        let dir = tempfile::tempdir().unwrap();
+        let model = dir.path().join("model.safetensors");
+        std::fs::write(&model, b"weights one").unwrap();
+        assert!(SavedEvaluation::read(dir.path()).unwrap().is_none());
+        SavedEvaluation::write(dir.path(), &table(), &[]).unwrap();
+        let back = SavedEvaluation::read(dir.path()).unwrap().expect("saved");
+        assert_eq!(back.table.validation.unihand.ade.mean, 0.1);
+        // a retrained model: the table is not read back
+        std::fs::write(&model, b"weights two").unwrap();
+        assert!(SavedEvaluation::read(dir.path()).unwrap().is_none());
+        // nor is a file that does not parse
+        std::fs::write(dir.path().join(SavedEvaluation::FILE), b"{").unwrap();
+        assert!(SavedEvaluation::read(dir.path()).unwrap().is_none());
+    }
 }

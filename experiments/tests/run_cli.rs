@@ -84,6 +84,19 @@ fn run_writes_report_tables_and_plots() {
         serde_json::from_str(&std::fs::read_to_string(again.join("results.json")).unwrap())
             .unwrap();
     assert_eq!(json["comparison"], j2["comparison"]);
+    // ... and Uni-Hand's evaluation, saved beside its checkpoint, read back rather than redone
+    let saved: Vec<PathBuf> = std::fs::read_dir(dir.path().join(".cache/unihand"))
+        .unwrap()
+        .map(|e| e.unwrap().path().join("trajectories.json"))
+        .filter(|p| p.exists())
+        .collect();
+    assert_eq!(saved.len(), 1, "one saved evaluation");
+    let trajectories = |r: &str| {
+        let section = r.split("## Hand trajectories").nth(1).unwrap();
+        section.split("\n## ").next().unwrap().to_string()
+    };
+    let report2 = std::fs::read_to_string(again.join("report.md")).unwrap();
+    assert_eq!(trajectories(&report), trajectories(&report2));
     // a learned injection (x + s a) leaves the vanilla arm as it was (same seeds), is listed as a
     // deviation, and its learned gain (moved from its initial 1) is saved with the run
     let adapted = dir.path().join("adapted");
