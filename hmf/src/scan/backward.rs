@@ -14,7 +14,7 @@
 //! the thread count or on how the rows are split.
 
 use super::rows::{parallel_rows, Rows};
-use super::{exp_f32, Parts, LANES, MAX_STATE};
+use super::{advance, step_inputs, Parts, LANES, MAX_STATE};
 
 /// One thread's share of the gradients, for rows `first..` (each slice holds whole rows).
 struct RowGrads<'a> {
@@ -64,27 +64,15 @@ fn block<const W: usize>(
     s: &mut Scratch<W>,
 ) {
     let (l, ed, n) = (p.l, p.ed, p.n);
-    // the forward again, as `super::block` computes it
+    // the forward again, as `super::block` steps it
     let mut h = [[0f32; W]; MAX_STATE];
     for t in 0..l {
-        let at = (row * l + t) * ed + e0;
-        let mut dt = [0f32; W];
-        let mut dx = [0f32; W];
-        for j in 0..W {
-            dt[j] = p.delta[at + j];
-            dx[j] = dt[j] * p.x[at + j];
-        }
+        let (dt, dx) = step_inputs::<W>(p, (row * l + t) * ed + e0);
         let bc = (row * l + t) * n;
         for (k, hk) in h.iter_mut().enumerate().take(n) {
-            let bk = p.b[bc + k];
             let a = &p.a_t[k * ed + e0..k * ed + e0 + W];
-            let mut decay = [0f32; W];
-            for j in 0..W {
-                decay[j] = exp_f32(dt[j] * a[j]);
-                hk[j] = decay[j] * hk[j] + dx[j] * bk;
-            }
+            s.decay[t * n + k] = advance(hk, (&dt, &dx), a, p.b[bc + k]);
             s.h[t * n + k] = *hk;
-            s.decay[t * n + k] = decay;
         }
     }
     // the adjoint, from the last step back

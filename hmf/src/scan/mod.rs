@@ -93,7 +93,7 @@ pub(crate) const PARALLEL_WORK: usize = 1 << 16;
 /// [-87.3, 88.3], where the input is clamped: below, the result is 1e-38 instead of 0).
 /// Written with adds, multiplies and bit moves only, so a block of lanes vectorises.
 #[inline(always)]
-pub(crate) fn exp_f32(x: f32) -> f32 {
+fn exp_f32(x: f32) -> f32 {
     const MAGIC: f32 = 12_582_912.0; // 1.5 * 2^23: adding it rounds to an integer
     let x = x.clamp(-87.3, 88.3);
     let shifted = x * std::f32::consts::LOG2_E + MAGIC;
@@ -127,6 +127,35 @@ pub(crate) struct Parts<'a> {
     n: usize,
 }
 
+/// delta_t and delta_t x_t of W channels from flat index `at` of the [B, L, ED] inputs.
+#[inline(always)]
+fn step_inputs<const W: usize>(p: &Parts, at: usize) -> ([f32; W], [f32; W]) {
+    let mut dt = [0f32; W];
+    let mut dx = [0f32; W];
+    for j in 0..W {
+        dt[j] = p.delta[at + j];
+        dx[j] = dt[j] * p.x[at + j];
+    }
+    (dt, dx)
+}
+
+/// One state's step over W channels, h = exp(delta A) h + (delta x) B; returns exp(delta A).
+/// The forward and the backward's replay of it both step through here, so they agree to the bit.
+#[inline(always)]
+fn advance<const W: usize>(
+    h: &mut [f32; W],
+    (dt, dx): (&[f32; W], &[f32; W]),
+    a: &[f32],
+    bk: f32,
+) -> [f32; W] {
+    let mut decay = [0f32; W];
+    for j in 0..W {
+        decay[j] = exp_f32(dt[j] * a[j]);
+        h[j] = decay[j] * h[j] + dx[j] * bk;
+    }
+    decay
+}
+
 /// Channels `e0..e0 + W` of batch row `row` over every step; `y` is that row's [L, ED] output.
 #[inline(always)]
 fn block<const W: usize>(p: &Parts, row: usize, e0: usize, y: &mut [f32]) {
@@ -134,19 +163,13 @@ fn block<const W: usize>(p: &Parts, row: usize, e0: usize, y: &mut [f32]) {
     let mut h = [[0f32; W]; MAX_STATE];
     for t in 0..l {
         let at = (row * l + t) * ed + e0;
-        let mut dt = [0f32; W];
-        let mut dx = [0f32; W];
-        for j in 0..W {
-            dt[j] = p.delta[at + j];
-            dx[j] = dt[j] * p.x[at + j];
-        }
+        let (dt, dx) = step_inputs::<W>(p, at);
         let bc = (row * l + t) * n;
         let mut acc = [0f32; W];
         for (k, hk) in h.iter_mut().enumerate().take(n) {
             let (bk, ck) = (p.b[bc + k], p.c[bc + k]);
-            let a = &p.a_t[k * ed + e0..k * ed + e0 + W];
+            advance(hk, (&dt, &dx), &p.a_t[k * ed + e0..k * ed + e0 + W], bk);
             for j in 0..W {
-                hk[j] = exp_f32(dt[j] * a[j]) * hk[j] + dx[j] * bk;
                 acc[j] += hk[j] * ck;
             }
         }
