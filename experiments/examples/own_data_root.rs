@@ -7,6 +7,7 @@
 //! DATA_ROOT is laid out as docs/data_root.md says (RU-LSTM's CSVs and LMDB stores, hands.csv,
 //! optionally homographies.csv); `experiments data check --data DATA_ROOT` validates it first.
 
+use common::precision::Precision;
 use experiments::arms::{load_branch, train_arms, RuLstmPreset};
 use experiments::cache_job::{build_for_run, StepSet};
 use experiments::data_root::DataRoot;
@@ -35,8 +36,17 @@ fn main() -> anyhow::Result<()> {
     // Uni-Hand, trained on the fit part (reused from .cache/unihand/ when trained before)
     let cfg = UniHandConfig::quick(root.rgb.dim());
     let device = tch::Device::Cpu; // or tch::Device::Cuda(0) with a CUDA libtorch
-    let dir = unihand_dir(&root, &splits, &cfg, device)?;
-    let unihand = train_for_run(&root, &splits, &cfg, &dir, device, &mut |_, _, _| {})?;
+    let precision = Precision::F32; // or Precision::Bf16: bf16 products, float32 results
+    let dir = unihand_dir(&root, &splits, &cfg, device, precision)?;
+    let unihand = train_for_run(
+        &root,
+        &splits,
+        &cfg,
+        &dir,
+        device,
+        precision,
+        &mut |_, _, _| {},
+    )?;
     println!(
         "Uni-Hand validation ADE {:.4}",
         unihand.trajectories.validation.unihand.ade.mean
@@ -49,6 +59,7 @@ fn main() -> anyhow::Result<()> {
         &unihand.dir,
         StepSet::Anticipation,
         Default::default(),
+        precision,
         &mut |_, _| {},
     )?;
     // the features the enhanced arm adds: x + a, a centred with the fit part's mean
@@ -74,7 +85,11 @@ fn main() -> anyhow::Result<()> {
         seeds,
         &out,
         None,
-        experiments::arms::ArmWork { device, task: None },
+        experiments::arms::ArmWork {
+            device,
+            precision,
+            task: None,
+        },
         &mut |r| {
             println!(
                 "{} seed {}: best epoch {}",

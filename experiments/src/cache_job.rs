@@ -425,13 +425,15 @@ pub fn sampler_frame(s: &rulstm::Segment, m: Moment, sc: &rulstm::SamplerConfig)
 /// The cache stage of a run: the cache of `steps` for both splits, built with the run's Uni-Hand
 /// (from `unihand_dir`) and `pooling` into `.cache/hm/`, or reused when finished. It is keyed by the Uni-Hand
 /// folder (preset, data, config) and the weights: two configs that train identical weights (a new
-/// field at its default) still get their own caches. `progress(done, total)` in clips.
+/// field at its default) still get their own caches; a bf16 build (products at `precision`) gets
+/// its own folder too. `progress(done, total)` in clips.
 pub fn build_for_run(
     root: &DataRoot,
     model: &UniHand,
     unihand_dir: &Path,
     steps: StepSet,
     pooling: Pooling,
+    precision: Precision,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<(HmCache, BuildSummary), CacheJobError> {
     let all: Vec<rulstm::Segment> = root
@@ -441,7 +443,16 @@ pub fn build_for_run(
         .chain(&root.annotations.validation)
         .cloned()
         .collect();
-    build_for_clips(root, model, unihand_dir, steps, pooling, &all, progress)
+    build_for_clips(
+        root,
+        model,
+        unihand_dir,
+        steps,
+        pooling,
+        precision,
+        &all,
+        progress,
+    )
 }
 
 /// [`build_for_run`] for some clips only (a cross-fitting fold's held-out clips): same folder
@@ -452,10 +463,11 @@ pub fn build_for_clips(
     unihand_dir: &Path,
     steps: StepSet,
     pooling: Pooling,
+    precision: Precision,
     clips: &[rulstm::Segment],
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<(HmCache, BuildSummary), CacheJobError> {
-    let meta = requested_meta(root, model, unihand_dir, 0, pooling, steps, Precision::F32)?;
+    let meta = requested_meta(root, model, unihand_dir, 0, pooling, steps, precision)?;
     let name = unihand_dir
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
@@ -470,8 +482,13 @@ pub fn build_for_clips(
                 .as_bytes()])[..8]
         ),
     };
+    // f32 keeps the folder name it always had
+    let at = match precision {
+        Precision::F32 => "",
+        Precision::Bf16 => "-bf16",
+    };
     let dir = Path::new(".cache/hm")
-        .join(format!("{name}-{}-{:?}{pooled}", meta.checkpoint_hash, steps).to_lowercase());
+        .join(format!("{name}-{}-{:?}{pooled}{at}", meta.checkpoint_hash, steps).to_lowercase());
     let summary = build(
         root,
         model,

@@ -176,6 +176,7 @@ pub fn train_folds(
     cfg: &UniHandConfig,
     folds: &Folds,
     device: tch::Device,
+    precision: common::precision::Precision,
     progress: &mut dyn FnMut(usize, usize, usize, f64),
 ) -> Result<Vec<FoldModel>, CrossFitError> {
     let mut out = Vec::new();
@@ -186,14 +187,16 @@ pub fn train_folds(
             fit: training,
             ..splits.clone()
         };
-        let dir = unihand_job::unihand_dir(root, &fold_splits, cfg, device)?;
+        let dir = unihand_job::unihand_dir(root, &fold_splits, cfg, device, precision)?;
         let set = unihand_job::windows(root, &fold_splits.fit, cfg)
             .map_err(|source| CrossFitError::Windows { fold: f, source })?;
         let steps = unihand_job::training_steps(cfg, &set);
         let mut done = 0;
-        let trained = unihand_job::train(&set, cfg, 0, &dir, true, device, &mut |_, _, l| {
-            done += 1;
-            progress(f, done, steps, l)
+        let trained = common::precision::with_precision(precision, || {
+            unihand_job::train(&set, cfg, 0, &dir, true, device, &mut |_, _, l| {
+                done += 1;
+                progress(f, done, steps, l)
+            })
         })
         .map_err(|source| CrossFitError::Train { fold: f, source })?;
         out.push(FoldModel {

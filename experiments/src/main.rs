@@ -58,6 +58,9 @@ enum Command {
     /// Every table of the report: anticipation, early recognition and recognition for RGB and
     /// flow, the controls, and Uni-Hand's trajectory table, each with its statistics.
     Reproduce(cli::reproduce::ReproduceArgs),
+    /// Two run folders' arms paired by seed (e.g. `--precision bf16` against f32): top-5 action
+    /// accuracy per step, B minus A with its interval against A's seed-to-seed spread.
+    CompareRuns(cli::compare::CompareArgs),
     /// The HM-latent cache: build it from a trained Uni-Hand, inspect it, export it to LMDB.
     #[command(subcommand)]
     Cache(cli::cache::CacheCommand),
@@ -91,6 +94,7 @@ fn main() -> Result<()> {
         Command::TuneInjection(a) => cli::tune_injection::tune_injection(a),
         Command::TuneStopping(a) => cli::tune_stopping::tune_stopping(a),
         Command::TrainHmf(a) => cli::hmf::train_hmf(a),
+        Command::CompareRuns(a) => cli::compare::compare_runs(a),
         Command::Cache(c) => cli::cache::cache(c),
         Command::Bench(a) => cli::bench::bench(a),
     }

@@ -2,6 +2,7 @@
 //! trajectory evaluation against CVH, the MLP baseline and the w/o-EMF ablation.
 
 use crate::data_root::DataRoot;
+use common::precision::{with_precision, Precision};
 use hmf::dataset::{build_windows, Moment, WindowSet};
 use hmf::eval::{constant_velocity, errors, stationary, MlpBaseline, TrajectoryErrors};
 use hmf::forecast::forecast;
@@ -279,12 +280,13 @@ pub fn trajectory_table(
 /// The folder of a run's Uni-Hand under `.cache/unihand/`: one trained model per (preset, data,
 /// fit part, training config). Sampling settings do not retrain; respaced sampling stays in the key (with
 /// sampled motion and rollout training it shapes training). A model trained on a GPU (other
-/// kernels, another generator) gets a folder of its own.
+/// kernels, another generator) or with bf16 products gets a folder of its own.
 pub fn unihand_dir(
     root: &DataRoot,
     splits: &crate::splits::Splits,
     cfg: &UniHandConfig,
     device: Device,
+    precision: Precision,
 ) -> Result<PathBuf, crate::data_root::DataRootError> {
     let arch = UniHandConfig {
         hmf_gap: 0,
@@ -299,7 +301,15 @@ pub fn unihand_dir(
         Device::Cuda(_) => "-cuda",
         _ => "",
     };
-    Ok(PathBuf::from(".cache/unihand").join(format!("{}-{fp}-{}{on}", cfg.preset, &cfg_hash[..8])))
+    let at = match precision {
+        Precision::F32 => "",
+        Precision::Bf16 => "-bf16",
+    };
+    Ok(PathBuf::from(".cache/unihand").join(format!(
+        "{}-{fp}-{}{on}{at}",
+        cfg.preset,
+        &cfg_hash[..8]
+    )))
 }
 
 /// A run's trajectory table and plot panels, saved beside the checkpoint they evaluate
@@ -360,6 +370,8 @@ impl SavedEvaluation {
 /// What a run's Uni-Hand stage leaves: the model, its trajectory table and the plot's panels.
 pub struct RunUniHand {
     pub cfg: UniHandConfig,
+    /// The precision of its products in training and evaluation (its caches are built at it).
+    pub precision: Precision,
     pub dir: PathBuf,
     pub trained: Trained,
     pub trajectories: TrajectoryTable,
@@ -379,14 +391,30 @@ pub fn training_steps(cfg: &UniHandConfig, set: &WindowSet) -> usize {
 /// The Uni-Hand stage of a run: trains on the fit part of the training split (or reuses the
 /// model in `dir`), evaluates its trajectories against the baselines on the fit part and the
 /// validation split (1,500 windows each) and
-/// draws the plot's panels from the validation windows. `progress(step, steps, loss)` after
-/// each optimiser step this call takes (a resumed run takes fewer than `steps`).
+/// draws the plot's panels from the validation windows, every product at `precision`.
+/// `progress(step, steps, loss)` after each optimiser step this call takes (a resumed run takes
+/// fewer than `steps`).
 pub fn train_for_run(
     root: &DataRoot,
     splits: &crate::splits::Splits,
     cfg: &UniHandConfig,
     dir: &Path,
     device: Device,
+    precision: Precision,
+    progress: &mut dyn FnMut(usize, usize, f64),
+) -> Result<RunUniHand, UniHandJobError> {
+    with_precision(precision, || {
+        train_for_run_at(root, splits, cfg, dir, device, precision, progress)
+    })
+}
+
+fn train_for_run_at(
+    root: &DataRoot,
+    splits: &crate::splits::Splits,
+    cfg: &UniHandConfig,
+    dir: &Path,
+    device: Device,
+    precision: Precision,
     progress: &mut dyn FnMut(usize, usize, f64),
 ) -> Result<RunUniHand, UniHandJobError> {
     let built = |split: &'static str, segments| {
@@ -413,6 +441,7 @@ pub fn train_for_run(
     };
     Ok(RunUniHand {
         cfg: cfg.clone(),
+        precision,
         dir: dir.to_path_buf(),
         trained,
         trajectories,

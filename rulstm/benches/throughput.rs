@@ -1,6 +1,6 @@
 //! RU-LSTM throughput at the reference configuration; the code is `rulstm::bench`.
 //! Run: `cargo bench -p rulstm --bench throughput` (env RULSTM_BENCH_REPS, default 3;
-//! BENCH_DEVICE=cpu|cuda|cuda:N).
+//! BENCH_DEVICE=cpu|cuda|cuda:N; RULSTM_BENCH_PRECISION=f32|bf16, default f32).
 
 fn main() {
     common::machine::keep_freed_memory();
@@ -15,5 +15,15 @@ fn main() {
             std::process::exit(2)
         }
     };
-    rulstm::bench::throughput(reps, device);
+    let precision = match std::env::var("RULSTM_BENCH_PRECISION") {
+        Err(_) => common::precision::Precision::F32,
+        Ok(v) => match v.parse() {
+            Ok(p) => p,
+            Err(e) => {
+                eprintln!("RULSTM_BENCH_PRECISION: {e}");
+                std::process::exit(2)
+            }
+        },
+    };
+    rulstm::bench::throughput(reps, device, precision);
 }

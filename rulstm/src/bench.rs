@@ -4,11 +4,13 @@
 //! figures on this machine class (`../shared/TECH.md`: 4.4 s per training batch, ~1.2 s per
 //! evaluation batch), peak memory, and achieved GFLOP/s against the measured matmul peak.
 //!
-//! Run: `cargo bench -p rulstm --bench throughput` (env RULSTM_BENCH_REPS, default 3) or
-//! `experiments bench rulstm`.
+//! Run: `cargo bench -p rulstm --bench throughput` (env RULSTM_BENCH_REPS, default 3;
+//! RULSTM_BENCH_PRECISION=f32|bf16) or `experiments bench rulstm --precision f32,bf16`. At bf16 the
+//! GFLOP/s are also given against the bf16 matmul peak measured beside the f32 one.
 
 use crate::model::{anticipation_loss, RuLstm, RuLstmConfig, Unroll};
 use common::optim::Sgd;
+use common::precision::{with_precision, Precision};
 use std::time::Instant;
 use tch::{nn, Device, Kind, Tensor};
 
@@ -86,17 +88,39 @@ fn timed(reps: usize, device: Device, mut f: impl FnMut()) -> f64 {
 }
 
 /// Runs the benchmark with `reps` timed repetitions (after one warm-up; the quick sizes take 20
-/// times as many, their steps being short); prints each result line and returns them.
-pub fn throughput(reps: usize, device: Device) -> Vec<String> {
+/// times as many, their steps being short) with every product at `precision`; prints each
+/// result line and returns them.
+pub fn throughput(reps: usize, device: Device, precision: Precision) -> Vec<String> {
+    with_precision(precision, || throughput_at(reps, device, precision))
+}
+
+fn throughput_at(reps: usize, device: Device, precision: Precision) -> Vec<String> {
     let mut lines = Vec::new();
     macro_rules! say { ($($t:tt)*) => {{ let l = format!($($t)*); println!("{l}"); lines.push(l); }} }
     say!(
-        "threads: {} (tch::get_num_threads), device {device:?}, MKL: {}",
+        "threads: {} (tch::get_num_threads), device {device:?}, MKL: {}, precision {precision}",
         tch::get_num_threads(),
         tch::utils::has_mkl()
     );
     let peak = common::machine::matmul_peak_gflops(device);
     say!("measured matmul peak (1024^3 f32): {peak:.1} GFLOP/s");
+    // at bf16 the products' own peak, measured the same way
+    let own_peak = match precision {
+        Precision::F32 => None,
+        Precision::Bf16 => {
+            let p = common::machine::matmul_rate_gflops(device, Kind::BFloat16, 1024);
+            say!("measured matmul peak (1024^3 bf16): {p:.1} GFLOP/s");
+            Some(p)
+        }
+    };
+    let of_peaks = |gflops: f64| match own_peak {
+        None => format!("{:.0} % of peak", 100.0 * gflops / peak),
+        Some(p) => format!(
+            "{:.0} % of the f32 peak, {:.0} % of the bf16 peak",
+            100.0 * gflops / peak,
+            100.0 * gflops / p
+        ),
+    };
     for sz in &SIZES {
         let reps = if sz.reference.is_some() {
             reps
@@ -136,8 +160,15 @@ pub fn throughput(reps: usize, device: Device) -> Vec<String> {
             Some(r) => format!("; reference {r} s -> {:.2}x", r / ours),
             None => String::new(),
         };
-        say!("{}: training step (batch {b}, features {}, hidden {}, 14 steps, dropout {}, 8 scored outputs): {tr:.4} s = {:.1} samples/s{}; {:.1} GFLOP/s ({:.0} % of peak)", sz.name, sz.feat, sz.hidden, sz.dropout, bf / tr, ratio(tr, sz.reference.map(|r| r.0)), train_flops / tr / 1e9, 100.0 * train_flops / tr / 1e9 / peak);
-        say!("{}: evaluation batch (batch {b}): {ev:.4} s = {:.1} samples/s{}; {:.1} GFLOP/s ({:.0} % of peak)", sz.name, bf / ev, ratio(ev, sz.reference.map(|r| r.1)), eval_flops / ev / 1e9, 100.0 * eval_flops / ev / 1e9 / peak);
+        say!("{}: training step (batch {b}, features {}, hidden {}, 14 steps, dropout {}, 8 scored outputs): {tr:.4} s = {:.1} samples/s{}; {:.1} GFLOP/s ({})", sz.name, sz.feat, sz.hidden, sz.dropout, bf / tr, ratio(tr, sz.reference.map(|r| r.0)), train_flops / tr / 1e9, of_peaks(train_flops / tr / 1e9));
+        say!(
+            "{}: evaluation batch (batch {b}): {ev:.4} s = {:.1} samples/s{}; {:.1} GFLOP/s ({})",
+            sz.name,
+            bf / ev,
+            ratio(ev, sz.reference.map(|r| r.1)),
+            eval_flops / ev / 1e9,
+            of_peaks(eval_flops / ev / 1e9)
+        );
     }
     say!(
         "peak memory (VmHWM): {:.2} GB",

@@ -9,7 +9,12 @@
 //! (a shrinking prefix of blocks, since unroll t is one step shorter than unroll t-1), input
 //! projections are computed once where no dropout differs (eval), and only requested output steps
 //! are unrolled.
+//!
+//! Every matrix product (input and recurrent projections, classifier, MATT) goes through
+//! `common::precision`, so `--precision bf16` multiplies bf16 operands with float32 results; the
+//! gates' nonlinearities, the cell update, biases and dropout stay float32.
 
+use common::precision;
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
@@ -66,12 +71,12 @@ impl Lstm {
 
     /// Input projection x W_ih^T + b_ih + b_hh (any leading shape).
     pub fn project(&self, x: &Tensor) -> Tensor {
-        x.matmul(&self.weight_ih.tr()) + &self.bias_ih + &self.bias_hh
+        precision::matmul(x, &self.weight_ih.tr()) + &self.bias_ih + &self.bias_hh
     }
 
     /// One step from a projected input: gates = gx + h W_hh^T; c' = f c + i g; h' = o tanh(c').
     pub fn step(&self, gx: &Tensor, h: &Tensor, c: &Tensor) -> (Tensor, Tensor) {
-        let gates = gx + h.matmul(&self.weight_hh.tr());
+        let gates = gx + precision::matmul(h, &self.weight_hh.tr());
         let g = gates.chunk(4, -1);
         let (i, f, cc, o) = (g[0].sigmoid(), g[1].sigmoid(), g[2].tanh(), g[3].sigmoid());
         let c = f * c + i * cc;
@@ -95,7 +100,7 @@ pub struct RuLstmOutput {
 pub struct RuLstm {
     pub rolling: Lstm,
     pub unrolling: Lstm,
-    pub classifier: nn::Linear,
+    pub classifier: precision::Linear,
     pub cfg: RuLstmConfig,
 }
 
@@ -104,7 +109,7 @@ impl RuLstm {
         RuLstm {
             rolling: Lstm::new(p / "rolling_lstm" / "lstm", cfg.feat_in, cfg.hidden),
             unrolling: Lstm::new(p / "unrolling_lstm", cfg.feat_in, cfg.hidden),
-            classifier: nn::linear(
+            classifier: precision::linear_layer(
                 p / "classifier" / "1",
                 cfg.hidden as i64,
                 cfg.num_class as i64,
@@ -210,7 +215,7 @@ impl RuLstm {
 #[derive(Debug)]
 pub struct RuLstmFusion {
     pub branches: Vec<RuLstm>,
-    pub matt: [nn::Linear; 3],
+    pub matt: [precision::Linear; 3],
     pub dropout: f64,
 }
 
@@ -236,9 +241,9 @@ impl RuLstmFusion {
         let mp = p / "MATT";
         let n = branches.len() as i64;
         let matt = [
-            nn::linear(&mp / "0", in_size, in_size / 4, Default::default()),
-            nn::linear(&mp / "3", in_size / 4, in_size / 8, Default::default()),
-            nn::linear(&mp / "6", in_size / 8, n, Default::default()),
+            precision::linear_layer(&mp / "0", in_size, in_size / 4, Default::default()),
+            precision::linear_layer(&mp / "3", in_size / 4, in_size / 8, Default::default()),
+            precision::linear_layer(&mp / "6", in_size / 8, n, Default::default()),
         ];
         RuLstmFusion {
             branches,
@@ -295,4 +300,46 @@ pub fn anticipation_loss(logits: &Tensor, labels: &Tensor) -> Tensor {
     logits
         .reshape([b * s, c])
         .cross_entropy_for_logits(&targets)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use common::precision::{with_precision, Precision};
+
+    /// At bf16 the branch multiplies bf16 operands (8 mantissa bits) and keeps everything else in
+    /// float32: its logits stay float32 and close to the f32 forward's, and gradients still reach
+    /// every parameter in float32.
+    #[test]
+    fn bf16_products_keep_float32_outputs_close_to_f32() {
+        let _rng = common::rng::torch_rng();
+        tch::manual_seed(3);
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let cfg = RuLstmConfig {
+            feat_in: 16,
+            hidden: 32,
+            num_class: 10,
+            dropout: 0.0,
+        };
+        let m = RuLstm::new(&vs.root(), &cfg);
+        let x = Tensor::randn([4, 14, 16], (Kind::Float, tch::Device::Cpu));
+        let f32_logits = m.forward(&x, Unroll::Repeat, 6, false).logits;
+        let out = with_precision(Precision::Bf16, || m.forward(&x, Unroll::Repeat, 6, false));
+        assert_eq!(out.logits.kind(), Kind::Float);
+        assert_eq!(out.context.kind(), Kind::Float);
+        let scale = f32_logits.abs().max().double_value(&[]);
+        let gap = (&out.logits - &f32_logits).abs().max().double_value(&[]);
+        assert!(gap > 0.0, "bf16 products must differ from f32 somewhere");
+        assert!(gap < 0.05 * scale, "gap {gap} against logits up to {scale}");
+        let y = Tensor::from_slice(&[0i64, 3, 5, 9]);
+        let loss = with_precision(Precision::Bf16, || {
+            anticipation_loss(&m.forward(&x, Unroll::Repeat, 6, true).logits, &y)
+        });
+        loss.backward();
+        for (name, p) in vs.variables() {
+            let g = p.grad();
+            assert_eq!(g.kind(), Kind::Float, "{name}");
+            assert!(g.abs().sum(Kind::Double).double_value(&[]) > 0.0, "{name}");
+        }
+    }
 }

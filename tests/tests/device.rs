@@ -63,7 +63,18 @@ fn the_pipeline_runs_on_cuda_where_one_is_visible() {
         ..RuLstmPreset::quick(Task::Anticipation)
     };
     let arm_dir = dir.path().join("vanilla-seed0");
-    let r = train_arm(&root, &data_rgb, "vanilla", &preset, 0, &arm_dir, None, gpu).unwrap();
+    let r = train_arm(
+        &root,
+        &data_rgb,
+        "vanilla",
+        &preset,
+        0,
+        &arm_dir,
+        None,
+        gpu,
+        common::precision::Precision::F32,
+    )
+    .unwrap();
     assert_eq!(r.state.epochs_done, 2);
     let top5 = &r.metrics.top5.action;
     assert!(

@@ -34,6 +34,9 @@ pub struct ArmInputs {
     /// `cuda:N` for a GPU run (other kernels and generator); absent on the CPU.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub device: Option<String>,
+    /// `bf16` for products at bf16; absent at f32.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub precision: Option<String>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -145,6 +148,7 @@ mod tests {
             adapter_features: None,
             injection: None,
             device: None,
+            precision: None,
         }
     }
 
@@ -159,6 +163,27 @@ mod tests {
             e.contains("`training_sequences` was \"a\", this run has \"b\""),
             "{e}"
         );
+    }
+
+    #[test]
+    fn checkpoints_trained_at_bf16_are_not_resumed_at_f32() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path().join("vanilla-seed0");
+        let bf16 = ArmInputs {
+            precision: Some("bf16".into()),
+            ..inputs("a")
+        };
+        bf16.record_or_check(&d).unwrap();
+        let e = inputs("a").record_or_check(&d).unwrap_err().to_string();
+        assert!(
+            e.contains("`precision` was \"bf16\", this run has null"),
+            "{e}"
+        );
+        // an f32 record reads the same as before the field existed
+        let f32_dir = dir.path().join("enhanced-seed0");
+        inputs("a").record_or_check(&f32_dir).unwrap();
+        let text = std::fs::read_to_string(f32_dir.join(INPUTS_FILE)).unwrap();
+        assert!(!text.contains("precision"), "{text}");
     }
 
     #[test]

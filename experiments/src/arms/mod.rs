@@ -5,6 +5,7 @@ pub mod inputs;
 
 use crate::data_root::DataRoot;
 use crate::fusion::InjectionForm;
+use common::precision::{with_precision, Precision};
 use rulstm::branch::{Branch, Injection};
 use rulstm::dataset::{SequenceSet, Task};
 use rulstm::metrics::Metrics;
@@ -157,6 +158,8 @@ impl RuLstmPreset {
 #[derive(Debug, Clone, Copy)]
 pub struct ArmWork {
     pub device: Device,
+    /// The precision of the branches' matrix products in training and evaluation.
+    pub precision: common::precision::Precision,
     /// Task K of N: the trainings k with k mod N = K (in the order seed 0's vanilla, its adding
     /// arms, seed 1's vanilla, ...); `None`: all. A partial share's results are for its
     /// checkpoints only: a run over all of them evaluates every arm and writes the report.
@@ -219,7 +222,7 @@ pub fn load_branch(
 /// is recorded there first and a resume on other inputs is refused (`inputs::ArmInputs`). With `adapted` (the
 /// fit, selection and validation HM features and a learned injection), the branch adds them
 /// itself (x + s a, x + W a + b, ...); the learned parameters are written to
-/// `ckpt/injection.safetensors`.
+/// `ckpt/injection.safetensors`. Every product of training and evaluation is at `precision`.
 pub fn train_arm(
     root: &DataRoot,
     data: &BranchData,
@@ -229,6 +232,26 @@ pub fn train_arm(
     ckpt: &Path,
     adapted: Option<([&tch::Tensor; 3], &Injection)>,
     device: Device,
+    precision: Precision,
+) -> Result<ArmResult, ArmsError> {
+    with_precision(precision, || {
+        train_arm_at(
+            root, data, arm, preset, seed, ckpt, adapted, device, precision,
+        )
+    })
+}
+
+#[allow(clippy::too_many_arguments)]
+fn train_arm_at(
+    root: &DataRoot,
+    data: &BranchData,
+    arm: &str,
+    preset: &RuLstmPreset,
+    seed: u64,
+    ckpt: &Path,
+    adapted: Option<([&tch::Tensor; 3], &Injection)>,
+    device: Device,
+    precision: Precision,
 ) -> Result<ArmResult, ArmsError> {
     let t0 = std::time::Instant::now();
     let vs = nn::VarStore::new(device);
@@ -256,6 +279,7 @@ pub fn train_arm(
             Device::Cuda(n) => Some(format!("cuda:{n}")),
             _ => None,
         },
+        precision: (precision != Precision::F32).then(|| precision.name().into()),
     }
     .record_or_check(ckpt)?;
     let model = {
@@ -544,6 +568,7 @@ pub fn train_arms(
                 &ckpt(Arm::Vanilla),
                 None,
                 device,
+                work.precision,
             )?;
             progress(&r);
             results.vanilla.push(r);
@@ -566,6 +591,7 @@ pub fn train_arms(
                 &ckpt(a.arm),
                 adapted,
                 device,
+                work.precision,
             )?;
             progress(&r);
             match a.arm {

@@ -46,8 +46,8 @@ pub struct BenchArgs {
     /// visits). A larger gap times fewer visits; the per-visit time is what scales.
     #[arg(long)]
     pub hmf_gap: Option<usize>,
-    /// Precisions of matrix products for `unihand` and `cache`, each benchmarked in turn
-    /// (`f32,bf16` for both; bf16 pays only where the CPU has bf16 matrix instructions).
+    /// Precisions of matrix products for `rulstm`, `unihand` and `cache`, each benchmarked in turn
+    /// (`f32,bf16`; bf16 pays only where the CPU has bf16 matrix instructions).
     #[arg(long, value_delimiter = ',', default_value = "f32")]
     pub precision: Vec<common::precision::Precision>,
     /// Selective-scan forms for `unihand`, each benchmarked in turn: `fused` (the kernels with
@@ -109,8 +109,10 @@ pub fn bench(args: BenchArgs) -> Result<()> {
         experiments::report::git_commit()
     )];
     if matches!(args.which, Which::Rulstm | Which::All) {
-        lines.push("## rulstm".into());
-        lines.extend(rulstm::bench::throughput(args.reps, args.device.tch()));
+        for &p in &args.precision {
+            lines.push(format!("## rulstm ({p})"));
+            lines.extend(rulstm::bench::throughput(args.reps, args.device.tch(), p));
+        }
     }
     if matches!(args.which, Which::Unihand | Which::All) {
         let mut cfg = match args.preset {

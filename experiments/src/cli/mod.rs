@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod cache;
+pub mod compare;
 pub mod data;
 pub mod hmf;
 pub mod reproduce;

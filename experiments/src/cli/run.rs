@@ -7,6 +7,7 @@ use super::{open_root, RunPreset};
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use common::device::ComputeDevice;
+use common::precision::Precision;
 use experiments::arms::{Arm, ArmResults, BranchData, RuLstmPreset};
 use experiments::cross_fit::EvalSource;
 use experiments::data_root::DataRoot;
@@ -202,6 +203,12 @@ pub struct RunArgs {
     /// cuda:N (a CUDA libtorch is needed; README). Data is batched on the CPU either way.
     #[arg(long, default_value = "cpu")]
     pub device: ComputeDevice,
+    /// Precision of the matrix products of Uni-Hand's training and sampling, the cache build and
+    /// the RU-LSTM arms' training and evaluation: f32, or bf16 (bf16 operands, float32 results;
+    /// everything else stays float32, docs/runs.md "Precision"). The linear probes stay f32. A
+    /// bf16 run gets its own Uni-Hand, cache and run folder.
+    #[arg(long, default_value = "f32")]
+    pub precision: Precision,
 }
 
 /// What a run leaves for `reproduce` and `tune-injection`.
@@ -271,6 +278,7 @@ impl RunArgs {
             prepare_only: false,
             workers: None,
             device: ComputeDevice::CPU,
+            precision: Precision::F32,
         }
     }
 
@@ -369,6 +377,10 @@ impl RunArgs {
         if self.device.is_cuda() {
             settings["device"] = "cuda".into();
         }
+        // bf16 products give other numbers; f32 keeps the old key
+        if self.precision != Precision::F32 {
+            settings["precision"] = self.precision.name().into();
+        }
         let text = serde_json::to_string(&settings)?;
         Ok(experiments::data_root::fingerprint(&[text.as_bytes()])[..8].to_string())
     }
@@ -456,13 +468,7 @@ fn prepare(args: &RunArgs) -> Result<Prepared> {
         Some(dir) => (given_cache(dir, &root)?, None),
         None => {
             let unihand = unihand_stage(args, &root, &splits)?;
-            let cache = cache_stage(
-                &root,
-                &unihand.trained.model,
-                &unihand.dir,
-                task,
-                Default::default(),
-            )?;
+            let cache = cache_stage(&unihand, &root, task, Default::default())?;
             (cache, Some(unihand))
         }
     };
@@ -561,6 +567,17 @@ pub fn run_command(args: RunArgs) -> Result<()> {
     finish(args, p, t0).map(|_| ())
 }
 
+/// The report's line on the products' precision: what ran, and on a CPU with bf16 matrix
+/// instructions at f32, that bf16 is there to ask for.
+fn describe_precision(p: Precision, device: tch::Device) -> String {
+    let on_bf16_cpu = device == tch::Device::Cpu && common::machine::cpu_has_bf16();
+    match (p, on_bf16_cpu) {
+        (Precision::F32, true) => "f32 (this CPU has bf16 matrix instructions: `--precision bf16` multiplies in bf16)".into(),
+        (Precision::F32, false) => "f32".into(),
+        (Precision::Bf16, _) => "bf16 operands with float32 results in every matrix product of Uni-Hand, the cache and the RU-LSTM arms; the probes at f32".into(),
+    }
+}
+
 /// `run` without `--workers`: one worker per core, at most one per unfinished (seed, arm)
 /// training; none (this process trains) on a GPU, on one core, or with one training left. One
 /// process of two threads trains the quick arms 1.35 times slower than two of one (docs/runs.md).
@@ -617,6 +634,7 @@ fn finish(args: RunArgs, p: Prepared, t0: std::time::Instant) -> Result<RunOutco
         preset: &p.preset,
         control: args.control,
         device: args.device.to_string(),
+        precision: describe_precision(args.precision, args.device.tch()),
         seconds: t0.elapsed().as_secs_f64(),
         comparison: &comparison,
         arms: &arms,
@@ -799,7 +817,7 @@ fn unihand_stage(
 ) -> Result<RunUniHand> {
     let cfg = args.unihand_config(root.rgb.dim());
     let device = args.device.tch();
-    let dir = experiments::unihand_job::unihand_dir(root, splits, &cfg, device)?;
+    let dir = experiments::unihand_job::unihand_dir(root, splits, &cfg, device, args.precision)?;
     let t0 = std::time::Instant::now();
     let bar = progress_bar("Uni-Hand [{bar:30}] {pos}/{len} steps, loss {prefix}, eta {eta}");
     let unihand = experiments::unihand_job::train_for_run(
@@ -808,6 +826,7 @@ fn unihand_stage(
         &cfg,
         &dir,
         device,
+        args.precision,
         &mut |s, n, l| {
             bar.set_length(n as u64);
             bar.set_position(s as u64);
@@ -829,22 +848,27 @@ fn unihand_stage(
     Ok(unihand)
 }
 
-/// The cache of the task's steps (a run of the other task builds its own), reused when built.
+/// The cache of the task's steps (a run of the other task builds its own) by the run's
+/// Uni-Hand at the precision it trained at, reused when built.
 fn cache_stage(
+    unihand: &experiments::unihand_job::RunUniHand,
     root: &DataRoot,
-    model: &hmf::model::UniHand,
-    unihand_dir: &Path,
     task: Task,
     pooling: feature_cache::pooling::Pooling,
 ) -> Result<HmCache> {
-    cache_of_clips(root, model, unihand_dir, task, pooling, None)
+    let model = (
+        &unihand.trained.model,
+        unihand.dir.as_path(),
+        unihand.precision,
+    );
+    cache_of_clips(root, model, task, pooling, None)
 }
 
-/// [`cache_stage`] for some clips only (`None`: every clip of both splits).
+/// [`cache_stage`] for some clips only (`None`: every clip of both splits), by a Uni-Hand (its
+/// model, its folder, the precision of the products).
 pub(super) fn cache_of_clips(
     root: &DataRoot,
-    model: &hmf::model::UniHand,
-    unihand_dir: &Path,
+    (model, unihand_dir, precision): (&hmf::model::UniHand, &Path, Precision),
     task: Task,
     pooling: feature_cache::pooling::Pooling,
     clips: Option<&[rulstm::Segment]>,
@@ -867,6 +891,7 @@ pub(super) fn cache_of_clips(
             unihand_dir,
             steps,
             pooling,
+            precision,
             &mut shown,
         )?,
         Some(clips) => experiments::cache_job::build_for_clips(
@@ -875,6 +900,7 @@ pub(super) fn cache_of_clips(
             unihand_dir,
             steps,
             pooling,
+            precision,
             clips,
             &mut shown,
         )?,
@@ -919,7 +945,8 @@ fn hm_features(
                 .iter()
                 .zip(&cross.clips)
                 .map(|(m, clips)| {
-                    cache_of_clips(root, &m.trained.model, &m.dir, task, pooling, Some(clips))
+                    let model = (&m.trained.model, m.dir.as_path(), args.precision);
+                    cache_of_clips(root, model, task, pooling, Some(clips))
                 })
                 .collect::<Result<Vec<_>>>()?,
         ),
@@ -981,7 +1008,7 @@ fn extra_arms_stage(
                     tokens: feature_cache::pooling::TokenPooling::PastMean,
                     ..Default::default()
                 };
-                let past = cache_stage(root, &unihand.trained.model, &unihand.dir, task, pooling)?;
+                let past = cache_stage(unihand, root, task, pooling)?;
                 out.push((
                     arm,
                     hm_features(args, root, &past, cross, sequences, pooling)?,
@@ -1049,6 +1076,7 @@ fn arms_stage(
         args.shared_vanilla.as_deref(),
         experiments::arms::ArmWork {
             device: args.device.tch(),
+            precision: args.precision,
             task,
         },
         &mut |r| {
@@ -1133,7 +1161,7 @@ fn write_outputs(
         "unihand": unihand.map(|u| &u.cfg),
         "splits": report.splits, "probe": report.probes, "class_prior_top5": report.class_prior,
         "trajectories": unihand.map(|u| &u.trajectories), "cache": cache.dir, "cross_fit": report.cross_fit,
-        "device": report.device,
+        "device": report.device, "precision": args.precision.name(),
         "provenance": experiments::report::provenance(serde_json::json!({"world": world})),
     });
     write("results.json", serde_json::to_string_pretty(&json)?)?;

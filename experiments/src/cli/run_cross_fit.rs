@@ -51,6 +51,7 @@ pub(super) fn cross_fit_stage(
         &unihand.cfg,
         &folds,
         device,
+        unihand.precision,
         &mut |f, s, n, _| {
             bar.set_prefix(format!("{}/{k}", f + 1));
             bar.set_length(n as u64);
@@ -65,8 +66,11 @@ pub(super) fn cross_fit_stage(
         (eval, &dealt_validation),
         task,
         (full, selection),
+        unihand.precision,
     )?;
-    let trajectories = cross_fit::trajectories(root, &unihand.trained.model, &models, 1500)?;
+    let trajectories = common::precision::with_precision(unihand.precision, || {
+        cross_fit::trajectories(root, &unihand.trained.model, &models, 1500)
+    })?;
     let record = cross_fit::CrossFitRecord::new(
         folds,
         eval,
@@ -109,6 +113,7 @@ fn fold_caches(
     (eval, dealt_validation): (EvalSource, &BTreeMap<String, usize>),
     task: Task,
     (full, selection): (&HmCache, &SequenceSet),
+    precision: common::precision::Precision,
 ) -> Result<(Vec<HmCache>, Vec<cross_fit::Agreement>, Vec<Vec<Segment>>)> {
     let (mut caches, mut agreement, mut cached) = (Vec::new(), Vec::new(), Vec::new());
     let reference = added_features(full, selection, task)?;
@@ -125,8 +130,7 @@ fn fold_caches(
             .collect();
         let cache = cache_of_clips(
             root,
-            &m.trained.model,
-            &m.dir,
+            (&m.trained.model, m.dir.as_path(), precision),
             task,
             Default::default(),
             Some(&clips),

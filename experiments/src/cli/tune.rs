@@ -146,7 +146,15 @@ fn trial(
             .join(format!("vanilla-seed{seed}"));
         let device = args.device.tch();
         let r = train_arm(
-            root, sequences, "vanilla", &preset, seed, &ckpt, None, device,
+            root,
+            sequences,
+            "vanilla",
+            &preset,
+            seed,
+            &ckpt,
+            None,
+            device,
+            common::precision::Precision::F32,
         )
         .with_context(|| format!("lr {lr}, dropout {dropout}, seed {seed}"))?;
         trial.selection_scores.push(r.state.best_score);

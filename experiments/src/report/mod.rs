@@ -5,6 +5,7 @@ use serde_json::json;
 
 pub mod arms;
 pub mod run;
+pub mod two_runs;
 pub mod worlds;
 
 /// Mean and sample standard deviation.

@@ -23,6 +23,8 @@ pub struct RunReport<'a> {
     pub control: Control,
     /// Where the models ran (`--device`).
     pub device: String,
+    /// The precision of the matrix products (`--precision`), described.
+    pub precision: String,
     pub seconds: f64,
     pub comparison: &'a Comparison,
     pub arms: &'a ArmResults,
@@ -61,11 +63,12 @@ impl RunReport<'_> {
                 self.splits
             ),
             format!(
-                "Seeds: {}. Preset: {}. Control: {}. Device: {}. Wall time: {:.1} s.",
+                "Seeds: {}. Preset: {}. Control: {}. Device: {}. Products: {}. Wall time: {:.1} s.",
                 self.seeds,
                 self.preset.name,
                 self.control.describe(),
                 self.device,
+                self.precision,
                 self.seconds
             ),
             String::new(),
