@@ -124,6 +124,17 @@ fn weight_operand(w: &Tensor) -> Tensor {
     })
 }
 
+/// A weight's operand for the many products of one forward (a recurrence's weight meets every
+/// step): at bf16 its bf16 copy, cast once here and differentiable (the gradient reaches the
+/// float32 weight; within [`with_frozen_weights`] the scope's copy), at f32 the weight itself.
+/// [`linear`] and [`matmul`] take it as it is.
+pub fn product_operand(w: &Tensor) -> Tensor {
+    match current() {
+        Precision::F32 => w.shallow_clone(),
+        Precision::Bf16 => weight_operand(w),
+    }
+}
+
 /// The precision of this thread's matrix products.
 pub fn current() -> Precision {
     CURRENT.with(|c| c.get())

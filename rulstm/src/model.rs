@@ -69,20 +69,35 @@ impl Lstm {
         }
     }
 
+    /// W_ih^T and W_hh^T as the products of one forward take them (at bf16 cast once, not at
+    /// every step).
+    pub fn operands(&self) -> LstmOperands {
+        LstmOperands {
+            ih_t: precision::product_operand(&self.weight_ih.tr()),
+            hh_t: precision::product_operand(&self.weight_hh.tr()),
+        }
+    }
+
     /// Input projection x W_ih^T + b_ih + b_hh (any leading shape).
-    pub fn project(&self, x: &Tensor) -> Tensor {
-        precision::matmul(x, &self.weight_ih.tr()) + &self.bias_ih + &self.bias_hh
+    pub fn project(&self, w: &LstmOperands, x: &Tensor) -> Tensor {
+        precision::matmul(x, &w.ih_t) + &self.bias_ih + &self.bias_hh
     }
 
     /// One step from a projected input: gates = gx + h W_hh^T; c' = f c + i g; h' = o tanh(c').
-    pub fn step(&self, gx: &Tensor, h: &Tensor, c: &Tensor) -> (Tensor, Tensor) {
-        let gates = gx + precision::matmul(h, &self.weight_hh.tr());
+    pub fn step(&self, w: &LstmOperands, gx: &Tensor, h: &Tensor, c: &Tensor) -> (Tensor, Tensor) {
+        let gates = gx + precision::matmul(h, &w.hh_t);
         let g = gates.chunk(4, -1);
         let (i, f, cc, o) = (g[0].sigmoid(), g[1].sigmoid(), g[2].tanh(), g[3].sigmoid());
         let c = f * c + i * cc;
         let h = o * c.tanh();
         (h, c)
     }
+}
+
+/// An [`Lstm`]'s transposed weights for the products of one forward ([`Lstm::operands`]).
+pub struct LstmOperands {
+    ih_t: Tensor,
+    hh_t: Tensor,
 }
 
 /// Outputs of one branch for the requested steps `first_step..T`.
@@ -139,7 +154,8 @@ impl RuLstm {
         let hd = self.cfg.hidden as i64;
 
         // Rolling LSTM over the dropped-out inputs, from the zero state.
-        let gx_roll = self.rolling.project(&x.dropout(p, train));
+        let (roll_w, unroll_w) = (self.rolling.operands(), self.unrolling.operands());
+        let gx_roll = self.rolling.project(&roll_w, &x.dropout(p, train));
         let mut h = Tensor::zeros([b, hd], (x.kind(), x.device()));
         let mut c = h.zeros_like();
         let (mut hs, mut cs) = (
@@ -147,7 +163,7 @@ impl RuLstm {
             Vec::with_capacity(t_len as usize),
         );
         for t in 0..t_len {
-            let (nh, nc) = self.rolling.step(&gx_roll.get(t), &h, &c);
+            let (nh, nc) = self.rolling.step(&roll_w, &gx_roll.get(t), &h, &c);
             hs.push(nh.shallow_clone());
             cs.push(nc.shallow_clone());
             h = nh;
@@ -165,8 +181,8 @@ impl RuLstm {
         let mut uc = Tensor::cat(&cs[t0 as usize..], 0);
         // Without dropout every copy of x_t projects to the same gates: project once.
         // Unrolls t0.. read only inputs t0..T.
-        let shared_proj =
-            (!train || p == 0.0).then(|| self.unrolling.project(&x.narrow(0, t0, n_out)));
+        let shared_proj = (!train || p == 0.0)
+            .then(|| self.unrolling.project(&unroll_w, &x.narrow(0, t0, n_out)));
         let mut finals: Vec<Option<Tensor>> = (0..n_out).map(|_| None).collect();
         for k in 0..unroll_len(t0) {
             let active = (t0..t_len).filter(|&t| unroll_len(t) > k).count() as i64;
@@ -179,15 +195,19 @@ impl RuLstm {
             };
             let gx = match &shared_proj {
                 Some(proj) => proj.narrow(0, first_input - t0, active),
-                None => self
-                    .unrolling
-                    .project(&x.narrow(0, first_input, active).dropout(p, true)),
+                None => self.unrolling.project(
+                    &unroll_w,
+                    &x.narrow(0, first_input, active).dropout(p, true),
+                ),
             }
             .reshape([active * b, 4 * hd]);
             let rows = active * b;
-            let (nh, nc) = self
-                .unrolling
-                .step(&gx, &uh.narrow(0, 0, rows), &uc.narrow(0, 0, rows));
+            let (nh, nc) = self.unrolling.step(
+                &unroll_w,
+                &gx,
+                &uh.narrow(0, 0, rows),
+                &uc.narrow(0, 0, rows),
+            );
             for j in 0..active {
                 if unroll_len(t0 + j) == k + 1 {
                     finals[j as usize] = Some(nh.narrow(0, j * b, b));

@@ -16,6 +16,10 @@ pub struct TrainHmfArgs {
     /// Where the models run: cpu, cuda or cuda:N (a CUDA libtorch is needed; README).
     #[arg(long, default_value = "cpu")]
     pub device: common::device::ComputeDevice,
+    /// Precision of Uni-Hand's matrix products in training and sampling: f32, or bf16 (bf16
+    /// operands, float32 results; `common::precision`). The MLP baseline stays f32.
+    #[arg(long, default_value = "f32")]
+    pub precision: common::precision::Precision,
 
     /// Output folder for checkpoints and the evaluation.
     #[arg(long)]
@@ -118,6 +122,10 @@ fn spread(set: &WindowSet, n: usize) -> Vec<i64> {
 }
 
 pub fn train_hmf(args: TrainHmfArgs) -> Result<()> {
+    common::precision::with_precision(args.precision, || train_hmf_at(args))
+}
+
+fn train_hmf_at(args: TrainHmfArgs) -> Result<()> {
     let t0 = std::time::Instant::now();
     let root = open_root(&args.data)?;
     let cfg = args.config(root.rgb.dim());
