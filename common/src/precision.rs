@@ -166,7 +166,10 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Tensor {
     match current() {
         Precision::F32 => x.linear(w, b),
         Precision::Bf16 => {
+            // row-major, so a [B, L, F] input folds into one product: a permuted layout (the
+            // conv's transposed output) made libtorch expand the weight per batch row and copy it
             let y = operand(x)
+                .contiguous()
                 .linear(&weight_operand(w), None::<Tensor>)
                 .to_kind(x.kind());
             match b {

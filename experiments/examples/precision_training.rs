@@ -82,6 +82,24 @@ fn main() -> anyhow::Result<()> {
             (bb / aa).sqrt()
         );
     }
+    // the single parameters furthest from f32 (a group's cosine can hide a small one)
+    let mut worst: Vec<(f64, &String)> = g32
+        .iter()
+        .filter_map(|(name, a)| {
+            let b = &g16[name];
+            let aa = a.square().sum(Kind::Double).double_value(&[]);
+            let bb = b.square().sum(Kind::Double).double_value(&[]);
+            let ab = (a * b).sum(Kind::Double).double_value(&[]);
+            (aa > 0.0 && bb > 0.0).then(|| (ab / (aa * bb).sqrt(), name))
+        })
+        .collect();
+    worst.sort_by(|x, y| x.0.total_cmp(&y.0));
+    let lowest: Vec<String> = worst
+        .iter()
+        .take(6)
+        .map(|(c, n)| format!("{n} {c:.5}"))
+        .collect();
+    println!("\nlowest cosines: {}", lowest.join(", "));
     if epochs > 0 {
         let mut cfg = w.model.cfg.clone();
         cfg.recipe.epochs = epochs;

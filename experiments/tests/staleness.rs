@@ -131,3 +131,48 @@ fn a_rerun_with_another_control_never_reuses_the_earlier_checkpoints() {
         "{e}"
     );
 }
+
+#[test]
+fn a_bf16_run_has_its_own_folders_and_compare_runs_pairs_it_with_f32() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = tiny(dir.path());
+    let f32_run = run_folder(&run(dir.path(), &data, &[]));
+    let bf16 = run(dir.path(), &data, &["--precision", "bf16"]);
+    let bf16_run = run_folder(&bf16);
+    assert_ne!(f32_run, bf16_run, "the default folder names the precision");
+    let e = String::from_utf8_lossy(&bf16.stderr);
+    assert!(e.contains("-bf16"), "a Uni-Hand and cache of its own:\n{e}");
+    let report = std::fs::read_to_string(dir.path().join(&bf16_run).join("report.md")).unwrap();
+    assert!(report.contains("Products: bf16"), "{report}");
+    let inputs = std::fs::read_to_string(
+        dir.path()
+            .join(&bf16_run)
+            .join("checkpoints/vanilla-seed0/inputs.json"),
+    )
+    .unwrap();
+    assert!(inputs.contains("\"precision\": \"bf16\""), "{inputs}");
+    let o = exp(
+        dir.path(),
+        &[
+            "compare-runs",
+            f32_run.to_str().unwrap(),
+            bf16_run.to_str().unwrap(),
+        ],
+    );
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        out.contains("(precision f32, device cpu)") && out.contains("(precision bf16, device cpu)"),
+        "{out}"
+    );
+    assert!(
+        out.contains("## vanilla (seeds [0])") && out.contains("## enhanced"),
+        "{out}"
+    );
+    let name = f32_run.file_name().unwrap().to_string_lossy().into_owned();
+    assert!(dir
+        .path()
+        .join(&bf16_run)
+        .join(format!("compare-with-{name}.md"))
+        .exists());
+}
