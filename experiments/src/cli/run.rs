@@ -818,6 +818,9 @@ fn unihand_stage(
     let cfg = args.unihand_config(root.rgb.dim());
     let device = args.device.tch();
     let dir = experiments::unihand_job::unihand_dir(root, splits, &cfg, device, args.precision)?;
+    if args.precision == Precision::Bf16 && !dir.join("model.safetensors").exists() {
+        eprintln!("note: Uni-Hand trains with bf16 products; in two measured training seeds the quick Uni-Hand trained so forecast no better than holding still (docs/runs.md, \"Precision\")");
+    }
     let t0 = std::time::Instant::now();
     let bar = progress_bar("Uni-Hand [{bar:30}] {pos}/{len} steps, loss {prefix}, eta {eta}");
     let unihand = experiments::unihand_job::train_for_run(
