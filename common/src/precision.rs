@@ -143,14 +143,24 @@ pub fn current() -> Precision {
 /// Runs `f` with this thread's matrix products at `p`, restoring the previous setting after
 /// (also when `f` panics).
 pub fn with_precision<T>(p: Precision, f: impl FnOnce() -> T) -> T {
-    struct Restore(Precision);
-    impl Drop for Restore {
-        fn drop(&mut self) {
-            CURRENT.with(|c| c.set(self.0));
-        }
-    }
-    let _restore = Restore(CURRENT.with(|c| c.replace(p)));
+    let _scope = scoped(p);
     f()
+}
+
+/// This thread's matrix products at `p` until the returned guard drops, which restores the
+/// previous setting (also on a panic or an early return).
+#[must_use = "the precision reverts when the guard drops"]
+pub fn scoped(p: Precision) -> PrecisionScope {
+    PrecisionScope(CURRENT.with(|c| c.replace(p)))
+}
+
+/// The guard of [`scoped`]: holds the setting to restore.
+pub struct PrecisionScope(Precision);
+
+impl Drop for PrecisionScope {
+    fn drop(&mut self) {
+        CURRENT.with(|c| c.set(self.0));
+    }
 }
 
 fn operand(t: &Tensor) -> Tensor {

@@ -2,7 +2,7 @@
 //! trajectory evaluation against CVH, the MLP baseline and the w/o-EMF ablation.
 
 use crate::data_root::DataRoot;
-use common::precision::{with_precision, Precision};
+use common::precision::{scoped, Precision};
 use hmf::dataset::{build_windows, Moment, WindowSet};
 use hmf::eval::{constant_velocity, errors, stationary, MlpBaseline, TrajectoryErrors};
 use hmf::forecast::forecast;
@@ -403,20 +403,7 @@ pub fn train_for_run(
     precision: Precision,
     progress: &mut dyn FnMut(usize, usize, f64),
 ) -> Result<RunUniHand, UniHandJobError> {
-    with_precision(precision, || {
-        train_for_run_at(root, splits, cfg, dir, device, precision, progress)
-    })
-}
-
-fn train_for_run_at(
-    root: &DataRoot,
-    splits: &crate::splits::Splits,
-    cfg: &UniHandConfig,
-    dir: &Path,
-    device: Device,
-    precision: Precision,
-    progress: &mut dyn FnMut(usize, usize, f64),
-) -> Result<RunUniHand, UniHandJobError> {
+    let _precision = scoped(precision);
     let built = |split: &'static str, segments| {
         windows(root, segments, cfg).map_err(|source| UniHandJobError::Windows { split, source })
     };

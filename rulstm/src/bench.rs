@@ -10,7 +10,7 @@
 
 use crate::model::{anticipation_loss, RuLstm, RuLstmConfig, Unroll};
 use common::optim::Sgd;
-use common::precision::{with_precision, Precision};
+use common::precision::{scoped, Precision};
 use std::time::Instant;
 use tch::{nn, Device, Kind, Tensor};
 
@@ -91,10 +91,7 @@ fn timed(reps: usize, device: Device, mut f: impl FnMut()) -> f64 {
 /// times as many, their steps being short) with every product at `precision`; prints each
 /// result line and returns them.
 pub fn throughput(reps: usize, device: Device, precision: Precision) -> Vec<String> {
-    with_precision(precision, || throughput_at(reps, device, precision))
-}
-
-fn throughput_at(reps: usize, device: Device, precision: Precision) -> Vec<String> {
+    let _precision = scoped(precision);
     let mut lines = Vec::new();
     macro_rules! say { ($($t:tt)*) => {{ let l = format!($($t)*); println!("{l}"); lines.push(l); }} }
     say!(

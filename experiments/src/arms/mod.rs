@@ -5,7 +5,7 @@ pub mod inputs;
 
 use crate::data_root::DataRoot;
 use crate::fusion::InjectionForm;
-use common::precision::{with_precision, Precision};
+use common::precision::{scoped, Precision};
 use rulstm::branch::{Branch, Injection};
 use rulstm::dataset::{SequenceSet, Task};
 use rulstm::metrics::Metrics;
@@ -234,25 +234,7 @@ pub fn train_arm(
     device: Device,
     precision: Precision,
 ) -> Result<ArmResult, ArmsError> {
-    with_precision(precision, || {
-        train_arm_at(
-            root, data, arm, preset, seed, ckpt, adapted, device, precision,
-        )
-    })
-}
-
-#[allow(clippy::too_many_arguments)]
-fn train_arm_at(
-    root: &DataRoot,
-    data: &BranchData,
-    arm: &str,
-    preset: &RuLstmPreset,
-    seed: u64,
-    ckpt: &Path,
-    adapted: Option<([&tch::Tensor; 3], &Injection)>,
-    device: Device,
-    precision: Precision,
-) -> Result<ArmResult, ArmsError> {
+    let _precision = scoped(precision);
     let t0 = std::time::Instant::now();
     let vs = nn::VarStore::new(device);
     let cfg = RuLstmConfig {
