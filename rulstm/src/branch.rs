@@ -265,6 +265,9 @@ mod tests {
             num_class: 5,
             dropout: 0.0,
         };
+        // libtorch's generator is the process's: hold it so a test beside this one cannot draw
+        // between the seed and the initialisation
+        let _rng = common::rng::torch_rng();
         tch::manual_seed(7);
         let b = Branch::new(&vs.root(), &cfg, injection);
         (vs, b)
