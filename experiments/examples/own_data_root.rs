@@ -88,7 +88,7 @@ fn main() -> anyhow::Result<()> {
         experiments::arms::ArmWork {
             device,
             precision,
-            task: None,
+            share: experiments::arms::Share::All,
         },
         &mut |r| {
             println!(

@@ -17,7 +17,7 @@ use hmf::dataset::{build_windows, Moment};
 use hmf::forecast::forecast;
 use hmf::model::UniHand;
 use std::collections::HashMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use tch::{Kind, Tensor};
 
 /// Errors of building or reading the cache for a run.
@@ -25,6 +25,8 @@ use tch::{Kind, Tensor};
 pub enum CacheJobError {
     #[error(transparent)]
     Cache(#[from] feature_cache::hm_cache::CacheError),
+    #[error(transparent)]
+    Merge(#[from] feature_cache::merge::MergeError),
     #[error(transparent)]
     Windows(#[from] hmf::windows::WindowError),
     #[error("{0}")]
@@ -219,10 +221,7 @@ pub fn build(
     w.fail_at_shard = opts.fail_at_shard;
     let done = w.done_clips()?;
     let sc = rulstm::SamplerConfig::default();
-    let all_kept: Vec<&rulstm::Segment> = segments
-        .iter()
-        .filter(|s| rulstm::anticipation_frames(s.start_frame, &sc).valid)
-        .collect();
+    let all_kept = kept_clips(segments);
     let (kept, record) = match opts.shard {
         None => (all_kept.clone(), None),
         Some(spec) => {
@@ -436,13 +435,7 @@ pub fn build_for_run(
     precision: Precision,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<(HmCache, BuildSummary), CacheJobError> {
-    let all: Vec<rulstm::Segment> = root
-        .annotations
-        .training
-        .iter()
-        .chain(&root.annotations.validation)
-        .cloned()
-        .collect();
+    let all = run_clips(root);
     build_for_clips(
         root,
         model,
@@ -467,6 +460,83 @@ pub fn build_for_clips(
     clips: &[rulstm::Segment],
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<(HmCache, BuildSummary), CacheJobError> {
+    let (dir, meta) = run_cache_location(root, model, unihand_dir, steps, pooling, precision)?;
+    let summary = build(
+        root,
+        model,
+        meta.clone(),
+        clips,
+        &dir,
+        &BuildOptions::default(),
+        progress,
+    )?;
+    let cache = HmCache::open(&dir)?;
+    cache.check(&meta)?;
+    Ok((cache, summary))
+}
+
+/// The clips a build computes: those the RU-LSTM sampler keeps.
+fn kept_clips(segments: &[rulstm::Segment]) -> Vec<&rulstm::Segment> {
+    let sc = rulstm::SamplerConfig::default();
+    segments
+        .iter()
+        .filter(|s| rulstm::anticipation_frames(s.start_frame, &sc).valid)
+        .collect()
+}
+
+/// The clips of both splits, as [`build_for_run`] builds them.
+fn run_clips(root: &DataRoot) -> Vec<rulstm::Segment> {
+    root.annotations
+        .training
+        .iter()
+        .chain(&root.annotations.validation)
+        .cloned()
+        .collect()
+}
+
+/// Whether [`build_for_run`]'s cache is finished: in its folder with the requested meta and
+/// every clip. A run then reuses it and builds no parts.
+pub fn run_cache_finished(
+    root: &DataRoot,
+    model: &UniHand,
+    unihand_dir: &Path,
+    steps: StepSet,
+    pooling: Pooling,
+    precision: Precision,
+) -> Result<bool, CacheJobError> {
+    let (dir, meta) = run_cache_location(root, model, unihand_dir, steps, pooling, precision)?;
+    let all = run_clips(root);
+    Ok(HmCache::open(&dir)
+        .is_ok_and(|c| c.check(&meta).is_ok() && c.len() == kept_clips(&all).len()))
+}
+
+/// [`build_for_run`]'s cache folder.
+pub fn run_cache_dir(
+    root: &DataRoot,
+    model: &UniHand,
+    unihand_dir: &Path,
+    steps: StepSet,
+    pooling: Pooling,
+    precision: Precision,
+) -> Result<PathBuf, CacheJobError> {
+    Ok(run_cache_location(root, model, unihand_dir, steps, pooling, precision)?.0)
+}
+
+/// Whether part `shard` of the cache in `dir` ([`build_part_for_run`]) is finished.
+pub fn part_finished(dir: &Path, shard: ShardSpec) -> bool {
+    PartRecord::read(&shard.dir(dir)).is_ok_and(|r| r.is_some())
+}
+
+/// Where [`build_for_clips`] keeps the cache of a Uni-Hand folder, steps, pooling and
+/// precision, and the meta it must have.
+fn run_cache_location(
+    root: &DataRoot,
+    model: &UniHand,
+    unihand_dir: &Path,
+    steps: StepSet,
+    pooling: Pooling,
+    precision: Precision,
+) -> Result<(PathBuf, CacheMeta), CacheJobError> {
     let meta = requested_meta(root, model, unihand_dir, 0, pooling, steps, precision)?;
     let name = unihand_dir
         .file_name()
@@ -489,16 +559,39 @@ pub fn build_for_clips(
     };
     let dir = Path::new(".cache/hm")
         .join(format!("{name}-{}-{:?}{pooled}{at}", meta.checkpoint_hash, steps).to_lowercase());
-    let summary = build(
-        root,
-        model,
-        meta.clone(),
-        clips,
-        &dir,
-        &BuildOptions::default(),
-        progress,
-    )?;
-    let cache = HmCache::open(&dir)?;
-    cache.check(&meta)?;
-    Ok((cache, summary))
+    Ok((dir, meta))
+}
+
+/// Part `shard` of [`build_for_run`]'s cache, into its folder's `part-K-of-N/` (resumed when
+/// begun, nothing to do when finished): processes on one machine build the parts side by side,
+/// and [`merge_run_cache`] makes of them the cache [`build_for_run`] would have built. Returns
+/// the cache folder.
+#[allow(clippy::too_many_arguments)]
+pub fn build_part_for_run(
+    root: &DataRoot,
+    model: &UniHand,
+    unihand_dir: &Path,
+    steps: StepSet,
+    pooling: Pooling,
+    precision: Precision,
+    shard: ShardSpec,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<PathBuf, CacheJobError> {
+    let (dir, meta) = run_cache_location(root, model, unihand_dir, steps, pooling, precision)?;
+    let all = run_clips(root);
+    let opts = BuildOptions {
+        shard: Some(shard),
+        ..BuildOptions::default()
+    };
+    build(root, model, meta, &all, &dir, &opts, progress)?;
+    Ok(dir)
+}
+
+/// Merges the finished parts of [`build_part_for_run`] into the cache folder `dir`, in the
+/// unsharded build's shards.
+pub fn merge_run_cache(dir: &Path) -> Result<feature_cache::merge::MergeSummary, CacheJobError> {
+    Ok(feature_cache::merge::merge(
+        dir,
+        BuildOptions::default().clips_per_shard,
+    )?)
 }

@@ -89,7 +89,7 @@ fn arm_tasks_and_workers_give_the_report_of_one_run() {
 
     let workers = dir.path().join("workers");
     ok(&run(dir.path(), &data, &workers, &["--workers", "2"]));
-    assert!(workers.join("workers/task-1-of-2.log").exists());
+    assert!(workers.join("workers/worker-1.log").exists());
     assert_eq!(results(&workers), results(&whole));
 
     // without --workers: one worker per core, at most one per training (4 here)
@@ -99,7 +99,7 @@ fn arm_tasks_and_workers_give_the_report_of_one_run() {
         .map_or(1, |n| n.get())
         .min(4);
     assert_eq!(
-        auto.join(format!("workers/task-0-of-{n}.log")).exists(),
+        auto.join("workers/worker-0.log").exists(),
         n > 1,
         "{n} workers expected"
     );

@@ -64,7 +64,8 @@ impl PartRecord {
         )
     }
 
-    fn read(part_dir: &Path) -> Result<Option<Self>, CacheError> {
+    /// The record of a finished part (`None`: unfinished).
+    pub fn read(part_dir: &Path) -> Result<Option<Self>, CacheError> {
         let p = part_dir.join(PART_FILE);
         if !p.exists() {
             return Ok(None);

@@ -13,7 +13,7 @@ use rulstm::model::{RuLstmConfig, Unroll};
 use rulstm::train::{evaluate_sets, fit, RunState, SelectionScore, TrainConfig};
 use rulstm::SamplerConfig;
 use serde::{Deserialize, Serialize};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use tch::{nn, Device};
 
 /// RU-LSTM settings of a run preset.
@@ -155,15 +155,69 @@ impl RuLstmPreset {
 }
 
 /// Where the arms train, and which of their (seed, arm) trainings this process runs.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct ArmWork {
     pub device: Device,
     /// The precision of the branches' matrix products in training and evaluation.
     pub precision: common::precision::Precision,
-    /// Task K of N: the trainings k with k mod N = K (in the order seed 0's vanilla, its adding
-    /// arms, seed 1's vanilla, ...); `None`: all. A partial share's results are for its
-    /// checkpoints only: a run over all of them evaluates every arm and writes the report.
-    pub task: Option<feature_cache::merge::ShardSpec>,
+    /// The trainings of this process. A partial share's results are for its checkpoints only:
+    /// a run over all of them evaluates every arm and writes the report.
+    pub share: Share,
+}
+
+/// Which of a run's (seed, arm) trainings a process runs.
+#[derive(Debug, Clone, Default)]
+pub enum Share {
+    #[default]
+    All,
+    /// Task K of N: the trainings k with k mod N = K, in the order seed 0's vanilla, its adding
+    /// arms, seed 1's vanilla, ... (`run --arm-task`, job arrays).
+    Task(feature_cache::merge::ShardSpec),
+    /// The unfinished trainings this process claims first in the folder ([`claim`]): workers
+    /// on one machine take the next training as they free up (`run`'s workers).
+    Claimed(PathBuf),
+}
+
+impl Share {
+    /// Whether the training `k` (in [`Share::Task`]'s order), checkpointed in `ckpt`, is this
+    /// process's.
+    fn takes(&self, k: usize, ckpt: &Path) -> Result<bool, ArmsError> {
+        match self {
+            Share::All => Ok(true),
+            Share::Task(t) => Ok(k % t.of == t.shard),
+            Share::Claimed(dir) => Ok(!training_finished(ckpt) && claim(dir, ckpt)?),
+        }
+    }
+}
+
+/// Claims the training checkpointed in `ckpt` for this process: creates `dir/<its folder
+/// name>` exclusively, so of the workers sharing `dir` exactly one gets `true`. A new `dir` per
+/// invocation leaves the claims of an interrupted one behind.
+pub fn claim(dir: &Path, ckpt: &Path) -> Result<bool, ArmsError> {
+    let name = ckpt.file_name().unwrap_or(ckpt.as_os_str());
+    let path = dir.join(name);
+    match std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(&path)
+    {
+        Ok(_) => Ok(true),
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => Ok(false),
+        Err(e) => Err(ArmsError::Claim {
+            path,
+            message: e.to_string(),
+        }),
+    }
+}
+
+/// Where seed `seed`'s training of `arm` is checkpointed: `out/checkpoints/<arm>-seed<k>`, or
+/// for vanilla under `shared_vanilla` when runs share it.
+pub fn checkpoint_dir(out: &Path, shared_vanilla: Option<&Path>, arm: Arm, seed: u64) -> PathBuf {
+    let dir = match (arm, shared_vanilla) {
+        (Arm::Vanilla, Some(shared)) => shared.to_path_buf(),
+        _ => out.join("checkpoints"),
+    };
+    dir.join(format!("{}-seed{seed}", arm.name()))
 }
 
 /// One arm's result for one seed.
@@ -379,6 +433,11 @@ pub enum ArmsError {
         path: std::path::PathBuf,
         message: String,
     },
+    #[error("{path}: claiming the training for this worker: {message}")]
+    Claim {
+        path: std::path::PathBuf,
+        message: String,
+    },
 }
 
 /// An arm of the comparison: what its branch adds to its input. All arms share the seeds, the
@@ -472,6 +531,40 @@ impl ArmResults {
     }
 }
 
+/// The vanilla arm's trainings of `work.share` alone, which need no Uni-Hand: `run`'s first
+/// worker trains them while Uni-Hand trains. Returns how many it trained.
+pub fn train_vanilla(
+    root: &DataRoot,
+    data: &BranchData,
+    preset: &RuLstmPreset,
+    seeds: usize,
+    out: &Path,
+    work: &ArmWork,
+    progress: &mut dyn FnMut(&ArmResult),
+) -> Result<usize, ArmsError> {
+    let mut trained = 0;
+    for seed in 0..seeds as u64 {
+        let ckpt = checkpoint_dir(out, None, Arm::Vanilla, seed);
+        // Task shares count every arm of a seed: only claims work without the full list
+        if matches!(work.share, Share::Claimed(_)) && work.share.takes(0, &ckpt)? {
+            let r = train_arm(
+                root,
+                data,
+                Arm::Vanilla.name(),
+                preset,
+                seed,
+                &ckpt,
+                None,
+                work.device,
+                work.precision,
+            )?;
+            progress(&r);
+            trained += 1;
+        }
+    }
+    Ok(trained)
+}
+
 /// The arms stage of a run: vanilla, enhanced and the `extra` arms (each with its added
 /// features) for seeds 0..`seeds`, checkpoints under `out/checkpoints/<arm>-seed<k>/` (an
 /// interrupted run resumes); with `shared_vanilla` the vanilla arm's go to
@@ -497,10 +590,9 @@ pub fn train_arms(
     let device = work.device;
     // the (seed, arm) trainings in order: seed 0's vanilla, its adding arms, seed 1's vanilla, ...
     let mut job = 0usize;
-    let mut mine = || {
-        let k = job;
+    let mut mine = |ckpt: &Path| {
         job += 1;
-        work.task.is_none_or(|t| k % t.of == t.shard)
+        work.share.takes(job - 1, ckpt)
     };
     /// What one adding arm trains on: x + a sequences, or x with the branch's injection of a.
     struct Adding<'a> {
@@ -533,14 +625,8 @@ pub fn train_arms(
         others: extra.iter().map(|(a, _)| (*a, Vec::new())).collect(),
     };
     for seed in 0..seeds as u64 {
-        let ckpt = |arm: Arm| {
-            let dir = match (arm, shared_vanilla) {
-                (Arm::Vanilla, Some(shared)) => shared.to_path_buf(),
-                _ => out.join("checkpoints"),
-            };
-            dir.join(format!("{}-seed{seed}", arm.name()))
-        };
-        if mine() {
+        let ckpt = |arm: Arm| checkpoint_dir(out, shared_vanilla, arm, seed);
+        if mine(&ckpt(Arm::Vanilla))? {
             let r = train_arm(
                 root,
                 data,
@@ -556,7 +642,7 @@ pub fn train_arms(
             results.vanilla.push(r);
         }
         for a in &adding {
-            if !mine() {
+            if !mine(&ckpt(a.arm))? {
                 continue;
             }
             let adapted = a
@@ -614,6 +700,34 @@ mod tests {
             serde_json::to_string(&state).unwrap(),
         )
         .unwrap();
+    }
+
+    #[test]
+    fn a_claimed_training_goes_to_one_worker_and_a_finished_one_to_none() {
+        let out = tempfile::tempdir().unwrap();
+        let out = out.path();
+        let claims = out.join("claims");
+        std::fs::create_dir_all(&claims).unwrap();
+        let share = Share::Claimed(claims.clone());
+        let seed0 = checkpoint_dir(out, None, Arm::Vanilla, 0);
+        assert!(share.takes(0, &seed0).unwrap());
+        assert!(!share.takes(0, &seed0).unwrap(), "claimed once only");
+        write_state(out, "enhanced-seed0", 40, 39);
+        let done = checkpoint_dir(out, None, Arm::Enhanced, 0);
+        assert!(!share.takes(1, &done).unwrap(), "finished: nobody trains it");
+        assert!(!claims.join("enhanced-seed0").exists());
+        // a claims folder that cannot be written is an error naming it
+        let e = Share::Claimed(out.join("missing"))
+            .takes(2, &checkpoint_dir(out, None, Arm::Vanilla, 1))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("missing") && e.contains("vanilla-seed1"), "{e}");
+        // the shared vanilla folder of tune-injection
+        let shared = out.join("shared");
+        assert_eq!(
+            checkpoint_dir(out, Some(&shared), Arm::Vanilla, 2),
+            shared.join("vanilla-seed2")
+        );
     }
 
     #[test]

@@ -189,6 +189,10 @@ pub struct RunArgs {
     /// (scripts/slurm/run_arms.sbatch).
     #[arg(long, value_name = "K/N", conflicts_with = "workers")]
     pub arm_task: Option<ShardSpec>,
+    /// One of `run`'s own workers: train the unfinished trainings first claimed in DIR (the
+    /// vanilla ones at once, the rest when the parent has written DIR/prepared); no report.
+    #[arg(long, value_name = "DIR", hide = true, conflicts_with_all = ["arm_task", "workers"])]
+    pub arm_claims: Option<PathBuf>,
     /// Stop after the stages before the arms (Uni-Hand trained, caches built): the first job of
     /// a job array, so that its tasks reuse them instead of training them side by side.
     #[arg(long, conflicts_with_all = ["arm_task", "workers"])]
@@ -275,6 +279,7 @@ impl RunArgs {
             cross_fit_eval: Default::default(),
             shared_vanilla: None,
             arm_task: None,
+            arm_claims: None,
             prepare_only: false,
             workers: None,
             device: ComputeDevice::CPU,
@@ -459,15 +464,56 @@ struct Prepared {
 /// The stages before the arms: data root, splits, sequences, Uni-Hand and its cache (trained and
 /// built, or reused), cross-fitting, and the features every adding arm adds.
 fn prepare(args: &RunArgs) -> Result<Prepared> {
-    let task = args.protocol.task();
+    prepare_rest(args, base_stage(args)?, &mut |_, _| Ok(()))
+}
+
+/// What every process of a run loads first, none of it trained: the data root, the splits, the
+/// run folder and the branch's sequences.
+pub(super) struct Base {
+    data: PathBuf,
+    root: DataRoot,
+    splits: experiments::splits::Splits,
+    pub(super) out: PathBuf,
+    preset: RuLstmPreset,
+    sequences: BranchData,
+}
+
+fn base_stage(args: &RunArgs) -> Result<Base> {
     let preset = args.rulstm_preset();
     args.check_arms()?;
     let (data, root) = data_root(args)?;
     let (splits, out, sequences) = sequences_stage(args, &root, &preset)?;
+    Ok(Base {
+        data,
+        root,
+        splits,
+        out,
+        preset,
+        sequences,
+    })
+}
+
+/// [`prepare`] after [`base_stage`]; `after_unihand` runs once Uni-Hand is trained, before its
+/// cache is built or reused (the parent of workers builds the cache in parts there).
+fn prepare_rest(
+    args: &RunArgs,
+    base: Base,
+    after_unihand: &mut dyn FnMut(&DataRoot, &RunUniHand) -> Result<()>,
+) -> Result<Prepared> {
+    let task = args.protocol.task();
+    let Base {
+        data,
+        root,
+        splits,
+        out,
+        preset,
+        sequences,
+    } = base;
     let (cache, unihand) = match &args.cache {
         Some(dir) => (given_cache(dir, &root)?, None),
         None => {
             let unihand = unihand_stage(args, &root, &splits)?;
+            after_unihand(&root, &unihand)?;
             let cache = cache_stage(&unihand, &root, task, Default::default())?;
             (cache, Some(unihand))
         }
@@ -525,7 +571,7 @@ pub fn run_arm_task(args: RunArgs, task: ShardSpec) -> Result<()> {
     let t0 = std::time::Instant::now();
     let p = prepare(&args)?;
     let extra_refs: Vec<(Arm, &AddedFeatures)> = p.extra.iter().map(|(a, f)| (*a, f)).collect();
-    let arms = arms_stage(&args, &p, &extra_refs, Some(task))?;
+    let arms = arms_stage(&args, &p, &extra_refs, experiments::arms::Share::Task(task))?;
     eprintln!(
         "arm task {}/{}: {} (seed, arm) trainings done in {} ({:.1} s); run without --arm-task to evaluate every arm and write the report",
         task.shard,
@@ -545,10 +591,13 @@ pub fn run(args: RunArgs) -> Result<RunOutcome> {
 
 /// `experiments run`: [`run`], or with `--arm-task` a share of the arms ([`run_arm_task`]);
 /// unless `--workers 1` (or one core, a GPU, one training left), the arms are trained by child
-/// processes first ([`super::run_workers`], [`auto_workers`]).
+/// processes ([`super::run_workers`], [`auto_workers`]), the vanilla ones from the start.
 pub fn run_command(args: RunArgs) -> Result<()> {
     if let Some(task) = args.arm_task {
         return run_arm_task(args, task);
+    }
+    if let Some(claims) = args.arm_claims.clone() {
+        return run_claiming_worker(args, &claims);
     }
     if args.prepare_only {
         let p = prepare(&args)?;
@@ -559,12 +608,103 @@ pub fn run_command(args: RunArgs) -> Result<()> {
         return Ok(());
     }
     let t0 = std::time::Instant::now();
-    let p = prepare(&args)?;
-    let n = args.workers.unwrap_or_else(|| auto_workers(&args, &p));
-    if n > 1 {
-        super::run_workers::train_in_children(n, &p.out)?;
+    let base = base_stage(&args)?;
+    let n = args.workers.unwrap_or_else(|| auto_workers(&args, &base.out));
+    if n == 1 {
+        return finish(args.clone(), prepare_rest(&args, base, &mut |_, _| Ok(()))?, t0)
+            .map(|_| ());
     }
+    // The vanilla arms need no Uni-Hand: up to n - 1 workers train them while this process
+    // trains Uni-Hand on the threads left; the cache is then built in parts by this process and
+    // the workers free by then, one thread each; the other workers start when it is ready.
+    let vanilla_left = experiments::arms::trainings_left(&base.out, &[Arm::Vanilla], args.seeds);
+    let early = (n - 1).min(vanilla_left);
+    let mut workers = super::run_workers::Workers::new(&base.out)?;
+    workers.start(early)?;
+    let threads = tch::get_num_threads();
+    if early > 0 {
+        tch::set_num_threads((threads - early as i32).max(1));
+        eprintln!(
+            "Uni-Hand on {} libtorch thread(s) beside {early} vanilla worker(s)",
+            tch::get_num_threads()
+        );
+    }
+    let p = prepare_rest(&args, base, &mut |root, unihand| {
+        if early == 0 {
+            return Ok(());
+        }
+        tch::set_num_threads(1);
+        let parts = match cache_finished(root, unihand, args.protocol.task())? {
+            true => 0,
+            false => early + 1,
+        };
+        workers.unihand_trained(parts)?;
+        cache_in_parts(root, unihand, args.protocol.task(), parts, workers.claims())?;
+        workers.wait_for_parts(|| {
+            cache_parts_finished(root, unihand, args.protocol.task(), parts)
+        })?;
+        merge_cache_parts(root, unihand, args.protocol.task(), parts)
+    });
+    tch::set_num_threads(threads);
+    let p = match p {
+        Ok(p) => p,
+        Err(e) => {
+            workers.stop();
+            return Err(e);
+        }
+    };
+    workers.prepared()?;
+    workers.start(n - early)?;
+    workers.wait()?;
     finish(args, p, t0).map(|_| ())
+}
+
+/// `run --arm-claims DIR` (one of `run`'s workers): the vanilla trainings it claims first, then,
+/// once the parent has prepared Uni-Hand and the caches ([`super::run_workers`]), every other
+/// training it claims; no report.
+fn run_claiming_worker(args: RunArgs, claims: &Path) -> Result<()> {
+    let t0 = std::time::Instant::now();
+    let base = base_stage(&args)?;
+    let work = experiments::arms::ArmWork {
+        device: args.device.tch(),
+        precision: args.precision,
+        share: experiments::arms::Share::Claimed(claims.to_path_buf()),
+    };
+    let mut report = |r: &experiments::arms::ArmResult| {
+        eprintln!(
+            "{} seed {}: best epoch {}, selection score {:.4}, {:.1} s",
+            r.arm, r.seed, r.state.best_epoch, r.state.best_score, r.seconds
+        )
+    };
+    let vanilla = experiments::arms::train_vanilla(
+        &base.root,
+        &base.sequences,
+        &base.preset,
+        args.seeds,
+        &base.out,
+        &work,
+        &mut report,
+    )?;
+    eprintln!(
+        "{vanilla} vanilla training(s) in {:.1} s; waiting for Uni-Hand",
+        t0.elapsed().as_secs_f64()
+    );
+    if let Some(parts) = super::run_workers::wait_for_unihand(claims)? {
+        // the parent builds the cache in parts: take those still unclaimed
+        let unihand = unihand_stage(&args, &base.root, &base.splits)?;
+        cache_in_parts(&base.root, &unihand, args.protocol.task(), parts, claims)?;
+    }
+    super::run_workers::wait_until_prepared(claims)?;
+    let p = prepare_rest(&args, base, &mut |_, _| Ok(()))?;
+    let extra_refs: Vec<(Arm, &AddedFeatures)> = p.extra.iter().map(|(a, f)| (*a, f)).collect();
+    let arms = arms_stage(&args, &p, &extra_refs, work.share)?;
+    eprintln!(
+        "worker: {} more (seed, arm) trainings in {} ({:.1} s in all)",
+        arms.all().len(),
+        p.out.join("checkpoints").display(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(())
 }
 
 /// The report's line on the products' precision: what ran, and on a CPU with bf16 matrix
@@ -581,15 +721,11 @@ fn describe_precision(p: Precision, device: tch::Device) -> String {
 /// `run` without `--workers`: one worker per core, at most one per unfinished (seed, arm)
 /// training; none (this process trains) on a GPU, on one core, or with one training left. One
 /// process of two threads trains the quick arms 1.35 times slower than two of one (docs/runs.md).
-fn auto_workers(args: &RunArgs, p: &Prepared) -> usize {
-    let arms: Vec<Arm> = [Arm::Vanilla, Arm::Enhanced]
-        .into_iter()
-        .chain(p.extra.iter().map(|(a, _)| *a))
-        .collect();
+fn auto_workers(args: &RunArgs, out: &Path) -> usize {
     worker_count(
         matches!(args.device.tch(), tch::Device::Cpu),
         std::thread::available_parallelism().map_or(1, |n| n.get()),
-        experiments::arms::trainings_left(&p.out, &arms, args.seeds),
+        experiments::arms::trainings_left(out, &args.arms_list(), args.seeds),
     )
 }
 
@@ -608,7 +744,7 @@ fn finish(args: RunArgs, p: Prepared, t0: std::time::Instant) -> Result<RunOutco
     let branch = args.branch.name();
     let probes = probe_stage(&args, &p.root, &p.sequences, &p.added);
     let extra_refs: Vec<(Arm, &AddedFeatures)> = p.extra.iter().map(|(a, f)| (*a, f)).collect();
-    let arms = arms_stage(&args, &p, &extra_refs, None)?;
+    let arms = arms_stage(&args, &p, &extra_refs, experiments::arms::Share::All)?;
     let comparison = experiments::report::paired_table(
         &arms.vanilla,
         &arms.enhanced,
@@ -867,6 +1003,105 @@ fn cache_stage(
     cache_of_clips(root, model, task, pooling, None)
 }
 
+fn task_steps(task: Task) -> experiments::cache_job::StepSet {
+    match task {
+        Task::Anticipation => experiments::cache_job::StepSet::Anticipation,
+        Task::EarlyRecognition => experiments::cache_job::StepSet::EarlyRecognition,
+    }
+}
+
+/// Whether [`cache_stage`]'s cache is built (then no part is).
+fn cache_finished(root: &DataRoot, unihand: &RunUniHand, task: Task) -> Result<bool> {
+    Ok(experiments::cache_job::run_cache_finished(
+        root,
+        &unihand.trained.model,
+        &unihand.dir,
+        task_steps(task),
+        Default::default(),
+        unihand.precision,
+    )?)
+}
+
+/// The parts of [`cache_stage`]'s cache (of `parts`) that this process claims first in
+/// `claims`, each built on this process's threads.
+fn cache_in_parts(
+    root: &DataRoot,
+    unihand: &RunUniHand,
+    task: Task,
+    parts: usize,
+    claims: &Path,
+) -> Result<()> {
+    for k in 0..parts {
+        if !experiments::arms::claim(claims, Path::new(&format!("cache-part-{k}")))? {
+            continue;
+        }
+        let t0 = std::time::Instant::now();
+        let spec = ShardSpec { shard: k, of: parts };
+        let bar = progress_bar("HM cache part [{bar:30}] {pos}/{len} clips, eta {eta}");
+        let dir = experiments::cache_job::build_part_for_run(
+            root,
+            &unihand.trained.model,
+            &unihand.dir,
+            task_steps(task),
+            Default::default(),
+            unihand.precision,
+            spec,
+            &mut |d, n| {
+                bar.set_length(n as u64);
+                bar.set_position(d as u64);
+            },
+        )?;
+        bar.finish_and_clear();
+        eprintln!(
+            "HM cache part {k} of {parts} in {}, {:.1} s",
+            spec.dir(&dir).display(),
+            t0.elapsed().as_secs_f64()
+        );
+    }
+    Ok(())
+}
+
+/// Whether every one of the `parts` parts of [`cache_stage`]'s cache is finished.
+fn cache_parts_finished(
+    root: &DataRoot,
+    unihand: &RunUniHand,
+    task: Task,
+    parts: usize,
+) -> Result<bool> {
+    let dir = run_cache_dir(root, unihand, task)?;
+    Ok((0..parts).all(|k| {
+        experiments::cache_job::part_finished(&dir, ShardSpec { shard: k, of: parts })
+    }))
+}
+
+fn run_cache_dir(root: &DataRoot, unihand: &RunUniHand, task: Task) -> Result<PathBuf> {
+    Ok(experiments::cache_job::run_cache_dir(
+        root,
+        &unihand.trained.model,
+        &unihand.dir,
+        task_steps(task),
+        Default::default(),
+        unihand.precision,
+    )?)
+}
+
+/// The finished parts merged into [`cache_stage`]'s cache (which then reuses it).
+fn merge_cache_parts(root: &DataRoot, unihand: &RunUniHand, task: Task, parts: usize) -> Result<()> {
+    if parts == 0 {
+        return Ok(());
+    }
+    let dir = run_cache_dir(root, unihand, task)?;
+    let s = experiments::cache_job::merge_run_cache(&dir)
+        .with_context(|| format!("merging the parts of {}", dir.display()))?;
+    eprintln!(
+        "HM cache: {} clips merged from {} parts into {}",
+        s.clips,
+        s.parts,
+        dir.display()
+    );
+    Ok(())
+}
+
 /// [`cache_stage`] for some clips only (`None`: every clip of both splits), by a Uni-Hand (its
 /// model, its folder, the precision of the products).
 pub(super) fn cache_of_clips(
@@ -876,11 +1111,7 @@ pub(super) fn cache_of_clips(
     pooling: feature_cache::pooling::Pooling,
     clips: Option<&[rulstm::Segment]>,
 ) -> Result<HmCache> {
-    use experiments::cache_job::StepSet;
-    let steps = match task {
-        Task::Anticipation => StepSet::Anticipation,
-        Task::EarlyRecognition => StepSet::EarlyRecognition,
-    };
+    let steps = task_steps(task);
     let t0 = std::time::Instant::now();
     let bar = progress_bar("HM cache [{bar:30}] {pos}/{len} clips, eta {eta}");
     let mut shown = |d: usize, n: usize| {
@@ -1060,12 +1291,19 @@ fn arms_stage(
     args: &RunArgs,
     p: &Prepared,
     extra: &[(Arm, &AddedFeatures)],
-    task: Option<ShardSpec>,
+    share: experiments::arms::Share,
 ) -> Result<ArmResults> {
     let bar = progress_bar("RU-LSTM arms [{bar:30}] {pos}/{len}, eta {eta}");
     let jobs = (2 + extra.len()) * args.seeds;
-    let share = task.map_or(jobs, |t| (t.shard..jobs).step_by(t.of).count());
-    bar.set_length(share as u64);
+    let mine = match &share {
+        experiments::arms::Share::All => jobs,
+        experiments::arms::Share::Task(t) => (t.shard..jobs).step_by(t.of).count(),
+        // at most the ones left; other workers take some
+        experiments::arms::Share::Claimed(_) => {
+            experiments::arms::trainings_left(&p.out, &args.arms_list(), args.seeds)
+        }
+    };
+    bar.set_length(mine as u64);
     let arms = experiments::arms::train_arms(
         &p.root,
         &p.sequences,
@@ -1080,7 +1318,7 @@ fn arms_stage(
         experiments::arms::ArmWork {
             device: args.device.tch(),
             precision: args.precision,
-            task,
+            share,
         },
         &mut |r| {
             // suspend, not println: a hidden bar (stderr not a terminal) drops println's lines
