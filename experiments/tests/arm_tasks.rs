@@ -87,10 +87,35 @@ fn arm_tasks_and_workers_give_the_report_of_one_run() {
     ok(&run(dir.path(), &data, &shared, &[]));
     assert_eq!(results(&shared), results(&whole));
 
+    // two workers from an empty .cache/: the first trains the vanilla arms while this process
+    // trains Uni-Hand, both build the cache in parts, and the merged cache is the one-process
+    // build, byte for byte
+    let fresh = dir.path().join("fresh");
+    std::fs::create_dir_all(&fresh).unwrap();
     let workers = dir.path().join("workers");
-    ok(&run(dir.path(), &data, &workers, &["--workers", "2"]));
+    ok(&run(&fresh, &data, &workers, &["--workers", "2"]));
     assert!(workers.join("workers/worker-1.log").exists());
+    let first = std::fs::read_to_string(workers.join("workers/worker-0.log")).unwrap();
+    assert!(
+        first.contains("vanilla seed 0") && first.contains("waiting for Uni-Hand"),
+        "{first}"
+    );
     assert_eq!(results(&workers), results(&whole));
+    let cache_of = |cwd: &Path| {
+        let hm = std::fs::read_dir(cwd.join(".cache/hm")).unwrap();
+        let dirs: Vec<_> = hm.flatten().map(|e| e.path()).collect();
+        assert_eq!(dirs.len(), 1, "{dirs:?}");
+        dirs[0].clone()
+    };
+    let (parts, one) = (cache_of(&fresh), cache_of(dir.path()));
+    assert!(parts.join("part-1-of-2/part.json").exists());
+    for shard in ["shard-00000.h5", "shards.json", "cache.json"] {
+        assert_eq!(
+            std::fs::read(parts.join(shard)).unwrap(),
+            std::fs::read(one.join(shard)).unwrap(),
+            "{shard}"
+        );
+    }
 
     // without --workers: one worker per core, at most one per training (4 here)
     let auto = dir.path().join("auto");

@@ -197,10 +197,12 @@ pub struct RunArgs {
     /// a job array, so that its tasks reuse them instead of training them side by side.
     #[arg(long, conflicts_with_all = ["arm_task", "workers"])]
     pub prepare_only: bool,
-    /// Train the arms in N child processes of one libtorch thread each (`--arm-task k/N`), after
-    /// this process has trained Uni-Hand and built the caches; then evaluate and report. Without
-    /// it: one per CPU core, at most one per (seed, arm) training still to train, on the CPU only
-    /// (each holds the run's sequences in memory; `--workers 1` trains in this process).
+    /// Train the arms in N child processes of one libtorch thread each, which take the
+    /// trainings as they free up: up to N - 1 train the vanilla arms while this process trains
+    /// Uni-Hand on the threads left, the cache is built in parts by the free processes, then the
+    /// rest join; then evaluate and report. Without it: one per CPU core, at most one per
+    /// (seed, arm) training still to train, on the CPU only (each holds the run's sequences in
+    /// memory; `--workers 1` trains in this process).
     #[arg(long, value_name = "N", value_parser = super::positive)]
     pub workers: Option<usize>,
     /// Where Uni-Hand, the cache build, the RU-LSTM arms and the probes run: cpu, cuda or
@@ -696,6 +698,10 @@ fn run_claiming_worker(args: RunArgs, claims: &Path) -> Result<()> {
     }
     super::run_workers::wait_until_prepared(claims)?;
     let p = prepare_rest(&args, base, &mut |_, _| Ok(()))?;
+    // the probes are the longest single job: the first free worker fits them for the report
+    if experiments::arms::claim(claims, Path::new("probes"))? {
+        probe_stage(&args, &p)?;
+    }
     let extra_refs: Vec<(Arm, &AddedFeatures)> = p.extra.iter().map(|(a, f)| (*a, f)).collect();
     let arms = arms_stage(&args, &p, &extra_refs, work.share)?;
     eprintln!(
@@ -742,7 +748,7 @@ fn worker_count(on_cpu: bool, cores: usize, trainings_left: usize) -> usize {
 fn finish(args: RunArgs, p: Prepared, t0: std::time::Instant) -> Result<RunOutcome> {
     let task = args.protocol.task();
     let branch = args.branch.name();
-    let probes = probe_stage(&args, &p.root, &p.sequences, &p.added);
+    let probes = probe_stage(&args, &p)?;
     let extra_refs: Vec<(Arm, &AddedFeatures)> = p.extra.iter().map(|(a, f)| (*a, f)).collect();
     let arms = arms_stage(&args, &p, &extra_refs, experiments::arms::Share::All)?;
     let comparison = experiments::report::paired_table(
@@ -1336,39 +1342,49 @@ fn arms_stage(
 }
 
 /// The linear probes on the run's own tensors at each reported step: the features alone (the
-/// baseline row), with the HM features concatenated, and with them added as the enhanced arm.
-fn probe_stage(
-    args: &RunArgs,
-    root: &DataRoot,
-    sequences: &BranchData,
-    added: &AddedFeatures,
-) -> Vec<experiments::probe::ProbeStep> {
+/// baseline row), with the HM features concatenated, and with them added as the enhanced arm;
+/// saved in `OUT/probes.json` with their inputs' digest and reused by a rerun or the report
+/// after a worker fitted them.
+fn probe_stage(args: &RunArgs, p: &Prepared) -> Result<Vec<experiments::probe::ProbeStep>> {
+    use experiments::probe::on_run::{load_probes, probe_inputs_digest, save_probes};
     let t0 = std::time::Instant::now();
     let labels = args
         .protocol
         .task()
         .step_labels(&rulstm::SamplerConfig::default());
-    let t = sequences.train.features.size()[1] as usize;
+    let t = p.sequences.train.features.size()[1] as usize;
     let steps: Vec<(usize, f64)> = labels
         .iter()
         .enumerate()
         .filter(|(s, _)| args.protocol.steps().keep(*s, labels.len()))
         .map(|(s, &l)| (t - labels.len() + s, l))
         .collect();
+    let classes = p.root.annotations.actions.num_actions();
+    let inputs = probe_inputs_digest(&p.sequences, &p.added, classes, &steps, 0);
+    let path = p.out.join("probes.json");
+    if let Some(probes) = load_probes(&path, &inputs) {
+        eprintln!(
+            "linear probes at {} steps: reused from {}",
+            probes.len(),
+            path.display()
+        );
+        return Ok(probes);
+    }
     let probes = experiments::probe::probe_steps(
-        sequences,
-        added,
-        root.annotations.actions.num_actions(),
+        &p.sequences,
+        &p.added,
+        classes,
         &steps,
         0,
         args.device.tch(),
     );
+    save_probes(&path, &inputs, &probes).with_context(|| format!("writing {}", path.display()))?;
     eprintln!(
         "linear probes (features; + HM concatenated; + HM added) at {} steps: {:.1} s",
         probes.len(),
         t0.elapsed().as_secs_f64()
     );
-    probes
+    Ok(probes)
 }
 
 pub(super) fn progress_bar(template: &str) -> indicatif::ProgressBar {

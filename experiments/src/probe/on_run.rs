@@ -12,7 +12,7 @@ use tch::{Device, Kind, Tensor};
 
 /// A paired gain over validation clips, in points: mean and 95 % t interval of the per-clip
 /// differences of top-5 hits.
-#[derive(Debug, Clone, Copy, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ClipGain {
     pub mean: f64,
     pub ci95: (f64, f64),
@@ -36,7 +36,7 @@ impl ClipGain {
 }
 
 /// The probes at one reported step.
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ProbeStep {
     /// The step's label: anticipation time (s) or observed fraction.
     pub time_s: f64,
@@ -132,6 +132,58 @@ pub fn probe_steps(
             }
         })
         .collect()
+}
+
+/// What [`probe_steps`] reads, as a digest: the three parts' sequences, the added features, the
+/// steps, the classes and the seed (a saved result is reused only for the same digest).
+pub fn probe_inputs_digest(
+    data: &BranchData,
+    added: &AddedFeatures,
+    classes: usize,
+    steps: &[(usize, f64)],
+    seed: i64,
+) -> String {
+    use crate::arms::inputs::{sequences_digest, tensor_hex};
+    let parts = [
+        sequences_digest(&data.train),
+        sequences_digest(&data.selection),
+        sequences_digest(&data.val),
+        tensor_hex(&added.train),
+        tensor_hex(&added.selection),
+        tensor_hex(&added.val),
+        format!("{steps:?} {classes} {seed}"),
+    ];
+    let bytes: Vec<&[u8]> = parts.iter().map(|p| p.as_bytes()).collect();
+    crate::data_root::fingerprint(&bytes)
+}
+
+/// Probes saved with the digest of their inputs ([`probe_inputs_digest`]).
+#[derive(serde::Serialize, serde::Deserialize)]
+struct SavedProbes {
+    inputs: String,
+    probes: Vec<ProbeStep>,
+}
+
+/// The probes saved in `path` by [`save_probes`] for these inputs; `None` when the file is
+/// missing, unreadable or was written for other inputs (they are then fitted again).
+pub fn load_probes(path: &std::path::Path, inputs: &str) -> Option<Vec<ProbeStep>> {
+    let text = std::fs::read_to_string(path).ok()?;
+    let saved: SavedProbes = serde_json::from_str(&text).ok()?;
+    (saved.inputs == inputs).then_some(saved.probes)
+}
+
+/// Writes the probes and their inputs' digest to `path` atomically.
+pub fn save_probes(
+    path: &std::path::Path,
+    inputs: &str,
+    probes: &[ProbeStep],
+) -> std::io::Result<()> {
+    let saved = SavedProbes {
+        inputs: inputs.to_string(),
+        probes: probes.to_vec(),
+    };
+    let text = serde_json::to_string_pretty(&saved).map_err(std::io::Error::other)?;
+    common::fs::write_atomic(path, text.as_bytes())
 }
 
 /// The class prior's top-5 accuracy: the share of `val`'s clips whose label is one of the five
