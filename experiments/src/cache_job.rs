@@ -494,39 +494,6 @@ fn run_clips(root: &DataRoot) -> Vec<rulstm::Segment> {
         .collect()
 }
 
-/// Whether [`build_for_run`]'s cache is finished: in its folder with the requested meta and
-/// every clip. A run then reuses it and builds no parts.
-pub fn run_cache_finished(
-    root: &DataRoot,
-    model: &UniHand,
-    unihand_dir: &Path,
-    steps: StepSet,
-    pooling: Pooling,
-    precision: Precision,
-) -> Result<bool, CacheJobError> {
-    let (dir, meta) = run_cache_location(root, model, unihand_dir, steps, pooling, precision)?;
-    let all = run_clips(root);
-    Ok(HmCache::open(&dir)
-        .is_ok_and(|c| c.check(&meta).is_ok() && c.len() == kept_clips(&all).len()))
-}
-
-/// [`build_for_run`]'s cache folder.
-pub fn run_cache_dir(
-    root: &DataRoot,
-    model: &UniHand,
-    unihand_dir: &Path,
-    steps: StepSet,
-    pooling: Pooling,
-    precision: Precision,
-) -> Result<PathBuf, CacheJobError> {
-    Ok(run_cache_location(root, model, unihand_dir, steps, pooling, precision)?.0)
-}
-
-/// Whether part `shard` of the cache in `dir` ([`build_part_for_run`]) is finished.
-pub fn part_finished(dir: &Path, shard: ShardSpec) -> bool {
-    PartRecord::read(&shard.dir(dir)).is_ok_and(|r| r.is_some())
-}
-
 /// Where [`build_for_clips`] keeps the cache of a Uni-Hand folder, steps, pooling and
 /// precision, and the meta it must have.
 fn run_cache_location(
@@ -562,36 +529,70 @@ fn run_cache_location(
     Ok((dir, meta))
 }
 
-/// Part `shard` of [`build_for_run`]'s cache, into its folder's `part-K-of-N/` (resumed when
-/// begun, nothing to do when finished): processes on one machine build the parts side by side,
-/// and [`merge_run_cache`] makes of them the cache [`build_for_run`] would have built. Returns
-/// the cache folder.
-#[allow(clippy::too_many_arguments)]
-pub fn build_part_for_run(
-    root: &DataRoot,
-    model: &UniHand,
-    unihand_dir: &Path,
-    steps: StepSet,
-    pooling: Pooling,
-    precision: Precision,
-    shard: ShardSpec,
-    progress: &mut dyn FnMut(usize, usize),
-) -> Result<PathBuf, CacheJobError> {
-    let (dir, meta) = run_cache_location(root, model, unihand_dir, steps, pooling, precision)?;
-    let all = run_clips(root);
-    let opts = BuildOptions {
-        shard: Some(shard),
-        ..BuildOptions::default()
-    };
-    build(root, model, meta, &all, &dir, &opts, progress)?;
-    Ok(dir)
+/// [`build_for_run`]'s cache of one Uni-Hand: which steps, pooled how, at which precision. Its
+/// parts can be built side by side by processes on one machine (`run`'s workers) and merged
+/// into the cache [`build_for_run`] builds.
+pub struct RunCache<'a> {
+    pub root: &'a DataRoot,
+    pub model: &'a UniHand,
+    pub unihand_dir: &'a Path,
+    pub steps: StepSet,
+    pub pooling: Pooling,
+    pub precision: Precision,
 }
 
-/// Merges the finished parts of [`build_part_for_run`] into the cache folder `dir`, in the
-/// unsharded build's shards.
-pub fn merge_run_cache(dir: &Path) -> Result<feature_cache::merge::MergeSummary, CacheJobError> {
-    Ok(feature_cache::merge::merge(
-        dir,
-        BuildOptions::default().clips_per_shard,
-    )?)
+impl RunCache<'_> {
+    fn location(&self) -> Result<(PathBuf, CacheMeta), CacheJobError> {
+        run_cache_location(
+            self.root,
+            self.model,
+            self.unihand_dir,
+            self.steps,
+            self.pooling,
+            self.precision,
+        )
+    }
+
+    /// The cache's folder.
+    pub fn dir(&self) -> Result<PathBuf, CacheJobError> {
+        Ok(self.location()?.0)
+    }
+
+    /// Whether the cache is finished: in its folder with the requested meta and every clip.
+    pub fn finished(&self) -> Result<bool, CacheJobError> {
+        let (dir, meta) = self.location()?;
+        let all = run_clips(self.root);
+        Ok(HmCache::open(&dir)
+            .is_ok_and(|c| c.check(&meta).is_ok() && c.len() == kept_clips(&all).len()))
+    }
+
+    /// Builds part `shard` into the folder's `part-K-of-N/` (resumed when begun, nothing to do
+    /// when finished); returns the part's folder.
+    pub fn build_part(
+        &self,
+        shard: ShardSpec,
+        progress: &mut dyn FnMut(usize, usize),
+    ) -> Result<PathBuf, CacheJobError> {
+        let (dir, meta) = self.location()?;
+        let opts = BuildOptions {
+            shard: Some(shard),
+            ..BuildOptions::default()
+        };
+        let all = run_clips(self.root);
+        build(self.root, self.model, meta, &all, &dir, &opts, progress)?;
+        Ok(shard.dir(&dir))
+    }
+
+    /// Whether part `shard` is finished.
+    pub fn part_finished(&self, shard: ShardSpec) -> Result<bool, CacheJobError> {
+        Ok(PartRecord::read(&shard.dir(&self.dir()?)).is_ok_and(|r| r.is_some()))
+    }
+
+    /// Merges the finished parts into the cache, in the unsharded build's shards.
+    pub fn merge(&self) -> Result<feature_cache::merge::MergeSummary, CacheJobError> {
+        Ok(feature_cache::merge::merge(
+            &self.dir()?,
+            BuildOptions::default().clips_per_shard,
+        )?)
+    }
 }

@@ -714,7 +714,10 @@ mod tests {
         assert!(!share.takes(0, &seed0).unwrap(), "claimed once only");
         write_state(out, "enhanced-seed0", 40, 39);
         let done = checkpoint_dir(out, None, Arm::Enhanced, 0);
-        assert!(!share.takes(1, &done).unwrap(), "finished: nobody trains it");
+        assert!(
+            !share.takes(1, &done).unwrap(),
+            "finished: nobody trains it"
+        );
         assert!(!claims.join("enhanced-seed0").exists());
         // a claims folder that cannot be written is an error naming it
         let e = Share::Claimed(out.join("missing"))

@@ -611,10 +611,16 @@ pub fn run_command(args: RunArgs) -> Result<()> {
     }
     let t0 = std::time::Instant::now();
     let base = base_stage(&args)?;
-    let n = args.workers.unwrap_or_else(|| auto_workers(&args, &base.out));
+    let n = args
+        .workers
+        .unwrap_or_else(|| auto_workers(&args, &base.out));
     if n == 1 {
-        return finish(args.clone(), prepare_rest(&args, base, &mut |_, _| Ok(()))?, t0)
-            .map(|_| ());
+        return finish(
+            args.clone(),
+            prepare_rest(&args, base, &mut |_, _| Ok(()))?,
+            t0,
+        )
+        .map(|_| ());
     }
     // The vanilla arms need no Uni-Hand: up to n - 1 workers train them while this process
     // trains Uni-Hand on the threads left; the cache is then built in parts by this process and
@@ -636,16 +642,22 @@ pub fn run_command(args: RunArgs) -> Result<()> {
             return Ok(());
         }
         tch::set_num_threads(1);
-        let parts = match cache_finished(root, unihand, args.protocol.task())? {
-            true => 0,
-            false => early + 1,
-        };
+        let cache = run_cache(root, unihand, args.protocol.task());
+        if cache.finished()? {
+            return workers.unihand_trained(0);
+        }
+        let parts = early + 1;
         workers.unihand_trained(parts)?;
-        cache_in_parts(root, unihand, args.protocol.task(), parts, workers.claims())?;
-        workers.wait_for_parts(|| {
-            cache_parts_finished(root, unihand, args.protocol.task(), parts)
-        })?;
-        merge_cache_parts(root, unihand, args.protocol.task(), parts)
+        cache_in_parts(&cache, parts, workers.claims())?;
+        workers.wait_for_parts(|| cache_parts_finished(&cache, parts))?;
+        let merged = cache.merge()?;
+        eprintln!(
+            "HM cache: {} clips merged from {} parts into {}",
+            merged.clips,
+            merged.parts,
+            cache.dir()?.display()
+        );
+        Ok(())
     });
     tch::set_num_threads(threads);
     let p = match p {
@@ -694,7 +706,8 @@ fn run_claiming_worker(args: RunArgs, claims: &Path) -> Result<()> {
     if let Some(parts) = super::run_workers::wait_for_unihand(claims)? {
         // the parent builds the cache in parts: take those still unclaimed
         let unihand = unihand_stage(&args, &base.root, &base.splits)?;
-        cache_in_parts(&base.root, &unihand, args.protocol.task(), parts, claims)?;
+        let cache = run_cache(&base.root, &unihand, args.protocol.task());
+        cache_in_parts(&cache, parts, claims)?;
     }
     super::run_workers::wait_until_prepared(claims)?;
     let p = prepare_rest(&args, base, &mut |_, _| Ok(()))?;
@@ -1016,24 +1029,26 @@ fn task_steps(task: Task) -> experiments::cache_job::StepSet {
     }
 }
 
-/// Whether [`cache_stage`]'s cache is built (then no part is).
-fn cache_finished(root: &DataRoot, unihand: &RunUniHand, task: Task) -> Result<bool> {
-    Ok(experiments::cache_job::run_cache_finished(
+/// [`cache_stage`]'s cache, to be built in parts.
+fn run_cache<'a>(
+    root: &'a DataRoot,
+    unihand: &'a RunUniHand,
+    task: Task,
+) -> experiments::cache_job::RunCache<'a> {
+    experiments::cache_job::RunCache {
         root,
-        &unihand.trained.model,
-        &unihand.dir,
-        task_steps(task),
-        Default::default(),
-        unihand.precision,
-    )?)
+        model: &unihand.trained.model,
+        unihand_dir: &unihand.dir,
+        steps: task_steps(task),
+        pooling: Default::default(),
+        precision: unihand.precision,
+    }
 }
 
-/// The parts of [`cache_stage`]'s cache (of `parts`) that this process claims first in
-/// `claims`, each built on this process's threads.
+/// The parts of `cache` (of `parts`) that this process claims first in `claims`, each built on
+/// this process's threads.
 fn cache_in_parts(
-    root: &DataRoot,
-    unihand: &RunUniHand,
-    task: Task,
+    cache: &experiments::cache_job::RunCache,
     parts: usize,
     claims: &Path,
 ) -> Result<()> {
@@ -1042,16 +1057,12 @@ fn cache_in_parts(
             continue;
         }
         let t0 = std::time::Instant::now();
-        let spec = ShardSpec { shard: k, of: parts };
         let bar = progress_bar("HM cache part [{bar:30}] {pos}/{len} clips, eta {eta}");
-        let dir = experiments::cache_job::build_part_for_run(
-            root,
-            &unihand.trained.model,
-            &unihand.dir,
-            task_steps(task),
-            Default::default(),
-            unihand.precision,
-            spec,
+        let dir = cache.build_part(
+            ShardSpec {
+                shard: k,
+                of: parts,
+            },
             &mut |d, n| {
                 bar.set_length(n as u64);
                 bar.set_position(d as u64);
@@ -1060,52 +1071,24 @@ fn cache_in_parts(
         bar.finish_and_clear();
         eprintln!(
             "HM cache part {k} of {parts} in {}, {:.1} s",
-            spec.dir(&dir).display(),
+            dir.display(),
             t0.elapsed().as_secs_f64()
         );
     }
     Ok(())
 }
 
-/// Whether every one of the `parts` parts of [`cache_stage`]'s cache is finished.
-fn cache_parts_finished(
-    root: &DataRoot,
-    unihand: &RunUniHand,
-    task: Task,
-    parts: usize,
-) -> Result<bool> {
-    let dir = run_cache_dir(root, unihand, task)?;
-    Ok((0..parts).all(|k| {
-        experiments::cache_job::part_finished(&dir, ShardSpec { shard: k, of: parts })
-    }))
-}
-
-fn run_cache_dir(root: &DataRoot, unihand: &RunUniHand, task: Task) -> Result<PathBuf> {
-    Ok(experiments::cache_job::run_cache_dir(
-        root,
-        &unihand.trained.model,
-        &unihand.dir,
-        task_steps(task),
-        Default::default(),
-        unihand.precision,
-    )?)
-}
-
-/// The finished parts merged into [`cache_stage`]'s cache (which then reuses it).
-fn merge_cache_parts(root: &DataRoot, unihand: &RunUniHand, task: Task, parts: usize) -> Result<()> {
-    if parts == 0 {
-        return Ok(());
+/// Whether every one of the `parts` parts of `cache` is finished.
+fn cache_parts_finished(cache: &experiments::cache_job::RunCache, parts: usize) -> Result<bool> {
+    for k in 0..parts {
+        if !cache.part_finished(ShardSpec {
+            shard: k,
+            of: parts,
+        })? {
+            return Ok(false);
+        }
     }
-    let dir = run_cache_dir(root, unihand, task)?;
-    let s = experiments::cache_job::merge_run_cache(&dir)
-        .with_context(|| format!("merging the parts of {}", dir.display()))?;
-    eprintln!(
-        "HM cache: {} clips merged from {} parts into {}",
-        s.clips,
-        s.parts,
-        dir.display()
-    );
-    Ok(())
+    Ok(true)
 }
 
 /// [`cache_stage`] for some clips only (`None`: every clip of both splits), by a Uni-Hand (its

@@ -189,11 +189,14 @@ pub(super) fn wait_for_unihand(claims: &Path) -> Result<Option<usize>> {
         return Ok(None);
     }
     let path = claims.join(UNIHAND);
-    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    let parts: usize = text
-        .trim()
-        .parse()
-        .with_context(|| format!("{}: `{text}` is not a number of cache parts", path.display()))?;
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let parts: usize = text.trim().parse().with_context(|| {
+        format!(
+            "{}: `{text}` is not a number of cache parts",
+            path.display()
+        )
+    })?;
     Ok((parts > 0).then_some(parts))
 }
 

@@ -261,5 +261,30 @@ mod tests {
         assert!(p.concatenated_top5 > 0.97, "{p:?}");
         assert!(p.concatenated_gain.ci95.0 > 5.0, "{p:?}");
         assert!(p.added_gain.mean < p.concatenated_gain.mean / 2.0, "{p:?}");
+
+        // saved with their inputs' digest, reused for the same inputs only
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("probes.json");
+        let inputs = probe_inputs_digest(&data, &added, 12, &[(1, 0.25)], 0);
+        save_probes(&path, &inputs, std::slice::from_ref(p)).unwrap();
+        assert_eq!(
+            load_probes(&path, &inputs).as_deref(),
+            Some(std::slice::from_ref(p))
+        );
+        let other_step = probe_inputs_digest(&data, &added, 12, &[(0, 0.25)], 0);
+        let other_added = AddedFeatures {
+            val: &added.val * 2.0,
+            ..added
+        };
+        let other_features = probe_inputs_digest(&data, &other_added, 12, &[(1, 0.25)], 0);
+        for other in [other_step, other_features] {
+            assert_ne!(other, inputs);
+            assert!(load_probes(&path, &other).is_none());
+        }
+        std::fs::write(&path, "{").unwrap();
+        assert!(
+            load_probes(&path, &inputs).is_none(),
+            "unreadable: fitted again"
+        );
     }
 }
