@@ -9,7 +9,7 @@
 
 use common::precision::Precision;
 use experiments::arms::{load_branch, train_arms, RuLstmPreset};
-use experiments::cache_job::{build_for_run, StepSet};
+use experiments::cache_job::{RunCache, StepSet};
 use experiments::data_root::DataRoot;
 use experiments::fusion::{AddedFeatures, Control, HmScaling, InjectionForm};
 use experiments::report::{paired_table, Steps};
@@ -53,15 +53,15 @@ fn main() -> anyhow::Result<()> {
     );
     // the HM cache of the anticipation steps, every clip (reused when built)
     let model = &unihand.trained.model;
-    let (cache, _) = build_for_run(
-        &root,
+    let (cache, _) = RunCache {
+        root: &root,
         model,
-        &unihand.dir,
-        StepSet::Anticipation,
-        Default::default(),
+        unihand_dir: &unihand.dir,
+        steps: StepSet::Anticipation,
+        pooling: Default::default(),
         precision,
-        &mut |_, _| {},
-    )?;
+    }
+    .build(None, &mut |_, _| {})?;
     // the features the enhanced arm adds: x + a, a centred with the fit part's mean
     let rgb = load_branch(&root, &splits, "rgb", Task::Anticipation)?;
     let added = AddedFeatures::prepare(

@@ -421,60 +421,6 @@ pub fn sampler_frame(s: &rulstm::Segment, m: Moment, sc: &rulstm::SamplerConfig)
     }
 }
 
-/// The cache stage of a run: the cache of `steps` for both splits, built with the run's Uni-Hand
-/// (from `unihand_dir`) and `pooling` into `.cache/hm/`, or reused when finished. It is keyed by the Uni-Hand
-/// folder (preset, data, config) and the weights: two configs that train identical weights (a new
-/// field at its default) still get their own caches; a bf16 build (products at `precision`) gets
-/// its own folder too. `progress(done, total)` in clips.
-pub fn build_for_run(
-    root: &DataRoot,
-    model: &UniHand,
-    unihand_dir: &Path,
-    steps: StepSet,
-    pooling: Pooling,
-    precision: Precision,
-    progress: &mut dyn FnMut(usize, usize),
-) -> Result<(HmCache, BuildSummary), CacheJobError> {
-    let all = run_clips(root);
-    build_for_clips(
-        root,
-        model,
-        unihand_dir,
-        steps,
-        pooling,
-        precision,
-        &all,
-        progress,
-    )
-}
-
-/// [`build_for_run`] for some clips only (a cross-fitting fold's held-out clips): same folder
-/// (a feature depends only on the model and the clip), so a later build of more clips resumes it.
-pub fn build_for_clips(
-    root: &DataRoot,
-    model: &UniHand,
-    unihand_dir: &Path,
-    steps: StepSet,
-    pooling: Pooling,
-    precision: Precision,
-    clips: &[rulstm::Segment],
-    progress: &mut dyn FnMut(usize, usize),
-) -> Result<(HmCache, BuildSummary), CacheJobError> {
-    let (dir, meta) = run_cache_location(root, model, unihand_dir, steps, pooling, precision)?;
-    let summary = build(
-        root,
-        model,
-        meta.clone(),
-        clips,
-        &dir,
-        &BuildOptions::default(),
-        progress,
-    )?;
-    let cache = HmCache::open(&dir)?;
-    cache.check(&meta)?;
-    Ok((cache, summary))
-}
-
 /// The clips a build computes: those the RU-LSTM sampler keeps.
 fn kept_clips(segments: &[rulstm::Segment]) -> Vec<&rulstm::Segment> {
     let sc = rulstm::SamplerConfig::default();
@@ -484,7 +430,7 @@ fn kept_clips(segments: &[rulstm::Segment]) -> Vec<&rulstm::Segment> {
         .collect()
 }
 
-/// The clips of both splits, as [`build_for_run`] builds them.
+/// The clips of both splits, as [`RunCache::build`] builds them by default.
 fn run_clips(root: &DataRoot) -> Vec<rulstm::Segment> {
     root.annotations
         .training
@@ -494,7 +440,7 @@ fn run_clips(root: &DataRoot) -> Vec<rulstm::Segment> {
         .collect()
 }
 
-/// Where [`build_for_clips`] keeps the cache of a Uni-Hand folder, steps, pooling and
+/// Where [`RunCache::build`] keeps the cache of a Uni-Hand folder, steps, pooling and
 /// precision, and the meta it must have.
 fn run_cache_location(
     root: &DataRoot,
@@ -529,9 +475,12 @@ fn run_cache_location(
     Ok((dir, meta))
 }
 
-/// [`build_for_run`]'s cache of one Uni-Hand: which steps, pooled how, at which precision. Its
-/// parts can be built side by side by processes on one machine (`run`'s workers) and merged
-/// into the cache [`build_for_run`] builds.
+/// The cache stage of a run: the cache of one Uni-Hand (from `unihand_dir`) for both splits,
+/// which steps, pooled how, at which precision, in `.cache/hm/`. It is keyed by the Uni-Hand
+/// folder (preset, data, config) and the weights: two configs that train identical weights (a
+/// new field at its default) still get their own caches; a bf16 build (products at `precision`)
+/// gets its own folder too. Its parts can be built side by side by processes on one machine
+/// (`run`'s workers) and merged into the cache [`RunCache::build`] builds.
 pub struct RunCache<'a> {
     pub root: &'a DataRoot,
     pub model: &'a UniHand,
@@ -556,6 +505,38 @@ impl RunCache<'_> {
     /// The cache's folder.
     pub fn dir(&self) -> Result<PathBuf, CacheJobError> {
         Ok(self.location()?.0)
+    }
+
+    /// Builds the cache of `clips` (`None`: every clip of both splits), resuming a begun build
+    /// and reusing a finished one; a build of some clips only (a cross-fitting fold's held-out
+    /// clips) shares the folder, since a feature depends only on the model and the clip.
+    /// `progress(done, total)` in clips.
+    pub fn build(
+        &self,
+        clips: Option<&[rulstm::Segment]>,
+        progress: &mut dyn FnMut(usize, usize),
+    ) -> Result<(HmCache, BuildSummary), CacheJobError> {
+        let (dir, meta) = self.location()?;
+        let all;
+        let clips = match clips {
+            Some(c) => c,
+            None => {
+                all = run_clips(self.root);
+                &all
+            }
+        };
+        let summary = build(
+            self.root,
+            self.model,
+            meta.clone(),
+            clips,
+            &dir,
+            &BuildOptions::default(),
+            progress,
+        )?;
+        let cache = HmCache::open(&dir)?;
+        cache.check(&meta)?;
+        Ok((cache, summary))
     }
 
     /// Whether the cache is finished: in its folder with the requested meta and every clip.

@@ -1100,34 +1100,21 @@ pub(super) fn cache_of_clips(
     pooling: feature_cache::pooling::Pooling,
     clips: Option<&[rulstm::Segment]>,
 ) -> Result<HmCache> {
-    let steps = task_steps(task);
     let t0 = std::time::Instant::now();
     let bar = progress_bar("HM cache [{bar:30}] {pos}/{len} clips, eta {eta}");
     let mut shown = |d: usize, n: usize| {
         bar.set_length(n as u64);
         bar.set_position(d as u64);
     };
-    let (cache, summary) = match clips {
-        None => experiments::cache_job::build_for_run(
-            root,
-            model,
-            unihand_dir,
-            steps,
-            pooling,
-            precision,
-            &mut shown,
-        )?,
-        Some(clips) => experiments::cache_job::build_for_clips(
-            root,
-            model,
-            unihand_dir,
-            steps,
-            pooling,
-            precision,
-            clips,
-            &mut shown,
-        )?,
-    };
+    let (cache, summary) = experiments::cache_job::RunCache {
+        root,
+        model,
+        unihand_dir,
+        steps: task_steps(task),
+        pooling,
+        precision,
+    }
+    .build(clips, &mut shown)?;
     bar.finish_and_clear();
     eprintln!(
         "HM cache: {} clips ({} computed now) in {}, {:.1} s",
