@@ -38,6 +38,8 @@ fn run_writes_report_tables_and_plots() {
         "stationary",
         "Deviations from the paper",
         "| 1 |",
+        "Uni-Hand: 1 epoch on ",
+        "libtorch thread",
     ] {
         assert!(
             report.contains(needle),
@@ -49,6 +51,9 @@ fn run_writes_report_tables_and_plots() {
     assert_eq!(json["comparison"].as_array().unwrap().len(), 8);
     assert_eq!(json["results"].as_array().unwrap().len(), 4);
     assert!(json["provenance"]["experiments_version"].is_string());
+    // the thread count of each Uni-Hand epoch, which its floats depend on
+    let threads = json["unihand_training_threads"].as_array().unwrap();
+    assert!(!threads.is_empty() && threads.iter().all(|t| t.as_i64().unwrap() >= 1));
     let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
     assert_eq!(csv.lines().count(), 1 + 4 * 8 * 6);
     for png in [

@@ -31,6 +31,31 @@ pub struct HmfState {
     pub losses: Vec<f64>,
     pub adam_step: i64,
     pub sampler: Vec<Vec<f64>>,
+    /// libtorch's thread count during each epoch: the weights' floats depend on it (older
+    /// states: empty).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub threads: Vec<i32>,
+}
+
+impl HmfState {
+    /// The thread counts the epochs ran on, described: "1 libtorch thread", "2 libtorch
+    /// threads", "1 and 2 libtorch threads" (a resumed training), or "an unrecorded number of
+    /// libtorch threads".
+    pub fn threads_described(&self) -> String {
+        let mut t = self.threads.clone();
+        t.sort_unstable();
+        t.dedup();
+        let unit = if t == [1] { "thread" } else { "threads" };
+        match t.as_slice() {
+            [] => "an unrecorded number of libtorch threads".into(),
+            [one] => format!("{one} libtorch {unit}"),
+            many => {
+                let names: Vec<String> = many.iter().map(|n| n.to_string()).collect();
+                let (last, rest) = names.split_last().expect("two or more");
+                format!("{} and {last} libtorch threads", rest.join(", "))
+            }
+        }
+    }
 }
 
 fn ck(path: &Path, e: impl std::fmt::Display) -> HmfTrainError {
@@ -230,6 +255,7 @@ pub fn train(
         losses: Vec::new(),
         adam_step: 0,
         sampler: Vec::new(),
+        threads: Vec::new(),
     };
     let sp = dir.join("state.json");
     if resume && sp.exists() {
@@ -293,6 +319,7 @@ pub fn train(
         state.epochs_done = epoch + 1;
         state.adam_step = opt.step;
         state.sampler = sampler.state().clone();
+        state.threads.push(tch::get_num_threads());
         save(&dir.join("model.safetensors"), &sorted(vs.variables()))?;
         let mut adam: Vec<(String, Tensor)> = opt
             .m
@@ -314,4 +341,42 @@ pub fn train(
         .map_err(|e| ck(&sp, e))?;
     }
     Ok(state)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn state(threads: Vec<i32>) -> HmfState {
+        HmfState {
+            config: UniHandConfig::quick(8),
+            seed: 0,
+            epochs_done: threads.len(),
+            losses: vec![1.0; threads.len()],
+            adam_step: 0,
+            sampler: Vec::new(),
+            threads,
+        }
+    }
+
+    #[test]
+    fn the_thread_counts_are_described_and_an_older_state_still_reads() {
+        assert_eq!(state(vec![1]).threads_described(), "1 libtorch thread");
+        assert_eq!(state(vec![2, 2]).threads_described(), "2 libtorch threads");
+        assert_eq!(
+            state(vec![2, 1, 4]).threads_described(),
+            "1, 2 and 4 libtorch threads"
+        );
+        let mut old = serde_json::to_value(state(vec![])).unwrap();
+        assert!(
+            old.get("threads").is_none(),
+            "an empty record is not written"
+        );
+        old.as_object_mut().unwrap().remove("threads");
+        let back: HmfState = serde_json::from_value(old).unwrap();
+        assert_eq!(
+            back.threads_described(),
+            "an unrecorded number of libtorch threads"
+        );
+    }
 }

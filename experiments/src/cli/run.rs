@@ -796,6 +796,17 @@ fn finish(args: RunArgs, p: Prepared, t0: std::time::Instant) -> Result<RunOutco
         step_header: step_header(task),
         steps: args.protocol.steps(),
         trajectories: p.unihand.as_ref().map(|u| &u.trajectories),
+        unihand_training: p.unihand.as_ref().map(|u| {
+            let st = &u.trained.state;
+            format!(
+                "{} epoch{} on {} (its floats depend on the thread count), final loss {:.4}, in `{}`",
+                st.epochs_done,
+                if st.epochs_done == 1 { "" } else { "s" },
+                st.threads_described(),
+                st.losses.last().copied().unwrap_or(f64::NAN),
+                u.dir.display()
+            )
+        }),
         deviations: experiments::report::run::deviations(
             &p.preset,
             task,
@@ -976,6 +987,7 @@ fn unihand_stage(
     if args.precision == Precision::Bf16 && !dir.join("model.safetensors").exists() {
         eprintln!("note: Uni-Hand trains with bf16 products; in two measured training seeds the quick Uni-Hand trained so forecast no better than holding still (docs/runs.md, \"Precision\")");
     }
+    let reused = dir.join("state.json").exists();
     let t0 = std::time::Instant::now();
     let bar = progress_bar("Uni-Hand [{bar:30}] {pos}/{len} steps, loss {prefix}, eta {eta}");
     let unihand = experiments::unihand_job::train_for_run(
@@ -994,8 +1006,9 @@ fn unihand_stage(
     bar.finish_and_clear();
     let (t, state) = (&unihand.trajectories.validation, &unihand.trained.state);
     eprintln!(
-        "Uni-Hand: {} epochs, final loss {:.4}; trajectories: ADE {:.4} (CVH {:.4}, stationary {:.4}); {:.1} s ({})",
+        "Uni-Hand: {} epochs on {}, final loss {:.4}; trajectories: ADE {:.4} (CVH {:.4}, stationary {:.4}); {:.1} s ({})",
         state.epochs_done,
+        state.threads_described(),
         state.losses.last().copied().unwrap_or(f64::NAN),
         t.unihand.ade.mean,
         t.cvh.ade.mean,
@@ -1003,6 +1016,15 @@ fn unihand_stage(
         t0.elapsed().as_secs_f64(),
         dir.display()
     );
+    // a worker or job-array task never trains Uni-Hand: only the run's own process says this
+    let trains_here = args.arm_claims.is_none() && args.arm_task.is_none();
+    let now = tch::get_num_threads();
+    if trains_here && reused && state.threads.iter().any(|&t| t != now) {
+        eprintln!(
+            "note: reused a Uni-Hand trained on {}; this run would train it on {now} (its floats depend on the thread count, its folder key does not hold it: docs/runs.md)",
+            state.threads_described()
+        );
+    }
     Ok(unihand)
 }
 
@@ -1386,6 +1408,7 @@ fn write_outputs(
         "deviations": report.preset.deviations(args.protocol.task()), "results": results,
         "comparison": report.comparison.rows, "arms": args.arms_list(), "arm_comparisons": arm_comparisons,
         "unihand": unihand.map(|u| &u.cfg),
+        "unihand_training_threads": unihand.map(|u| &u.trained.state.threads),
         "splits": report.splits, "probe": report.probes, "class_prior_top5": report.class_prior,
         "trajectories": unihand.map(|u| &u.trajectories), "cache": cache.dir, "cross_fit": report.cross_fit,
         "device": report.device, "precision": args.precision.name(),

@@ -32,6 +32,9 @@ pub struct RunReport<'a> {
     pub steps: Steps,
     /// None when the HM features came from a given cache.
     pub trajectories: Option<&'a TrajectoryTable>,
+    /// How Uni-Hand trained (epochs, thread counts, final loss), described; None with a given
+    /// cache.
+    pub unihand_training: Option<String>,
     pub deviations: Vec<String>,
     /// The three splits, as `Splits::describe` gives them.
     pub splits: String,
@@ -106,6 +109,9 @@ impl RunReport<'_> {
                 "Not evaluated: the HM features came from a given cache (--cache).\n".into()
             }),
         ]);
+        if let Some(u) = &self.unihand_training {
+            lines.push(format!("Uni-Hand: {u}.\n"));
+        }
         if let Some(c) = self.cross_fit {
             lines.extend(["## Cross-fitting".into(), String::new(), c.markdown()]);
         }
