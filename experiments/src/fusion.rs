@@ -61,6 +61,9 @@ pub enum InjectionForm {
     /// `gate` plus one deviation per channel, x + (g + d) ⊙ (s a), all from 0: the shared part
     /// learns as fast as `gate`'s scalar, the deviations let channels differ.
     GateShared,
+    /// x + a + g (s ⊙ a): the paper's sum plus `gate`'s scalar from 0 on a at the features'
+    /// scale; the branch starts as x + a.
+    AddGate,
 }
 
 /// The ridge form's weight λ on ||W||² / 2 unless `--ridge-decay` says otherwise.
@@ -92,6 +95,9 @@ impl InjectionForm {
             }
             InjectionForm::GateShared => {
                 "x + (g + d) ⊙ (s a) (s fixed as in gate; a shared scalar g and per-channel deviations d, learned from 0)"
+            }
+            InjectionForm::AddGate => {
+                "x + a + g (s a) (the paper's sum, plus a scalar g learned from 0 on a rescaled by s = sd(x) / sd(a) per channel, fixed)"
             }
         }
     }
@@ -129,6 +135,9 @@ impl InjectionForm {
                 scale: matched_scale(features, added),
             }),
             InjectionForm::GateShared => Some(Injection::GateShared {
+                scale: matched_scale(features, added),
+            }),
+            InjectionForm::AddGate => Some(Injection::AddGate {
                 scale: matched_scale(features, added),
             }),
             InjectionForm::Ridge => Some(Injection::Ridge {

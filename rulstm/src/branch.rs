@@ -67,6 +67,12 @@ pub enum Injection {
     /// the gradient summed over channels, as `gate` does, and d lets channels differ; saved as the
     /// effective per-channel gate g + d (`adapter.gate` [F]).
     GateShared { scale: Vec<f32> },
+    /// x + a + g (s ⊙ a): the paper's sum kept, plus `gate`'s learned scalar on a rescaled to
+    /// the features' scale (`adapter.sum_gate`, from 0, named apart from `gate`'s so that an
+    /// export says which sum it enters; `adapter.scale` fixed). The branch starts as
+    /// x + a, so where the plain addition carries the latents it keeps them from the first
+    /// epoch, and where they are quiet against the features the gate can still turn them up.
+    AddGate { scale: Vec<f32> },
 }
 
 #[derive(Debug)]
@@ -80,6 +86,8 @@ enum Injector {
     /// [B, T, F]), per-channel deviations added to it (`gate-shared`) and the fixed per-channel
     /// scale.
     Gate(Tensor, Option<Tensor>, Tensor),
+    /// `add-gate`: the learned scalar gate and the fixed per-channel scale, on top of x + a.
+    AddGate(Tensor, Tensor),
 }
 
 /// One RU-LSTM branch, with an optional learned injection of added features.
@@ -139,6 +147,10 @@ impl Branch {
                     Tensor::from_slice(scale).to_device(p.device()),
                 )
             }
+            Injection::AddGate { scale } => Injector::AddGate(
+                (p / "adapter").var("sum_gate", &[1], nn::Init::Const(0.0)),
+                Tensor::from_slice(scale).to_device(p.device()),
+            ),
             Injection::Gated { scale } | Injection::Ridge { scale, .. } => {
                 let decay = match inj {
                     Injection::Ridge { decay, .. } => *decay,
@@ -176,6 +188,10 @@ impl Branch {
                 ("adapter.gate".into(), gate(g, d.as_ref()).detach().copy()),
                 ("adapter.scale".into(), scale.copy()),
             ],
+            Some(Injector::AddGate(g, scale)) => vec![
+                ("adapter.sum_gate".into(), g.detach().copy()),
+                ("adapter.scale".into(), scale.copy()),
+            ],
             Some(Injector::Gated(l, scale, _)) => vec![
                 ("adapter.weight".into(), l.ws.detach().copy()),
                 ("adapter.scale".into(), scale.copy()),
@@ -202,6 +218,8 @@ impl Branch {
             (Some(Injector::Gated(w, scale, _)), Some(a)) => x + w.forward(&(a * scale)),
             // g is [1], [T, 1] or [F]: it broadcasts over [B, T, F]
             (Some(Injector::Gate(g, d, scale)), Some(a)) => x + gate(g, d.as_ref()) * (a * scale),
+            // (x + a) first: at g = 0 the input is the paper's sum to the bit
+            (Some(Injector::AddGate(g, scale)), Some(a)) => x + a + g * (a * scale),
             _ => x.shallow_clone(),
         }
     }
@@ -418,6 +436,24 @@ mod tests {
             Vec::<f32>::try_from(&saved[0].1).expect("f32"),
             [1.5, 0.0, 0.5]
         );
+        // add-gate starts as the paper's sum x + a to the bit and adds g (s ⊙ a) on top
+        let (vs, b) = branch(Some(&Injection::AddGate {
+            scale: scale.clone(),
+        }));
+        let diff = run(&b, &x, Some(&a)) - run(&plain, &(&x + &a), None);
+        assert_eq!(diff.abs().max().double_value(&[]), 0.0);
+        tch::no_grad(|| {
+            variable(&vs, "adapter.sum_gate").copy_(&Tensor::from_slice(&[0.5f32]));
+        });
+        let diff = b.input(&x, Some(&a)) - (&x + &a + (&a * &s) * 0.5);
+        assert!(diff.abs().max().double_value(&[]) < 1e-6);
+        let names: Vec<String> = b
+            .injection_parameters()
+            .into_iter()
+            .map(|(n, _)| n)
+            .collect();
+        assert_eq!(names, ["adapter.sum_gate", "adapter.scale"]);
+        assert!(variable(&vs, "adapter.sum_gate").requires_grad());
         // ridge's penalty is (λ / 2) ||W||², whose gradient is SGD's weight decay λ W
         let ridge = Injection::Ridge { scale, decay: 0.1 };
         let (vs, ridge) = starts_plain(ridge, ["adapter.weight", "adapter.scale"]);

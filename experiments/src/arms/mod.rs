@@ -384,7 +384,9 @@ pub fn train_arm(
         seconds: t0.elapsed().as_secs_f64(),
         injection_gain: injection
             .iter()
-            .find(|(n, _)| n == "adapter.gain" || n == "adapter.gate")
+            .find(|(n, _)| {
+                ["adapter.gain", "adapter.gate", "adapter.sum_gate"].contains(&n.as_str())
+            })
             .map(|(_, g)| g.mean(tch::Kind::Double).double_value(&[])),
         injection_weight_norm: injection
             .iter()

@@ -448,6 +448,9 @@ fn write_injection(from: &Path, named: &[(String, tch::Tensor)], out: &Path) -> 
     let names: Vec<&str> = named.iter().map(|(n, _)| n.as_str()).collect();
     let form = match names.as_slice() {
         ["adapter.gain"] => "x + s a, s = adapter.gain (a scalar)",
+        ["adapter.sum_gate", "adapter.scale"] => {
+            "x + a + g (s ⊙ a), g = adapter.sum_gate (a scalar), s = adapter.scale [A]"
+        }
         n if n.contains(&"adapter.gate") && n.contains(&"adapter.scale") => {
             "x + g ⊙ (s ⊙ a), g = adapter.gate ([1]: one scalar; [T, 1]: one per step; [F]: one per channel; broadcast over [T, F]), s = adapter.scale [A]"
         }
@@ -459,7 +462,7 @@ fn write_injection(from: &Path, named: &[(String, tch::Tensor)], out: &Path) -> 
         }
         ["adapter.weight"] => "x + W a, W = adapter.weight [F, A]",
         _ => bail!(
-            "{}: not a learned injection (tensors {names:?}; expected adapter.gain, or adapter.weight with adapter.bias, adapter.scale or alone)",
+            "{}: not a learned injection (tensors {names:?}; expected adapter.gain, adapter.gate or adapter.sum_gate with adapter.scale, or adapter.weight with adapter.bias, adapter.scale or alone)",
             from.display()
         ),
     };
@@ -492,8 +495,9 @@ mod tests {
         let dir = tempfile::tempdir().expect("tempdir");
         let w = Tensor::zeros([4, 3], (Kind::Float, tch::Device::Cpu));
         let v = Tensor::ones([3], (Kind::Float, tch::Device::Cpu));
-        let cases: [(&[&str], &str); 5] = [
+        let cases: [(&[&str], &str); 6] = [
             (&["adapter.gain"], "x + s a"),
+            (&["adapter.sum_gate", "adapter.scale"], "x + a + g (s ⊙ a)"),
             (&["adapter.weight", "adapter.bias"], "x + W a + b"),
             (&["adapter.weight", "adapter.scale"], "x + W (s ⊙ a)"),
             (&["adapter.weight"], "x + W a,"),
