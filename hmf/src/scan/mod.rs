@@ -185,18 +185,24 @@ fn block<const W: usize>(p: &Parts, row: usize, e0: usize, y: &mut [f32]) {
 }
 
 /// Every channel of the batch rows whose outputs are `ys` (one [L, ED] slice each), from row
-/// `first`.
+/// `first`, in blocks of W channels (the rest one by one). Channels are independent, so the
+/// block width changes no bit of the output.
 #[inline(always)]
-fn rows(p: &Parts, first: usize, ys: &mut [f32]) {
-    let full = p.ed / LANES * LANES;
+fn rows_of<const W: usize>(p: &Parts, first: usize, ys: &mut [f32]) {
+    let full = p.ed / W * W;
     for (i, y) in ys.chunks_mut(p.l * p.ed).enumerate() {
-        for e0 in (0..full).step_by(LANES) {
-            block::<LANES>(p, first + i, e0, y);
+        for e0 in (0..full).step_by(W) {
+            block::<W>(p, first + i, e0, y);
         }
         for e0 in full..p.ed {
             block::<1>(p, first + i, e0, y);
         }
     }
+}
+
+#[inline(always)]
+fn rows(p: &Parts, first: usize, ys: &mut [f32]) {
+    rows_of::<LANES>(p, first, ys)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -205,11 +211,24 @@ unsafe fn rows_avx2(p: &Parts, first: usize, ys: &mut [f32]) {
     rows(p, first, ys)
 }
 
+/// 16 channels a block in AVX-512 registers: half the instructions of the AVX2 path.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn rows_avx512(p: &Parts, first: usize, ys: &mut [f32]) {
+    rows_of::<{ 2 * LANES }>(p, first, ys)
+}
+
 fn rows_best(p: &Parts, first: usize, ys: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU was just found to have AVX2, the only feature the function enables.
-        return unsafe { rows_avx2(p, first, ys) };
+    {
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU was just found to have AVX-512F, the only feature enabled.
+            return unsafe { rows_avx512(p, first, ys) };
+        }
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU was just found to have AVX2, the only feature the function enables.
+            return unsafe { rows_avx2(p, first, ys) };
+        }
     }
     rows(p, first, ys)
 }
@@ -224,14 +243,25 @@ fn scan_into(p: &Parts, batch: usize, y: &mut [f32]) {
     });
 }
 
-fn scan_flat(p: &Parts, batch: usize) -> Vec<f32> {
-    let mut y = vec![0f32; batch * p.l * p.ed];
-    scan_into(p, batch, &mut y);
-    y
-}
+/// A float32 CPU tensor's values read in place: the tensor made contiguous (no copy where it
+/// is), kept alive as long as its slice.
+struct InPlace(Tensor);
 
-fn floats(t: &Tensor) -> Vec<f32> {
-    Vec::<f32>::try_from(t.contiguous().view(-1)).expect("a float32 tensor")
+impl InPlace {
+    fn new(t: &Tensor) -> Self {
+        debug_assert!(t.kind() == Kind::Float && t.device() == Device::Cpu);
+        InPlace(t.contiguous())
+    }
+
+    fn values(&self) -> &[f32] {
+        let n = self.0.numel();
+        if n == 0 {
+            return &[];
+        }
+        // SAFETY: a contiguous float32 CPU tensor holds `n` f32 from its data pointer, and
+        // `self` owns a handle on its storage for the slice's life.
+        unsafe { std::slice::from_raw_parts(self.0.data_ptr() as *const f32, n) }
+    }
 }
 
 /// The fused scan for delta, x [B, L, ED], A [ED, N], B, C [B, L, N] and the skip term D x
@@ -255,32 +285,51 @@ pub fn selective_scan(
     if !applies || n > MAX_STATE {
         return None;
     }
+    // read in place and written in place: at a `paper` sampling visit these are [B, L, 4096]
+    // tensors, whose copies were serial work on the calling thread
     let (delta_v, x_v, a_t, b_v, c_v, dx_v) = (
-        floats(delta),
-        floats(x),
-        floats(&a.transpose(0, 1)),
-        floats(b),
-        floats(c),
-        floats(skip),
+        InPlace::new(delta),
+        InPlace::new(x),
+        InPlace::new(&a.transpose(0, 1)),
+        InPlace::new(b),
+        InPlace::new(c),
+        InPlace::new(skip),
     );
     let p = Parts {
-        delta: &delta_v,
-        x: &x_v,
-        a_t: &a_t,
-        b: &b_v,
-        c: &c_v,
-        dx: Some(&dx_v),
+        delta: delta_v.values(),
+        x: x_v.values(),
+        a_t: a_t.values(),
+        b: b_v.values(),
+        c: c_v.values(),
+        dx: Some(dx_v.values()),
         l: l as usize,
         ed: ed as usize,
         n,
     };
-    let y = scan_flat(&p, batch as usize);
-    Some(Tensor::from_slice(&y).view([batch, l, ed]))
+    let y = Tensor::empty([batch, l, ed], (Kind::Float, Device::Cpu));
+    let len = y.numel();
+    if len > 0 {
+        // SAFETY: `y` is a fresh contiguous float32 tensor of `len` values, written only here;
+        // the scan writes every one of them.
+        let out = unsafe { std::slice::from_raw_parts_mut(y.data_ptr() as *mut f32, len) };
+        scan_into(&p, batch as usize, out);
+    }
+    Some(y)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn scan_flat(p: &Parts, batch: usize) -> Vec<f32> {
+        let mut y = vec![0f32; batch * p.l * p.ed];
+        scan_into(p, batch, &mut y);
+        y
+    }
+
+    fn floats(t: &Tensor) -> Vec<f32> {
+        Vec::<f32>::try_from(t.contiguous().view(-1)).expect("a float32 tensor")
+    }
 
     #[test]
     fn the_polynomial_exp_is_within_two_ulp() {
@@ -381,10 +430,20 @@ mod tests {
             }
         });
         assert_eq!(one, split);
-        // the scalar path does lane for lane what the vector path does
+        // the scalar path does lane for lane what the vector paths do, at either block width
         let mut scalar = vec![0f32; one.len()];
         rows(&p, 0, &mut scalar);
         assert_eq!(one, scalar);
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            let mut avx2 = vec![0f32; one.len()];
+            // SAFETY: the CPU has AVX2
+            unsafe { rows_avx2(&p, 0, &mut avx2) };
+            assert_eq!(one, avx2);
+        }
+        let mut wide = vec![0f32; one.len()];
+        rows_of::<16>(&p, 0, &mut wide);
+        assert_eq!(one, wide);
     }
 
     #[test]
