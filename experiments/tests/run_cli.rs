@@ -159,6 +159,12 @@ fn run_writes_report_tables_and_plots() {
     }
     // the probes say where the hand signal goes, at every reported step
     assert!(report.contains("Where the hand signal goes"), "{report}");
+    // with the probe's own Holm adjustment and the verdict that pairs it with the RU-LSTM's
+    assert!(report.contains("| its Holm p |"), "{report}");
+    assert!(
+        report.contains("The concatenated probe's gain is significant after Holm at"),
+        "{report}"
+    );
     let probes = json["probe"].as_array().unwrap();
     assert_eq!(probes.len(), 8);
     for p in probes {

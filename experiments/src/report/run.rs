@@ -233,42 +233,85 @@ fn probe_section(
 /// Where the hand signal goes, step by step: what a linear reader gets from the HM features
 /// concatenated to the branch's features, what is left once they are added (x + a), and the
 /// RU-LSTM's gain; the last column is the share of the concatenated probe's gain that reaches
-/// the recogniser (where that gain's interval lies above 0).
+/// the recogniser (where that gain's interval lies above 0). The probe's gains get Holm's
+/// adjustment over the steps as the RU-LSTM's do, and the verdict line says at which steps both
+/// hold and how much of the probe's gain the recogniser keeps there.
 fn signal_section(
     rows: &[super::ComparisonRow],
     probes: &[crate::probe::ProbeStep],
     injection: InjectionForm,
 ) -> String {
-    if probes.is_empty() {
+    let paired: Vec<_> = rows
+        .iter()
+        .filter_map(|r| {
+            probes
+                .iter()
+                .find(|p| (p.time_s - r.step).abs() < 1e-9)
+                .map(|p| (r, p))
+        })
+        .collect();
+    if paired.is_empty() {
         return String::new();
     }
+    // a step whose clips never differ has no p (all-zero differences): it carries nothing
+    let probe_p: Vec<f64> = paired
+        .iter()
+        .map(|(_, p)| {
+            let c = &p.concatenated_gain;
+            if c.p.is_finite() && c.mean > 0.0 {
+                c.p
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    let probe_holm = crate::stats::holm(&probe_p);
     let mut out = format!(
         "## Where the hand signal goes: probe gains and the RU-LSTM gain (validation split)\n\n\
-         Gains over the features-only probe, paired over validation clips (95 % t interval): the HM features concatenated ([x, a], their scale chosen on the selection part) and added (x + a, the enhanced arm's input with this run's scaling). The RU-LSTM gain is enhanced minus vanilla over seeds ({}); the last column is its share of the concatenated probe's gain.\n\n\
-         | step | features probe (%) | concatenated gain | added gain | RU-LSTM gain | p (Holm) | RU-LSTM / concatenated |\n|---|---|---|---|---|---|---|\n",
+         Gains over the features-only probe, paired over validation clips (95 % t interval; Holm over the steps, for a gain above 0): the HM features concatenated ([x, a], their scale chosen on the selection part) and added (x + a, the enhanced arm's input with this run's scaling). The RU-LSTM gain is enhanced minus vanilla over seeds ({}); the last column is its share of the concatenated probe's gain.\n\n\
+         | step | features probe (%) | concatenated gain | its Holm p | added gain | RU-LSTM gain | p (Holm) | RU-LSTM / concatenated |\n|---|---|---|---|---|---|---|---|\n",
         injection.describe()
     );
     let ci = |m: f64, (lo, hi): (f64, f64)| format!("{m:+.2} [{lo:+.2}, {hi:+.2}]");
-    for r in rows {
-        let Some(p) = probes.iter().find(|p| (p.time_s - r.step).abs() < 1e-9) else {
-            continue;
-        };
+    let (mut carried, mut kept, mut least_share) = (Vec::new(), Vec::new(), f64::INFINITY);
+    for ((r, p), &holm) in paired.iter().zip(&probe_holm) {
         let c = &p.concatenated_gain;
         let share = if c.ci95.0 > 0.0 {
             format!("{:.0} %", 100.0 * r.diff_mean / c.mean)
         } else {
             "(no gain to share)".into()
         };
+        if holm < 0.05 {
+            carried.push(format!("{}", r.step));
+            if r.p_holm < 0.05 && r.diff_mean > 0.0 {
+                kept.push(format!("{}", r.step));
+            }
+            least_share = least_share.min(100.0 * r.diff_mean / c.mean);
+        }
         out += &format!(
-            "| {:.3} | {:.2} | {} | {} | {} | {:.3} | {} |\n",
+            "| {:.3} | {:.2} | {} | {:.3} | {} | {} | {:.3} | {} |\n",
             r.step,
             100.0 * p.top5_accuracy,
             ci(c.mean, c.ci95),
+            holm,
             ci(p.added_gain.mean, p.added_gain.ci95),
             ci(r.diff_mean, r.diff_ci95),
             r.p_holm,
             share
         );
     }
+    out += &if carried.is_empty() {
+        "\nThe concatenated probe's gain is significant after Holm at no step: the HM features carry nothing a linear reader finds here.\n".to_string()
+    } else {
+        format!(
+            "\nThe concatenated probe's gain is significant after Holm at {} of {} steps ({} s); the RU-LSTM gain is significant after Holm at {} of them ({}), and at those {} steps it keeps at least {least_share:.0} % of the probe's gain.\n",
+            carried.len(),
+            paired.len(),
+            carried.join(", "),
+            kept.len(),
+            if kept.is_empty() { "none".to_string() } else { format!("{} s", kept.join(", ")) },
+            carried.len(),
+        )
+    };
     out + "\n"
 }
