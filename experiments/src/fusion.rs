@@ -64,6 +64,8 @@ pub enum InjectionForm {
     /// x + a + g (s ⊙ a): the paper's sum plus `gate`'s scalar from 0 on a at the features'
     /// scale; the branch starts as x + a.
     AddGate,
+    /// `add-gate` with one g per sequence step: x + a + g_t (s ⊙ a_t), each from 0.
+    AddGateSteps,
 }
 
 /// The ridge form's weight λ on ||W||² / 2 unless `--ridge-decay` says otherwise.
@@ -98,6 +100,9 @@ impl InjectionForm {
             }
             InjectionForm::AddGate => {
                 "x + a + g (s a) (the paper's sum, plus a scalar g learned from 0 on a rescaled by s = sd(x) / sd(a) per channel, fixed)"
+            }
+            InjectionForm::AddGateSteps => {
+                "x + a + g_t (s a) (the paper's sum, plus one g per sequence step t learned from 0; s fixed as in add-gate)"
             }
         }
     }
@@ -139,6 +144,10 @@ impl InjectionForm {
             }),
             InjectionForm::AddGate => Some(Injection::AddGate {
                 scale: matched_scale(features, added),
+            }),
+            InjectionForm::AddGateSteps => Some(Injection::AddGateSteps {
+                scale: matched_scale(features, added),
+                steps: added.size()[1] as usize,
             }),
             InjectionForm::Ridge => Some(Injection::Ridge {
                 scale: matched_scale(features, added),

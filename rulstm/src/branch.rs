@@ -73,6 +73,10 @@ pub enum Injection {
     /// x + a, so where the plain addition carries the latents it keeps them from the first
     /// epoch, and where they are quiet against the features the gate can still turn them up.
     AddGate { scale: Vec<f32> },
+    /// x + a + g_t (s ⊙ a_t): `add-gate` with one gate per sequence step (`adapter.sum_gate`
+    /// [steps, 1], each from 0), so the sum's late steps, where the features carry most of the
+    /// answer, need not share the early steps' amplification.
+    AddGateSteps { scale: Vec<f32>, steps: usize },
 }
 
 #[derive(Debug)]
@@ -86,7 +90,8 @@ enum Injector {
     /// [B, T, F]), per-channel deviations added to it (`gate-shared`) and the fixed per-channel
     /// scale.
     Gate(Tensor, Option<Tensor>, Tensor),
-    /// `add-gate`: the learned scalar gate and the fixed per-channel scale, on top of x + a.
+    /// `add-gate`: the learned gate ([1], or [T, 1] per step) and the fixed per-channel scale,
+    /// on top of x + a.
     AddGate(Tensor, Tensor),
 }
 
@@ -147,10 +152,16 @@ impl Branch {
                     Tensor::from_slice(scale).to_device(p.device()),
                 )
             }
-            Injection::AddGate { scale } => Injector::AddGate(
-                (p / "adapter").var("sum_gate", &[1], nn::Init::Const(0.0)),
-                Tensor::from_slice(scale).to_device(p.device()),
-            ),
+            Injection::AddGate { scale } | Injection::AddGateSteps { scale, .. } => {
+                let shape: Vec<i64> = match inj {
+                    Injection::AddGateSteps { steps, .. } => vec![*steps as i64, 1],
+                    _ => vec![1],
+                };
+                Injector::AddGate(
+                    (p / "adapter").var("sum_gate", &shape, nn::Init::Const(0.0)),
+                    Tensor::from_slice(scale).to_device(p.device()),
+                )
+            }
             Injection::Gated { scale } | Injection::Ridge { scale, .. } => {
                 let decay = match inj {
                     Injection::Ridge { decay, .. } => *decay,
@@ -218,7 +229,7 @@ impl Branch {
             (Some(Injector::Gated(w, scale, _)), Some(a)) => x + w.forward(&(a * scale)),
             // g is [1], [T, 1] or [F]: it broadcasts over [B, T, F]
             (Some(Injector::Gate(g, d, scale)), Some(a)) => x + gate(g, d.as_ref()) * (a * scale),
-            // (x + a) first: at g = 0 the input is the paper's sum to the bit
+            // (x + a) first: at g = 0 the input is the paper's sum to the bit; g is [1] or [T, 1]
             (Some(Injector::AddGate(g, scale)), Some(a)) => x + a + g * (a * scale),
             _ => x.shallow_clone(),
         }
@@ -454,6 +465,27 @@ mod tests {
             .collect();
         assert_eq!(names, ["adapter.sum_gate", "adapter.scale"]);
         assert!(variable(&vs, "adapter.sum_gate").requires_grad());
+        // add-gate-steps: the same start, one gate per sequence step
+        let (vs, b) = branch(Some(&Injection::AddGateSteps {
+            scale: scale.clone(),
+            steps: 14,
+        }));
+        let diff = run(&b, &x, Some(&a)) - run(&plain, &(&x + &a), None);
+        assert_eq!(diff.abs().max().double_value(&[]), 0.0);
+        let g = variable(&vs, "adapter.sum_gate");
+        assert_eq!(g.size(), [14, 1]);
+        assert!(g.requires_grad());
+        let per_step: Vec<f32> = (0..14).map(|t| t as f32 / 7.0 - 1.0).collect();
+        tch::no_grad(|| {
+            g.shallow_clone()
+                .copy_(&Tensor::from_slice(&per_step).view([14, 1]));
+        });
+        for t in [0i64, 6, 13] {
+            let step = |v: &Tensor| v.select(1, t);
+            let expected = step(&x) + step(&a) + step(&a) * &s * f64::from(per_step[t as usize]);
+            let diff = step(&b.input(&x, Some(&a))) - expected;
+            assert!(diff.abs().max().double_value(&[]) < 1e-6, "step {t}");
+        }
         // ridge's penalty is (λ / 2) ||W||², whose gradient is SGD's weight decay λ W
         let ridge = Injection::Ridge { scale, decay: 0.1 };
         let (vs, ridge) = starts_plain(ridge, ["adapter.weight", "adapter.scale"]);

@@ -449,7 +449,7 @@ fn write_injection(from: &Path, named: &[(String, tch::Tensor)], out: &Path) -> 
     let form = match names.as_slice() {
         ["adapter.gain"] => "x + s a, s = adapter.gain (a scalar)",
         ["adapter.sum_gate", "adapter.scale"] => {
-            "x + a + g (s ⊙ a), g = adapter.sum_gate (a scalar), s = adapter.scale [A]"
+            "x + a + g ⊙ (s ⊙ a), g = adapter.sum_gate ([1]: one scalar; [T, 1]: one per step; broadcast over [T, F]), s = adapter.scale [A]"
         }
         n if n.contains(&"adapter.gate") && n.contains(&"adapter.scale") => {
             "x + g ⊙ (s ⊙ a), g = adapter.gate ([1]: one scalar; [T, 1]: one per step; [F]: one per channel; broadcast over [T, F]), s = adapter.scale [A]"
@@ -497,7 +497,7 @@ mod tests {
         let v = Tensor::ones([3], (Kind::Float, tch::Device::Cpu));
         let cases: [(&[&str], &str); 6] = [
             (&["adapter.gain"], "x + s a"),
-            (&["adapter.sum_gate", "adapter.scale"], "x + a + g (s ⊙ a)"),
+            (&["adapter.sum_gate", "adapter.scale"], "x + a + g ⊙ (s ⊙ a)"),
             (&["adapter.weight", "adapter.bias"], "x + W a + b"),
             (&["adapter.weight", "adapter.scale"], "x + W (s ⊙ a)"),
             (&["adapter.weight"], "x + W a,"),

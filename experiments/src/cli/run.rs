@@ -136,7 +136,8 @@ pub struct RunArgs {
     /// sd(x) / sd(a) fixed, W learned from 0), ridge (gated with (λ / 2) ||W||² in the loss,
     /// `--ridge-decay`), gate (x + g (s a), one scalar g learned from 0), gate-steps (one g per
     /// sequence step), gate-channels (one g per feature channel), gate-shared (a shared g plus
-    /// per-channel deviations), add-gate (x + a + g (s a): the paper's sum plus gate's scalar).
+    /// per-channel deviations), add-gate (x + a + g (s a): the paper's sum plus gate's scalar),
+    /// add-gate-steps (add-gate with one g per sequence step).
     /// Default: add, the paper's fusion. See docs/runs.md.
     #[arg(long, value_enum)]
     pub injection: Option<InjectionForm>,
