@@ -1,6 +1,7 @@
 //! RU-LSTM throughput at the reference configuration; the code is `rulstm::bench`.
 //! Run: `cargo bench -p rulstm --bench throughput` (env RULSTM_BENCH_REPS, default 3;
-//! BENCH_DEVICE=cpu|cuda|cuda:N; RULSTM_BENCH_PRECISION=f32|bf16, default f32).
+//! BENCH_DEVICE=cpu|cuda|cuda:N; RULSTM_BENCH_PRECISION=f32|bf16, default f32;
+//! RULSTM_BENCH_PEER=FILE: the reference's times from `scripts/peers/rulstm_reference.py --json`).
 
 fn main() {
     common::machine::keep_freed_memory();
@@ -25,5 +26,15 @@ fn main() {
             }
         },
     };
-    rulstm::bench::throughput(reps, device, precision);
+    let peer = match std::env::var_os("RULSTM_BENCH_PEER") {
+        None => None,
+        Some(path) => match rulstm::bench::PeerTimes::read(std::path::Path::new(&path)) {
+            Ok(p) => Some(p),
+            Err(e) => {
+                eprintln!("RULSTM_BENCH_PEER: {e}");
+                std::process::exit(2)
+            }
+        },
+    };
+    rulstm::bench::throughput(reps, device, precision, peer.as_ref());
 }

@@ -1,21 +1,89 @@
 //! RU-LSTM throughput at the reference configuration (features 1024, hidden 1024, 2513 classes,
 //! batch 128, 14 steps, dropout 0.8) and at the main job's `quick` sizes: training step
 //! (forward, backward, SGD) and evaluation batch, samples per second, ratio to the reference's
-//! figures on this machine class (`../shared/TECH.md`: 4.4 s per training batch, ~1.2 s per
-//! evaluation batch), peak memory, and achieved GFLOP/s against the measured matmul peak.
+//! times, peak memory, and achieved GFLOP/s against the measured matmul peak.
+//!
+//! The reference's times are its own measurement beside this one where given
+//! (`scripts/peers/rulstm_reference.py --json FILE`, then `--peer FILE`), else the figures quoted
+//! in `../shared/TECH.md` for this machine class (4.4 s a training batch, ~1.2 s an evaluation
+//! batch), labelled as quoted.
 //!
 //! Run: `cargo bench -p rulstm --bench throughput` (env RULSTM_BENCH_REPS, default 3;
-//! RULSTM_BENCH_PRECISION=f32|bf16) or `experiments bench rulstm --precision f32,bf16`. At bf16 the
-//! GFLOP/s are also given against the bf16 matmul peak measured beside the f32 one.
+//! RULSTM_BENCH_PRECISION=f32|bf16; RULSTM_BENCH_PEER=FILE) or `experiments bench rulstm
+//! --precision f32,bf16 [--peer FILE]`. At bf16 the GFLOP/s are also given against the bf16
+//! matmul peak measured beside the f32 one.
 
 use crate::model::{anticipation_loss, RuLstm, RuLstmConfig, Unroll};
 use common::optim::Sgd;
 use common::precision::{scoped, Precision};
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 use tch::{nn, Device, Kind, Tensor};
 
 const REF_TRAIN_S: f64 = 4.4;
 const REF_EVAL_S: f64 = 1.2;
+
+/// The reference RU-LSTM's times at its configuration, as `scripts/peers/rulstm_reference.py`
+/// writes them (other fields of its JSON are kept in the file, not read here).
+#[derive(Clone, Debug, PartialEq, serde::Deserialize)]
+pub struct PeerTimes {
+    /// Median seconds of a training step (batch 128).
+    pub train_s: f64,
+    /// Median seconds of an evaluation batch (batch 128).
+    pub eval_s: f64,
+    /// PyTorch's version.
+    pub torch: String,
+    /// PyTorch's intra-op threads.
+    pub threads: usize,
+    /// When it was measured.
+    #[serde(default)]
+    pub measured_at: Option<String>,
+}
+
+/// A peer file that cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum PeerError {
+    #[error("{path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: not the peer script's JSON ({source})")]
+    Parse {
+        path: PathBuf,
+        source: serde_json::Error,
+    },
+    #[error("{path}: field `{field}` must be a positive number of seconds, found {value}")]
+    Time {
+        path: PathBuf,
+        field: &'static str,
+        value: f64,
+    },
+}
+
+impl PeerTimes {
+    /// Reads and checks a peer file.
+    pub fn read(path: &Path) -> Result<Self, PeerError> {
+        let text = std::fs::read_to_string(path).map_err(|source| PeerError::Read {
+            path: path.into(),
+            source,
+        })?;
+        let t: PeerTimes = serde_json::from_str(&text).map_err(|source| PeerError::Parse {
+            path: path.into(),
+            source,
+        })?;
+        for (field, value) in [("train_s", t.train_s), ("eval_s", t.eval_s)] {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(PeerError::Time {
+                    path: path.into(),
+                    field,
+                    value,
+                });
+            }
+        }
+        Ok(t)
+    }
+}
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());
@@ -46,8 +114,8 @@ struct Sizes {
     hidden: usize,
     classes: usize,
     dropout: f64,
-    /// The reference's times for this configuration, where it has them.
-    reference: Option<(f64, f64)>,
+    /// Whether the reference's times apply to this configuration.
+    reference: bool,
 }
 
 /// The reference configuration, then the main job's `quick` arms (features 64, hidden 128, 100
@@ -60,7 +128,7 @@ const SIZES: [Sizes; 2] = [
         hidden: 1024,
         classes: 2513,
         dropout: 0.8,
-        reference: Some((REF_TRAIN_S, REF_EVAL_S)),
+        reference: true,
     },
     Sizes {
         name: "quick (main job)",
@@ -69,7 +137,7 @@ const SIZES: [Sizes; 2] = [
         hidden: 128,
         classes: 100,
         dropout: 0.2,
-        reference: None,
+        reference: false,
     },
 ];
 
@@ -88,9 +156,15 @@ fn timed(reps: usize, device: Device, mut f: impl FnMut()) -> f64 {
 }
 
 /// Runs the benchmark with `reps` timed repetitions (after one warm-up; the quick sizes take 20
-/// times as many, their steps being short) with every product at `precision`; prints each
-/// result line and returns them.
-pub fn throughput(reps: usize, device: Device, precision: Precision) -> Vec<String> {
+/// times as many, their steps being short) with every product at `precision`; the ratios are to
+/// `peer`'s measured times, or to the quoted ones without it. Prints each result line and
+/// returns them.
+pub fn throughput(
+    reps: usize,
+    device: Device,
+    precision: Precision,
+    peer: Option<&PeerTimes>,
+) -> Vec<String> {
     let _precision = scoped(precision);
     let mut lines = Vec::new();
     macro_rules! say { ($($t:tt)*) => {{ let l = format!($($t)*); println!("{l}"); lines.push(l); }} }
@@ -99,6 +173,26 @@ pub fn throughput(reps: usize, device: Device, precision: Precision) -> Vec<Stri
         tch::get_num_threads(),
         tch::utils::has_mkl()
     );
+    let (ref_train, ref_eval) = match peer {
+        Some(p) => {
+            say!(
+                "reference: measured beside this run (PyTorch {}, {} threads{}): training step {:.4} s, evaluation batch {:.4} s",
+                p.torch,
+                p.threads,
+                p.measured_at
+                    .as_deref()
+                    .map(|t| format!(", {t}"))
+                    .unwrap_or_default(),
+                p.train_s,
+                p.eval_s
+            );
+            (p.train_s, p.eval_s)
+        }
+        None => {
+            say!("reference: the times quoted in ../shared/TECH.md ({REF_TRAIN_S} s a training step, {REF_EVAL_S} s an evaluation batch), not measured here; measure it beside this run with scripts/peers/rulstm_reference.py and --peer");
+            (REF_TRAIN_S, REF_EVAL_S)
+        }
+    };
     let peak = common::machine::matmul_peak_gflops(device);
     say!("measured matmul peak (1024^3 f32): {peak:.1} GFLOP/s");
     // at bf16 the products' own peak, measured the same way
@@ -119,11 +213,7 @@ pub fn throughput(reps: usize, device: Device, precision: Precision) -> Vec<Stri
         ),
     };
     for sz in &SIZES {
-        let reps = if sz.reference.is_some() {
-            reps
-        } else {
-            20 * reps
-        };
+        let reps = if sz.reference { reps } else { 20 * reps };
         let (b, t) = (sz.batch, 14i64);
         tch::manual_seed(0);
         let vs = nn::VarStore::new(device);
@@ -157,12 +247,12 @@ pub fn throughput(reps: usize, device: Device, precision: Precision) -> Vec<Stri
             Some(r) => format!("; reference {r} s -> {:.2}x", r / ours),
             None => String::new(),
         };
-        say!("{}: training step (batch {b}, features {}, hidden {}, 14 steps, dropout {}, 8 scored outputs): {tr:.4} s = {:.1} samples/s{}; {:.1} GFLOP/s ({})", sz.name, sz.feat, sz.hidden, sz.dropout, bf / tr, ratio(tr, sz.reference.map(|r| r.0)), train_flops / tr / 1e9, of_peaks(train_flops / tr / 1e9));
+        say!("{}: training step (batch {b}, features {}, hidden {}, 14 steps, dropout {}, 8 scored outputs): {tr:.4} s = {:.1} samples/s{}; {:.1} GFLOP/s ({})", sz.name, sz.feat, sz.hidden, sz.dropout, bf / tr, ratio(tr, sz.reference.then_some(ref_train)), train_flops / tr / 1e9, of_peaks(train_flops / tr / 1e9));
         say!(
             "{}: evaluation batch (batch {b}): {ev:.4} s = {:.1} samples/s{}; {:.1} GFLOP/s ({})",
             sz.name,
             bf / ev,
-            ratio(ev, sz.reference.map(|r| r.1)),
+            ratio(ev, sz.reference.then_some(ref_eval)),
             eval_flops / ev / 1e9,
             of_peaks(eval_flops / ev / 1e9)
         );
@@ -172,4 +262,44 @@ pub fn throughput(reps: usize, device: Device, precision: Precision) -> Vec<Stri
         common::machine::peak_rss_gb()
     );
     lines
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{PeerError, PeerTimes};
+
+    #[test]
+    fn a_peer_file_is_read_and_bad_ones_name_what_is_wrong() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let file = |name: &str, text: &str| {
+            let p = dir.path().join(name);
+            std::fs::write(&p, text).expect("write");
+            p
+        };
+        let good = file(
+            "good.json",
+            r#"{"peer": "reference", "torch": "2.13.0", "threads": 2, "train_s": 4.25, "eval_s": 1.5, "sizes": {"batch": 128}}"#,
+        );
+        let t = PeerTimes::read(&good).expect("a peer file");
+        assert_eq!((t.train_s, t.eval_s, t.threads), (4.25, 1.5, 2));
+        assert_eq!(t.measured_at, None);
+        let missing = file(
+            "missing.json",
+            r#"{"torch": "2.13.0", "threads": 2, "train_s": 4.25}"#,
+        );
+        let e = PeerTimes::read(&missing).expect_err("no eval_s");
+        assert!(matches!(e, PeerError::Parse { .. }), "{e}");
+        assert!(
+            e.to_string().contains("missing.json") && e.to_string().contains("eval_s"),
+            "{e}"
+        );
+        let zero = file(
+            "zero.json",
+            r#"{"torch": "2.13.0", "threads": 2, "train_s": 0.0, "eval_s": 1.5}"#,
+        );
+        let e = PeerTimes::read(&zero).expect_err("a zero time");
+        assert!(e.to_string().contains("`train_s`"), "{e}");
+        let e = PeerTimes::read(&dir.path().join("absent.json")).expect_err("no file");
+        assert!(matches!(e, PeerError::Read { .. }) && e.to_string().contains("absent.json"));
+    }
 }

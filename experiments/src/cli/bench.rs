@@ -93,6 +93,10 @@ pub struct BenchArgs {
     /// Sampling seeds of `precision` (0, 1, ...).
     #[arg(long, default_value_t = 3)]
     pub precision_seeds: u64,
+    /// The reference RU-LSTM's times for `rulstm`'s ratios, measured beside this run by
+    /// `scripts/peers/rulstm_reference.py --json FILE` (default: the quoted times, labelled so).
+    #[arg(long)]
+    pub peer: Option<PathBuf>,
     /// Where `rulstm`, `unihand` and `cache` run: cpu, cuda or cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: common::device::ComputeDevice,
@@ -109,9 +113,19 @@ pub fn bench(args: BenchArgs) -> Result<()> {
         experiments::report::git_commit()
     )];
     if matches!(args.which, Which::Rulstm | Which::All) {
+        let peer = args
+            .peer
+            .as_deref()
+            .map(rulstm::bench::PeerTimes::read)
+            .transpose()?;
         for &p in &args.precision {
             lines.push(format!("## rulstm ({p})"));
-            lines.extend(rulstm::bench::throughput(args.reps, args.device.tch(), p));
+            lines.extend(rulstm::bench::throughput(
+                args.reps,
+                args.device.tch(),
+                p,
+                peer.as_ref(),
+            ));
         }
     }
     if matches!(args.which, Which::Unihand | Which::All) {

@@ -497,7 +497,10 @@ mod tests {
         let v = Tensor::ones([3], (Kind::Float, tch::Device::Cpu));
         let cases: [(&[&str], &str); 6] = [
             (&["adapter.gain"], "x + s a"),
-            (&["adapter.sum_gate", "adapter.scale"], "x + a + g ⊙ (s ⊙ a)"),
+            (
+                &["adapter.sum_gate", "adapter.scale"],
+                "x + a + g ⊙ (s ⊙ a)",
+            ),
             (&["adapter.weight", "adapter.bias"], "x + W a + b"),
             (&["adapter.weight", "adapter.scale"], "x + W (s ⊙ a)"),
             (&["adapter.weight"], "x + W a,"),
