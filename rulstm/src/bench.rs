@@ -90,20 +90,23 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// Matmul FLOPs of one forward over the 8 scored steps: rolling 14 steps (input + hidden
-/// projections), unrolls t = 6..13 (lengths 9..2 = 44 block-steps; input projections once per
-/// step when shared, per copy otherwise), classifier.
-fn forward_flops(b: f64, f: f64, h: f64, c: f64, shared_input: bool) -> f64 {
+/// Matmul FLOPs of one forward: rolling 14 steps (input + hidden projections), an unrolling from
+/// every step t >= `first_step` (length 14 - t + 1: t = 6..13 are the 8 scored steps, 44
+/// block-steps; the reference unrolls from t = 0, 119 block-steps, and keeps the last 8 outputs),
+/// input projections once per step when shared, per copy otherwise, and the classifier on each
+/// unrolled output.
+fn forward_flops(b: f64, f: f64, h: f64, c: f64, shared_input: bool, first_step: usize) -> f64 {
     let g = 4.0 * h;
     let rolling = 14.0 * 2.0 * b * (f + h) * g;
-    let block_steps = (2..=9).sum::<usize>() as f64;
+    let outputs = (14 - first_step) as f64;
+    let block_steps = (first_step..14).map(|t| 14 - t + 1).sum::<usize>() as f64;
     let unroll_in = if shared_input {
-        8.0 * 2.0 * b * f * g
+        outputs * 2.0 * b * f * g
     } else {
         block_steps * 2.0 * b * f * g
     };
     let unroll_h = block_steps * 2.0 * b * h * g;
-    rolling + unroll_in + unroll_h + 8.0 * 2.0 * b * h * c
+    rolling + unroll_in + unroll_h + outputs * 2.0 * b * h * c
 }
 
 /// One benchmarked configuration.
@@ -241,10 +244,10 @@ pub fn throughput(
             sz.hidden as f64,
             sz.classes as f64,
         );
-        let train_flops = 3.0 * forward_flops(bf, ff, hf, cf, sz.dropout == 0.0);
-        let eval_flops = forward_flops(bf, ff, hf, cf, true);
+        let train_flops = 3.0 * forward_flops(bf, ff, hf, cf, sz.dropout == 0.0, 6);
+        let eval_flops = forward_flops(bf, ff, hf, cf, true, 6);
         let ratio = |ours: f64, theirs: Option<f64>| match theirs {
-            Some(r) => format!("; reference {r} s -> {:.2}x", r / ours),
+            Some(r) => format!("; reference {r:.3} s -> {:.2}x", r / ours),
             None => String::new(),
         };
         say!("{}: training step (batch {b}, features {}, hidden {}, 14 steps, dropout {}, 8 scored outputs): {tr:.4} s = {:.1} samples/s{}; {:.1} GFLOP/s ({})", sz.name, sz.feat, sz.hidden, sz.dropout, bf / tr, ratio(tr, sz.reference.then_some(ref_train)), train_flops / tr / 1e9, of_peaks(train_flops / tr / 1e9));
@@ -256,6 +259,22 @@ pub fn throughput(
             eval_flops / ev / 1e9,
             of_peaks(eval_flops / ev / 1e9)
         );
+        if sz.reference {
+            // the reference's own work: an unrolling from each of the 14 steps, every copy of the
+            // input projected (its LSTM runs on the expanded copies, in training and evaluation)
+            let ref_train_flops = 3.0 * forward_flops(bf, ff, hf, cf, false, 0);
+            let ref_eval_flops = forward_flops(bf, ff, hf, cf, false, 0);
+            say!(
+                "{}: the reference unrolls from all 14 steps and keeps the last 8 outputs (119 block-steps against these 44; the scored outputs are the same, rulstm/tests/model_parity.rs): {:.0} GFLOP a training step, {:.0} an evaluation batch, against {:.0} and {:.0} here; at its times {:.1} and {:.1} GFLOP/s",
+                sz.name,
+                ref_train_flops / 1e9,
+                ref_eval_flops / 1e9,
+                train_flops / 1e9,
+                eval_flops / 1e9,
+                ref_train_flops / ref_train / 1e9,
+                ref_eval_flops / ref_eval / 1e9
+            );
+        }
     }
     say!(
         "peak memory (VmHWM): {:.2} GB",
