@@ -9,6 +9,7 @@
 //! - [`device`]: `--device cpu|cuda[:N]`, checked when parsed, and where tensors live.
 //! - [`fs`]: atomic writes that concurrent processes may make.
 //! - [`precision`]: `--precision f32|bf16`, the precision of matrix products.
+//! - [`peer`]: a peer's times measured beside a benchmark (`--peer FILE`).
 
 pub mod device;
 pub mod digest;
@@ -16,5 +17,6 @@ pub mod fs;
 pub mod hash;
 pub mod machine;
 pub mod optim;
+pub mod peer;
 pub mod precision;
 pub mod rng;

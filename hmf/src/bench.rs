@@ -1,22 +1,48 @@
 //! Uni-Hand speed: a training step, one HMF denoising visit and a full sampling run, at the
 //! `paper` preset (batch 64, L = 14) or `quick`, with achieved GFLOP/s against the measured
 //! matmul peak and peak memory. Run: `cargo bench -p hmf --bench unihand` or
-//! `experiments bench unihand`.
+//! `experiments bench unihand`. With MMTwin's times measured beside it
+//! (`scripts/peers/mmtwin_step.py --json FILE`, then `experiments bench unihand --unihand-peer FILE` or
+//! `UNIHAND_BENCH_PEER=FILE`) it prints the ratios to them.
 
 use crate::model::{DiffusionBranch, UniHand, UniHandConfig, WindowBatch};
+use common::peer::{PeerError, PeerFile};
 use std::time::Instant;
 use tch::{nn, Device, Kind, Tensor};
 
+/// MMTwin's training step and full sampling run, read from its peer file.
+struct MmtwinTimes {
+    train_s: f64,
+    sampling_run_s: f64,
+    about: String,
+}
+
+fn mmtwin_times(peer: Option<&PeerFile>) -> Result<Option<MmtwinTimes>, PeerError> {
+    peer.map(|p| {
+        Ok(MmtwinTimes {
+            train_s: p.seconds("train_s")?,
+            sampling_run_s: p.seconds("sampling_run_s")?,
+            about: format!("{}; {}", p.describe(), p.path().display()),
+        })
+    })
+    .transpose()
+}
+
 /// Runs the benchmark for a preset (`paper`: features 1024, `quick`: 64) with `reps` timed
 /// training steps after one warm-up, on `device`, with matrix products at `precision` (the peak
-/// quoted is that precision's); prints each result line and returns them.
+/// quoted is that precision's), and the ratios to `peer`'s (MMTwin's) times where given; prints
+/// each result line and returns them.
 pub fn unihand(
     cfg: UniHandConfig,
     reps: usize,
     device: Device,
     precision: common::precision::Precision,
-) -> Vec<String> {
-    common::precision::with_precision(precision, || unihand_at(cfg, reps, device, precision))
+    peer: Option<&PeerFile>,
+) -> Result<Vec<String>, PeerError> {
+    let peer = mmtwin_times(peer)?;
+    Ok(common::precision::with_precision(precision, || {
+        unihand_at(cfg, reps, device, precision, peer.as_ref())
+    }))
 }
 
 /// [`unihand`] with every selective scan in `form` (`tensor`: the pre-fusion baseline).
@@ -26,8 +52,9 @@ pub fn unihand_with_scan(
     device: Device,
     precision: common::precision::Precision,
     form: crate::scan::ScanForm,
-) -> Vec<String> {
-    crate::scan::with_scan_form(form, || unihand(cfg, reps, device, precision))
+    peer: Option<&PeerFile>,
+) -> Result<Vec<String>, PeerError> {
+    crate::scan::with_scan_form(form, || unihand(cfg, reps, device, precision, peer))
 }
 
 fn unihand_at(
@@ -35,6 +62,7 @@ fn unihand_at(
     reps: usize,
     device: Device,
     precision: common::precision::Precision,
+    peer: Option<&MmtwinTimes>,
 ) -> Vec<String> {
     use common::device::synchronize;
     let mut lines = Vec::new();
@@ -103,6 +131,17 @@ fn unihand_at(
     say!("full sampling run ({visits} denoiser visits: HMF gap {}, EMF gap {}): {full:.3} s = {:.4} s per visit on average; {:.1} GFLOP/s ({:.0} % of peak)", cfg.hmf_gap, cfg.emf_gap, full / visits as f64, s_flops / full / 1e9, 100.0 * s_flops / full / 1e9 / peak);
     let visit = crate::flops::hmf_call(&cfg, b as f64);
     say!("one HMF visit counts {:.2} GFLOP", visit / 1e9);
+    if let Some(p) = peer {
+        say!(
+            "MMTwin measured beside this run ({}): training step {:.3} s -> {:.2}x; full sampling run {:.3} s -> {:.2}x (its window and visits must be these: mmtwin_step.py --batch {b} --past {np} --future {nf} --gap {})",
+            p.about,
+            p.train_s,
+            p.train_s / tr,
+            p.sampling_run_s,
+            p.sampling_run_s / full,
+            cfg.hmf_gap
+        );
+    }
     say!(
         "peak memory (VmHWM): {:.2} GB",
         common::machine::peak_rss_gb()

@@ -28,7 +28,7 @@ fn main() {
     };
     let peer = match std::env::var_os("RULSTM_BENCH_PEER") {
         None => None,
-        Some(path) => match rulstm::bench::PeerTimes::read(std::path::Path::new(&path)) {
+        Some(path) => match common::peer::PeerFile::read(std::path::Path::new(&path)) {
             Ok(p) => Some(p),
             Err(e) => {
                 eprintln!("RULSTM_BENCH_PEER: {e}");
@@ -36,5 +36,8 @@ fn main() {
             }
         },
     };
-    rulstm::bench::throughput(reps, device, precision, peer.as_ref());
+    if let Err(e) = rulstm::bench::throughput(reps, device, precision, peer.as_ref()) {
+        eprintln!("RULSTM_BENCH_PEER: {e}");
+        std::process::exit(2)
+    }
 }

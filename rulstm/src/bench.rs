@@ -4,89 +4,27 @@
 //! times, peak memory, and achieved GFLOP/s against the measured matmul peak.
 //!
 //! The reference's times are its own measurement beside this one where given
-//! (`scripts/peers/rulstm_reference.py --json FILE`, then `--peer FILE`), else the figures quoted
+//! (`scripts/peers/rulstm_reference.py --json FILE`, then `--rulstm-peer FILE`), else the figures quoted
 //! in `../shared/TECH.md` for this machine class (4.4 s a training batch, ~1.2 s an evaluation
 //! batch), labelled as quoted.
 //!
 //! Run: `cargo bench -p rulstm --bench throughput` (env RULSTM_BENCH_REPS, default 3;
 //! RULSTM_BENCH_PRECISION=f32|bf16; RULSTM_BENCH_PEER=FILE) or `experiments bench rulstm
-//! --precision f32,bf16 [--peer FILE]`. At bf16 the GFLOP/s are also given against the bf16
+//! --precision f32,bf16 [--rulstm-peer FILE]`. At bf16 the GFLOP/s are also given against the bf16
 //! matmul peak measured beside the f32 one.
 
 use crate::model::{anticipation_loss, RuLstm, RuLstmConfig, Unroll};
 use common::optim::Sgd;
+use common::peer::{PeerError, PeerFile};
 use common::precision::{scoped, Precision};
-use std::path::{Path, PathBuf};
 use std::time::Instant;
 use tch::{nn, Device, Kind, Tensor};
 
 const REF_TRAIN_S: f64 = 4.4;
 const REF_EVAL_S: f64 = 1.2;
 
-/// The reference RU-LSTM's times at its configuration, as `scripts/peers/rulstm_reference.py`
-/// writes them (other fields of its JSON are kept in the file, not read here).
-#[derive(Clone, Debug, PartialEq, serde::Deserialize)]
-pub struct PeerTimes {
-    /// Median seconds of a training step (batch 128).
-    pub train_s: f64,
-    /// Median seconds of an evaluation batch (batch 128).
-    pub eval_s: f64,
-    /// PyTorch's version.
-    pub torch: String,
-    /// PyTorch's intra-op threads.
-    pub threads: usize,
-    /// When it was measured.
-    #[serde(default)]
-    pub measured_at: Option<String>,
-}
-
-/// A peer file that cannot be used.
-#[derive(Debug, thiserror::Error)]
-pub enum PeerError {
-    #[error("{path}: {source}")]
-    Read {
-        path: PathBuf,
-        source: std::io::Error,
-    },
-    #[error("{path}: not the peer script's JSON ({source})")]
-    Parse {
-        path: PathBuf,
-        source: serde_json::Error,
-    },
-    #[error("{path}: field `{field}` must be a positive number of seconds, found {value}")]
-    Time {
-        path: PathBuf,
-        field: &'static str,
-        value: f64,
-    },
-}
-
-impl PeerTimes {
-    /// Reads and checks a peer file.
-    pub fn read(path: &Path) -> Result<Self, PeerError> {
-        let text = std::fs::read_to_string(path).map_err(|source| PeerError::Read {
-            path: path.into(),
-            source,
-        })?;
-        let t: PeerTimes = serde_json::from_str(&text).map_err(|source| PeerError::Parse {
-            path: path.into(),
-            source,
-        })?;
-        for (field, value) in [("train_s", t.train_s), ("eval_s", t.eval_s)] {
-            if !(value.is_finite() && value > 0.0) {
-                return Err(PeerError::Time {
-                    path: path.into(),
-                    field,
-                    value,
-                });
-            }
-        }
-        Ok(t)
-    }
-}
-
 fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]
 }
 
@@ -166,8 +104,8 @@ pub fn throughput(
     reps: usize,
     device: Device,
     precision: Precision,
-    peer: Option<&PeerTimes>,
-) -> Vec<String> {
+    peer: Option<&PeerFile>,
+) -> Result<Vec<String>, PeerError> {
     let _precision = scoped(precision);
     let mut lines = Vec::new();
     macro_rules! say { ($($t:tt)*) => {{ let l = format!($($t)*); println!("{l}"); lines.push(l); }} }
@@ -178,21 +116,16 @@ pub fn throughput(
     );
     let (ref_train, ref_eval) = match peer {
         Some(p) => {
+            let (train, eval) = (p.seconds("train_s")?, p.seconds("eval_s")?);
             say!(
-                "reference: measured beside this run (PyTorch {}, {} threads{}): training step {:.4} s, evaluation batch {:.4} s",
-                p.torch,
-                p.threads,
-                p.measured_at
-                    .as_deref()
-                    .map(|t| format!(", {t}"))
-                    .unwrap_or_default(),
-                p.train_s,
-                p.eval_s
+                "reference: measured beside this run ({}; {}): training step {train:.4} s, evaluation batch {eval:.4} s",
+                p.describe(),
+                p.path().display()
             );
-            (p.train_s, p.eval_s)
+            (train, eval)
         }
         None => {
-            say!("reference: the times quoted in ../shared/TECH.md ({REF_TRAIN_S} s a training step, {REF_EVAL_S} s an evaluation batch), not measured here; measure it beside this run with scripts/peers/rulstm_reference.py and --peer");
+            say!("reference: the times quoted in ../shared/TECH.md ({REF_TRAIN_S} s a training step, {REF_EVAL_S} s an evaluation batch), not measured here; measure it beside this run with scripts/peers/rulstm_reference.py and --rulstm-peer");
             (REF_TRAIN_S, REF_EVAL_S)
         }
     };
@@ -280,45 +213,5 @@ pub fn throughput(
         "peak memory (VmHWM): {:.2} GB",
         common::machine::peak_rss_gb()
     );
-    lines
-}
-
-#[cfg(test)]
-mod tests {
-    use super::{PeerError, PeerTimes};
-
-    #[test]
-    fn a_peer_file_is_read_and_bad_ones_name_what_is_wrong() {
-        let dir = tempfile::tempdir().expect("tempdir");
-        let file = |name: &str, text: &str| {
-            let p = dir.path().join(name);
-            std::fs::write(&p, text).expect("write");
-            p
-        };
-        let good = file(
-            "good.json",
-            r#"{"peer": "reference", "torch": "2.13.0", "threads": 2, "train_s": 4.25, "eval_s": 1.5, "sizes": {"batch": 128}}"#,
-        );
-        let t = PeerTimes::read(&good).expect("a peer file");
-        assert_eq!((t.train_s, t.eval_s, t.threads), (4.25, 1.5, 2));
-        assert_eq!(t.measured_at, None);
-        let missing = file(
-            "missing.json",
-            r#"{"torch": "2.13.0", "threads": 2, "train_s": 4.25}"#,
-        );
-        let e = PeerTimes::read(&missing).expect_err("no eval_s");
-        assert!(matches!(e, PeerError::Parse { .. }), "{e}");
-        assert!(
-            e.to_string().contains("missing.json") && e.to_string().contains("eval_s"),
-            "{e}"
-        );
-        let zero = file(
-            "zero.json",
-            r#"{"torch": "2.13.0", "threads": 2, "train_s": 0.0, "eval_s": 1.5}"#,
-        );
-        let e = PeerTimes::read(&zero).expect_err("a zero time");
-        assert!(e.to_string().contains("`train_s`"), "{e}");
-        let e = PeerTimes::read(&dir.path().join("absent.json")).expect_err("no file");
-        assert!(matches!(e, PeerError::Read { .. }) && e.to_string().contains("absent.json"));
-    }
+    Ok(lines)
 }

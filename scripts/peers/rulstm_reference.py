@@ -6,7 +6,7 @@ lr 0.01 momentum 0.9) and an evaluation batch (eval mode, no gradients).
 
 Usage: python3 scripts/peers/rulstm_reference.py --rulstm PATH/rulstm/RULSTM [--reps 3]
 [--threads 2] [--json OUT]. Prints one JSON object (the median seconds of `reps` timed calls
-after one warm-up), read by `experiments bench rulstm --peer OUT`. Needs PyTorch
+after one warm-up), read by `experiments bench rulstm --rulstm-peer OUT`. Needs PyTorch
 (`pip install torch==2.13.0`); the reference's code is the user's own checkout, not shipped here.
 """
 import argparse

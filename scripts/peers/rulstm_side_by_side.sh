@@ -13,7 +13,7 @@ for k in 1 2; do
   mkdir -p "$out/pass$k"
   "$py" "$root/scripts/peers/rulstm_reference.py" --rulstm "$ref" --reps 3 --threads 2 \
     --json "$out/pass$k/reference.json"
-  "$exe" bench rulstm --reps 3 --precision "$prec" --peer "$out/pass$k/reference.json" \
+  "$exe" bench rulstm --reps 3 --precision "$prec" --rulstm-peer "$out/pass$k/reference.json" \
     --out "$out/pass$k"
 done
 grep -h "reference\|evaluation batch\|training step" "$out"/pass*/bench-rulstm.txt

@@ -96,7 +96,11 @@ pub struct BenchArgs {
     /// The reference RU-LSTM's times for `rulstm`'s ratios, measured beside this run by
     /// `scripts/peers/rulstm_reference.py --json FILE` (default: the quoted times, labelled so).
     #[arg(long)]
-    pub peer: Option<PathBuf>,
+    pub rulstm_peer: Option<PathBuf>,
+    /// MMTwin's times for `unihand`'s ratios, measured beside this run by
+    /// `scripts/peers/mmtwin_step.py --json FILE` with the same batch, window and HMF gap.
+    #[arg(long)]
+    pub unihand_peer: Option<PathBuf>,
     /// Where `rulstm`, `unihand` and `cache` run: cpu, cuda or cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: common::device::ComputeDevice,
@@ -114,9 +118,9 @@ pub fn bench(args: BenchArgs) -> Result<()> {
     )];
     if matches!(args.which, Which::Rulstm | Which::All) {
         let peer = args
-            .peer
+            .rulstm_peer
             .as_deref()
-            .map(rulstm::bench::PeerTimes::read)
+            .map(common::peer::PeerFile::read)
             .transpose()?;
         for &p in &args.precision {
             lines.push(format!("## rulstm ({p})"));
@@ -125,7 +129,7 @@ pub fn bench(args: BenchArgs) -> Result<()> {
                 args.device.tch(),
                 p,
                 peer.as_ref(),
-            ));
+            )?);
         }
     }
     if matches!(args.which, Which::Unihand | Which::All) {
@@ -136,6 +140,11 @@ pub fn bench(args: BenchArgs) -> Result<()> {
         if let Some(gap) = args.hmf_gap {
             cfg.hmf_gap = gap;
         }
+        let peer = args
+            .unihand_peer
+            .as_deref()
+            .map(common::peer::PeerFile::read)
+            .transpose()?;
         for &form in &args.scan {
             for &p in &args.precision {
                 lines.push(format!("## unihand ({p}, {form} scan)"));
@@ -145,7 +154,8 @@ pub fn bench(args: BenchArgs) -> Result<()> {
                     args.device.tch(),
                     p,
                     form,
-                ));
+                    peer.as_ref(),
+                )?);
             }
         }
     }
