@@ -23,6 +23,13 @@ pub enum PeerError {
         field: String,
         found: String,
     },
+    #[error("{path}: the peer was measured with `{field}` = {found}, this benchmark runs {ours}: no ratio between them")]
+    Sizes {
+        path: PathBuf,
+        field: String,
+        found: String,
+        ours: u64,
+    },
 }
 
 /// One peer file: its fields are read by name, each bench taking the times it compares.
@@ -48,6 +55,19 @@ impl PeerFile {
         })
     }
 
+    /// The peer file named by the environment variable `var` (`cargo bench`'s way of passing
+    /// it), or none where `var` is unset; a bad file ends the benchmark with its error.
+    pub fn from_env_or_exit(var: &str) -> Option<Self> {
+        let path = std::env::var_os(var)?;
+        match PeerFile::read(Path::new(&path)) {
+            Ok(p) => Some(p),
+            Err(e) => {
+                eprintln!("{var}: {e}");
+                std::process::exit(2)
+            }
+        }
+    }
+
     /// The positive number of seconds in `field`.
     pub fn seconds(&self, field: &str) -> Result<f64, PeerError> {
         match self.value.get(field).and_then(|v| v.as_f64()) {
@@ -61,6 +81,22 @@ impl PeerFile {
                     .map_or("nothing".into(), |v| v.to_string()),
             }),
         }
+    }
+
+    /// Checks that the peer ran at these sizes: each (`field` of its `sizes` object, ours).
+    pub fn check_sizes(&self, sizes: &[(&str, u64)]) -> Result<(), PeerError> {
+        for &(field, ours) in sizes {
+            let found = self.value.get("sizes").and_then(|s| s.get(field));
+            if found.and_then(|v| v.as_u64()) != Some(ours) {
+                return Err(PeerError::Sizes {
+                    path: self.path.clone(),
+                    field: format!("sizes.{field}"),
+                    found: found.map_or("nothing".into(), |v| v.to_string()),
+                    ours,
+                });
+            }
+        }
+        Ok(())
     }
 
     /// What was measured and how: "PyTorch 2.13.0, 2 threads, <time>" from the fields the scripts
@@ -115,6 +151,14 @@ mod tests {
             .seconds("train_s")
             .expect_err("a zero time");
         assert!(e.to_string().contains("found 0.0"), "{e}");
+        p.check_sizes(&[("batch", 128)]).expect("the same batch");
+        let e = p.check_sizes(&[("batch", 64)]).expect_err("another batch");
+        assert!(
+            e.to_string().contains("`sizes.batch` = 128") && e.to_string().contains("runs 64"),
+            "{e}"
+        );
+        let e = p.check_sizes(&[("past", 10)]).expect_err("no past");
+        assert!(e.to_string().contains("= nothing"), "{e}");
         let broken = file("broken.json", "{\"train_s\": ");
         let e = PeerFile::read(&broken).expect_err("not json");
         assert!(matches!(e, PeerError::Parse { .. }) && e.to_string().contains("broken.json"));

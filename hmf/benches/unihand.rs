@@ -40,16 +40,7 @@ fn main() {
         },
         Err(_) => common::precision::Precision::F32,
     };
-    let peer = match std::env::var_os("UNIHAND_BENCH_PEER") {
-        None => None,
-        Some(path) => match common::peer::PeerFile::read(std::path::Path::new(&path)) {
-            Ok(p) => Some(p),
-            Err(e) => {
-                eprintln!("UNIHAND_BENCH_PEER: {e}");
-                std::process::exit(2)
-            }
-        },
-    };
+    let peer = common::peer::PeerFile::from_env_or_exit("UNIHAND_BENCH_PEER");
     if let Err(e) = hmf::bench::unihand(
         cfg,
         env("UNIHAND_BENCH_REPS").unwrap_or(3),

@@ -17,8 +17,17 @@ struct MmtwinTimes {
     about: String,
 }
 
-fn mmtwin_times(peer: Option<&PeerFile>) -> Result<Option<MmtwinTimes>, PeerError> {
+fn mmtwin_times(
+    peer: Option<&PeerFile>,
+    cfg: &UniHandConfig,
+) -> Result<Option<MmtwinTimes>, PeerError> {
     peer.map(|p| {
+        p.check_sizes(&[
+            ("batch", cfg.recipe.batch_size as u64),
+            ("past", cfg.window.n_past as u64),
+            ("future", cfg.window.n_future as u64),
+            ("htp_gap", cfg.hmf_gap as u64),
+        ])?;
         Ok(MmtwinTimes {
             train_s: p.seconds("train_s")?,
             sampling_run_s: p.seconds("sampling_run_s")?,
@@ -39,7 +48,7 @@ pub fn unihand(
     precision: common::precision::Precision,
     peer: Option<&PeerFile>,
 ) -> Result<Vec<String>, PeerError> {
-    let peer = mmtwin_times(peer)?;
+    let peer = mmtwin_times(peer, &cfg)?;
     Ok(common::precision::with_precision(precision, || {
         unihand_at(cfg, reps, device, precision, peer.as_ref())
     }))
@@ -133,13 +142,12 @@ fn unihand_at(
     say!("one HMF visit counts {:.2} GFLOP", visit / 1e9);
     if let Some(p) = peer {
         say!(
-            "MMTwin measured beside this run ({}): training step {:.3} s -> {:.2}x; full sampling run {:.3} s -> {:.2}x (its window and visits must be these: mmtwin_step.py --batch {b} --past {np} --future {nf} --gap {})",
+            "MMTwin measured beside this run at the same batch, window and HMF gap ({}): training step {:.3} s -> {:.2}x; full sampling run {:.3} s -> {:.2}x",
             p.about,
             p.train_s,
             p.train_s / tr,
             p.sampling_run_s,
-            p.sampling_run_s / full,
-            cfg.hmf_gap
+            p.sampling_run_s / full
         );
     }
     say!(

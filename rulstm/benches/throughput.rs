@@ -26,16 +26,7 @@ fn main() {
             }
         },
     };
-    let peer = match std::env::var_os("RULSTM_BENCH_PEER") {
-        None => None,
-        Some(path) => match common::peer::PeerFile::read(std::path::Path::new(&path)) {
-            Ok(p) => Some(p),
-            Err(e) => {
-                eprintln!("RULSTM_BENCH_PEER: {e}");
-                std::process::exit(2)
-            }
-        },
-    };
+    let peer = common::peer::PeerFile::from_env_or_exit("RULSTM_BENCH_PEER");
     if let Err(e) = rulstm::bench::throughput(reps, device, precision, peer.as_ref()) {
         eprintln!("RULSTM_BENCH_PEER: {e}");
         std::process::exit(2)

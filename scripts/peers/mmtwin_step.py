@@ -19,17 +19,14 @@ the bare module, and the checkpoint save at the end of a training pass is skippe
 beyond the epoch).
 """
 import argparse
-import json
 import os
 import platform
 import sys
 import tempfile
 import time
 
-
-def median(v):
-    v = sorted(v)
-    return v[len(v) // 2]
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from peerlib import emit, median  # noqa: E402
 
 
 def main():
@@ -188,13 +185,8 @@ def main():
         "htp_visits": calls["htp"],
         "htp_loop_s": spent.get("htp"),
         "visit_s": spent["htp"] / calls["htp"] if calls["htp"] else None,
-        "measured_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
-    text = json.dumps(out, indent=2)
-    print(text)
-    if a.json:
-        with open(a.json, "w") as fh:
-            fh.write(text + "\n")
+    emit(out, a.json)
 
 
 if __name__ == "__main__":

@@ -10,25 +10,12 @@ after one warm-up), read by `experiments bench rulstm --rulstm-peer OUT`. Needs 
 (`pip install torch==2.13.0`); the reference's code is the user's own checkout, not shipped here.
 """
 import argparse
-import json
+import os
 import platform
 import sys
-import time
 
-
-def median(v):
-    v = sorted(v)
-    return v[len(v) // 2]
-
-
-def timed(reps, f):
-    s = []
-    for r in range(reps + 1):
-        t0 = time.perf_counter()
-        f()
-        if r > 0:
-            s.append(time.perf_counter() - t0)
-    return median(s)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from peerlib import emit, timed  # noqa: E402
 
 
 def main():
@@ -78,13 +65,8 @@ def main():
         "sizes": {"batch": b, "steps": t, "features": f, "hidden": h, "classes": c, "dropout": 0.8},
         "train_s": timed(a.reps, train_step),
         "eval_s": timed(a.reps, eval_batch),
-        "measured_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
-    text = json.dumps(out, indent=2)
-    print(text)
-    if a.json:
-        with open(a.json, "w") as fh:
-            fh.write(text + "\n")
+    emit(out, a.json)
 
 
 if __name__ == "__main__":
