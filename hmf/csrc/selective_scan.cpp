@@ -102,3 +102,7 @@ extern "C" int hmf_selective_scan(const at::Tensor* delta, const at::Tensor* x, 
     return 1;
   }
 }
+
+// Whether libtorch records operations for autograd on this thread (tch does not expose it):
+// the fused sampling kernels apply only where it does not.
+extern "C" int hmf_grad_mode_enabled() { return at::GradMode::is_enabled() ? 1 : 0; }

@@ -2,6 +2,7 @@
 //! selective scan: exact, autograd-friendly, and cheap at L <= 14. Parameter names follow the
 //! reference state dict (`layers.N.mixer.in_proj.weight`, ..., `layers.N.norm.weight`).
 
+use crate::scan::mixer::{self, InProj};
 use common::precision;
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
@@ -194,12 +195,28 @@ impl MambaBlock {
 
     /// in_proj -> (x, z); x: causal depthwise conv (crop to L), SiLU, scan; out_proj(y * SiLU(z)).
     pub fn forward(&self, x: &Tensor) -> Tensor {
-        self.mix(&self.in_proj.forward(x), self.out_proj.ws.size()[0])
+        self.mix(
+            &InProj::whole(self.in_proj.forward(x)),
+            self.out_proj.ws.size()[0],
+        )
     }
 
     /// Everything after in_proj, for its output `xz` [B, L, 2 ED], with only the first
     /// `out_rows` output channels of out_proj computed.
-    fn mix(&self, xz: &Tensor, out_rows: i64) -> Tensor {
+    fn mix(&self, xz: &InProj, out_rows: i64) -> Tensor {
+        let y = match self.gated_fused(xz) {
+            Some(y) => y,
+            None => self.gated(&xz.materialised()),
+        };
+        if out_rows == self.out_proj.ws.size()[0] {
+            self.out_proj.forward(&y)
+        } else {
+            precision::linear(&y, &self.out_proj.ws.narrow(0, 0, out_rows), None)
+        }
+    }
+
+    /// ssm(SiLU(conv(x))) * SiLU(z) by libtorch's ops, for xz [B, L, 2 ED].
+    fn gated(&self, xz: &Tensor) -> Tensor {
         let l = xz.size()[1];
         let ei = self.cfg.d_inner() as i64;
         let parts = xz.split(ei, -1);
@@ -216,12 +233,30 @@ impl MambaBlock {
             .narrow(2, 0, l)
             .transpose(1, 2)
             .silu();
-        let y = self.ssm(&xs) * parts[1].silu();
-        if out_rows == self.out_proj.ws.size()[0] {
-            self.out_proj.forward(&y)
-        } else {
-            precision::linear(&y, &self.out_proj.ws.narrow(0, 0, out_rows), None)
+        self.ssm(&xs) * parts[1].silu()
+    }
+
+    /// [`gated`](Self::gated) by the fused sampling kernels, where they apply (no gradient
+    /// recorded): the same values to float32 rounding, without the elementwise passes.
+    fn gated_fused(&self, xz: &InProj) -> Option<Tensor> {
+        let params = [&self.conv_weight, &self.conv_bias, &self.a_log, &self.d];
+        if !mixer::applies(xz, &params, self.cfg.d_state, self.cfg.d_conv) {
+            return None;
         }
+        let (r, n) = (self.cfg.dt_rank() as i64, self.cfg.d_state as i64);
+        let xs = mixer::conv_silu(xz, &self.conv_weight, &self.conv_bias);
+        let dbc = self.x_proj.forward(&xs);
+        let parts = dbc.split_with_sizes([r, n, n], -1);
+        let delta = self.dt_proj.forward(&parts[0]); // softplus inside the kernel
+        let a = -self.a_log.exp();
+        Some(mixer::scan_gate(
+            &delta,
+            &xs,
+            &a,
+            (&parts[1], &parts[2]),
+            &self.d,
+            xz,
+        ))
     }
 }
 
@@ -295,10 +330,11 @@ impl Mamba {
             .enumerate()
             .fold(x.narrow(-1, 0, keep), |h, (i, l)| {
                 let xz = match terms {
-                    MotionTerms::Concatenated { motion, .. } => l
-                        .mixer
-                        .in_proj
-                        .forward(&l.norm.forward(&Tensor::cat(&[&h, motion], -1))),
+                    MotionTerms::Concatenated { motion, .. } => InProj::whole(
+                        l.mixer
+                            .in_proj
+                            .forward(&l.norm.forward(&Tensor::cat(&[&h, motion], -1))),
+                    ),
                     MotionTerms::Precomputed { layers, .. } => {
                         let (w_m_m, m_sq) = &layers[i];
                         let width = l.norm.weight.size()[0] as f64;
@@ -307,10 +343,14 @@ impl Mamba {
                             &(&h * l.norm.weight.narrow(0, 0, keep)),
                             &w_in,
                             None,
-                        ) + w_m_m;
+                        );
                         let mean_sq =
                             (h.square().sum_dim_intlist(-1, true, Kind::Float) + m_sq) / width;
-                        pre * (mean_sq + l.norm.eps).rsqrt()
+                        InProj {
+                            pre,
+                            add: Some(w_m_m.shallow_clone()),
+                            scale: Some((mean_sq + l.norm.eps).rsqrt()),
+                        }
                     }
                 };
                 l.mixer.mix(&xz, keep) + h
@@ -350,6 +390,87 @@ impl MotionTerms {
     pub fn keep(&self) -> i64 {
         match self {
             MotionTerms::Concatenated { keep, .. } | MotionTerms::Precomputed { keep, .. } => *keep,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::{nn::VarStore, Device};
+
+    fn rel_diff(got: &Tensor, want: &Tensor) -> f64 {
+        let d = f64::try_from((got - want).abs().max()).unwrap();
+        d / f64::try_from(want.abs().max()).unwrap().max(1.0)
+    }
+
+    #[test]
+    fn the_fused_mixer_equals_the_tensor_form_and_ignores_the_batch() {
+        tch::manual_seed(11);
+        // channels a multiple of 16 lanes and not; the reference's conv width and others
+        for (d_model, d_conv, batch, l) in [(32, 4, 3, 14), (13, 2, 2, 5), (8, 1, 4, 3)] {
+            let cfg = MambaConfig {
+                d_conv,
+                ..MambaConfig::new(d_model, 1)
+            };
+            let vs = VarStore::new(Device::Cpu);
+            let m = MambaBlock::new(vs.root(), &cfg);
+            let f = (Kind::Float, Device::Cpu);
+            let width = 2 * cfg.d_inner() as i64;
+            let xz = InProj {
+                pre: Tensor::randn([batch, l, width], f),
+                add: Some(Tensor::randn([batch, l, width], f)),
+                scale: Some(Tensor::rand([batch, l, 1], f) + 0.5),
+            };
+            let plain = InProj::whole(Tensor::randn([batch, l, width], f));
+            for xz in [&xz, &plain] {
+                let (fused, want) = tch::no_grad(|| {
+                    (
+                        m.gated_fused(xz).expect("applies without a gradient"),
+                        m.gated(&xz.materialised()),
+                    )
+                });
+                let d = rel_diff(&fused, &want);
+                assert!(d <= 1e-5, "D {d_model}, K {d_conv}: differs by {d}");
+                // the kernels give each window alone the same bits as in the batch (the
+                // matmuls between them are libtorch's, whose blocking follows the batch size)
+                let (ei, n) = (cfg.d_inner() as i64, cfg.d_state as i64);
+                let (delta, xs) = (
+                    Tensor::randn([batch, l, ei], f),
+                    Tensor::randn([batch, l, ei], f),
+                );
+                let (b, c) = (
+                    Tensor::randn([batch, l, n], f),
+                    Tensor::randn([batch, l, n], f),
+                );
+                let a = -m.a_log.exp().detach();
+                let (conv, gate) = tch::no_grad(|| {
+                    (
+                        mixer::conv_silu(xz, &m.conv_weight, &m.conv_bias),
+                        mixer::scan_gate(&delta, &xs, &a, (&b, &c), &m.d, xz),
+                    )
+                });
+                for row in 0..batch {
+                    let one = InProj {
+                        pre: xz.pre.narrow(0, row, 1),
+                        add: xz.add.as_ref().map(|t| t.narrow(0, row, 1)),
+                        scale: xz.scale.as_ref().map(|t| t.narrow(0, row, 1)),
+                    };
+                    let w = |t: &Tensor| t.narrow(0, row, 1);
+                    let (conv_1, gate_1) = tch::no_grad(|| {
+                        (
+                            mixer::conv_silu(&one, &m.conv_weight, &m.conv_bias),
+                            mixer::scan_gate(&w(&delta), &w(&xs), &a, (&w(&b), &w(&c)), &m.d, &one),
+                        )
+                    });
+                    assert!(
+                        conv_1.equal(&w(&conv)) && gate_1.equal(&w(&gate)),
+                        "row {row}"
+                    );
+                }
+            }
+            // where a gradient is recorded, the tensor form runs
+            assert!(m.gated_fused(&plain).is_none());
         }
     }
 }

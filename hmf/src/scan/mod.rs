@@ -17,6 +17,7 @@
 
 pub mod autograd;
 mod backward;
+pub mod mixer;
 mod rows;
 
 use std::cell::Cell;
