@@ -194,7 +194,13 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Tensor {
 pub fn matmul(a: &Tensor, b: &Tensor) -> Tensor {
     match current() {
         Precision::F32 => a.matmul(b),
-        Precision::Bf16 => operand(a).matmul(&operand(b)).to_kind(a.kind()),
+        // row-major first, as in `linear`: a permuted [T, B, F] input (RU-LSTM's time-major
+        // view) cannot fold into one product, and libtorch's batched bf16 path then copied
+        // the expanded weight for every batch row
+        Precision::Bf16 => operand(a)
+            .contiguous()
+            .matmul(&operand(b))
+            .to_kind(a.kind()),
     }
 }
 
