@@ -9,7 +9,9 @@
 //! computed alone in a fixed order, so a window's output depends on neither threads nor batch.
 
 use super::rows::{parallel_rows, Rows};
-use super::{advance, exp_f32, scan_form, InPlace, Parts, ScanForm, MAX_STATE};
+use super::{
+    advance, exp_f32, rows_best, scan_form, ChannelBlocks, InPlace, Parts, ScanForm, MAX_STATE,
+};
 use std::ffi::c_int;
 use tch::{Device, Kind, Tensor};
 
@@ -238,16 +240,13 @@ fn conv_block<const W: usize>(c: &Conv, row: usize, e0: usize, out: &mut [f32]) 
     }
 }
 
-#[inline(always)]
-fn conv_rows<const W: usize>(c: &Conv, first: usize, out: &mut [f32]) {
-    let full = c.ed / W * W;
-    for (i, o) in out.chunks_mut(c.l * c.ed).enumerate() {
-        for e0 in (0..full).step_by(W) {
-            conv_block::<W>(c, first + i, e0, o);
-        }
-        for e0 in full..c.ed {
-            conv_block::<1>(c, first + i, e0, o);
-        }
+impl ChannelBlocks for Conv<'_> {
+    fn dims(&self) -> (usize, usize) {
+        (self.l, self.ed)
+    }
+    #[inline(always)]
+    fn block<const W: usize>(&self, row: usize, e0: usize, y: &mut [f32]) {
+        conv_block::<W>(self, row, e0, y)
     }
 }
 
@@ -292,51 +291,15 @@ fn gate_block<const W: usize>(g: &Gated, row: usize, e0: usize, y: &mut [f32]) {
     }
 }
 
-#[inline(always)]
-fn gate_rows<const W: usize>(g: &Gated, first: usize, ys: &mut [f32]) {
-    let (l, ed) = (g.scan.l, g.scan.ed);
-    let full = ed / W * W;
-    for (i, y) in ys.chunks_mut(l * ed).enumerate() {
-        for e0 in (0..full).step_by(W) {
-            gate_block::<W>(g, first + i, e0, y);
-        }
-        for e0 in full..ed {
-            gate_block::<1>(g, first + i, e0, y);
-        }
+impl ChannelBlocks for Gated<'_> {
+    fn dims(&self) -> (usize, usize) {
+        (self.scan.l, self.scan.ed)
+    }
+    #[inline(always)]
+    fn block<const W: usize>(&self, row: usize, e0: usize, y: &mut [f32]) {
+        gate_block::<W>(self, row, e0, y)
     }
 }
-
-/// One kernel's row loop at the widest vector width the CPU has (16 lanes with AVX-512, 8 with
-/// AVX2, else scalar); the width changes no bit, lanes being independent channels.
-macro_rules! dispatched {
-    ($name:ident, $rows:ident, $inputs:ty) => {
-        fn $name(inputs: &$inputs, first: usize, out: &mut [f32]) {
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f")]
-                unsafe fn wide(inputs: &$inputs, first: usize, out: &mut [f32]) {
-                    $rows::<16>(inputs, first, out)
-                }
-                #[target_feature(enable = "avx2")]
-                unsafe fn narrow(inputs: &$inputs, first: usize, out: &mut [f32]) {
-                    $rows::<8>(inputs, first, out)
-                }
-                if std::is_x86_feature_detected!("avx512f") {
-                    // SAFETY: the CPU was just found to have AVX-512F, the only feature enabled.
-                    return unsafe { wide(inputs, first, out) };
-                }
-                if std::is_x86_feature_detected!("avx2") {
-                    // SAFETY: the CPU was just found to have AVX2, the only feature enabled.
-                    return unsafe { narrow(inputs, first, out) };
-                }
-            }
-            $rows::<1>(inputs, first, out)
-        }
-    };
-}
-
-dispatched!(conv_best, conv_rows, Conv);
-dispatched!(gate_best, gate_rows, Gated);
 
 /// A fresh [B, L, ED] float32 tensor whose rows `body(first, rows)` writes, rows split over
 /// libtorch's threads (`work` updates in all).
@@ -383,7 +346,7 @@ pub fn conv_silu(xz: &InProj, weight: &Tensor, bias: &Tensor) -> Tensor {
     };
     let (batch, l) = (batch as usize, l as usize);
     rows_into((batch, l, ed), batch * l * ed * k, |first, out| {
-        conv_best(&c, first, out)
+        rows_best(&c, first, out)
     })
 }
 
@@ -426,7 +389,7 @@ pub fn scan_gate(
         xz: values.view(2 * ed),
     };
     rows_into((batch, l, ed), batch * l * ed * n, |first, out| {
-        gate_best(&g, first, out)
+        rows_best(&g, first, out)
     })
 }
 

@@ -185,53 +185,74 @@ fn block<const W: usize>(p: &Parts, row: usize, e0: usize, y: &mut [f32]) {
     }
 }
 
+/// A kernel computed per (batch row, block of W channels), each block alone and in the same
+/// order at any W, so that neither the vector width nor the split of rows changes a bit.
+pub(crate) trait ChannelBlocks: Sync {
+    /// (L, ED) of the [B, L, ED] output.
+    fn dims(&self) -> (usize, usize);
+    /// Channels `e0..e0 + W` of batch row `row`, into that row's [L, ED] output `y`.
+    fn block<const W: usize>(&self, row: usize, e0: usize, y: &mut [f32]);
+}
+
+impl ChannelBlocks for Parts<'_> {
+    fn dims(&self) -> (usize, usize) {
+        (self.l, self.ed)
+    }
+    #[inline(always)]
+    fn block<const W: usize>(&self, row: usize, e0: usize, y: &mut [f32]) {
+        block::<W>(self, row, e0, y)
+    }
+}
+
 /// Every channel of the batch rows whose outputs are `ys` (one [L, ED] slice each), from row
-/// `first`, in blocks of W channels (the rest one by one). Channels are independent, so the
-/// block width changes no bit of the output.
+/// `first`, in blocks of W channels (the rest one by one).
 #[inline(always)]
-fn rows_of<const W: usize>(p: &Parts, first: usize, ys: &mut [f32]) {
-    let full = p.ed / W * W;
-    for (i, y) in ys.chunks_mut(p.l * p.ed).enumerate() {
+fn rows_of<const W: usize, K: ChannelBlocks>(k: &K, first: usize, ys: &mut [f32]) {
+    let (l, ed) = k.dims();
+    let full = ed / W * W;
+    for (i, y) in ys.chunks_mut(l * ed).enumerate() {
         for e0 in (0..full).step_by(W) {
-            block::<W>(p, first + i, e0, y);
+            k.block::<W>(first + i, e0, y);
         }
-        for e0 in full..p.ed {
-            block::<1>(p, first + i, e0, y);
+        for e0 in full..ed {
+            k.block::<1>(first + i, e0, y);
         }
     }
 }
 
 #[inline(always)]
-fn rows(p: &Parts, first: usize, ys: &mut [f32]) {
-    rows_of::<LANES>(p, first, ys)
+fn rows<K: ChannelBlocks>(k: &K, first: usize, ys: &mut [f32]) {
+    rows_of::<LANES, K>(k, first, ys)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn rows_avx2(p: &Parts, first: usize, ys: &mut [f32]) {
-    rows(p, first, ys)
+unsafe fn rows_avx2<K: ChannelBlocks>(k: &K, first: usize, ys: &mut [f32]) {
+    rows(k, first, ys)
 }
 
 /// 16 channels a block in AVX-512 registers: half the instructions of the AVX2 path.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn rows_avx512(p: &Parts, first: usize, ys: &mut [f32]) {
-    rows_of::<{ 2 * LANES }>(p, first, ys)
+unsafe fn rows_avx512<K: ChannelBlocks>(k: &K, first: usize, ys: &mut [f32]) {
+    rows_of::<{ 2 * LANES }, K>(k, first, ys)
 }
 
-fn rows_best(p: &Parts, first: usize, ys: &mut [f32]) {
+/// [`rows_of`] at the widest vector width the CPU has (AVX-512, AVX2, else 8 lanes the
+/// compiler may or may not vectorise).
+fn rows_best<K: ChannelBlocks>(k: &K, first: usize, ys: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     {
         if std::is_x86_feature_detected!("avx512f") {
             // SAFETY: the CPU was just found to have AVX-512F, the only feature enabled.
-            return unsafe { rows_avx512(p, first, ys) };
+            return unsafe { rows_avx512(k, first, ys) };
         }
         if std::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU was just found to have AVX2, the only feature the function enables.
-            return unsafe { rows_avx2(p, first, ys) };
+            return unsafe { rows_avx2(k, first, ys) };
         }
     }
-    rows(p, first, ys)
+    rows(k, first, ys)
 }
 
 /// The scan over flat inputs into `y` [B, L, ED], batch rows split over libtorch's threads.
@@ -443,7 +464,7 @@ mod tests {
             assert_eq!(one, avx2);
         }
         let mut wide = vec![0f32; one.len()];
-        rows_of::<16>(&p, 0, &mut wide);
+        rows_of::<16, _>(&p, 0, &mut wide);
         assert_eq!(one, wide);
     }
 
