@@ -10,6 +10,7 @@
 //! - [`fs`]: atomic writes that concurrent processes may make.
 //! - [`precision`]: `--precision f32|bf16`, the precision of matrix products.
 //! - [`peer`]: a peer's times measured beside a benchmark (`--peer FILE`).
+//! - [`vecmath`]: float32 exp, sigmoid and tanh that vectorise inside fused kernels.
 
 pub mod device;
 pub mod digest;
@@ -20,3 +21,4 @@ pub mod optim;
 pub mod peer;
 pub mod precision;
 pub mod rng;
+pub mod vecmath;

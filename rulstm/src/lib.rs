@@ -11,6 +11,7 @@ pub use annotations::{
 };
 pub use error::AnnotationError;
 pub use sampler::{anticipation_frames, early_recognition_frames, SampledFrames, SamplerConfig};
+pub mod cell;
 pub mod model;
 pub mod weights;
 

@@ -86,11 +86,7 @@ impl Lstm {
     /// One step from a projected input: gates = gx + h W_hh^T; c' = f c + i g; h' = o tanh(c').
     pub fn step(&self, w: &LstmOperands, gx: &Tensor, h: &Tensor, c: &Tensor) -> (Tensor, Tensor) {
         let gates = gx + precision::matmul(h, &w.hh_t);
-        let g = gates.chunk(4, -1);
-        let (i, f, cc, o) = (g[0].sigmoid(), g[1].sigmoid(), g[2].tanh(), g[3].sigmoid());
-        let c = f * c + i * cc;
-        let h = o * c.tanh();
-        (h, c)
+        crate::cell::step(&gates, c)
     }
 }
 

@@ -55,6 +55,10 @@ pub struct BenchArgs {
     /// for the side-by-side ratio).
     #[arg(long, value_delimiter = ',', default_value = "fused")]
     pub scan: Vec<hmf::scan::ScanForm>,
+    /// LSTM cell forms for `rulstm`, each benchmarked in turn: `fused` (one autograd node, the
+    /// default everywhere) and `ops` (libtorch's nine ops, for the side-by-side ratio).
+    #[arg(long, value_delimiter = ',', default_value = "fused")]
+    pub lstm_cell: Vec<rulstm::cell::CellForm>,
     /// Clips of the smallest cache build (1x).
     #[arg(long, default_value_t = 64)]
     pub cache_clips: usize,
@@ -122,14 +126,13 @@ pub fn bench(args: BenchArgs) -> Result<()> {
             .as_deref()
             .map(common::peer::PeerFile::read)
             .transpose()?;
-        for &p in &args.precision {
-            lines.push(format!("## rulstm ({p})"));
-            lines.extend(rulstm::bench::throughput(
-                args.reps,
-                args.device.tch(),
-                p,
-                peer.as_ref(),
-            )?);
+        for &form in &args.lstm_cell {
+            for &p in &args.precision {
+                lines.push(format!("## rulstm ({p}, LSTM cell {form})"));
+                lines.extend(rulstm::cell::with_cell_form(form, || {
+                    rulstm::bench::throughput(args.reps, args.device.tch(), p, peer.as_ref())
+                })?);
+            }
         }
     }
     if matches!(args.which, Which::Unihand | Which::All) {

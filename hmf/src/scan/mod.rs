@@ -20,6 +20,7 @@ mod backward;
 pub mod mixer;
 mod rows;
 
+use common::vecmath::exp_f32;
 use std::cell::Cell;
 use std::fmt;
 use std::str::FromStr;
@@ -88,28 +89,6 @@ const LANES: usize = 8;
 pub const MAX_STATE: usize = 64;
 /// Below this many (row, step, channel, state) updates one thread is faster than several.
 pub(crate) const PARALLEL_WORK: usize = 1 << 16;
-
-/// exp(x) in float32 (Cephes' `expf`: round-to-nearest range reduction by ln 2 split in two,
-/// a degree-6 polynomial on [-ln2 / 2, ln2 / 2]; within 2 ulp of the exact value on
-/// [-87.3, 88.3], where the input is clamped: below, the result is 1e-38 instead of 0).
-/// Written with adds, multiplies and bit moves only, so a block of lanes vectorises.
-#[inline(always)]
-fn exp_f32(x: f32) -> f32 {
-    const MAGIC: f32 = 12_582_912.0; // 1.5 * 2^23: adding it rounds to an integer
-    let x = x.clamp(-87.3, 88.3);
-    let shifted = x * std::f32::consts::LOG2_E + MAGIC;
-    let k = shifted - MAGIC;
-    let ki = shifted.to_bits() as i32 - MAGIC.to_bits() as i32;
-    let r = x - k * 0.693_359_4 - k * -2.121_944_4e-4;
-    let p = 1.987_569_1e-4_f32;
-    let p = p * r + 1.398_199_9e-3;
-    let p = p * r + 8.333_452e-3;
-    let p = p * r + 4.166_579_6e-2;
-    let p = p * r + 1.666_666_5e-1;
-    let p = p * r + 0.5;
-    let e = p * (r * r) + r + 1.0;
-    e * f32::from_bits(((ki + 127) << 23) as u32)
-}
 
 /// The inputs of one scan, as flat float32 rows.
 pub(crate) struct Parts<'a> {
@@ -351,20 +330,6 @@ mod tests {
 
     fn floats(t: &Tensor) -> Vec<f32> {
         Vec::<f32>::try_from(t.contiguous().view(-1)).expect("a float32 tensor")
-    }
-
-    #[test]
-    fn the_polynomial_exp_is_within_two_ulp() {
-        let mut worst = 0f64;
-        for i in 0..=200_000 {
-            let x = -87.0 + 175.0 * i as f32 / 200_000.0;
-            let (got, want) = (exp_f32(x) as f64, (x as f64).exp());
-            let ulp = (want as f32).next_up() as f64 - want as f32 as f64;
-            worst = worst.max((got - want).abs() / ulp);
-        }
-        assert!(worst <= 2.0, "{worst} ulp");
-        assert_eq!(exp_f32(0.0), 1.0);
-        assert!(exp_f32(-1e4) < 1.3e-38 && exp_f32(-1e4) > 0.0);
     }
 
     pub(super) fn case(batch: i64, l: i64, ed: i64, n: i64) -> [Tensor; 6] {
