@@ -215,25 +215,66 @@ impl MambaBlock {
         }
     }
 
-    /// ssm(SiLU(conv(x))) * SiLU(z) by libtorch's ops, for xz [B, L, 2 ED].
+    /// ssm(SiLU(conv(x))) * SiLU(z), for xz [B, L, 2 ED], with a gradient: the conv with SiLU
+    /// and the gated scan each one autograd node where the fused scan form applies
+    /// ([`crate::scan::autograd`]), libtorch's ops otherwise.
     fn gated(&self, xz: &Tensor) -> Tensor {
         let l = xz.size()[1];
         let ei = self.cfg.d_inner() as i64;
         let parts = xz.split(ei, -1);
-        let xs = parts[0]
-            .transpose(1, 2)
-            .conv1d(
-                &self.conv_weight,
-                Some(&self.conv_bias),
-                [1],
-                [self.cfg.d_conv as i64 - 1],
-                [1],
-                ei,
-            )
-            .narrow(2, 0, l)
-            .transpose(1, 2)
-            .silu();
+        let fused = self.trains_fused(&[xz]);
+        let xs = fused
+            .then(|| {
+                crate::scan::autograd::conv_silu(&parts[0], &self.conv_weight, &self.conv_bias)
+            })
+            .flatten()
+            .unwrap_or_else(|| {
+                parts[0]
+                    .transpose(1, 2)
+                    .conv1d(
+                        &self.conv_weight,
+                        Some(&self.conv_bias),
+                        [1],
+                        [self.cfg.d_conv as i64 - 1],
+                        [1],
+                        ei,
+                    )
+                    .narrow(2, 0, l)
+                    .transpose(1, 2)
+                    .silu()
+            });
+        if fused {
+            if let Some(y) = self.gated_scan(&xs, &parts[1]) {
+                return y;
+            }
+        }
         self.ssm(&xs) * parts[1].silu()
+    }
+
+    /// Whether the trainable fused nodes take this block with inputs `xs`: the fused scan
+    /// form, N <= [`crate::scan::MAX_STATE`], a conv of at most
+    /// [`mixer::MAX_CONV`] taps, float32 CPU tensors.
+    fn trains_fused(&self, xs: &[&Tensor]) -> bool {
+        crate::scan::scan_form() == crate::scan::ScanForm::Fused
+            && self.cfg.d_state <= crate::scan::MAX_STATE
+            && (1..=mixer::MAX_CONV).contains(&self.cfg.d_conv)
+            && xs
+                .iter()
+                .copied()
+                .chain([&self.a_log, &self.d, &self.conv_weight])
+                .all(|t| t.device() == tch::Device::Cpu && t.kind() == Kind::Float)
+    }
+
+    /// ssm(xs) * SiLU(z) with softplus, the scan, D x and the gate in one autograd node
+    /// ([`crate::scan::autograd::gated_scan`]; call where [`trains_fused`](Self::trains_fused)):
+    /// training's form of what [`gated_fused`](Self::gated_fused) does without a gradient.
+    fn gated_scan(&self, xs: &Tensor, z: &Tensor) -> Option<Tensor> {
+        let (r, n) = (self.cfg.dt_rank() as i64, self.cfg.d_state as i64);
+        let dbc = self.x_proj.forward(xs);
+        let parts = dbc.split_with_sizes([r, n, n], -1);
+        let delta_raw = self.dt_proj.forward(&parts[0]); // softplus inside the node
+        let a = -self.a_log.exp();
+        crate::scan::autograd::gated_scan(&delta_raw, xs, &a, (&parts[1], &parts[2]), &self.d, z)
     }
 
     /// [`gated`](Self::gated) by the fused sampling kernels, where they apply (no gradient
@@ -427,7 +468,9 @@ mod tests {
                 let (fused, want) = tch::no_grad(|| {
                     (
                         m.gated_fused(xz).expect("applies without a gradient"),
-                        m.gated(&xz.materialised()),
+                        crate::scan::with_scan_form(crate::scan::ScanForm::Tensor, || {
+                            m.gated(&xz.materialised())
+                        }),
                     )
                 });
                 let d = rel_diff(&fused, &want);
@@ -469,8 +512,63 @@ mod tests {
                     );
                 }
             }
-            // where a gradient is recorded, the tensor form runs
+            // where a gradient is recorded, the sampling kernels do not run
             assert!(m.gated_fused(&plain).is_none());
+        }
+    }
+
+    /// The conv and gated-scan nodes against libtorch's ops, output and every gradient
+    /// (in_proj's output and the mixer's parameters between in_proj and out_proj).
+    #[test]
+    fn the_trainable_fused_nodes_have_the_tensor_forms_output_and_gradients() {
+        use crate::scan::{with_scan_form, ScanForm};
+        tch::manual_seed(12);
+        for (d_model, d_conv, batch, l) in [(32, 4, 3, 14), (13, 2, 2, 5), (8, 1, 4, 3)] {
+            let cfg = MambaConfig {
+                d_conv,
+                ..MambaConfig::new(d_model, 1)
+            };
+            let vs = VarStore::new(Device::Cpu);
+            let m = MambaBlock::new(vs.root(), &cfg);
+            let f = (Kind::Float, Device::Cpu);
+            let ei = cfg.d_inner() as i64;
+            let xz0 = Tensor::randn([batch, l, 2 * ei], f);
+            let weight = Tensor::randn([batch, l, ei], f);
+            let run = |form: ScanForm| {
+                let xz = xz0.copy().set_requires_grad(true);
+                let y = with_scan_form(form, || m.gated(&xz));
+                let loss = (&y * &weight).sum(Kind::Float);
+                let dt_bias = m.dt_proj.bs.as_ref().expect("dt_proj has a bias");
+                let wrt = [
+                    &xz,
+                    &m.conv_weight,
+                    &m.conv_bias,
+                    &m.x_proj.ws,
+                    &m.dt_proj.ws,
+                    dt_bias,
+                    &m.a_log,
+                    &m.d,
+                ];
+                let mut out = vec![y.detach()];
+                out.extend(Tensor::run_backward(&[loss], &wrt, false, false));
+                out
+            };
+            let (got, want) = (run(ScanForm::Fused), run(ScanForm::Tensor));
+            let names = [
+                "y",
+                "xz",
+                "conv weight",
+                "conv bias",
+                "x_proj",
+                "dt_proj",
+                "dt bias",
+                "A_log",
+                "D",
+            ];
+            for (i, name) in names.iter().enumerate() {
+                let d = rel_diff(&got[i], &want[i]);
+                assert!(d <= 2e-5, "D {d_model}, K {d_conv}: {name} differs by {d}");
+            }
         }
     }
 }

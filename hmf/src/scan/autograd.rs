@@ -4,7 +4,10 @@
 //! backward). The node saves the [B, L, ED] and [B, L, N] inputs, nothing of size
 //! [B, L, ED, N].
 
-use super::{backward::scan_backward, scan_into, Parts, MAX_STATE};
+use super::backward::{gated_scan_backward, scan_backward, Gate};
+use super::conv_backward::{conv_silu_backward, ConvParts};
+use super::mixer::{conv_silu_into, gated_scan_into, MAX_CONV};
+use super::{scan_into, Parts, MAX_STATE};
 use std::ffi::{c_char, c_int, CStr};
 use tch::{Device, Kind, Tensor};
 
@@ -15,6 +18,30 @@ extern "C" {
         a: *const torch_sys::C_tensor,
         b: *const torch_sys::C_tensor,
         c: *const torch_sys::C_tensor,
+        forward_fn: i64,
+        backward_fn: i64,
+        out: *mut *mut torch_sys::C_tensor,
+        err: *mut c_char,
+        err_len: usize,
+    ) -> c_int;
+    fn hmf_conv_silu(
+        x: *const torch_sys::C_tensor,
+        weight: *const torch_sys::C_tensor,
+        bias: *const torch_sys::C_tensor,
+        forward_fn: i64,
+        backward_fn: i64,
+        out: *mut *mut torch_sys::C_tensor,
+        err: *mut c_char,
+        err_len: usize,
+    ) -> c_int;
+    fn hmf_gated_scan(
+        delta: *const torch_sys::C_tensor,
+        x: *const torch_sys::C_tensor,
+        a: *const torch_sys::C_tensor,
+        b: *const torch_sys::C_tensor,
+        c: *const torch_sys::C_tensor,
+        d: *const torch_sys::C_tensor,
+        z: *const torch_sys::C_tensor,
         forward_fn: i64,
         backward_fn: i64,
         out: *mut *mut torch_sys::C_tensor,
@@ -159,12 +186,330 @@ pub fn selective_scan(
             err.len(),
         )
     };
+    // SAFETY: `out` and `err` as the glue call above left them.
+    Some(unsafe { glue_output(status, out, &err) })
+}
+
+/// The gated scan's forward as the glue calls it: 0, or 1 on sizes it cannot take or a panic.
+#[allow(clippy::too_many_arguments)]
+extern "C" fn gated_forward_kernel(
+    delta: *const f32,
+    x: *const f32,
+    a_t: *const f32,
+    b: *const f32,
+    c: *const f32,
+    d: *const f32,
+    z: *const f32,
+    y: *mut f32,
+    batch: i64,
+    l: i64,
+    ed: i64,
+    n: i64,
+) -> c_int {
+    let Some(dims) = sizes(batch, l, ed, n) else {
+        return 1;
+    };
+    let run = std::panic::catch_unwind(|| {
+        let (batch, l, ed, _) = dims;
+        let big = batch * l * ed;
+        // SAFETY: the glue passes contiguous float32 tensors of the checked shapes, `y` fresh.
+        let p = unsafe { parts([delta, x, a_t, b, c], dims) };
+        let (d, z, y) = unsafe {
+            (
+                std::slice::from_raw_parts(d, ed),
+                std::slice::from_raw_parts(z, big),
+                std::slice::from_raw_parts_mut(y, big),
+            )
+        };
+        gated_scan_into(p, d, z, batch, y);
+    });
+    c_int::from(run.is_err())
+}
+
+/// The gated scan's backward as the glue calls it: 0, or 1 on sizes it cannot take or a panic.
+#[allow(clippy::too_many_arguments)]
+extern "C" fn gated_backward_kernel(
+    delta: *const f32,
+    x: *const f32,
+    a_t: *const f32,
+    b: *const f32,
+    c: *const f32,
+    d: *const f32,
+    z: *const f32,
+    dy: *const f32,
+    d_delta: *mut f32,
+    d_x: *mut f32,
+    d_a_t: *mut f32,
+    d_b: *mut f32,
+    d_c: *mut f32,
+    d_d: *mut f32,
+    d_z: *mut f32,
+    batch: i64,
+    l: i64,
+    ed: i64,
+    n: i64,
+) -> c_int {
+    let Some(dims) = sizes(batch, l, ed, n) else {
+        return 1;
+    };
+    let run = std::panic::catch_unwind(|| {
+        let (batch, l, ed, n) = dims;
+        let (big, small) = (batch * l * ed, batch * l * n);
+        // SAFETY: as in `backward_kernel`; D [ED] and z, dz [B, L, ED] besides.
+        let p = unsafe { parts([delta, x, a_t, b, c], dims) };
+        let (gate, dy, grads) = unsafe {
+            (
+                Gate {
+                    d: std::slice::from_raw_parts(d, ed),
+                    z: std::slice::from_raw_parts(z, big),
+                },
+                std::slice::from_raw_parts(dy, big),
+                [
+                    std::slice::from_raw_parts_mut(d_delta, big),
+                    std::slice::from_raw_parts_mut(d_x, big),
+                    std::slice::from_raw_parts_mut(d_a_t, n * ed),
+                    std::slice::from_raw_parts_mut(d_b, small),
+                    std::slice::from_raw_parts_mut(d_c, small),
+                    std::slice::from_raw_parts_mut(d_d, ed),
+                    std::slice::from_raw_parts_mut(d_z, big),
+                ],
+            )
+        };
+        gated_scan_backward(&p, &gate, dy, batch, grads);
+    });
+    c_int::from(run.is_err())
+}
+
+/// (scan(softplus(delta_raw), x, A, B, C) + D x) SiLU(z) [B, L, ED] as one autograd node, for
+/// `delta_raw` dt_proj's output, `x` the conv's output, z [B, L, ED], A [ED, N], B, C
+/// [B, L, N], D [ED]: a Mamba mixer's work between its projections, lane for lane the
+/// sampling kernel's ([`super::mixer::scan_gate`]). `None` where it does not apply (not
+/// float32 on the CPU, or N > [`MAX_STATE`]).
+pub fn gated_scan(
+    delta_raw: &Tensor,
+    x: &Tensor,
+    a: &Tensor,
+    (b, c): (&Tensor, &Tensor),
+    d: &Tensor,
+    z: &Tensor,
+) -> Option<Tensor> {
+    let inputs = [delta_raw, x, a, b, c, d, z];
+    let applies = inputs
+        .iter()
+        .all(|t| t.device() == Device::Cpu && t.kind() == Kind::Float);
+    if !applies || a.dim() != 2 || a.size()[1] as usize > MAX_STATE {
+        return None;
+    }
+    type Forward = extern "C" fn(
+        *const f32,
+        *const f32,
+        *const f32,
+        *const f32,
+        *const f32,
+        *const f32,
+        *const f32,
+        *mut f32,
+        i64,
+        i64,
+        i64,
+        i64,
+    ) -> c_int;
+    type Backward = extern "C" fn(
+        *const f32,
+        *const f32,
+        *const f32,
+        *const f32,
+        *const f32,
+        *const f32,
+        *const f32,
+        *const f32,
+        *mut f32,
+        *mut f32,
+        *mut f32,
+        *mut f32,
+        *mut f32,
+        *mut f32,
+        *mut f32,
+        i64,
+        i64,
+        i64,
+        i64,
+    ) -> c_int;
+    let (forward, backward): (Forward, Backward) = (gated_forward_kernel, gated_backward_kernel);
+    let mut out = std::ptr::null_mut();
+    let mut err = [0 as c_char; 512];
+    // SAFETY: as in `selective_scan`.
+    let status = unsafe {
+        hmf_gated_scan(
+            delta_raw.as_ptr(),
+            x.as_ptr(),
+            a.as_ptr(),
+            b.as_ptr(),
+            c.as_ptr(),
+            d.as_ptr(),
+            z.as_ptr(),
+            forward as usize as i64,
+            backward as usize as i64,
+            &mut out,
+            err.as_mut_ptr(),
+            err.len(),
+        )
+    };
+    // SAFETY: `out` and `err` as the glue call above left them.
+    Some(unsafe { glue_output(status, out, &err) })
+}
+
+/// The conv's inputs behind the glue's pointers.
+///
+/// # Safety
+/// `x` addresses B L rows `width` apart, each with at least ED values; `w_t` K ED values and
+/// `bias` ED.
+unsafe fn conv_parts<'a>(
+    (x, width, w_t, bias): (*const f32, i64, *const f32, *const f32),
+    (batch, l, ed, k): (i64, i64, i64, i64),
+) -> Option<(ConvParts<'a>, usize)> {
+    let s = |v: i64| usize::try_from(v).ok();
+    let (batch, l, ed, k, width) = (s(batch)?, s(l)?, s(ed)?, s(k)?, s(width)?);
+    if !(1..=MAX_CONV).contains(&k) || width < ed {
+        return None;
+    }
+    let tokens = batch * l;
+    let len = if tokens == 0 {
+        0
+    } else {
+        (tokens - 1) * width + ed
+    };
+    Some((
+        ConvParts {
+            x: std::slice::from_raw_parts(x, len),
+            width,
+            w_t: std::slice::from_raw_parts(w_t, k * ed),
+            bias: std::slice::from_raw_parts(bias, ed),
+            k,
+            l,
+            ed,
+        },
+        batch,
+    ))
+}
+
+/// The conv's forward as the glue calls it: 0, or 1 on sizes it cannot take or a panic.
+#[allow(clippy::too_many_arguments)]
+extern "C" fn conv_forward_kernel(
+    x: *const f32,
+    width: i64,
+    w_t: *const f32,
+    bias: *const f32,
+    y: *mut f32,
+    batch: i64,
+    l: i64,
+    ed: i64,
+    k: i64,
+) -> c_int {
+    // SAFETY: the glue passes float32 buffers of the checked shapes.
+    let Some((c, batch)) = (unsafe { conv_parts((x, width, w_t, bias), (batch, l, ed, k)) }) else {
+        return 1;
+    };
+    let run = std::panic::catch_unwind(|| {
+        // SAFETY: `y` is a fresh contiguous [B, L, ED] buffer.
+        let y = unsafe { std::slice::from_raw_parts_mut(y, batch * c.l * c.ed) };
+        conv_silu_into(c.x, c.width, (c.w_t, c.bias), (c.k, c.l, c.ed), batch, y);
+    });
+    c_int::from(run.is_err())
+}
+
+/// The conv's backward as the glue calls it: 0, or 1 on sizes it cannot take or a panic.
+#[allow(clippy::too_many_arguments)]
+extern "C" fn conv_backward_kernel(
+    x: *const f32,
+    width: i64,
+    w_t: *const f32,
+    bias: *const f32,
+    dy: *const f32,
+    d_x: *mut f32,
+    d_w_t: *mut f32,
+    d_bias: *mut f32,
+    batch: i64,
+    l: i64,
+    ed: i64,
+    k: i64,
+) -> c_int {
+    // SAFETY: as in `conv_forward_kernel`.
+    let Some((c, batch)) = (unsafe { conv_parts((x, width, w_t, bias), (batch, l, ed, k)) }) else {
+        return 1;
+    };
+    let run = std::panic::catch_unwind(|| {
+        let big = batch * c.l * c.ed;
+        // SAFETY: dy and d_x contiguous [B, L, ED], d_w_t [K, ED], d_bias [ED], the gradients
+        // fresh (no overlap with the inputs or each other).
+        let (dy, grads) = unsafe {
+            (
+                std::slice::from_raw_parts(dy, big),
+                [
+                    std::slice::from_raw_parts_mut(d_x, big),
+                    std::slice::from_raw_parts_mut(d_w_t, c.k * c.ed),
+                    std::slice::from_raw_parts_mut(d_bias, c.ed),
+                ],
+            )
+        };
+        conv_silu_backward(&c, dy, batch, grads);
+    });
+    c_int::from(run.is_err())
+}
+
+/// SiLU(causal depthwise conv(x)) [B, L, ED] (left padding K - 1, cropped to L) as one
+/// autograd node, for x [B, L, ED] (in_proj's output's x half, read in place), weight
+/// [ED, 1, K] and bias [ED]; lane for lane the sampling kernel's ([`super::mixer::conv_silu`]).
+/// `None` where it does not apply (not float32 on the CPU, or K > [`MAX_CONV`]).
+pub fn conv_silu(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Option<Tensor> {
+    let applies = [x, weight, bias]
+        .iter()
+        .all(|t| t.device() == Device::Cpu && t.kind() == Kind::Float);
+    if !applies || weight.dim() != 3 || weight.size()[2] as usize > MAX_CONV {
+        return None;
+    }
+    type Forward = extern "C" fn(
+        *const f32,
+        i64,
+        *const f32,
+        *const f32,
+        *mut f32,
+        i64,
+        i64,
+        i64,
+        i64,
+    ) -> c_int;
+    #[rustfmt::skip]
+    type Backward = extern "C" fn(*const f32, i64, *const f32, *const f32, *const f32, *mut f32, *mut f32, *mut f32, i64, i64, i64, i64) -> c_int;
+    let (forward, backward): (Forward, Backward) = (conv_forward_kernel, conv_backward_kernel);
+    let mut out = std::ptr::null_mut();
+    let mut err = [0 as c_char; 512];
+    // SAFETY: as in `selective_scan`.
+    let status = unsafe {
+        hmf_conv_silu(
+            x.as_ptr(),
+            weight.as_ptr(),
+            bias.as_ptr(),
+            forward as usize as i64,
+            backward as usize as i64,
+            &mut out,
+            err.as_mut_ptr(),
+            err.len(),
+        )
+    };
+    // SAFETY: `out` and `err` as the glue call above left them.
+    Some(unsafe { glue_output(status, out, &err) })
+}
+
+/// The tensor a glue call made, or its message as a panic: the glue refuses only shapes the
+/// model never makes, a programming error rather than a user's input.
+///
+/// # Safety
+/// `out` is the glue's new tensor where `status` is 0; else `err` holds a NUL-terminated message.
+unsafe fn glue_output(status: c_int, out: *mut torch_sys::C_tensor, err: &[c_char]) -> Tensor {
     if status != 0 {
-        // shapes the model never makes: a programming error, not a user's input
-        // SAFETY: the glue wrote a NUL-terminated message into `err`.
-        let msg = unsafe { CStr::from_ptr(err.as_ptr()) }.to_string_lossy();
+        let msg = CStr::from_ptr(err.as_ptr()).to_string_lossy();
         panic!("{msg}");
     }
-    // SAFETY: `out` is a tensor the glue allocated for us.
-    Some(unsafe { Tensor::from_ptr(out) })
+    Tensor::from_ptr(out)
 }
