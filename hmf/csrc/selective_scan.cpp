@@ -76,63 +76,6 @@ struct SelectiveScan : public torch::autograd::Function<SelectiveScan> {
   }
 };
 
-// The gated scan y = (scan + D x) SiLU(z), delta = softplus(delta_raw): D [ED], z [B, L, ED].
-using GatedForward = int (*)(const float* delta, const float* x, const float* a_t,
-                             const float* b, const float* c, const float* d, const float* z,
-                             float* y, int64_t batch, int64_t l, int64_t ed, int64_t n);
-using GatedBackward = int (*)(const float* delta, const float* x, const float* a_t,
-                              const float* b, const float* c, const float* d, const float* z,
-                              const float* dy, float* d_delta, float* d_x, float* d_a_t,
-                              float* d_b, float* d_c, float* d_d, float* d_z, int64_t batch,
-                              int64_t l, int64_t ed, int64_t n);
-
-struct GatedScan : public torch::autograd::Function<GatedScan> {
-  static at::Tensor forward(AutogradContext* ctx, const at::Tensor& delta, const at::Tensor& x,
-                            const at::Tensor& a, const at::Tensor& b, const at::Tensor& c,
-                            const at::Tensor& d, const at::Tensor& z, int64_t forward_fn,
-                            int64_t backward_fn) {
-    check_scan_inputs(delta, x, a, b, c);
-    const int64_t batch = delta.size(0), l = delta.size(1), ed = delta.size(2), n = a.size(1);
-    TORCH_CHECK(d.dim() == 1 && d.size(0) == ed, "gated scan: D ", d.sizes(), " is not [", ed, "]");
-    TORCH_CHECK(z.sizes() == delta.sizes(), "gated scan: z ", z.sizes(), " is not delta's ", delta.sizes());
-    for (const at::Tensor* t : {&d, &z}) {
-      TORCH_CHECK(t->scalar_type() == at::kFloat && t->device().is_cpu(), "gated scan: float32 CPU tensors only");
-    }
-    at::Tensor dl = delta.contiguous(), xs = x.contiguous(), a_t = a.t().contiguous(),
-               bs = b.contiguous(), cs = c.contiguous(), ds = d.contiguous(),
-               zs = z.contiguous();
-    at::Tensor y = at::empty({batch, l, ed}, dl.options());
-    int status = reinterpret_cast<GatedForward>(forward_fn)(
-        dl.data_ptr<float>(), xs.data_ptr<float>(), a_t.data_ptr<float>(), bs.data_ptr<float>(),
-        cs.data_ptr<float>(), ds.data_ptr<float>(), zs.data_ptr<float>(), y.data_ptr<float>(),
-        batch, l, ed, n);
-    TORCH_CHECK(status == 0, "gated scan: the forward kernel failed");
-    ctx->save_for_backward({dl, xs, a_t, bs, cs, ds, zs});
-    ctx->saved_data["backward"] = backward_fn;
-    return y;
-  }
-
-  static variable_list backward(AutogradContext* ctx, variable_list grads) {
-    auto saved = ctx->get_saved_variables();
-    const at::Tensor &dl = saved[0], &xs = saved[1], &a_t = saved[2], &bs = saved[3],
-                     &cs = saved[4], &ds = saved[5], &zs = saved[6];
-    const int64_t batch = dl.size(0), l = dl.size(1), ed = dl.size(2), n = a_t.size(0);
-    at::Tensor dy = grads[0].to(at::kFloat).contiguous();
-    at::Tensor d_delta = at::empty_like(dl), d_x = at::empty_like(xs),
-               d_a_t = at::empty_like(a_t), d_b = at::empty_like(bs), d_c = at::empty_like(cs),
-               d_d = at::empty_like(ds), d_z = at::empty_like(zs);
-    auto backward_fn = reinterpret_cast<GatedBackward>(ctx->saved_data["backward"].toInt());
-    int status = backward_fn(
-        dl.data_ptr<float>(), xs.data_ptr<float>(), a_t.data_ptr<float>(), bs.data_ptr<float>(),
-        cs.data_ptr<float>(), ds.data_ptr<float>(), zs.data_ptr<float>(), dy.data_ptr<float>(),
-        d_delta.data_ptr<float>(), d_x.data_ptr<float>(), d_a_t.data_ptr<float>(),
-        d_b.data_ptr<float>(), d_c.data_ptr<float>(), d_d.data_ptr<float>(),
-        d_z.data_ptr<float>(), batch, l, ed, n);
-    TORCH_CHECK(status == 0, "gated scan: the backward kernel failed");
-    return {d_delta, d_x, d_a_t.t(), d_b, d_c, d_d, d_z, at::Tensor(), at::Tensor()};
-  }
-};
-
 // SiLU(causal depthwise conv(x)): x [B, L, ED] read in place where its channels are
 // contiguous (in_proj's output's x half: a token's row `width` = 2 ED apart), the weight
 // [ED, 1, K], the bias [ED].
@@ -220,21 +163,6 @@ extern "C" int hmf_selective_scan(const at::Tensor* delta, const at::Tensor* x, 
                                   size_t err_len) {
   try {
     *out = new at::Tensor(SelectiveScan::apply(*delta, *x, *a, *b, *c, forward_fn, backward_fn));
-    return 0;
-  } catch (const std::exception& e) {
-    write_error(e.what(), err, err_len);
-    return 1;
-  }
-}
-
-// y = (scan(softplus(delta), x, A, B, C) + D x) SiLU(z) with a backward; as hmf_selective_scan.
-extern "C" int hmf_gated_scan(const at::Tensor* delta, const at::Tensor* x, const at::Tensor* a,
-                              const at::Tensor* b, const at::Tensor* c, const at::Tensor* d,
-                              const at::Tensor* z, int64_t forward_fn, int64_t backward_fn,
-                              at::Tensor** out, char* err, size_t err_len) {
-  try {
-    *out = new at::Tensor(
-        GatedScan::apply(*delta, *x, *a, *b, *c, *d, *z, forward_fn, backward_fn));
     return 0;
   } catch (const std::exception& e) {
     write_error(e.what(), err, err_len);

@@ -216,14 +216,14 @@ impl MambaBlock {
     }
 
     /// ssm(SiLU(conv(x))) * SiLU(z), for xz [B, L, 2 ED], with a gradient: the conv with SiLU
-    /// and the gated scan each one autograd node where the fused scan form applies
-    /// ([`crate::scan::autograd`]), libtorch's ops otherwise.
+    /// one autograd node where the fused scan form applies ([`crate::scan::autograd::conv_silu`]),
+    /// libtorch's ops otherwise.
     fn gated(&self, xz: &Tensor) -> Tensor {
         let l = xz.size()[1];
         let ei = self.cfg.d_inner() as i64;
         let parts = xz.split(ei, -1);
-        let fused = self.trains_fused(&[xz]);
-        let xs = fused
+        let xs = self
+            .conv_fused(xz)
             .then(|| {
                 crate::scan::autograd::conv_silu(&parts[0], &self.conv_weight, &self.conv_bias)
             })
@@ -243,38 +243,7 @@ impl MambaBlock {
                     .transpose(1, 2)
                     .silu()
             });
-        if fused {
-            if let Some(y) = self.gated_scan(&xs, &parts[1]) {
-                return y;
-            }
-        }
         self.ssm(&xs) * parts[1].silu()
-    }
-
-    /// Whether the trainable fused nodes take this block with inputs `xs`: the fused scan
-    /// form, N <= [`crate::scan::MAX_STATE`], a conv of at most
-    /// [`mixer::MAX_CONV`] taps, float32 CPU tensors.
-    fn trains_fused(&self, xs: &[&Tensor]) -> bool {
-        crate::scan::scan_form() == crate::scan::ScanForm::Fused
-            && self.cfg.d_state <= crate::scan::MAX_STATE
-            && (1..=mixer::MAX_CONV).contains(&self.cfg.d_conv)
-            && xs
-                .iter()
-                .copied()
-                .chain([&self.a_log, &self.d, &self.conv_weight])
-                .all(|t| t.device() == tch::Device::Cpu && t.kind() == Kind::Float)
-    }
-
-    /// ssm(xs) * SiLU(z) with softplus, the scan, D x and the gate in one autograd node
-    /// ([`crate::scan::autograd::gated_scan`]; call where [`trains_fused`](Self::trains_fused)):
-    /// training's form of what [`gated_fused`](Self::gated_fused) does without a gradient.
-    fn gated_scan(&self, xs: &Tensor, z: &Tensor) -> Option<Tensor> {
-        let (r, n) = (self.cfg.dt_rank() as i64, self.cfg.d_state as i64);
-        let dbc = self.x_proj.forward(xs);
-        let parts = dbc.split_with_sizes([r, n, n], -1);
-        let delta_raw = self.dt_proj.forward(&parts[0]); // softplus inside the node
-        let a = -self.a_log.exp();
-        crate::scan::autograd::gated_scan(&delta_raw, xs, &a, (&parts[1], &parts[2]), &self.d, z)
     }
 
     /// [`gated`](Self::gated) by the fused sampling kernels, where they apply (no gradient
@@ -298,6 +267,16 @@ impl MambaBlock {
             &self.d,
             xz,
         ))
+    }
+
+    /// Whether the trainable fused conv takes this block with in_proj's output `xz`: the
+    /// fused scan form, a conv of at most [`mixer::MAX_CONV`] taps, float32 CPU tensors.
+    fn conv_fused(&self, xz: &Tensor) -> bool {
+        crate::scan::scan_form() == crate::scan::ScanForm::Fused
+            && (1..=mixer::MAX_CONV).contains(&self.cfg.d_conv)
+            && [xz, &self.conv_weight, &self.conv_bias]
+                .iter()
+                .all(|t| t.device() == tch::Device::Cpu && t.kind() == Kind::Float)
     }
 }
 
@@ -517,10 +496,10 @@ mod tests {
         }
     }
 
-    /// The conv and gated-scan nodes against libtorch's ops, output and every gradient
+    /// The conv node (and the scan's) against libtorch's ops, output and every gradient
     /// (in_proj's output and the mixer's parameters between in_proj and out_proj).
     #[test]
-    fn the_trainable_fused_nodes_have_the_tensor_forms_output_and_gradients() {
+    fn the_trainable_fused_conv_has_the_tensor_forms_output_and_gradients() {
         use crate::scan::{with_scan_form, ScanForm};
         tch::manual_seed(12);
         for (d_model, d_conv, batch, l) in [(32, 4, 3, 14), (13, 2, 2, 5), (8, 1, 4, 3)] {

@@ -4,9 +4,9 @@
 //! backward). The node saves the [B, L, ED] and [B, L, N] inputs, nothing of size
 //! [B, L, ED, N].
 
-use super::backward::{gated_scan_backward, scan_backward, Gate};
+use super::backward::scan_backward;
 use super::conv_backward::{conv_silu_backward, ConvParts};
-use super::mixer::{conv_silu_into, gated_scan_into, MAX_CONV};
+use super::mixer::{conv_silu_into, MAX_CONV};
 use super::{scan_into, Parts, MAX_STATE};
 use std::ffi::{c_char, c_int, CStr};
 use tch::{Device, Kind, Tensor};
@@ -28,20 +28,6 @@ extern "C" {
         x: *const torch_sys::C_tensor,
         weight: *const torch_sys::C_tensor,
         bias: *const torch_sys::C_tensor,
-        forward_fn: i64,
-        backward_fn: i64,
-        out: *mut *mut torch_sys::C_tensor,
-        err: *mut c_char,
-        err_len: usize,
-    ) -> c_int;
-    fn hmf_gated_scan(
-        delta: *const torch_sys::C_tensor,
-        x: *const torch_sys::C_tensor,
-        a: *const torch_sys::C_tensor,
-        b: *const torch_sys::C_tensor,
-        c: *const torch_sys::C_tensor,
-        d: *const torch_sys::C_tensor,
-        z: *const torch_sys::C_tensor,
         forward_fn: i64,
         backward_fn: i64,
         out: *mut *mut torch_sys::C_tensor,
@@ -179,175 +165,6 @@ pub fn selective_scan(
             a.as_ptr(),
             b.as_ptr(),
             c.as_ptr(),
-            forward as usize as i64,
-            backward as usize as i64,
-            &mut out,
-            err.as_mut_ptr(),
-            err.len(),
-        )
-    };
-    // SAFETY: `out` and `err` as the glue call above left them.
-    Some(unsafe { glue_output(status, out, &err) })
-}
-
-/// The gated scan's forward as the glue calls it: 0, or 1 on sizes it cannot take or a panic.
-#[allow(clippy::too_many_arguments)]
-extern "C" fn gated_forward_kernel(
-    delta: *const f32,
-    x: *const f32,
-    a_t: *const f32,
-    b: *const f32,
-    c: *const f32,
-    d: *const f32,
-    z: *const f32,
-    y: *mut f32,
-    batch: i64,
-    l: i64,
-    ed: i64,
-    n: i64,
-) -> c_int {
-    let Some(dims) = sizes(batch, l, ed, n) else {
-        return 1;
-    };
-    let run = std::panic::catch_unwind(|| {
-        let (batch, l, ed, _) = dims;
-        let big = batch * l * ed;
-        // SAFETY: the glue passes contiguous float32 tensors of the checked shapes, `y` fresh.
-        let p = unsafe { parts([delta, x, a_t, b, c], dims) };
-        let (d, z, y) = unsafe {
-            (
-                std::slice::from_raw_parts(d, ed),
-                std::slice::from_raw_parts(z, big),
-                std::slice::from_raw_parts_mut(y, big),
-            )
-        };
-        gated_scan_into(p, d, z, batch, y);
-    });
-    c_int::from(run.is_err())
-}
-
-/// The gated scan's backward as the glue calls it: 0, or 1 on sizes it cannot take or a panic.
-#[allow(clippy::too_many_arguments)]
-extern "C" fn gated_backward_kernel(
-    delta: *const f32,
-    x: *const f32,
-    a_t: *const f32,
-    b: *const f32,
-    c: *const f32,
-    d: *const f32,
-    z: *const f32,
-    dy: *const f32,
-    d_delta: *mut f32,
-    d_x: *mut f32,
-    d_a_t: *mut f32,
-    d_b: *mut f32,
-    d_c: *mut f32,
-    d_d: *mut f32,
-    d_z: *mut f32,
-    batch: i64,
-    l: i64,
-    ed: i64,
-    n: i64,
-) -> c_int {
-    let Some(dims) = sizes(batch, l, ed, n) else {
-        return 1;
-    };
-    let run = std::panic::catch_unwind(|| {
-        let (batch, l, ed, n) = dims;
-        let (big, small) = (batch * l * ed, batch * l * n);
-        // SAFETY: as in `backward_kernel`; D [ED] and z, dz [B, L, ED] besides.
-        let p = unsafe { parts([delta, x, a_t, b, c], dims) };
-        let (gate, dy, grads) = unsafe {
-            (
-                Gate {
-                    d: std::slice::from_raw_parts(d, ed),
-                    z: std::slice::from_raw_parts(z, big),
-                },
-                std::slice::from_raw_parts(dy, big),
-                [
-                    std::slice::from_raw_parts_mut(d_delta, big),
-                    std::slice::from_raw_parts_mut(d_x, big),
-                    std::slice::from_raw_parts_mut(d_a_t, n * ed),
-                    std::slice::from_raw_parts_mut(d_b, small),
-                    std::slice::from_raw_parts_mut(d_c, small),
-                    std::slice::from_raw_parts_mut(d_d, ed),
-                    std::slice::from_raw_parts_mut(d_z, big),
-                ],
-            )
-        };
-        gated_scan_backward(&p, &gate, dy, batch, grads);
-    });
-    c_int::from(run.is_err())
-}
-
-/// (scan(softplus(delta_raw), x, A, B, C) + D x) SiLU(z) [B, L, ED] as one autograd node, for
-/// `delta_raw` dt_proj's output, `x` the conv's output, z [B, L, ED], A [ED, N], B, C
-/// [B, L, N], D [ED]: a Mamba mixer's work between its projections, lane for lane the
-/// sampling kernel's ([`super::mixer::scan_gate`]). `None` where it does not apply (not
-/// float32 on the CPU, or N > [`MAX_STATE`]).
-pub fn gated_scan(
-    delta_raw: &Tensor,
-    x: &Tensor,
-    a: &Tensor,
-    (b, c): (&Tensor, &Tensor),
-    d: &Tensor,
-    z: &Tensor,
-) -> Option<Tensor> {
-    let inputs = [delta_raw, x, a, b, c, d, z];
-    let applies = inputs
-        .iter()
-        .all(|t| t.device() == Device::Cpu && t.kind() == Kind::Float);
-    if !applies || a.dim() != 2 || a.size()[1] as usize > MAX_STATE {
-        return None;
-    }
-    type Forward = extern "C" fn(
-        *const f32,
-        *const f32,
-        *const f32,
-        *const f32,
-        *const f32,
-        *const f32,
-        *const f32,
-        *mut f32,
-        i64,
-        i64,
-        i64,
-        i64,
-    ) -> c_int;
-    type Backward = extern "C" fn(
-        *const f32,
-        *const f32,
-        *const f32,
-        *const f32,
-        *const f32,
-        *const f32,
-        *const f32,
-        *const f32,
-        *mut f32,
-        *mut f32,
-        *mut f32,
-        *mut f32,
-        *mut f32,
-        *mut f32,
-        *mut f32,
-        i64,
-        i64,
-        i64,
-        i64,
-    ) -> c_int;
-    let (forward, backward): (Forward, Backward) = (gated_forward_kernel, gated_backward_kernel);
-    let mut out = std::ptr::null_mut();
-    let mut err = [0 as c_char; 512];
-    // SAFETY: as in `selective_scan`.
-    let status = unsafe {
-        hmf_gated_scan(
-            delta_raw.as_ptr(),
-            x.as_ptr(),
-            a.as_ptr(),
-            b.as_ptr(),
-            c.as_ptr(),
-            d.as_ptr(),
-            z.as_ptr(),
             forward as usize as i64,
             backward as usize as i64,
             &mut out,

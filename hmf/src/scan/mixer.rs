@@ -145,7 +145,7 @@ fn lanes<const W: usize>(v: &[f32], at: usize) -> [f32; W] {
 
 /// SiLU(x) = x / (1 + exp(-x)), as libtorch writes it.
 #[inline(always)]
-pub(super) fn silu_f32(x: f32) -> f32 {
+fn silu_f32(x: f32) -> f32 {
     x / (1.0 + exp_f32(-x))
 }
 
@@ -182,7 +182,7 @@ fn ln_f32(x: f32) -> f32 {
 /// softplus(x) = ln(1 + e^x), x itself above 20 (libtorch's threshold); ln(1 + u) as
 /// ln(w) u / (w - 1) with w = 1 + u, exact where 1 + u rounds (Goldberg's form of log1p).
 #[inline(always)]
-pub(super) fn softplus_f32(x: f32) -> f32 {
+fn softplus_f32(x: f32) -> f32 {
     let u = exp_f32(x);
     let w = 1.0 + u;
     let log1p = if w == 1.0 {
@@ -255,8 +255,6 @@ struct Gated<'a> {
     scan: Parts<'a>,
     d: &'a [f32],
     xz: XzView<'a>,
-    /// Where z starts in a token's row of `xz`: ED in in_proj's output, 0 in z alone.
-    z_at: usize,
 }
 
 /// y[t] = (h_t . C_t + D x_t) SiLU(z_t) for channels e0..e0 + W of `row`, delta_t =
@@ -283,7 +281,7 @@ fn gate_block<const W: usize>(g: &Gated, row: usize, e0: usize, y: &mut [f32]) {
                 acc[j] += hk[j] * ck;
             }
         }
-        let (z, d) = (g.xz.get::<W>(row * l + t, g.z_at + e0), lanes::<W>(g.d, e0));
+        let (z, d) = (g.xz.get::<W>(row * l + t, ed + e0), lanes::<W>(g.d, e0));
         let y: &mut [f32; W] = (&mut y[t * ed + e0..t * ed + e0 + W])
             .try_into()
             .expect("W lanes");
@@ -389,7 +387,6 @@ pub fn scan_gate(
         },
         d: d_v.values(),
         xz: values.view(2 * ed),
-        z_at: ed,
     };
     rows_into((batch, l, ed), batch * l * ed * n, |first, out| {
         rows_best(&g, first, out)
@@ -425,29 +422,6 @@ pub(super) fn conv_silu_into(
     parallel_rows(batch, batch * l * ed * k, |begin, end| {
         // SAFETY: each range's rows are its own.
         rows_best(&c, begin, unsafe { rows.rows(begin, end) })
-    });
-}
-
-/// The gated scan (h . C + D x) SiLU(z) over flat inputs into `y` [B, L, ED] (`p.delta` the
-/// dt_proj output before softplus, `z` [B, L, ED]), batch rows split over libtorch's threads:
-/// the forward of the trainable gated scan, lane for lane [`scan_gate`]'s.
-pub(super) fn gated_scan_into(p: Parts, d: &[f32], z: &[f32], batch: usize, y: &mut [f32]) {
-    let (l, ed, n) = (p.l, p.ed, p.n);
-    let g = Gated {
-        scan: p,
-        d,
-        xz: XzView {
-            pre: z,
-            add: None,
-            scale: None,
-            width: ed,
-        },
-        z_at: 0,
-    };
-    let out = Rows::new(y, l * ed);
-    parallel_rows(batch, batch * l * ed * n, |begin, end| {
-        // SAFETY: each range's rows are its own.
-        rows_best(&g, begin, unsafe { out.rows(begin, end) })
     });
 }
 

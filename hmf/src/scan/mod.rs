@@ -8,11 +8,9 @@
 //! were three quarters of a Mamba block. Here each channel's N states live in registers and
 //! only the [B, L, ED] inputs and outputs are read and written: [`selective_scan`] where no
 //! input needs a gradient (sampling, the rollout of training), [`autograd::selective_scan`]
-//! with its own backward ([`backward`]) where one does. A Mamba mixer's training step uses two
-//! larger nodes: [`autograd::conv_silu`] (the causal depthwise conv and SiLU, backward in
-//! `conv_backward`) and [`autograd::gated_scan`] (softplus, the scan, D x and the SiLU(z) gate),
-//! the trainable forms of [`mixer`]'s sampling kernels, lane for lane the same forward. CPU,
-//! float32.
+//! with its own backward ([`backward`]) where one does; in training the mixer's causal
+//! depthwise conv and SiLU is one node too ([`autograd::conv_silu`], backward in
+//! `conv_backward`), lane for lane the forward of [`mixer`]'s sampling kernel. CPU, float32.
 //!
 //! Each (row, channel) is computed alone and in the same order whatever the thread count,
 //! batch split or instruction set (the vector path does lane for lane what the scalar one
@@ -489,80 +487,6 @@ mod tests {
                 );
             }
         }
-    }
-
-    #[test]
-    fn the_trainable_gated_scan_has_the_tensor_forms_output_and_gradients() {
-        tch::manual_seed(12);
-        for (batch, l, ed, n) in [(3, 14, 64, 16), (2, 5, 13, 8), (1, 1, 8, 1), (4, 7, 20, 3)] {
-            let [_, x, a, b, c, d] = case(batch, l, ed, n);
-            // dt_proj's output before softplus: either side of 0 and past libtorch's threshold
-            let raw = (Tensor::randn([batch, l, ed], (Kind::Float, Device::Cpu)) * 2.0).index_fill(
-                2,
-                &Tensor::from_slice(&[0i64]),
-                25.0,
-            );
-            let z = Tensor::randn([batch, l, ed], (Kind::Float, Device::Cpu)) * 3.0;
-            let weight = Tensor::randn([batch, l, ed], (Kind::Float, Device::Cpu));
-            let run = |fused: bool| {
-                let leaves: Vec<Tensor> = [&raw, &x, &a, &b, &c, &d, &z]
-                    .iter()
-                    .map(|t| t.copy().set_requires_grad(true))
-                    .collect();
-                let [raw, x, a, b, c, d, z] = [0, 1, 2, 3, 4, 5, 6].map(|i| &leaves[i]);
-                let y = if fused {
-                    autograd::gated_scan(raw, x, a, (b, c), d, z).expect("applies")
-                } else {
-                    tensor_scan(&[
-                        raw.softplus(),
-                        x.shallow_clone(),
-                        a.shallow_clone(),
-                        b.shallow_clone(),
-                        c.shallow_clone(),
-                        d.shallow_clone(),
-                    ]) * z.silu()
-                };
-                (&y * &weight).sum(Kind::Float).backward();
-                let mut out = vec![y.detach()];
-                out.extend(leaves.iter().map(|t| t.grad()));
-                out
-            };
-            let (got, want) = (run(true), run(false));
-            for (i, name) in ["y", "delta_raw", "x", "A", "B", "C", "D", "z"]
-                .iter()
-                .enumerate()
-            {
-                let diff = rel_diff(&got[i], &want[i]);
-                assert!(
-                    diff <= 2e-5,
-                    "[{batch}, {l}, {ed}], N {n}: {name} differs by {diff}"
-                );
-            }
-        }
-    }
-
-    #[test]
-    fn the_trainable_gated_scan_agrees_with_the_sampling_kernel_to_the_bit() {
-        tch::manual_seed(13);
-        let (batch, l, ed, n) = (3, 9, 24, 8);
-        let [delta, x, a, b, c, d] = case(batch, l, ed, n);
-        let raw = delta.log();
-        let xz = Tensor::randn([batch, l, 2 * ed], (Kind::Float, Device::Cpu));
-        let z = xz.narrow(2, ed, ed);
-        let sampled = tch::no_grad(|| {
-            mixer::scan_gate(
-                &raw,
-                &x,
-                &a,
-                (&b, &c),
-                &d,
-                &mixer::InProj::whole(xz.shallow_clone()),
-            )
-        });
-        let leaf = raw.copy().set_requires_grad(true);
-        let trained = autograd::gated_scan(&leaf, &x, &a, (&b, &c), &d, &z).expect("applies");
-        assert!(trained.requires_grad());
-        assert_eq!(floats(&trained.detach()), floats(&sampled));
     }
 
     #[test]
