@@ -501,6 +501,7 @@ mod tests {
     #[test]
     fn the_trainable_fused_conv_has_the_tensor_forms_output_and_gradients() {
         use crate::scan::{with_scan_form, ScanForm};
+        let _rng = common::rng::torch_rng();
         tch::manual_seed(12);
         for (d_model, d_conv, batch, l) in [(32, 4, 3, 14), (13, 2, 2, 5), (8, 1, 4, 3)] {
             let cfg = MambaConfig {

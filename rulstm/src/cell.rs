@@ -421,6 +421,8 @@ mod tests {
     /// gradient absent, the other's, or both present.
     #[test]
     fn the_fused_cell_matches_libtorchs_ops_forward_and_backward() {
+        // libtorch's generator is the process's: a test beside this one may seed and draw
+        let _rng = common::rng::torch_rng();
         tch::manual_seed(3);
         for (rows, hd) in [(1, 1), (3, 5), (32, 128), (70, 17)] {
             for use_h in [true, false] {

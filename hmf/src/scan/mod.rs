@@ -491,6 +491,7 @@ mod tests {
 
     #[test]
     fn the_trainable_conv_agrees_with_the_sampling_kernel_to_the_bit() {
+        let _rng = common::rng::torch_rng();
         tch::manual_seed(14);
         let (batch, l, ed, k) = (3, 9, 21, 4);
         let f = (Kind::Float, Device::Cpu);
