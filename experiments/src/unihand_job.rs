@@ -82,6 +82,24 @@ pub fn train(
     Ok(Trained { vs, model, state })
 }
 
+/// A Uni-Hand whose training in `dir` has finished, loaded as [`train`] would return it (the same
+/// seeded initialisation first, so libtorch's generator ends where it would), without the
+/// training windows; `None` when the training has not finished.
+pub fn load_finished(
+    cfg: &UniHandConfig,
+    seed: u64,
+    dir: &Path,
+    device: Device,
+) -> Result<Option<Trained>, hmf::train::HmfTrainError> {
+    let vs = nn::VarStore::new(device);
+    let model = {
+        let _rng = common::rng::torch_rng();
+        tch::manual_seed(seed as i64);
+        UniHand::new(&vs.root(), cfg)
+    };
+    Ok(hmf::train::load_finished(&model, &vs, dir)?.map(|state| Trained { vs, model, state }))
+}
+
 /// ADE / FDE of each method on the supervised windows of a set.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TrajectoryReport {
@@ -404,6 +422,19 @@ pub fn train_for_run(
     progress: &mut dyn FnMut(usize, usize, f64),
 ) -> Result<RunUniHand, UniHandJobError> {
     let _precision = scoped(precision);
+    // a worker or a rerun loads a finished, evaluated Uni-Hand without building its windows
+    if let Some(saved) = SavedEvaluation::read(dir)? {
+        if let Some(trained) = load_finished(cfg, 0, dir, device)? {
+            return Ok(RunUniHand {
+                cfg: cfg.clone(),
+                precision,
+                dir: dir.to_path_buf(),
+                trained,
+                trajectories: saved.table,
+                panels: saved.panels,
+            });
+        }
+    }
     let built = |split: &'static str, segments| {
         windows(root, segments, cfg).map_err(|source| UniHandJobError::Windows { split, source })
     };

@@ -105,6 +105,28 @@ pub fn load_checkpoint(
     })
 }
 
+/// The state of a training in `dir` that has run all of `model.cfg`'s epochs, with its weights
+/// loaded into `vs`; `None` when `dir` holds no state or an unfinished one ([`train`] resumes
+/// that). What a finished [`train`] returns, without the windows it trained on.
+pub fn load_finished(
+    model: &UniHand,
+    vs: &VarStore,
+    dir: &Path,
+) -> Result<Option<HmfState>, HmfTrainError> {
+    let sp = dir.join("state.json");
+    if !sp.exists() {
+        return Ok(None);
+    }
+    let state: HmfState =
+        serde_json::from_str(&std::fs::read_to_string(&sp).map_err(|e| ck(&sp, e))?)
+            .map_err(|e| ck(&sp, e))?;
+    if state.epochs_done < model.cfg.recipe.epochs {
+        return Ok(None);
+    }
+    load_checkpoint(vs, dir, &model.cfg)?;
+    Ok(Some(state))
+}
+
 /// Writes a model's weights and config as a checkpoint folder that [`open_checkpoint`] reads
 /// (what `train` writes after every epoch, without the optimiser state).
 pub fn save_checkpoint(

@@ -670,7 +670,16 @@ pub fn run_command(args: RunArgs) -> Result<()> {
         }
     };
     workers.prepared()?;
-    workers.start(n - early)?;
+    // this process takes a worker's share itself: a worker started now would first spend its
+    // start-up (data root, sequences, Uni-Hand, cache: about 20 s) loading what is loaded here
+    workers.start((n - early).saturating_sub(1))?;
+    tch::set_num_threads(1);
+    let own = claimed_after_prepare(&args, &p, workers.claims());
+    tch::set_num_threads(threads);
+    if let Err(e) = own {
+        workers.stop();
+        return Err(e);
+    }
     workers.wait()?;
     finish(args, p, t0).map(|_| ())
 }
@@ -713,19 +722,26 @@ fn run_claiming_worker(args: RunArgs, claims: &Path) -> Result<()> {
     }
     super::run_workers::wait_until_prepared(claims)?;
     let p = prepare_rest(&args, base, &mut |_, _| Ok(()))?;
-    // the probes are the longest single job: the first free worker fits them for the report
-    if experiments::arms::claim(claims, Path::new("probes"))? {
-        probe_stage(&args, &p)?;
-    }
-    let extra_refs: Vec<(Arm, &AddedFeatures)> = p.extra.iter().map(|(a, f)| (*a, f)).collect();
-    let arms = arms_stage(&args, &p, &extra_refs, work.share)?;
+    let trained = claimed_after_prepare(&args, &p, claims)?;
     eprintln!(
-        "worker: {} more (seed, arm) trainings in {} ({:.1} s in all)",
-        arms.all().len(),
+        "worker: {trained} more (seed, arm) trainings in {} ({:.1} s in all)",
         p.out.join("checkpoints").display(),
         t0.elapsed().as_secs_f64()
     );
     Ok(())
+}
+
+/// What a worker, or the parent beside its workers, does once Uni-Hand and the caches are
+/// prepared: the probes if no one has claimed them yet, then every (seed, arm) training still
+/// unclaimed in `claims`. Returns how many trainings it ran.
+fn claimed_after_prepare(args: &RunArgs, p: &Prepared, claims: &Path) -> Result<usize> {
+    // the probes are the longest single job: the first free process fits them for the report
+    if experiments::arms::claim(claims, Path::new("probes"))? {
+        probe_stage(args, p)?;
+    }
+    let extra_refs: Vec<(Arm, &AddedFeatures)> = p.extra.iter().map(|(a, f)| (*a, f)).collect();
+    let share = experiments::arms::Share::Claimed(claims.to_path_buf());
+    Ok(arms_stage(args, p, &extra_refs, share)?.all().len())
 }
 
 /// The report's line on the products' precision: what ran, and on a CPU with bf16 matrix

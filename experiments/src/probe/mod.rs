@@ -198,6 +198,20 @@ pub(crate) fn fit_and_score(
     l2: f64,
     seed: i64,
 ) -> Vec<bool> {
+    let mut hits = fit_and_score_on(xt, yt, &[(xe, ye)], classes, l2, seed);
+    hits.pop().expect("one evaluation set")
+}
+
+/// [`fit_and_score`] scored on several evaluation sets by the one fit (the same hits as a fit
+/// per set: the fit is deterministic and reads none of them).
+pub(crate) fn fit_and_score_on(
+    xt: &Tensor,
+    yt: &Tensor,
+    evals: &[(&Tensor, &Tensor)],
+    classes: i64,
+    l2: f64,
+    seed: i64,
+) -> Vec<Vec<bool>> {
     let _rng = common::rng::torch_rng();
     tch::manual_seed(seed);
     let d = xt.size()[1];
@@ -209,9 +223,15 @@ pub(crate) fn fit_and_score(
             + l2 * lin.ws.pow_tensor_scalar(2).sum(Kind::Float);
         opt.backward_step(&loss);
     }
-    let logits = tch::no_grad(|| xe.apply(&lin));
-    let top = logits.topk(5.min(classes), 1, true, true).1;
-    Vec::<bool>::try_from(&top.eq_tensor(&ye.unsqueeze(1)).any_dim(1, false)).expect("bool tensor")
+    evals
+        .iter()
+        .map(|(xe, ye)| {
+            let logits = tch::no_grad(|| xe.apply(&lin));
+            let top = logits.topk(5.min(classes), 1, true, true).1;
+            Vec::<bool>::try_from(&top.eq_tensor(&ye.unsqueeze(1)).any_dim(1, false))
+                .expect("bool tensor")
+        })
+        .collect()
 }
 
 pub(crate) fn share(hits: &[bool]) -> f64 {

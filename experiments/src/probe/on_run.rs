@@ -4,7 +4,7 @@
 //! the HM features carry for a linear reader (concatenated, [x, a]), what is left once they are
 //! added (x + a, as the enhanced arm's input) and, beside them, the RU-LSTM's gain.
 
-use super::{fit_and_score, share, PROBE_L2_GRID, SUMMARY_SCALE_GRID};
+use super::{fit_and_score, fit_and_score_on, share, PROBE_L2_GRID, SUMMARY_SCALE_GRID};
 use crate::arms::BranchData;
 use crate::fusion::AddedFeatures;
 use crate::stats::paired_t;
@@ -93,27 +93,33 @@ pub fn probe_steps(
             let score = |f: &Tensor, e: &Tensor, ye: &Tensor, l2: f64| {
                 fit_and_score(f, &yf, e, ye, classes, l2, seed)
             };
-            let mut best = (f64::NEG_INFINITY, PROBE_L2_GRID[0]);
+            // each candidate is fitted once and scored on the selection part (the choice) and
+            // on validation (the report: the chosen candidate's hits)
+            let both = |f: &Tensor, s: &Tensor, v: &Tensor, l2: f64| {
+                let mut hits = fit_and_score_on(f, &yf, &[(s, &ys), (v, &yv)], classes, l2, seed);
+                let on_val = hits.pop().expect("validation hits");
+                (share(&hits[0]), on_val)
+            };
+            let mut best = (f64::NEG_INFINITY, PROBE_L2_GRID[0], Vec::new());
             for &l2 in PROBE_L2_GRID.iter() {
-                let acc = share(&score(&xf, &xs, &ys, l2));
+                let (acc, on_val) = both(&xf, &xs, &xv, l2);
                 if acc >= best.0 {
-                    best = (acc, l2);
+                    best = (acc, l2, on_val);
                 }
             }
-            let (selection_accuracy, l2) = best;
-            let features = score(&xf, &xv, &yv, l2);
+            let (selection_accuracy, l2, features) = best;
             // concatenated: [x, g a], g chosen on the selection part (ties to the smaller scale)
             let [af, as_, av] = standardised(&a);
             let cat = |x: &Tensor, a: &Tensor, g: f64| Tensor::cat(&[x.shallow_clone(), a * g], 1);
-            let mut best_scale = (f64::NEG_INFINITY, 1.0);
+            let mut best_scale = (f64::NEG_INFINITY, 1.0, Vec::new());
             for &g in SUMMARY_SCALE_GRID.iter() {
-                let acc = share(&score(&cat(&xf, &af, g), &cat(&xs, &as_, g), &ys, l2));
+                let (acc, on_val) =
+                    both(&cat(&xf, &af, g), &cat(&xs, &as_, g), &cat(&xv, &av, g), l2);
                 if acc >= best_scale.0 {
-                    best_scale = (acc, g);
+                    best_scale = (acc, g, on_val);
                 }
             }
-            let g = best_scale.1;
-            let concatenated = score(&cat(&xf, &af, g), &cat(&xv, &av, g), &yv, l2);
+            let (_, g, concatenated) = best_scale;
             // added: x + a exactly as the enhanced arm's input, then standardised
             let sum = [&x[0] + &a[0], &x[1] + &a[1], &x[2] + &a[2]];
             let [sf, _, sv] = standardised(&sum);
