@@ -564,6 +564,15 @@ impl RunCache<'_> {
         Ok(shard.dir(&dir))
     }
 
+    /// The most parts the cache can be built in: its clips' videos (a part is a set of videos,
+    /// [`partition`]).
+    pub fn max_parts(&self) -> usize {
+        let all = run_clips(self.root);
+        let videos: std::collections::BTreeSet<&str> =
+            all.iter().map(|s| s.video.as_str()).collect();
+        videos.len().max(1)
+    }
+
     /// Whether part `shard` is finished.
     pub fn part_finished(&self, shard: ShardSpec) -> Result<bool, CacheJobError> {
         Ok(PartRecord::read(&shard.dir(&self.dir()?)).is_ok_and(|r| r.is_some()))

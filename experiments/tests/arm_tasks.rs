@@ -94,7 +94,9 @@ fn arm_tasks_and_workers_give_the_report_of_one_run() {
     std::fs::create_dir_all(&fresh).unwrap();
     let workers = dir.path().join("workers");
     ok(&run(&fresh, &data, &workers, &["--workers", "2"]));
-    assert!(workers.join("workers/worker-1.log").exists());
+    // once prepared, this process trains the second worker's share itself
+    assert!(workers.join("workers/worker-0.log").exists());
+    assert!(!workers.join("workers/worker-1.log").exists());
     let first = std::fs::read_to_string(workers.join("workers/worker-0.log")).unwrap();
     assert!(
         first.contains("vanilla seed 0") && first.contains("waiting for Uni-Hand"),
@@ -108,7 +110,17 @@ fn arm_tasks_and_workers_give_the_report_of_one_run() {
         dirs[0].clone()
     };
     let (parts, one) = (cache_of(&fresh), cache_of(dir.path()));
-    assert!(parts.join("part-1-of-2/part.json").exists());
+    // in several parts a process (fewer where the world has fewer videos)
+    let part_dirs: Vec<String> = std::fs::read_dir(&parts)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("part-"))
+        .collect();
+    assert!(part_dirs.len() > 2, "{part_dirs:?}");
+    for d in &part_dirs {
+        assert!(parts.join(d).join("part.json").exists(), "{d}");
+    }
     for shard in ["shard-00000.h5", "shards.json", "cache.json"] {
         assert_eq!(
             std::fs::read(parts.join(shard)).unwrap(),

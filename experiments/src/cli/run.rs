@@ -648,16 +648,21 @@ pub fn run_command(args: RunArgs) -> Result<()> {
         if cache.finished()? {
             return workers.unihand_trained(0);
         }
-        let parts = early + 1;
+        // several parts a process: this process (done with Uni-Hand) and the workers (done with
+        // their vanilla arms) reach the cache at different times, and small parts let the
+        // first to arrive build more of it (the merged cache is the same for any count)
+        let parts = ((early + 1) * CACHE_PARTS_PER_PROCESS).min(cache.max_parts());
         workers.unihand_trained(parts)?;
         cache_in_parts(&cache, parts, workers.claims())?;
         workers.wait_for_parts(|| cache_parts_finished(&cache, parts))?;
+        let t_merge = std::time::Instant::now();
         let merged = cache.merge()?;
         eprintln!(
-            "HM cache: {} clips merged from {} parts into {}",
+            "HM cache: {} clips merged from {} parts into {}, {:.1} s",
             merged.clips,
             merged.parts,
-            cache.dir()?.display()
+            cache.dir()?.display(),
+            t_merge.elapsed().as_secs_f64()
         );
         Ok(())
     });
@@ -683,6 +688,9 @@ pub fn run_command(args: RunArgs) -> Result<()> {
     workers.wait()?;
     finish(args, p, t0).map(|_| ())
 }
+
+/// How many parts of the run's HM cache each process builds on average ([`run_command`]).
+const CACHE_PARTS_PER_PROCESS: usize = 4;
 
 /// `run --arm-claims DIR` (one of `run`'s workers): the vanilla trainings it claims first, then,
 /// once the parent has prepared Uni-Hand and the caches ([`super::run_workers`]), every other

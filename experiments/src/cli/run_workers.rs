@@ -163,7 +163,7 @@ impl Workers {
         // the claims only bind this run's workers
         let _ = std::fs::remove_dir_all(&self.claims);
         eprintln!(
-            "RU-LSTM arms trained by workers in {:.1} s",
+            "RU-LSTM arms trained by this process and its workers in {:.1} s",
             self.t0.elapsed().as_secs_f64()
         );
         Ok(())
