@@ -108,6 +108,30 @@ fn windows_train_step_sampling_and_checkpoints() {
     let state = hmf::train::train(&model, &vs, &set, 0, &ck, false, &mut |_, _, _| {}).unwrap();
     assert_eq!(state.epochs_done, 1);
     assert!(state.losses[0].is_finite());
+    // a finished training loads without its windows, with the trained weights and state
+    let vs_loaded = nn::VarStore::new(Device::Cpu);
+    let loaded = UniHand::new(&vs_loaded.root(), &cfg);
+    let back = hmf::train::load_finished(&loaded, &vs_loaded, &ck)
+        .unwrap()
+        .expect("a finished training");
+    assert_eq!(back.losses, state.losses);
+    let by_name = vs.variables();
+    for (name, v) in vs_loaded.variables() {
+        assert!(v.equal(&by_name[&name]), "{name}");
+    }
+    // one that asks for more epochs is not finished: `train` resumes it
+    let longer = UniHandConfig {
+        recipe: hmf::model::TrainingRecipe {
+            epochs: cfg.recipe.epochs + 1,
+            ..cfg.recipe.clone()
+        },
+        ..cfg.clone()
+    };
+    let vs_longer = nn::VarStore::new(Device::Cpu);
+    let unfinished = UniHand::new(&vs_longer.root(), &longer);
+    assert!(hmf::train::load_finished(&unfinished, &vs_longer, &ck)
+        .unwrap()
+        .is_none());
     let other = UniHandConfig {
         latent: 24,
         ..cfg.clone()
