@@ -81,6 +81,7 @@ fn main() -> anyhow::Result<()> {
         &[],
         form,
         experiments::fusion::RIDGE_DECAY,
+        &[],
         &preset,
         seeds,
         &out,

@@ -66,6 +66,9 @@ pub enum InjectionForm {
     AddGate,
     /// `add-gate` with one g per sequence step: x + a + g_t (s ⊙ a_t), each from 0.
     AddGateSteps,
+    /// x + a + γ_t (s ⊙ a_t) with fixed gains γ_t, each chosen before training on the selection
+    /// part by a linear probe of the step's input (`probe::sum_gains`; 0 unless a gain helps it).
+    AddProbeSteps,
 }
 
 /// The ridge form's weight λ on ||W||² / 2 unless `--ridge-decay` says otherwise.
@@ -104,17 +107,22 @@ impl InjectionForm {
             InjectionForm::AddGateSteps => {
                 "x + a + g_t (s a) (the paper's sum, plus one g per sequence step t learned from 0; s fixed as in add-gate)"
             }
+            InjectionForm::AddProbeSteps => {
+                "x + a + γ_t (s a) (the paper's sum, plus one fixed gain per sequence step t, chosen on the selection part by a linear probe of the step's input; s fixed as in add-gate)"
+            }
         }
     }
 
     /// The branch's learned injection for this form (none for `add`: the sum is formed before
     /// training). `features` and `added` are the fit part's [N, T, F] and [N, T, A];
-    /// `ridge_decay` is the ridge form's λ.
+    /// `ridge_decay` is the ridge form's λ; `sum_gains` the per-step gains of `add-probe-steps`
+    /// (`None` for that form: the caller has not chosen them).
     pub fn branch_injection(
         self,
         features: &Tensor,
         added: &Tensor,
         ridge_decay: f64,
+        sum_gains: Option<&[f32]>,
     ) -> Option<rulstm::branch::Injection> {
         use rulstm::branch::Injection;
         match self {
@@ -148,6 +156,10 @@ impl InjectionForm {
             InjectionForm::AddGateSteps => Some(Injection::AddGateSteps {
                 scale: matched_scale(features, added),
                 steps: added.size()[1] as usize,
+            }),
+            InjectionForm::AddProbeSteps => sum_gains.map(|g| Injection::AddFixedSteps {
+                scale: matched_scale(features, added),
+                gains: g.to_vec(),
             }),
             InjectionForm::Ridge => Some(Injection::Ridge {
                 scale: matched_scale(features, added),

@@ -77,6 +77,10 @@ pub enum Injection {
     /// [steps, 1], each from 0), so the sum's late steps, where the features carry most of the
     /// answer, need not share the early steps' amplification.
     AddGateSteps { scale: Vec<f32>, steps: usize },
+    /// x + a + γ_t (s ⊙ a_t) with fixed per-step gains γ (`adapter.sum_gate` [T, 1], not
+    /// trained): `add-gate-steps`' sum with gains chosen before training (by the caller, on data
+    /// apart from the fit part), so the branch cannot amplify a step the choice left at 0.
+    AddFixedSteps { scale: Vec<f32>, gains: Vec<f32> },
 }
 
 #[derive(Debug)]
@@ -161,6 +165,19 @@ impl Branch {
                     (p / "adapter").var("sum_gate", &shape, nn::Init::Const(0.0)),
                     Tensor::from_slice(scale).to_device(p.device()),
                 )
+            }
+            Injection::AddFixedSteps { scale, gains } => {
+                // a buffer, not a parameter: saved and loaded with the branch, never trained
+                let g = (p / "adapter").zeros_no_train("sum_gate", &[gains.len() as i64, 1]);
+                tch::no_grad(|| {
+                    let mut g = g.shallow_clone();
+                    g.copy_(
+                        &Tensor::from_slice(gains)
+                            .view([-1, 1])
+                            .to_device(p.device()),
+                    );
+                });
+                Injector::AddGate(g, Tensor::from_slice(scale).to_device(p.device()))
             }
             Injection::Gated { scale } | Injection::Ridge { scale, .. } => {
                 let decay = match inj {
@@ -486,6 +503,36 @@ mod tests {
             let diff = step(&b.input(&x, Some(&a))) - expected;
             assert!(diff.abs().max().double_value(&[]) < 1e-6, "step {t}");
         }
+        // add-fixed-steps: the given gains, a buffer the optimiser never sees; all 0 is x + a
+        let (vs, b) = branch(Some(&Injection::AddFixedSteps {
+            scale: scale.clone(),
+            gains: vec![0.0; 14],
+        }));
+        let diff = run(&b, &x, Some(&a)) - run(&plain, &(&x + &a), None);
+        assert_eq!(diff.abs().max().double_value(&[]), 0.0);
+        let (plain_vs, _) = branch(None);
+        assert_eq!(
+            vs.trainable_variables().len(),
+            plain_vs.trainable_variables().len()
+        );
+        let (vs, b) = branch(Some(&Injection::AddFixedSteps {
+            scale: scale.clone(),
+            gains: per_step.clone(),
+        }));
+        let g = variable(&vs, "adapter.sum_gate");
+        assert!(!g.requires_grad());
+        for t in [0i64, 6, 13] {
+            let step = |v: &Tensor| v.select(1, t);
+            let expected = step(&x) + step(&a) + step(&a) * &s * f64::from(per_step[t as usize]);
+            let diff = step(&b.input(&x, Some(&a))) - expected;
+            assert!(diff.abs().max().double_value(&[]) < 1e-6, "step {t}");
+        }
+        let saved = b.injection_parameters();
+        assert_eq!(saved[0].0, "adapter.sum_gate");
+        assert_eq!(
+            Vec::<f32>::try_from(saved[0].1.view([-1])).expect("f32"),
+            per_step
+        );
         // ridge's penalty is (λ / 2) ||W||², whose gradient is SGD's weight decay λ W
         let ridge = Injection::Ridge { scale, decay: 0.1 };
         let (vs, ridge) = starts_plain(ridge, ["adapter.weight", "adapter.scale"]);

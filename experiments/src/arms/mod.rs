@@ -435,6 +435,8 @@ pub enum ArmsError {
         path: std::path::PathBuf,
         message: String,
     },
+    #[error("the {arm} arm's `add-probe-steps` injection needs its per-step gains (chosen on the selection part before training); none were given")]
+    SumGains { arm: &'static str },
     #[error("{path}: claiming the training for this worker: {message}")]
     Claim {
         path: std::path::PathBuf,
@@ -582,6 +584,7 @@ pub fn train_arms(
     extra: &[(Arm, &crate::fusion::AddedFeatures)],
     form: InjectionForm,
     ridge_decay: f64,
+    sum_gains: &[(Arm, Vec<f32>)],
     preset: &RuLstmPreset,
     seeds: usize,
     out: &Path,
@@ -605,7 +608,14 @@ pub fn train_arms(
     }
     let mut adding = Vec::new();
     for (arm, a) in std::iter::once((Arm::Enhanced, added)).chain(extra.iter().copied()) {
-        let injection = form.branch_injection(&data.train.features, &a.train, ridge_decay);
+        let gains = sum_gains
+            .iter()
+            .find(|(g, _)| *g == arm)
+            .map(|(_, g)| &g[..]);
+        if form == InjectionForm::AddProbeSteps && gains.is_none() {
+            return Err(ArmsError::SumGains { arm: arm.name() });
+        }
+        let injection = form.branch_injection(&data.train.features, &a.train, ridge_decay, gains);
         let summed = match injection {
             Some(_) => None,
             None => Some(BranchData {

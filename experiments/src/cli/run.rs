@@ -137,7 +137,8 @@ pub struct RunArgs {
     /// `--ridge-decay`), gate (x + g (s a), one scalar g learned from 0), gate-steps (one g per
     /// sequence step), gate-channels (one g per feature channel), gate-shared (a shared g plus
     /// per-channel deviations), add-gate (x + a + g (s a): the paper's sum plus gate's scalar),
-    /// add-gate-steps (add-gate with one g per sequence step).
+    /// add-gate-steps (add-gate with one g per sequence step), add-probe-steps (the sum plus one
+    /// fixed gain per step, chosen on the selection part by a linear probe).
     /// Default: add, the paper's fusion. See docs/runs.md.
     #[arg(long, value_enum)]
     pub injection: Option<InjectionForm>,
@@ -463,6 +464,8 @@ struct Prepared {
     added: AddedFeatures,
     extra: Vec<(Arm, AddedFeatures)>,
     observed_track: Option<String>,
+    /// `add-probe-steps`: each adding arm's per-step gains, as chosen on the selection part.
+    sum_gains: Vec<(Arm, Vec<experiments::probe::sum_gains::SumGainStep>)>,
 }
 
 /// The stages before the arms: data root, splits, sequences, Uni-Hand and its cache (trained and
@@ -551,6 +554,7 @@ fn prepare_rest(
         cross.as_ref(),
         &added,
     )?;
+    let sum_gains = sum_gains_stage(args, &root, &out, &sequences, &added, &extra)?;
     Ok(Prepared {
         data,
         root,
@@ -564,7 +568,64 @@ fn prepare_rest(
         added,
         extra,
         observed_track,
+        sum_gains,
     })
+}
+
+/// `--injection add-probe-steps`: each adding arm's gains γ_t, chosen on the selection part
+/// before any arm trains and saved in `OUT/injection/sum-gains-<arm>.json`, which every later
+/// process of the run (workers, arm tasks) reads instead of choosing again.
+fn sum_gains_stage(
+    args: &RunArgs,
+    root: &DataRoot,
+    out: &Path,
+    sequences: &BranchData,
+    added: &AddedFeatures,
+    extra: &[(Arm, AddedFeatures)],
+) -> Result<Vec<(Arm, Vec<experiments::probe::sum_gains::SumGainStep>)>> {
+    if args.injection() != InjectionForm::AddProbeSteps {
+        return Ok(Vec::new());
+    }
+    let t0 = std::time::Instant::now();
+    let classes = root.annotations.actions.num_actions();
+    let arms = std::iter::once((Arm::Enhanced, added)).chain(extra.iter().map(|(a, f)| (*a, f)));
+    let chosen = arms
+        .map(|(arm, a)| {
+            let path = out
+                .join("injection")
+                .join(format!("sum-gains-{}.json", arm.name()));
+            let scale = experiments::fusion::matched_scale(&sequences.train.features, &a.train);
+            let steps = experiments::probe::sum_gains::load_or_choose_sum_gains(
+                &path,
+                sequences,
+                a,
+                &scale,
+                classes,
+                args.device.tch(),
+            )
+            .with_context(|| format!("{}: the per-step gains", path.display()))?;
+            Ok((arm, steps))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    eprintln!(
+        "add-probe-steps gains (sequence steps 0-{}, chosen on the selection part) in {:.1} s: {}",
+        sequences.train.features.size()[1] - 1,
+        t0.elapsed().as_secs_f64(),
+        describe_sum_gains(&chosen)
+    );
+    Ok(chosen)
+}
+
+/// "enhanced [0, 0, ..., 0.5, 1]" per arm.
+fn describe_sum_gains(chosen: &[(Arm, Vec<experiments::probe::sum_gains::SumGainStep>)]) -> String {
+    chosen
+        .iter()
+        .map(|(arm, steps)| {
+            let g: Vec<String> = steps.iter().map(|s| format!("{}", s.gain)).collect();
+            format!("{} [{}]", arm.name(), g.join(", "))
+        })
+        .collect::<Vec<_>>()
+        .join("; ")
 }
 
 /// `run --arm-task K/N`: the stages before the arms (Uni-Hand and its caches reused when built),
@@ -833,15 +894,24 @@ fn finish(args: RunArgs, p: Prepared, t0: std::time::Instant) -> Result<RunOutco
                 u.dir.display()
             )
         }),
-        deviations: experiments::report::run::deviations(
-            &p.preset,
-            task,
-            p.added.scaling,
-            args.injection(),
-            args.ridge_decay,
-            p.unihand.as_ref().map(|u| &u.cfg),
-            &p.cache,
-        ),
+        deviations: {
+            let mut d = experiments::report::run::deviations(
+                &p.preset,
+                task,
+                p.added.scaling,
+                args.injection(),
+                args.ridge_decay,
+                p.unihand.as_ref().map(|u| &u.cfg),
+                &p.cache,
+            );
+            if !p.sum_gains.is_empty() {
+                d.push(format!(
+                    "add-probe-steps gains γ_t per sequence step (steps 0-13, chosen on the selection part; `injection/sum-gains-<arm>.json` has each candidate's probe score): {}",
+                    describe_sum_gains(&p.sum_gains)
+                ));
+            }
+            d
+        },
         splits: p.splits.describe(),
         probes: &probes,
         class_prior: experiments::probe::class_prior_top5(&p.sequences.train, &p.sequences.val),
@@ -1335,6 +1405,10 @@ fn arms_stage(
         extra,
         args.injection(),
         args.ridge_decay,
+        &p.sum_gains
+            .iter()
+            .map(|(arm, steps)| (*arm, steps.iter().map(|s| s.gain as f32).collect()))
+            .collect::<Vec<_>>(),
         &p.preset,
         args.seeds,
         &p.out,

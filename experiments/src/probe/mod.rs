@@ -3,6 +3,7 @@
 //! what the data carry before any model is trained (the foundation's check of the world).
 
 pub mod on_run;
+pub mod sum_gains;
 pub use on_run::{class_prior_top5, probe_steps, ClipGain, ProbeStep};
 
 use crate::data_root::{DataRoot, DataRootError};

@@ -1,0 +1,245 @@
+//! The per-step gains of `--injection add-probe-steps`, x + a + γ_t (s ⊙ a_t): each γ_t is
+//! chosen before any RU-LSTM training, on the selection part, by a linear probe of the step's
+//! branch input. A learned per-step gate (`add-gate-steps`) is fitted on the fit part, which
+//! rewards amplifying the latents at the last steps where held-out clips do not
+//! (docs/runs.md); here the held-out selection clips decide, and a step keeps γ_t = 0 (the
+//! paper's x + a) unless a larger gain helps the probe there beyond chance.
+
+use super::{fit_and_score, share, PROBE_L2_GRID};
+use crate::arms::BranchData;
+use crate::fusion::AddedFeatures;
+use tch::{Device, Tensor};
+
+/// Candidate gains γ, ascending: 0 is the paper's sum, 1 adds a once more at the features' scale.
+pub const SUM_GAIN_GRID: [f64; 5] = [0.0, 0.25, 0.5, 1.0, 2.0];
+
+/// A gain above 0 is kept only if its selection hits beat γ = 0's with a paired p below this.
+pub const SUM_GAIN_ALPHA: f64 = 0.05;
+
+/// What the choice saw at one sequence step.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SumGainStep {
+    pub step: usize,
+    /// The features-only probe's L2 weight (chosen on the selection part), used for every gain.
+    pub l2: f64,
+    /// Top-5 action accuracy on the selection part of each candidate of [`SUM_GAIN_GRID`].
+    pub selection_top5: Vec<f64>,
+    /// The best candidate (ties to the smaller) and its paired p against γ = 0.
+    pub best: f64,
+    pub p_vs_sum: f64,
+    /// The gain kept: `best` when it is 0 or beats γ = 0 at [`SUM_GAIN_ALPHA`], else 0.
+    pub gain: f64,
+}
+
+/// The gains γ_t for every sequence step of the branch's sequences, each chosen as
+/// [`SumGainStep`] says: the probe at step t reads x_t + a_t + γ (s ⊙ a_t), standardised with the
+/// fit part's statistics, fitted on the fit part and scored on the selection part (the
+/// validation split is never read). `scale` is s, the injection's fixed per-channel scale.
+pub fn choose_sum_gains(
+    data: &BranchData,
+    added: &AddedFeatures,
+    scale: &[f32],
+    classes: usize,
+    seed: i64,
+    device: Device,
+) -> Vec<SumGainStep> {
+    let classes = classes as i64;
+    let labels = |s: &rulstm::dataset::SequenceSet| {
+        Tensor::from_slice(&s.labels.iter().map(|&l| l as i64).collect::<Vec<_>>())
+            .to_device(device)
+    };
+    let (yf, ys) = (labels(&data.train), labels(&data.selection));
+    let s = Tensor::from_slice(scale).to_device(device);
+    let steps = data.train.features.size()[1] as usize;
+    (0..steps)
+        .map(|step| {
+            let at = |t: &Tensor| t.select(1, step as i64).to_device(device);
+            let (xf, xs) = (at(&data.train.features), at(&data.selection.features));
+            let (af, as_) = (at(&added.train), at(&added.selection));
+            let hits = |f: &Tensor, e: &Tensor, l2: f64| {
+                let [f, e] = standardised(f, e);
+                fit_and_score(&f, &yf, &e, &ys, classes, l2, seed)
+            };
+            // the features-only probe's L2 weight, ties to the stronger penalty (as the
+            // report's probes choose it)
+            let mut l2 = (f64::NEG_INFINITY, PROBE_L2_GRID[0]);
+            for &c in PROBE_L2_GRID.iter() {
+                let acc = share(&hits(&xf, &xs, c));
+                if acc >= l2.0 {
+                    l2 = (acc, c);
+                }
+            }
+            let l2 = l2.1;
+            let candidates: Vec<Vec<bool>> = SUM_GAIN_GRID
+                .iter()
+                .map(|&g| {
+                    let input = |x: &Tensor, a: &Tensor| x + a + (a * &s) * g;
+                    hits(&input(&xf, &af), &input(&xs, &as_), l2)
+                })
+                .collect();
+            let selection_top5: Vec<f64> = candidates.iter().map(|h| share(h)).collect();
+            let mut best = 0;
+            for (k, acc) in selection_top5.iter().enumerate() {
+                if *acc > selection_top5[best] {
+                    best = k;
+                }
+            }
+            let diffs: Vec<f64> = candidates[best]
+                .iter()
+                .zip(&candidates[0])
+                .map(|(w, b)| *w as u8 as f64 - *b as u8 as f64)
+                .collect();
+            let p_vs_sum = match best {
+                0 => 1.0,
+                _ => crate::stats::paired_t(&diffs).p,
+            };
+            let beats = best > 0 && p_vs_sum < SUM_GAIN_ALPHA;
+            SumGainStep {
+                step,
+                l2,
+                selection_top5,
+                best: SUM_GAIN_GRID[best],
+                p_vs_sum,
+                gain: if beats { SUM_GAIN_GRID[best] } else { 0.0 },
+            }
+        })
+        .collect()
+}
+
+/// Both designs standardised per column with the first's (the fit part's) mean and sd.
+fn standardised(fit: &Tensor, other: &Tensor) -> [Tensor; 2] {
+    let mean = fit.mean_dim(0, true, tch::Kind::Float);
+    let sd = fit.std_dim(0, true, true).clamp_min(1e-6);
+    [(fit - &mean) / &sd, (other - &mean) / &sd]
+}
+
+/// What [`choose_sum_gains`] reads, as a digest (a saved choice is reused only for it): the fit
+/// and selection parts' sequences and added features, the scale, the classes, the seed and the
+/// grid.
+pub fn sum_gains_digest(
+    data: &BranchData,
+    added: &AddedFeatures,
+    scale: &[f32],
+    classes: usize,
+    seed: i64,
+) -> String {
+    use crate::arms::inputs::{sequences_digest, tensor_hex};
+    let parts = [
+        sequences_digest(&data.train),
+        sequences_digest(&data.selection),
+        tensor_hex(&added.train),
+        tensor_hex(&added.selection),
+        format!("{scale:?} {classes} {seed} {SUM_GAIN_GRID:?} {SUM_GAIN_ALPHA}"),
+    ];
+    let bytes: Vec<&[u8]> = parts.iter().map(|p| p.as_bytes()).collect();
+    crate::data_root::fingerprint(&bytes)
+}
+
+/// A choice saved with the digest of its inputs.
+#[derive(serde::Serialize, serde::Deserialize)]
+struct SavedSumGains {
+    inputs: String,
+    steps: Vec<SumGainStep>,
+}
+
+/// The choice saved in `path` for these inputs, or it is made and written there atomically:
+/// every process of a run (its workers, its Slurm tasks) then trains with the same gains,
+/// whatever its thread count does to the probes' floats.
+pub fn load_or_choose_sum_gains(
+    path: &std::path::Path,
+    data: &BranchData,
+    added: &AddedFeatures,
+    scale: &[f32],
+    classes: usize,
+    device: Device,
+) -> std::io::Result<Vec<SumGainStep>> {
+    const SEED: i64 = 0;
+    let inputs = sum_gains_digest(data, added, scale, classes, SEED);
+    let saved = std::fs::read_to_string(path)
+        .ok()
+        .and_then(|t| serde_json::from_str::<SavedSumGains>(&t).ok())
+        .filter(|s| s.inputs == inputs);
+    if let Some(saved) = saved {
+        return Ok(saved.steps);
+    }
+    let steps = choose_sum_gains(data, added, scale, classes, SEED, device);
+    let text = serde_json::to_string_pretty(&SavedSumGains {
+        inputs,
+        steps: steps.clone(),
+    })
+    .map_err(std::io::Error::other)?;
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    common::fs::write_atomic(path, text.as_bytes())?;
+    Ok(steps)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rulstm::dataset::{SequenceSet, Task};
+    use tch::Kind;
+
+    /// n sequences of 2 steps, 12 classes: x is loud noise; a carries the label (one-hot, small)
+    /// at step 1 only, and noise of the same size at step 0.
+    fn part(name: &str, n: usize, seed: i64) -> (SequenceSet, Tensor) {
+        tch::manual_seed(seed);
+        let labels: Vec<usize> = (0..n).map(|i| i % 12).collect();
+        let idx = Tensor::from_slice(&labels.iter().map(|&l| l as i64).collect::<Vec<_>>());
+        let code = Tensor::eye(12, (Kind::Float, Device::Cpu)).index_select(0, &idx) * 0.5;
+        let quiet = Tensor::randn([n as i64, 12], (Kind::Float, Device::Cpu)) * 0.5;
+        let a = Tensor::stack(&[quiet, code], 1);
+        let x = Tensor::randn([n as i64, 2, 12], (Kind::Float, Device::Cpu)) * 10.0;
+        let set = SequenceSet {
+            split: name.into(),
+            task: Task::Anticipation,
+            ids: (0..n).map(|i| format!("{name}{i}")).collect(),
+            videos: vec!["v".into(); n],
+            frames: vec![vec![0, 1]; n],
+            labels,
+            features: x,
+        };
+        (set, a)
+    }
+
+    #[test]
+    fn a_step_gets_a_gain_only_where_the_selection_part_says_it_helps() {
+        // the generator's lock for the draws only: the probes' fits take it themselves
+        let ((train, at), (selection, as_), (val, av)) = {
+            let _rng = common::rng::torch_rng();
+            (part("fit", 600, 1), part("sel", 300, 2), part("val", 10, 3))
+        };
+        let data = BranchData {
+            train,
+            selection,
+            val,
+        };
+        let added = AddedFeatures {
+            train: at,
+            selection: as_,
+            val: av,
+            scaling: crate::fusion::HmScaling::Raw,
+        };
+        // s = 20: the latents at the features' scale once γ s is near 1
+        let scale = vec![20.0f32; 12];
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("gains.json");
+        let steps = load_or_choose_sum_gains(&path, &data, &added, &scale, 12, Device::Cpu)
+            .expect("chosen");
+        assert_eq!(steps.len(), 2);
+        // step 0: a is noise, nothing beats the plain sum; step 1: a carries the label
+        assert_eq!(steps[0].gain, 0.0, "{:?}", steps[0]);
+        assert!(steps[1].gain > 0.0, "{:?}", steps[1]);
+        assert!(steps[1].selection_top5[0] < 0.6, "{:?}", steps[1]);
+        // saved: the same inputs read the file (its gains, even edited), other inputs choose again
+        let text = std::fs::read_to_string(&path).unwrap();
+        std::fs::write(&path, text.replace("\"gain\": 0.0", "\"gain\": 0.25")).unwrap();
+        let again = load_or_choose_sum_gains(&path, &data, &added, &scale, 12, Device::Cpu)
+            .expect("loaded");
+        assert_eq!(again[0].gain, 0.25);
+        let other = load_or_choose_sum_gains(&path, &data, &added, &[10.0; 12], 12, Device::Cpu)
+            .expect("chosen again");
+        assert_eq!(other[0].gain, 0.0);
+    }
+}
