@@ -69,12 +69,20 @@ pub enum InjectionForm {
     /// x + a + γ_t (s ⊙ a_t) with fixed gains γ_t, each chosen before training on the selection
     /// part by a linear probe of the step's input (`probe::sum_gains`; 0 unless a gain helps it).
     AddProbeSteps,
+    /// x + a + γ (s ⊙ a) with one fixed gain γ at every step, chosen as `add-probe-steps`' are
+    /// but on the mean over the arms' scored steps.
+    AddProbe,
 }
 
 /// The ridge form's weight λ on ||W||² / 2 unless `--ridge-decay` says otherwise.
 pub const RIDGE_DECAY: f64 = 1e-2;
 
 impl InjectionForm {
+    /// Whether the branch adds with gains chosen on the selection part before training.
+    pub fn probe_chosen(self) -> bool {
+        matches!(self, InjectionForm::AddProbeSteps | InjectionForm::AddProbe)
+    }
+
     pub fn describe(self) -> &'static str {
         match self {
             InjectionForm::Add => "x + a",
@@ -110,13 +118,16 @@ impl InjectionForm {
             InjectionForm::AddProbeSteps => {
                 "x + a + γ_t (s a) (the paper's sum, plus one fixed gain per sequence step t, chosen on the selection part by a linear probe of the step's input; s fixed as in add-gate)"
             }
+            InjectionForm::AddProbe => {
+                "x + a + γ (s a) (the paper's sum, plus one fixed gain at every step, chosen on the selection part by linear probes of the steps' inputs; s fixed as in add-gate)"
+            }
         }
     }
 
     /// The branch's learned injection for this form (none for `add`: the sum is formed before
     /// training). `features` and `added` are the fit part's [N, T, F] and [N, T, A];
     /// `ridge_decay` is the ridge form's λ; `sum_gains` the per-step gains of `add-probe-steps`
-    /// (`None` for that form: the caller has not chosen them).
+    /// and `add-probe` (`None` for those forms: the caller has not chosen them).
     pub fn branch_injection(
         self,
         features: &Tensor,
@@ -157,10 +168,12 @@ impl InjectionForm {
                 scale: matched_scale(features, added),
                 steps: added.size()[1] as usize,
             }),
-            InjectionForm::AddProbeSteps => sum_gains.map(|g| Injection::AddFixedSteps {
-                scale: matched_scale(features, added),
-                gains: g.to_vec(),
-            }),
+            InjectionForm::AddProbeSteps | InjectionForm::AddProbe => {
+                sum_gains.map(|g| Injection::AddFixedSteps {
+                    scale: matched_scale(features, added),
+                    gains: g.to_vec(),
+                })
+            }
             InjectionForm::Ridge => Some(Injection::Ridge {
                 scale: matched_scale(features, added),
                 decay: ridge_decay,

@@ -435,7 +435,7 @@ pub enum ArmsError {
         path: std::path::PathBuf,
         message: String,
     },
-    #[error("the {arm} arm's `add-probe-steps` injection needs its per-step gains (chosen on the selection part before training); none were given")]
+    #[error("the {arm} arm's probe-chosen injection needs its per-step gains (chosen on the selection part before training); none were given")]
     SumGains { arm: &'static str },
     #[error("{path}: claiming the training for this worker: {message}")]
     Claim {
@@ -612,7 +612,7 @@ pub fn train_arms(
             .iter()
             .find(|(g, _)| *g == arm)
             .map(|(_, g)| &g[..]);
-        if form == InjectionForm::AddProbeSteps && gains.is_none() {
+        if form.probe_chosen() && gains.is_none() {
             return Err(ArmsError::SumGains { arm: arm.name() });
         }
         let injection = form.branch_injection(&data.train.features, &a.train, ridge_decay, gains);

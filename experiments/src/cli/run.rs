@@ -464,8 +464,8 @@ struct Prepared {
     added: AddedFeatures,
     extra: Vec<(Arm, AddedFeatures)>,
     observed_track: Option<String>,
-    /// `add-probe-steps`: each adding arm's per-step gains, as chosen on the selection part.
-    sum_gains: Vec<(Arm, Vec<experiments::probe::sum_gains::SumGainStep>)>,
+    /// `add-probe-steps`, `add-probe`: each adding arm's gains, as chosen on the selection part.
+    sum_gains: Vec<(Arm, experiments::probe::sum_gains::SumGains)>,
 }
 
 /// The stages before the arms: data root, splits, sequences, Uni-Hand and its cache (trained and
@@ -572,9 +572,9 @@ fn prepare_rest(
     })
 }
 
-/// `--injection add-probe-steps`: each adding arm's gains γ_t, chosen on the selection part
-/// before any arm trains and saved in `OUT/injection/sum-gains-<arm>.json`, which every later
-/// process of the run (workers, arm tasks) reads instead of choosing again.
+/// `--injection add-probe-steps | add-probe`: each adding arm's gains, chosen on the selection
+/// part before any arm trains and saved in `OUT/injection/sum-gains-<arm>.json`, which every
+/// later process of the run (workers, arm tasks) reads instead of choosing again.
 fn sum_gains_stage(
     args: &RunArgs,
     root: &DataRoot,
@@ -582,12 +582,13 @@ fn sum_gains_stage(
     sequences: &BranchData,
     added: &AddedFeatures,
     extra: &[(Arm, AddedFeatures)],
-) -> Result<Vec<(Arm, Vec<experiments::probe::sum_gains::SumGainStep>)>> {
-    if args.injection() != InjectionForm::AddProbeSteps {
+) -> Result<Vec<(Arm, experiments::probe::sum_gains::SumGains)>> {
+    if !args.injection().probe_chosen() {
         return Ok(Vec::new());
     }
     let t0 = std::time::Instant::now();
     let classes = root.annotations.actions.num_actions();
+    let scored = scored_steps(args, sequences.train.features.size()[1] as usize);
     let arms = std::iter::once((Arm::Enhanced, added)).chain(extra.iter().map(|(a, f)| (*a, f)));
     let chosen = arms
         .map(|(arm, a)| {
@@ -601,6 +602,7 @@ fn sum_gains_stage(
                 a,
                 &scale,
                 classes,
+                &scored,
                 args.device.tch(),
             )
             .with_context(|| format!("{}: the per-step gains", path.display()))?;
@@ -608,21 +610,45 @@ fn sum_gains_stage(
         })
         .collect::<Result<Vec<_>>>()?;
     eprintln!(
-        "add-probe-steps gains (sequence steps 0-{}, chosen on the selection part) in {:.1} s: {}",
-        sequences.train.features.size()[1] - 1,
+        "sum gains chosen on the selection part in {:.1} s: {}",
         t0.elapsed().as_secs_f64(),
-        describe_sum_gains(&chosen)
+        describe_sum_gains(args.injection(), &chosen)
     );
     Ok(chosen)
 }
 
-/// "enhanced [0, 0, ..., 0.5, 1]" per arm.
-fn describe_sum_gains(chosen: &[(Arm, Vec<experiments::probe::sum_gains::SumGainStep>)]) -> String {
+/// The sequence steps of the arms' selection score (the task's reported steps), of `t`.
+fn scored_steps(args: &RunArgs, t: usize) -> Vec<usize> {
+    let labels = args
+        .protocol
+        .task()
+        .step_labels(&rulstm::SamplerConfig::default());
+    (0..labels.len())
+        .filter(|&s| args.protocol.steps().keep(s, labels.len()))
+        .map(|s| s + t - labels.len())
+        .collect()
+}
+
+/// "enhanced [0, 0, ..., 0.5, 1]" (per sequence step) or "enhanced 0.5" (shared) per arm.
+fn describe_sum_gains(
+    form: InjectionForm,
+    chosen: &[(Arm, experiments::probe::sum_gains::SumGains)],
+) -> String {
     chosen
         .iter()
-        .map(|(arm, steps)| {
-            let g: Vec<String> = steps.iter().map(|s| format!("{}", s.gain)).collect();
-            format!("{} [{}]", arm.name(), g.join(", "))
+        .map(|(arm, g)| match form {
+            InjectionForm::AddProbe => {
+                format!("{} γ = {} at every step", arm.name(), g.shared.gain)
+            }
+            _ => {
+                let g: Vec<String> = g.steps.iter().map(|s| format!("{}", s.gain)).collect();
+                format!(
+                    "{} γ_t = [{}] (sequence steps 0-{})",
+                    arm.name(),
+                    g.join(", "),
+                    g.len() - 1
+                )
+            }
         })
         .collect::<Vec<_>>()
         .join("; ")
@@ -906,8 +932,8 @@ fn finish(args: RunArgs, p: Prepared, t0: std::time::Instant) -> Result<RunOutco
             );
             if !p.sum_gains.is_empty() {
                 d.push(format!(
-                    "add-probe-steps gains γ_t per sequence step (steps 0-13, chosen on the selection part; `injection/sum-gains-<arm>.json` has each candidate's probe score): {}",
-                    describe_sum_gains(&p.sum_gains)
+                    "gains chosen on the selection part (`injection/sum-gains-<arm>.json` has each candidate's probe score): {}",
+                    describe_sum_gains(args.injection(), &p.sum_gains)
                 ));
             }
             d
@@ -1407,7 +1433,10 @@ fn arms_stage(
         args.ridge_decay,
         &p.sum_gains
             .iter()
-            .map(|(arm, steps)| (*arm, steps.iter().map(|s| s.gain as f32).collect()))
+            .map(|(arm, g)| {
+                let per_step = args.injection() == InjectionForm::AddProbeSteps;
+                (*arm, g.gains(per_step))
+            })
             .collect::<Vec<_>>(),
         &p.preset,
         args.seeds,

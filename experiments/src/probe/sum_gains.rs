@@ -3,7 +3,8 @@
 //! branch input. A learned per-step gate (`add-gate-steps`) is fitted on the fit part, which
 //! rewards amplifying the latents at the last steps where held-out clips do not
 //! (docs/runs.md); here the held-out selection clips decide, and a step keeps γ_t = 0 (the
-//! paper's x + a) unless a larger gain helps the probe there beyond chance.
+//! paper's x + a) unless a larger gain helps the probe there beyond chance. `add-probe` takes one
+//! gain for every step, chosen the same way on the mean over the arms' scored steps.
 
 use super::{fit_and_score, share, PROBE_L2_GRID};
 use crate::arms::BranchData;
@@ -31,18 +32,70 @@ pub struct SumGainStep {
     pub gain: f64,
 }
 
+/// The choice at every sequence step and the one shared gain.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SumGains {
+    pub steps: Vec<SumGainStep>,
+    pub shared: SharedSumGain,
+}
+
+/// One gain for every step (`add-probe`), chosen as a step's is but on the mean of the top-5
+/// hits over the `scored_steps` (the arms' selection score's steps), paired over clips.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SharedSumGain {
+    pub scored_steps: Vec<usize>,
+    /// Mean top-5 action accuracy over the scored steps on the selection part, per candidate.
+    pub selection_score: Vec<f64>,
+    pub best: f64,
+    pub p_vs_sum: f64,
+    pub gain: f64,
+}
+
+impl SumGains {
+    /// The gains the branch adds with, per sequence step: each step's own (`per_step`), or the
+    /// shared one at every step.
+    pub fn gains(&self, per_step: bool) -> Vec<f32> {
+        match per_step {
+            true => self.steps.iter().map(|s| s.gain as f32).collect(),
+            false => vec![self.shared.gain as f32; self.steps.len()],
+        }
+    }
+}
+
+/// The best candidate of `scores` (ties to the smaller gain), its paired p against γ = 0 from
+/// the per-clip differences `diffs(best)`, and the gain kept.
+fn keep_best(scores: &[f64], diffs: impl Fn(usize) -> Vec<f64>) -> (usize, f64, f64) {
+    let mut best = 0;
+    for (k, acc) in scores.iter().enumerate() {
+        if *acc > scores[best] {
+            best = k;
+        }
+    }
+    let p = match best {
+        0 => 1.0,
+        _ => crate::stats::paired_t(&diffs(best)).p,
+    };
+    let gain = match best > 0 && p < SUM_GAIN_ALPHA {
+        true => SUM_GAIN_GRID[best],
+        false => 0.0,
+    };
+    (best, p, gain)
+}
+
 /// The gains γ_t for every sequence step of the branch's sequences, each chosen as
-/// [`SumGainStep`] says: the probe at step t reads x_t + a_t + γ (s ⊙ a_t), standardised with the
-/// fit part's statistics, fitted on the fit part and scored on the selection part (the
-/// validation split is never read). `scale` is s, the injection's fixed per-channel scale.
+/// [`SumGainStep`] says, and the shared gain over `scored_steps`: the probe at step t reads
+/// x_t + a_t + γ (s ⊙ a_t), standardised with the fit part's statistics, fitted on the fit part
+/// and scored on the selection part (the validation split is never read). `scale` is s, the
+/// injection's fixed per-channel scale.
 pub fn choose_sum_gains(
     data: &BranchData,
     added: &AddedFeatures,
     scale: &[f32],
     classes: usize,
+    scored_steps: &[usize],
     seed: i64,
     device: Device,
-) -> Vec<SumGainStep> {
+) -> SumGains {
     let classes = classes as i64;
     let labels = |s: &rulstm::dataset::SequenceSet| {
         Tensor::from_slice(&s.labels.iter().map(|&l| l as i64).collect::<Vec<_>>())
@@ -50,8 +103,10 @@ pub fn choose_sum_gains(
     };
     let (yf, ys) = (labels(&data.train), labels(&data.selection));
     let s = Tensor::from_slice(scale).to_device(device);
-    let steps = data.train.features.size()[1] as usize;
-    (0..steps)
+    let t = data.train.features.size()[1] as usize;
+    // [step][candidate][clip]: the selection part's top-5 hits
+    let mut hits_at = Vec::with_capacity(t);
+    let steps: Vec<SumGainStep> = (0..t)
         .map(|step| {
             let at = |t: &Tensor| t.select(1, step as i64).to_device(device);
             let (xf, xs) = (at(&data.train.features), at(&data.selection.features));
@@ -78,32 +133,59 @@ pub fn choose_sum_gains(
                 })
                 .collect();
             let selection_top5: Vec<f64> = candidates.iter().map(|h| share(h)).collect();
-            let mut best = 0;
-            for (k, acc) in selection_top5.iter().enumerate() {
-                if *acc > selection_top5[best] {
-                    best = k;
-                }
-            }
-            let diffs: Vec<f64> = candidates[best]
-                .iter()
-                .zip(&candidates[0])
-                .map(|(w, b)| *w as u8 as f64 - *b as u8 as f64)
-                .collect();
-            let p_vs_sum = match best {
-                0 => 1.0,
-                _ => crate::stats::paired_t(&diffs).p,
-            };
-            let beats = best > 0 && p_vs_sum < SUM_GAIN_ALPHA;
+            let (best, p_vs_sum, gain) = keep_best(&selection_top5, |k| {
+                candidates[k]
+                    .iter()
+                    .zip(&candidates[0])
+                    .map(|(w, b)| *w as u8 as f64 - *b as u8 as f64)
+                    .collect()
+            });
+            hits_at.push(candidates);
             SumGainStep {
                 step,
                 l2,
                 selection_top5,
                 best: SUM_GAIN_GRID[best],
                 p_vs_sum,
-                gain: if beats { SUM_GAIN_GRID[best] } else { 0.0 },
+                gain,
             }
         })
-        .collect()
+        .collect();
+    // the shared gain: per clip, the mean of its hits over the scored steps
+    let per_clip = |k: usize| -> Vec<f64> {
+        let n = data.selection.labels.len();
+        (0..n)
+            .map(|i| {
+                let sum: f64 = scored_steps
+                    .iter()
+                    .map(|&st| hits_at[st][k][i] as u8 as f64)
+                    .sum();
+                sum / scored_steps.len().max(1) as f64
+            })
+            .collect()
+    };
+    let clip_means: Vec<Vec<f64>> = (0..SUM_GAIN_GRID.len()).map(per_clip).collect();
+    let selection_score: Vec<f64> = clip_means
+        .iter()
+        .map(|m| m.iter().sum::<f64>() / m.len().max(1) as f64)
+        .collect();
+    let (best, p_vs_sum, gain) = keep_best(&selection_score, |k| {
+        clip_means[k]
+            .iter()
+            .zip(&clip_means[0])
+            .map(|(w, b)| w - b)
+            .collect()
+    });
+    SumGains {
+        steps,
+        shared: SharedSumGain {
+            scored_steps: scored_steps.to_vec(),
+            selection_score,
+            best: SUM_GAIN_GRID[best],
+            p_vs_sum,
+            gain,
+        },
+    }
 }
 
 /// Both designs standardised per column with the first's (the fit part's) mean and sd.
@@ -121,6 +203,7 @@ pub fn sum_gains_digest(
     added: &AddedFeatures,
     scale: &[f32],
     classes: usize,
+    scored_steps: &[usize],
     seed: i64,
 ) -> String {
     use crate::arms::inputs::{sequences_digest, tensor_hex};
@@ -129,7 +212,7 @@ pub fn sum_gains_digest(
         sequences_digest(&data.selection),
         tensor_hex(&added.train),
         tensor_hex(&added.selection),
-        format!("{scale:?} {classes} {seed} {SUM_GAIN_GRID:?} {SUM_GAIN_ALPHA}"),
+        format!("{scale:?} {classes} {scored_steps:?} {seed} {SUM_GAIN_GRID:?} {SUM_GAIN_ALPHA}"),
     ];
     let bytes: Vec<&[u8]> = parts.iter().map(|p| p.as_bytes()).collect();
     crate::data_root::fingerprint(&bytes)
@@ -139,7 +222,8 @@ pub fn sum_gains_digest(
 #[derive(serde::Serialize, serde::Deserialize)]
 struct SavedSumGains {
     inputs: String,
-    steps: Vec<SumGainStep>,
+    #[serde(flatten)]
+    gains: SumGains,
 }
 
 /// The choice saved in `path` for these inputs, or it is made and written there atomically:
@@ -151,28 +235,29 @@ pub fn load_or_choose_sum_gains(
     added: &AddedFeatures,
     scale: &[f32],
     classes: usize,
+    scored_steps: &[usize],
     device: Device,
-) -> std::io::Result<Vec<SumGainStep>> {
+) -> std::io::Result<SumGains> {
     const SEED: i64 = 0;
-    let inputs = sum_gains_digest(data, added, scale, classes, SEED);
+    let inputs = sum_gains_digest(data, added, scale, classes, scored_steps, SEED);
     let saved = std::fs::read_to_string(path)
         .ok()
         .and_then(|t| serde_json::from_str::<SavedSumGains>(&t).ok())
         .filter(|s| s.inputs == inputs);
     if let Some(saved) = saved {
-        return Ok(saved.steps);
+        return Ok(saved.gains);
     }
-    let steps = choose_sum_gains(data, added, scale, classes, SEED, device);
+    let gains = choose_sum_gains(data, added, scale, classes, scored_steps, SEED, device);
     let text = serde_json::to_string_pretty(&SavedSumGains {
         inputs,
-        steps: steps.clone(),
+        gains: gains.clone(),
     })
     .map_err(std::io::Error::other)?;
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir)?;
     }
     common::fs::write_atomic(path, text.as_bytes())?;
-    Ok(steps)
+    Ok(gains)
 }
 
 #[cfg(test)]
@@ -225,21 +310,29 @@ mod tests {
         let scale = vec![20.0f32; 12];
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("gains.json");
-        let steps = load_or_choose_sum_gains(&path, &data, &added, &scale, 12, Device::Cpu)
+        let chosen = load_or_choose_sum_gains(&path, &data, &added, &scale, 12, &[1], Device::Cpu)
             .expect("chosen");
+        let steps = &chosen.steps;
         assert_eq!(steps.len(), 2);
         // step 0: a is noise, nothing beats the plain sum; step 1: a carries the label
         assert_eq!(steps[0].gain, 0.0, "{:?}", steps[0]);
         assert!(steps[1].gain > 0.0, "{:?}", steps[1]);
         assert!(steps[1].selection_top5[0] < 0.6, "{:?}", steps[1]);
+        // the shared gain, scored at step 1 only, is step 1's; scored at step 0 only, none
+        assert_eq!(chosen.shared.gain, steps[1].gain);
+        assert_eq!(chosen.gains(true), [0.0, steps[1].gain as f32]);
+        assert_eq!(chosen.gains(false), [steps[1].gain as f32; 2]);
+        let at_0 = choose_sum_gains(&data, &added, &scale, 12, &[0], 0, Device::Cpu);
+        assert_eq!(at_0.shared.gain, 0.0);
         // saved: the same inputs read the file (its gains, even edited), other inputs choose again
         let text = std::fs::read_to_string(&path).unwrap();
         std::fs::write(&path, text.replace("\"gain\": 0.0", "\"gain\": 0.25")).unwrap();
-        let again = load_or_choose_sum_gains(&path, &data, &added, &scale, 12, Device::Cpu)
+        let again = load_or_choose_sum_gains(&path, &data, &added, &scale, 12, &[1], Device::Cpu)
             .expect("loaded");
-        assert_eq!(again[0].gain, 0.25);
-        let other = load_or_choose_sum_gains(&path, &data, &added, &[10.0; 12], 12, Device::Cpu)
-            .expect("chosen again");
-        assert_eq!(other[0].gain, 0.0);
+        assert_eq!(again.steps[0].gain, 0.25);
+        let other =
+            load_or_choose_sum_gains(&path, &data, &added, &scale, 12, &[0, 1], Device::Cpu)
+                .expect("chosen again");
+        assert_eq!(other.steps[0].gain, 0.0);
     }
 }
