@@ -157,6 +157,54 @@ fn run_writes_report_tables_and_plots() {
         assert!(gain.is_finite() && gain != 1.0, "seed {seed}: gain {gain}");
         assert!((named[0].1.double_value(&[0]) - gain).abs() < 1e-6);
     }
+    // add-probe-steps: gains chosen on the selection part before training, saved once for the
+    // run's processes, listed in the report, and what every seed's branch added with
+    let chosen = dir.path().join("chosen");
+    let o = exp(
+        dir.path(),
+        &[
+            "run",
+            "anticipation",
+            "--data",
+            data.to_str().unwrap(),
+            "--seeds",
+            "2",
+            "--epochs",
+            "2",
+            "--injection",
+            "add-probe-steps",
+            "--out",
+            chosen.to_str().unwrap(),
+        ],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let gains: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(chosen.join("injection/sum-gains-enhanced.json")).unwrap(),
+    )
+    .unwrap();
+    let per_step: Vec<f32> = gains["steps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["gain"].as_f64().unwrap() as f32)
+        .collect();
+    assert_eq!(per_step.len(), 14);
+    assert_eq!(gains["shared"]["scored_steps"].as_array().unwrap().len(), 8);
+    let j4: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(chosen.join("results.json")).unwrap())
+            .unwrap();
+    assert_eq!(col(&json, "vanilla_mean"), col(&j4, "vanilla_mean"));
+    assert!(std::fs::read_to_string(chosen.join("report.md"))
+        .unwrap()
+        .contains("gains chosen on the selection part"));
+    for seed in 0..2 {
+        let saved = chosen.join(format!(
+            "checkpoints/enhanced-seed{seed}/injection.safetensors"
+        ));
+        let named = tch::Tensor::read_safetensors(&saved).unwrap();
+        let gate = named.iter().find(|(n, _)| n == "adapter.sum_gate").unwrap();
+        assert_eq!(Vec::<f32>::try_from(gate.1.view([-1])).unwrap(), per_step);
+    }
     // the probes say where the hand signal goes, at every reported step
     assert!(report.contains("Where the hand signal goes"), "{report}");
     // with the probe's own Holm adjustment and the verdict that pairs it with the RU-LSTM's
