@@ -149,16 +149,30 @@ pub fn probe_inputs_digest(
     steps: &[(usize, f64)],
     seed: i64,
 ) -> String {
+    parts_digest(data, added, true, &format!("{steps:?} {classes} {seed}"))
+}
+
+/// A digest of the fit and selection parts' sequences and added features (and validation's with
+/// `with_val`), then `rest`: what a saved probe result was computed from.
+pub(crate) fn parts_digest(
+    data: &BranchData,
+    added: &AddedFeatures,
+    with_val: bool,
+    rest: &str,
+) -> String {
     use crate::arms::inputs::{sequences_digest, tensor_hex};
-    let parts = [
+    let mut parts = vec![
         sequences_digest(&data.train),
         sequences_digest(&data.selection),
-        sequences_digest(&data.val),
-        tensor_hex(&added.train),
-        tensor_hex(&added.selection),
-        tensor_hex(&added.val),
-        format!("{steps:?} {classes} {seed}"),
     ];
+    if with_val {
+        parts.push(sequences_digest(&data.val));
+    }
+    parts.extend([tensor_hex(&added.train), tensor_hex(&added.selection)]);
+    if with_val {
+        parts.push(tensor_hex(&added.val));
+    }
+    parts.push(rest.to_string());
     let bytes: Vec<&[u8]> = parts.iter().map(|p| p.as_bytes()).collect();
     crate::data_root::fingerprint(&bytes)
 }

@@ -206,16 +206,9 @@ pub fn sum_gains_digest(
     scored_steps: &[usize],
     seed: i64,
 ) -> String {
-    use crate::arms::inputs::{sequences_digest, tensor_hex};
-    let parts = [
-        sequences_digest(&data.train),
-        sequences_digest(&data.selection),
-        tensor_hex(&added.train),
-        tensor_hex(&added.selection),
-        format!("{scale:?} {classes} {scored_steps:?} {seed} {SUM_GAIN_GRID:?} {SUM_GAIN_ALPHA}"),
-    ];
-    let bytes: Vec<&[u8]> = parts.iter().map(|p| p.as_bytes()).collect();
-    crate::data_root::fingerprint(&bytes)
+    let rest =
+        format!("{scale:?} {classes} {scored_steps:?} {seed} {SUM_GAIN_GRID:?} {SUM_GAIN_ALPHA}");
+    super::on_run::parts_digest(data, added, false, &rest)
 }
 
 /// A choice saved with the digest of its inputs.
