@@ -359,3 +359,42 @@ fn scale_summary(x: &Tensor, visual: i64, g: f64) -> Tensor {
         1,
     )
 }
+
+/// A video's worth of two-step anticipation sequences for the probes' tests: ids `<name><i>`.
+#[cfg(test)]
+pub(crate) fn two_step_set(
+    name: &str,
+    labels: Vec<usize>,
+    features: Tensor,
+) -> rulstm::dataset::SequenceSet {
+    let n = labels.len();
+    rulstm::dataset::SequenceSet {
+        split: name.into(),
+        task: rulstm::dataset::Task::Anticipation,
+        ids: (0..n).map(|i| format!("{name}{i}")).collect(),
+        videos: vec!["v".into(); n],
+        frames: vec![vec![0, 1]; n],
+        labels,
+        features,
+    }
+}
+
+/// The fit, selection and validation parts with their added features (as cached, unscaled).
+#[cfg(test)]
+pub(crate) fn parts_of(
+    parts: [(rulstm::dataset::SequenceSet, Tensor); 3],
+) -> (crate::arms::BranchData, crate::fusion::AddedFeatures) {
+    let [(train, at), (selection, as_), (val, av)] = parts;
+    let data = crate::arms::BranchData {
+        train,
+        selection,
+        val,
+    };
+    let added = crate::fusion::AddedFeatures {
+        train: at,
+        selection: as_,
+        val: av,
+        scaling: crate::fusion::HmScaling::Raw,
+    };
+    (data, added)
+}

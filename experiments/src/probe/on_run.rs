@@ -233,7 +233,7 @@ fn standardised(x: &[Tensor; 3]) -> [Tensor; 3] {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rulstm::dataset::{SequenceSet, Task};
+    use rulstm::dataset::SequenceSet;
 
     /// n sequences of 2 steps: x is loud noise, a carries the label (12 classes, one-hot) at a
     /// small scale.
@@ -245,34 +245,16 @@ mod tests {
         let signal = code.index_select(0, &idx).unsqueeze(1).repeat([1, 2, 1]);
         let a = &signal + Tensor::randn([n as i64, 2, 12], (Kind::Float, Device::Cpu)) * 0.05;
         let x = Tensor::randn([n as i64, 2, 12], (Kind::Float, Device::Cpu)) * noise;
-        let set = SequenceSet {
-            split: name.into(),
-            task: Task::Anticipation,
-            ids: (0..n).map(|i| format!("{name}{i}")).collect(),
-            videos: vec!["v".into(); n],
-            frames: vec![vec![0, 1]; n],
-            labels,
-            features: x,
-        };
-        (set, a)
+        (crate::probe::two_step_set(name, labels, x), a)
     }
 
     #[test]
     fn the_concatenated_probe_reads_what_the_addition_buries_in_loud_features() {
-        let (train, at) = part("fit", 600, 1, 10.0);
-        let (selection, as_) = part("sel", 240, 2, 10.0);
-        let (val, av) = part("val", 600, 3, 10.0);
-        let data = BranchData {
-            train,
-            selection,
-            val,
-        };
-        let added = AddedFeatures {
-            train: at,
-            selection: as_,
-            val: av,
-            scaling: crate::fusion::HmScaling::Raw,
-        };
+        let (data, added) = crate::probe::parts_of([
+            part("fit", 600, 1, 10.0),
+            part("sel", 240, 2, 10.0),
+            part("val", 600, 3, 10.0),
+        ]);
         let p = &probe_steps(&data, &added, 12, &[(1, 0.25)], 0, Device::Cpu)[0];
         // 12 classes, top-5: the features alone (noise) sit near 5/12
         assert!(p.top5_accuracy < 0.55, "{p:?}");

@@ -256,7 +256,7 @@ pub fn load_or_choose_sum_gains(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rulstm::dataset::{SequenceSet, Task};
+    use rulstm::dataset::SequenceSet;
     use tch::Kind;
 
     /// n sequences of 2 steps, 12 classes: x is loud noise; a carries the label (one-hot, small)
@@ -269,35 +269,15 @@ mod tests {
         let quiet = Tensor::randn([n as i64, 12], (Kind::Float, Device::Cpu)) * 0.5;
         let a = Tensor::stack(&[quiet, code], 1);
         let x = Tensor::randn([n as i64, 2, 12], (Kind::Float, Device::Cpu)) * 10.0;
-        let set = SequenceSet {
-            split: name.into(),
-            task: Task::Anticipation,
-            ids: (0..n).map(|i| format!("{name}{i}")).collect(),
-            videos: vec!["v".into(); n],
-            frames: vec![vec![0, 1]; n],
-            labels,
-            features: x,
-        };
-        (set, a)
+        (crate::probe::two_step_set(name, labels, x), a)
     }
 
     #[test]
     fn a_step_gets_a_gain_only_where_the_selection_part_says_it_helps() {
         // the generator's lock for the draws only: the probes' fits take it themselves
-        let ((train, at), (selection, as_), (val, av)) = {
+        let (data, added) = {
             let _rng = common::rng::torch_rng();
-            (part("fit", 600, 1), part("sel", 300, 2), part("val", 10, 3))
-        };
-        let data = BranchData {
-            train,
-            selection,
-            val,
-        };
-        let added = AddedFeatures {
-            train: at,
-            selection: as_,
-            val: av,
-            scaling: crate::fusion::HmScaling::Raw,
+            crate::probe::parts_of([part("fit", 600, 1), part("sel", 300, 2), part("val", 10, 3)])
         };
         // s = 20: the latents at the features' scale once γ s is near 1
         let scale = vec![20.0f32; 12];
