@@ -4,7 +4,7 @@ use super::run::{run, Modality, Protocol, RunArgs};
 use anyhow::{Context, Result};
 use clap::Args;
 use experiments::arms::Arm;
-use experiments::fusion::Control;
+use experiments::fusion::{Control, InjectionForm};
 use experiments::synth::Family;
 use std::path::PathBuf;
 use Protocol::{Anticipation, EarlyRecognition, Recognition};
@@ -30,6 +30,9 @@ pub struct ReproduceArgs {
     /// Where the models run: cpu, cuda or cuda:N (a CUDA libtorch is needed; README).
     #[arg(long, default_value = "cpu")]
     pub device: common::device::ComputeDevice,
+    /// The injection form of every run's adding arms (`run --injection`; default x + a).
+    #[arg(long, value_enum)]
+    pub injection: Option<InjectionForm>,
 }
 
 /// One table of the plan: its run's name, what it shows, and how it differs from a default run.
@@ -76,18 +79,14 @@ const PLAN: [Planned; 11] = [
 ];
 
 /// (name, what it shows, arguments)
-fn plan(
-    out: &std::path::Path,
-    seeds: usize,
-    cross_fit: Option<usize>,
-    device: common::device::ComputeDevice,
-) -> Vec<(&'static str, &'static str, RunArgs)> {
+fn plan(out: &std::path::Path, args: &ReproduceArgs) -> Vec<(&'static str, &'static str, RunArgs)> {
     PLAN.iter()
         .map(|p| {
             let mut run = RunArgs::new(p.protocol, p.branch, out.join(p.name));
-            run.seeds = seeds;
-            run.cross_fit = cross_fit;
-            run.device = device;
+            run.seeds = args.seeds;
+            run.cross_fit = args.cross_fit;
+            run.device = args.device;
+            run.injection = args.injection;
             run.world = p.world;
             run.hand_signal = p.hand_signal;
             run.control = p.control;
@@ -120,6 +119,15 @@ pub fn reproduce(args: ReproduceArgs) -> Result<()> {
             Some(k) => format!("HM features cross-fitted over {k} folds by video (`run --cross-fit {k}`, aligned to the full Uni-Hand; docs/runs.md)."),
             None => "HM features in sample (no cross-fitting; `--cross-fit K` turns it on).".into(),
         },
+        {
+            let form = args.injection.unwrap_or_default();
+            let name = clap::ValueEnum::to_possible_value(&form).map(|v| v.get_name().to_string());
+            format!(
+                "The adding arms inject the HM features as `--injection {}`, {} (docs/runs.md, \"How the HM features enter the branch\").",
+                name.unwrap_or_default(),
+                form.describe()
+            )
+        },
         String::new(),
         ESTIMATOR.to_string(),
         String::new(),
@@ -133,7 +141,7 @@ pub fn reproduce(args: ReproduceArgs) -> Result<()> {
             index.join("\n") + "\n\n## Verdicts\n\n" + &verdicts.join("\n") + "\n" + tail,
         )
     };
-    for (name, what, run_args) in plan(&out, args.seeds, args.cross_fit, args.device) {
+    for (name, what, run_args) in plan(&out, &args) {
         if args.only.as_deref().is_some_and(|o| !name.contains(o)) {
             continue;
         }
@@ -239,4 +247,40 @@ fn across_worlds_entry(
         }
     );
     Ok((row, verdict))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_planned_run_takes_the_injection_seeds_and_cross_fitting() {
+        let args = ReproduceArgs {
+            out: None,
+            seeds: 2,
+            only: None,
+            worlds: 1,
+            cross_fit: Some(3),
+            device: common::device::ComputeDevice::CPU,
+            injection: Some(InjectionForm::AddProbe),
+        };
+        let runs = plan(std::path::Path::new("out"), &args);
+        assert_eq!(runs.len(), PLAN.len());
+        for (name, _, run) in &runs {
+            assert_eq!(run.injection(), InjectionForm::AddProbe, "{name}");
+            assert_eq!((run.seeds, run.cross_fit), (2, Some(3)), "{name}");
+            assert_eq!(
+                run.out.as_deref(),
+                Some(std::path::Path::new("out").join(name).as_path())
+            );
+        }
+        let default = ReproduceArgs {
+            injection: None,
+            ..args
+        };
+        let runs = plan(std::path::Path::new("out"), &default);
+        assert!(runs
+            .iter()
+            .all(|(_, _, r)| r.injection() == InjectionForm::Add));
+    }
 }

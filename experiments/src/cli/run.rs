@@ -138,7 +138,8 @@ pub struct RunArgs {
     /// sequence step), gate-channels (one g per feature channel), gate-shared (a shared g plus
     /// per-channel deviations), add-gate (x + a + g (s a): the paper's sum plus gate's scalar),
     /// add-gate-steps (add-gate with one g per sequence step), add-probe-steps (the sum plus one
-    /// fixed gain per step, chosen on the selection part by a linear probe).
+    /// fixed gain per step, chosen on the selection part by a linear probe), add-probe (the same
+    /// with one gain for every step).
     /// Default: add, the paper's fusion. See docs/runs.md.
     #[arg(long, value_enum)]
     pub injection: Option<InjectionForm>,
