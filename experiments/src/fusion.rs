@@ -72,6 +72,9 @@ pub enum InjectionForm {
     /// x + a + γ (s ⊙ a) with one fixed gain γ at every step, chosen as `add-probe-steps`' are
     /// but on the mean over the arms' scored steps.
     AddProbe,
+    /// `add-probe` with one scalar scale s̄ = sqrt(Σ var(x_c) / Σ var(a_c)) in place of the
+    /// per-channel s: a is amplified as it is, its quiet channels no more than its loud ones.
+    AddProbeUniform,
 }
 
 /// The ridge form's weight λ on ||W||² / 2 unless `--ridge-decay` says otherwise.
@@ -80,7 +83,20 @@ pub const RIDGE_DECAY: f64 = 1e-2;
 impl InjectionForm {
     /// Whether the branch adds with gains chosen on the selection part before training.
     pub fn probe_chosen(self) -> bool {
-        matches!(self, InjectionForm::AddProbeSteps | InjectionForm::AddProbe)
+        matches!(
+            self,
+            InjectionForm::AddProbeSteps | InjectionForm::AddProbe | InjectionForm::AddProbeUniform
+        )
+    }
+
+    /// The fixed scale s the forms with a fixed gain or gate multiply a by, per channel:
+    /// sd(x_c) / sd(a_c) ([`matched_scale`]), or for `add-probe-uniform` one ratio for every
+    /// channel ([`uniform_scale`]).
+    pub fn fixed_scale(self, features: &Tensor, added: &Tensor) -> Vec<f32> {
+        match self {
+            InjectionForm::AddProbeUniform => uniform_scale(features, added),
+            _ => matched_scale(features, added),
+        }
     }
 
     pub fn describe(self) -> &'static str {
@@ -120,6 +136,9 @@ impl InjectionForm {
             }
             InjectionForm::AddProbe => {
                 "x + a + γ (s a) (the paper's sum, plus one fixed gain at every step, chosen on the selection part by linear probes of the steps' inputs; s fixed as in add-gate)"
+            }
+            InjectionForm::AddProbeUniform => {
+                "x + a + γ (s a) (as add-probe, with one scalar s = sqrt(Σ var(x_c) / Σ var(a_c)) over the fit part for every channel)"
             }
         }
     }
@@ -168,12 +187,12 @@ impl InjectionForm {
                 scale: matched_scale(features, added),
                 steps: added.size()[1] as usize,
             }),
-            InjectionForm::AddProbeSteps | InjectionForm::AddProbe => {
-                sum_gains.map(|g| Injection::AddFixedSteps {
-                    scale: matched_scale(features, added),
-                    gains: g.to_vec(),
-                })
-            }
+            InjectionForm::AddProbeSteps
+            | InjectionForm::AddProbe
+            | InjectionForm::AddProbeUniform => sum_gains.map(|g| Injection::AddFixedSteps {
+                scale: self.fixed_scale(features, added),
+                gains: g.to_vec(),
+            }),
             InjectionForm::Ridge => Some(Injection::Ridge {
                 scale: matched_scale(features, added),
                 decay: ridge_decay,
@@ -188,6 +207,16 @@ pub fn matched_scale(features: &Tensor, added: &Tensor) -> Vec<f32> {
     let (_, _, sd_x) = valid_rows_stats(features, false);
     let (_, _, sd_a) = valid_rows_stats(added, true);
     sd_x.iter().zip(&sd_a).map(|(x, a)| x / a).collect()
+}
+
+/// One ratio for every channel, sqrt(Σ_c var(x_c) / Σ_c var(a_c)), the statistics as
+/// [`matched_scale`]'s: the ratio of the features' and the latents' total spread.
+pub fn uniform_scale(features: &Tensor, added: &Tensor) -> Vec<f32> {
+    let (_, _, sd_x) = valid_rows_stats(features, false);
+    let (_, _, sd_a) = valid_rows_stats(added, true);
+    let var = |sd: &[f32]| sd.iter().map(|s| (*s as f64).powi(2)).sum::<f64>();
+    let ratio = (var(&sd_x) / var(&sd_a)).sqrt() as f32;
+    vec![ratio; sd_a.len()]
 }
 
 /// (rows, mean, sd) per channel of a [N, T, d] tensor's rows (only rows not all zero with
@@ -496,5 +525,37 @@ mod tests {
             Vec::<f32>::try_from(ts.reshape([-1])).unwrap(),
             vec![-1., -1., 0., 1., 1., 0., 0., 0.]
         );
+    }
+
+    #[test]
+    fn the_uniform_scale_is_the_ratio_of_total_spreads_and_the_matched_one_per_channel() {
+        // [2 clips, 2 steps, 2 channels]; the latents of clip 1's last step are zeros (no usable
+        // hand) and stay out of their statistics
+        let xs = [[0f32, 0.], [2., 4.], [4., 0.], [6., 4.]];
+        let av = [[1f32, 2.], [3., 6.], [5., 10.]];
+        let x = Tensor::from_slice(xs.as_flattened()).view([2, 2, 2]);
+        let a = Tensor::from_slice(&[av.as_flattened(), &[0., 0.]].concat()).view([2, 2, 2]);
+        let sd = |rows: &[[f32; 2]], c: usize| {
+            let n = rows.len() as f32;
+            let m = rows.iter().map(|r| r[c]).sum::<f32>() / n;
+            (rows.iter().map(|r| (r[c] - m).powi(2)).sum::<f32>() / (n - 1.0)).sqrt()
+        };
+        let (sx, sa) = ([sd(&xs, 0), sd(&xs, 1)], [sd(&av, 0), sd(&av, 1)]);
+        let matched = matched_scale(&x, &a);
+        for c in 0..2 {
+            assert!((matched[c] - sx[c] / sa[c]).abs() < 1e-6);
+        }
+        let total = ((sx[0].powi(2) + sx[1].powi(2)) / (sa[0].powi(2) + sa[1].powi(2))).sqrt();
+        let uniform = uniform_scale(&x, &a);
+        assert_eq!(uniform.len(), 2);
+        assert!(
+            uniform.iter().all(|u| (u - total).abs() < 1e-6),
+            "{uniform:?} against {total}"
+        );
+        assert_eq!(
+            InjectionForm::AddProbeUniform.fixed_scale(&x, &a),
+            uniform_scale(&x, &a)
+        );
+        assert_eq!(InjectionForm::AddProbe.fixed_scale(&x, &a), matched);
     }
 }

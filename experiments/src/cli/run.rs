@@ -139,7 +139,7 @@ pub struct RunArgs {
     /// per-channel deviations), add-gate (x + a + g (s a): the paper's sum plus gate's scalar),
     /// add-gate-steps (add-gate with one g per sequence step), add-probe-steps (the sum plus one
     /// fixed gain per step, chosen on the selection part by a linear probe), add-probe (the same
-    /// with one gain for every step).
+    /// with one gain for every step), add-probe-uniform (add-probe with one scalar scale).
     /// Default: add, the paper's fusion. See docs/runs.md.
     #[arg(long, value_enum)]
     pub injection: Option<InjectionForm>,
@@ -596,7 +596,9 @@ fn sum_gains_stage(
             let path = out
                 .join("injection")
                 .join(format!("sum-gains-{}.json", arm.name()));
-            let scale = experiments::fusion::matched_scale(&sequences.train.features, &a.train);
+            let scale = args
+                .injection()
+                .fixed_scale(&sequences.train.features, &a.train);
             let steps = experiments::probe::sum_gains::load_or_choose_sum_gains(
                 &path,
                 sequences,
@@ -638,7 +640,7 @@ fn describe_sum_gains(
     chosen
         .iter()
         .map(|(arm, g)| match form {
-            InjectionForm::AddProbe => {
+            InjectionForm::AddProbe | InjectionForm::AddProbeUniform => {
                 format!("{} γ = {} at every step", arm.name(), g.shared.gain)
             }
             _ => {
