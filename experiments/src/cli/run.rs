@@ -584,6 +584,7 @@ fn sum_gains_stage(
     added: &AddedFeatures,
     extra: &[(Arm, AddedFeatures)],
 ) -> Result<Vec<(Arm, experiments::probe::sum_gains::SumGains)>> {
+    use experiments::probe::sum_gains::Probed;
     if !args.injection().probe_chosen() {
         return Ok(Vec::new());
     }
@@ -606,6 +607,10 @@ fn sum_gains_stage(
                 &scale,
                 classes,
                 &scored,
+                match args.injection() {
+                    InjectionForm::AddProbeSteps => Probed::EveryStep,
+                    _ => Probed::ScoredSteps,
+                },
                 args.device.tch(),
             )
             .with_context(|| format!("{}: the per-step gains", path.display()))?;

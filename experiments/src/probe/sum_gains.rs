@@ -32,11 +32,24 @@ pub struct SumGainStep {
     pub gain: f64,
 }
 
-/// The choice at every sequence step and the one shared gain.
+/// The choice at each probed sequence step and the one shared gain.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SumGains {
+    /// The branch's sequence length T.
+    pub sequence_steps: usize,
+    /// Every step (for `add-probe-steps`) or only the scored steps (for the shared gain, which
+    /// reads no other), in order.
     pub steps: Vec<SumGainStep>,
     pub shared: SharedSumGain,
+}
+
+/// Which sequence steps the choice probes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Probed {
+    /// Every step: each step's own gain is used (`add-probe-steps`).
+    EveryStep,
+    /// The scored steps only: the shared gain reads no other (`add-probe`, `add-probe-uniform`).
+    ScoredSteps,
 }
 
 /// One gain for every step (`add-probe`), chosen as a step's is but on the mean of the top-5
@@ -52,12 +65,17 @@ pub struct SharedSumGain {
 }
 
 impl SumGains {
-    /// The gains the branch adds with, per sequence step: each step's own (`per_step`), or the
-    /// shared one at every step.
+    /// The gains the branch adds with, per sequence step: each step's own (`per_step`; a step
+    /// not probed keeps the plain sum, γ = 0), or the shared one at every step.
     pub fn gains(&self, per_step: bool) -> Vec<f32> {
         match per_step {
-            true => self.steps.iter().map(|s| s.gain as f32).collect(),
-            false => vec![self.shared.gain as f32; self.steps.len()],
+            true => (0..self.sequence_steps)
+                .map(|t| {
+                    let probed = self.steps.iter().find(|s| s.step == t);
+                    probed.map_or(0.0, |s| s.gain as f32)
+                })
+                .collect(),
+            false => vec![self.shared.gain as f32; self.sequence_steps],
         }
     }
 }
@@ -82,7 +100,7 @@ fn keep_best(scores: &[f64], diffs: impl Fn(usize) -> Vec<f64>) -> (usize, f64, 
     (best, p, gain)
 }
 
-/// The gains γ_t for every sequence step of the branch's sequences, each chosen as
+/// The gains γ_t for the `probed` sequence steps of the branch's sequences, each chosen as
 /// [`SumGainStep`] says, and the shared gain over `scored_steps`: the probe at step t reads
 /// x_t + a_t + γ (s ⊙ a_t), standardised with the fit part's statistics, fitted on the fit part
 /// and scored on the selection part (the validation split is never read). `scale` is s, the
@@ -93,6 +111,7 @@ pub fn choose_sum_gains(
     scale: &[f32],
     classes: usize,
     scored_steps: &[usize],
+    probed: Probed,
     seed: i64,
     device: Device,
 ) -> SumGains {
@@ -104,10 +123,15 @@ pub fn choose_sum_gains(
     let (yf, ys) = (labels(&data.train), labels(&data.selection));
     let s = Tensor::from_slice(scale).to_device(device);
     let t = data.train.features.size()[1] as usize;
-    // [step][candidate][clip]: the selection part's top-5 hits
-    let mut hits_at = Vec::with_capacity(t);
-    let steps: Vec<SumGainStep> = (0..t)
-        .map(|step| {
+    let probed_steps: Vec<usize> = match probed {
+        Probed::EveryStep => (0..t).collect(),
+        Probed::ScoredSteps => scored_steps.to_vec(),
+    };
+    // step -> [candidate][clip]: the selection part's top-5 hits
+    let mut hits_at = std::collections::BTreeMap::new();
+    let steps: Vec<SumGainStep> = probed_steps
+        .iter()
+        .map(|&step| {
             let at = |t: &Tensor| t.select(1, step as i64).to_device(device);
             let (xf, xs) = (at(&data.train.features), at(&data.selection.features));
             let (af, as_) = (at(&added.train), at(&added.selection));
@@ -140,7 +164,7 @@ pub fn choose_sum_gains(
                     .map(|(w, b)| *w as u8 as f64 - *b as u8 as f64)
                     .collect()
             });
-            hits_at.push(candidates);
+            hits_at.insert(step, candidates);
             SumGainStep {
                 step,
                 l2,
@@ -158,7 +182,7 @@ pub fn choose_sum_gains(
             .map(|i| {
                 let sum: f64 = scored_steps
                     .iter()
-                    .map(|&st| hits_at[st][k][i] as u8 as f64)
+                    .map(|st| hits_at[st][k][i] as u8 as f64)
                     .sum();
                 sum / scored_steps.len().max(1) as f64
             })
@@ -177,6 +201,7 @@ pub fn choose_sum_gains(
             .collect()
     });
     SumGains {
+        sequence_steps: t,
         steps,
         shared: SharedSumGain {
             scored_steps: scored_steps.to_vec(),
@@ -204,10 +229,12 @@ pub fn sum_gains_digest(
     scale: &[f32],
     classes: usize,
     scored_steps: &[usize],
+    probed: Probed,
     seed: i64,
 ) -> String {
-    let rest =
-        format!("{scale:?} {classes} {scored_steps:?} {seed} {SUM_GAIN_GRID:?} {SUM_GAIN_ALPHA}");
+    let rest = format!(
+        "{scale:?} {classes} {scored_steps:?} {probed:?} {seed} {SUM_GAIN_GRID:?} {SUM_GAIN_ALPHA}"
+    );
     super::on_run::parts_digest(data, added, false, &rest)
 }
 
@@ -229,10 +256,11 @@ pub fn load_or_choose_sum_gains(
     scale: &[f32],
     classes: usize,
     scored_steps: &[usize],
+    probed: Probed,
     device: Device,
 ) -> std::io::Result<SumGains> {
     const SEED: i64 = 0;
-    let inputs = sum_gains_digest(data, added, scale, classes, scored_steps, SEED);
+    let inputs = sum_gains_digest(data, added, scale, classes, scored_steps, probed, SEED);
     let saved = std::fs::read_to_string(path)
         .ok()
         .and_then(|t| serde_json::from_str::<SavedSumGains>(&t).ok())
@@ -240,7 +268,16 @@ pub fn load_or_choose_sum_gains(
     if let Some(saved) = saved {
         return Ok(saved.gains);
     }
-    let gains = choose_sum_gains(data, added, scale, classes, scored_steps, SEED, device);
+    let gains = choose_sum_gains(
+        data,
+        added,
+        scale,
+        classes,
+        scored_steps,
+        probed,
+        SEED,
+        device,
+    );
     let text = serde_json::to_string_pretty(&SavedSumGains {
         inputs,
         gains: gains.clone(),
@@ -258,6 +295,7 @@ mod tests {
     use super::*;
     use rulstm::dataset::SequenceSet;
     use tch::Kind;
+    use Probed::{EveryStep, ScoredSteps};
 
     /// n sequences of 2 steps, 12 classes: x is loud noise; a carries the label (one-hot, small)
     /// at step 1 only, and noise of the same size at step 0.
@@ -283,8 +321,17 @@ mod tests {
         let scale = vec![20.0f32; 12];
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("gains.json");
-        let chosen = load_or_choose_sum_gains(&path, &data, &added, &scale, 12, &[1], Device::Cpu)
-            .expect("chosen");
+        let chosen = load_or_choose_sum_gains(
+            &path,
+            &data,
+            &added,
+            &scale,
+            12,
+            &[1],
+            EveryStep,
+            Device::Cpu,
+        )
+        .expect("chosen");
         let steps = &chosen.steps;
         assert_eq!(steps.len(), 2);
         // step 0: a is noise, nothing beats the plain sum; step 1: a carries the label
@@ -295,17 +342,40 @@ mod tests {
         assert_eq!(chosen.shared.gain, steps[1].gain);
         assert_eq!(chosen.gains(true), [0.0, steps[1].gain as f32]);
         assert_eq!(chosen.gains(false), [steps[1].gain as f32; 2]);
-        let at_0 = choose_sum_gains(&data, &added, &scale, 12, &[0], 0, Device::Cpu);
+        let at_0 = choose_sum_gains(&data, &added, &scale, 12, &[0], EveryStep, 0, Device::Cpu);
         assert_eq!(at_0.shared.gain, 0.0);
+        // the shared gain probes only the scored steps, with the same hits there
+        let scored = choose_sum_gains(&data, &added, &scale, 12, &[1], ScoredSteps, 0, Device::Cpu);
+        assert_eq!(scored.shared, chosen.shared);
+        assert_eq!(scored.steps, [steps[1].clone()]);
+        assert_eq!(scored.gains(false), chosen.gains(false));
+        assert_eq!(scored.gains(true), [0.0, steps[1].gain as f32]);
         // saved: the same inputs read the file (its gains, even edited), other inputs choose again
         let text = std::fs::read_to_string(&path).unwrap();
         std::fs::write(&path, text.replace("\"gain\": 0.0", "\"gain\": 0.25")).unwrap();
-        let again = load_or_choose_sum_gains(&path, &data, &added, &scale, 12, &[1], Device::Cpu)
-            .expect("loaded");
+        let again = load_or_choose_sum_gains(
+            &path,
+            &data,
+            &added,
+            &scale,
+            12,
+            &[1],
+            EveryStep,
+            Device::Cpu,
+        )
+        .expect("loaded");
         assert_eq!(again.steps[0].gain, 0.25);
-        let other =
-            load_or_choose_sum_gains(&path, &data, &added, &scale, 12, &[0, 1], Device::Cpu)
-                .expect("chosen again");
+        let other = load_or_choose_sum_gains(
+            &path,
+            &data,
+            &added,
+            &scale,
+            12,
+            &[0, 1],
+            EveryStep,
+            Device::Cpu,
+        )
+        .expect("chosen again");
         assert_eq!(other.steps[0].gain, 0.0);
     }
 }
