@@ -205,6 +205,63 @@ fn run_writes_report_tables_and_plots() {
         let gate = named.iter().find(|(n, _)| n == "adapter.sum_gate").unwrap();
         assert_eq!(Vec::<f32>::try_from(gate.1.view([-1])).unwrap(), per_step);
     }
+    // add-probe-uniform: one gain, chosen by probes of the scored steps only, at every step,
+    // on a scaled by one ratio for every channel
+    let uniform = dir.path().join("uniform");
+    let o = exp(
+        dir.path(),
+        &[
+            "run",
+            "anticipation",
+            "--data",
+            data.to_str().unwrap(),
+            "--seeds",
+            "1",
+            "--epochs",
+            "2",
+            "--injection",
+            "add-probe-uniform",
+            "--out",
+            uniform.to_str().unwrap(),
+        ],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let gains: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(uniform.join("injection/sum-gains-enhanced.json")).unwrap(),
+    )
+    .unwrap();
+    let probed: Vec<u64> = gains["steps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["step"].as_u64().unwrap())
+        .collect();
+    assert_eq!(probed, (6..14).collect::<Vec<u64>>());
+    let shared = gains["shared"]["gain"].as_f64().unwrap() as f32;
+    let inputs: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(uniform.join("checkpoints/enhanced-seed0/inputs.json")).unwrap(),
+    )
+    .unwrap();
+    let fixed = &inputs["injection"]["add-fixed-steps"];
+    let scale: Vec<f64> = fixed["scale"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    assert!(
+        scale.len() > 1 && scale.iter().all(|v| *v == scale[0] && *v > 0.0),
+        "{scale:?}"
+    );
+    let named = tch::Tensor::read_safetensors(
+        uniform.join("checkpoints/enhanced-seed0/injection.safetensors"),
+    )
+    .unwrap();
+    let gate = named.iter().find(|(n, _)| n == "adapter.sum_gate").unwrap();
+    assert_eq!(
+        Vec::<f32>::try_from(gate.1.view([-1])).unwrap(),
+        [shared; 14]
+    );
     // the probes say where the hand signal goes, at every reported step
     assert!(report.contains("Where the hand signal goes"), "{report}");
     // with the probe's own Holm adjustment and the verdict that pairs it with the RU-LSTM's
