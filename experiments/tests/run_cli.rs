@@ -104,25 +104,7 @@ fn run_writes_report_tables_and_plots() {
     assert_eq!(trajectories(&report), trajectories(&report2));
     // a learned injection (x + s a) leaves the vanilla arm as it was (same seeds), is listed as a
     // deviation, and its learned gain (moved from its initial 1) is saved with the run
-    let adapted = dir.path().join("adapted");
-    let o = exp(
-        dir.path(),
-        &[
-            "run",
-            "anticipation",
-            "--data",
-            data.to_str().unwrap(),
-            "--seeds",
-            "2",
-            "--epochs",
-            "2",
-            "--injection",
-            "gain",
-            "--out",
-            adapted.to_str().unwrap(),
-        ],
-    );
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let adapted = injected_run(dir.path(), &data, "gain", 2, "adapted");
     let j3: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(adapted.join("results.json")).unwrap())
             .unwrap();
@@ -159,34 +141,11 @@ fn run_writes_report_tables_and_plots() {
     }
     // add-probe-steps: gains chosen on the selection part before training, saved once for the
     // run's processes, listed in the report, and what every seed's branch added with
-    let chosen = dir.path().join("chosen");
-    let o = exp(
-        dir.path(),
-        &[
-            "run",
-            "anticipation",
-            "--data",
-            data.to_str().unwrap(),
-            "--seeds",
-            "2",
-            "--epochs",
-            "2",
-            "--injection",
-            "add-probe-steps",
-            "--out",
-            chosen.to_str().unwrap(),
-        ],
-    );
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let gains: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(chosen.join("injection/sum-gains-enhanced.json")).unwrap(),
-    )
-    .unwrap();
-    let per_step: Vec<f32> = gains["steps"]
-        .as_array()
-        .unwrap()
+    let chosen = injected_run(dir.path(), &data, "add-probe-steps", 2, "chosen");
+    let gains = json_at(&chosen.join("injection/sum-gains-enhanced.json"));
+    let per_step: Vec<f32> = numbers(&gains["steps"], "gain")
         .iter()
-        .map(|s| s["gain"].as_f64().unwrap() as f32)
+        .map(|g| *g as f32)
         .collect();
     assert_eq!(per_step.len(), 14);
     assert_eq!(gains["shared"]["scored_steps"].as_array().unwrap().len(), 8);
@@ -207,43 +166,13 @@ fn run_writes_report_tables_and_plots() {
     }
     // add-probe-uniform: one gain, chosen by probes of the scored steps only, at every step,
     // on a scaled by one ratio for every channel
-    let uniform = dir.path().join("uniform");
-    let o = exp(
-        dir.path(),
-        &[
-            "run",
-            "anticipation",
-            "--data",
-            data.to_str().unwrap(),
-            "--seeds",
-            "1",
-            "--epochs",
-            "2",
-            "--injection",
-            "add-probe-uniform",
-            "--out",
-            uniform.to_str().unwrap(),
-        ],
-    );
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let gains: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(uniform.join("injection/sum-gains-enhanced.json")).unwrap(),
-    )
-    .unwrap();
-    let probed: Vec<u64> = gains["steps"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|s| s["step"].as_u64().unwrap())
-        .collect();
-    assert_eq!(probed, (6..14).collect::<Vec<u64>>());
+    let uniform = injected_run(dir.path(), &data, "add-probe-uniform", 1, "uniform");
+    let gains = json_at(&uniform.join("injection/sum-gains-enhanced.json"));
+    let probed = numbers(&gains["steps"], "step");
+    assert_eq!(probed, (6..14).map(f64::from).collect::<Vec<f64>>());
     let shared = gains["shared"]["gain"].as_f64().unwrap() as f32;
-    let inputs: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(uniform.join("checkpoints/enhanced-seed0/inputs.json")).unwrap(),
-    )
-    .unwrap();
-    let fixed = &inputs["injection"]["add-fixed-steps"];
-    let scale: Vec<f64> = fixed["scale"]
+    let inputs = json_at(&uniform.join("checkpoints/enhanced-seed0/inputs.json"));
+    let scale: Vec<f64> = inputs["injection"]["add-fixed-steps"]["scale"]
         .as_array()
         .unwrap()
         .iter()
@@ -750,4 +679,39 @@ fn cuda_without_a_gpu_is_refused_with_the_reason() {
             "{args:?}: {e}"
         );
     }
+}
+
+/// A 2-epoch anticipation run on `data` with `--injection form` into `dir/name`, which it returns.
+fn injected_run(dir: &Path, data: &Path, form: &str, seeds: usize, name: &str) -> PathBuf {
+    let out = dir.join(name);
+    let seeds = seeds.to_string();
+    let o = exp(
+        dir,
+        &[
+            "run",
+            "anticipation",
+            "--data",
+            data.to_str().unwrap(),
+            "--seeds",
+            &seeds,
+            "--epochs",
+            "2",
+            "--injection",
+            form,
+            "--out",
+            out.to_str().unwrap(),
+        ],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    out
+}
+
+fn json_at(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+/// The number under `key` of every object of a JSON array.
+fn numbers(array: &serde_json::Value, key: &str) -> Vec<f64> {
+    let items = array.as_array().unwrap();
+    items.iter().map(|s| s[key].as_f64().unwrap()).collect()
 }

@@ -321,17 +321,19 @@ mod tests {
         let scale = vec![20.0f32; 12];
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("gains.json");
-        let chosen = load_or_choose_sum_gains(
-            &path,
-            &data,
-            &added,
-            &scale,
-            12,
-            &[1],
-            EveryStep,
-            Device::Cpu,
-        )
-        .expect("chosen");
+        let load = |scored: &[usize], probed: Probed| {
+            load_or_choose_sum_gains(
+                &path,
+                &data,
+                &added,
+                &scale,
+                12,
+                scored,
+                probed,
+                Device::Cpu,
+            )
+        };
+        let chosen = load(&[1], EveryStep).expect("chosen");
         let steps = &chosen.steps;
         assert_eq!(steps.len(), 2);
         // step 0: a is noise, nothing beats the plain sum; step 1: a carries the label
@@ -353,29 +355,17 @@ mod tests {
         // saved: the same inputs read the file (its gains, even edited), other inputs choose again
         let text = std::fs::read_to_string(&path).unwrap();
         std::fs::write(&path, text.replace("\"gain\": 0.0", "\"gain\": 0.25")).unwrap();
-        let again = load_or_choose_sum_gains(
-            &path,
-            &data,
-            &added,
-            &scale,
-            12,
-            &[1],
-            EveryStep,
-            Device::Cpu,
-        )
-        .expect("loaded");
+        let again = load(&[1], EveryStep).expect("loaded");
         assert_eq!(again.steps[0].gain, 0.25);
-        let other = load_or_choose_sum_gains(
-            &path,
-            &data,
-            &added,
-            &scale,
-            12,
-            &[0, 1],
-            EveryStep,
-            Device::Cpu,
-        )
-        .expect("chosen again");
+        let other = load(&[0, 1], EveryStep).expect("chosen again");
         assert_eq!(other.steps[0].gain, 0.0);
+        // the steps probed are part of what a saved choice is for: an edited choice is read
+        // for the same steps and made again for others
+        let text = std::fs::read_to_string(&path).unwrap();
+        std::fs::write(&path, text.replace("\"gain\": 0.0", "\"gain\": 0.25")).unwrap();
+        assert_eq!(load(&[0, 1], EveryStep).unwrap().steps[0].gain, 0.25);
+        let shared_only = load(&[0, 1], ScoredSteps).expect("chosen again");
+        assert_eq!(shared_only.steps[0].gain, 0.0);
+        assert_eq!(shared_only.shared, other.shared);
     }
 }
