@@ -81,6 +81,14 @@ pub enum Injection {
     /// trained): `add-gate-steps`' sum with gains chosen before training (by the caller, on data
     /// apart from the fit part), so the branch cannot amplify a step the choice left at 0.
     AddFixedSteps { scale: Vec<f32>, gains: Vec<f32> },
+    /// x + a + γ_t (a_t M): `add-fixed-steps` with a fixed map M [A, F] (`adapter.map`,
+    /// row-major in `map`, `from` = A) in place of the per-channel scale, so the amplified
+    /// latents can be written into other directions than the ones they share with x.
+    AddFixedMap {
+        from: usize,
+        map: Vec<f32>,
+        gains: Vec<f32>,
+    },
 }
 
 #[derive(Debug)]
@@ -97,6 +105,8 @@ enum Injector {
     /// `add-gate`: the learned gate ([1], or [T, 1] per step) and the fixed per-channel scale,
     /// on top of x + a.
     AddGate(Tensor, Tensor),
+    /// `add-fixed-map`: the fixed gains [T, 1] and the fixed map [A, F], on top of x + a.
+    AddMap(Tensor, Tensor),
 }
 
 /// One RU-LSTM branch, with an optional learned injection of added features.
@@ -179,6 +189,25 @@ impl Branch {
                 });
                 Injector::AddGate(g, Tensor::from_slice(scale).to_device(p.device()))
             }
+            Injection::AddFixedMap { from, map, gains } => {
+                // buffers, not parameters: saved and loaded with the branch, never trained
+                let g = (p / "adapter").zeros_no_train("sum_gate", &[gains.len() as i64, 1]);
+                let m = (p / "adapter").zeros_no_train("map", &[*from as i64, f]);
+                tch::no_grad(|| {
+                    let (mut g, mut m) = (g.shallow_clone(), m.shallow_clone());
+                    g.copy_(
+                        &Tensor::from_slice(gains)
+                            .view([-1, 1])
+                            .to_device(p.device()),
+                    );
+                    m.copy_(
+                        &Tensor::from_slice(map)
+                            .view([*from as i64, f])
+                            .to_device(p.device()),
+                    );
+                });
+                Injector::AddMap(g, m)
+            }
             Injection::Gated { scale } | Injection::Ridge { scale, .. } => {
                 let decay = match inj {
                     Injection::Ridge { decay, .. } => *decay,
@@ -220,6 +249,10 @@ impl Branch {
                 ("adapter.sum_gate".into(), g.detach().copy()),
                 ("adapter.scale".into(), scale.copy()),
             ],
+            Some(Injector::AddMap(g, m)) => vec![
+                ("adapter.sum_gate".into(), g.detach().copy()),
+                ("adapter.map".into(), m.detach().copy()),
+            ],
             Some(Injector::Gated(l, scale, _)) => vec![
                 ("adapter.weight".into(), l.ws.detach().copy()),
                 ("adapter.scale".into(), scale.copy()),
@@ -248,6 +281,7 @@ impl Branch {
             (Some(Injector::Gate(g, d, scale)), Some(a)) => x + gate(g, d.as_ref()) * (a * scale),
             // (x + a) first: at g = 0 the input is the paper's sum to the bit; g is [1] or [T, 1]
             (Some(Injector::AddGate(g, scale)), Some(a)) => x + a + g * (a * scale),
+            (Some(Injector::AddMap(g, m)), Some(a)) => x + a + g * a.matmul(m),
             _ => x.shallow_clone(),
         }
     }
@@ -533,6 +567,26 @@ mod tests {
             Vec::<f32>::try_from(saved[0].1.view([-1])).expect("f32"),
             per_step
         );
+        // add-fixed-map: the same with a map in place of the scale; no parameter is trained
+        let map: Vec<f32> = (0..9).map(|i| (i as f32 - 4.0) / 3.0).collect();
+        let (vs, b) = branch(Some(&Injection::AddFixedMap {
+            from: 3,
+            map: map.clone(),
+            gains: per_step.clone(),
+        }));
+        assert_eq!(
+            vs.trainable_variables().len(),
+            plain_vs.trainable_variables().len()
+        );
+        let m = Tensor::from_slice(&map).view([3, 3]);
+        for t in [0i64, 6, 13] {
+            let step = |v: &Tensor| v.select(1, t);
+            let amplified = step(&a).matmul(&m) * f64::from(per_step[t as usize]);
+            let diff = step(&b.input(&x, Some(&a))) - (step(&x) + step(&a) + amplified);
+            assert!(diff.abs().max().double_value(&[]) < 1e-6, "step {t}");
+        }
+        let names: Vec<String> = b.injection_parameters().into_iter().map(|(n, _)| n).collect();
+        assert_eq!(names, ["adapter.sum_gate", "adapter.map"]);
         // ridge's penalty is (λ / 2) ||W||², whose gradient is SGD's weight decay λ W
         let ridge = Injection::Ridge { scale, decay: 0.1 };
         let (vs, ridge) = starts_plain(ridge, ["adapter.weight", "adapter.scale"]);

@@ -435,7 +435,7 @@ pub enum ArmsError {
         path: std::path::PathBuf,
         message: String,
     },
-    #[error("the {arm} arm's probe-chosen injection needs its per-step gains (chosen on the selection part before training); none were given")]
+    #[error("the {arm} arm's probe-chosen injection needs what was chosen on the selection part before training (its gains, and for add-probe-subspace its map); none were given")]
     SumGains { arm: &'static str },
     #[error("{path}: claiming the training for this worker: {message}")]
     Claim {
@@ -584,7 +584,7 @@ pub fn train_arms(
     extra: &[(Arm, &crate::fusion::AddedFeatures)],
     form: InjectionForm,
     ridge_decay: f64,
-    sum_gains: &[(Arm, Vec<f32>)],
+    sum_gains: &[(Arm, crate::fusion::FixedSum)],
     preset: &RuLstmPreset,
     seeds: usize,
     out: &Path,
@@ -611,11 +611,15 @@ pub fn train_arms(
         let gains = sum_gains
             .iter()
             .find(|(g, _)| *g == arm)
-            .map(|(_, g)| &g[..]);
+            .map(|(_, g)| g);
         if form.probe_chosen() && gains.is_none() {
             return Err(ArmsError::SumGains { arm: arm.name() });
         }
         let injection = form.branch_injection(&data.train.features, &a.train, ridge_decay, gains);
+        if form.probe_chosen() && injection.is_none() {
+            // a chosen sum without its map (`add-probe-subspace`)
+            return Err(ArmsError::SumGains { arm: arm.name() });
+        }
         let summed = match injection {
             Some(_) => None,
             None => Some(BranchData {

@@ -584,7 +584,7 @@ fn sum_gains_stage(
     added: &AddedFeatures,
     extra: &[(Arm, AddedFeatures)],
 ) -> Result<Vec<(Arm, experiments::probe::sum_gains::SumGains)>> {
-    use experiments::probe::sum_gains::Probed;
+    use experiments::probe::sum_gains::{Amplification, Probed};
     if !args.injection().probe_chosen() {
         return Ok(Vec::new());
     }
@@ -597,14 +597,32 @@ fn sum_gains_stage(
             let path = out
                 .join("injection")
                 .join(format!("sum-gains-{}.json", arm.name()));
-            let scale = args
-                .injection()
-                .fixed_scale(&sequences.train.features, &a.train);
+            let form = args.injection();
+            let scale = form.fixed_scale(&sequences.train.features, &a.train);
+            let k = experiments::fusion::subspace::ROUTED_DIRECTIONS;
+            let tag = format!("subspace k={k}");
+            let map = || {
+                experiments::fusion::subspace::subspace_map(
+                    &sequences.train.features,
+                    &a.train,
+                    &sequences.train.labels,
+                    classes,
+                    &scored,
+                    k,
+                )
+            };
+            let amplify = match form {
+                InjectionForm::AddProbeSubspace => Amplification::Map {
+                    tag: &tag,
+                    compute: &map,
+                },
+                _ => Amplification::Channels(&scale),
+            };
             let steps = experiments::probe::sum_gains::load_or_choose_sum_gains(
                 &path,
                 sequences,
                 a,
-                &scale,
+                amplify,
                 classes,
                 &scored,
                 match args.injection() {
@@ -645,7 +663,9 @@ fn describe_sum_gains(
     chosen
         .iter()
         .map(|(arm, g)| match form {
-            InjectionForm::AddProbe | InjectionForm::AddProbeUniform => {
+            InjectionForm::AddProbe
+            | InjectionForm::AddProbeUniform
+            | InjectionForm::AddProbeSubspace => {
                 format!("{} γ = {} at every step", arm.name(), g.shared.gain)
             }
             _ => {
@@ -1443,7 +1463,7 @@ fn arms_stage(
             .iter()
             .map(|(arm, g)| {
                 let per_step = args.injection() == InjectionForm::AddProbeSteps;
-                (*arm, g.gains(per_step))
+                (*arm, g.fixed(per_step))
             })
             .collect::<Vec<_>>(),
         &p.preset,

@@ -8,8 +8,40 @@
 
 use super::{fit_and_score, share, PROBE_L2_GRID};
 use crate::arms::BranchData;
-use crate::fusion::AddedFeatures;
+use crate::fusion::subspace::SubspaceError;
+use crate::fusion::{AddedFeatures, FixedSum};
 use tch::{Device, Tensor};
+
+/// How the candidates amplify a on top of x + a.
+pub enum Amplification<'a> {
+    /// γ (s ⊙ a) with the fixed per-channel scale s (part of a saved choice's digest).
+    Channels(&'a [f32]),
+    /// γ (a M) with the fixed map M [A, F] that `compute` forms, only when the choice is made:
+    /// M is saved with the choice, and `tag` (the map's recipe) stands for it in the digest, so
+    /// every later process reads the same M whatever its thread count does to M's floats.
+    Map {
+        tag: &'a str,
+        compute: &'a dyn Fn() -> Result<Tensor, SubspaceError>,
+    },
+}
+
+impl Amplification<'_> {
+    fn digest(&self) -> String {
+        match self {
+            Amplification::Channels(scale) => format!("{scale:?}"),
+            Amplification::Map { tag, .. } => format!("map {tag}"),
+        }
+    }
+}
+
+/// Why a choice could not be made or saved.
+#[derive(Debug, thiserror::Error)]
+pub enum SumGainsError {
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+    #[error(transparent)]
+    Subspace(#[from] SubspaceError),
+}
 
 /// Candidate gains γ, ascending: 0 is the paper's sum, 1 adds a once more at the features' scale.
 pub const SUM_GAIN_GRID: [f64; 5] = [0.0, 0.25, 0.5, 1.0, 2.0];
@@ -41,6 +73,9 @@ pub struct SumGains {
     /// reads no other), in order.
     pub steps: Vec<SumGainStep>,
     pub shared: SharedSumGain,
+    /// The fixed map M [A, F], row-major, of a choice made with [`Amplification::Map`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub map: Option<Vec<f32>>,
 }
 
 /// Which sequence steps the choice probes.
@@ -78,6 +113,14 @@ impl SumGains {
             false => vec![self.shared.gain as f32; self.sequence_steps],
         }
     }
+
+    /// What the branch adds on top of x + a: [`SumGains::gains`] and the saved map.
+    pub fn fixed(&self, per_step: bool) -> FixedSum {
+        FixedSum {
+            gains: self.gains(per_step),
+            map: self.map.clone(),
+        }
+    }
 }
 
 /// The best candidate of `scores` (ties to the smaller gain), its paired p against γ = 0 from
@@ -103,12 +146,12 @@ fn keep_best(scores: &[f64], diffs: impl Fn(usize) -> Vec<f64>) -> (usize, f64, 
 /// The gains γ_t for the `probed` sequence steps of the branch's sequences, each chosen as
 /// [`SumGainStep`] says, and the shared gain over `scored_steps`: the probe at step t reads
 /// x_t + a_t + γ (s ⊙ a_t), standardised with the fit part's statistics, fitted on the fit part
-/// and scored on the selection part (the validation split is never read). `scale` is s, the
-/// injection's fixed per-channel scale.
+/// and scored on the selection part (the validation split is never read). `amplify` is the
+/// injection's fixed s ⊙ a, or a M with the map given.
 pub fn choose_sum_gains(
     data: &BranchData,
     added: &AddedFeatures,
-    scale: &[f32],
+    amplify: Amplified<'_>,
     classes: usize,
     scored_steps: &[usize],
     probed: Probed,
@@ -121,7 +164,15 @@ pub fn choose_sum_gains(
             .to_device(device)
     };
     let (yf, ys) = (labels(&data.train), labels(&data.selection));
-    let s = Tensor::from_slice(scale).to_device(device);
+    let (scale, map) = match amplify {
+        Amplified::Channels(s) => (Some(Tensor::from_slice(s).to_device(device)), None),
+        Amplified::Map(m) => (None, Some(m.to_device(device))),
+    };
+    let amplified = |a: &Tensor| match (&scale, &map) {
+        (Some(s), _) => a * s,
+        (None, Some(m)) => a.matmul(m),
+        (None, None) => unreachable!("one of the two is set"),
+    };
     let t = data.train.features.size()[1] as usize;
     let probed_steps: Vec<usize> = match probed {
         Probed::EveryStep => (0..t).collect(),
@@ -135,6 +186,7 @@ pub fn choose_sum_gains(
             let at = |t: &Tensor| t.select(1, step as i64).to_device(device);
             let (xf, xs) = (at(&data.train.features), at(&data.selection.features));
             let (af, as_) = (at(&added.train), at(&added.selection));
+            let (amp_f, amp_s) = (amplified(&af), amplified(&as_));
             let hits = |f: &Tensor, e: &Tensor, l2: f64| {
                 let [f, e] = standardised(f, e);
                 fit_and_score(&f, &yf, &e, &ys, classes, l2, seed)
@@ -152,8 +204,8 @@ pub fn choose_sum_gains(
             let candidates: Vec<Vec<bool>> = SUM_GAIN_GRID
                 .iter()
                 .map(|&g| {
-                    let input = |x: &Tensor, a: &Tensor| x + a + (a * &s) * g;
-                    hits(&input(&xf, &af), &input(&xs, &as_), l2)
+                    let input = |x: &Tensor, a: &Tensor, amp: &Tensor| x + a + amp * g;
+                    hits(&input(&xf, &af, &amp_f), &input(&xs, &as_, &amp_s), l2)
                 })
                 .collect();
             let selection_top5: Vec<f64> = candidates.iter().map(|h| share(h)).collect();
@@ -210,7 +262,15 @@ pub fn choose_sum_gains(
             p_vs_sum,
             gain,
         },
+        map: map.map(|m| Vec::<f32>::try_from(m.to_device(Device::Cpu).reshape([-1])).expect("f32")),
     }
+}
+
+/// The amplification [`choose_sum_gains`] probes with, its map formed.
+#[derive(Clone, Copy)]
+pub enum Amplified<'a> {
+    Channels(&'a [f32]),
+    Map(&'a Tensor),
 }
 
 /// Both designs standardised per column with the first's (the fit part's) mean and sd.
@@ -221,19 +281,20 @@ fn standardised(fit: &Tensor, other: &Tensor) -> [Tensor; 2] {
 }
 
 /// What [`choose_sum_gains`] reads, as a digest (a saved choice is reused only for it): the fit
-/// and selection parts' sequences and added features, the scale, the classes, the seed and the
-/// grid.
+/// and selection parts' sequences and added features, the amplification, the classes, the seed
+/// and the grid.
 pub fn sum_gains_digest(
     data: &BranchData,
     added: &AddedFeatures,
-    scale: &[f32],
+    amplify: &Amplification<'_>,
     classes: usize,
     scored_steps: &[usize],
     probed: Probed,
     seed: i64,
 ) -> String {
     let rest = format!(
-        "{scale:?} {classes} {scored_steps:?} {probed:?} {seed} {SUM_GAIN_GRID:?} {SUM_GAIN_ALPHA}"
+        "{} {classes} {scored_steps:?} {probed:?} {seed} {SUM_GAIN_GRID:?} {SUM_GAIN_ALPHA}",
+        amplify.digest()
     );
     super::on_run::parts_digest(data, added, false, &rest)
 }
@@ -253,14 +314,14 @@ pub fn load_or_choose_sum_gains(
     path: &std::path::Path,
     data: &BranchData,
     added: &AddedFeatures,
-    scale: &[f32],
+    amplify: Amplification<'_>,
     classes: usize,
     scored_steps: &[usize],
     probed: Probed,
     device: Device,
-) -> std::io::Result<SumGains> {
+) -> Result<SumGains, SumGainsError> {
     const SEED: i64 = 0;
-    let inputs = sum_gains_digest(data, added, scale, classes, scored_steps, probed, SEED);
+    let inputs = sum_gains_digest(data, added, &amplify, classes, scored_steps, probed, SEED);
     let saved = std::fs::read_to_string(path)
         .ok()
         .and_then(|t| serde_json::from_str::<SavedSumGains>(&t).ok())
@@ -268,10 +329,19 @@ pub fn load_or_choose_sum_gains(
     if let Some(saved) = saved {
         return Ok(saved.gains);
     }
+    let map = match &amplify {
+        Amplification::Map { compute, .. } => Some(compute()?),
+        Amplification::Channels(_) => None,
+    };
+    let amplified = match (&amplify, &map) {
+        (Amplification::Channels(s), _) => Amplified::Channels(s),
+        (Amplification::Map { .. }, Some(m)) => Amplified::Map(m),
+        (Amplification::Map { .. }, None) => unreachable!("formed above"),
+    };
     let gains = choose_sum_gains(
         data,
         added,
-        scale,
+        amplified,
         classes,
         scored_steps,
         probed,
@@ -326,7 +396,7 @@ mod tests {
                 &path,
                 &data,
                 &added,
-                &scale,
+                Amplification::Channels(&scale),
                 12,
                 scored,
                 probed,
@@ -344,10 +414,10 @@ mod tests {
         assert_eq!(chosen.shared.gain, steps[1].gain);
         assert_eq!(chosen.gains(true), [0.0, steps[1].gain as f32]);
         assert_eq!(chosen.gains(false), [steps[1].gain as f32; 2]);
-        let at_0 = choose_sum_gains(&data, &added, &scale, 12, &[0], EveryStep, 0, Device::Cpu);
+        let at_0 = choose_sum_gains(&data, &added, Amplified::Channels(&scale), 12, &[0], EveryStep, 0, Device::Cpu);
         assert_eq!(at_0.shared.gain, 0.0);
         // the shared gain probes only the scored steps, with the same hits there
-        let scored = choose_sum_gains(&data, &added, &scale, 12, &[1], ScoredSteps, 0, Device::Cpu);
+        let scored = choose_sum_gains(&data, &added, Amplified::Channels(&scale), 12, &[1], ScoredSteps, 0, Device::Cpu);
         assert_eq!(scored.shared, chosen.shared);
         assert_eq!(scored.steps, [steps[1].clone()]);
         assert_eq!(scored.gains(false), chosen.gains(false));
@@ -367,5 +437,87 @@ mod tests {
         let shared_only = load(&[0, 1], ScoredSteps).expect("chosen again");
         assert_eq!(shared_only.steps[0].gain, 0.0);
         assert_eq!(shared_only.shared, other.shared);
+    }
+
+    #[test]
+    fn a_map_amplifies_as_its_channels_would_and_is_saved_with_the_choice() {
+        let (data, added) = {
+            let _rng = common::rng::torch_rng();
+            crate::probe::parts_of([part("fit", 600, 1), part("sel", 300, 2), part("val", 10, 3)])
+        };
+        let scale = vec![20.0f32; 12];
+        let diag = Tensor::from_slice(&scale).diag(0);
+        let by_channels = choose_sum_gains(
+            &data,
+            &added,
+            Amplified::Channels(&scale),
+            12,
+            &[1],
+            ScoredSteps,
+            0,
+            Device::Cpu,
+        );
+        let by_map = choose_sum_gains(
+            &data,
+            &added,
+            Amplified::Map(&diag),
+            12,
+            &[1],
+            ScoredSteps,
+            0,
+            Device::Cpu,
+        );
+        assert_eq!(by_map.steps, by_channels.steps);
+        assert_eq!(by_map.shared, by_channels.shared);
+        assert_eq!(by_channels.map, None);
+        let map = by_map.map.clone().expect("the map is kept");
+        assert_eq!(map, Vec::<f32>::try_from(diag.reshape([-1])).unwrap());
+        assert_eq!(by_map.fixed(false).map, Some(map.clone()));
+        // formed once: a later load with the same recipe reads the saved map
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("gains.json");
+        let formed = std::cell::Cell::new(0);
+        let compute = || {
+            formed.set(formed.get() + 1);
+            Ok(diag.shallow_clone())
+        };
+        let load = |tag: &str| {
+            load_or_choose_sum_gains(
+                &path,
+                &data,
+                &added,
+                Amplification::Map {
+                    tag,
+                    compute: &compute,
+                },
+                12,
+                &[1],
+                ScoredSteps,
+                Device::Cpu,
+            )
+            .expect("chosen")
+        };
+        assert_eq!(load("diag").map, Some(map.clone()));
+        assert_eq!(load("diag").map, Some(map));
+        assert_eq!(formed.get(), 1);
+        load("another recipe");
+        assert_eq!(formed.get(), 2);
+        // a map that cannot be formed is an error, not a choice
+        let failing = || Err(SubspaceError::TooFewRows(0));
+        let err = load_or_choose_sum_gains(
+            &path,
+            &data,
+            &added,
+            Amplification::Map {
+                tag: "fails",
+                compute: &failing,
+            },
+            12,
+            &[1],
+            ScoredSteps,
+            Device::Cpu,
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("fit rows"), "{err}");
     }
 }

@@ -1,6 +1,8 @@
 //! The additive fusion's input: the cached HM features of a split's sequences, how they are
 //! scaled before the addition x + a, and the controls that permute them.
 
+pub mod subspace;
+
 use feature_cache::hm_cache::HmCache;
 use rulstm::dataset::{SequenceSet, Task};
 use tch::{Kind, Tensor};
@@ -75,6 +77,18 @@ pub enum InjectionForm {
     /// `add-probe` with one scalar scale s̄ = sqrt(Σ var(x_c) / Σ var(a_c)) in place of the
     /// per-channel s: a is amplified as it is, its quiet channels no more than its loud ones.
     AddProbeUniform,
+    /// x + a + γ (a M), γ chosen as `add-probe`'s; M (fixed, [`subspace::subspace_map`]) writes
+    /// the latents' k most discriminative directions into the k directions where the features
+    /// vary least, so the amplified latents do not overlay the features' own signal.
+    AddProbeSubspace,
+}
+
+/// What a probe-chosen form adds on top of x + a, fixed before training: γ_t (s ⊙ a_t), or
+/// γ_t (a_t M) with `map` M [A, F] (row-major) for `add-probe-subspace`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FixedSum {
+    pub gains: Vec<f32>,
+    pub map: Option<Vec<f32>>,
 }
 
 /// The ridge form's weight λ on ||W||² / 2 unless `--ridge-decay` says otherwise.
@@ -85,7 +99,10 @@ impl InjectionForm {
     pub fn probe_chosen(self) -> bool {
         matches!(
             self,
-            InjectionForm::AddProbeSteps | InjectionForm::AddProbe | InjectionForm::AddProbeUniform
+            InjectionForm::AddProbeSteps
+                | InjectionForm::AddProbe
+                | InjectionForm::AddProbeUniform
+                | InjectionForm::AddProbeSubspace
         )
     }
 
@@ -140,19 +157,22 @@ impl InjectionForm {
             InjectionForm::AddProbeUniform => {
                 "x + a + γ (s a) (as add-probe, with one scalar s = sqrt(Σ var(x_c) / Σ var(a_c)) over the fit part for every channel)"
             }
+            InjectionForm::AddProbeSubspace => {
+                "x + a + γ (a M) (as add-probe, with a fixed map M writing the latents' 8 most discriminative directions into the features' 8 quietest, on the fit part)"
+            }
         }
     }
 
     /// The branch's learned injection for this form (none for `add`: the sum is formed before
     /// training). `features` and `added` are the fit part's [N, T, F] and [N, T, A];
-    /// `ridge_decay` is the ridge form's λ; `sum_gains` the per-step gains of `add-probe-steps`
-    /// and `add-probe` (`None` for those forms: the caller has not chosen them).
+    /// `ridge_decay` is the ridge form's λ; `sum_gains` what the probe-chosen forms add, chosen
+    /// before training (`None` for those forms: the caller has not chosen it).
     pub fn branch_injection(
         self,
         features: &Tensor,
         added: &Tensor,
         ridge_decay: f64,
-        sum_gains: Option<&[f32]>,
+        sum_gains: Option<&FixedSum>,
     ) -> Option<rulstm::branch::Injection> {
         use rulstm::branch::Injection;
         match self {
@@ -191,7 +211,14 @@ impl InjectionForm {
             | InjectionForm::AddProbe
             | InjectionForm::AddProbeUniform => sum_gains.map(|g| Injection::AddFixedSteps {
                 scale: self.fixed_scale(features, added),
-                gains: g.to_vec(),
+                gains: g.gains.clone(),
+            }),
+            InjectionForm::AddProbeSubspace => sum_gains.and_then(|g| {
+                g.map.as_ref().map(|map| Injection::AddFixedMap {
+                    from: added.size()[2] as usize,
+                    map: map.clone(),
+                    gains: g.gains.clone(),
+                })
             }),
             InjectionForm::Ridge => Some(Injection::Ridge {
                 scale: matched_scale(features, added),
