@@ -585,7 +585,11 @@ mod tests {
             let diff = step(&b.input(&x, Some(&a))) - (step(&x) + step(&a) + amplified);
             assert!(diff.abs().max().double_value(&[]) < 1e-6, "step {t}");
         }
-        let names: Vec<String> = b.injection_parameters().into_iter().map(|(n, _)| n).collect();
+        let names: Vec<String> = b
+            .injection_parameters()
+            .into_iter()
+            .map(|(n, _)| n)
+            .collect();
         assert_eq!(names, ["adapter.sum_gate", "adapter.map"]);
         // ridge's penalty is (λ / 2) ||W||², whose gradient is SGD's weight decay λ W
         let ridge = Injection::Ridge { scale, decay: 0.1 };

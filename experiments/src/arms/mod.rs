@@ -608,10 +608,7 @@ pub fn train_arms(
     }
     let mut adding = Vec::new();
     for (arm, a) in std::iter::once((Arm::Enhanced, added)).chain(extra.iter().copied()) {
-        let gains = sum_gains
-            .iter()
-            .find(|(g, _)| *g == arm)
-            .map(|(_, g)| g);
+        let gains = sum_gains.iter().find(|(g, _)| *g == arm).map(|(_, g)| g);
         if form.probe_chosen() && gains.is_none() {
             return Err(ArmsError::SumGains { arm: arm.name() });
         }

@@ -139,8 +139,10 @@ pub struct RunArgs {
     /// per-channel deviations), add-gate (x + a + g (s a): the paper's sum plus gate's scalar),
     /// add-gate-steps (add-gate with one g per sequence step), add-probe-steps (the sum plus one
     /// fixed gain per step, chosen on the selection part by a linear probe), add-probe (the same
-    /// with one gain for every step), add-probe-uniform (add-probe with one scalar scale).
-    /// Default: add, the paper's fusion. See docs/runs.md.
+    /// with one gain for every step), add-probe-uniform (add-probe with one scalar scale),
+    /// add-probe-subspace (add-probe with a fixed map writing the latents' 8 most discriminative
+    /// directions into the features' 8 quietest). Default: add, the paper's fusion. See
+    /// docs/runs.md.
     #[arg(long, value_enum)]
     pub injection: Option<InjectionForm>,
     /// The ridge form's weight λ: (λ / 2) ||W||² joins the training loss.

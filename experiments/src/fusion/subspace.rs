@@ -15,9 +15,7 @@ pub const ROUTED_DIRECTIONS: usize = 8;
 /// Why a map could not be formed.
 #[derive(Debug, thiserror::Error)]
 pub enum SubspaceError {
-    #[error(
-        "add-probe-subspace: {what} has {have} directions, fewer than the {k} routed ones"
-    )]
+    #[error("add-probe-subspace: {what} has {have} directions, fewer than the {k} routed ones")]
     TooNarrow {
         what: &'static str,
         have: usize,
@@ -87,7 +85,11 @@ pub fn subspace_map(
     }
     let v = fisher_directions(&a, &y, classes, k, opts);
     let u = quietest_directions(&x, k);
-    let spread = |t: &Tensor| t.var_dim(0, true, false).sum(Kind::Double).double_value(&[]);
+    let spread = |t: &Tensor| {
+        t.var_dim(0, true, false)
+            .sum(Kind::Double)
+            .double_value(&[])
+    };
     let s = (spread(&x) / spread(&a.matmul(&v)).max(1e-12)).sqrt();
     Ok((v.matmul(&u.tr()) * s).to_kind(Kind::Float))
 }
@@ -96,16 +98,18 @@ pub fn subspace_map(
 /// directions along which the class means of `a` [n, A] differ most against the spread within
 /// a class. S_w gets a ridge of 1e-3 of its mean eigenvalue, so rare classes cannot make it
 /// singular.
-fn fisher_directions(a: &Tensor, y: &Tensor, classes: usize, k: usize, opts: (Kind, Device)) -> Tensor {
+fn fisher_directions(
+    a: &Tensor,
+    y: &Tensor,
+    classes: usize,
+    k: usize,
+    opts: (Kind, Device),
+) -> Tensor {
     let (n, d) = (a.size()[0], a.size()[1]);
     let mean = a.mean_dim(0, true, Kind::Double);
     let centred = a - &mean;
     let total = centred.tr().matmul(&centred) / n as f64;
-    let counts = Tensor::zeros([classes as i64], opts).index_add(
-        0,
-        y,
-        &Tensor::ones([n], opts),
-    );
+    let counts = Tensor::zeros([classes as i64], opts).index_add(0, y, &Tensor::ones([n], opts));
     let sums = Tensor::zeros([classes as i64, d], opts).index_add(0, y, &centred);
     // class means (centred), weighted by their share of rows
     let means = &sums / counts.clamp_min(1.0).unsqueeze(1);
@@ -153,9 +157,8 @@ mod tests {
         let code = Tensor::from_slice(&labels.iter().map(|&l| l as f32).collect::<Vec<_>>());
         let loud = Tensor::from_slice(&[10.0f32, 10.0, 10.0, 10.0, 0.1, 0.1]);
         let x = Tensor::randn([n as i64, 2, 6], (Kind::Float, Device::Cpu)) * loud;
-        let mut a = Tensor::randn([n as i64, 2, 6], (Kind::Float, Device::Cpu));
-        let _ = a
-            .narrow(2, 0, 1)
+        let a = Tensor::randn([n as i64, 2, 6], (Kind::Float, Device::Cpu));
+        a.narrow(2, 0, 1)
             .copy_(&(code.view([-1, 1, 1]).expand([n as i64, 2, 1], false) * 3.0));
         (x, a, labels)
     }
@@ -185,7 +188,10 @@ mod tests {
     fn too_few_directions_or_rows_are_named() {
         let (x, a, labels) = world(30);
         let wide = subspace_map(&x, &a, &labels, 3, &[0], 7).unwrap_err();
-        assert!(wide.to_string().contains("HM feature has 6 directions"), "{wide}");
+        assert!(
+            wide.to_string().contains("HM feature has 6 directions"),
+            "{wide}"
+        );
         let none = Tensor::zeros([30, 2, 6], (Kind::Float, Device::Cpu));
         let empty = subspace_map(&x, &none, &labels, 3, &[0], 2).unwrap_err();
         assert!(matches!(empty, SubspaceError::TooFewRows(0)), "{empty}");

@@ -262,7 +262,8 @@ pub fn choose_sum_gains(
             p_vs_sum,
             gain,
         },
-        map: map.map(|m| Vec::<f32>::try_from(m.to_device(Device::Cpu).reshape([-1])).expect("f32")),
+        map: map
+            .map(|m| Vec::<f32>::try_from(m.to_device(Device::Cpu).reshape([-1])).expect("f32")),
     }
 }
 
@@ -414,10 +415,28 @@ mod tests {
         assert_eq!(chosen.shared.gain, steps[1].gain);
         assert_eq!(chosen.gains(true), [0.0, steps[1].gain as f32]);
         assert_eq!(chosen.gains(false), [steps[1].gain as f32; 2]);
-        let at_0 = choose_sum_gains(&data, &added, Amplified::Channels(&scale), 12, &[0], EveryStep, 0, Device::Cpu);
+        let at_0 = choose_sum_gains(
+            &data,
+            &added,
+            Amplified::Channels(&scale),
+            12,
+            &[0],
+            EveryStep,
+            0,
+            Device::Cpu,
+        );
         assert_eq!(at_0.shared.gain, 0.0);
         // the shared gain probes only the scored steps, with the same hits there
-        let scored = choose_sum_gains(&data, &added, Amplified::Channels(&scale), 12, &[1], ScoredSteps, 0, Device::Cpu);
+        let scored = choose_sum_gains(
+            &data,
+            &added,
+            Amplified::Channels(&scale),
+            12,
+            &[1],
+            ScoredSteps,
+            0,
+            Device::Cpu,
+        );
         assert_eq!(scored.shared, chosen.shared);
         assert_eq!(scored.steps, [steps[1].clone()]);
         assert_eq!(scored.gains(false), chosen.gains(false));
