@@ -141,8 +141,9 @@ pub struct RunArgs {
     /// fixed gain per step, chosen on the selection part by a linear probe), add-probe (the same
     /// with one gain for every step), add-probe-uniform (add-probe with one scalar scale),
     /// add-probe-subspace (add-probe with a fixed map writing the latents' 8 most discriminative
-    /// directions into the features' 8 quietest). Default: add, the paper's fusion. See
-    /// docs/runs.md.
+    /// directions into the features' 8 quietest), add-probe-subspace-matched (the same, each
+    /// routed direction as loud as the features' average one). Default: add, the paper's
+    /// fusion. See docs/runs.md.
     #[arg(long, value_enum)]
     pub injection: Option<InjectionForm>,
     /// The ridge form's weight λ: (λ / 2) ||W||² joins the training loss.
@@ -602,7 +603,13 @@ fn sum_gains_stage(
             let form = args.injection();
             let scale = form.fixed_scale(&sequences.train.features, &a.train);
             let k = experiments::fusion::subspace::ROUTED_DIRECTIONS;
-            let tag = format!("subspace k={k}");
+            let loudness = form.routed_loudness();
+            let tag = match loudness {
+                Some(experiments::fusion::subspace::Loudness::Total) | None => {
+                    format!("subspace k={k}")
+                }
+                Some(l) => format!("subspace k={k} {l:?}"),
+            };
             let map = || {
                 experiments::fusion::subspace::subspace_map(
                     &sequences.train.features,
@@ -611,14 +618,15 @@ fn sum_gains_stage(
                     classes,
                     &scored,
                     k,
+                    loudness.unwrap_or(experiments::fusion::subspace::Loudness::Total),
                 )
             };
-            let amplify = match form {
-                InjectionForm::AddProbeSubspace => Amplification::Map {
+            let amplify = match loudness {
+                Some(_) => Amplification::Map {
                     tag: &tag,
                     compute: &map,
                 },
-                _ => Amplification::Channels(&scale),
+                None => Amplification::Channels(&scale),
             };
             let steps = experiments::probe::sum_gains::load_or_choose_sum_gains(
                 &path,
@@ -667,7 +675,8 @@ fn describe_sum_gains(
         .map(|(arm, g)| match form {
             InjectionForm::AddProbe
             | InjectionForm::AddProbeUniform
-            | InjectionForm::AddProbeSubspace => {
+            | InjectionForm::AddProbeSubspace
+            | InjectionForm::AddProbeSubspaceMatched => {
                 format!("{} γ = {} at every step", arm.name(), g.shared.gain)
             }
             _ => {

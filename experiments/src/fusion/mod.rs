@@ -81,6 +81,9 @@ pub enum InjectionForm {
     /// the latents' k most discriminative directions into the k directions where the features
     /// vary least, so the amplified latents do not overlay the features' own signal.
     AddProbeSubspace,
+    /// `add-probe-subspace` with each routed direction as loud as the features' average
+    /// direction at γ = 1 (`subspace::Loudness::PerDirection`), F / k times quieter.
+    AddProbeSubspaceMatched,
 }
 
 /// What a probe-chosen form adds on top of x + a, fixed before training: γ_t (s ⊙ a_t), or
@@ -103,7 +106,17 @@ impl InjectionForm {
                 | InjectionForm::AddProbe
                 | InjectionForm::AddProbeUniform
                 | InjectionForm::AddProbeSubspace
+                | InjectionForm::AddProbeSubspaceMatched
         )
+    }
+
+    /// How loud the routed latents are, for the forms with a fixed map.
+    pub fn routed_loudness(self) -> Option<subspace::Loudness> {
+        match self {
+            InjectionForm::AddProbeSubspace => Some(subspace::Loudness::Total),
+            InjectionForm::AddProbeSubspaceMatched => Some(subspace::Loudness::PerDirection),
+            _ => None,
+        }
     }
 
     /// The fixed scale s the forms with a fixed gain or gate multiply a by, per channel:
@@ -160,6 +173,9 @@ impl InjectionForm {
             InjectionForm::AddProbeSubspace => {
                 "x + a + γ (a M) (as add-probe, with a fixed map M writing the latents' 8 most discriminative directions into the features' 8 quietest, on the fit part)"
             }
+            InjectionForm::AddProbeSubspaceMatched => {
+                "x + a + γ (a M) (as add-probe-subspace, each routed direction as loud as the features' average direction at γ = 1)"
+            }
         }
     }
 
@@ -213,13 +229,14 @@ impl InjectionForm {
                 scale: self.fixed_scale(features, added),
                 gains: g.gains.clone(),
             }),
-            InjectionForm::AddProbeSubspace => sum_gains.and_then(|g| {
-                g.map.as_ref().map(|map| Injection::AddFixedMap {
-                    from: added.size()[2] as usize,
-                    map: map.clone(),
-                    gains: g.gains.clone(),
-                })
-            }),
+            InjectionForm::AddProbeSubspace | InjectionForm::AddProbeSubspaceMatched => sum_gains
+                .and_then(|g| {
+                    g.map.as_ref().map(|map| Injection::AddFixedMap {
+                        from: added.size()[2] as usize,
+                        map: map.clone(),
+                        gains: g.gains.clone(),
+                    })
+                }),
             InjectionForm::Ridge => Some(Injection::Ridge {
                 scale: matched_scale(features, added),
                 decay: ridge_decay,

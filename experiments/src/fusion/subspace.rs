@@ -12,6 +12,18 @@ use tch::{Device, Kind, Tensor};
 /// quiet directions pays for the excess in the probe that chooses γ.
 pub const ROUTED_DIRECTIONS: usize = 8;
 
+/// How loud the routed latents are at γ = 1.
+#[derive(Clone, Copy, PartialEq, Eq, Debug, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Loudness {
+    /// a M has the features' total spread, Σ_c var(x_c): each routed direction F / k times as
+    /// loud as the features' average one (`add-probe-subspace`).
+    Total,
+    /// Each routed direction has the features' average spread, Σ_c var(x_c) / F
+    /// (`add-probe-subspace-matched`).
+    PerDirection,
+}
+
 /// Why a map could not be formed.
 #[derive(Debug, thiserror::Error)]
 pub enum SubspaceError {
@@ -30,8 +42,9 @@ pub enum SubspaceError {
 /// M = s V Uᵀ, V [A, k] an orthonormal basis of a's top-k Fisher directions (between-class over
 /// within-class scatter, the within part ridge-regularised), U [F, k] the features' k
 /// lowest-variance principal directions, s = sqrt(Σ_c var(x_c) / Σ var(a V)) so that a M has the
-/// features' total spread. Each basis column's largest entry is made positive, so the map is a
-/// function of the data alone. Computed in f64 on the CPU.
+/// features' total spread ([`Loudness::Total`]), or sqrt(F / k) times less
+/// ([`Loudness::PerDirection`]). Each basis column's largest entry is made positive, so the map
+/// is a function of the data alone. Computed in f64 on the CPU.
 pub fn subspace_map(
     features: &Tensor,
     added: &Tensor,
@@ -39,6 +52,7 @@ pub fn subspace_map(
     classes: usize,
     steps: &[usize],
     k: usize,
+    loudness: Loudness,
 ) -> Result<Tensor, SubspaceError> {
     let (f, a_dim) = (features.size()[2] as usize, added.size()[2] as usize);
     if a_dim < k {
@@ -90,7 +104,11 @@ pub fn subspace_map(
             .sum(Kind::Double)
             .double_value(&[])
     };
-    let s = (spread(&x) / spread(&a.matmul(&v)).max(1e-12)).sqrt();
+    let per = match loudness {
+        Loudness::Total => 1.0,
+        Loudness::PerDirection => k as f64 / f as f64,
+    };
+    let s = (per * spread(&x) / spread(&a.matmul(&v)).max(1e-12)).sqrt();
     Ok((v.matmul(&u.tr()) * s).to_kind(Kind::Float))
 }
 
@@ -166,7 +184,7 @@ mod tests {
     #[test]
     fn the_latents_discriminative_direction_lands_in_the_features_quiet_ones() {
         let (x, a, labels) = world(900);
-        let m = subspace_map(&x, &a, &labels, 3, &[0, 1], 1).expect("a map");
+        let m = subspace_map(&x, &a, &labels, 3, &[0, 1], 1, Loudness::Total).expect("a map");
         assert_eq!(m.size(), [6, 6]);
         // rank 1: row 0 (a's label channel) carries it, into columns 4-5 (x's quiet channels)
         let abs = m.abs();
@@ -179,21 +197,25 @@ mod tests {
         let spread = |t: &Tensor| t.var_dim(0, true, false).sum(Kind::Float).double_value(&[]);
         let ratio = spread(&am) / spread(&x.reshape([-1, 6]));
         assert!((ratio - 1.0).abs() < 0.05, "{ratio}");
+        // per direction: the one routed direction has the features' average spread, 1/6 of it
+        let even = subspace_map(&x, &a, &labels, 3, &[0, 1], 1, Loudness::PerDirection).unwrap();
+        let ratio_even = spread(&a.reshape([-1, 6]).matmul(&even)) / spread(&am);
+        assert!((ratio_even - 1.0 / 6.0).abs() < 1e-4, "{ratio_even}");
         // a function of the data: the same inputs give the same bits
-        let again = subspace_map(&x, &a, &labels, 3, &[0, 1], 1).expect("a map");
+        let again = subspace_map(&x, &a, &labels, 3, &[0, 1], 1, Loudness::Total).expect("a map");
         assert!(m.equal(&again));
     }
 
     #[test]
     fn too_few_directions_or_rows_are_named() {
         let (x, a, labels) = world(30);
-        let wide = subspace_map(&x, &a, &labels, 3, &[0], 7).unwrap_err();
+        let wide = subspace_map(&x, &a, &labels, 3, &[0], 7, Loudness::Total).unwrap_err();
         assert!(
             wide.to_string().contains("HM feature has 6 directions"),
             "{wide}"
         );
         let none = Tensor::zeros([30, 2, 6], (Kind::Float, Device::Cpu));
-        let empty = subspace_map(&x, &none, &labels, 3, &[0], 2).unwrap_err();
+        let empty = subspace_map(&x, &none, &labels, 3, &[0], 2, Loudness::Total).unwrap_err();
         assert!(matches!(empty, SubspaceError::TooFewRows(0)), "{empty}");
     }
 }
