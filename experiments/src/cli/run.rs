@@ -142,8 +142,10 @@ pub struct RunArgs {
     /// with one gain for every step), add-probe-uniform (add-probe with one scalar scale),
     /// add-probe-subspace (add-probe with a fixed map writing the latents' 8 most discriminative
     /// directions into the features' 8 quietest), add-probe-subspace-matched (the same, each
-    /// routed direction as loud as the features' average one). Default: add, the paper's
-    /// fusion. See docs/runs.md.
+    /// routed direction as loud as the features' average one), add-probe-rotated (every
+    /// direction routed: add-probe-uniform's a rotated so that its most discriminative
+    /// directions meet the features' quietest). Default: add, the paper's fusion. See
+    /// docs/runs.md.
     #[arg(long, value_enum)]
     pub injection: Option<InjectionForm>,
     /// The ridge form's weight λ: (λ / 2) ||W||² joins the training loss.
@@ -602,7 +604,7 @@ fn sum_gains_stage(
                 .join(format!("sum-gains-{}.json", arm.name()));
             let form = args.injection();
             let scale = form.fixed_scale(&sequences.train.features, &a.train);
-            let k = experiments::fusion::subspace::ROUTED_DIRECTIONS;
+            let k = form.routed_directions(&sequences.train.features, &a.train);
             let loudness = form.routed_loudness();
             let tag = match loudness {
                 Some(experiments::fusion::subspace::Loudness::Total) | None => {
@@ -676,7 +678,8 @@ fn describe_sum_gains(
             InjectionForm::AddProbe
             | InjectionForm::AddProbeUniform
             | InjectionForm::AddProbeSubspace
-            | InjectionForm::AddProbeSubspaceMatched => {
+            | InjectionForm::AddProbeSubspaceMatched
+            | InjectionForm::AddProbeRotated => {
                 format!("{} γ = {} at every step", arm.name(), g.shared.gain)
             }
             _ => {

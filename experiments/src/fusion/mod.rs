@@ -84,6 +84,10 @@ pub enum InjectionForm {
     /// `add-probe-subspace` with each routed direction as loud as the features' average
     /// direction at γ = 1 (`subspace::Loudness::PerDirection`), F / k times quieter.
     AddProbeSubspaceMatched,
+    /// `add-probe-subspace-matched` with every direction routed (k = min(A, F)): γ s̄ a R with R
+    /// a rotation taking the latents' directions, most discriminative first, onto the features'
+    /// directions, quietest first. a R has a's own spectrum at `add-probe-uniform`'s scale s̄.
+    AddProbeRotated,
 }
 
 /// What a probe-chosen form adds on top of x + a, fixed before training: γ_t (s ⊙ a_t), or
@@ -107,6 +111,7 @@ impl InjectionForm {
                 | InjectionForm::AddProbeUniform
                 | InjectionForm::AddProbeSubspace
                 | InjectionForm::AddProbeSubspaceMatched
+                | InjectionForm::AddProbeRotated
         )
     }
 
@@ -114,8 +119,18 @@ impl InjectionForm {
     pub fn routed_loudness(self) -> Option<subspace::Loudness> {
         match self {
             InjectionForm::AddProbeSubspace => Some(subspace::Loudness::Total),
-            InjectionForm::AddProbeSubspaceMatched => Some(subspace::Loudness::PerDirection),
+            InjectionForm::AddProbeSubspaceMatched | InjectionForm::AddProbeRotated => {
+                Some(subspace::Loudness::PerDirection)
+            }
             _ => None,
+        }
+    }
+
+    /// How many directions the forms with a fixed map route: every one for `add-probe-rotated`.
+    pub fn routed_directions(self, features: &Tensor, added: &Tensor) -> usize {
+        match self {
+            InjectionForm::AddProbeRotated => features.size()[2].min(added.size()[2]) as usize,
+            _ => subspace::ROUTED_DIRECTIONS,
         }
     }
 
@@ -176,6 +191,9 @@ impl InjectionForm {
             InjectionForm::AddProbeSubspaceMatched => {
                 "x + a + γ (a M) (as add-probe-subspace, each routed direction as loud as the features' average direction at γ = 1)"
             }
+            InjectionForm::AddProbeRotated => {
+                "x + a + γ (a M) (as add-probe-subspace-matched with every direction routed: a rotated so that its most discriminative directions meet the features' quietest, at add-probe-uniform's scale)"
+            }
         }
     }
 
@@ -229,14 +247,15 @@ impl InjectionForm {
                 scale: self.fixed_scale(features, added),
                 gains: g.gains.clone(),
             }),
-            InjectionForm::AddProbeSubspace | InjectionForm::AddProbeSubspaceMatched => sum_gains
-                .and_then(|g| {
-                    g.map.as_ref().map(|map| Injection::AddFixedMap {
-                        from: added.size()[2] as usize,
-                        map: map.clone(),
-                        gains: g.gains.clone(),
-                    })
-                }),
+            InjectionForm::AddProbeSubspace
+            | InjectionForm::AddProbeSubspaceMatched
+            | InjectionForm::AddProbeRotated => sum_gains.and_then(|g| {
+                g.map.as_ref().map(|map| Injection::AddFixedMap {
+                    from: added.size()[2] as usize,
+                    map: map.clone(),
+                    gains: g.gains.clone(),
+                })
+            }),
             InjectionForm::Ridge => Some(Injection::Ridge {
                 scale: matched_scale(features, added),
                 decay: ridge_decay,

@@ -207,6 +207,27 @@ mod tests {
     }
 
     #[test]
+    fn every_direction_routed_is_a_rotation_at_the_uniform_scale() {
+        let (x, a, labels) = world(900);
+        let m = subspace_map(&x, &a, &labels, 3, &[0, 1], 6, Loudness::PerDirection).unwrap();
+        let flat = |t: &Tensor| t.reshape([-1, 6]);
+        let spread = |t: &Tensor| t.var_dim(0, true, false).sum(Kind::Float).double_value(&[]);
+        // M = s R with R orthogonal and s = sqrt(Σ var x / Σ var a): a R keeps a's spectrum
+        let s2 = spread(&flat(&x)) / spread(&flat(&a));
+        let gram = m.matmul(&m.tr()) / s2;
+        let off = (gram - Tensor::eye(6, (Kind::Float, Device::Cpu)))
+            .abs()
+            .max();
+        assert!(off.double_value(&[]) < 1e-3, "{m}");
+        let ratio = spread(&flat(&a).matmul(&m)) / spread(&flat(&x));
+        assert!((ratio - 1.0).abs() < 1e-3, "{ratio}");
+        // a's label channel still lands in x's quietest directions
+        let row0 = m.abs().select(0, 0);
+        let into_quiet = row0.narrow(0, 4, 2).sum(Kind::Float) / row0.sum(Kind::Float);
+        assert!(into_quiet.double_value(&[]) > 0.95, "{m}");
+    }
+
+    #[test]
     fn too_few_directions_or_rows_are_named() {
         let (x, a, labels) = world(30);
         let wide = subspace_map(&x, &a, &labels, 3, &[0], 7, Loudness::Total).unwrap_err();
