@@ -445,11 +445,16 @@ fn inspect(dir: &std::path::Path, clip: Option<&str>, verify: bool) -> Result<()
 /// Copies a run's learned injection beside an export, with `injection.json` naming its form and
 /// how the branch applies it to the exported features a (after the run's scaling).
 fn write_injection(from: &Path, named: &[(String, tch::Tensor)], out: &Path) -> Result<()> {
-    let names: Vec<&str> = named.iter().map(|(n, _)| n.as_str()).collect();
+    // sorted: a safetensors file does not keep the order its tensors were written in
+    let mut names: Vec<&str> = named.iter().map(|(n, _)| n.as_str()).collect();
+    names.sort_unstable();
     let form = match names.as_slice() {
         ["adapter.gain"] => "x + s a, s = adapter.gain (a scalar)",
-        ["adapter.sum_gate", "adapter.scale"] => {
+        ["adapter.scale", "adapter.sum_gate"] => {
             "x + a + g ⊙ (s ⊙ a), g = adapter.sum_gate ([1]: one scalar; [T, 1]: one per step; broadcast over [T, F]), s = adapter.scale [A]"
+        }
+        ["adapter.map", "adapter.sum_gate"] => {
+            "x + a + g ⊙ (a M), g = adapter.sum_gate ([T, 1]: one per step; broadcast over [T, F]), M = adapter.map [A, F] (a row vector times M)"
         }
         n if n.contains(&"adapter.gate") && n.contains(&"adapter.scale") => {
             "x + g ⊙ (s ⊙ a), g = adapter.gate ([1]: one scalar; [T, 1]: one per step; [F]: one per channel; broadcast over [T, F]), s = adapter.scale [A]"
@@ -462,7 +467,7 @@ fn write_injection(from: &Path, named: &[(String, tch::Tensor)], out: &Path) -> 
         }
         ["adapter.weight"] => "x + W a, W = adapter.weight [F, A]",
         _ => bail!(
-            "{}: not a learned injection (tensors {names:?}; expected adapter.gain, adapter.gate or adapter.sum_gate with adapter.scale, or adapter.weight with adapter.bias, adapter.scale or alone)",
+            "{}: not a learned injection (tensors {names:?}; expected adapter.gain, adapter.gate or adapter.sum_gate with adapter.scale, adapter.sum_gate with adapter.map, or adapter.weight with adapter.bias, adapter.scale or alone)",
             from.display()
         ),
     };
@@ -495,10 +500,16 @@ mod tests {
         let dir = tempfile::tempdir().expect("tempdir");
         let w = Tensor::zeros([4, 3], (Kind::Float, tch::Device::Cpu));
         let v = Tensor::ones([3], (Kind::Float, tch::Device::Cpu));
-        let cases: [(&[&str], &str); 6] = [
+        let cases: [(&[&str], &str); 9] = [
             (&["adapter.gain"], "x + s a"),
             (
                 &["adapter.sum_gate", "adapter.scale"],
+                "x + a + g ⊙ (s ⊙ a)",
+            ),
+            (&["adapter.sum_gate", "adapter.map"], "x + a + g ⊙ (a M)"),
+            (&["adapter.map", "adapter.sum_gate"], "x + a + g ⊙ (a M)"),
+            (
+                &["adapter.scale", "adapter.sum_gate"],
                 "x + a + g ⊙ (s ⊙ a)",
             ),
             (&["adapter.weight", "adapter.bias"], "x + W a + b"),
@@ -510,7 +521,11 @@ mod tests {
             let named: Vec<(String, Tensor)> = names
                 .iter()
                 .map(|n| {
-                    let t = if *n == "adapter.weight" { &w } else { &v };
+                    let t = if *n == "adapter.weight" || *n == "adapter.map" {
+                        &w
+                    } else {
+                        &v
+                    };
                     (n.to_string(), t.copy())
                 })
                 .collect();
