@@ -144,8 +144,9 @@ pub struct RunArgs {
     /// directions into the features' 8 quietest), add-probe-subspace-matched (the same, each
     /// routed direction as loud as the features' average one), add-probe-rotated (every
     /// direction routed: add-probe-uniform's a rotated so that its most discriminative
-    /// directions meet the features' quietest). Default: add, the paper's fusion. See
-    /// docs/runs.md.
+    /// directions meet the features' quietest), add-probe-running (add-probe-uniform's scale,
+    /// one gain per step chosen by a probe of the running mean of the input over steps 0..t,
+    /// made non-increasing over the steps). Default: add, the paper's fusion. See docs/runs.md.
     #[arg(long, value_enum)]
     pub injection: Option<InjectionForm>,
     /// The ridge form's weight λ: (λ / 2) ||W||² joins the training loss.
@@ -637,10 +638,7 @@ fn sum_gains_stage(
                 amplify,
                 classes,
                 &scored,
-                match args.injection() {
-                    InjectionForm::AddProbeSteps => Probed::EveryStep,
-                    _ => Probed::ScoredSteps,
-                },
+                Probed::of(args.injection()),
                 args.device.tch(),
             )
             .with_context(|| format!("{}: the per-step gains", path.display()))?;
@@ -674,22 +672,22 @@ fn describe_sum_gains(
 ) -> String {
     chosen
         .iter()
-        .map(|(arm, g)| match form {
-            InjectionForm::AddProbe
-            | InjectionForm::AddProbeUniform
-            | InjectionForm::AddProbeSubspace
-            | InjectionForm::AddProbeSubspaceMatched
-            | InjectionForm::AddProbeRotated => {
-                format!("{} γ = {} at every step", arm.name(), g.shared.gain)
-            }
-            _ => {
-                let g: Vec<String> = g.steps.iter().map(|s| format!("{}", s.gain)).collect();
-                format!(
-                    "{} γ_t = [{}] (sequence steps 0-{})",
-                    arm.name(),
-                    g.join(", "),
-                    g.len() - 1
-                )
+        .map(|(arm, g)| {
+            use experiments::probe::sum_gains::Probed;
+            let probed = Probed::of(form);
+            match probed {
+                Probed::ScoredSteps => {
+                    format!("{} γ = {} at every step", arm.name(), g.shared.gain)
+                }
+                Probed::EveryStep | Probed::Running => {
+                    let g: Vec<String> = g.gains(probed).iter().map(|v| format!("{v}")).collect();
+                    format!(
+                        "{} γ_t = [{}] (sequence steps 0-{})",
+                        arm.name(),
+                        g.join(", "),
+                        g.len() - 1
+                    )
+                }
             }
         })
         .collect::<Vec<_>>()
@@ -1476,8 +1474,8 @@ fn arms_stage(
         &p.sum_gains
             .iter()
             .map(|(arm, g)| {
-                let per_step = args.injection() == InjectionForm::AddProbeSteps;
-                (*arm, g.fixed(per_step))
+                let probed = experiments::probe::sum_gains::Probed::of(args.injection());
+                (*arm, g.fixed(probed))
             })
             .collect::<Vec<_>>(),
         &p.preset,

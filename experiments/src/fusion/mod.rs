@@ -88,6 +88,10 @@ pub enum InjectionForm {
     /// a rotation taking the latents' directions, most discriminative first, onto the features'
     /// directions, quietest first. a R has a's own spectrum at `add-probe-uniform`'s scale s̄.
     AddProbeRotated,
+    /// x + a + γ_t (s̄ a_t), s̄ as `add-probe-uniform`'s: γ_t chosen at each scored step by a
+    /// probe of the running mean of the input over steps 0..t (the recogniser reads the
+    /// sequence, not one step), then made non-increasing over the steps.
+    AddProbeRunning,
 }
 
 /// What a probe-chosen form adds on top of x + a, fixed before training: γ_t (s ⊙ a_t), or
@@ -112,6 +116,7 @@ impl InjectionForm {
                 | InjectionForm::AddProbeSubspace
                 | InjectionForm::AddProbeSubspaceMatched
                 | InjectionForm::AddProbeRotated
+                | InjectionForm::AddProbeRunning
         )
     }
 
@@ -139,7 +144,9 @@ impl InjectionForm {
     /// channel ([`uniform_scale`]).
     pub fn fixed_scale(self, features: &Tensor, added: &Tensor) -> Vec<f32> {
         match self {
-            InjectionForm::AddProbeUniform => uniform_scale(features, added),
+            InjectionForm::AddProbeUniform | InjectionForm::AddProbeRunning => {
+                uniform_scale(features, added)
+            }
             _ => matched_scale(features, added),
         }
     }
@@ -194,6 +201,9 @@ impl InjectionForm {
             InjectionForm::AddProbeRotated => {
                 "x + a + γ (a M) (as add-probe-subspace-matched with every direction routed: a rotated so that its most discriminative directions meet the features' quietest, at add-probe-uniform's scale)"
             }
+            InjectionForm::AddProbeRunning => {
+                "x + a + γ_t (s a) (s as add-probe-uniform's; γ_t chosen on the selection part by a linear probe of the running mean of the input over steps 0..t, then made non-increasing over the steps)"
+            }
         }
     }
 
@@ -243,7 +253,8 @@ impl InjectionForm {
             }),
             InjectionForm::AddProbeSteps
             | InjectionForm::AddProbe
-            | InjectionForm::AddProbeUniform => sum_gains.map(|g| Injection::AddFixedSteps {
+            | InjectionForm::AddProbeUniform
+            | InjectionForm::AddProbeRunning => sum_gains.map(|g| Injection::AddFixedSteps {
                 scale: self.fixed_scale(features, added),
                 gains: g.gains.clone(),
             }),
@@ -620,5 +631,6 @@ mod tests {
             uniform_scale(&x, &a)
         );
         assert_eq!(InjectionForm::AddProbe.fixed_scale(&x, &a), matched);
+        assert_eq!(InjectionForm::AddProbeRunning.fixed_scale(&x, &a), uniform);
     }
 }

@@ -5,6 +5,8 @@
 //! (docs/runs.md); here the held-out selection clips decide, and a step keeps γ_t = 0 (the
 //! paper's x + a) unless a larger gain helps the probe there beyond chance. `add-probe` takes one
 //! gain for every step, chosen the same way on the mean over the arms' scored steps.
+//! `add-probe-running`'s probe at step t reads the running mean of the input over steps 0..t,
+//! as the recogniser reads the sequence, and its gains are made non-increasing over the steps.
 
 use super::{fit_and_score, share, PROBE_L2_GRID};
 use crate::arms::BranchData;
@@ -85,6 +87,21 @@ pub enum Probed {
     EveryStep,
     /// The scored steps only: the shared gain reads no other (`add-probe`, `add-probe-uniform`).
     ScoredSteps,
+    /// The scored steps, the probe at step t reading the running mean of the input over steps
+    /// 0..t; each step then adds the largest gain chosen at it or after (`add-probe-running`).
+    Running,
+}
+
+impl Probed {
+    /// How a probe-chosen form's gains are probed.
+    pub fn of(form: crate::fusion::InjectionForm) -> Probed {
+        use crate::fusion::InjectionForm;
+        match form {
+            InjectionForm::AddProbeSteps => Probed::EveryStep,
+            InjectionForm::AddProbeRunning => Probed::Running,
+            _ => Probed::ScoredSteps,
+        }
+    }
 }
 
 /// One gain for every step (`add-probe`), chosen as a step's is but on the mean of the top-5
@@ -100,24 +117,30 @@ pub struct SharedSumGain {
 }
 
 impl SumGains {
-    /// The gains the branch adds with, per sequence step: each step's own (`per_step`; a step
-    /// not probed keeps the plain sum, γ = 0), or the shared one at every step.
-    pub fn gains(&self, per_step: bool) -> Vec<f32> {
-        match per_step {
-            true => (0..self.sequence_steps)
+    /// The gains the branch adds with, per sequence step, for a choice probed as `probed`: each
+    /// step's own (a step not probed keeps the plain sum, γ = 0), the shared one at every step,
+    /// or for [`Probed::Running`] the largest gain chosen at the step or after (0 after the last
+    /// probed step), so no step is amplified less than a later one.
+    pub fn gains(&self, probed: Probed) -> Vec<f32> {
+        let own = |t: usize| self.steps.iter().find(|s| s.step == t).map(|s| s.gain);
+        match probed {
+            Probed::EveryStep => (0..self.sequence_steps)
+                .map(|t| own(t).unwrap_or(0.0) as f32)
+                .collect(),
+            Probed::ScoredSteps => vec![self.shared.gain as f32; self.sequence_steps],
+            Probed::Running => (0..self.sequence_steps)
                 .map(|t| {
-                    let probed = self.steps.iter().find(|s| s.step == t);
-                    probed.map_or(0.0, |s| s.gain as f32)
+                    let later = self.steps.iter().filter(|s| s.step >= t).map(|s| s.gain);
+                    later.fold(0.0, f64::max) as f32
                 })
                 .collect(),
-            false => vec![self.shared.gain as f32; self.sequence_steps],
         }
     }
 
     /// What the branch adds on top of x + a: [`SumGains::gains`] and the saved map.
-    pub fn fixed(&self, per_step: bool) -> FixedSum {
+    pub fn fixed(&self, probed: Probed) -> FixedSum {
         FixedSum {
-            gains: self.gains(per_step),
+            gains: self.gains(probed),
             map: self.map.clone(),
         }
     }
@@ -176,14 +199,23 @@ pub fn choose_sum_gains(
     let t = data.train.features.size()[1] as usize;
     let probed_steps: Vec<usize> = match probed {
         Probed::EveryStep => (0..t).collect(),
-        Probed::ScoredSteps => scored_steps.to_vec(),
+        Probed::ScoredSteps | Probed::Running => scored_steps.to_vec(),
+    };
+    // what the probe at `step` reads of a [N, T, C] sequence: the step, or the mean over steps
+    // 0..=step (a's amplification is linear, so it commutes with the mean)
+    let read = |x: &Tensor, step: usize| match probed {
+        Probed::Running => x
+            .narrow(1, 0, step as i64 + 1)
+            .mean_dim(1, false, tch::Kind::Float)
+            .to_device(device),
+        Probed::EveryStep | Probed::ScoredSteps => x.select(1, step as i64).to_device(device),
     };
     // step -> [candidate][clip]: the selection part's top-5 hits
     let mut hits_at = std::collections::BTreeMap::new();
     let steps: Vec<SumGainStep> = probed_steps
         .iter()
         .map(|&step| {
-            let at = |t: &Tensor| t.select(1, step as i64).to_device(device);
+            let at = |x: &Tensor| read(x, step);
             let (xf, xs) = (at(&data.train.features), at(&data.selection.features));
             let (af, as_) = (at(&added.train), at(&added.selection));
             let (amp_f, amp_s) = (amplified(&af), amplified(&as_));
@@ -366,7 +398,7 @@ mod tests {
     use super::*;
     use rulstm::dataset::SequenceSet;
     use tch::Kind;
-    use Probed::{EveryStep, ScoredSteps};
+    use Probed::{EveryStep, Running, ScoredSteps};
 
     /// n sequences of 2 steps, 12 classes: x is loud noise; a carries the label (one-hot, small)
     /// at step 1 only, and noise of the same size at step 0.
@@ -413,8 +445,8 @@ mod tests {
         assert!(steps[1].selection_top5[0] < 0.6, "{:?}", steps[1]);
         // the shared gain, scored at step 1 only, is step 1's; scored at step 0 only, none
         assert_eq!(chosen.shared.gain, steps[1].gain);
-        assert_eq!(chosen.gains(true), [0.0, steps[1].gain as f32]);
-        assert_eq!(chosen.gains(false), [steps[1].gain as f32; 2]);
+        assert_eq!(chosen.gains(EveryStep), [0.0, steps[1].gain as f32]);
+        assert_eq!(chosen.gains(ScoredSteps), [steps[1].gain as f32; 2]);
         let at_0 = choose_sum_gains(
             &data,
             &added,
@@ -439,8 +471,8 @@ mod tests {
         );
         assert_eq!(scored.shared, chosen.shared);
         assert_eq!(scored.steps, [steps[1].clone()]);
-        assert_eq!(scored.gains(false), chosen.gains(false));
-        assert_eq!(scored.gains(true), [0.0, steps[1].gain as f32]);
+        assert_eq!(scored.gains(ScoredSteps), chosen.gains(ScoredSteps));
+        assert_eq!(scored.gains(EveryStep), [0.0, steps[1].gain as f32]);
         // saved: the same inputs read the file (its gains, even edited), other inputs choose again
         let text = std::fs::read_to_string(&path).unwrap();
         std::fs::write(&path, text.replace("\"gain\": 0.0", "\"gain\": 0.25")).unwrap();
@@ -456,6 +488,90 @@ mod tests {
         let shared_only = load(&[0, 1], ScoredSteps).expect("chosen again");
         assert_eq!(shared_only.steps[0].gain, 0.0);
         assert_eq!(shared_only.shared, other.shared);
+    }
+
+    /// n sequences of `T_RUN` steps, 12 classes: x codes the label (one-hot, 2) under fresh noise
+    /// of sd 4 at every step, so its running mean is far clearer than any one step; a codes it
+    /// (0.5) under noise of sd 0.5 that is the same at every step, which averaging cannot remove.
+    fn running_part(name: &str, n: usize, seed: i64) -> (SequenceSet, Tensor) {
+        tch::manual_seed(seed);
+        let opts = (Kind::Float, Device::Cpu);
+        let labels: Vec<usize> = (0..n).map(|i| i % 12).collect();
+        let idx = Tensor::from_slice(&labels.iter().map(|&l| l as i64).collect::<Vec<_>>());
+        let code = Tensor::eye(12, opts).index_select(0, &idx).unsqueeze(1);
+        let x = &code * 2.0 + Tensor::randn([n as i64, T_RUN, 12], opts) * 4.0;
+        let a_noise = Tensor::randn([n as i64, 1, 12], opts) * 0.5;
+        let a = (&code * 0.5 + a_noise)
+            .expand([n as i64, T_RUN, 12], false)
+            .contiguous();
+        let mut set = crate::probe::two_step_set(name, labels, x);
+        set.frames = vec![(0..T_RUN as u32).collect(); n];
+        (set, a)
+    }
+    const T_RUN: i64 = 8;
+
+    #[test]
+    fn the_running_probe_reads_the_sequence_and_its_gains_never_rise_later() {
+        let (data, added) = {
+            let _rng = common::rng::torch_rng();
+            crate::probe::parts_of([
+                running_part("fit", 600, 4),
+                running_part("sel", 300, 5),
+                running_part("val", 10, 6),
+            ])
+        };
+        let scale = vec![20.0f32; 12];
+        let last = T_RUN as usize - 1;
+        let choose = |steps: &[usize], probed: Probed| {
+            choose_sum_gains(
+                &data,
+                &added,
+                Amplified::Channels(&scale),
+                12,
+                steps,
+                probed,
+                0,
+                Device::Cpu,
+            )
+        };
+        // one step of x is mostly noise: amplifying a helps a probe of that step alone
+        let step = choose(&[0, last], ScoredSteps);
+        assert!(step.steps[1].gain > 0.0, "{:?}", step.steps[1]);
+        // the mean of x over the sequence carries the label better than a does: adding a louder
+        // a only buries it, so the running probe keeps the plain sum at the last step
+        let running = choose(&[0, last], Running);
+        assert_eq!(running.steps[1].gain, 0.0, "{:?}", running.steps[1]);
+        assert!(
+            running.steps[1].selection_top5[0] > step.steps[1].selection_top5[0] + 0.2,
+            "{:?} against {:?}",
+            running.steps[1],
+            step.steps[1]
+        );
+        // at step 0 the running mean is the step itself
+        assert_eq!(running.steps[0], step.steps[0]);
+        assert!(running.steps[0].gain > 0.0, "{:?}", running.steps[0]);
+        // each step adds the largest gain chosen at it or at a probed step after it: step 0 its
+        // own, the steps up to the last the last's 0
+        let mut expected = vec![0.0; T_RUN as usize];
+        expected[0] = running.steps[0].gain as f32;
+        assert_eq!(running.gains(Running), expected);
+        let mut later = running.clone();
+        later.steps[0].gain = 0.0;
+        later.steps[1].gain = 0.5;
+        assert_eq!(later.gains(Running), vec![0.5; T_RUN as usize]);
+        // and the running probe is part of what a saved choice is for
+        let digest = |probed| {
+            sum_gains_digest(
+                &data,
+                &added,
+                &Amplification::Channels(&scale),
+                12,
+                &[0, last],
+                probed,
+                0,
+            )
+        };
+        assert_ne!(digest(Running), digest(ScoredSteps));
     }
 
     #[test]
@@ -491,7 +607,7 @@ mod tests {
         assert_eq!(by_channels.map, None);
         let map = by_map.map.clone().expect("the map is kept");
         assert_eq!(map, Vec::<f32>::try_from(diag.reshape([-1])).unwrap());
-        assert_eq!(by_map.fixed(false).map, Some(map.clone()));
+        assert_eq!(by_map.fixed(ScoredSteps).map, Some(map.clone()));
         // formed once: a later load with the same recipe reads the saved map
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("gains.json");
