@@ -421,6 +421,31 @@ fn run_writes_report_tables_and_plots() {
         !o.status.success() && e.contains("vanilla and enhanced"),
         "{e}"
     );
+    // a given gain needs a form that adds with one, and is a gain
+    for (form, gain, says) in [
+        ("add", "1", "has none"),
+        ("add-probe-uniform", "-1", "at least 0"),
+    ] {
+        let o = exp(
+            dir.path(),
+            &[
+                "run",
+                "anticipation",
+                "--data",
+                data.to_str().unwrap(),
+                "--injection",
+                form,
+                &format!("--sum-gain={gain}"),
+                "--out",
+                dir.path().join("given").to_str().unwrap(),
+            ],
+        );
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && e.contains(says),
+            "{form} {gain}: {e}"
+        );
+    }
 }
 
 #[test]

@@ -152,6 +152,10 @@ pub struct RunArgs {
     /// The ridge form's weight λ: (λ / 2) ||W||² joins the training loss.
     #[arg(long, default_value_t = experiments::fusion::RIDGE_DECAY)]
     pub ridge_decay: f64,
+    /// A probe-chosen form's gain γ, given at every step instead of chosen by the probes: a
+    /// candidate of a choice made on the arms' own selection scores (docs/runs.md).
+    #[arg(long)]
+    pub sum_gain: Option<f64>,
     /// The same as `--injection affine` (kept for existing scripts).
     #[arg(long, hide = true)]
     pub hm_adapter: bool,
@@ -280,6 +284,7 @@ impl RunArgs {
             hm_scaling: None,
             injection: None,
             ridge_decay: experiments::fusion::RIDGE_DECAY,
+            sum_gain: None,
             hm_adapter: false,
             cache: None,
             control: Control::None,
@@ -417,6 +422,16 @@ impl RunArgs {
         }
         if self.cross_fit.is_none() && self.extra_arms().contains(&Arm::InSample) {
             anyhow::bail!("--arms in-sample is the enhanced arm without cross-fitting: it needs --cross-fit K");
+        }
+        match self.sum_gain {
+            Some(_) if !self.injection().probe_chosen() => anyhow::bail!(
+                "--sum-gain gives a probe-chosen form's gain (--injection add-probe, add-probe-uniform, ...); --injection {} has none",
+                serde_json::to_value(self.injection())?.as_str().unwrap_or("?")
+            ),
+            Some(g) if !(g.is_finite() && g >= 0.0) => {
+                anyhow::bail!("--sum-gain {g}: a gain is a finite number of at least 0")
+            }
+            _ => {}
         }
         Ok(())
     }
@@ -631,16 +646,25 @@ fn sum_gains_stage(
                 },
                 None => Amplification::Channels(&scale),
             };
-            let steps = experiments::probe::sum_gains::load_or_choose_sum_gains(
-                &path,
-                sequences,
-                a,
-                amplify,
-                classes,
-                &scored,
-                Probed::of(args.injection()),
-                args.device.tch(),
-            )
+            let steps = match args.sum_gain {
+                Some(g) => experiments::probe::sum_gains::write_given_sum_gain(
+                    &path,
+                    g,
+                    sequences.train.features.size()[1] as usize,
+                    &scored,
+                    amplify,
+                ),
+                None => experiments::probe::sum_gains::load_or_choose_sum_gains(
+                    &path,
+                    sequences,
+                    a,
+                    amplify,
+                    classes,
+                    &scored,
+                    Probed::of(args.injection()),
+                    args.device.tch(),
+                ),
+            }
             .with_context(|| format!("{}: the per-step gains", path.display()))?;
             Ok((arm, steps))
         })
@@ -675,6 +699,9 @@ fn describe_sum_gains(
         .map(|(arm, g)| {
             use experiments::probe::sum_gains::Probed;
             let probed = Probed::of(form);
+            if let Some(given) = g.given {
+                return format!("{} γ = {given} at every step (given)", arm.name());
+            }
             match probed {
                 Probed::ScoredSteps => {
                     format!("{} γ = {} at every step", arm.name(), g.shared.gain)

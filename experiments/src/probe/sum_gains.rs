@@ -78,6 +78,10 @@ pub struct SumGains {
     /// The fixed map M [A, F], row-major, of a choice made with [`Amplification::Map`].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub map: Option<Vec<f32>>,
+    /// A gain given for every step (`run --sum-gain`), not chosen: no step was probed, and
+    /// `shared` holds the gain with no selection scores (its `p_vs_sum` 1: nothing tested).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub given: Option<f64>,
 }
 
 /// Which sequence steps the choice probes.
@@ -122,6 +126,9 @@ impl SumGains {
     /// or for [`Probed::Running`] the largest gain chosen at the step or after (0 after the last
     /// probed step), so no step is amplified less than a later one.
     pub fn gains(&self, probed: Probed) -> Vec<f32> {
+        if let Some(g) = self.given {
+            return vec![g as f32; self.sequence_steps];
+        }
         let own = |t: usize| self.steps.iter().find(|s| s.step == t).map(|s| s.gain);
         match probed {
             Probed::EveryStep => (0..self.sequence_steps)
@@ -294,9 +301,48 @@ pub fn choose_sum_gains(
             p_vs_sum,
             gain,
         },
-        map: map
-            .map(|m| Vec::<f32>::try_from(m.to_device(Device::Cpu).reshape([-1])).expect("f32")),
+        map: map.map(|m| flat(&m)),
+        given: None,
     }
+}
+
+/// A map's entries, row-major.
+fn flat(m: &Tensor) -> Vec<f32> {
+    Vec::<f32>::try_from(m.to_device(Device::Cpu).reshape([-1])).expect("f32")
+}
+
+/// The gain `gain` given at every one of `sequence_steps` steps (`run --sum-gain`), with the
+/// form's map formed when it has one, written to `path` for the run's record and returned.
+pub fn write_given_sum_gain(
+    path: &std::path::Path,
+    gain: f64,
+    sequence_steps: usize,
+    scored_steps: &[usize],
+    amplify: Amplification<'_>,
+) -> Result<SumGains, SumGainsError> {
+    let map = match amplify {
+        Amplification::Map { compute, .. } => Some(flat(&compute()?)),
+        Amplification::Channels(_) => None,
+    };
+    let gains = SumGains {
+        sequence_steps,
+        steps: Vec::new(),
+        shared: SharedSumGain {
+            scored_steps: scored_steps.to_vec(),
+            selection_score: Vec::new(),
+            best: gain,
+            p_vs_sum: 1.0,
+            gain,
+        },
+        map,
+        given: Some(gain),
+    };
+    let text = serde_json::to_string_pretty(&gains).map_err(std::io::Error::other)?;
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    common::fs::write_atomic(path, text.as_bytes())?;
+    Ok(gains)
 }
 
 /// The amplification [`choose_sum_gains`] probes with, its map formed.
@@ -572,6 +618,37 @@ mod tests {
             )
         };
         assert_ne!(digest(Running), digest(ScoredSteps));
+    }
+
+    #[test]
+    fn a_given_gain_is_added_at_every_step_and_written_down() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("injection/gains.json");
+        let scale = vec![1.0f32; 3];
+        let given = write_given_sum_gain(&path, 0.5, 4, &[2, 3], Amplification::Channels(&scale))
+            .expect("written");
+        for probed in [EveryStep, ScoredSteps, Running] {
+            assert_eq!(given.gains(probed), [0.5; 4]);
+        }
+        assert!(given.steps.is_empty());
+        let saved: SumGains =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        assert_eq!(saved, given);
+        // a map form's map is formed and kept with it
+        let map = Tensor::eye(3, (Kind::Float, Device::Cpu));
+        let compute = || Ok(map.shallow_clone());
+        let with_map = write_given_sum_gain(
+            &path,
+            2.0,
+            4,
+            &[3],
+            Amplification::Map {
+                tag: "eye",
+                compute: &compute,
+            },
+        )
+        .expect("written");
+        assert_eq!(with_map.fixed(Running).map, Some(flat(&map)));
     }
 
     #[test]
