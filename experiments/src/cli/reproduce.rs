@@ -33,6 +33,9 @@ pub struct ReproduceArgs {
     /// The injection form of every run's adding arms (`run --injection`; default x + a).
     #[arg(long, value_enum)]
     pub injection: Option<InjectionForm>,
+    /// The probe-chosen form's gain, given at every step of every run (`run --sum-gain`).
+    #[arg(long)]
+    pub sum_gain: Option<f64>,
 }
 
 /// One table of the plan: its run's name, what it shows, and how it differs from a default run.
@@ -87,6 +90,7 @@ fn plan(out: &std::path::Path, args: &ReproduceArgs) -> Vec<(&'static str, &'sta
             run.cross_fit = args.cross_fit;
             run.device = args.device;
             run.injection = args.injection;
+            run.sum_gain = args.sum_gain;
             run.world = p.world;
             run.hand_signal = p.hand_signal;
             run.control = p.control;
@@ -122,8 +126,12 @@ pub fn reproduce(args: ReproduceArgs) -> Result<()> {
         {
             let form = args.injection.unwrap_or_default();
             let name = clap::ValueEnum::to_possible_value(&form).map(|v| v.get_name().to_string());
+            let given = match args.sum_gain {
+                Some(g) => format!(" with the gain given, `--sum-gain {g}`"),
+                None => String::new(),
+            };
             format!(
-                "The adding arms inject the HM features as `--injection {}`, {} (docs/runs.md, \"How the HM features enter the branch\").",
+                "The adding arms inject the HM features as `--injection {}`{given}, {} (docs/runs.md, \"How the HM features enter the branch\").",
                 name.unwrap_or_default(),
                 form.describe()
             )
@@ -263,11 +271,13 @@ mod tests {
             cross_fit: Some(3),
             device: common::device::ComputeDevice::CPU,
             injection: Some(InjectionForm::AddProbe),
+            sum_gain: Some(0.5),
         };
         let runs = plan(std::path::Path::new("out"), &args);
         assert_eq!(runs.len(), PLAN.len());
         for (name, _, run) in &runs {
             assert_eq!(run.injection(), InjectionForm::AddProbe, "{name}");
+            assert_eq!(run.sum_gain, Some(0.5), "{name}");
             assert_eq!((run.seeds, run.cross_fit), (2, Some(3)), "{name}");
             assert_eq!(
                 run.out.as_deref(),
