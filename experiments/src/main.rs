@@ -49,6 +49,9 @@ enum Command {
     /// The documented choice of the default injection form: each form's enhanced-minus-vanilla
     /// selection score on each built-in world family, the best mean over families wins.
     TuneInjection(cli::tune_injection::TuneInjectionArgs),
+    /// A probe-chosen form's gain chosen on the arms' selection scores: the x + a run and runs
+    /// with `--sum-gain γ` of the same world and vanilla arms, read from their folders.
+    ChooseGain(cli::choose_gain::ChooseGainArgs),
     /// The documented choice of the arms' early-stopping rule: candidate rules replayed on arms
     /// that trained every epoch, stopping on one fold of the selection videos, judged on the other.
     TuneStopping(cli::tune_stopping::TuneStoppingArgs),
@@ -92,6 +95,7 @@ fn main() -> Result<()> {
         Command::Reproduce(a) => cli::reproduce::reproduce(a),
         Command::TuneBaseline(a) => cli::tune::tune(a),
         Command::TuneInjection(a) => cli::tune_injection::tune_injection(a),
+        Command::ChooseGain(a) => cli::choose_gain::choose_gain(a),
         Command::TuneStopping(a) => cli::tune_stopping::tune_stopping(a),
         Command::TrainHmf(a) => cli::hmf::train_hmf(a),
         Command::CompareRuns(a) => cli::compare::compare_runs(a),

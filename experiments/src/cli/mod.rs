@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod cache;
+pub mod choose_gain;
 pub mod compare;
 pub mod data;
 pub mod hmf;
