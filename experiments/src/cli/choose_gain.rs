@@ -37,15 +37,38 @@ struct Candidate {
     mean_selection_gain: f64,
     /// Paired t of the enhanced scores against x + a's, over seeds (none for x + a).
     p_vs_sum: Option<f64>,
+    /// Top-5 action on the selection part at each scored step at the best epoch, mean over
+    /// seeds (%), vanilla's and the enhanced arm's: where the selection score's gain comes from.
+    vanilla_top5_by_step: Vec<f64>,
+    enhanced_top5_by_step: Vec<f64>,
 }
 
-fn best_score(ckpt: &Path) -> Result<f64> {
+/// An arm's selection score at its best epoch (points) and that epoch's selection top-5 per
+/// scored step (%; empty in runs from before it was recorded).
+fn best_score(ckpt: &Path) -> Result<(f64, Vec<f64>)> {
     let path = ckpt.join("fine").join("state.json");
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("{}: an arm's training state", path.display()))?;
     let state: RunState = serde_json::from_str(&text)
         .with_context(|| format!("{}: not a training state", path.display()))?;
-    Ok(100.0 * state.best_score)
+    let by_step = state
+        .history
+        .iter()
+        .find(|e| e.epoch == state.best_epoch)
+        .map(|e| e.selection_top5.iter().map(|a| 100.0 * a).collect())
+        .unwrap_or_default();
+    Ok((100.0 * state.best_score, by_step))
+}
+
+/// The mean over seeds of per-step values, or nothing if a seed has none.
+fn mean_by_step(seeds: &[Vec<f64>]) -> Vec<f64> {
+    let n = seeds.first().map_or(0, Vec::len);
+    if n == 0 || seeds.iter().any(|s| s.len() != n) {
+        return Vec::new();
+    }
+    (0..n)
+        .map(|i| seeds.iter().map(|s| s[i]).sum::<f64>() / seeds.len() as f64)
+        .collect()
 }
 
 fn read(run: &Path, base: bool) -> Result<Candidate> {
@@ -79,12 +102,18 @@ fn read(run: &Path, base: bool) -> Result<Candidate> {
             )
         })?
     };
-    let scores = |arm: &str| -> Result<Vec<f64>> {
-        (0..seeds)
+    let scores = |arm: &str| -> Result<(Vec<f64>, Vec<f64>)> {
+        let per_seed = (0..seeds)
             .map(|k| best_score(&run.join("checkpoints").join(format!("{arm}-seed{k}"))))
-            .collect()
+            .collect::<Result<Vec<_>>>()?;
+        let by_step: Vec<Vec<f64>> = per_seed.iter().map(|(_, s)| s.clone()).collect();
+        Ok((
+            per_seed.iter().map(|(b, _)| *b).collect(),
+            mean_by_step(&by_step),
+        ))
     };
-    let (vanilla, enhanced) = (scores("vanilla")?, scores("enhanced")?);
+    let ((vanilla, vanilla_top5_by_step), (enhanced, enhanced_top5_by_step)) =
+        (scores("vanilla")?, scores("enhanced")?);
     let selection_gains: Vec<f64> = enhanced.iter().zip(&vanilla).map(|(e, v)| e - v).collect();
     let mean_selection_gain = selection_gains.iter().sum::<f64>() / seeds.max(1) as f64;
     Ok(Candidate {
@@ -95,6 +124,8 @@ fn read(run: &Path, base: bool) -> Result<Candidate> {
         selection_gains,
         mean_selection_gain,
         p_vs_sum: None,
+        vanilla_top5_by_step,
+        enhanced_top5_by_step,
     })
 }
 
@@ -157,6 +188,22 @@ pub fn choose_gain(args: ChooseGainArgs) -> Result<()> {
             c.p_vs_sum.map_or("".into(), |p| format!("{p:.3}"))
         ));
     }
+    if !all[0].vanilla_top5_by_step.is_empty() {
+        md.push(String::new());
+        md.push("Top-5 action on the selection part at each scored step (first to last), at the arms' best epochs, mean over seeds (%):".into());
+        md.push(String::new());
+        let row = |name: String, v: &[f64]| {
+            let cells: Vec<String> = v.iter().map(|a| format!("{a:.2}")).collect();
+            format!("| {name} | {} |", cells.join(" | "))
+        };
+        let n = all[0].vanilla_top5_by_step.len();
+        md.push(format!("| arm |{}", " |".repeat(n)));
+        md.push(format!("|---|{}", "---|".repeat(n)));
+        md.push(row("vanilla".into(), &all[0].vanilla_top5_by_step));
+        for c in &all {
+            md.push(row(format!("γ = {}", c.gain), &c.enhanced_top5_by_step));
+        }
+    }
     md.push(String::new());
     md.push(match kept == best {
         true => format!("Chosen: γ = {}.", all[kept].gain),
@@ -213,12 +260,19 @@ mod tests {
         }
         for (arm, scores) in [("vanilla", vanilla), ("enhanced", enhanced)] {
             for (k, s) in scores.iter().enumerate() {
+                let record = |epoch: usize, top5: f64| rulstm::train::EpochRecord {
+                    epoch,
+                    train_loss: 1.0,
+                    selection_score: *s,
+                    selection_top5: vec![top5, *s],
+                    selection_folds_top5: Vec::new(),
+                };
                 let state = RunState {
                     config: rulstm::train::TrainConfig::default(),
-                    epochs_done: 3,
+                    epochs_done: 2,
                     best_epoch: 1,
                     best_score: *s,
-                    history: Vec::new(),
+                    history: vec![record(0, 0.0), record(1, 0.5)],
                 };
                 let d = run.join(format!("checkpoints/{arm}-seed{k}/fine"));
                 std::fs::create_dir_all(&d).unwrap();
@@ -262,6 +316,8 @@ mod tests {
         assert_eq!(chosen(&base), 1.0);
         let md = std::fs::read_to_string(base.join("choose-gain.md")).unwrap();
         assert!(md.contains("Chosen: γ = 1."), "{md}");
+        // with where the selection score's gain comes from: the best epoch's steps
+        assert!(md.contains("| γ = 1 | 50.00 | 26.50 |"), "{md}");
         // a candidate with other vanilla arms is refused, named
         let other = run_folder(dir.path(), "other", Some(0.5), &[0.3, 0.3, 0.3], &v);
         let e = choose_gain(ChooseGainArgs {
