@@ -197,7 +197,8 @@ pub fn choose_gain(args: ChooseGainArgs) -> Result<()> {
             format!("| {name} | {} |", cells.join(" | "))
         };
         let n = all[0].vanilla_top5_by_step.len();
-        md.push(format!("| arm |{}", " |".repeat(n)));
+        let steps: Vec<String> = (1..=n).map(|k| k.to_string()).collect();
+        md.push(format!("| arm \\ scored step | {} |", steps.join(" | ")));
         md.push(format!("|---|{}", "---|".repeat(n)));
         md.push(row("vanilla".into(), &all[0].vanilla_top5_by_step));
         for c in &all {
