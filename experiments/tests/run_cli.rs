@@ -191,6 +191,41 @@ fn run_writes_report_tables_and_plots() {
         Vec::<f32>::try_from(gate.1.view([-1])).unwrap(),
         [shared; 14]
     );
+    // HM dropout: x + a through the injecting branch (gain 0), a clip's term left out with
+    // probability 0.5 in training; recorded for the adding arm only, so vanilla stays shared
+    let dropped = dir.path().join("hm-dropout");
+    let o = exp(
+        dir.path(),
+        &[
+            "run",
+            "anticipation",
+            "--data",
+            data.to_str().unwrap(),
+            "--seeds",
+            "2",
+            "--epochs",
+            "2",
+            "--injection",
+            "add-probe-uniform",
+            "--sum-gain",
+            "0",
+            "--hm-dropout",
+            "0.5",
+            "--out",
+            dropped.to_str().unwrap(),
+        ],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let j5 = json_at(&dropped.join("results.json"));
+    assert_eq!(j5["preset"]["hm_dropout"], 0.5);
+    assert_eq!(col(&json, "vanilla_mean"), col(&j5, "vanilla_mean"));
+    let recorded =
+        |arm: &str| json_at(&dropped.join(format!("checkpoints/{arm}-seed0/inputs.json")));
+    assert_eq!(recorded("enhanced")["preset"]["hm_dropout"], 0.5);
+    assert!(recorded("vanilla")["preset"].get("hm_dropout").is_none());
+    assert!(std::fs::read_to_string(dropped.join("report.md"))
+        .unwrap()
+        .contains("HM dropout 0.5"));
     // the probes say where the hand signal goes, at every reported step
     assert!(report.contains("Where the hand signal goes"), "{report}");
     // with the probe's own Holm adjustment and the verdict that pairs it with the RU-LSTM's
@@ -421,10 +456,13 @@ fn run_writes_report_tables_and_plots() {
         !o.status.success() && e.contains("vanilla and enhanced"),
         "{e}"
     );
-    // a given gain needs a form that adds with one, and is a gain
-    for (form, gain, says) in [
-        ("add", "1", "has none"),
-        ("add-probe-uniform", "-1", "at least 0"),
+    // a given gain needs a form that adds with one, and is a gain; HM dropout needs a form
+    // whose branch injects, and is a probability below 1
+    for (form, flag, says) in [
+        ("add", "--sum-gain=1", "has none"),
+        ("add-probe-uniform", "--sum-gain=-1", "at least 0"),
+        ("add", "--hm-dropout=0.5", "already hold x + a"),
+        ("add-probe-uniform", "--hm-dropout=1", "below 1"),
     ] {
         let o = exp(
             dir.path(),
@@ -435,7 +473,7 @@ fn run_writes_report_tables_and_plots() {
                 data.to_str().unwrap(),
                 "--injection",
                 form,
-                &format!("--sum-gain={gain}"),
+                flag,
                 "--out",
                 dir.path().join("given").to_str().unwrap(),
             ],
@@ -443,7 +481,7 @@ fn run_writes_report_tables_and_plots() {
         let e = String::from_utf8_lossy(&o.stderr);
         assert!(
             !o.status.success() && e.contains(says),
-            "{form} {gain}: {e}"
+            "{form} {flag}: {e}"
         );
     }
 }

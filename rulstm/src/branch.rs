@@ -114,6 +114,9 @@ enum Injector {
 pub struct Branch {
     pub net: RuLstm,
     injector: Option<Injector>,
+    /// The probability that a training clip's whole injected term is left out (HM dropout);
+    /// 0: never. Selection, validation and export always see the term.
+    hm_dropout: f64,
 }
 
 impl Branch {
@@ -226,7 +229,20 @@ impl Branch {
                 Injector::Gated(lin, Tensor::from_slice(scale).to_device(p.device()), decay)
             }
         });
-        Branch { net, injector }
+        Branch {
+            net,
+            injector,
+            hm_dropout: 0.0,
+        }
+    }
+
+    /// HM dropout: in training each clip's injected term (the branch input minus x) is left
+    /// out with probability `q`, the whole sequence at once, so the recogniser also learns to
+    /// answer from the features alone; at evaluation every clip has it. Only an injecting
+    /// branch has a term to leave out.
+    pub fn with_hm_dropout(mut self, q: f64) -> Self {
+        self.hm_dropout = q;
+        self
     }
 
     /// The learned injection's parameters (`adapter.*`), for saving beside a run's features.
@@ -296,8 +312,16 @@ impl SequenceModel for Branch {
         first_step: usize,
         train: bool,
     ) -> Tensor {
-        let x = self.input(&inputs[0], added);
-        self.net.forward(&x, unroll, first_step, train).logits
+        let x = &inputs[0];
+        let mut input = self.input(x, added);
+        if train && self.hm_dropout > 0.0 && added.is_some() && self.injector.is_some() {
+            // one Bernoulli draw per clip [B, 1, 1]: the clip keeps its term or loses all of it
+            let keep = Tensor::rand([x.size()[0], 1, 1], (x.kind(), x.device()))
+                .ge(self.hm_dropout)
+                .to_kind(x.kind());
+            input = x + keep * (input - x);
+        }
+        self.net.forward(&input, unroll, first_step, train).logits
     }
 
     fn device(&self) -> Device {
@@ -353,6 +377,14 @@ mod tests {
         (vs, b)
     }
 
+    /// Standard normal draws, under the generator's lock: a draw beside another test's seeded
+    /// initialisation would change that test's weights.
+    fn randn(shape: impl Into<Vec<i64>>) -> Tensor {
+        let shape: Vec<i64> = shape.into();
+        let _rng = common::rng::torch_rng();
+        Tensor::randn(shape.as_slice(), (Kind::Float, Device::Cpu))
+    }
+
     /// The variable `name` of a store (a handle that shares its storage).
     fn variable(vs: &nn::VarStore, name: &str) -> Tensor {
         vs.variables()
@@ -364,8 +396,8 @@ mod tests {
 
     #[test]
     fn injections_start_as_documented_and_keep_the_rulstm_initialisation() {
-        let x = Tensor::randn([2, 14, 3], (Kind::Float, Device::Cpu));
-        let a = Tensor::randn([2, 14, 3], (Kind::Float, Device::Cpu));
+        let x = randn([2, 14, 3]);
+        let a = randn([2, 14, 3]);
         let (_, plain) = branch(None);
         let run = |b: &Branch, inputs: &Tensor, added: Option<&Tensor>| {
             b.logits(&[inputs.shallow_clone()], added, Unroll::Repeat, 6, false)
@@ -462,7 +494,7 @@ mod tests {
             let (vs, b) = starts_plain(inj.clone(), ["adapter.gate", "adapter.scale"]);
             let g = variable(&vs, "adapter.gate");
             assert_eq!(g.size(), shape, "{inj:?}");
-            let values = Tensor::randn(&shape, (Kind::Float, Device::Cpu));
+            let values = randn(shape.clone());
             tch::no_grad(|| {
                 g.shallow_clone().copy_(&values);
             });
@@ -596,8 +628,7 @@ mod tests {
         let (vs, ridge) = starts_plain(ridge, ["adapter.weight", "adapter.scale"]);
         let w = variable(&vs, "adapter.weight");
         tch::no_grad(|| {
-            w.shallow_clone()
-                .copy_(&Tensor::randn([3, 3], (Kind::Float, Device::Cpu)));
+            w.shallow_clone().copy_(&randn([3, 3]));
         });
         let penalty = ridge.penalty().expect("a ridge penalty");
         let expected = w.square().sum(Kind::Float).double_value(&[]) * 0.05;
@@ -612,5 +643,47 @@ mod tests {
             .map(|(n, _)| n)
             .collect();
         assert_eq!(names, ["adapter.weight", "adapter.bias"]);
+    }
+
+    #[test]
+    fn hm_dropout_leaves_out_a_clips_whole_term_in_training_only() {
+        let (b_clips, t) = (64, 14);
+        let x = randn([b_clips, t, 3]);
+        let a = randn([b_clips, t, 3]);
+        let injection = Injection::AddFixedSteps {
+            scale: vec![2.0, 0.5, -1.0],
+            gains: vec![1.5; t as usize],
+        };
+        let (_, plain) = branch(None);
+        let (_, full) = branch(Some(&injection));
+        let (_, dropped) = branch(Some(&injection));
+        let dropped = dropped.with_hm_dropout(0.5);
+        let run = |b: &Branch, train: bool| {
+            b.logits(&[x.shallow_clone()], Some(&a), Unroll::Repeat, 6, train)
+        };
+        // the net's own dropout is 0, so a training pass differs only by the HM dropout
+        let without = plain.logits(&[x.shallow_clone()], None, Unroll::Repeat, 6, true);
+        let with = run(&full, true);
+        let max_diff = |u: &Tensor, v: &Tensor| (u - v).abs().max().double_value(&[]);
+        assert_eq!(max_diff(&run(&dropped, false), &run(&full, false)), 0.0);
+        let trained = {
+            let _rng = common::rng::torch_rng();
+            tch::manual_seed(3);
+            run(&dropped, true)
+        };
+        let (mut kept, mut left_out) = (0, 0);
+        for clip in 0..b_clips {
+            let row = trained.get(clip);
+            if max_diff(&row, &with.get(clip)) < 1e-5 {
+                kept += 1;
+            } else {
+                assert!(max_diff(&row, &without.get(clip)) < 1e-5, "clip {clip}");
+                left_out += 1;
+            }
+        }
+        assert!(kept > 0 && left_out > 0, "{kept} kept, {left_out} left out");
+        // q = 1 leaves every clip's term out: the plain branch on x
+        let all_out = full.with_hm_dropout(1.0);
+        assert!(max_diff(&run(&all_out, true), &without) < 1e-5);
     }
 }

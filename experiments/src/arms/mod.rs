@@ -38,6 +38,15 @@ pub struct RuLstmPreset {
     /// (for `experiments tune-stopping`; changes no result).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub selection_folds: Option<usize>,
+    /// HM dropout of the adding arms: the probability that a training clip's whole injected
+    /// term is left out (`Branch::with_hm_dropout`); 0 (the default) never. Needs a form whose
+    /// branch injects the features itself; the vanilla arm has none to leave out.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub hm_dropout: f64,
+}
+
+fn is_zero(q: &f64) -> bool {
+    *q == 0.0
 }
 
 impl RuLstmPreset {
@@ -59,6 +68,7 @@ impl RuLstmPreset {
             patience: None,
             selection: SelectionScore::Reference,
             selection_folds: None,
+            hm_dropout: 0.0,
         }
     }
     /// Minutes on 2 cores on the `small` world: a smaller model, more (smaller) batches, no SCP,
@@ -85,6 +95,7 @@ impl RuLstmPreset {
                 Task::EarlyRecognition => SelectionScore::Reference,
             },
             selection_folds: None,
+            hm_dropout: 0.0,
         }
     }
     /// What the selection score is, in words.
@@ -149,6 +160,12 @@ impl RuLstmPreset {
         }
         if self.dropout != p.dropout {
             d.push(format!("dropout {} (paper {})", self.dropout, p.dropout));
+        }
+        if self.hm_dropout > 0.0 {
+            d.push(format!(
+                "HM dropout {}: each training clip of an adding arm loses its whole injected term with this probability (not in the paper)",
+                self.hm_dropout
+            ));
         }
         d
     }
@@ -301,9 +318,15 @@ pub fn train_arm(
         arm: arm.into(),
         seed,
         model: cfg.clone(),
-        // a resume may train for more epochs (`fit` checks the rest of its configuration)
+        // a resume may train for more epochs (`fit` checks the rest of its configuration); an
+        // arm without an injection has no HM dropout, so vanilla checkpoints stay shared
         preset: RuLstmPreset {
             epochs: 0,
+            hm_dropout: if adapted.is_some() {
+                preset.hm_dropout
+            } else {
+                0.0
+            },
             ..preset.clone()
         },
         training_sequences: inputs::sequences_digest(&data.train),
@@ -321,7 +344,11 @@ pub fn train_arm(
     let model = {
         let _rng = common::rng::torch_rng();
         tch::manual_seed(seed as i64);
-        Branch::new(&vs.root(), &cfg, adapted.map(|(_, i)| i))
+        let branch = Branch::new(&vs.root(), &cfg, adapted.map(|(_, i)| i));
+        match adapted {
+            Some(_) => branch.with_hm_dropout(preset.hm_dropout),
+            None => branch,
+        }
     };
     let added = (adapted.map(|(a, _)| a[0]), adapted.map(|(a, _)| a[1]));
     let base = TrainConfig {
@@ -437,6 +464,8 @@ pub enum ArmsError {
     },
     #[error("the {arm} arm's probe-chosen injection needs what was chosen on the selection part before training (its gains, and for add-probe-subspace its map); none were given")]
     SumGains { arm: &'static str },
+    #[error("HM dropout leaves out the {arm} arm's injected term, but with --injection add its sequences already hold x + a (use a form whose branch injects, e.g. --injection add-probe-uniform --sum-gain 0 for x + a)")]
+    HmDropoutNeedsInjection { arm: &'static str },
     #[error("{path}: claiming the training for this worker: {message}")]
     Claim {
         path: std::path::PathBuf,
@@ -616,6 +645,9 @@ pub fn train_arms(
         if form.probe_chosen() && injection.is_none() {
             // a chosen sum without its map (`add-probe-subspace`)
             return Err(ArmsError::SumGains { arm: arm.name() });
+        }
+        if preset.hm_dropout > 0.0 && injection.is_none() {
+            return Err(ArmsError::HmDropoutNeedsInjection { arm: arm.name() });
         }
         let summed = match injection {
             Some(_) => None,

@@ -36,6 +36,9 @@ pub struct ReproduceArgs {
     /// The probe-chosen form's gain, given at every step of every run (`run --sum-gain`).
     #[arg(long)]
     pub sum_gain: Option<f64>,
+    /// HM dropout of every run's adding arms (`run --hm-dropout`).
+    #[arg(long, value_name = "Q")]
+    pub hm_dropout: Option<f64>,
 }
 
 /// One table of the plan: its run's name, what it shows, and how it differs from a default run.
@@ -91,6 +94,7 @@ fn plan(out: &std::path::Path, args: &ReproduceArgs) -> Vec<(&'static str, &'sta
             run.device = args.device;
             run.injection = args.injection;
             run.sum_gain = args.sum_gain;
+            run.hm_dropout = args.hm_dropout;
             run.world = p.world;
             run.hand_signal = p.hand_signal;
             run.control = p.control;
@@ -272,12 +276,14 @@ mod tests {
             device: common::device::ComputeDevice::CPU,
             injection: Some(InjectionForm::AddProbe),
             sum_gain: Some(0.5),
+            hm_dropout: Some(0.25),
         };
         let runs = plan(std::path::Path::new("out"), &args);
         assert_eq!(runs.len(), PLAN.len());
         for (name, _, run) in &runs {
             assert_eq!(run.injection(), InjectionForm::AddProbe, "{name}");
             assert_eq!(run.sum_gain, Some(0.5), "{name}");
+            assert_eq!(run.hm_dropout, Some(0.25), "{name}");
             assert_eq!((run.seeds, run.cross_fit), (2, Some(3)), "{name}");
             assert_eq!(
                 run.out.as_deref(),

@@ -156,6 +156,12 @@ pub struct RunArgs {
     /// candidate of a choice made on the arms' own selection scores (docs/runs.md).
     #[arg(long)]
     pub sum_gain: Option<f64>,
+    /// HM dropout Q: each training clip of the adding arms loses its whole injected term with
+    /// probability Q, so the recogniser also learns to answer from the features alone; every
+    /// selection and validation clip keeps it. Needs a form whose branch injects (not `add`;
+    /// `--injection add-probe-uniform --sum-gain 0` is x + a). Default 0: never.
+    #[arg(long, value_name = "Q")]
+    pub hm_dropout: Option<f64>,
     /// The same as `--injection affine` (kept for existing scripts).
     #[arg(long, hide = true)]
     pub hm_adapter: bool,
@@ -285,6 +291,7 @@ impl RunArgs {
             injection: None,
             ridge_decay: experiments::fusion::RIDGE_DECAY,
             sum_gain: None,
+            hm_dropout: None,
             hm_adapter: false,
             cache: None,
             control: Control::None,
@@ -327,6 +334,7 @@ impl RunArgs {
         p.batch_size = self.batch_size.unwrap_or(p.batch_size);
         p.lr = self.lr.unwrap_or(p.lr);
         p.dropout = self.dropout.unwrap_or(p.dropout);
+        p.hm_dropout = self.hm_dropout.unwrap_or(p.hm_dropout);
         if let Some(k) = self.patience {
             p.patience = (k > 0).then_some(k);
         }
@@ -431,6 +439,15 @@ impl RunArgs {
             Some(g) if !(g.is_finite() && g >= 0.0) => {
                 anyhow::bail!("--sum-gain {g}: a gain is a finite number of at least 0")
             }
+            _ => {}
+        }
+        match self.hm_dropout {
+            Some(q) if !(0.0..1.0).contains(&q) => {
+                anyhow::bail!("--hm-dropout {q}: a probability of at least 0 and below 1")
+            }
+            Some(q) if q > 0.0 && self.injection() == InjectionForm::Add => anyhow::bail!(
+                "--hm-dropout leaves out the injected term, but with --injection add the arms' sequences already hold x + a; use a form whose branch injects (--injection add-probe-uniform --sum-gain 0 is x + a)"
+            ),
             _ => {}
         }
         Ok(())
