@@ -7,28 +7,14 @@ use std::path::{Path, PathBuf};
 use std::process::Output;
 
 mod support;
-use support::{exp, tiny};
+use support::{exp, run_anticipation, tiny};
 
 #[test]
 fn run_writes_report_tables_and_plots() {
     let dir = tempfile::tempdir().unwrap();
     let data = tiny(dir.path());
     let out = dir.path().join("report");
-    let o = exp(
-        dir.path(),
-        &[
-            "run",
-            "anticipation",
-            "--data",
-            data.to_str().unwrap(),
-            "--seeds",
-            "2",
-            "--epochs",
-            "2",
-            "--out",
-            out.to_str().unwrap(),
-        ],
-    );
+    let o = run_anticipation(dir.path(), &data, &out, &["--seeds", "2", "--epochs", "2"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
     for needle in [
@@ -69,21 +55,7 @@ fn run_writes_report_tables_and_plots() {
     }
     // the same run again reuses Uni-Hand and the cache, and gives the same numbers
     let again = dir.path().join("again");
-    let o = exp(
-        dir.path(),
-        &[
-            "run",
-            "anticipation",
-            "--data",
-            data.to_str().unwrap(),
-            "--seeds",
-            "2",
-            "--epochs",
-            "2",
-            "--out",
-            again.to_str().unwrap(),
-        ],
-    );
+    let o = run_anticipation(dir.path(), &data, again, &["--seeds", "2", "--epochs", "2"]);
     assert!(o.status.success());
     let j2: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(again.join("results.json")).unwrap())
@@ -194,13 +166,11 @@ fn run_writes_report_tables_and_plots() {
     // HM dropout: x + a through the injecting branch (gain 0), a clip's term left out with
     // probability 0.5 in training; recorded for the adding arm only, so vanilla stays shared
     let dropped = dir.path().join("hm-dropout");
-    let o = exp(
+    let o = run_anticipation(
         dir.path(),
+        &data,
+        dropped,
         &[
-            "run",
-            "anticipation",
-            "--data",
-            data.to_str().unwrap(),
             "--seeds",
             "2",
             "--epochs",
@@ -211,8 +181,6 @@ fn run_writes_report_tables_and_plots() {
             "0",
             "--hm-dropout",
             "0.5",
-            "--out",
-            dropped.to_str().unwrap(),
         ],
     );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -250,22 +218,11 @@ fn run_writes_report_tables_and_plots() {
     assert_eq!(json["injection"], "add");
     assert!(report.contains("centred per channel"), "{report}");
     let raw = dir.path().join("raw");
-    let o = exp(
+    let o = run_anticipation(
         dir.path(),
-        &[
-            "run",
-            "anticipation",
-            "--data",
-            data.to_str().unwrap(),
-            "--seeds",
-            "2",
-            "--epochs",
-            "2",
-            "--hm-scaling",
-            "raw",
-            "--out",
-            raw.to_str().unwrap(),
-        ],
+        &data,
+        raw,
+        &["--seeds", "2", "--epochs", "2", "--hm-scaling", "raw"],
     );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let j4: serde_json::Value =
@@ -279,21 +236,17 @@ fn run_writes_report_tables_and_plots() {
     // the four arms: vanilla and enhanced as before (same seeds, same features), plus Uni-Hand's
     // past tokens and the observed track, each compared with vanilla and with the forecast
     let four = dir.path().join("four");
-    let o = exp(
+    let o = run_anticipation(
         dir.path(),
+        &data,
+        four,
         &[
-            "run",
-            "anticipation",
-            "--data",
-            data.to_str().unwrap(),
             "--seeds",
             "2",
             "--epochs",
             "2",
             "--arms",
             "vanilla,enhanced,past-tokens,observed-track",
-            "--out",
-            four.to_str().unwrap(),
         ],
     );
     let e = String::from_utf8_lossy(&o.stderr);
@@ -419,18 +372,11 @@ fn run_writes_report_tables_and_plots() {
         // least squares on these rows can only fit them better than the identity map
         assert!(after <= before + 1e-9, "{a}");
     }
-    let o = exp(
+    let o = run_anticipation(
         dir.path(),
-        &[
-            "run",
-            "anticipation",
-            "--data",
-            data.to_str().unwrap(),
-            "--arms",
-            "vanilla,enhanced,in-sample",
-            "--out",
-            dir.path().join("no-cross-fit").to_str().unwrap(),
-        ],
+        &data,
+        &dir.path().join("no-cross-fit"),
+        &["--arms", "vanilla,enhanced,in-sample"],
     );
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(
@@ -438,18 +384,11 @@ fn run_writes_report_tables_and_plots() {
         "{e}"
     );
     // the main comparison must be asked for too
-    let o = exp(
+    let o = run_anticipation(
         dir.path(),
-        &[
-            "run",
-            "anticipation",
-            "--data",
-            data.to_str().unwrap(),
-            "--arms",
-            "enhanced,observed-track",
-            "--out",
-            dir.path().join("no-vanilla").to_str().unwrap(),
-        ],
+        &data,
+        &dir.path().join("no-vanilla"),
+        &["--arms", "enhanced,observed-track"],
     );
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(
@@ -464,19 +403,11 @@ fn run_writes_report_tables_and_plots() {
         ("add", "--hm-dropout=0.5", "already hold x + a"),
         ("add-probe-uniform", "--hm-dropout=1", "below 1"),
     ] {
-        let o = exp(
+        let o = run_anticipation(
             dir.path(),
-            &[
-                "run",
-                "anticipation",
-                "--data",
-                data.to_str().unwrap(),
-                "--injection",
-                form,
-                flag,
-                "--out",
-                dir.path().join("given").to_str().unwrap(),
-            ],
+            &data,
+            &dir.path().join("given"),
+            &["--injection", form, flag],
         );
         let e = String::from_utf8_lossy(&o.stderr);
         assert!(
@@ -511,17 +442,7 @@ fn bad_inputs_fail_before_training() {
     lines[2] = cells.join(",");
     std::fs::write(bad.join("training.csv"), lines.join("\n") + "\n").unwrap();
     let out = dir.path().join("r1");
-    let o = exp(
-        dir.path(),
-        &[
-            "run",
-            "anticipation",
-            "--data",
-            bad.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ],
-    );
+    let o = run_anticipation(dir.path(), bad, &out, &[]);
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(
         !o.status.success() && e.contains("training.csv:3") && e.contains("start_frame"),
@@ -531,19 +452,7 @@ fn bad_inputs_fail_before_training() {
 
     // a missing cache
     let out = dir.path().join("r2");
-    let o = exp(
-        dir.path(),
-        &[
-            "run",
-            "anticipation",
-            "--data",
-            data.to_str().unwrap(),
-            "--cache",
-            "no-such-cache",
-            "--out",
-            out.to_str().unwrap(),
-        ],
-    );
+    let o = run_anticipation(dir.path(), &data, &out, &["--cache", "no-such-cache"]);
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(
         !o.status.success() && e.contains("no-such-cache") && e.contains("no cache here"),
@@ -608,19 +517,7 @@ fn cross_fit_run(dir: &Path, data: &Path, name: &str, extra: &[&str]) -> serde_j
 
 fn run_with_cache(dir: &Path, data: &Path, cache: &Path, name: &str) -> (Output, PathBuf) {
     let out = dir.join(name);
-    let o = exp(
-        dir,
-        &[
-            "run",
-            "anticipation",
-            "--data",
-            data.to_str().unwrap(),
-            "--cache",
-            cache.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ],
-    );
+    let o = run_anticipation(dir, &data, &out, &["--cache", cache.to_str().unwrap()]);
     (o, out)
 }
 
@@ -748,22 +645,11 @@ fn cuda_without_a_gpu_is_refused_with_the_reason() {
 fn injected_run(dir: &Path, data: &Path, form: &str, seeds: usize, name: &str) -> PathBuf {
     let out = dir.join(name);
     let seeds = seeds.to_string();
-    let o = exp(
+    let o = run_anticipation(
         dir,
-        &[
-            "run",
-            "anticipation",
-            "--data",
-            data.to_str().unwrap(),
-            "--seeds",
-            &seeds,
-            "--epochs",
-            "2",
-            "--injection",
-            form,
-            "--out",
-            out.to_str().unwrap(),
-        ],
+        &data,
+        &out,
+        &["--seeds", &seeds, "--epochs", "2", "--injection", form],
     );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     out

@@ -13,6 +13,15 @@ pub fn exp(cwd: &Path, args: &[&str]) -> Output {
         .expect("the experiments binary runs")
 }
 
+/// `experiments run anticipation --data DATA ARGS --out OUT` run in `cwd`.
+pub fn run_anticipation(cwd: &Path, data: &Path, out: &Path, args: &[&str]) -> Output {
+    let (data, out) = (data.to_str().unwrap(), out.to_str().unwrap());
+    let mut all = vec!["run", "anticipation", "--data", data];
+    all.extend_from_slice(args);
+    all.extend_from_slice(&["--out", out]);
+    exp(cwd, &all)
+}
+
 /// The tiny synthetic world (seed 6) written by `data synth` into `dir/tiny`.
 pub fn tiny(dir: &Path) -> PathBuf {
     let data = dir.join("tiny");
