@@ -55,7 +55,7 @@ fn run_writes_report_tables_and_plots() {
     }
     // the same run again reuses Uni-Hand and the cache, and gives the same numbers
     let again = dir.path().join("again");
-    let o = run_anticipation(dir.path(), &data, again, &["--seeds", "2", "--epochs", "2"]);
+    let o = run_anticipation(dir.path(), &data, &again, &["--seeds", "2", "--epochs", "2"]);
     assert!(o.status.success());
     let j2: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(again.join("results.json")).unwrap())
@@ -169,7 +169,7 @@ fn run_writes_report_tables_and_plots() {
     let o = run_anticipation(
         dir.path(),
         &data,
-        dropped,
+        &dropped,
         &[
             "--seeds",
             "2",
@@ -221,7 +221,7 @@ fn run_writes_report_tables_and_plots() {
     let o = run_anticipation(
         dir.path(),
         &data,
-        raw,
+        &raw,
         &["--seeds", "2", "--epochs", "2", "--hm-scaling", "raw"],
     );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -239,7 +239,7 @@ fn run_writes_report_tables_and_plots() {
     let o = run_anticipation(
         dir.path(),
         &data,
-        four,
+        &four,
         &[
             "--seeds",
             "2",
@@ -442,7 +442,7 @@ fn bad_inputs_fail_before_training() {
     lines[2] = cells.join(",");
     std::fs::write(bad.join("training.csv"), lines.join("\n") + "\n").unwrap();
     let out = dir.path().join("r1");
-    let o = run_anticipation(dir.path(), bad, &out, &[]);
+    let o = run_anticipation(dir.path(), &bad, &out, &[]);
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(
         !o.status.success() && e.contains("training.csv:3") && e.contains("start_frame"),
@@ -490,34 +490,21 @@ fn bad_inputs_fail_before_training() {
     assert!(!out.join("checkpoints").exists());
 }
 
-/// `run --cache` on `data` into `dir/<name>`: the output and the run folder.
 /// `run anticipation --cross-fit 2` on the tiny world (2 seeds, 2 epochs) into `dir/name`, with
 /// `extra` flags; its results.json.
 fn cross_fit_run(dir: &Path, data: &Path, name: &str, extra: &[&str]) -> serde_json::Value {
     let out = dir.join(name);
-    let mut args = vec![
-        "run",
-        "anticipation",
-        "--data",
-        data.to_str().unwrap(),
-        "--seeds",
-        "2",
-        "--epochs",
-        "2",
-        "--cross-fit",
-        "2",
-        "--out",
-        out.to_str().unwrap(),
-    ];
+    let mut args = vec!["--seeds", "2", "--epochs", "2", "--cross-fit", "2"];
     args.extend_from_slice(extra);
-    let o = exp(dir, &args);
+    let o = run_anticipation(dir, data, &out, &args);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap()
 }
 
+/// `run --cache` on `data` into `dir/<name>`: the output and the run folder.
 fn run_with_cache(dir: &Path, data: &Path, cache: &Path, name: &str) -> (Output, PathBuf) {
     let out = dir.join(name);
-    let o = run_anticipation(dir, &data, &out, &["--cache", cache.to_str().unwrap()]);
+    let o = run_anticipation(dir, data, &out, &["--cache", cache.to_str().unwrap()]);
     (o, out)
 }
 
@@ -647,7 +634,7 @@ fn injected_run(dir: &Path, data: &Path, form: &str, seeds: usize, name: &str) -
     let seeds = seeds.to_string();
     let o = run_anticipation(
         dir,
-        &data,
+        data,
         &out,
         &["--seeds", &seeds, "--epochs", "2", "--injection", form],
     );
