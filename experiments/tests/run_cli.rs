@@ -55,7 +55,12 @@ fn run_writes_report_tables_and_plots() {
     }
     // the same run again reuses Uni-Hand and the cache, and gives the same numbers
     let again = dir.path().join("again");
-    let o = run_anticipation(dir.path(), &data, &again, &["--seeds", "2", "--epochs", "2"]);
+    let o = run_anticipation(
+        dir.path(),
+        &data,
+        &again,
+        &["--seeds", "2", "--epochs", "2"],
+    );
     assert!(o.status.success());
     let j2: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(again.join("results.json")).unwrap())

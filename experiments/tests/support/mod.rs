@@ -14,6 +14,8 @@ pub fn exp(cwd: &Path, args: &[&str]) -> Output {
 }
 
 /// `experiments run anticipation --data DATA ARGS --out OUT` run in `cwd`.
+// not every test crate that includes this module runs one
+#[allow(dead_code)]
 pub fn run_anticipation(cwd: &Path, data: &Path, out: &Path, args: &[&str]) -> Output {
     let (data, out) = (data.to_str().unwrap(), out.to_str().unwrap());
     let mut all = vec!["run", "anticipation", "--data", data];
