@@ -2,11 +2,13 @@
 //! not change the answer (`--precision bf16`, another device) moves each arm's top-5 action
 //! accuracy by, against run A's seed-to-seed spread. Rule: at a step, B agrees with A when the
 //! 95 % t interval (over seeds) of B minus A lies inside plus or minus A's seed-to-seed standard
-//! deviation at that step.
+//! deviation at that step. Each step also carries the paired t-test's p-value and its Holm
+//! adjustment over the arm's steps, for runs that should differ (two injections over the same
+//! vanilla arms: is B's enhanced arm better or worse than A's?).
 
 use crate::arms::ArmResult;
 use crate::report::mean_std;
-use crate::stats::paired_t;
+use crate::stats::{holm, paired_t};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -116,6 +118,9 @@ pub struct StepAgreement {
     pub diff_ci95: (f64, f64),
     /// The interval lies inside plus or minus A's standard deviation.
     pub within_spread: bool,
+    /// Two-sided paired t-test of B minus A, and its Holm adjustment over the arm's steps.
+    pub p: f64,
+    pub p_holm: f64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -158,7 +163,7 @@ pub fn compare(a: &RunResults, b: &RunResults) -> Result<Vec<ArmAgreement>, TwoR
                     b: lb.clone(),
                 });
             }
-            let steps = la
+            let mut steps: Vec<StepAgreement> = la
                 .iter()
                 .enumerate()
                 .map(|(s, &step)| {
@@ -176,9 +181,15 @@ pub fn compare(a: &RunResults, b: &RunResults) -> Result<Vec<ArmAgreement>, TwoR
                         diff_mean: t.mean,
                         diff_ci95: t.ci95,
                         within_spread: t.ci95.0 >= -a.1 && t.ci95.1 <= a.1,
+                        p: t.p,
+                        p_holm: f64::NAN,
                     }
                 })
                 .collect();
+            let adjusted = holm(&steps.iter().map(|s| s.p).collect::<Vec<_>>());
+            for (s, p) in steps.iter_mut().zip(adjusted) {
+                s.p_holm = p;
+            }
             Ok(ArmAgreement {
                 seeds: seeds(&ra),
                 arm,
@@ -204,7 +215,7 @@ pub fn markdown(
         )
     };
     let mut out = format!(
-        "# Two runs paired by seed\n\nA: {}\nB: {}\n\nRule: at a step B agrees with A when the 95 % t interval over seeds of B minus A (top-5 action, validation) lies inside plus or minus A's seed-to-seed standard deviation at that step.\n\n",
+        "# Two runs paired by seed\n\nA: {}\nB: {}\n\nRule: at a step B agrees with A when the 95 % t interval over seeds of B minus A (top-5 action, validation) lies inside plus or minus A's seed-to-seed standard deviation at that step. Where the runs should differ, p is the paired t-test of B minus A and Holm adjusts it over the arm's steps.\n\n",
         side(a),
         side(b)
     );
@@ -216,12 +227,12 @@ pub fn markdown(
     }
     for arm in arms {
         out += &format!(
-            "## {} (seeds {:?})\n\n| {step_header} | A (%) | B (%) | B - A, 95 % t CI (points) | A's seed SD | within |\n|---|---|---|---|---|---|\n",
+            "## {} (seeds {:?})\n\n| {step_header} | A (%) | B (%) | B - A, 95 % t CI (points) | A's seed SD | within | p | Holm p |\n|---|---|---|---|---|---|---|---|\n",
             arm.arm, arm.seeds
         );
         for s in &arm.steps {
             out += &format!(
-                "| {} | {:.2} ± {:.2} | {:.2} ± {:.2} | {:+.2} [{:+.2}, {:+.2}] | {:.2} | {} |\n",
+                "| {} | {:.2} ± {:.2} | {:.2} ± {:.2} | {:+.2} [{:+.2}, {:+.2}] | {:.2} | {} | {:.3} | {:.3} |\n",
                 s.step,
                 s.a.0,
                 s.a.1,
@@ -231,7 +242,9 @@ pub fn markdown(
                 s.diff_ci95.0,
                 s.diff_ci95.1,
                 s.a.1,
-                if s.within_spread { "yes" } else { "no" }
+                if s.within_spread { "yes" } else { "no" },
+                s.p,
+                s.p_holm
             );
         }
         let k = arm.steps.iter().filter(|s| s.within_spread).count();
@@ -311,6 +324,33 @@ mod tests {
         assert!(!s[1].within_spread);
         let md = markdown(&a, &b, &c, "anticipation time (s)");
         assert!(md.contains("agrees with A at 1 of 2 steps"), "{md}");
+    }
+
+    #[test]
+    fn a_consistent_difference_is_significant_after_holm_and_noise_is_not() {
+        // enhanced B - A: +3 points (2.9-3.1) at step 0, -0.5 .. +0.5 at step 1
+        let a = run((0..4)
+            .map(|s| result("enhanced", s, &[0.40, 0.60]))
+            .collect());
+        let b = run(vec![
+            result("enhanced", 0, &[0.429, 0.605]),
+            result("enhanced", 1, &[0.431, 0.595]),
+            result("enhanced", 2, &[0.430, 0.603]),
+            result("enhanced", 3, &[0.430, 0.597]),
+        ]);
+        let c = compare(&a, &b).unwrap();
+        let s = &c[0].steps;
+        let (t0, t1) = (
+            paired_t(&[2.9, 3.1, 3.0, 3.0]),
+            paired_t(&[0.5, -0.5, 0.3, -0.3]),
+        );
+        assert!((s[0].p - t0.p).abs() < 1e-9 && (s[1].p - t1.p).abs() < 1e-9);
+        // Holm over two steps: the smaller p doubled, the larger kept (never below it)
+        assert!((s[0].p_holm - 2.0 * t0.p).abs() < 1e-9, "{}", s[0].p_holm);
+        assert!((s[1].p_holm - t1.p.max(2.0 * t0.p)).abs() < 1e-9);
+        assert!(s[0].p_holm < 0.05 && s[1].p_holm > 0.5);
+        let md = markdown(&a, &b, &c, "anticipation time (s)");
+        assert!(md.contains("| Holm p |"), "{md}");
     }
 
     #[test]
